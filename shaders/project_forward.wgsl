@@ -1,0 +1,106 @@
+// Project pass, one invocation per Gaussian (driver: src/render/rasterizer.rs; `project_common.wgsl` is
+// prepended). Culls, computes the splat and its tile rectangle, and appends each visible Gaussian to the
+// compact arrays with one global atomic per workgroup. The intersection total is a 64-bit counter
+// (low word, high word) so that the host can refuse an overflowing scene instead of wrapping.
+
+@group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(1) var<storage, read> means: array<f32>;
+@group(0) @binding(2) var<storage, read> log_scales: array<f32>;
+@group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> raw_opacities: array<f32>;
+@group(0) @binding(5) var<storage, read> sh: array<f32>;
+// [num_visible, intersections low word, intersections high word].
+@group(0) @binding(6) var<storage, read_write> counters: array<atomic<u32>>;
+@group(0) @binding(7) var<storage, read_write> compact_to_global: array<u32>;
+@group(0) @binding(8) var<storage, read_write> depth_keys: array<u32>;
+// Initialised to the identity; the depth sort permutes it.
+@group(0) @binding(9) var<storage, read_write> depth_order: array<u32>;
+@group(0) @binding(10) var<storage, read_write> tile_counts: array<u32>;
+// Tile rectangle packed as (x0 | y0 << 16, x1 | y1 << 16).
+@group(0) @binding(11) var<storage, read_write> rects: array<vec2<u32>>;
+@group(0) @binding(12) var<storage, read_write> splats: array<Splat>;
+
+var<workgroup> wg_visible: atomic<u32>;
+var<workgroup> wg_intersections: atomic<u32>;
+var<workgroup> wg_base: u32;
+
+fn load3(buf_index: u32, which: u32) -> vec3<f32> {
+    if which == 0u {
+        return vec3<f32>(means[3u * buf_index], means[3u * buf_index + 1u], means[3u * buf_index + 2u]);
+    }
+    return vec3<f32>(log_scales[3u * buf_index], log_scales[3u * buf_index + 1u], log_scales[3u * buf_index + 2u]);
+}
+
+@compute @workgroup_size(256)
+fn project_forward(
+    @builtin(global_invocation_id) gid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let g = gid.x + gid.y * nwg.x * 256u;
+    let n = u.counts.x;
+    var visible = false;
+    var proj: Projection;
+    var count = 0u;
+    if g < n {
+        proj = project_gaussian(u, load3(g, 0u), load3(g, 1u), quats[g], raw_opacities[g]);
+        visible = proj.visible;
+        // Non-finite colour coefficients cull too ("any parameter").
+        let k_stored = u.counts.y;
+        for (var i = 0u; i < 3u * k_stored && visible; i++) {
+            visible = is_finite(sh[3u * k_stored * g + i]);
+        }
+        if visible {
+            count = (proj.rect.y - proj.rect.x) * (proj.rect.w - proj.rect.z);
+        }
+    }
+    var local_slot = 0u;
+    if visible {
+        local_slot = atomicAdd(&wg_visible, 1u);
+        atomicAdd(&wg_intersections, count);
+    }
+    workgroupBarrier();
+    if lid == 0u {
+        let nv = atomicLoad(&wg_visible);
+        let ni = atomicLoad(&wg_intersections);
+        wg_base = atomicAdd(&counters[0], nv);
+        let low = atomicAdd(&counters[1], ni);
+        if low + ni < low {
+            atomicAdd(&counters[2], 1u);
+        }
+    }
+    workgroupBarrier();
+    if !visible {
+        return;
+    }
+    let k = wg_base + local_slot;
+    compact_to_global[k] = g;
+    depth_keys[k] = bitcast<u32>(proj.p.z);
+    depth_order[k] = k;
+    tile_counts[k] = count;
+    rects[k] = vec2<u32>(proj.rect.x | (proj.rect.z << 16u), proj.rect.y | (proj.rect.w << 16u));
+
+    // Colour from SH at the view direction, plus 0.5, clamped at 0.
+    let mean = load3(g, 0u);
+    let dir = normalize(mean - camera_centre(u));
+    let k_stored = u.counts.y;
+    let k_active = u.counts.z;
+    var colour = vec3<f32>(0.5);
+    for (var c = 0u; c < k_active; c++) {
+        let base = 3u * (k_stored * g + c);
+        colour += sh_basis(c, dir) * vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
+    }
+    colour = max(colour, vec3<f32>(0.0));
+    var s: Splat;
+    s.x = proj.mean2d.x;
+    s.y = proj.mean2d.y;
+    s.conic_a = proj.conic.x;
+    s.conic_b = proj.conic.y;
+    s.conic_c = proj.conic.z;
+    s.opacity = proj.opacity;
+    s.r = colour.x;
+    s.g = colour.y;
+    s.b = colour.z;
+    s.z = proj.p.z;
+    splats[k] = s;
+}

@@ -1,0 +1,415 @@
+//! ORB features (Rublee et al., ICCV 2011) on imageproc's FAST-9: an image pyramid, Harris ranking, an even
+//! spread over each level, intensity-centroid orientation and a steered 256-bit BRIEF descriptor.
+//!
+//! imageproc's own `brief` is neither steered nor deterministic, so the descriptor is computed here over a
+//! Gaussian-smoothed level with a fixed test pattern ([`test_pattern`]).
+
+use image::{DynamicImage, GrayImage, Luma, RgbImage, imageops::FilterType};
+use rayon::prelude::*;
+use std::sync::OnceLock;
+
+/// One ORB keypoint.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Keypoint {
+    /// Horizontal position in pixels of the ORIGINAL image, COLMAP convention (the centre of pixel (0,0)
+    /// is at (0.5, 0.5)).
+    pub x: f32,
+    /// Vertical position (downwards) in original-image pixels, same convention as `x`.
+    pub y: f32,
+    /// Pyramid level the keypoint was found on (0 = full resolution; level k is scaled by 1/scale^k).
+    pub octave: u8,
+    /// Orientation in radians, `atan2(m01, m10)` of the intensity centroid in image axes (x right, y down),
+    /// in (-π, π]. The descriptor is steered by this angle.
+    pub angle: f32,
+    /// Harris corner response on its level (intensities in [0, 1], 7×7 window, k = 0.04); larger is
+    /// stronger. Comparable within one level.
+    pub response: f32,
+}
+
+/// Keypoints, descriptors and colours of one image; the three vectors have the same length.
+#[derive(Clone, Debug, Default)]
+pub struct Features {
+    /// Width of the original image in pixels.
+    pub width: u32,
+    /// Height of the original image in pixels.
+    pub height: u32,
+    pub keypoints: Vec<Keypoint>,
+    /// Steered BRIEF, 256 bits: bit `i` is word `i / 64`, bit `i % 64`.
+    pub descriptors: Vec<[u64; 4]>,
+    /// sRGB colour at each keypoint (transparent pixels composited on white).
+    pub colors: Vec<[u8; 3]>,
+}
+
+impl Features {
+    /// Number of keypoints.
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    /// Whether no keypoint was found.
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+}
+
+/// Parameters of [`detect_orb`].
+#[derive(Clone, Debug)]
+pub struct OrbParams {
+    /// Target number of keypoints over all levels (fewer are returned on weakly textured images).
+    pub n_features: usize,
+    /// Scale between consecutive pyramid levels.
+    pub scale_factor: f32,
+    /// Number of pyramid levels.
+    pub n_levels: usize,
+    /// FAST threshold used first in each grid cell.
+    pub fast_threshold: u8,
+    /// Lower FAST threshold used in grid cells where `fast_threshold` finds nothing.
+    pub min_fast_threshold: u8,
+    /// Pixels at each level's border where no keypoint is placed (the rotated pattern and the orientation
+    /// patch must fit).
+    pub edge_threshold: u32,
+    /// Harris `k`.
+    pub harris_k: f32,
+}
+
+impl Default for OrbParams {
+    fn default() -> Self {
+        Self {
+            n_features: 4000,
+            scale_factor: 1.2,
+            n_levels: 8,
+            fast_threshold: 20,
+            min_fast_threshold: 7,
+            edge_threshold: 19,
+            harris_k: 0.04,
+        }
+    }
+}
+
+/// Radius of the orientation patch (31×31 circle) and extent of the test pattern.
+const PATCH_RADIUS: i32 = 15;
+/// Harris window (7×7, as in OpenCV's ORB).
+const HARRIS_HALF_BLOCK: i32 = 3;
+/// Gaussian smoothing of the level before descriptor tests (OpenCV ORB: 7×7, σ = 2).
+const DESCRIPTOR_BLUR_SIGMA: f32 = 2.0;
+
+/// The 256 point pairs of the BRIEF tests, as offsets `[x1, y1, x2, y2]` from the keypoint.
+///
+/// Fixed and deterministic: points drawn i.i.d. from an isotropic Gaussian with σ = 31/5 (BRIEF's G II
+/// arrangement) by a SplitMix64 stream with a fixed seed, kept inside a disc of radius 13 so that the pattern
+/// rotated by any angle stays inside the 31×31 patch, and pairs closer than 2 px rejected (they test noise).
+pub fn test_pattern() -> &'static [[i8; 4]; 256] {
+    static PATTERN: OnceLock<[[i8; 4]; 256]> = OnceLock::new();
+    PATTERN.get_or_init(|| {
+        let mut state: u64 = 0x4f52_425f_5041_5454; // "ORB_PATT"
+        let mut next_unit = move || {
+            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^= z >> 31;
+            ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let sigma = 31.0 / 5.0;
+        let mut gaussian_point = || loop {
+            // Box–Muller.
+            let (u1, u2) = (next_unit(), next_unit());
+            let r = (-2.0 * u1.ln()).sqrt() * sigma;
+            let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+            let (x, y) = ((r * c).round(), (r * s).round());
+            if x * x + y * y <= 13.0 * 13.0 {
+                return (x as i8, y as i8);
+            }
+        };
+        let mut pattern = [[0i8; 4]; 256];
+        let mut filled = 0;
+        while filled < 256 {
+            let (x1, y1) = gaussian_point();
+            let (x2, y2) = gaussian_point();
+            let (dx, dy) = (x1 as i32 - x2 as i32, y1 as i32 - y2 as i32);
+            if dx * dx + dy * dy < 4 || pattern[..filled].contains(&[x1, y1, x2, y2]) {
+                continue;
+            }
+            pattern[filled] = [x1, y1, x2, y2];
+            filled += 1;
+        }
+        pattern
+    })
+}
+
+/// Half-widths of the circular orientation patch per row offset `v` in `0..=15`.
+fn circle_half_widths() -> &'static [i32; 16] {
+    static WIDTHS: OnceLock<[i32; 16]> = OnceLock::new();
+    WIDTHS.get_or_init(|| {
+        let mut w = [0i32; 16];
+        let r2 = (PATCH_RADIUS * PATCH_RADIUS) as f64;
+        for (v, wv) in w.iter_mut().enumerate() {
+            *wv = (r2 - (v * v) as f64).max(0.0).sqrt().floor() as i32;
+        }
+        w
+    })
+}
+
+/// Composites an image on white and returns its colour and its luminance (Rec. 601 weights).
+fn composite_on_white(image: &DynamicImage) -> (RgbImage, GrayImage) {
+    let rgba = image.to_rgba8();
+    let (w, h) = rgba.dimensions();
+    let mut rgb = RgbImage::new(w, h);
+    let mut gray = GrayImage::new(w, h);
+    for (x, y, p) in rgba.enumerate_pixels() {
+        let a = p[3] as u32;
+        let blend = |c: u8| ((c as u32 * a + 255 * (255 - a) + 127) / 255) as u8;
+        let c = [blend(p[0]), blend(p[1]), blend(p[2])];
+        rgb.put_pixel(x, y, image::Rgb(c));
+        let l = 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32;
+        gray.put_pixel(x, y, Luma([l.round().clamp(0.0, 255.0) as u8]));
+    }
+    (rgb, gray)
+}
+
+/// Number of keypoints wanted on each level: a geometric series in the level's linear scale, as in ORB-SLAM,
+/// so that each level gets a share proportional to its size along one axis.
+fn level_quotas(n_features: usize, scale_factor: f32, n_levels: usize) -> Vec<usize> {
+    let factor = 1.0 / scale_factor as f64;
+    let mut quotas = Vec::with_capacity(n_levels);
+    let first = if (factor - 1.0).abs() < 1e-9 {
+        n_features as f64 / n_levels as f64
+    } else {
+        n_features as f64 * (1.0 - factor) / (1.0 - factor.powi(n_levels as i32))
+    };
+    let mut assigned = 0usize;
+    let mut share = first;
+    for level in 0..n_levels {
+        let q = if level + 1 == n_levels {
+            n_features.saturating_sub(assigned)
+        } else {
+            (share.round() as usize).min(n_features - assigned)
+        };
+        quotas.push(q);
+        assigned += q;
+        share *= factor;
+    }
+    quotas
+}
+
+/// Detects ORB keypoints and computes their steered BRIEF descriptors and colours.
+///
+/// RGBA images are composited on white first (the NeRF-synthetic scenes have a transparent background), so
+/// the object's silhouette gives corners and the background gives none. Images too small for one pyramid
+/// level (under `2 * edge_threshold + 8` pixels on a side) or without texture give empty [`Features`].
+/// Deterministic: the same image and parameters always give the same output.
+pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
+    let (width, height) = (image.width(), image.height());
+    let mut features = Features { width, height, ..Default::default() };
+    if width == 0 || height == 0 || params.n_features == 0 || params.n_levels == 0 {
+        return features;
+    }
+    let (rgb, gray) = composite_on_white(image);
+    let quotas = level_quotas(params.n_features, params.scale_factor.max(1.0001), params.n_levels);
+    let min_side = 2 * params.edge_threshold + 8;
+
+    let per_level: Vec<Vec<(Keypoint, [u64; 4])>> = quotas
+        .par_iter()
+        .enumerate()
+        .map(|(level, &quota)| {
+            let scale = params.scale_factor.max(1.0001).powi(level as i32);
+            let lw = (width as f32 / scale).round() as u32;
+            let lh = (height as f32 / scale).round() as u32;
+            if lw < min_side || lh < min_side || quota == 0 {
+                return Vec::new();
+            }
+            let level_image = if level == 0 {
+                gray.clone()
+            } else {
+                image::imageops::resize(&gray, lw, lh, FilterType::Triangle)
+            };
+            let sx = width as f32 / lw as f32;
+            let sy = height as f32 / lh as f32;
+            detect_level(&level_image, quota, params)
+                .into_iter()
+                .map(|(mut kp, d)| {
+                    kp.x = (kp.x + 0.5) * sx;
+                    kp.y = (kp.y + 0.5) * sy;
+                    kp.octave = level as u8;
+                    (kp, d)
+                })
+                .collect()
+        })
+        .collect();
+
+    for (kp, d) in per_level.into_iter().flatten() {
+        let px = (kp.x.floor() as u32).min(width - 1);
+        let py = (kp.y.floor() as u32).min(height - 1);
+        features.colors.push(rgb.get_pixel(px, py).0);
+        features.keypoints.push(kp);
+        features.descriptors.push(d);
+    }
+    features
+}
+
+/// A FAST corner at integer level coordinates with its FAST score.
+#[derive(Clone, Copy)]
+struct Candidate {
+    x: u32,
+    y: u32,
+    fast_score: u8,
+    harris: f32,
+}
+
+/// Finds up to `quota` keypoints on one level: FAST-9 with non-maximum suppression, Harris ranking inside
+/// grid cells, cells taken round-robin (each cell's best, then each cell's second best, ...) so that the
+/// keypoints spread over the level. Returned keypoints have integer level pixel indices in `x`, `y`.
+fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Keypoint, [u64; 4])> {
+    let (w, h) = level.dimensions();
+    let edge = params.edge_threshold;
+    let low = params.min_fast_threshold.min(params.fast_threshold);
+    let corners = imageproc::corners::corners_fast9(level, low);
+    if corners.is_empty() {
+        return Vec::new();
+    }
+    // 3×3 non-maximum suppression on the FAST score.
+    let mut score_map = vec![0u8; (w * h) as usize];
+    for c in &corners {
+        score_map[(c.y * w + c.x) as usize] = c.score as u8;
+    }
+    let mut candidates: Vec<Candidate> = corners
+        .iter()
+        .filter(|c| c.x >= edge && c.y >= edge && c.x < w - edge && c.y < h - edge)
+        .filter(|c| {
+            let s = c.score as u8;
+            let (x, y) = (c.x as i64, c.y as i64);
+            for dy in -1..=1i64 {
+                for dx in -1..=1i64 {
+                    if dx == 0 && dy == 0 {
+                        continue;
+                    }
+                    let n = score_map[((y + dy) * w as i64 + x + dx) as usize];
+                    // Ties: keep the first in scan order so plateaus give one corner.
+                    if n > s || (n == s && (dy < 0 || (dy == 0 && dx < 0))) {
+                        return false;
+                    }
+                }
+            }
+            true
+        })
+        .map(|c| Candidate { x: c.x, y: c.y, fast_score: c.score as u8, harris: 0.0 })
+        .collect();
+    if candidates.is_empty() {
+        return Vec::new();
+    }
+
+    // Grid cells about the size that gives one keypoint per cell at the quota.
+    let inner_w = (w - 2 * edge) as f64;
+    let inner_h = (h - 2 * edge) as f64;
+    let cell = ((inner_w * inner_h / quota as f64).sqrt().floor() as u32).max(8);
+    let cells_x = (inner_w as u32).div_ceil(cell).max(1);
+    let cells_y = (inner_h as u32).div_ceil(cell).max(1);
+    let mut cells: Vec<Vec<Candidate>> = vec![Vec::new(); (cells_x * cells_y) as usize];
+    for c in &candidates {
+        let cx = ((c.x - edge) / cell).min(cells_x - 1);
+        let cy = ((c.y - edge) / cell).min(cells_y - 1);
+        cells[(cy * cells_x + cx) as usize].push(*c);
+    }
+    // Per cell: the high FAST threshold if it finds anything there, else the low one (ORB-SLAM's rule).
+    for cell_candidates in &mut cells {
+        if cell_candidates.iter().any(|c| c.fast_score >= params.fast_threshold) {
+            cell_candidates.retain(|c| c.fast_score >= params.fast_threshold);
+        }
+    }
+    candidates.clear();
+    let mut cells: Vec<Vec<Candidate>> = cells
+        .into_iter()
+        .filter(|c| !c.is_empty())
+        .map(|mut cell_candidates| {
+            for c in &mut cell_candidates {
+                c.harris = harris_response(level, c.x as i32, c.y as i32, params.harris_k);
+            }
+            cell_candidates.sort_by(|a, b| b.harris.total_cmp(&a.harris).then((a.y, a.x).cmp(&(b.y, b.x))));
+            cell_candidates
+        })
+        .collect();
+    let mut chosen: Vec<Candidate> = Vec::with_capacity(quota);
+    let mut rank = 0;
+    while chosen.len() < quota && !cells.is_empty() {
+        let mut round: Vec<Candidate> = cells.iter().map(|c| c[rank]).collect();
+        round.sort_by(|a, b| b.harris.total_cmp(&a.harris).then((a.y, a.x).cmp(&(b.y, b.x))));
+        let take = (quota - chosen.len()).min(round.len());
+        chosen.extend_from_slice(&round[..take]);
+        rank += 1;
+        cells.retain(|c| c.len() > rank);
+    }
+
+    let smoothed: GrayImage = imageproc::filter::gaussian_blur_f32(level, DESCRIPTOR_BLUR_SIGMA);
+    chosen
+        .par_iter()
+        .map(|c| {
+            let angle = intensity_centroid_angle(level, c.x as i32, c.y as i32);
+            let descriptor = steered_brief(&smoothed, c.x as i32, c.y as i32, angle);
+            let kp = Keypoint { x: c.x as f32, y: c.y as f32, octave: 0, angle, response: c.harris };
+            (kp, descriptor)
+        })
+        .collect()
+}
+
+#[inline]
+fn pixel(image: &GrayImage, x: i32, y: i32) -> f32 {
+    image.as_raw()[(y as u32 * image.width() + x as u32) as usize] as f32
+}
+
+/// Harris response over a 7×7 window of central-difference gradients, intensities scaled to [0, 1].
+fn harris_response(image: &GrayImage, x: i32, y: i32, k: f32) -> f32 {
+    let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
+    for v in -HARRIS_HALF_BLOCK..=HARRIS_HALF_BLOCK {
+        for u in -HARRIS_HALF_BLOCK..=HARRIS_HALF_BLOCK {
+            let (px, py) = (x + u, y + v);
+            let ix = (pixel(image, px + 1, py) - pixel(image, px - 1, py)) * (0.5 / 255.0);
+            let iy = (pixel(image, px, py + 1) - pixel(image, px, py - 1)) * (0.5 / 255.0);
+            a += ix * ix;
+            b += iy * iy;
+            c += ix * iy;
+        }
+    }
+    a * b - c * c - k * (a + b) * (a + b)
+}
+
+/// Orientation of the intensity centroid over the circular patch of radius 15, `atan2(m01, m10)`.
+fn intensity_centroid_angle(image: &GrayImage, x: i32, y: i32) -> f32 {
+    let widths = circle_half_widths();
+    let (mut m01, mut m10) = (0.0f64, 0.0f64);
+    for u in -PATCH_RADIUS..=PATCH_RADIUS {
+        m10 += (u as f64) * pixel(image, x + u, y) as f64;
+    }
+    for v in 1..=PATCH_RADIUS {
+        let half = widths[v as usize];
+        let mut v_sum = 0.0f64;
+        for u in -half..=half {
+            let plus = pixel(image, x + u, y + v) as f64;
+            let minus = pixel(image, x + u, y - v) as f64;
+            v_sum += plus - minus;
+            m10 += u as f64 * (plus + minus);
+        }
+        m01 += v as f64 * v_sum;
+    }
+    m01.atan2(m10) as f32
+}
+
+/// 256 intensity comparisons of the smoothed level at the pattern rotated by `angle`.
+fn steered_brief(smoothed: &GrayImage, x: i32, y: i32, angle: f32) -> [u64; 4] {
+    let (sin, cos) = angle.sin_cos();
+    let raw = smoothed.as_raw();
+    let stride = smoothed.width() as i32;
+    let (w, h) = (smoothed.width() as i32, smoothed.height() as i32);
+    let sample = |px: i8, py: i8| -> u8 {
+        let (px, py) = (px as f32, py as f32);
+        let sx = (x + (px * cos - py * sin).round() as i32).clamp(0, w - 1);
+        let sy = (y + (px * sin + py * cos).round() as i32).clamp(0, h - 1);
+        raw[(sy * stride + sx) as usize]
+    };
+    let mut descriptor = [0u64; 4];
+    for (i, [x1, y1, x2, y2]) in test_pattern().iter().enumerate() {
+        if sample(*x1, *y1) < sample(*x2, *y2) {
+            descriptor[i / 64] |= 1u64 << (i % 64);
+        }
+    }
+    descriptor
+}

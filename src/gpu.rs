@@ -1,0 +1,239 @@
+//! The wgpu device every GPU stage shares, and the few buffer helpers they all use.
+//!
+//! Adapter selection honours `WGPU_BACKEND` / `WGPU_ADAPTER_NAME`. On a machine without a GPU, Mesa's
+//! software Vulkan driver (lavapipe) is the adapter; without any adapter the error says how to get one.
+
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use wgpu::util::DeviceExt;
+
+/// What to ask of the adapter.
+#[derive(Clone, Copy, Debug)]
+pub struct GpuOptions {
+    /// Use native `atomic<f32>` adds when the adapter has SHADER_FLOAT32_ATOMIC. When false (or when the
+    /// adapter lacks it) kernels fall back to a compare-exchange loop on `atomic<u32>`.
+    pub float_atomics: bool,
+}
+
+impl Default for GpuOptions {
+    fn default() -> Self {
+        GpuOptions { float_atomics: true }
+    }
+}
+
+/// A device and queue with the facts about them that kernels need.
+#[derive(Clone)]
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    /// Native `atomic<f32>` add is enabled on the device and chosen.
+    pub float_atomics: bool,
+    /// Subgroup operations are enabled on the device.
+    pub subgroups: bool,
+    /// Timestamp queries are enabled on the device.
+    pub timestamps: bool,
+    _instance: Arc<wgpu::Instance>,
+}
+
+pub const NO_ADAPTER_HELP: &str = "no GPU adapter found: install a Vulkan driver (on Debian/Ubuntu without a GPU: \
+     `apt-get install mesa-vulkan-drivers libvulkan1`, Mesa's software renderer lavapipe)";
+
+impl GpuContext {
+    /// Opens the default adapter with the default options.
+    pub fn new() -> Result<GpuContext> {
+        Self::with_options(GpuOptions::default())
+    }
+
+    pub fn with_options(options: GpuOptions) -> Result<GpuContext> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| anyhow::anyhow!("{NO_ADAPTER_HELP} ({e})"))?;
+        let available = adapter.features();
+        let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC
+            | wgpu::Features::SUBGROUP
+            | wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+        let required_features = available & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("nvs"),
+            required_features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .context("the GPU adapter refused to open a device")?;
+        Ok(GpuContext {
+            adapter_info: adapter.get_info(),
+            float_atomics: options.float_atomics
+                && required_features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC),
+            subgroups: required_features.contains(wgpu::Features::SUBGROUP),
+            timestamps: required_features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            limits,
+            device,
+            queue,
+            _instance: Arc::new(instance),
+        })
+    }
+
+    /// One line naming the adapter, for benches and logs.
+    pub fn describe(&self) -> String {
+        let i = &self.adapter_info;
+        format!(
+            "{} ({:?}, {:?}, driver {} {}){}",
+            i.name,
+            i.backend,
+            i.device_type,
+            i.driver,
+            i.driver_info,
+            if self.float_atomics { ", native f32 atomics" } else { ", CAS float atomics" }
+        )
+    }
+
+    /// Fails with a clear message when a buffer of `bytes` cannot be bound as storage on this adapter.
+    pub fn check_storage_size(&self, bytes: u64, what: &str) -> Result<()> {
+        let max_binding = u64::from(self.limits.max_storage_buffer_binding_size);
+        let max_buffer = self.limits.max_buffer_size;
+        if bytes > max_binding || bytes > max_buffer {
+            bail!(
+                "{what} needs a {bytes}-byte storage buffer, above this adapter's limit \
+                 (max_storage_buffer_binding_size = {max_binding}, max_buffer_size = {max_buffer}); \
+                 use fewer Gaussians or a smaller image"
+            );
+        }
+        Ok(())
+    }
+
+    /// A storage buffer holding `data` (at least 4 bytes, so empty inputs still bind).
+    pub fn storage_from<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        let padded;
+        let contents = if bytes.len() < 4 {
+            padded = [0u8; 4];
+            &padded[..]
+        } else {
+            bytes
+        };
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        })
+    }
+
+    /// A zero-filled storage buffer of `bytes` (rounded up to at least 4).
+    pub fn storage_zeroed(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4).next_multiple_of(4),
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A uniform buffer holding `value`.
+    pub fn uniform_from<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytemuck::bytes_of(value),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        })
+    }
+
+    /// Copies the first `count` elements of `buffer` back to the CPU (waits for the GPU).
+    pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, count: usize) -> Vec<T> {
+        let bytes = (count * std::mem::size_of::<T>()) as u64;
+        if bytes == 0 {
+            return Vec::new();
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.next_multiple_of(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.next_multiple_of(4));
+        self.queue.submit([encoder.finish()]);
+        let slice = staging.slice(..);
+        slice.map_async(wgpu::MapMode::Read, |r| r.expect("mapping a readback buffer failed"));
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("the GPU device was lost while waiting for a readback");
+        let data = slice.get_mapped_range().expect("a mapped readback buffer has a readable range");
+        let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
+        drop(data);
+        staging.unmap();
+        out
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("the GPU device was lost");
+    }
+
+    /// A compute pipeline from WGSL source with an automatic layout.
+    pub fn compute_pipeline(&self, label: &str, source: &str, entry: &str) -> wgpu::ComputePipeline {
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(label),
+            layout: None,
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
+        })
+    }
+
+    /// A bind group binding `buffers` to group 0 at bindings 0, 1, 2, … of `pipeline`.
+    pub fn bind_group(&self, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        })
+    }
+}
+
+/// Workgroup counts for `n` invocations of `group_size`, folded into 2-D past the 65 535 limit.
+pub fn dispatch_size(n: u32, group_size: u32) -> (u32, u32) {
+    let groups = n.div_ceil(group_size).max(1);
+    if groups <= 65_535 {
+        (groups, 1)
+    } else {
+        let y = groups.div_ceil(65_535);
+        (groups.div_ceil(y), y)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dispatch_folds_past_limit() {
+        assert_eq!(dispatch_size(0, 256), (1, 1));
+        assert_eq!(dispatch_size(256 * 65_535, 256), (65_535, 1));
+        let (x, y) = dispatch_size(256 * 65_536, 256);
+        assert!(x <= 65_535 && x * y >= 65_536);
+    }
+}

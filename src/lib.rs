@@ -1,0 +1,21 @@
+//! nvs: COLMAP-free novel view synthesis.
+//!
+//! Data flows one way through the stages:
+//! `scene` (images + cameras on disk) → `features` → `geometry` → `sfm` (cameras without weights) or
+//! `vggt` (feed-forward cameras) → `align` (global epipolar alignment) → `render` (the differentiable
+//! wgpu rasterizer) → `train` (3DGS-MCMC with pose refinement) → `metrics` (PSNR, SSIM, LPIPS, poses).
+//! `camera`, `gpu` and `io` are shared by all stages; `cli` is the `nvs` command line.
+
+pub mod align;
+pub mod camera;
+pub mod cli;
+pub mod features;
+pub mod geometry;
+pub mod gpu;
+pub mod io;
+pub mod metrics;
+pub mod render;
+pub mod scene;
+pub mod sfm;
+pub mod train;
+pub mod vggt;

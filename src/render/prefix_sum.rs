@@ -1,0 +1,217 @@
+//! GPU prefix sums (scans) of `u32`, recorded into a caller's command encoder.
+//!
+//! Hierarchical: each workgroup scans a block of [`SCAN_BLOCK`] values and writes the block's total; the
+//! totals are scanned the same way (recursively, until one block remains) and added back onto each block.
+//! Workgroup scans use shared memory only (`shaders/prefix_sum_workgroup.wgsl`), so no subgroup feature
+//! is needed. Sums wrap modulo 2³² like `u32::wrapping_add`.
+
+use std::sync::Mutex;
+
+use anyhow::{Result, ensure};
+
+use crate::gpu::{GpuContext, dispatch_size};
+
+/// Values scanned by one workgroup (256 invocations × 4 values).
+pub const SCAN_BLOCK: u32 = 1024;
+
+/// The shared-memory workgroup scan that both the prefix sum and the radix sort prepend to their shaders.
+pub(crate) const WORKGROUP_SCAN_WGSL: &str = include_str!("../../shaders/prefix_sum_workgroup.wgsl");
+const PREFIX_SUM_WGSL: &str = include_str!("../../shaders/prefix_sum.wgsl");
+
+/// Whether element `i` of the output includes input `i` (inclusive) or only inputs `0..i` (exclusive).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScanKind {
+    Exclusive,
+    Inclusive,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ScanParams {
+    count: u32,
+    inclusive: u32,
+    num_blocks: u32,
+    _pad: u32,
+}
+
+/// Scratch of one level of the hierarchy: the block totals and their exclusive scan.
+struct Level {
+    capacity: u32,
+    block_sums: wgpu::Buffer,
+    scanned_sums: wgpu::Buffer,
+}
+
+/// The scan pipelines (built once per [`GpuContext`]) and a growing cache of scratch buffers.
+pub struct PrefixSum {
+    scan_blocks: wgpu::ComputePipeline,
+    add_block_offsets: wgpu::ComputePipeline,
+    levels: Mutex<Vec<Level>>,
+}
+
+impl PrefixSum {
+    pub fn new(ctx: &GpuContext) -> PrefixSum {
+        let source = format!("{WORKGROUP_SCAN_WGSL}\n{PREFIX_SUM_WGSL}");
+        PrefixSum {
+            scan_blocks: ctx.compute_pipeline("prefix_sum_scan_blocks", &source, "scan_blocks"),
+            add_block_offsets: ctx.compute_pipeline("prefix_sum_add_block_offsets", &source, "add_block_offsets"),
+            levels: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Records `output[i] = input[0] + … + input[i − 1]` for `i < count`.
+    pub fn exclusive(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        input: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+        count: u32,
+    ) -> Result<()> {
+        self.record(ctx, encoder, input, output, count, ScanKind::Exclusive)
+    }
+
+    /// Records `output[i] = input[0] + … + input[i]` for `i < count`.
+    pub fn inclusive(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        input: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+        count: u32,
+    ) -> Result<()> {
+        self.record(ctx, encoder, input, output, count, ScanKind::Inclusive)
+    }
+
+    /// Records a scan of the first `count` values of `input` into the first `count` values of `output`.
+    /// `input` and `output` must be different storage buffers of at least `4·count` bytes; elements past
+    /// `count` are neither read nor written. Nothing is recorded when `count` is 0.
+    pub fn record(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        input: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+        count: u32,
+        kind: ScanKind,
+    ) -> Result<()> {
+        if count == 0 {
+            return Ok(());
+        }
+        let bytes = u64::from(count) * 4;
+        ctx.check_storage_size(bytes, "prefix sum")?;
+        ensure!(input != output, "prefix sum: input and output must be different buffers");
+        ensure!(
+            input.size() >= bytes && output.size() >= bytes,
+            "prefix sum of {count} values needs {bytes}-byte buffers; got input {} and output {} bytes",
+            input.size(),
+            output.size()
+        );
+        let mut levels = self.levels.lock().unwrap_or_else(|e| e.into_inner());
+        self.ensure_levels(ctx, &mut levels, count);
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("prefix_sum"),
+            timestamp_writes: None,
+        });
+        self.record_in_pass(ctx, &mut pass, &levels, input, output, count, kind);
+        Ok(())
+    }
+
+    /// Grows the scratch cache so that scans of up to `count` values fit.
+    fn ensure_levels(&self, ctx: &GpuContext, levels: &mut Vec<Level>, count: u32) {
+        let mut n = count;
+        let mut depth = 0;
+        loop {
+            let blocks = n.div_ceil(SCAN_BLOCK);
+            if depth == levels.len() || levels[depth].capacity < blocks {
+                let level = Level {
+                    capacity: blocks,
+                    block_sums: ctx.storage_zeroed("prefix_sum_block_sums", u64::from(blocks) * 4),
+                    scanned_sums: ctx.storage_zeroed("prefix_sum_scanned_sums", u64::from(blocks) * 4),
+                };
+                if depth == levels.len() {
+                    levels.push(level);
+                } else {
+                    levels[depth] = level;
+                }
+            }
+            if blocks <= 1 {
+                break;
+            }
+            n = blocks;
+            depth += 1;
+        }
+    }
+
+    /// Records every level of a scan into an open compute pass (used by the radix sort too).
+    #[allow(clippy::too_many_arguments)]
+    fn record_in_pass(
+        &self,
+        ctx: &GpuContext,
+        pass: &mut wgpu::ComputePass,
+        levels: &[Level],
+        input: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+        count: u32,
+        kind: ScanKind,
+    ) {
+        let blocks = count.div_ceil(SCAN_BLOCK);
+        let params = ctx.uniform_from(
+            "prefix_sum_params",
+            &ScanParams {
+                count,
+                inclusive: u32::from(kind == ScanKind::Inclusive),
+                num_blocks: blocks,
+                _pad: 0,
+            },
+        );
+        let level = &levels[0];
+        let (gx, gy) = dispatch_size(blocks, 1);
+        pass.set_pipeline(&self.scan_blocks);
+        pass.set_bind_group(0, &ctx.bind_group(&self.scan_blocks, &[input, output, &level.block_sums, &params]), &[]);
+        pass.dispatch_workgroups(gx, gy, 1);
+        if blocks > 1 {
+            self.record_in_pass(
+                ctx,
+                pass,
+                &levels[1..],
+                &level.block_sums,
+                &level.scanned_sums,
+                blocks,
+                ScanKind::Exclusive,
+            );
+            pass.set_pipeline(&self.add_block_offsets);
+            pass.set_bind_group(
+                0,
+                &ctx.bind_group(&self.add_block_offsets, &[output, &level.scanned_sums, &params]),
+                &[],
+            );
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+    }
+}
+
+/// The scan scratch for `count` values as the radix sort needs it: grown, locked, and recorded by it.
+pub(crate) struct ScanHandle<'a> {
+    prefix_sum: &'a PrefixSum,
+    levels: std::sync::MutexGuard<'a, Vec<Level>>,
+}
+
+impl<'a> ScanHandle<'a> {
+    pub(crate) fn new(ctx: &GpuContext, prefix_sum: &'a PrefixSum, count: u32) -> ScanHandle<'a> {
+        let mut levels = prefix_sum.levels.lock().unwrap_or_else(|e| e.into_inner());
+        prefix_sum.ensure_levels(ctx, &mut levels, count);
+        ScanHandle { prefix_sum, levels }
+    }
+
+    /// Records an exclusive scan of `count ≥ 1` values (at most the count given to `new`).
+    pub(crate) fn exclusive_in_pass(
+        &self,
+        ctx: &GpuContext,
+        pass: &mut wgpu::ComputePass,
+        input: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+        count: u32,
+    ) {
+        self.prefix_sum.record_in_pass(ctx, pass, &self.levels, input, output, count, ScanKind::Exclusive);
+    }
+}

@@ -1,0 +1,230 @@
+//! Adam on the GPU (`shaders/adam.wgsl`), PyTorch's bias-corrected formulation, one dispatch per parameter
+//! group, and the plain f64 CPU reference the tests compare it with.
+//!
+//! Per element, at global step `t ≥ 1` with gradient `g`:
+//! `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`, `p ← p − (lr / (1−β₁ᵗ)) · m / (√v / √(1−β₂ᵗ) + ε)`.
+
+use anyhow::Result;
+
+use crate::gpu::{GpuContext, dispatch_size};
+
+/// The hyperparameters shared by every group (3DGS: β 0.9 / 0.999, ε 1e-15).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AdamHyper {
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+}
+
+impl Default for AdamHyper {
+    fn default() -> Self {
+        AdamHyper { beta1: 0.9, beta2: 0.999, eps: 1e-15 }
+    }
+}
+
+/// Learning rates of one group for one step: within each row of `stride` values, the first `head` use
+/// `lr_head` and the rest `lr_tail`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroupRates {
+    pub stride: u32,
+    pub head: u32,
+    pub lr_head: f32,
+    pub lr_tail: f32,
+}
+
+impl GroupRates {
+    /// One learning rate for every element.
+    pub fn uniform(stride: u32, lr: f32) -> GroupRates {
+        GroupRates { stride, head: stride, lr_head: lr, lr_tail: lr }
+    }
+
+    pub fn lr_of(&self, element: usize) -> f32 {
+        if (element % self.stride as usize) < self.head as usize { self.lr_head } else { self.lr_tail }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamUniforms {
+    count: u32,
+    stride: u32,
+    head: u32,
+    _pad0: u32,
+    lr_head: f32,
+    lr_tail: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    bias_correction1: f32,
+    bias_correction2_sqrt: f32,
+    _pad1: f32,
+}
+
+const WG_SIZE: u32 = 256;
+
+/// The compiled Adam kernel.
+pub struct AdamKernel {
+    pipeline: wgpu::ComputePipeline,
+}
+
+/// The uniform buffer one group's dispatch reads; one per group so several groups can be recorded into
+/// one submission.
+pub struct AdamSlot {
+    uniforms: wgpu::Buffer,
+}
+
+impl AdamSlot {
+    pub fn new(ctx: &GpuContext) -> AdamSlot {
+        AdamSlot { uniforms: ctx.uniform_from("adam uniforms", &AdamUniforms::zeroed_value()) }
+    }
+}
+
+impl AdamUniforms {
+    fn zeroed_value() -> AdamUniforms {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+/// The buffers of one step of one group.
+pub struct AdamBuffers<'a> {
+    pub param: &'a wgpu::Buffer,
+    pub grad: &'a wgpu::Buffer,
+    pub exp_avg: &'a wgpu::Buffer,
+    pub exp_avg_sq: &'a wgpu::Buffer,
+}
+
+impl AdamKernel {
+    pub fn new(ctx: &GpuContext) -> AdamKernel {
+        AdamKernel { pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/adam.wgsl"), "main") }
+    }
+
+    /// Records one Adam step over the first `elements` values of a group, at global step `step ≥ 1`.
+    /// The slot's uniforms are written now and take effect at the next submission.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        slot: &AdamSlot,
+        buffers: AdamBuffers,
+        elements: u32,
+        rates: GroupRates,
+        hyper: AdamHyper,
+        step: u64,
+    ) -> Result<()> {
+        anyhow::ensure!(step >= 1, "Adam steps count from 1");
+        if elements == 0 {
+            return Ok(());
+        }
+        let t = step as f64;
+        let uniforms = AdamUniforms {
+            count: elements,
+            stride: rates.stride.max(1),
+            head: rates.head,
+            _pad0: 0,
+            lr_head: rates.lr_head,
+            lr_tail: rates.lr_tail,
+            beta1: hyper.beta1,
+            beta2: hyper.beta2,
+            eps: hyper.eps,
+            bias_correction1: (1.0 - f64::from(hyper.beta1).powf(t)) as f32,
+            bias_correction2_sqrt: (1.0 - f64::from(hyper.beta2).powf(t)).sqrt() as f32,
+            _pad1: 0.0,
+        };
+        ctx.queue.write_buffer(&slot.uniforms, 0, bytemuck::bytes_of(&uniforms));
+        let bind_group = ctx.bind_group(
+            &self.pipeline,
+            &[&slot.uniforms, buffers.param, buffers.grad, buffers.exp_avg, buffers.exp_avg_sq],
+        );
+        let (x, y) = dispatch_size(elements, WG_SIZE);
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("adam"), timestamp_writes: None });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(x, y, 1);
+        Ok(())
+    }
+}
+
+/// Adam state of a small parameter vector kept on the CPU (the per-camera pose residuals), in f64.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CpuAdam {
+    pub exp_avg: Vec<f64>,
+    pub exp_avg_sq: Vec<f64>,
+}
+
+impl CpuAdam {
+    pub fn new(len: usize) -> CpuAdam {
+        CpuAdam { exp_avg: vec![0.0; len], exp_avg_sq: vec![0.0; len] }
+    }
+
+    /// One Adam step at global step `step ≥ 1`, `lr(i)` the learning rate of element `i`.
+    pub fn step(&mut self, param: &mut [f64], grad: &[f64], lr: impl Fn(usize) -> f64, hyper: AdamHyper, step: u64) {
+        let (b1, b2, eps) = (f64::from(hyper.beta1), f64::from(hyper.beta2), f64::from(hyper.eps));
+        let bc1 = 1.0 - b1.powf(step as f64);
+        let bc2_sqrt = (1.0 - b2.powf(step as f64)).sqrt();
+        for i in 0..param.len() {
+            let g = grad[i];
+            self.exp_avg[i] = b1 * self.exp_avg[i] + (1.0 - b1) * g;
+            self.exp_avg_sq[i] = b2 * self.exp_avg_sq[i] + (1.0 - b2) * g * g;
+            let denom = self.exp_avg_sq[i].sqrt() / bc2_sqrt + eps;
+            param[i] -= lr(i) / bc1 * self.exp_avg[i] / denom;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Several GPU steps with changing gradients and a split learning rate against the f64 reference.
+    #[test]
+    fn gpu_adam_matches_cpu_reference() {
+        let ctx = GpuContext::new().unwrap();
+        let kernel = AdamKernel::new(&ctx);
+        let slot = AdamSlot::new(&ctx);
+        let n = 48 * 37;
+        let rates = GroupRates { stride: 48, head: 3, lr_head: 2.5e-3, lr_tail: 2.5e-3 / 20.0 };
+        let hyper = AdamHyper::default();
+        let mut p: Vec<f64> = (0..n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
+        let param = ctx.storage_from("p", &p.iter().map(|&x| x as f32).collect::<Vec<f32>>());
+        let exp_avg = ctx.storage_zeroed("m", (n * 4) as u64);
+        let exp_avg_sq = ctx.storage_zeroed("v", (n * 4) as u64);
+        let mut cpu = CpuAdam::new(n);
+        for step in 1..=5u64 {
+            // Gradients of mixed sign and magnitude, some exactly zero (inactive SH bands).
+            let g: Vec<f32> = (0..n)
+                .map(|i| if i % 7 == 0 { 0.0 } else { ((i as f32 * 0.37 + step as f32).sin()) * 10f32.powi((i % 5) as i32 - 3) })
+                .collect();
+            let grad = ctx.storage_from("g", &g);
+            let mut encoder = ctx.device.create_command_encoder(&Default::default());
+            kernel
+                .record(
+                    &ctx,
+                    &mut encoder,
+                    &slot,
+                    AdamBuffers { param: &param, grad: &grad, exp_avg: &exp_avg, exp_avg_sq: &exp_avg_sq },
+                    n as u32,
+                    rates,
+                    hyper,
+                    step,
+                )
+                .unwrap();
+            ctx.queue.submit([encoder.finish()]);
+            let g64: Vec<f64> = g.iter().map(|&x| f64::from(x)).collect();
+            cpu.step(&mut p, &g64, |i| f64::from(rates.lr_of(i)), hyper, step);
+        }
+        let gpu_p: Vec<f32> = ctx.read_buffer(&param, n);
+        let gpu_m: Vec<f32> = ctx.read_buffer(&exp_avg, n);
+        let gpu_v: Vec<f32> = ctx.read_buffer(&exp_avg_sq, n);
+        for i in 0..n {
+            assert!((f64::from(gpu_p[i]) - p[i]).abs() < 1e-6, "param {i}: {} vs {}", gpu_p[i], p[i]);
+            let m_tol = 1e-6 * cpu.exp_avg[i].abs().max(1e-12);
+            assert!((f64::from(gpu_m[i]) - cpu.exp_avg[i]).abs() <= m_tol * 10.0, "m {i}");
+            let v_tol = 1e-5 * cpu.exp_avg_sq[i].abs().max(1e-30);
+            assert!((f64::from(gpu_v[i]) - cpu.exp_avg_sq[i]).abs() <= v_tol, "v {i}");
+        }
+        // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).
+        let moved_dc = (f64::from(gpu_p[1]) - (((37 % 101) as f64 / 50.0) - 1.0)).abs();
+        assert!(moved_dc > 1e-3 && moved_dc < 5.0 * 2.5e-3 + 1e-6, "DC moved {moved_dc}");
+    }
+}

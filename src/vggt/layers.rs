@@ -1,0 +1,332 @@
+//! Transformer building blocks shared by DINO, the aggregator and the camera head: Linear, LayerNorm,
+//! pre-norm Blocks with optional qk-norm and 2D RoPE, and attention computed in query blocks.
+//!
+//! Precision follows PyTorch autocast: matrix products run in the weights' dtype (bf16 or f32),
+//! while LayerNorm, RoPE, softmax and the residual stream stay f32.
+
+use candle_core::{D, DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// Upper bound on the bytes of one block of attention scores (f32), so no `N×N` matrix over all
+/// frames is ever held: queries are processed in blocks that fit.
+pub(crate) const SCORE_BLOCK_BYTES: usize = 96 << 20;
+/// Token-wise parts (LayerNorm, qkv, MLP) run on at most this many tokens at a time.
+pub(crate) const TOKEN_CHUNK: usize = 8192;
+
+/// Reads weights with a per-tensor dtype: `heavy` for matrices, f32 for the small parameters.
+#[derive(Clone)]
+pub(crate) struct Weights<'a> {
+    pub vb: VarBuilder<'a>,
+    pub heavy: DType,
+}
+
+impl<'a> Weights<'a> {
+    pub fn pp(&self, name: impl ToString) -> Weights<'a> {
+        Weights { vb: self.vb.pp(name), heavy: self.heavy }
+    }
+
+    /// The same loader with every tensor in f32 (parts the references keep in f32).
+    pub fn f32(&self) -> Weights<'a> {
+        Weights { vb: self.vb.clone(), heavy: DType::F32 }
+    }
+
+    pub fn get(&self, shape: &[usize], name: &str, dtype: DType) -> Result<Tensor> {
+        self.vb.get_with_hints_dtype(shape, name, Default::default(), dtype)
+    }
+
+    pub fn small(&self, shape: &[usize], name: &str) -> Result<Tensor> {
+        self.get(shape, name, DType::F32)
+    }
+
+    pub fn heavy(&self, shape: &[usize], name: &str) -> Result<Tensor> {
+        self.get(shape, name, self.heavy)
+    }
+
+    pub fn device(&self) -> &Device {
+        self.vb.device()
+    }
+}
+
+/// `y = x·Wᵀ + b` in the weight's dtype.
+#[derive(Clone)]
+pub(crate) struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Linear {
+        Linear { weight, bias }
+    }
+
+    pub fn load(w: &Weights, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
+        let weight = w.heavy(&[out_dim, in_dim], "weight")?;
+        let bias = if bias { Some(w.heavy(&[out_dim], "bias")?) } else { None };
+        Ok(Linear { weight, bias })
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.weight.dtype()
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.to_dtype(self.weight.dtype())?;
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("linear input has at least one dim");
+        let rows = x.elem_count() / in_dim;
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out_dims = dims;
+        *out_dims.last_mut().expect("non-empty") = self.weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// LayerNorm over the last dim, computed in f32 (affine or not).
+#[derive(Clone)]
+pub(crate) struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn load(w: &Weights, dim: usize, eps: f64) -> Result<LayerNorm> {
+        Ok(LayerNorm { weight: w.small(&[dim], "weight")?, bias: w.small(&[dim], "bias")?, eps })
+    }
+
+    pub fn no_affine(dim: usize, eps: f64, device: &Device) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: Tensor::ones(dim, DType::F32, device)?,
+            bias: Tensor::zeros(dim, DType::F32, device)?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32)
+    }
+}
+
+/// Cos/sin tables of the 2D RoPE for one token sequence: `[N, head_dim/4]` for the y half and the
+/// x half of each head (rotate-half layout, so candle's non-interleaved `rope` applies per half).
+pub(crate) struct Rope2d {
+    cos_y: Tensor,
+    sin_y: Tensor,
+    cos_x: Tensor,
+    sin_x: Tensor,
+}
+
+impl Rope2d {
+    /// Tables for `positions` (y, x) per token, base `freq`, head dim `head_dim`.
+    pub fn new(positions: &[(u32, u32)], head_dim: usize, freq: f64, device: &Device) -> Result<Rope2d> {
+        let quarter = head_dim / 4;
+        let half = (head_dim / 2) as f32;
+        // As the reference: f32 inverse frequencies base^(−2k/half), angles in f32.
+        let inv_freq: Vec<f32> =
+            (0..quarter).map(|k| 1.0 / (freq as f32).powf((2 * k) as f32 / half)).collect();
+        let table = |pick: &dyn Fn(&(u32, u32)) -> u32, f: fn(f32) -> f32| -> Result<Tensor> {
+            let data: Vec<f32> = positions
+                .iter()
+                .flat_map(|p| {
+                    let pos = pick(p) as f32;
+                    inv_freq.iter().map(move |w| f(pos * w))
+                })
+                .collect();
+            Tensor::from_vec(data, (positions.len(), quarter), device)
+        };
+        Ok(Rope2d {
+            cos_y: table(&|p| p.0, f32::cos)?,
+            sin_y: table(&|p| p.0, f32::sin)?,
+            cos_x: table(&|p| p.1, f32::cos)?,
+            sin_x: table(&|p| p.1, f32::sin)?,
+        })
+    }
+
+    /// Rotates `t` of shape `[B, H, N, head_dim]` (f32): dims `0..hd/2` by y, `hd/2..` by x.
+    pub fn apply(&self, t: &Tensor) -> Result<Tensor> {
+        let hd = t.dim(D::Minus1)?;
+        let y = t.narrow(D::Minus1, 0, hd / 2)?.contiguous()?;
+        let x = t.narrow(D::Minus1, hd / 2, hd / 2)?.contiguous()?;
+        let y = candle_nn::rotary_emb::rope(&y, &self.cos_y, &self.sin_y)?;
+        let x = candle_nn::rotary_emb::rope(&x, &self.cos_x, &self.sin_x)?;
+        Tensor::cat(&[y, x], D::Minus1)
+    }
+}
+
+/// Softmax attention `softmax(q·kᵀ/√d)·v` for `[B, H, N, d]` inputs, in blocks of queries so the
+/// score matrix held at once stays under [`SCORE_BLOCK_BYTES`]. Scores and softmax are f32.
+pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    attention_in_blocks(q, k, v, SCORE_BLOCK_BYTES)
+}
+
+fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usize) -> Result<Tensor> {
+    let (b, h, n_q, d) = q.dims4()?;
+    let n_k = k.dim(2)?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let per_query = b * h * n_k * 4;
+    let block = (max_block_bytes / per_query.max(1)).clamp(1, n_q);
+    let kt = k.t()?;
+    let mut outs = Vec::with_capacity(n_q.div_ceil(block));
+    let mut start = 0;
+    while start < n_q {
+        let len = block.min(n_q - start);
+        let qb = (q.narrow(2, start, len)? * scale)?;
+        let scores = qb.matmul(&kt)?.to_dtype(DType::F32)?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+        drop(scores);
+        outs.push(probs.matmul(v)?);
+        start += len;
+    }
+    if outs.len() == 1 { Ok(outs.pop().expect("one block")) } else { Tensor::cat(&outs, 2) }
+}
+
+/// Multi-head self-attention with a fused qkv projection, optional per-head qk LayerNorm and RoPE.
+#[derive(Clone)]
+pub(crate) struct Attention {
+    qkv: Linear,
+    proj: Linear,
+    q_norm: Option<LayerNorm>,
+    k_norm: Option<LayerNorm>,
+    heads: usize,
+}
+
+impl Attention {
+    pub fn load(w: &Weights, dim: usize, heads: usize, qk_norm: bool) -> Result<Attention> {
+        let head_dim = dim / heads;
+        let (q_norm, k_norm) = if qk_norm {
+            (Some(LayerNorm::load(&w.pp("q_norm"), head_dim, 1e-5)?), Some(LayerNorm::load(&w.pp("k_norm"), head_dim, 1e-5)?))
+        } else {
+            (None, None)
+        };
+        Ok(Attention {
+            qkv: Linear::load(&w.pp("qkv"), dim, 3 * dim, true)?,
+            proj: Linear::load(&w.pp("proj"), dim, dim, true)?,
+            q_norm,
+            k_norm,
+            heads,
+        })
+    }
+
+    /// `x`: `[B, N, C]` f32 (already normalised); returns `[B, N, C]` f32.
+    pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let hd = c / self.heads;
+        let qkv = chunked_rows(x, |rows| self.qkv.forward(rows))?;
+        // [B, N, 3, H, hd] → [3, B, H, N, hd]
+        let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let prepare = |i: usize, norm: &Option<LayerNorm>| -> Result<Tensor> {
+            let mut t = qkv.get(i)?.contiguous()?;
+            if let Some(norm) = norm {
+                t = norm.forward(&t)?;
+            }
+            if let Some(rope) = rope {
+                t = rope.apply(&t.to_dtype(DType::F32)?)?;
+            }
+            t.to_dtype(self.qkv.dtype())?.contiguous()
+        };
+        let q = prepare(0, &self.q_norm)?;
+        let k = prepare(1, &self.k_norm)?;
+        let v = qkv.get(2)?.contiguous()?;
+        drop(qkv);
+        let o = attention(&q, &k, &v)?;
+        drop((q, k, v));
+        let o = o.transpose(1, 2)?.reshape((b, n, c))?;
+        chunked_rows(&o, |rows| self.proj.forward(rows)?.to_dtype(DType::F32))
+    }
+}
+
+/// Applies a token-wise function to `[B, N, C]` in slices of at most [`TOKEN_CHUNK`] tokens.
+pub(crate) fn chunked_rows(x: &Tensor, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let n = x.dim(1)?;
+    if n <= TOKEN_CHUNK {
+        return f(x);
+    }
+    let mut parts = Vec::new();
+    let mut start = 0;
+    while start < n {
+        let len = TOKEN_CHUNK.min(n - start);
+        parts.push(f(&x.narrow(1, start, len)?)?);
+        start += len;
+    }
+    Tensor::cat(&parts, 1)
+}
+
+/// `fc2(gelu_erf(fc1(x)))`.
+#[derive(Clone)]
+pub(crate) struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    pub fn load(w: &Weights, dim: usize, hidden: usize, out: usize) -> Result<Mlp> {
+        Ok(Mlp { fc1: Linear::load(&w.pp("fc1"), dim, hidden, true)?, fc2: Linear::load(&w.pp("fc2"), hidden, out, true)? })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// Pre-norm transformer block with LayerScale: `x += γ1·attn(LN1 x)`, `x += γ2·mlp(LN2 x)`.
+#[derive(Clone)]
+pub(crate) struct Block {
+    norm1: LayerNorm,
+    attn: Attention,
+    ls1: Tensor,
+    norm2: LayerNorm,
+    mlp: Mlp,
+    ls2: Tensor,
+}
+
+impl Block {
+    pub fn load(w: &Weights, dim: usize, heads: usize, mlp_ratio: usize, qk_norm: bool, eps: f64) -> Result<Block> {
+        Ok(Block {
+            norm1: LayerNorm::load(&w.pp("norm1"), dim, eps)?,
+            attn: Attention::load(&w.pp("attn"), dim, heads, qk_norm)?,
+            ls1: w.small(&[dim], "ls1.gamma")?,
+            norm2: LayerNorm::load(&w.pp("norm2"), dim, eps)?,
+            mlp: Mlp::load(&w.pp("mlp"), dim, dim * mlp_ratio, dim)?,
+            ls2: w.small(&[dim], "ls2.gamma")?,
+        })
+    }
+
+    /// `x`: `[B, N, C]` f32.
+    pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
+        let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
+        let x = (x + a.broadcast_mul(&self.ls1)?)?;
+        let m = chunked_rows(&x, |rows| {
+            self.mlp.forward(&self.norm2.forward(rows)?)?.to_dtype(DType::F32)?.broadcast_mul(&self.ls2)
+        })?;
+        x + m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocked_attention_equals_one_block() {
+        let dev = Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (2, 3, 50, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, 3, 70, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, 3, 70, 8), &dev).unwrap();
+        let full = attention(&q, &k, &v).unwrap();
+        // Reference: explicit softmax over all keys.
+        let s = (q.matmul(&k.t().unwrap()).unwrap() / (8f64).sqrt()).unwrap();
+        let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
+        let reference = p.matmul(&v).unwrap();
+        let diff = (full - &reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        // A budget of 7 query rows per block: 8 blocks, the last one short.
+        let blocked = attention_in_blocks(&q, &k, &v, 7 * 2 * 3 * 70 * 4).unwrap();
+        let diff = (blocked - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "{diff}");
+    }
+}
