@@ -42,15 +42,21 @@ fn project_forward(
     var visible = false;
     var proj: Projection;
     var count = 0u;
+    var colour = vec3<f32>(0.5);
     if g < n {
-        proj = project_gaussian(u, load3(g, 0u), load3(g, 1u), quats[g], raw_opacities[g]);
+        let mean = load3(g, 0u);
+        proj = project_gaussian(u, mean, load3(g, 1u), quats[g], raw_opacities[g]);
         visible = proj.visible;
-        // Non-finite colour coefficients cull too ("any parameter").
-        let k_stored = u.counts.y;
-        for (var i = 0u; i < 3u * k_stored && visible; i++) {
-            visible = is_finite(sh[3u * k_stored * g + i]);
-        }
         if visible {
+            // Colour from SH at the view direction, plus 0.5; non-finite active coefficients or colour cull.
+            let dir = normalize(mean - camera_centre(u));
+            let k_stored = u.counts.y;
+            let k_active = u.counts.z;
+            for (var c = 0u; c < k_active; c++) {
+                let base = 3u * (k_stored * g + c);
+                colour += sh_basis(c, dir) * vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
+            }
+            visible = is_finite3(colour);
             count = (proj.rect.y - proj.rect.x) * (proj.rect.w - proj.rect.z);
         }
     }
@@ -80,16 +86,6 @@ fn project_forward(
     tile_counts[k] = count;
     rects[k] = vec2<u32>(proj.rect.x | (proj.rect.z << 16u), proj.rect.y | (proj.rect.w << 16u));
 
-    // Colour from SH at the view direction, plus 0.5, clamped at 0.
-    let mean = load3(g, 0u);
-    let dir = normalize(mean - camera_centre(u));
-    let k_stored = u.counts.y;
-    let k_active = u.counts.z;
-    var colour = vec3<f32>(0.5);
-    for (var c = 0u; c < k_active; c++) {
-        let base = 3u * (k_stored * g + c);
-        colour += sh_basis(c, dir) * vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
-    }
     colour = max(colour, vec3<f32>(0.0));
     var s: Splat;
     s.x = proj.mean2d.x;

@@ -223,3 +223,58 @@ fn prefix_sum_rejects_aliasing_and_short_buffers() {
     assert!(k.prefix_sum.exclusive(&k.ctx, &mut encoder, &a, &a, 4).is_err());
     assert!(k.prefix_sum.inclusive(&k.ctx, &mut encoder, &a, &b, 5).is_err());
 }
+
+/// Throughput figures, not a check: `cargo test --release --test sort -- --ignored --nocapture`.
+#[test]
+#[ignore = "benchmark; prints keys per second"]
+fn bench_sort_and_prefix_sum() {
+    let k = kernels();
+    println!("adapter: {}", k.ctx.describe());
+    let mut rng = StdRng::seed_from_u64(5);
+    for n in [1u32 << 20, 4 << 20] {
+        let keys: Vec<u32> = (0..n).map(|_| rng.random::<u32>()).collect();
+        let values: Vec<u32> = (0..n).collect();
+        let key_buffer = k.ctx.storage_from("keys", &keys);
+        let value_buffer = k.ctx.storage_from("values", &values);
+        for key_bits in [32, 16, 13] {
+            let mut times = Vec::new();
+            for _ in 0..5 {
+                let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
+                encoder.clear_buffer(&key_buffer, 0, None);
+                k.ctx.queue.submit([encoder.finish()]);
+                k.ctx.queue.write_buffer(&key_buffer, 0, bytemuck::cast_slice(&keys));
+                k.ctx.wait();
+                let start = std::time::Instant::now();
+                let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
+                k.sort.sort(&k.ctx, &mut encoder, &key_buffer, &value_buffer, n, key_bits).unwrap();
+                k.ctx.queue.submit([encoder.finish()]);
+                k.ctx.wait();
+                times.push(start.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            let median = times[times.len() / 2];
+            println!(
+                "radix sort  n = {n:>8}  key_bits = {key_bits:>2}: {:8.2} ms  {:6.1} M keys/s (median of 5)",
+                median * 1e3,
+                f64::from(n) / median / 1e6
+            );
+        }
+        let output = k.ctx.storage_zeroed("scan output", u64::from(n) * 4);
+        let mut times = Vec::new();
+        for _ in 0..5 {
+            let start = std::time::Instant::now();
+            let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
+            k.prefix_sum.exclusive(&k.ctx, &mut encoder, &value_buffer, &output, n).unwrap();
+            k.ctx.queue.submit([encoder.finish()]);
+            k.ctx.wait();
+            times.push(start.elapsed().as_secs_f64());
+        }
+        times.sort_by(f64::total_cmp);
+        let median = times[times.len() / 2];
+        println!(
+            "prefix sum  n = {n:>8}:                {:8.2} ms  {:6.1} M values/s (median of 5)",
+            median * 1e3,
+            f64::from(n) / median / 1e6
+        );
+    }
+}

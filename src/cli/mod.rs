@@ -2,6 +2,9 @@
 //! `run(args) -> anyhow::Result<()>`; this file only dispatches. Only subcommands that do real work
 //! are listed.
 
+mod bench;
+mod poses;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -16,14 +19,22 @@ pub struct Cli {
 }
 
 #[derive(Subcommand, Debug)]
-pub enum Command {}
+pub enum Command {
+    /// Speed tables of the GPU stages (`nvs bench render`).
+    Bench(bench::BenchArgs),
+    /// Cameras for a folder of photos without COLMAP: poses.json, points.ply and a COLMAP text model.
+    Poses(poses::PosesArgs),
+}
 
 /// Parses the command line, runs the subcommand and returns the process exit code. Errors are printed
 /// as one message with their causes, never as a panic or a backtrace.
 #[allow(unreachable_code, unused_variables)] // until the first subcommand lands
 pub fn main() -> i32 {
     let cli = Cli::parse();
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Bench(args) => bench::run(args),
+        Command::Poses(args) => poses::run(args),
+    };
     match result {
         Ok(()) => 0,
         Err(e) => {

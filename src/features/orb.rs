@@ -413,3 +413,270 @@ fn steered_brief(smoothed: &GrayImage, x: i32, y: i32, angle: f32) -> [u64; 4] {
     }
     descriptor
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use image::{Rgb, Rgba, RgbaImage};
+    use imageproc::drawing::{draw_filled_circle_mut, draw_filled_rect_mut, draw_polygon_mut};
+    use imageproc::point::Point;
+    use imageproc::rect::Rect;
+    use nalgebra::{Matrix3, Vector3};
+
+    /// Deterministic pseudo-random numbers in [0, 1) for test scenes.
+    pub(crate) struct Lcg(pub u64);
+    impl Lcg {
+        pub(crate) fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+        }
+    }
+
+    /// A textured test picture: a shaded background under a few hundred random filled shapes, slightly
+    /// blurred, with mild noise (corners of every size, as in a cluttered photo).
+    pub(crate) fn synthetic_scene(width: u32, height: u32, seed: u64) -> RgbImage {
+        let mut rng = Lcg(seed);
+        let mut img = RgbImage::from_fn(width, height, |x, y| {
+            let v = 110.0 + 40.0 * ((x as f64 * 0.013).sin() + (y as f64 * 0.021).cos());
+            Rgb([v as u8, (v * 0.9) as u8, (v * 1.1).min(255.0) as u8])
+        });
+        let area = (width * height) as f64;
+        let shapes = (area / 900.0) as usize;
+        for _ in 0..shapes {
+            let color = Rgb([(rng.next() * 255.0) as u8, (rng.next() * 255.0) as u8, (rng.next() * 255.0) as u8]);
+            let cx = (rng.next() * width as f64) as i32;
+            let cy = (rng.next() * height as f64) as i32;
+            let size = 4.0 + rng.next() * 28.0;
+            match (rng.next() * 3.0) as u32 {
+                0 => draw_filled_circle_mut(&mut img, (cx, cy), size as i32 / 2, color),
+                1 => draw_filled_rect_mut(
+                    &mut img,
+                    Rect::at(cx, cy).of_size(size as u32, (4.0 + rng.next() * 28.0) as u32),
+                    color,
+                ),
+                _ => {
+                    let mut poly: Vec<Point<i32>> = (0..3)
+                        .map(|_| {
+                            Point::new(
+                                cx + ((rng.next() - 0.5) * 2.0 * size) as i32,
+                                cy + ((rng.next() - 0.5) * 2.0 * size) as i32,
+                            )
+                        })
+                        .collect();
+                    poly.dedup();
+                    if poly.len() == 3 && poly[0] != poly[2] {
+                        draw_polygon_mut(&mut img, &poly, color);
+                    }
+                }
+            }
+        }
+        let mut img = imageproc::filter::gaussian_blur_f32(&img, 0.7);
+        for p in img.pixels_mut() {
+            let n = ((rng.next() - 0.5) * 6.0) as i32;
+            for c in p.0.iter_mut() {
+                *c = (*c as i32 + n).clamp(0, 255) as u8;
+            }
+        }
+        img
+    }
+
+    /// Bilinear warp in COLMAP pixel coordinates: `out(p) = in(inverse · p)`, white outside the source.
+    pub(crate) fn warp(image: &RgbImage, inverse: &Matrix3<f64>, width: u32, height: u32) -> RgbImage {
+        RgbImage::from_fn(width, height, |x, y| {
+            let q = inverse * Vector3::new(x as f64 + 0.5, y as f64 + 0.5, 1.0);
+            let (sx, sy) = (q.x / q.z - 0.5, q.y / q.z - 0.5);
+            let (x0, y0) = (sx.floor(), sy.floor());
+            if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= image.width() as f64 || y0 + 1.0 >= image.height() as f64 {
+                return Rgb([255, 255, 255]);
+            }
+            let (fx, fy) = (sx - x0, sy - y0);
+            let (x0, y0) = (x0 as u32, y0 as u32);
+            let mut out = [0u8; 3];
+            for (c, o) in out.iter_mut().enumerate() {
+                let p = |xx: u32, yy: u32| image.get_pixel(xx, yy)[c] as f64;
+                let v = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x0 + 1, y0))
+                    + fy * ((1.0 - fx) * p(x0, y0 + 1) + fx * p(x0 + 1, y0 + 1));
+                *o = v.round().clamp(0.0, 255.0) as u8;
+            }
+            Rgb(out)
+        })
+    }
+
+    /// Similarity about the image centre (COLMAP coordinates): rotation by `degrees`, then scaling.
+    pub(crate) fn similarity(width: f64, height: f64, degrees: f64, scale: f64, out_w: f64, out_h: f64) -> Matrix3<f64> {
+        let (s, c) = degrees.to_radians().sin_cos();
+        let to_origin = Matrix3::new(1.0, 0.0, -width / 2.0, 0.0, 1.0, -height / 2.0, 0.0, 0.0, 1.0);
+        let rot = Matrix3::new(scale * c, -scale * s, 0.0, scale * s, scale * c, 0.0, 0.0, 0.0, 1.0);
+        let back = Matrix3::new(1.0, 0.0, out_w / 2.0, 0.0, 1.0, out_h / 2.0, 0.0, 0.0, 1.0);
+        back * rot * to_origin
+    }
+
+    /// Fraction of matches whose keypoint in b lies within 3 px (times the level scale) of the warped
+    /// keypoint of a, and the number of such matches.
+    fn correct_matches(a: &Features, b: &Features, transform: &Matrix3<f64>) -> (f64, usize, usize) {
+        let matches = crate::features::match_features(a, b, &crate::features::MatchParams::default());
+        let correct = matches
+            .iter()
+            .filter(|&&(i, j)| {
+                let (ka, kb) = (a.keypoints[i as usize], b.keypoints[j as usize]);
+                let p = transform * Vector3::new(ka.x as f64, ka.y as f64, 1.0);
+                let tol = 3.0 * 1.2f64.powi(kb.octave as i32);
+                ((p.x / p.z - kb.x as f64).powi(2) + (p.y / p.z - kb.y as f64).powi(2)).sqrt() < tol
+            })
+            .count();
+        (correct as f64 / matches.len().max(1) as f64, correct, matches.len())
+    }
+
+    fn repeatability(degrees: f64, scale: f64) -> (f64, usize, usize) {
+        let (w, h) = (480u32, 360u32);
+        let base = synthetic_scene(w, h, 42);
+        // Canvas large enough for the rotated image.
+        let (ow, oh) = if (degrees - 90.0).abs() < 1e-9 { (h, w) } else { (w, h) };
+        let (ow, oh) = ((ow as f64 * scale).round() as u32, (oh as f64 * scale).round() as u32);
+        let t = similarity(w as f64, h as f64, degrees, scale, ow as f64, oh as f64);
+        let warped = warp(&base, &t.try_inverse().unwrap(), ow, oh);
+        let params = OrbParams { n_features: 2000, ..Default::default() };
+        let a = detect_orb(&DynamicImage::ImageRgb8(base), &params);
+        let b = detect_orb(&DynamicImage::ImageRgb8(warped), &params);
+        assert!(a.len() > 1000 && b.len() > 500, "{} and {} keypoints", a.len(), b.len());
+        correct_matches(&a, &b, &t)
+    }
+
+    #[test]
+    fn orb_is_repeatable_under_rotation_and_scale() {
+        for (degrees, scale, min_fraction, min_correct) in
+            [(0.0, 1.0, 0.99, 1500), (30.0, 1.0, 0.9, 500), (90.0, 1.0, 0.97, 1200), (0.0, 0.7, 0.93, 500)]
+        {
+            let (fraction, correct, total) = repeatability(degrees, scale);
+            eprintln!("rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})");
+            assert!(
+                fraction >= min_fraction && correct >= min_correct,
+                "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
+            );
+        }
+    }
+
+    #[test]
+    fn keypoints_are_in_original_pixels_with_colmap_centres_and_spread_out() {
+        let (w, h) = (480u32, 360u32);
+        let f = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)), &OrbParams::default());
+        assert_eq!((f.width, f.height), (w, h));
+        assert_eq!(f.keypoints.len(), f.descriptors.len());
+        assert_eq!(f.keypoints.len(), f.colors.len());
+        assert!(f.len() <= OrbParams::default().n_features);
+        // Level-0 keypoints sit on pixel centres (k + 0.5).
+        for kp in f.keypoints.iter().filter(|k| k.octave == 0) {
+            assert_eq!(kp.x.fract(), 0.5);
+            assert_eq!(kp.y.fract(), 0.5);
+        }
+        let octaves: std::collections::BTreeSet<u8> = f.keypoints.iter().map(|k| k.octave).collect();
+        assert!(octaves.len() >= 6, "levels used: {octaves:?}");
+        for kp in &f.keypoints {
+            assert!(kp.x > 0.0 && kp.x < w as f32 && kp.y > 0.0 && kp.y < h as f32);
+            assert!(kp.angle.is_finite() && kp.angle.abs() <= std::f32::consts::PI + 1e-6);
+        }
+        // Even spread: every cell of a 4×3 grid inside the border gets keypoints.
+        let mut counts = [0usize; 12];
+        for kp in &f.keypoints {
+            let cx = ((kp.x / w as f32 * 4.0) as usize).min(3);
+            let cy = ((kp.y / h as f32 * 3.0) as usize).min(2);
+            counts[cy * 4 + cx] += 1;
+        }
+        let (min, max) = (*counts.iter().min().unwrap(), *counts.iter().max().unwrap());
+        assert!(min * 4 > max, "uneven spread {counts:?}");
+        // Deterministic.
+        let again = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)), &OrbParams::default());
+        assert_eq!(f.descriptors, again.descriptors);
+        assert_eq!(f.keypoints, again.keypoints);
+    }
+
+    #[test]
+    fn orientation_follows_the_image_rotation() {
+        // A bright blob right of a corner: the centroid angle points along +x; rotating the picture by 90°
+        // (clockwise on screen with y down) turns it to +y.
+        let mut img = GrayImage::from_pixel(64, 64, Luma([20]));
+        for y in 24..40 {
+            for x in 32..48 {
+                img.put_pixel(x, y, Luma([220]));
+            }
+        }
+        let a = intensity_centroid_angle(&img, 32, 32);
+        assert!(a.abs() < 0.1, "angle {a}");
+        let rotated = image::imageops::rotate90(&img);
+        // rotate90 maps (x, y) to (h - 1 - y, x): the centre (32, 32) goes to (31, 32).
+        let b = intensity_centroid_angle(&rotated, 31, 32);
+        assert!((b - std::f32::consts::FRAC_PI_2).abs() < 0.1, "angle {b}");
+    }
+
+    #[test]
+    fn test_pattern_is_fixed_and_fits_the_patch() {
+        let p = test_pattern();
+        for [x1, y1, x2, y2] in p {
+            for (x, y) in [(*x1 as i32, *y1 as i32), (*x2 as i32, *y2 as i32)] {
+                assert!(x * x + y * y <= 13 * 13);
+            }
+        }
+        let distinct: std::collections::BTreeSet<[i8; 4]> = p.iter().copied().collect();
+        assert_eq!(distinct.len(), 256);
+        // Every bit of the descriptor varies over a textured image (no constant tests).
+        let f = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(320, 240, 3)), &OrbParams::default());
+        let mut ones = [0usize; 256];
+        for d in &f.descriptors {
+            for (bit, o) in ones.iter_mut().enumerate() {
+                *o += ((d[bit / 64] >> (bit % 64)) & 1) as usize;
+            }
+        }
+        let n = f.len();
+        // Steering biases some tests (Rublee et al. §4.2), but none may be nearly constant.
+        assert!(ones.iter().all(|&o| o > n * 3 / 100 && o < n * 97 / 100), "bit frequencies {ones:?}");
+    }
+
+    #[test]
+    fn transparent_background_gives_no_keypoints_and_colours_are_composited() {
+        let (w, h) = (320u32, 240u32);
+        let texture = synthetic_scene(w, h, 5);
+        let mut rng = Lcg(9);
+        // Left half opaque texture; right half transparent with noisy colour underneath.
+        let rgba = RgbaImage::from_fn(w, h, |x, y| {
+            if x < w / 2 {
+                let p = texture.get_pixel(x, y);
+                Rgba([p[0], p[1], p[2], 255])
+            } else {
+                let v = (rng.next() * 255.0) as u8;
+                Rgba([v, 255 - v, v / 2, 0])
+            }
+        });
+        let f = detect_orb(&DynamicImage::ImageRgba8(rgba), &OrbParams::default());
+        assert!(f.len() > 200, "{} keypoints", f.len());
+        for (kp, c) in f.keypoints.iter().zip(&f.colors) {
+            // 19 px border plus the 1.2^7 level scale at the half boundary.
+            assert!(kp.x < (w / 2) as f32 + 4.0, "keypoint at x = {} on the transparent half", kp.x);
+            if kp.x < (w / 2) as f32 - 1.0 {
+                let p = texture.get_pixel(kp.x as u32, kp.y as u32);
+                assert_eq!(*c, [p[0], p[1], p[2]]);
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_blank_and_empty_images_give_no_features() {
+        let params = OrbParams::default();
+        for (w, h) in [(0, 0), (1, 1), (10, 10), (45, 400), (400, 45)] {
+            let f = detect_orb(&DynamicImage::new_rgb8(w, h), &params);
+            assert!(f.is_empty(), "{w}×{h}");
+            assert_eq!((f.width, f.height), (w, h));
+        }
+        let blank = DynamicImage::ImageLuma8(GrayImage::from_pixel(300, 200, Luma([128])));
+        assert!(detect_orb(&blank, &params).is_empty());
+        let none = OrbParams { n_features: 0, ..Default::default() };
+        assert!(detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(100, 100, 1)), &none).is_empty());
+    }
+
+    #[test]
+    fn level_quotas_add_up() {
+        let q = level_quotas(4000, 1.2, 8);
+        assert_eq!(q.iter().sum::<usize>(), 4000);
+        assert!(q.windows(2).all(|w| w[0] >= w[1]), "{q:?}");
+        assert_eq!(level_quotas(5, 1.2, 8).iter().sum::<usize>(), 5);
+    }
+}

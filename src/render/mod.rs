@@ -47,7 +47,9 @@
 
 pub mod gaussians;
 pub mod prefix_sum;
+pub mod rasterizer;
 pub mod reference;
 pub mod sort;
 
 pub use gaussians::{Gaussians, sh_coeffs};
+pub use rasterizer::{GpuGaussians, GpuGradients, HostGradients, Rasterizer, RenderOutput, RenderSettings};

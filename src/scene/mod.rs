@@ -1,1 +1,550 @@
-//! scene
+//! Scenes on disk: images with their cameras, a train/test split and optional points.
+//!
+//! [`Scene::load`] picks the loader by what the folder holds, in this order:
+//! `transforms_train.json` (+ `transforms_test.json`) or `transforms.json` (NeRF-synthetic / nerfstudio),
+//! a COLMAP model in `sparse/0` or `sparse` (text or binary, images in `images/`), or `poses.json`
+//! (the common format of `scenes/README.md`). A folder with images only gives [`SceneError::NoPoses`],
+//! which the caller turns into the COLMAP-free path.
+//!
+//! Split: the file's own where it has one, else image `i` (sorted by file name) is a test view when
+//! `i % 8 == 0` (the LLFF convention).
+
+pub mod colmap;
+pub mod poses_json;
+mod transforms;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use glam::{Mat3, Quat, Vec3};
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+
+/// Train or test view.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Test,
+}
+
+/// Lens distortion still present in an image, COLMAP's models on normalised image coordinates.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum Distortion {
+    SimpleRadial { k1: f64 },
+    Radial { k1: f64, k2: f64 },
+    Opencv { k1: f64, k2: f64, p1: f64, p2: f64 },
+}
+
+impl Distortion {
+    /// True when every coefficient is zero (an ideal pinhole).
+    pub fn is_zero(&self) -> bool {
+        match *self {
+            Distortion::SimpleRadial { k1 } => k1 == 0.0,
+            Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
+            Distortion::Opencv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
+        }
+    }
+}
+
+/// Points with colours (COLMAP `points3D`, a coloured PLY).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PointCloud {
+    pub positions: Vec<[f32; 3]>,
+    /// 8-bit sRGB colours, one per position.
+    pub colors: Vec<[u8; 3]>,
+}
+
+impl PointCloud {
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+}
+
+/// Which loader made a scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SceneSource {
+    /// `transforms_train.json` / `transforms_test.json` (NeRF-synthetic) or `transforms.json` (nerfstudio).
+    Transforms,
+    /// A COLMAP sparse model (text or binary).
+    Colmap,
+    /// The common `poses.json` format.
+    PosesJson,
+}
+
+/// One image and its camera.
+#[derive(Clone, Debug, PartialEq)]
+pub struct View {
+    /// The image's path relative to the scene folder, e.g. `train/r_0.png`.
+    pub name: String,
+    pub image_path: PathBuf,
+    /// The camera at the loaded (possibly downscaled) image size.
+    pub camera: Camera,
+    pub split: Split,
+    pub distortion: Option<Distortion>,
+}
+
+/// How to load a scene.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoadOptions {
+    /// Divide the image size by this integer factor.
+    pub downscale: Option<u32>,
+    /// Then shrink (keeping the aspect ratio) so that the longer side is at most this many pixels.
+    pub max_size: Option<u32>,
+    /// Colour that transparent pixels are composited on (RGB in [0, 1]).
+    pub background: [f32; 3],
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions {
+            downscale: None,
+            max_size: None,
+            background: [1.0, 1.0, 1.0],
+        }
+    }
+}
+
+/// Errors a caller may want to act on; everything else is an `anyhow` error with context.
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    /// The folder holds images but no camera file: the COLMAP-free path should estimate the cameras.
+    #[error(
+        "{} holds {} images but no cameras (no transforms_train.json / transforms.json, sparse/0 or sparse \
+         COLMAP model, or poses.json)",
+        .root.display(), .images.len()
+    )]
+    NoPoses { root: PathBuf, images: Vec<PathBuf> },
+    /// Neither cameras nor images.
+    #[error("{} holds no images and no camera files", .0.display())]
+    Empty(PathBuf),
+}
+
+/// A loaded scene.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    pub root: PathBuf,
+    pub views: Vec<View>,
+    pub points: Option<PointCloud>,
+    pub source: SceneSource,
+    /// The poses are exact (render cameras or a calibrated benchmark) rather than an SfM estimate.
+    /// True for transforms files; for poses.json and COLMAP it is false unless the folder's README says
+    /// "ground truth" / "ground-truth" (as the bundled lego and fountain_p11 do).
+    pub ground_truth_poses: bool,
+    /// The background of [`LoadOptions`], for [`View::load_rgb`].
+    pub background: [f32; 3],
+}
+
+const IMAGE_EXTENSIONS: [&str; 5] = ["png", "jpg", "jpeg", "tif", "tiff"];
+
+/// Image files directly in `dir`, sorted by file name.
+pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut images = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
+        let path = entry
+            .with_context(|| format!("cannot list {}", dir.display()))?
+            .path();
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_lowercase())
+            .unwrap_or_default();
+        if path.is_file() && IMAGE_EXTENSIONS.contains(&ext.as_str()) {
+            images.push(path);
+        }
+    }
+    images.sort();
+    Ok(images)
+}
+
+/// The LLFF holdout: view `i` of the sorted list is a test view when `i % 8 == 0`.
+pub fn llff_split(index: usize) -> Split {
+    if index % 8 == 0 { Split::Test } else { Split::Train }
+}
+
+/// The image size after `downscale` then `max_size`.
+pub fn target_size(width: u32, height: u32, options: &LoadOptions) -> (u32, u32) {
+    let (mut w, mut h) = (width, height);
+    if let Some(n) = options.downscale.filter(|&n| n > 1) {
+        w = ((width as f64 / n as f64).round() as u32).max(1);
+        h = ((height as f64 / n as f64).round() as u32).max(1);
+    }
+    if let Some(max) = options.max_size.filter(|&m| m > 0)
+        && w.max(h) > max
+    {
+        let s = max as f64 / w.max(h) as f64;
+        w = ((w as f64 * s).round() as u32).max(1);
+        h = ((h as f64 * s).round() as u32).max(1);
+    }
+    (w, h)
+}
+
+fn readme_says_ground_truth(root: &Path) -> bool {
+    std::fs::read_to_string(root.join("README.md"))
+        .map(|s| {
+            let first = s.lines().next().unwrap_or("").to_lowercase();
+            first.contains("ground truth") || first.contains("ground-truth")
+        })
+        .unwrap_or(false)
+}
+
+/// A camera file's intrinsics are for `(cam_w, cam_h)`; the image on disk may be a resized copy
+/// (e.g. LLFF's images_8 with a full-resolution model). Same aspect ratio → rescale; else an error.
+fn camera_for_image(camera: Camera, image_path: &Path, check_size: bool) -> Result<Camera> {
+    if !check_size {
+        return Ok(camera);
+    }
+    let (w, h) = image::image_dimensions(image_path)
+        .with_context(|| format!("cannot read the size of {}", image_path.display()))?;
+    if (w, h) == (camera.width, camera.height) {
+        return Ok(camera);
+    }
+    let (sx, sy) = (w as f64 / camera.width as f64, h as f64 / camera.height as f64);
+    anyhow::ensure!(
+        (sx / sy - 1.0).abs() < 0.01,
+        "{} is {w}x{h} but its camera is {}x{} (a different aspect ratio)",
+        image_path.display(),
+        camera.width,
+        camera.height
+    );
+    Ok(camera.scaled(w, h))
+}
+
+impl Scene {
+    /// Loads the scene in folder `path` (see the module documentation for the rules).
+    pub fn load(path: &Path, options: &LoadOptions) -> Result<Scene> {
+        anyhow::ensure!(
+            path.is_dir(),
+            "scene folder {} does not exist or is not a folder",
+            path.display()
+        );
+        if let Some(n) = options.downscale {
+            anyhow::ensure!(n >= 1, "downscale must be at least 1 (got {n})");
+        }
+        let root = path.to_path_buf();
+        let mut scene =
+            if root.join("transforms_train.json").is_file() || root.join("transforms.json").is_file() {
+                load_transforms(&root)?
+            } else if let Some(sparse) = ["sparse/0", "sparse"]
+                .iter()
+                .map(|s| root.join(s))
+                .find(|d| colmap::ColmapModel::detect(d).is_some())
+            {
+                load_colmap(&root, &sparse)?
+            } else if root.join("poses.json").is_file() {
+                load_poses_json(&root)?
+            } else {
+                let mut images = list_images(&root)?;
+                if images.is_empty() && root.join("images").is_dir() {
+                    images = list_images(&root.join("images"))?;
+                }
+                if images.is_empty() {
+                    return Err(SceneError::Empty(root).into());
+                }
+                return Err(SceneError::NoPoses { root, images }.into());
+            };
+        anyhow::ensure!(
+            !scene.views.is_empty(),
+            "{}: the camera file lists no images",
+            root.display()
+        );
+        scene.background = options.background;
+        for view in &mut scene.views {
+            let (w, h) = target_size(view.camera.width, view.camera.height, options);
+            view.camera = view.camera.scaled(w, h);
+        }
+        let distorted = scene.views.iter().filter(|v| v.distortion.is_some()).count();
+        if distorted > 0 {
+            eprintln!(
+                "warning: {}: {distorted} of {} cameras have lens distortion that is still in the images; \
+                 they are treated as ideal pinholes",
+                root.display(),
+                scene.views.len()
+            );
+        }
+        Ok(scene)
+    }
+
+    pub fn train_views(&self) -> impl Iterator<Item = &View> {
+        self.views.iter().filter(|v| v.split == Split::Train)
+    }
+
+    pub fn test_views(&self) -> impl Iterator<Item = &View> {
+        self.views.iter().filter(|v| v.split == Split::Test)
+    }
+
+    /// The views in the poses.json format (sizes and intrinsics of the loaded size, file names relative
+    /// to the scene folder).
+    pub fn pose_entries(&self) -> Vec<poses_json::PoseEntry> {
+        self.views
+            .iter()
+            .map(|v| poses_json::PoseEntry {
+                split: Some(v.split),
+                distortion: v.distortion,
+                ..poses_json::PoseEntry::from_camera(v.name.clone(), &v.camera)
+            })
+            .collect()
+    }
+}
+
+fn load_transforms(root: &Path) -> Result<Scene> {
+    let mut views = Vec::new();
+    let train = root.join("transforms_train.json");
+    if train.is_file() {
+        for (file, split) in [
+            ("transforms_train.json", Split::Train),
+            ("transforms_test.json", Split::Test),
+        ] {
+            let path = root.join(file);
+            if !path.is_file() {
+                continue;
+            }
+            for f in transforms::read_transforms(&path)? {
+                let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
+                let camera = camera_for_image(camera, &f.image_path, false)?;
+                views.push(View {
+                    name: f.name,
+                    image_path: f.image_path,
+                    camera,
+                    split,
+                    distortion: f.distortion,
+                });
+            }
+        }
+    } else {
+        let mut frames = transforms::read_transforms(&root.join("transforms.json"))?;
+        frames.sort_by(|a, b| a.name.cmp(&b.name));
+        for (i, f) in frames.into_iter().enumerate() {
+            let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
+            let camera = camera_for_image(camera, &f.image_path, true)?;
+            views.push(View {
+                name: f.name,
+                image_path: f.image_path,
+                camera,
+                split: llff_split(i),
+                distortion: f.distortion,
+            });
+        }
+    }
+    Ok(Scene {
+        root: root.to_path_buf(),
+        views,
+        points: None,
+        source: SceneSource::Transforms,
+        ground_truth_poses: true,
+        background: [1.0; 3],
+    })
+}
+
+/// COLMAP intrinsics → `[fx, fy, cx, cy]` and distortion.
+pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Option<Distortion>)> {
+    let p = &camera.params;
+    let (k, d) = match camera.model.as_str() {
+        "SIMPLE_PINHOLE" => ([p[0], p[0], p[1], p[2]], None),
+        "PINHOLE" => ([p[0], p[1], p[2], p[3]], None),
+        "SIMPLE_RADIAL" => (
+            [p[0], p[0], p[1], p[2]],
+            Some(Distortion::SimpleRadial { k1: p[3] }),
+        ),
+        "RADIAL" => (
+            [p[0], p[0], p[1], p[2]],
+            Some(Distortion::Radial { k1: p[3], k2: p[4] }),
+        ),
+        "OPENCV" => (
+            [p[0], p[1], p[2], p[3]],
+            Some(Distortion::Opencv {
+                k1: p[4],
+                k2: p[5],
+                p1: p[6],
+                p2: p[7],
+            }),
+        ),
+        other => anyhow::bail!(
+            "camera {}: camera model {other} is not supported (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, \
+             RADIAL, OPENCV)",
+            camera.id
+        ),
+    };
+    Ok((k.map(|v| v as f32), d.filter(|d| !d.is_zero())))
+}
+
+fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
+    let model = colmap::ColmapModel::read(sparse)?;
+    let images_dir = root.join("images");
+    let mut images: Vec<&colmap::ColmapImage> = model.images.values().collect();
+    images.sort_by(|a, b| a.name.cmp(&b.name));
+    let mut views = Vec::with_capacity(images.len());
+    for (i, im) in images.into_iter().enumerate() {
+        let cam = &model.cameras[&im.camera_id];
+        let (k, distortion) = colmap_intrinsics(cam).with_context(|| format!("{}", sparse.display()))?;
+        let [qw, qx, qy, qz] = im.qvec.map(|v| v as f32);
+        let q = Quat::from_xyzw(qx, qy, qz, qw);
+        anyhow::ensure!(
+            q.length() > 0.5,
+            "{}: image {} (`{}`) has a degenerate quaternion {:?}",
+            sparse.display(),
+            im.id,
+            im.name,
+            im.qvec
+        );
+        let camera = Camera {
+            width: cam.width as u32,
+            height: cam.height as u32,
+            fx: k[0],
+            fy: k[1],
+            cx: k[2],
+            cy: k[3],
+            rotation: Mat3::from_quat(q.normalize()),
+            translation: Vec3::from_array(im.tvec.map(|v| v as f32)),
+        };
+        let image_path = images_dir.join(&im.name);
+        anyhow::ensure!(
+            image_path.is_file(),
+            "{}: image {} is listed in the COLMAP model but {} does not exist",
+            sparse.display(),
+            im.name,
+            image_path.display()
+        );
+        let camera = camera_for_image(camera, &image_path, true)?;
+        views.push(View {
+            name: format!("images/{}", im.name),
+            image_path,
+            camera,
+            split: llff_split(i),
+            distortion,
+        });
+    }
+    let points = (!model.points.is_empty()).then(|| PointCloud {
+        positions: model.points.iter().map(|p| p.xyz.map(|v| v as f32)).collect(),
+        colors: model.points.iter().map(|p| p.rgb).collect(),
+    });
+    Ok(Scene {
+        root: root.to_path_buf(),
+        views,
+        points,
+        source: SceneSource::Colmap,
+        ground_truth_poses: readme_says_ground_truth(root),
+        background: [1.0; 3],
+    })
+}
+
+fn load_poses_json(root: &Path) -> Result<Scene> {
+    let path = root.join("poses.json");
+    let mut entries = poses_json::read_poses_json(&path)?;
+    entries.sort_by(|a, b| a.file.cmp(&b.file));
+    // The LLFF rule counts every image of the folder the posed files live in, so unposed images keep
+    // their slot (kermit: 11 images, 9 posed).
+    let mut views = Vec::with_capacity(entries.len());
+    for (i, e) in entries.iter().enumerate() {
+        let image_path = root.join(&e.file);
+        anyhow::ensure!(
+            image_path.is_file(),
+            "{}: entry {i} names {}, which does not exist",
+            path.display(),
+            image_path.display()
+        );
+        let split = match e.split {
+            Some(s) => s,
+            None => {
+                let dir = image_path.parent().unwrap_or(root);
+                let all = list_images(dir)?;
+                let index = all.iter().position(|p| p == &image_path).unwrap_or(i);
+                llff_split(index)
+            }
+        };
+        let camera =
+            camera_for_image(e.camera(), &image_path, true).with_context(|| format!("{}", path.display()))?;
+        views.push(View {
+            name: e.file.clone(),
+            image_path,
+            camera,
+            split,
+            distortion: e.distortion.filter(|d| !d.is_zero()),
+        });
+    }
+    let points_path = root.join("points.ply");
+    let points = if points_path.is_file() {
+        Some(crate::io::ply::read_point_cloud(&points_path)?)
+    } else {
+        None
+    };
+    Ok(Scene {
+        root: root.to_path_buf(),
+        views,
+        points,
+        source: SceneSource::PosesJson,
+        ground_truth_poses: readme_says_ground_truth(root),
+        background: [1.0; 3],
+    })
+}
+
+impl View {
+    /// Loads the image as linear-blend-composited RGB in [0, 1] at the camera's size: RGBA is
+    /// composited as `rgb·a + background·(1 − a)` (as 3DGS does), then resized (box filter for an
+    /// integer factor, Lanczos3 otherwise).
+    pub fn load_rgb(&self, background: [f32; 3]) -> Result<image::Rgb32FImage> {
+        load_rgb_resized(
+            &self.image_path,
+            background,
+            self.camera.width,
+            self.camera.height,
+        )
+    }
+}
+
+/// Loads `path` composited on `background` and resized to `width`×`height`.
+pub fn load_rgb_resized(
+    path: &Path,
+    background: [f32; 3],
+    width: u32,
+    height: u32,
+) -> Result<image::Rgb32FImage> {
+    let decoded = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let rgba = decoded.to_rgba32f();
+    let (w, h) = rgba.dimensions();
+    let mut rgb = image::Rgb32FImage::new(w, h);
+    for (out, px) in rgb.pixels_mut().zip(rgba.pixels()) {
+        let [r, g, b, a] = px.0;
+        out.0 = [
+            r * a + background[0] * (1.0 - a),
+            g * a + background[1] * (1.0 - a),
+            b * a + background[2] * (1.0 - a),
+        ];
+    }
+    if (w, h) == (width, height) {
+        return Ok(rgb);
+    }
+    if w % width == 0 && h % height == 0 && w / width == h / height {
+        return Ok(box_downscale(&rgb, w / width));
+    }
+    Ok(image::imageops::resize(
+        &rgb,
+        width,
+        height,
+        image::imageops::FilterType::Lanczos3,
+    ))
+}
+
+/// Averages `factor`×`factor` blocks (area filter for an exact integer downscale).
+pub fn box_downscale(img: &image::Rgb32FImage, factor: u32) -> image::Rgb32FImage {
+    let (w, h) = (img.width() / factor, img.height() / factor);
+    let norm = 1.0 / (factor * factor) as f32;
+    image::Rgb32FImage::from_fn(w, h, |x, y| {
+        let mut acc = [0.0f32; 3];
+        for dy in 0..factor {
+            for dx in 0..factor {
+                let p = img.get_pixel(x * factor + dx, y * factor + dy).0;
+                for c in 0..3 {
+                    acc[c] += p[c];
+                }
+            }
+        }
+        image::Rgb(acc.map(|v| v * norm))
+    })
+}

@@ -80,13 +80,26 @@ impl PoseEntry {
     /// affine last row and an orthonormal rotation block.
     pub fn validate(&self) -> Result<()> {
         anyhow::ensure!(!self.file.is_empty(), "empty `file`");
-        anyhow::ensure!(self.width > 0 && self.height > 0, "image size {}x{} is empty", self.width, self.height);
+        anyhow::ensure!(
+            self.width > 0 && self.height > 0,
+            "image size {}x{} is empty",
+            self.width,
+            self.height
+        );
         for (name, v) in [("fx", self.fx), ("fy", self.fy), ("cx", self.cx), ("cy", self.cy)] {
             anyhow::ensure!(v.is_finite(), "`{name}` is not finite ({v})");
         }
-        anyhow::ensure!(self.fx > 0.0 && self.fy > 0.0, "focal lengths must be positive (fx {}, fy {})", self.fx, self.fy);
+        anyhow::ensure!(
+            self.fx > 0.0 && self.fy > 0.0,
+            "focal lengths must be positive (fx {}, fy {})",
+            self.fx,
+            self.fy
+        );
         let m = &self.camera_to_world;
-        anyhow::ensure!(m.iter().flatten().all(|v| v.is_finite()), "camera_to_world holds a non-finite value");
+        anyhow::ensure!(
+            m.iter().flatten().all(|v| v.is_finite()),
+            "camera_to_world holds a non-finite value"
+        );
         let last = m[3];
         anyhow::ensure!(
             (last[0].abs() + last[1].abs() + last[2].abs() + (last[3] - 1.0).abs()) < 1e-6,
@@ -110,10 +123,11 @@ impl PoseEntry {
 /// Reads a poses.json file, naming the file (and the JSON line and column) in every error.
 pub fn read_poses_json(path: &Path) -> Result<Vec<PoseEntry>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let entries: Vec<PoseEntry> =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid poses.json", path.display()))?;
+    let entries: Vec<PoseEntry> = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid poses.json", path.display()))?;
     for (i, e) in entries.iter().enumerate() {
-        e.validate().with_context(|| format!("{}: entry {i} (`{}`)", path.display(), e.file))?;
+        e.validate()
+            .with_context(|| format!("{}: entry {i} (`{}`)", path.display(), e.file))?;
     }
     Ok(entries)
 }

@@ -1,1 +1,128 @@
-//! sfm
+//! Cameras from photos without learned weights: a hybrid global SfM.
+//!
+//! 1. Two-view geometries of the matched pairs form the view graph (pairs with enough inliers); images
+//!    outside its largest connected component are reported by name.
+//! 2. Robust rotation averaging over the graph ([`crate::geometry::rotation`]) gives every image's rotation;
+//!    pairs whose two-view rotation disagrees with the averaged one are dropped before building tracks.
+//! 3. Camera positions by registration with the averaged rotation held fixed: two 3-D–2-D correspondences
+//!    determine a centre, so RANSAC over 2-point samples is fast and robust
+//!    ([`crate::geometry::pnp`]); then each new camera's full pose is refined and new tracks are
+//!    triangulated with angle, reprojection and cheirality checks. We chose this over translation
+//!    averaging because pairwise translation directions are unreliable on short baselines and collinear
+//!    camera paths (forward-facing captures such as fern), while track-based registration uses every
+//!    point; the global rotations remove the drift and the weak-pose failures of plain incremental SfM.
+//! 4. Bundle adjustment ([`crate::geometry::bundle`]): Levenberg–Marquardt with a Huber loss and one
+//!    shared focal length, run on a geometric schedule while cameras are added and at the end.
+
+pub mod export;
+pub mod incremental;
+pub mod pipeline;
+pub mod tracks;
+
+use nalgebra::{Matrix3, Vector3};
+
+pub use incremental::{IncrementalOptions, reconstruct};
+pub use pipeline::{SfmOptions, estimate_cameras};
+
+/// What the reconstruction needs to know about one image: its size and keypoints (pixels, centre of
+/// pixel (0,0) at (0.5, 0.5)) with their colours.
+#[derive(Clone, Debug)]
+pub struct ImageObservations {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub keypoints: Vec<[f64; 2]>,
+    pub colors: Vec<[u8; 3]>,
+}
+
+/// A geometrically verified image pair: the inlier matches and the relative pose `x_j = R x_i + t`
+/// (camera coordinates, `t` of unit length).
+#[derive(Clone, Debug)]
+pub struct VerifiedPair {
+    pub i: usize,
+    pub j: usize,
+    /// `(keypoint in i, keypoint in j)`, inliers only.
+    pub matches: Vec<(u32, u32)>,
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+    /// Median parallax of the inliers in degrees.
+    pub median_triangulation_angle_deg: f64,
+}
+
+/// A world-to-camera pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Pose {
+    pub fn centre(&self) -> Vector3<f64> {
+        -(self.rotation.transpose() * self.translation)
+    }
+}
+
+/// A sparse scene point with its colour, mean reprojection error (pixels) and `(image, keypoint)` track.
+#[derive(Clone, Debug)]
+pub struct SparsePoint {
+    pub position: Vector3<f64>,
+    pub color: [u8; 3],
+    pub error: f64,
+    pub track: Vec<(usize, usize)>,
+    /// The keypoint positions (pixels) of the track, in the same order.
+    pub pixels: Vec<[f64; 2]>,
+}
+
+/// The result of SfM: one optional pose per input image (in input order), shared intrinsics and points.
+#[derive(Clone, Debug)]
+pub struct Reconstruction {
+    pub names: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+    /// Shared `[f, cx, cy]` in pixels of the input images.
+    pub intrinsics: [f64; 3],
+    pub poses: Vec<Option<Pose>>,
+    pub points: Vec<SparsePoint>,
+    /// Mean reprojection error in pixels over all observations of the points.
+    pub mean_reprojection_error: f64,
+}
+
+impl Reconstruction {
+    /// The shared camera model and the pose of image `i`, when it was registered.
+    pub fn camera(&self, i: usize) -> Option<crate::camera::Camera> {
+        let pose = self.poses.get(i)?.as_ref()?;
+        let r = pose.rotation.cast::<f32>();
+        let t = pose.translation.cast::<f32>();
+        let [f, cx, cy] = self.intrinsics.map(|v| v as f32);
+        Some(crate::camera::Camera {
+            width: self.width,
+            height: self.height,
+            fx: f,
+            fy: f,
+            cx,
+            cy,
+            rotation: glam::Mat3::from_cols_array(&[
+                r[(0, 0)],
+                r[(1, 0)],
+                r[(2, 0)],
+                r[(0, 1)],
+                r[(1, 1)],
+                r[(2, 1)],
+                r[(0, 2)],
+                r[(1, 2)],
+                r[(2, 2)],
+            ]),
+            translation: glam::Vec3::new(t.x, t.y, t.z),
+        })
+    }
+
+    /// Number of registered images.
+    pub fn registered(&self) -> usize {
+        self.poses.iter().filter(|p| p.is_some()).count()
+    }
+
+    /// Names of the images without a pose.
+    pub fn unregistered_names(&self) -> Vec<&str> {
+        self.names.iter().zip(&self.poses).filter(|(_, p)| p.is_none()).map(|(n, _)| n.as_str()).collect()
+    }
+}

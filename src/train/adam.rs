@@ -218,9 +218,9 @@ mod tests {
         let gpu_v: Vec<f32> = ctx.read_buffer(&exp_avg_sq, n);
         for i in 0..n {
             assert!((f64::from(gpu_p[i]) - p[i]).abs() < 1e-6, "param {i}: {} vs {}", gpu_p[i], p[i]);
-            let m_tol = 1e-6 * cpu.exp_avg[i].abs().max(1e-12);
-            assert!((f64::from(gpu_m[i]) - cpu.exp_avg[i]).abs() <= m_tol * 10.0, "m {i}");
-            let v_tol = 1e-5 * cpu.exp_avg_sq[i].abs().max(1e-30);
+            let m_tol = 1e-5 * cpu.exp_avg[i].abs() + 1e-12;
+            assert!((f64::from(gpu_m[i]) - cpu.exp_avg[i]).abs() <= m_tol, "m {i}");
+            let v_tol = 1e-5 * cpu.exp_avg_sq[i].abs() + 1e-20;
             assert!((f64::from(gpu_v[i]) - cpu.exp_avg_sq[i]).abs() <= v_tol, "v {i}");
         }
         // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).

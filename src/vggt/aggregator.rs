@@ -23,7 +23,7 @@ pub(crate) struct Dino {
     /// `[1 + grid², dim]` (cls first), f64 on the host for the antialiased bicubic resize.
     pos_embed: Vec<f64>,
     register_tokens: Tensor,
-    blocks: Vec<Block>,
+    pub(crate) blocks: Vec<Block>,
     norm: LayerNorm,
 }
 
@@ -117,7 +117,7 @@ pub(crate) struct Aggregator {
     dino: Dino,
     camera_token: Tensor,
     register_token: Tensor,
-    frame_blocks: Vec<Block>,
+    pub(crate) frame_blocks: Vec<Block>,
     global_blocks: Vec<Block>,
     heavy: DType,
 }
@@ -141,6 +141,7 @@ impl Aggregator {
         })
     }
 
+    #[cfg(test)]
     pub fn dino(&self) -> &Dino {
         &self.dino
     }

@@ -1,1 +1,379 @@
-//! vggt
+//! VGGT-1B feed-forward reconstruction (Wang et al. 2025) in candle, memory-lean as in VGGT-X:
+//! cameras, depth with confidence and world points for a set of images.
+//!
+//! ```no_run
+//! # fn main() -> anyhow::Result<()> {
+//! use nvs::vggt::{Vggt, VggtConfig, VggtDtype};
+//! let model = Vggt::load("model.safetensors".as_ref(), VggtConfig::vggt_1b(), VggtDtype::Bf16)?;
+//! let images = vec![image::open("a.jpg")?, image::open("b.jpg")?];
+//! let prediction = model.predict(&images)?;
+//! let camera = prediction.frames[0].camera; // world-to-camera, intrinsics at a.jpg's size
+//! let cloud = prediction.point_cloud(prediction.confidence_quantile(0.5), None);
+//! # let _ = (camera, cloud); Ok(()) }
+//! ```
+//!
+//! Pipeline: images resized with the long side 518 and the other side a multiple of 14 (PIL
+//! bicubic, no crop) → ImageNet normalisation → DINOv2-L/14 + 4 registers → 24 frame/global
+//! attention pairs → camera head (4 refinements) and two DPT heads (depth, points).
+//! Frame 0 defines the world frame. Memory: DINO and frame attention run `frame_chunk` frames at a
+//! time, global attention in query blocks, only the layers the heads read are kept, and the heads
+//! run `head_chunk` frames at a time.
+
+mod aggregator;
+mod camera_head;
+pub mod config;
+mod dpt;
+mod layers;
+pub mod pose;
+pub mod resample;
+pub mod weights;
+
+#[cfg(test)]
+mod parity_tests;
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device, Tensor};
+use glam::Vec3;
+
+use crate::camera::Camera;
+pub use aggregator::Aggregated;
+pub use config::VggtConfig;
+use layers::Weights;
+
+/// Compute precision. `Bf16` stores the matrices of the transformer, camera trunk and DPT heads in
+/// bf16 and multiplies in bf16; LayerNorm, RoPE, softmax, the residual stream, the pose embedding,
+/// the last MLP layer of the camera head and the last DPT convolutions stay f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum VggtDtype {
+    F32,
+    Bf16,
+}
+
+impl VggtDtype {
+    fn dtype(self) -> DType {
+        match self {
+            VggtDtype::F32 => DType::F32,
+            VggtDtype::Bf16 => DType::BF16,
+        }
+    }
+}
+
+/// Raw model outputs for `S` frames at the model resolution `H×W`, all f32.
+pub struct VggtOutput {
+    /// `[S, 9]`: `[t(3), q_xyzw(4), fov_h, fov_w]` of the last camera iteration.
+    pub pose_enc: Tensor,
+    /// Every camera iteration's `[S, 9]`.
+    pub pose_enc_list: Vec<Tensor>,
+    /// `[S, H, W]`.
+    pub depth: Tensor,
+    pub depth_conf: Tensor,
+    /// `[S, H, W, 3]` in the world (frame 0) coordinates.
+    pub world_points: Tensor,
+    pub world_points_conf: Tensor,
+}
+
+/// One image's prediction.
+#[derive(Clone, Debug)]
+pub struct VggtFrame {
+    /// World-to-camera pose with intrinsics scaled to the ORIGINAL image size.
+    pub camera: Camera,
+    /// The same camera at the model resolution (that of `depth` and `world_points`).
+    pub model_camera: Camera,
+    pub pose_encoding: [f32; 9],
+    /// Row-major `model_height × model_width`.
+    pub depth: Vec<f32>,
+    pub depth_confidence: Vec<f32>,
+    pub world_points: Vec<[f32; 3]>,
+    pub world_points_confidence: Vec<f32>,
+    /// The resized input image's colours, row-major at the model resolution.
+    pub colors: Vec<[u8; 3]>,
+}
+
+/// Predictions for a set of images (frame 0 defines the world frame; scale is VGGT's unit mean
+/// distance).
+#[derive(Clone, Debug)]
+pub struct VggtPrediction {
+    pub model_width: usize,
+    pub model_height: usize,
+    pub frames: Vec<VggtFrame>,
+}
+
+/// Coloured points.
+#[derive(Clone, Debug, Default)]
+pub struct PointCloud {
+    pub positions: Vec<Vec3>,
+    pub colors: Vec<[u8; 3]>,
+}
+
+/// The model resolution VGGT-X uses for an image of `width × height`: long side 518, the other side
+/// rounded (half to even, as Python's `round`) to a multiple of 14.
+pub fn model_size(width: u32, height: u32, long_side: usize, patch: usize) -> (usize, usize) {
+    let (w, h) = (width as f64, height as f64);
+    let round14 = |x: f64| (((x / patch as f64).round_ties_even()) as usize).max(1) * patch;
+    if width >= height { (long_side, round14(h * long_side as f64 / w)) } else { (round14(w * long_side as f64 / h), long_side) }
+}
+
+/// Resizes an RGB image to `width × height` with PIL's antialiased bicubic filter, as f32 `[3, H, W]`
+/// in [0, 1] (not quantised to 8 bits).
+pub fn resize_image(image: &image::RgbImage, width: usize, height: usize) -> Vec<f32> {
+    let (w0, h0) = (image.width() as usize, image.height() as usize);
+    let data: Vec<f64> = image.as_raw().iter().map(|&b| b as f64 / 255.0).collect();
+    let hwc = resample::resize_hwc(&data, h0, w0, 3, height, width);
+    let mut chw = vec![0f32; 3 * height * width];
+    for (i, px) in hwc.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            chw[c * height * width + i] = px[c].clamp(0.0, 1.0) as f32;
+        }
+    }
+    chw
+}
+
+/// Tuning of memory against speed; the defaults keep the peak small without slowing the CPU path.
+#[derive(Clone, Copy, Debug)]
+pub struct VggtOptions {
+    /// Frames per DINO / frame-attention call.
+    pub frame_chunk: usize,
+    /// Frames per DPT-head call.
+    pub head_chunk: usize,
+}
+
+impl Default for VggtOptions {
+    fn default() -> Self {
+        VggtOptions { frame_chunk: 8, head_chunk: 1 }
+    }
+}
+
+pub struct Vggt {
+    config: VggtConfig,
+    dtype: VggtDtype,
+    device: Device,
+    options: VggtOptions,
+    aggregator: aggregator::Aggregator,
+    camera_head: camera_head::CameraHead,
+    depth_head: dpt::DptHead,
+    point_head: dpt::DptHead,
+}
+
+impl Vggt {
+    /// Loads a checkpoint (`model.safetensors` of VGGT-1B, f32, f16 or bf16), memory-mapped, after
+    /// checking every tensor name and shape against `config`.
+    pub fn load(path: &Path, config: VggtConfig, dtype: VggtDtype) -> Result<Vggt> {
+        config.validate()?;
+        let st = weights::open_checked(path, &config)?;
+        let device = Device::Cpu;
+        let vb = weights::var_builder_from_file(st, &device);
+        Self::build(vb, config, dtype, device).with_context(|| format!("loading VGGT weights from {}", path.display()))
+    }
+
+    /// The architecture with random weights generated in memory (benchmarks; outputs meaningless).
+    pub fn random(config: VggtConfig, dtype: VggtDtype) -> Result<Vggt> {
+        config.validate()?;
+        let device = Device::Cpu;
+        Self::build(weights::var_builder_random(&device), config, dtype, device)
+    }
+
+    fn build(vb: candle_nn::VarBuilder<'_>, config: VggtConfig, dtype: VggtDtype, device: Device) -> Result<Vggt> {
+        let w = Weights { vb, heavy: dtype.dtype() };
+        Ok(Vggt {
+            aggregator: aggregator::Aggregator::load(&w.pp("aggregator"), &config)?,
+            camera_head: camera_head::CameraHead::load(&w.pp("camera_head"), &config)?,
+            depth_head: dpt::DptHead::load(&w.pp("depth_head"), &config, 2, dpt::HeadActivation::Exp)?,
+            point_head: dpt::DptHead::load(&w.pp("point_head"), &config, 4, dpt::HeadActivation::InverseLog)?,
+            config,
+            dtype,
+            device,
+            options: VggtOptions::default(),
+        })
+    }
+
+    pub fn with_options(mut self, options: VggtOptions) -> Vggt {
+        self.options = options;
+        self
+    }
+
+    pub fn config(&self) -> &VggtConfig {
+        &self.config
+    }
+
+    pub fn dtype(&self) -> VggtDtype {
+        self.dtype
+    }
+
+    /// The AA iterations the heads read: the DPT layers and the last one (camera head).
+    fn kept_layers(&self) -> Vec<usize> {
+        let mut keep = self.config.dpt_layers.to_vec();
+        keep.push(self.config.depth - 1);
+        keep.sort_unstable();
+        keep.dedup();
+        keep
+    }
+
+    /// Runs the network on `[S, 3, H, W]` images in [0, 1] (H, W multiples of the patch size).
+    pub fn forward(&self, images: &Tensor) -> Result<VggtOutput> {
+        self.forward_with_progress(images, &indicatif::ProgressBar::hidden())
+    }
+
+    fn forward_with_progress(&self, images: &Tensor, progress: &indicatif::ProgressBar) -> Result<VggtOutput> {
+        let (s, c, h, w) = images.dims4().context("VGGT input must be [S, 3, H, W]")?;
+        let p = self.config.patch_size;
+        if c != 3 || h % p != 0 || w % p != 0 || s == 0 {
+            bail!("VGGT input {s}×{c}×{h}×{w}: need S ≥ 1 RGB images with sides multiples of {p}");
+        }
+        let images = images.to_device(&self.device)?.to_dtype(DType::F32)?;
+        let agg = self.aggregator.forward(&images, &self.kept_layers(), self.options.frame_chunk, progress)?;
+        let last = agg.layers.get(&(self.config.depth - 1)).context("last layer not kept")?;
+        let camera_tokens = last.narrow(1, 0, 1)?.squeeze(1)?;
+        let pose_enc_list = self.camera_head.forward(&camera_tokens)?;
+        let pose_enc = pose_enc_list.last().context("no camera iterations")?.clone();
+        let (depth, depth_conf) = self.run_head(&self.depth_head, &agg, s, progress)?;
+        let (points, points_conf) = self.run_head(&self.point_head, &agg, s, progress)?;
+        Ok(VggtOutput {
+            pose_enc,
+            pose_enc_list,
+            depth: depth.squeeze(1)?,
+            depth_conf,
+            world_points: points.permute((0, 2, 3, 1))?.contiguous()?,
+            world_points_conf: points_conf,
+        })
+    }
+
+    fn run_head(
+        &self,
+        head: &dpt::DptHead,
+        agg: &Aggregated,
+        s: usize,
+        progress: &indicatif::ProgressBar,
+    ) -> Result<(Tensor, Tensor)> {
+        let mut values = Vec::new();
+        let mut confs = Vec::new();
+        let chunk = self.options.head_chunk.max(1);
+        for start in (0..s).step_by(chunk) {
+            let len = chunk.min(s - start);
+            let (v, c) = head.forward(&agg.layers, (agg.patch_h, agg.patch_w), (start, len), None)?;
+            values.push(v);
+            confs.push(c);
+        }
+        progress.inc(1);
+        Ok((Tensor::cat(&values, 0)?, Tensor::cat(&confs, 0)?))
+    }
+
+    /// Resizes the images as VGGT-X does (size from the first image, applied to all) into a
+    /// `[S, 3, H, W]` tensor, returning it with the resized 8-bit colours.
+    pub fn preprocess(&self, images: &[image::DynamicImage]) -> Result<(Tensor, usize, usize, Vec<Vec<[u8; 3]>>)> {
+        let first = images.first().context("VGGT needs at least one image")?;
+        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        let mut data = Vec::with_capacity(images.len() * 3 * h * w);
+        let mut colors = Vec::with_capacity(images.len());
+        for image in images {
+            let chw = resize_image(&image.to_rgb8(), w, h);
+            let plane = h * w;
+            colors.push(
+                (0..plane)
+                    .map(|i| [0, 1, 2].map(|c| (chw[c * plane + i] * 255.0).round().clamp(0.0, 255.0) as u8))
+                    .collect(),
+            );
+            data.extend_from_slice(&chw);
+        }
+        Ok((Tensor::from_vec(data, (images.len(), 3, h, w), &self.device)?, w, h, colors))
+    }
+
+    /// Cameras, depth and points for `images` in one pass (all frames attend to each other).
+    pub fn predict(&self, images: &[image::DynamicImage]) -> Result<VggtPrediction> {
+        let start = Instant::now();
+        let (tensor, w, h, colors) = self.preprocess(images)?;
+        let progress = indicatif::ProgressBar::new((self.config.depth + 3) as u64);
+        progress.set_style(
+            indicatif::ProgressStyle::with_template("vggt {bar:30} {pos}/{len} [{elapsed}<{eta}]")
+                .expect("valid progress template"),
+        );
+        let out = self.forward_with_progress(&tensor, &progress)?;
+        progress.finish_and_clear();
+        let prediction = output_to_prediction(&out, images, w, h, colors)?;
+        if !progress.is_hidden() {
+            eprintln!(
+                "vggt: {} images at {w}×{h} ({:?}) in {:.1} s",
+                images.len(),
+                self.dtype,
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Ok(prediction)
+    }
+}
+
+fn output_to_prediction(
+    out: &VggtOutput,
+    images: &[image::DynamicImage],
+    w: usize,
+    h: usize,
+    colors: Vec<Vec<[u8; 3]>>,
+) -> Result<VggtPrediction> {
+    let pose: Vec<Vec<f32>> = out.pose_enc.to_vec2()?;
+    let depth = out.depth.to_dtype(DType::F32)?.flatten_from(1)?.to_vec2::<f32>()?;
+    let depth_conf = out.depth_conf.flatten_from(1)?.to_vec2::<f32>()?;
+    let points = out.world_points.flatten_from(1)?.to_vec2::<f32>()?;
+    let points_conf = out.world_points_conf.flatten_from(1)?.to_vec2::<f32>()?;
+    let frames = images
+        .iter()
+        .zip(colors)
+        .enumerate()
+        .map(|(i, (image, colors))| {
+            let enc: [f32; 9] = pose[i].clone().try_into().expect("9 values");
+            let model_camera = pose::pose_encoding_to_camera(&enc, h, w);
+            VggtFrame {
+                camera: model_camera.scaled(image.width(), image.height()),
+                model_camera,
+                pose_encoding: enc,
+                depth: depth[i].clone(),
+                depth_confidence: depth_conf[i].clone(),
+                world_points: points[i].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect(),
+                world_points_confidence: points_conf[i].clone(),
+                colors,
+            }
+        })
+        .collect();
+    Ok(VggtPrediction { model_width: w, model_height: h, frames })
+}
+
+impl VggtPrediction {
+    /// The `q`-quantile (0..1) of the depth confidence over all pixels of all frames.
+    pub fn confidence_quantile(&self, q: f64) -> f32 {
+        let mut all: Vec<f32> = self.frames.iter().flat_map(|f| f.depth_confidence.iter().copied()).collect();
+        if all.is_empty() {
+            return 0.0;
+        }
+        let k = ((all.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+        *all.select_nth_unstable_by(k, f32::total_cmp).1
+    }
+
+    /// Points from each frame's depth unprojected through its predicted camera (as the VGGT README
+    /// recommends over the point head), keeping pixels with depth confidence ≥ `min_confidence`
+    /// and finite positive depth; at most `max_points`, taken evenly over the kept pixels.
+    pub fn point_cloud(&self, min_confidence: f32, max_points: Option<usize>) -> PointCloud {
+        let w = self.model_width;
+        let mut kept: Vec<(usize, usize)> = Vec::new();
+        for (f, frame) in self.frames.iter().enumerate() {
+            for (i, (&d, &c)) in frame.depth.iter().zip(&frame.depth_confidence).enumerate() {
+                if c >= min_confidence && d.is_finite() && d > 0.0 {
+                    kept.push((f, i));
+                }
+            }
+        }
+        let step = match max_points {
+            Some(m) if m > 0 && kept.len() > m => kept.len() as f64 / m as f64,
+            _ => 1.0,
+        };
+        let count = (kept.len() as f64 / step).floor() as usize;
+        let mut cloud = PointCloud::default();
+        for n in 0..count {
+            let (f, i) = kept[(n as f64 * step) as usize];
+            let frame = &self.frames[f];
+            cloud.positions.push(pose::unproject_pixel(&frame.model_camera, i % w, i / w, frame.depth[i]));
+            cloud.colors.push(frame.colors[i]);
+        }
+        cloud
+    }
+}

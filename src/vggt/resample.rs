@@ -88,7 +88,8 @@ mod tests {
     #[test]
     fn downscale_widens_the_support() {
         // 37 → 28 rows (518×392 input): scale 1.32, so support 2.64 covers 5 or 6 taps.
+        // (The borders are clipped to the input, so check the interior.)
         let w = axis_weights(37, 28);
-        assert!(w.iter().all(|(_, t)| t.len() >= 5));
+        assert!(w[2..26].iter().all(|(_, t)| t.len() >= 5));
     }
 }

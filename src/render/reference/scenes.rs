@@ -28,7 +28,16 @@ pub fn test_camera(width: u32, height: u32, seed: u64) -> Camera {
         rng.random_range(-2.0..2.0),
         rng.random_range(-2.0..2.0),
     );
-    Camera { width, height, fx, fy, cx, cy, rotation: Mat3::from_quat(rotation), translation }
+    Camera {
+        width,
+        height,
+        fx,
+        fy,
+        cx,
+        cy,
+        rotation: Mat3::from_quat(rotation),
+        translation,
+    }
 }
 
 /// `n` Gaussians of SH degree `sh_degree` seen by `camera`.
@@ -45,16 +54,25 @@ pub fn random_scene(n: usize, sh_degree: u32, seed: u64, camera: &Camera) -> Gau
     let mut rng = StdRng::seed_from_u64(seed);
     let (w, h) = (camera.width as f32, camera.height as f32);
     let splats_deep = 30.0;
-    let size_max = (splats_deep * w * h / (44.0 * n.max(1) as f32)).sqrt().min(0.2 * w.min(h)).max(1.0);
+    let size_max = (splats_deep * w * h / (44.0 * n.max(1) as f32))
+        .sqrt()
+        .min(0.2 * w.min(h))
+        .max(1.0);
     let camera_to_world_rotation = camera.rotation.transpose();
     let k = sh_coeffs(sh_degree);
-    let mut scene = Gaussians { sh_degree, ..Default::default() };
+    let mut scene = Gaussians {
+        sh_degree,
+        ..Default::default()
+    };
     for i in 0..n {
         let placement: f32 = if i == 0 { 0.0 } else { rng.random() };
         let (u, v) = if placement < 0.85 {
             (rng.random_range(0.0..w), rng.random_range(0.0..h))
         } else {
-            (rng.random_range(-0.5 * w..1.5 * w), rng.random_range(-0.5 * h..1.5 * h))
+            (
+                rng.random_range(-0.5 * w..1.5 * w),
+                rng.random_range(-0.5 * h..1.5 * h),
+            )
         };
         let z = if placement < 0.97 {
             rng.random_range(1.0f32.ln()..12.0f32.ln()).exp()
@@ -62,7 +80,11 @@ pub fn random_scene(n: usize, sh_degree: u32, seed: u64, camera: &Camera) -> Gau
             rng.random_range(-3.0..0.005)
         };
         let depth_for_size = z.abs().max(0.1);
-        let camera_point = Vec3::new((u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z);
+        let camera_point = Vec3::new(
+            (u - camera.cx) / camera.fx * z,
+            (v - camera.cy) / camera.fy * z,
+            z,
+        );
         let mean = camera_to_world_rotation * (camera_point - camera.translation);
         let size_px = rng.random_range(0.3f32.ln()..size_max.ln()).exp();
         let mut log_scale = [0.0f32; 3];

@@ -1,0 +1,94 @@
+//! VGGT-1B speed and memory on this machine: the full-size architecture with random weights made in
+//! memory (no file), seconds per frame and peak RSS for S frames at 518×392 in f32 and bf16.
+//!
+//! `cargo bench --bench vggt -- [--frames 2,4,8] [--dtype f32,bf16] [--width 518 --height 392]`
+//!
+//! Each configuration runs in a child process so its peak RSS (VmHWM) is its own. Reference
+//! (issue 5, PyTorch on this CPU, same architecture, random weights, 518×392, f32): 45.9 s/frame
+//! at 2 frames and 34.7 s/frame at 4, peak RSS 6.4 GB and 7.2 GB.
+
+use std::process::Command;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use nvs::vggt::{Vggt, VggtConfig, VggtDtype};
+
+fn peak_rss_bytes() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<u64>().ok())
+        .map(|kb| kb * 1024)
+        .unwrap_or(0)
+}
+
+fn parse_dtype(s: &str) -> VggtDtype {
+    match s {
+        "f32" => VggtDtype::F32,
+        "bf16" => VggtDtype::Bf16,
+        other => panic!("unknown dtype {other} (f32 or bf16)"),
+    }
+}
+
+/// Child: build, run once, print one `RESULT` line.
+fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
+    let t0 = Instant::now();
+    let model = Vggt::random(VggtConfig::vggt_1b(), dtype).expect("random VGGT-1B");
+    let build_s = t0.elapsed().as_secs_f64();
+    let rss_weights = peak_rss_bytes();
+    let images = Tensor::rand(0f32, 1.0, (frames, 3, height, width), &Device::Cpu).expect("images");
+    let t1 = Instant::now();
+    let out = model.forward(&images).expect("forward");
+    let run_s = t1.elapsed().as_secs_f64();
+    let _ = out.depth.sum_all().and_then(|t| t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>());
+    println!(
+        "RESULT {dtype:?} {frames} {:.2} {:.1} {:.2} {:.2}",
+        run_s / frames as f64,
+        run_s,
+        peak_rss_bytes() as f64 / 1e9,
+        rss_weights as f64 / 1e9
+    );
+    eprintln!("(weights generated in {build_s:.1} s)");
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let width: usize = value("--width").map(|v| v.parse().expect("--width")).unwrap_or(518);
+    let height: usize = value("--height").map(|v| v.parse().expect("--height")).unwrap_or(392);
+    if let Some(spec) = value("--child") {
+        let (dtype, frames) = spec.split_once(':').expect("--child DTYPE:FRAMES");
+        child(parse_dtype(dtype), frames.parse().expect("frames"), width, height);
+        return;
+    }
+    let frames: Vec<usize> =
+        value("--frames").unwrap_or_else(|| "2,4,8".into()).split(',').map(|f| f.parse().expect("--frames")).collect();
+    let dtypes: Vec<String> = value("--dtype").unwrap_or_else(|| "f32,bf16".into()).split(',').map(String::from).collect();
+    let exe = std::env::current_exe().expect("own executable");
+    println!("VGGT-1B (random weights), {width}×{height}, {} threads", rayon_threads());
+    println!("| dtype | frames | s/frame | total s | peak RSS GB | RSS after weights GB |");
+    println!("|---|---|---|---|---|---|");
+    for dtype in &dtypes {
+        for &n in &frames {
+            let output = Command::new(&exe)
+                .args(["--child", &format!("{dtype}:{n}"), "--width", &width.to_string(), "--height", &height.to_string()])
+                .output()
+                .expect("run child");
+            let stdout = String::from_utf8_lossy(&output.stdout);
+            match stdout.lines().find(|l| l.starts_with("RESULT ")) {
+                Some(line) => {
+                    let f: Vec<&str> = line.split_whitespace().collect();
+                    println!("| {} | {} | {} | {} | {} | {} |", f[1], f[2], f[3], f[4], f[5], f[6]);
+                }
+                None => println!("| {dtype} | {n} | failed: {} |", String::from_utf8_lossy(&output.stderr).lines().last().unwrap_or("")),
+            }
+        }
+    }
+    println!("reference (PyTorch, f32): 45.9 s/frame at 2 frames (6.4 GB), 34.7 s/frame at 4 frames (7.2 GB)");
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}

@@ -1,0 +1,265 @@
+//! Rotations: the SO(3) exponential and logarithm, geodesic angles, and robust rotation averaging over a
+//! view graph (Chatterjee & Govindu, "Robust Relative Rotation Averaging", TPAMI 2018): a maximum
+//! spanning tree gives the initial rotations, then iteratively reweighted least squares in the Lie
+//! algebra, first with L1 weights and then with Geman–McClure weights, removes the effect of outlier
+//! relative rotations.
+
+use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, Vector3};
+
+/// `exp([ω]×)`, the rotation by `|ω|` radians about `ω`.
+pub fn exp_so3(omega: &Vector3<f64>) -> Matrix3<f64> {
+    *Rotation3::new(*omega).matrix()
+}
+
+/// The axis-angle vector `ω` with `exp([ω]×) = r` (|ω| ≤ π). `r` is re-orthonormalised first.
+pub fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
+    Rotation3::from_matrix(r).scaled_axis()
+}
+
+/// The geodesic angle between two rotations in radians, `acos((tr(a bᵀ) − 1) / 2)`.
+pub fn rotation_angle(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    let c = ((a * b.transpose()).trace() - 1.0) / 2.0;
+    c.clamp(-1.0, 1.0).acos()
+}
+
+/// The skew-symmetric matrix `[v]×` with `[v]× w = v × w`.
+pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// The nearest rotation to a matrix (polar decomposition via SVD).
+pub fn orthonormalize(m: &Matrix3<f64>) -> Matrix3<f64> {
+    let svd = m.svd(true, true);
+    let (u, v_t) = (svd.u.unwrap_or_default(), svd.v_t.unwrap_or_default());
+    let mut r = u * v_t;
+    if r.determinant() < 0.0 {
+        let mut u = u;
+        u.column_mut(2).neg_mut();
+        r = u * v_t;
+    }
+    r
+}
+
+/// A measured relative rotation between views `i` and `j` of world-to-camera rotations: `R_j ≈ rotation · R_i`.
+#[derive(Clone, Debug)]
+pub struct RelativeRotation {
+    pub i: usize,
+    pub j: usize,
+    pub rotation: Matrix3<f64>,
+    /// Confidence of the measurement (e.g. its inlier count); the spanning tree prefers heavy edges and
+    /// the least-squares steps scale each edge's weight by it.
+    pub weight: f64,
+}
+
+/// Settings of [`average_rotations`].
+#[derive(Clone, Debug)]
+pub struct RotationAveragingParams {
+    /// IRLS iterations with L1 weights `1/|r|`.
+    pub l1_iterations: usize,
+    /// IRLS iterations with Geman–McClure weights `σ²/(|r|²+σ²)²`.
+    pub irls_iterations: usize,
+    /// Scale σ of the Geman–McClure loss, radians.
+    pub sigma: f64,
+}
+
+impl Default for RotationAveragingParams {
+    fn default() -> Self {
+        RotationAveragingParams { l1_iterations: 10, irls_iterations: 20, sigma: 5f64.to_radians() }
+    }
+}
+
+/// Global world-to-camera rotations of `n` views from relative rotations. Views not connected to
+/// `root` (through the edges) get `None`. The root keeps the identity (the gauge).
+pub fn average_rotations(
+    n: usize,
+    edges: &[RelativeRotation],
+    root: usize,
+    params: &RotationAveragingParams,
+) -> Vec<Option<Matrix3<f64>>> {
+    let mut rotations = spanning_tree_rotations(n, edges, root);
+    // Unknowns: the connected views other than the root, 3 each.
+    let mut index = vec![usize::MAX; n];
+    let mut count = 0;
+    for v in 0..n {
+        if v != root && rotations[v].is_some() {
+            index[v] = count;
+            count += 1;
+        }
+    }
+    let active: Vec<&RelativeRotation> = edges
+        .iter()
+        .filter(|e| e.i != e.j && rotations[e.i].is_some() && rotations[e.j].is_some())
+        .collect();
+    if count == 0 || active.is_empty() {
+        return rotations;
+    }
+    let total = params.l1_iterations + params.irls_iterations;
+    for iteration in 0..total {
+        let mut h = DMatrix::<f64>::zeros(3 * count, 3 * count);
+        let mut g = DVector::<f64>::zeros(3 * count);
+        let mut max_step: f64 = 0.0;
+        for e in &active {
+            let (ri, rj) = (rotations[e.i].unwrap(), rotations[e.j].unwrap());
+            let current = rj * ri.transpose();
+            // exp(ω_j) R_j R_iᵀ exp(−ω_i) ≈ exp(ω_j − M ω_i) M with M = R_j R_iᵀ, so the linearised residual
+            // equation is ω_j − M ω_i = log(R_ij Mᵀ).
+            let residual = log_so3(&(e.rotation * current.transpose()));
+            let r = residual.norm();
+            let robust = if iteration < params.l1_iterations {
+                1.0 / r.max(1e-5)
+            } else {
+                let s2 = params.sigma * params.sigma;
+                s2 / (r * r + s2).powi(2) * s2
+            };
+            let w = robust * e.weight;
+            let m = current;
+            let (bi, bj) = (index[e.i], index[e.j]);
+            if bi != usize::MAX {
+                add_block(&mut h, bi, bi, &(Matrix3::identity() * w));
+                let gi = -(m.transpose() * residual) * w;
+                let mut block = g.fixed_rows_mut::<3>(3 * bi);
+                block += gi;
+            }
+            if bj != usize::MAX {
+                add_block(&mut h, bj, bj, &(Matrix3::identity() * w));
+                let mut block = g.fixed_rows_mut::<3>(3 * bj);
+                block += residual * w;
+            }
+            if bi != usize::MAX && bj != usize::MAX {
+                add_block(&mut h, bi, bj, &(-m.transpose() * w));
+                add_block(&mut h, bj, bi, &(-m * w));
+            }
+        }
+        for d in 0..3 * count {
+            h[(d, d)] += 1e-9;
+        }
+        let Some(step) = h.cholesky().map(|c| c.solve(&g)) else { break };
+        for v in 0..n {
+            if index[v] != usize::MAX {
+                let omega = Vector3::new(step[3 * index[v]], step[3 * index[v] + 1], step[3 * index[v] + 2]);
+                max_step = max_step.max(omega.norm());
+                let r = rotations[v].unwrap();
+                rotations[v] = Some(orthonormalize(&(exp_so3(&omega) * r)));
+            }
+        }
+        if max_step < 1e-7 && iteration + 1 >= params.l1_iterations {
+            break;
+        }
+    }
+    rotations
+}
+
+fn add_block(h: &mut DMatrix<f64>, bi: usize, bj: usize, block: &Matrix3<f64>) {
+    let mut view = h.fixed_view_mut::<3, 3>(3 * bi, 3 * bj);
+    view += block;
+}
+
+/// Rotations chained along the maximum-weight spanning tree from `root` (Kruskal, then a breadth-first walk).
+pub fn spanning_tree_rotations(n: usize, edges: &[RelativeRotation], root: usize) -> Vec<Option<Matrix3<f64>>> {
+    let mut order: Vec<usize> = (0..edges.len()).collect();
+    order.sort_by(|&a, &b| edges[b].weight.total_cmp(&edges[a].weight));
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(parent: &mut [usize], mut x: usize) -> usize {
+        while parent[x] != x {
+            parent[x] = parent[parent[x]];
+            x = parent[x];
+        }
+        x
+    }
+    let mut adjacency: Vec<Vec<(usize, Matrix3<f64>)>> = vec![Vec::new(); n];
+    for &k in &order {
+        let e = &edges[k];
+        if e.i >= n || e.j >= n || e.i == e.j {
+            continue;
+        }
+        let (a, b) = (find(&mut parent, e.i), find(&mut parent, e.j));
+        if a != b {
+            parent[a] = b;
+            adjacency[e.i].push((e.j, e.rotation));
+            adjacency[e.j].push((e.i, e.rotation.transpose()));
+        }
+    }
+    let mut rotations = vec![None; n];
+    if root >= n {
+        return rotations;
+    }
+    rotations[root] = Some(Matrix3::identity());
+    let mut queue = std::collections::VecDeque::from([root]);
+    while let Some(v) = queue.pop_front() {
+        let rv = rotations[v].unwrap();
+        for &(w, rel) in &adjacency[v] {
+            if rotations[w].is_none() {
+                rotations[w] = Some(rel * rv);
+                queue.push_back(w);
+            }
+        }
+    }
+    rotations
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    fn random_rotation(rng: &mut impl RngExt, max_angle: f64) -> Matrix3<f64> {
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        )
+        .normalize();
+        exp_so3(&(axis * rng.random_range(0.0..max_angle)))
+    }
+
+    #[test]
+    fn exp_and_log_are_inverse() {
+        let omega = Vector3::new(0.3, -1.2, 0.7);
+        assert!((log_so3(&exp_so3(&omega)) - omega).norm() < 1e-12);
+        assert!((rotation_angle(&exp_so3(&omega), &Matrix3::identity()) - omega.norm()).abs() < 1e-12);
+        let v = Vector3::new(1.0, 2.0, 3.0);
+        let w = Vector3::new(-0.5, 0.1, 2.0);
+        assert!((skew(&v) * w - v.cross(&w)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn averaging_recovers_rotations_under_noise_and_outliers() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let n = 30;
+        let truth: Vec<Matrix3<f64>> = (0..n).map(|_| random_rotation(&mut rng, 3.0)).collect();
+        let mut edges = Vec::new();
+        let mut outliers = 0;
+        for i in 0..n {
+            for j in i + 1..n {
+                if rng.random_range(0.0..1.0) > 0.5 {
+                    continue;
+                }
+                let exact = truth[j] * truth[i].transpose();
+                let rotation = if rng.random_range(0.0..1.0) < 0.15 {
+                    outliers += 1;
+                    random_rotation(&mut rng, 3.1)
+                } else {
+                    random_rotation(&mut rng, 1f64.to_radians()) * exact
+                };
+                edges.push(RelativeRotation { i, j, rotation, weight: 1.0 });
+            }
+        }
+        assert!(outliers > 20);
+        let estimate = average_rotations(n, &edges, 0, &RotationAveragingParams::default());
+        // Compare after fixing the gauge: the root is the identity, so align with truth[0].
+        let mut worst: f64 = 0.0;
+        for v in 0..n {
+            let aligned = estimate[v].unwrap() * truth[0];
+            worst = worst.max(rotation_angle(&aligned, &truth[v]));
+        }
+        assert!(worst.to_degrees() < 1.0, "worst error {}°", worst.to_degrees());
+    }
+
+    #[test]
+    fn disconnected_views_get_no_rotation() {
+        let edges = vec![RelativeRotation { i: 0, j: 1, rotation: exp_so3(&Vector3::new(0.1, 0.0, 0.0)), weight: 1.0 }];
+        let estimate = average_rotations(3, &edges, 0, &RotationAveragingParams::default());
+        assert!(estimate[0].is_some() && estimate[1].is_some() && estimate[2].is_none());
+        assert!((log_so3(&estimate[1].unwrap()) - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9);
+    }
+}

@@ -1,0 +1,177 @@
+//! Multi-view triangulation of rays and the checks that decide whether a triangulated point is kept.
+//!
+//! A ray is a centre `c` and a unit direction `d` in world coordinates. The point minimising the sum of
+//! squared distances to all rays solves `Σ (I − d dᵀ) X = Σ (I − d dᵀ) c` (the multi-view midpoint). The same
+//! solve gives a camera centre from known 3-D points and world-frame bearings (its rays are the lines
+//! through each point along its bearing), which is what registration with a known rotation needs.
+
+use nalgebra::{Matrix3, Vector3};
+
+/// A ray through `centre` along the unit vector `direction`.
+#[derive(Clone, Copy, Debug)]
+pub struct Ray {
+    pub centre: Vector3<f64>,
+    pub direction: Vector3<f64>,
+}
+
+/// The point closest to all rays in the least-squares sense; `None` for fewer than two rays or when they
+/// are (nearly) parallel.
+pub fn intersect_rays(rays: &[Ray]) -> Option<Vector3<f64>> {
+    if rays.len() < 2 {
+        return None;
+    }
+    let mut a = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    for ray in rays {
+        let p = Matrix3::identity() - ray.direction * ray.direction.transpose();
+        a += p;
+        b += p * ray.centre;
+    }
+    // The smallest eigenvalue measures how far the rays are from parallel (0 when they are).
+    let eig = a.symmetric_eigen();
+    let smallest = eig.eigenvalues.min();
+    if smallest < 1e-10 * rays.len() as f64 {
+        return None;
+    }
+    a.cholesky().map(|c| c.solve(&b))
+}
+
+/// The largest angle in radians between the rays from the centres to `point`.
+pub fn max_triangulation_angle(point: &Vector3<f64>, centres: &[Vector3<f64>]) -> f64 {
+    let dirs: Vec<Vector3<f64>> = centres.iter().filter_map(|c| (point - c).try_normalize(1e-300)).collect();
+    let mut best: f64 = 0.0;
+    for a in 0..dirs.len() {
+        for b in a + 1..dirs.len() {
+            best = best.max(dirs[a].dot(&dirs[b]).clamp(-1.0, 1.0).acos());
+        }
+    }
+    best
+}
+
+/// A pinhole view of a triangulation problem: world-to-camera `rotation`, `translation` and one focal
+/// length (pixels) used to turn angles into pixel errors.
+#[derive(Clone, Copy, Debug)]
+pub struct View {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl View {
+    pub fn centre(&self) -> Vector3<f64> {
+        -(self.rotation.transpose() * self.translation)
+    }
+}
+
+/// Thresholds a triangulated point must pass.
+#[derive(Clone, Debug)]
+pub struct TriangulationChecks {
+    /// Smallest accepted largest-angle between rays, radians.
+    pub min_angle: f64,
+    /// Largest accepted reprojection error in pixels, per observation.
+    pub max_reprojection_error: f64,
+}
+
+impl Default for TriangulationChecks {
+    fn default() -> Self {
+        TriangulationChecks { min_angle: 1.5f64.to_radians(), max_reprojection_error: 4.0 }
+    }
+}
+
+/// Reprojection error in pixels of `point` seen at normalised image coordinates `observed` (x/z, y/z) by
+/// `view`, with focal `focal`; `None` when the point is not in front of the camera.
+pub fn reprojection_error(view: &View, point: &Vector3<f64>, observed: &[f64; 2], focal: f64) -> Option<f64> {
+    let p = view.rotation * point + view.translation;
+    if p.z <= 1e-9 {
+        return None;
+    }
+    let dx = p.x / p.z - observed[0];
+    let dy = p.y / p.z - observed[1];
+    Some(focal * dx.hypot(dy))
+}
+
+/// Triangulates one point from observations in normalised image coordinates and checks it: in front of
+/// every view, every reprojection error within bounds, and a large enough triangulation angle.
+pub fn triangulate_checked(
+    views: &[View],
+    observations: &[[f64; 2]],
+    focal: f64,
+    checks: &TriangulationChecks,
+) -> Option<Vector3<f64>> {
+    let rays: Vec<Ray> = views
+        .iter()
+        .zip(observations)
+        .map(|(v, o)| Ray {
+            centre: v.centre(),
+            direction: (v.rotation.transpose() * Vector3::new(o[0], o[1], 1.0)).normalize(),
+        })
+        .collect();
+    let point = intersect_rays(&rays)?;
+    for (v, o) in views.iter().zip(observations) {
+        if reprojection_error(v, &point, o, focal)? > checks.max_reprojection_error {
+            return None;
+        }
+    }
+    let centres: Vec<Vector3<f64>> = views.iter().map(View::centre).collect();
+    (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::rotation::exp_so3;
+    use rand::{RngExt, SeedableRng};
+
+    fn look_views() -> Vec<View> {
+        (0..4)
+            .map(|k| {
+                let rotation = exp_so3(&Vector3::new(0.0, 0.15 * k as f64, 0.02 * k as f64));
+                let centre = Vector3::new(0.5 * k as f64, 0.1 * k as f64, -5.0);
+                View { rotation, translation: -(rotation * centre) }
+            })
+            .collect()
+    }
+
+    fn project(view: &View, x: &Vector3<f64>) -> [f64; 2] {
+        let p = view.rotation * x + view.translation;
+        [p.x / p.z, p.y / p.z]
+    }
+
+    #[test]
+    fn triangulates_exactly_and_under_noise() {
+        let views = look_views();
+        let truth = Vector3::new(0.3, -0.4, 1.0);
+        let obs: Vec<[f64; 2]> = views.iter().map(|v| project(v, &truth)).collect();
+        let x = triangulate_checked(&views, &obs, 500.0, &TriangulationChecks::default()).unwrap();
+        assert!((x - truth).norm() < 1e-9);
+
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let noisy: Vec<[f64; 2]> = obs
+            .iter()
+            .map(|o| [o[0] + rng.random_range(-1.0..1.0) / 500.0, o[1] + rng.random_range(-1.0..1.0) / 500.0])
+            .collect();
+        let x = triangulate_checked(&views, &noisy, 500.0, &TriangulationChecks::default()).unwrap();
+        assert!((x - truth).norm() < 0.05, "error {}", (x - truth).norm());
+    }
+
+    #[test]
+    fn checks_reject_bad_points() {
+        let views = look_views();
+        let truth = Vector3::new(0.3, -0.4, 1.0);
+        let mut obs: Vec<[f64; 2]> = views.iter().map(|v| project(v, &truth)).collect();
+        // An outlier observation (20 px off) fails the reprojection check.
+        obs[2][0] += 20.0 / 500.0;
+        assert!(triangulate_checked(&views, &obs, 500.0, &TriangulationChecks::default()).is_none());
+        // A point behind the cameras fails cheirality.
+        let behind = Vector3::new(0.0, 0.0, -10.0);
+        let obs: Vec<[f64; 2]> = views.iter().map(|v| project(v, &behind)).collect();
+        assert!(triangulate_checked(&views, &obs, 500.0, &TriangulationChecks::default()).is_none());
+        // A far point seen under a tiny angle fails the angle check.
+        let far = Vector3::new(0.0, 0.0, 1e4);
+        let obs: Vec<[f64; 2]> = views[..2].iter().map(|v| project(v, &far)).collect();
+        assert!(triangulate_checked(&views[..2], &obs, 500.0, &TriangulationChecks::default()).is_none());
+        // Parallel rays and single rays give nothing.
+        let ray = Ray { centre: Vector3::zeros(), direction: Vector3::z() };
+        assert!(intersect_rays(&[ray, ray]).is_none());
+        assert!(intersect_rays(&[ray]).is_none());
+    }
+}

@@ -1,0 +1,336 @@
+//! Calibrated two-view geometry from pixel correspondences: five-point LO-MSAC on the Sampson error in pixels,
+//! cheirality, a Levenberg–Marquardt refinement of (R, t) on the inliers, and a homography check for planar
+//! scenes and pure rotations.
+
+use super::essential::{
+    eight_point, essential_from_pose, five_point, fundamental_from_essential, in_front, pose_from_essential,
+    sampson_error_sq, triangulate_depths,
+};
+use super::ransac::{Estimator, RansacParams, lo_msac};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
+
+/// The relative pose of two calibrated views and the correspondences that support it.
+#[derive(Clone, Debug)]
+pub struct TwoViewGeometry {
+    /// Rotation from camera a to camera b: `x_b = R x_a + t` (camera coordinates, OpenCV axes).
+    pub rotation: Matrix3<f64>,
+    /// Unit translation from camera a to camera b in camera b's frame (`x_b = R x_a + t`); its scale is
+    /// unknown from two views.
+    pub translation: Vector3<f64>,
+    /// Indices into the input correspondences that are epipolar inliers (Sampson distance under
+    /// `max_error_px`) AND triangulate in front of both cameras, ascending.
+    pub inliers: Vec<usize>,
+    /// Essential matrix `[t]ₓ R` (unit Frobenius norm up to the scale of `t`), on normalised coordinates.
+    pub essential: Matrix3<f64>,
+    /// Fundamental matrix on pixel coordinates (COLMAP convention): `[u_b v_b 1] F [u_a v_a 1]ᵀ = 0`.
+    pub fundamental: Matrix3<f64>,
+    /// Inliers of the best homography within `max_error_px` (0 when `check_homography` is off).
+    pub homography_inliers: usize,
+    /// Median angle in degrees between the two viewing rays of the inliers (parallax): near 0 for pure
+    /// rotations, where `translation` carries no information.
+    pub median_triangulation_angle_deg: f64,
+    /// RANSAC iterations of the essential-matrix search.
+    pub iterations: usize,
+}
+
+impl TwoViewGeometry {
+    /// COLMAP's "planar or panoramic" test: a homography explains more than 80 % of the essential inliers.
+    pub fn is_planar_or_panoramic(&self) -> bool {
+        self.homography_inliers as f64 > 0.8 * self.inliers.len() as f64
+    }
+
+    /// Whether the translation direction is meaningful: not a homography-dominated pair with a median
+    /// parallax under 1° (pure rotation or a very short baseline).
+    pub fn translation_is_reliable(&self) -> bool {
+        !(self.is_planar_or_panoramic() && self.median_triangulation_angle_deg < 1.0)
+    }
+}
+
+/// Correspondences in pixels and in normalised coordinates.
+struct Correspondences<'a> {
+    pixels_a: &'a [Vector2<f64>],
+    pixels_b: &'a [Vector2<f64>],
+    norm_a: Vec<Vector2<f64>>,
+    norm_b: Vec<Vector2<f64>>,
+    intrinsics_a: [f64; 4],
+    intrinsics_b: [f64; 4],
+}
+
+fn normalise(p: &Vector2<f64>, k: [f64; 4]) -> Vector2<f64> {
+    Vector2::new((p.x - k[2]) / k[0], (p.y - k[3]) / k[1])
+}
+
+/// Essential matrix with its pixel fundamental matrix.
+#[derive(Clone)]
+struct EssentialModel {
+    essential: Matrix3<f64>,
+    fundamental: Matrix3<f64>,
+}
+
+struct EssentialEstimator<'a>(&'a Correspondences<'a>);
+
+impl EssentialEstimator<'_> {
+    fn model(&self, essential: Matrix3<f64>) -> EssentialModel {
+        let c = self.0;
+        EssentialModel { essential, fundamental: fundamental_from_essential(&essential, c.intrinsics_a, c.intrinsics_b) }
+    }
+}
+
+impl Estimator for EssentialEstimator<'_> {
+    type Model = EssentialModel;
+    fn sample_size(&self) -> usize {
+        5
+    }
+    fn len(&self) -> usize {
+        self.0.pixels_a.len()
+    }
+    fn fit_minimal(&self, sample: &[usize], models: &mut Vec<EssentialModel>) {
+        let a: Vec<Vector2<f64>> = sample.iter().map(|&i| self.0.norm_a[i]).collect();
+        let b: Vec<Vector2<f64>> = sample.iter().map(|&i| self.0.norm_b[i]).collect();
+        models.extend(five_point(&a, &b).into_iter().map(|e| self.model(e)));
+    }
+    fn fit_nonminimal(&self, indices: &[usize]) -> Option<EssentialModel> {
+        let a: Vec<Vector2<f64>> = indices.iter().map(|&i| self.0.norm_a[i]).collect();
+        let b: Vec<Vector2<f64>> = indices.iter().map(|&i| self.0.norm_b[i]).collect();
+        eight_point(&a, &b).map(|e| self.model(e))
+    }
+    fn error_sq(&self, model: &EssentialModel, i: usize) -> f64 {
+        sampson_error_sq(&model.fundamental, &self.0.pixels_a[i], &self.0.pixels_b[i])
+    }
+}
+
+/// Homography on normalised coordinates `b ~ H a`, scored by the transfer error in b's pixels.
+struct HomographyEstimator<'a>(&'a Correspondences<'a>);
+
+fn homography_from_four(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
+    let mut m = SMatrix::<f64, 8, 8>::zeros();
+    let mut rhs = SVector::<f64, 8>::zeros();
+    for k in 0..4 {
+        let (x, y, u, v) = (a[k].x, a[k].y, b[k].x, b[k].y);
+        let r = 2 * k;
+        m.row_mut(r).copy_from_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]);
+        m.row_mut(r + 1).copy_from_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]);
+        rhs[r] = u;
+        rhs[r + 1] = v;
+    }
+    let h = m.lu().solve(&rhs)?;
+    h.iter().all(|v| v.is_finite()).then(|| Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0))
+}
+
+impl Estimator for HomographyEstimator<'_> {
+    type Model = Matrix3<f64>;
+    fn sample_size(&self) -> usize {
+        4
+    }
+    fn len(&self) -> usize {
+        self.0.pixels_a.len()
+    }
+    fn fit_minimal(&self, sample: &[usize], models: &mut Vec<Matrix3<f64>>) {
+        let a: Vec<Vector2<f64>> = sample.iter().map(|&i| self.0.norm_a[i]).collect();
+        let b: Vec<Vector2<f64>> = sample.iter().map(|&i| self.0.norm_b[i]).collect();
+        models.extend(homography_from_four(&a, &b));
+    }
+    fn fit_nonminimal(&self, indices: &[usize]) -> Option<Matrix3<f64>> {
+        let mut ata = SMatrix::<f64, 9, 9>::zeros();
+        for &i in indices {
+            let (a, b) = (self.0.norm_a[i], self.0.norm_b[i]);
+            let r1 = SVector::<f64, 9>::from([a.x, a.y, 1.0, 0.0, 0.0, 0.0, -b.x * a.x, -b.x * a.y, -b.x]);
+            let r2 = SVector::<f64, 9>::from([0.0, 0.0, 0.0, a.x, a.y, 1.0, -b.y * a.x, -b.y * a.y, -b.y]);
+            ata += r1 * r1.transpose() + r2 * r2.transpose();
+        }
+        let eig = ata.symmetric_eigen();
+        let (k, _) = eig.eigenvalues.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1))?;
+        let h = eig.eigenvectors.column(k);
+        Some(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]))
+    }
+    fn error_sq(&self, h: &Matrix3<f64>, i: usize) -> f64 {
+        let a = self.0.norm_a[i];
+        let p = h * Vector3::new(a.x, a.y, 1.0);
+        if p.z.abs() < 1e-12 {
+            return f64::INFINITY;
+        }
+        let k = self.0.intrinsics_b;
+        let du = (p.x / p.z * k[0] + k[2]) - self.0.pixels_b[i].x;
+        let dv = (p.y / p.z * k[1] + k[3]) - self.0.pixels_b[i].y;
+        du * du + dv * dv
+    }
+}
+
+/// Rodrigues: rotation by the vector `w` (axis × angle).
+fn rotation_exp(w: &Vector3<f64>) -> Matrix3<f64> {
+    *nalgebra::Rotation3::new(*w).matrix()
+}
+
+/// Signed Sampson distances in pixels of `indices` under the pose (R, t).
+fn sampson_residuals(
+    c: &Correspondences,
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    indices: &[usize],
+    out: &mut Vec<f64>,
+) {
+    let f = fundamental_from_essential(&essential_from_pose(rotation, translation), c.intrinsics_a, c.intrinsics_b);
+    out.clear();
+    for &i in indices {
+        let (a, b) = (c.pixels_a[i], c.pixels_b[i]);
+        let ha = Vector3::new(a.x, a.y, 1.0);
+        let hb = Vector3::new(b.x, b.y, 1.0);
+        let fa = f * ha;
+        let ftb = f.transpose() * hb;
+        let den = (fa.x * fa.x + fa.y * fa.y + ftb.x * ftb.x + ftb.y * ftb.y).max(1e-300);
+        out.push(hb.dot(&fa) / den.sqrt());
+    }
+}
+
+/// Levenberg–Marquardt on the 5-DoF pose (rotation increment, translation on the unit sphere) minimising the
+/// Sampson distances of `indices`, with a Cauchy loss at the inlier threshold so a few wrong inliers do not
+/// pull the pose.
+fn refine_pose(
+    c: &Correspondences,
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
+    indices: &[usize],
+    scale_px: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    if indices.len() < 6 {
+        return (rotation, translation);
+    }
+    let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &SVector<f64, 5>| {
+        // Tangent basis of the unit sphere at t.
+        let helper = if t.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let b1 = t.cross(&helper).normalize();
+        let b2 = t.cross(&b1);
+        let r_new = rotation_exp(&Vector3::new(d[0], d[1], d[2])) * r;
+        let t_new = (t + d[3] * b1 + d[4] * b2).normalize();
+        (r_new, t_new)
+    };
+    let cauchy_cost = |res: &[f64]| res.iter().map(|r| (1.0 + (r / scale_px).powi(2)).ln()).sum::<f64>();
+    let (mut r, mut t) = (rotation, translation);
+    let mut res = Vec::new();
+    let mut res_step = Vec::new();
+    sampson_residuals(c, &r, &t, indices, &mut res);
+    let mut cost = cauchy_cost(&res);
+    let mut lambda = 1e-3;
+    for _ in 0..15 {
+        // IRLS weights of the Cauchy loss.
+        let weights: Vec<f64> = res.iter().map(|r| 1.0 / (1.0 + (r / scale_px).powi(2))).collect();
+        let mut jac = vec![[0.0f64; 5]; indices.len()];
+        for p in 0..5 {
+            let h = 1e-7;
+            let mut d = SVector::<f64, 5>::zeros();
+            d[p] = h;
+            let (rp, tp) = apply(&r, &t, &d);
+            sampson_residuals(c, &rp, &tp, indices, &mut res_step);
+            for (k, row) in jac.iter_mut().enumerate() {
+                row[p] = (res_step[k] - res[k]) / h;
+            }
+        }
+        let mut jtj = SMatrix::<f64, 5, 5>::zeros();
+        let mut jtr = SVector::<f64, 5>::zeros();
+        for (k, row) in jac.iter().enumerate() {
+            let j = SVector::<f64, 5>::from(*row);
+            jtj += weights[k] * j * j.transpose();
+            jtr += weights[k] * res[k] * j;
+        }
+        let mut improved = false;
+        for _ in 0..6 {
+            let mut damped = jtj;
+            for d in 0..5 {
+                damped[(d, d)] += lambda * (jtj[(d, d)] + 1e-12);
+            }
+            let Some(step) = damped.cholesky().map(|ch| ch.solve(&(-jtr))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let (rn, tn) = apply(&r, &t, &step);
+            sampson_residuals(c, &rn, &tn, indices, &mut res_step);
+            let new_cost = cauchy_cost(&res_step);
+            if new_cost < cost {
+                let converged = (cost - new_cost) < 1e-10 * cost.max(1e-30);
+                (r, t, cost) = (rn, tn, new_cost);
+                std::mem::swap(&mut res, &mut res_step);
+                lambda = (lambda * 0.3).max(1e-9);
+                improved = !converged;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    (r, t)
+}
+
+/// Relative pose of two calibrated views from pixel correspondences `points_a[k] ↔ points_b[k]`.
+///
+/// Points are in pixels, COLMAP convention (as [`crate::features::Keypoint`]); intrinsics are
+/// `[fx, fy, cx, cy]` in the same convention. Runs five-point LO-MSAC on the Sampson distance in pixels,
+/// picks the decomposition of E with most points in front of both cameras, refines (R, t) by
+/// Levenberg–Marquardt on the inliers and re-selects the inliers. Returns `None` for mismatched lengths,
+/// fewer than five correspondences, or when the result has fewer than `min_inliers` inliers or an inlier ratio
+/// under `min_inlier_ratio`. Deterministic for a given `params.seed`.
+pub fn estimate_two_view(
+    points_a: &[Vector2<f64>],
+    points_b: &[Vector2<f64>],
+    intrinsics_a: [f64; 4],
+    intrinsics_b: [f64; 4],
+    params: &RansacParams,
+) -> Option<TwoViewGeometry> {
+    let n = points_a.len();
+    let valid_k = |k: [f64; 4]| k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0;
+    if n != points_b.len() || n < 5 || !valid_k(intrinsics_a) || !valid_k(intrinsics_b) {
+        return None;
+    }
+    let c = Correspondences {
+        pixels_a: points_a,
+        pixels_b: points_b,
+        norm_a: points_a.iter().map(|p| normalise(p, intrinsics_a)).collect(),
+        norm_b: points_b.iter().map(|p| normalise(p, intrinsics_b)).collect(),
+        intrinsics_a,
+        intrinsics_b,
+    };
+    let threshold = params.max_error_px;
+    let ransac = lo_msac(&EssentialEstimator(&c), threshold, params)?;
+    let min_count = params.min_inliers.max((params.min_inlier_ratio * n as f64).ceil() as usize).max(5);
+    if ransac.inliers.len() < min_count {
+        return None;
+    }
+    let (r0, t0, mask) = pose_from_essential(&ransac.model.essential, &c.norm_a, &c.norm_b, &ransac.inliers)?;
+    let front: Vec<usize> = ransac.inliers.iter().zip(&mask).filter(|(_, m)| **m).map(|(i, _)| *i).collect();
+    let (rotation, translation) = refine_pose(&c, r0, t0, &front, threshold);
+
+    // Final inliers under the refined pose: epipolar and cheirality.
+    let essential = essential_from_pose(&rotation, &translation);
+    let fundamental = fundamental_from_essential(&essential, intrinsics_a, intrinsics_b);
+    let threshold_sq = threshold * threshold;
+    let inliers: Vec<usize> = (0..n)
+        .filter(|&i| sampson_error_sq(&fundamental, &points_a[i], &points_b[i]) < threshold_sq)
+        .filter(|&i| in_front(&rotation, &translation, &c.norm_a[i], &c.norm_b[i]))
+        .collect();
+    if inliers.len() < min_count {
+        return None;
+    }
+    let mut angles: Vec<f64> = inliers
+        .iter()
+        .filter_map(|&i| triangulate_depths(&rotation, &translation, &c.norm_a[i], &c.norm_b[i]))
+        .map(|(_, _, angle)| angle.to_degrees())
+        .collect();
+    angles.sort_by(f64::total_cmp);
+    let median_triangulation_angle_deg = angles.get(angles.len() / 2).copied().unwrap_or(0.0);
+    let homography_inliers = if params.check_homography {
+        lo_msac(&HomographyEstimator(&c), threshold, params).map_or(0, |h| h.inliers.len())
+    } else {
+        0
+    };
+    Some(TwoViewGeometry {
+        rotation,
+        translation,
+        inliers,
+        essential,
+        fundamental,
+        homography_inliers,
+        median_triangulation_angle_deg,
+        iterations: ransac.iterations,
+    })
+}

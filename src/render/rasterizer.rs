@@ -1,0 +1,705 @@
+//! The wgpu rasterizer: forward and backward passes of the maths in the [module doc](crate::render), as
+//! WGSL compute kernels (brush's pipeline, see `shaders/`).
+//!
+//! Forward, per render: `project_forward` (one invocation per Gaussian: cull, splat, tile rectangle,
+//! atomic append of the visible ones) → one readback of the visible and intersection counts → radix
+//! sort of the visible splats by depth → gather of their tile counts in depth order and an exclusive
+//! prefix sum → `emit_intersections` (one (tile, splat) pair per touched tile, from the rectangle the
+//! count pass stored, so both agree exactly) → stable radix sort by tile id → `tile_ranges_from_sorted`
+//! → `rasterize` (one 256-invocation workgroup per 16×16 tile, splats staged in workgroup memory,
+//! front to back, early stop).
+//!
+//! Backward: `rasterize_backward` replays each tile front to back per pixel and reduces the per-splat
+//! gradients of (2D mean, conic, colour, opacity, depth) over the tile in workgroup memory (subgroup sums
+//! first where the adapter has subgroups), then adds them with one global atomic per component per
+//! splat and tile; `project_backward` (one invocation per visible splat) chains them to the Gaussian
+//! parameters and reduces the camera gradient per workgroup before 12 global atomics.
+//!
+//! Float atomics are native `atomic<f32>` where the adapter has SHADER_FLOAT32_ATOMIC and
+//! [`GpuContext::float_atomics`] is set, else a compare-exchange loop on `atomic<u32>`; both variants are
+//! generated from one source.
+
+use anyhow::{Context, Result, bail, ensure};
+
+use crate::camera::Camera;
+use crate::gpu::{GpuContext, dispatch_size};
+use crate::render::prefix_sum::PrefixSum;
+use crate::render::sort::RadixSort;
+use crate::render::{Gaussians, sh_coeffs};
+
+const COMMON_WGSL: &str = include_str!("../../shaders/project_common.wgsl");
+const PROJECT_FORWARD_WGSL: &str = include_str!("../../shaders/project_forward.wgsl");
+const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/map_intersections.wgsl");
+const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
+const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
+const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
+
+/// Side of the square screen tiles, in pixels.
+pub const TILE_SIZE: u32 = 16;
+/// f32 values per projected splat (`Splat` in `project_common.wgsl`).
+const SPLAT_FLOATS: u64 = 10;
+/// Gradient components per visible splat between the two backward kernels.
+const SPLAT_GRADS: u64 = 10;
+/// f32 values of the camera gradient: ∂L/∂R row-major (9), then ∂L/∂t (3).
+pub const CAMERA_GRADS: usize = 12;
+
+/// WGSL that declares `GradAtomic` and `grad_add_<name>(i, v)` for each storage array `name` of
+/// `GradAtomic`: a native `atomicAdd` on `atomic<f32>`, or a compare-exchange loop on the bit pattern.
+fn float_atomic_wgsl(native: bool, names: &[&str]) -> String {
+    const NATIVE: &str = "fn grad_add_NAME(i: u32, v: f32) { atomicAdd(&NAME[i], v); }\n";
+    const CAS: &str = "fn grad_add_NAME(i: u32, v: f32) {
+    var old = atomicLoad(&NAME[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&NAME[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+";
+    let (alias, template) = if native {
+        ("alias GradAtomic = atomic<f32>;\n", NATIVE)
+    } else {
+        ("alias GradAtomic = atomic<u32>;\n", CAS)
+    };
+    let mut out = String::from(alias);
+    for name in names {
+        out.push_str(&template.replace("NAME", name));
+    }
+    out
+}
+
+/// The per-splat reduction of `rasterize_backward`: a subgroup sum and one lane's workgroup atomics
+/// where subgroups exist, else every contributing invocation's own workgroup atomics.
+fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool) -> String {
+    let accumulate = if subgroups {
+        "fn accumulate(j: u32, g0: vec4<f32>, g1: vec4<f32>, g2: vec2<f32>, contributes: bool, lane: u32) {
+    if subgroupAny(contributes) {
+        let s0 = subgroupAdd(g0);
+        let s1 = subgroupAdd(g1);
+        let s2 = subgroupAdd(g2);
+        if lane == 0u {
+            shared_add_all(j, s0, s1, s2);
+        }
+    }
+}"
+    } else {
+        "fn accumulate(j: u32, g0: vec4<f32>, g1: vec4<f32>, g2: vec2<f32>, contributes: bool, lane: u32) {
+    if contributes {
+        shared_add_all(j, g0, g1, g2);
+    }
+}"
+    };
+    let body = RASTERIZE_BACKWARD_WGSL
+        .replace("//ACCUMULATE", accumulate)
+        .replace(
+            "//LANE_BUILTIN",
+            if subgroups {
+                "@builtin(subgroup_invocation_id) lane: u32,"
+            } else {
+                ""
+            },
+        )
+        .replace("LANE_ARG", if subgroups { "lane" } else { "0u" });
+    format!(
+        "{COMMON_WGSL}\n{}\n{body}",
+        float_atomic_wgsl(float_atomics, &["v_splats"])
+    )
+}
+
+/// Uniforms shared by every kernel of one render (`Uniforms` in `project_common.wgsl`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct Uniforms {
+    rot: [[f32; 4]; 3],
+    trans: [f32; 4],
+    focal: [f32; 4],
+    background: [f32; 4],
+    image: [u32; 4],
+    counts: [u32; 4],
+    counts2: [u32; 4],
+}
+
+/// The Gaussians' parameters as GPU storage buffers, in the layout of [`Gaussians`] (f32, tightly packed).
+pub struct GpuGaussians {
+    pub count: u32,
+    pub sh_degree: u32,
+    /// `count × 3` f32.
+    pub means: wgpu::Buffer,
+    /// `count × 3` f32, natural log of the axis scales.
+    pub log_scales: wgpu::Buffer,
+    /// `count × 4` f32, `[w, x, y, z]`, not necessarily normalised.
+    pub quats: wgpu::Buffer,
+    /// `count` f32, pre-sigmoid.
+    pub raw_opacities: wgpu::Buffer,
+    /// `count × K × 3` f32 with `K = (sh_degree + 1)²`, coefficient-major, RGB innermost.
+    pub sh: wgpu::Buffer,
+}
+
+impl GpuGaussians {
+    /// Copies `g` to new storage buffers (STORAGE | COPY_SRC | COPY_DST). Fails with the adapter's limit
+    /// named when an array does not fit one storage binding.
+    pub fn upload(ctx: &GpuContext, g: &Gaussians) -> Result<Self> {
+        g.validate().context("uploading Gaussians to the GPU")?;
+        let count = u32::try_from(g.len()).context("more than 2³² Gaussians")?;
+        check_gaussian_sizes(ctx, u64::from(count), g.sh_degree)?;
+        Ok(GpuGaussians {
+            count,
+            sh_degree: g.sh_degree,
+            means: ctx.storage_from("means", &g.means),
+            log_scales: ctx.storage_from("log_scales", &g.log_scales),
+            quats: ctx.storage_from("quats", &g.quats),
+            raw_opacities: ctx.storage_from("raw_opacities", &g.raw_opacities),
+            sh: ctx.storage_from("sh", &g.sh),
+        })
+    }
+
+    /// Reads the parameters back to the host (waits for the GPU).
+    pub fn download(&self, ctx: &GpuContext) -> Gaussians {
+        let n = self.count as usize;
+        Gaussians {
+            sh_degree: self.sh_degree,
+            means: ctx.read_buffer(&self.means, n),
+            log_scales: ctx.read_buffer(&self.log_scales, n),
+            quats: ctx.read_buffer(&self.quats, n),
+            raw_opacities: ctx.read_buffer(&self.raw_opacities, n),
+            sh: ctx.read_buffer(&self.sh, n * sh_coeffs(self.sh_degree) * 3),
+        }
+    }
+}
+
+/// Checks that per-Gaussian buffers of `count` Gaussians fit the adapter's storage bindings.
+fn check_gaussian_sizes(ctx: &GpuContext, count: u64, sh_degree: u32) -> Result<()> {
+    ensure!(sh_degree <= 3, "SH degree {sh_degree} is above 3");
+    let k = sh_coeffs(sh_degree) as u64;
+    ctx.check_storage_size(
+        count * k * 3 * 4,
+        &format!("the SH coefficients of {count} Gaussians"),
+    )?;
+    ctx.check_storage_size(
+        count * SPLAT_FLOATS * 4,
+        &format!("the projected splats of {count} Gaussians"),
+    )?;
+    Ok(())
+}
+
+/// What a render needs besides the camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenderSettings {
+    /// Colour behind the Gaussians.
+    pub background: [f32; 3],
+    /// SH degree used (coefficients above it are ignored and get zero gradient); clipped to the
+    /// Gaussians' stored degree.
+    pub active_sh_degree: u32,
+}
+
+/// The image of one forward pass and the state its backward needs.
+pub struct RenderOutput {
+    pub width: u32,
+    pub height: u32,
+    /// `[H][W][4]` f32: RGB composited over the background, alpha = 1 − final transmittance.
+    pub rgba: wgpu::Buffer,
+    /// `[H][W]` f32: the accumulated `Σ α·T·z` (divide by alpha for the normalised expected depth).
+    pub depth: wgpu::Buffer,
+    /// Gaussians that survived culling (touch at least one tile).
+    pub num_visible: u32,
+    /// (tile, Gaussian) pairs rasterized.
+    pub num_intersections: u32,
+    pub(crate) uniforms: wgpu::Buffer,
+    pub(crate) compact_to_global: wgpu::Buffer,
+    pub(crate) splats: wgpu::Buffer,
+    pub(crate) isect_splats: wgpu::Buffer,
+    pub(crate) tile_ranges: wgpu::Buffer,
+    pub(crate) final_t: wgpu::Buffer,
+    pub(crate) last: wgpu::Buffer,
+    pub(crate) tiles: (u32, u32),
+    pub(crate) gaussian_count: u32,
+    pub(crate) camera: Camera,
+    pub(crate) settings: RenderSettings,
+}
+
+impl RenderOutput {
+    /// The RGBA image, row-major (waits for the GPU).
+    pub fn read_rgba(&self, ctx: &GpuContext) -> Vec<[f32; 4]> {
+        ctx.read_buffer(&self.rgba, (self.width * self.height) as usize)
+    }
+
+    /// The accumulated depth `Σ α·T·z`, row-major (waits for the GPU).
+    pub fn read_depth(&self, ctx: &GpuContext) -> Vec<f32> {
+        ctx.read_buffer(&self.depth, (self.width * self.height) as usize)
+    }
+}
+
+/// Gradients of a scalar loss for one camera, as GPU buffers in the layouts of [`GpuGaussians`].
+/// [`Rasterizer::backward`] overwrites all of them.
+pub struct GpuGradients {
+    pub count: u32,
+    pub sh_degree: u32,
+    /// `count × 3` f32.
+    pub means: wgpu::Buffer,
+    /// `count × 3` f32 (with respect to the log-scales).
+    pub log_scales: wgpu::Buffer,
+    /// `count × 4` f32 (with respect to the raw, unnormalised quaternions).
+    pub quats: wgpu::Buffer,
+    /// `count` f32 (with respect to the pre-sigmoid opacities).
+    pub raw_opacities: wgpu::Buffer,
+    /// `count × K × 3` f32; coefficients above the active degree get 0.
+    pub sh: wgpu::Buffer,
+    /// [`CAMERA_GRADS`] f32: ∂L/∂R of the world-to-camera rotation, row-major (9), then ∂L/∂t (3).
+    pub camera: wgpu::Buffer,
+    /// `count` u32: 1 where the Gaussian survived culling in the render (touches a tile), else 0.
+    pub visible: wgpu::Buffer,
+}
+
+/// [`GpuGradients`] read back to the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HostGradients {
+    /// Gradients in the parameters' own layout (`sh_degree` as stored).
+    pub gaussians: Gaussians,
+    /// ∂L/∂R, row-major.
+    pub camera_rotation: [[f32; 3]; 3],
+    /// ∂L/∂t.
+    pub camera_translation: [f32; 3],
+    /// 1 where the Gaussian was visible.
+    pub visible: Vec<u32>,
+}
+
+impl GpuGradients {
+    /// Zeroed gradient buffers for `count` Gaussians of SH degree `sh_degree`.
+    pub fn new(ctx: &GpuContext, count: u32, sh_degree: u32) -> Self {
+        let n = u64::from(count);
+        let k = sh_coeffs(sh_degree) as u64;
+        GpuGradients {
+            count,
+            sh_degree,
+            means: ctx.storage_zeroed("grad_means", n * 12),
+            log_scales: ctx.storage_zeroed("grad_log_scales", n * 12),
+            quats: ctx.storage_zeroed("grad_quats", n * 16),
+            raw_opacities: ctx.storage_zeroed("grad_raw_opacities", n * 4),
+            sh: ctx.storage_zeroed("grad_sh", n * k * 12),
+            camera: ctx.storage_zeroed("grad_camera", CAMERA_GRADS as u64 * 4),
+            visible: ctx.storage_zeroed("visible", n * 4),
+        }
+    }
+
+    /// Reads every gradient back (waits for the GPU); for tests and diagnostics.
+    pub fn read(&self, ctx: &GpuContext) -> HostGradients {
+        let n = self.count as usize;
+        let camera: Vec<f32> = ctx.read_buffer(&self.camera, CAMERA_GRADS);
+        HostGradients {
+            gaussians: Gaussians {
+                sh_degree: self.sh_degree,
+                means: ctx.read_buffer(&self.means, n),
+                log_scales: ctx.read_buffer(&self.log_scales, n),
+                quats: ctx.read_buffer(&self.quats, n),
+                raw_opacities: ctx.read_buffer(&self.raw_opacities, n),
+                sh: ctx.read_buffer(&self.sh, n * sh_coeffs(self.sh_degree) * 3),
+            },
+            camera_rotation: [
+                [camera[0], camera[1], camera[2]],
+                [camera[3], camera[4], camera[5]],
+                [camera[6], camera[7], camera[8]],
+            ],
+            camera_translation: [camera[9], camera[10], camera[11]],
+            visible: ctx.read_buffer(&self.visible, n),
+        }
+    }
+
+    fn buffers(&self) -> [&wgpu::Buffer; 7] {
+        [
+            &self.means,
+            &self.log_scales,
+            &self.quats,
+            &self.raw_opacities,
+            &self.sh,
+            &self.camera,
+            &self.visible,
+        ]
+    }
+}
+
+/// The rasterizer's pipelines (built once per [`GpuContext`]) and the sort and scan it uses.
+pub struct Rasterizer {
+    project_forward: wgpu::ComputePipeline,
+    gather_counts: wgpu::ComputePipeline,
+    emit_intersections: wgpu::ComputePipeline,
+    tile_ranges: wgpu::ComputePipeline,
+    rasterize: wgpu::ComputePipeline,
+    rasterize_backward: wgpu::ComputePipeline,
+    project_backward: wgpu::ComputePipeline,
+    sort: RadixSort,
+    prefix_sum: PrefixSum,
+}
+
+/// Storage buffers the widest kernel binds (`project_backward`).
+const MAX_STORAGE_BINDINGS: u32 = 14;
+
+impl Rasterizer {
+    /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`).
+    pub fn new(ctx: &GpuContext) -> Result<Rasterizer> {
+        let have = ctx.limits.max_storage_buffers_per_shader_stage;
+        ensure!(
+            have >= MAX_STORAGE_BINDINGS,
+            "the rasterizer binds {MAX_STORAGE_BINDINGS} storage buffers in one kernel, above this adapter's \
+             limit (max_storage_buffers_per_shader_stage = {have})"
+        );
+        let with_common = |source: &str| format!("{COMMON_WGSL}\n{source}");
+        let map = with_common(MAP_INTERSECTIONS_WGSL);
+        Ok(Rasterizer {
+            project_forward: ctx.compute_pipeline(
+                "project_forward",
+                &with_common(PROJECT_FORWARD_WGSL),
+                "project_forward",
+            ),
+            gather_counts: ctx.compute_pipeline("gather_counts", &map, "gather_counts"),
+            emit_intersections: ctx.compute_pipeline("emit_intersections", &map, "emit_intersections"),
+            tile_ranges: ctx.compute_pipeline("tile_ranges", &map, "tile_ranges_from_sorted"),
+            rasterize: ctx.compute_pipeline("rasterize", &with_common(RASTERIZE_WGSL), "rasterize"),
+            rasterize_backward: ctx.compute_pipeline(
+                "rasterize_backward",
+                &rasterize_backward_wgsl(ctx.float_atomics, ctx.subgroups),
+                "rasterize_backward",
+            ),
+            project_backward: ctx.compute_pipeline(
+                "project_backward",
+                &format!(
+                    "{COMMON_WGSL}\n{}\n{PROJECT_BACKWARD_WGSL}",
+                    float_atomic_wgsl(ctx.float_atomics, &["v_camera"])
+                ),
+                "project_backward",
+            ),
+            sort: RadixSort::new(ctx),
+            prefix_sum: PrefixSum::new(ctx),
+        })
+    }
+
+    /// Runs the forward pass (one count readback inside, brush style) and returns the image plus the
+    /// state the backward needs. The image buffers are ready once the queue has run (reading them waits).
+    pub fn forward(
+        &self,
+        ctx: &GpuContext,
+        gaussians: &GpuGaussians,
+        camera: &Camera,
+        settings: &RenderSettings,
+    ) -> Result<RenderOutput> {
+        let (width, height) = (camera.width, camera.height);
+        ensure!(width > 0 && height > 0, "cannot render a {width}×{height} image");
+        let tiles = (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE));
+        let max_groups = ctx.limits.max_compute_workgroups_per_dimension;
+        ensure!(
+            tiles.0 <= max_groups && tiles.1 <= max_groups && tiles.0 < 1 << 16 && tiles.1 < 1 << 16,
+            "a {width}×{height} image has {}×{} tiles, above this adapter's limit \
+             (max_compute_workgroups_per_dimension = {max_groups})",
+            tiles.0,
+            tiles.1
+        );
+        let num_tiles = tiles.0 * tiles.1;
+        let pixels = u64::from(width) * u64::from(height);
+        ctx.check_storage_size(pixels * 16, &format!("a {width}×{height} RGBA image"))?;
+        let n = gaussians.count;
+        check_gaussian_sizes(ctx, u64::from(n), gaussians.sh_degree)?;
+
+        let active_degree = settings.active_sh_degree.min(gaussians.sh_degree);
+        let rot = camera.rotation;
+        let row = |i: usize| [rot.x_axis[i], rot.y_axis[i], rot.z_axis[i], 0.0];
+        let t = camera.translation;
+        let mut uniforms = Uniforms {
+            rot: [row(0), row(1), row(2)],
+            trans: [t.x, t.y, t.z, 0.0],
+            focal: [camera.fx, camera.fy, camera.cx, camera.cy],
+            background: [
+                settings.background[0],
+                settings.background[1],
+                settings.background[2],
+                0.0,
+            ],
+            image: [width, height, tiles.0, tiles.1],
+            counts: [
+                n,
+                sh_coeffs(gaussians.sh_degree) as u32,
+                sh_coeffs(active_degree) as u32,
+                0,
+            ],
+            counts2: [0, num_tiles, 0, 0],
+        };
+        let uniform_buffer = ctx.uniform_from("render_uniforms", &uniforms);
+
+        let n64 = u64::from(n);
+        let counters = ctx.storage_zeroed("render_counters", 12);
+        let compact_to_global = ctx.storage_zeroed("compact_to_global", n64 * 4);
+        let depth_keys = ctx.storage_zeroed("depth_keys", n64 * 4);
+        let depth_order = ctx.storage_zeroed("depth_order", n64 * 4);
+        let tile_counts = ctx.storage_zeroed("tile_counts", n64 * 4);
+        let rects = ctx.storage_zeroed("tile_rects", n64 * 8);
+        let splats = ctx.storage_zeroed("splats", n64 * SPLAT_FLOATS * 4);
+
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.project_forward);
+            let bind = ctx.bind_group(
+                &self.project_forward,
+                &[
+                    &uniform_buffer,
+                    &gaussians.means,
+                    &gaussians.log_scales,
+                    &gaussians.quats,
+                    &gaussians.raw_opacities,
+                    &gaussians.sh,
+                    &counters,
+                    &compact_to_global,
+                    &depth_keys,
+                    &depth_order,
+                    &tile_counts,
+                    &rects,
+                    &splats,
+                ],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = dispatch_size(n, 256);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        ctx.queue.submit([encoder.finish()]);
+        let counts: Vec<u32> = ctx.read_buffer(&counters, 3);
+        let (num_visible, num_intersections) = (counts[0], counts[1]);
+        if counts[2] != 0 {
+            bail!(
+                "the scene has more than 2³² (tile, Gaussian) intersections at {width}×{height}; \
+                 use fewer or smaller Gaussians or a smaller image"
+            );
+        }
+        let ni64 = u64::from(num_intersections);
+        ctx.check_storage_size(
+            ni64 * 4,
+            &format!("the {num_intersections} (tile, Gaussian) intersections of this render"),
+        )?;
+        uniforms.counts[3] = num_visible;
+        uniforms.counts2[0] = num_intersections;
+        ctx.queue
+            .write_buffer(&uniform_buffer, 0, bytemuck::bytes_of(&uniforms));
+
+        let gathered_counts = ctx.storage_zeroed("gathered_tile_counts", u64::from(num_visible) * 4);
+        let offsets = ctx.storage_zeroed("intersection_offsets", u64::from(num_visible) * 4);
+        let isect_tiles = ctx.storage_zeroed("isect_tiles", ni64 * 4);
+        let isect_splats = ctx.storage_zeroed("isect_splats", ni64 * 4);
+        let tile_ranges = ctx.storage_zeroed("tile_ranges", u64::from(num_tiles + 1) * 8);
+        let rgba = ctx.storage_zeroed("rgba", pixels * 16);
+        let depth = ctx.storage_zeroed("depth", pixels * 4);
+        let final_t = ctx.storage_zeroed("final_transmittance", pixels * 4);
+        let last = ctx.storage_zeroed("last_contributor", pixels * 4);
+
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        self.sort
+            .sort(ctx, &mut encoder, &depth_keys, &depth_order, num_visible, 32)?;
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.gather_counts);
+            let bind = ctx.bind_group(
+                &self.gather_counts,
+                &[&uniform_buffer, &depth_order, &tile_counts, &gathered_counts],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = dispatch_size(num_visible, 256);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        self.prefix_sum
+            .exclusive(ctx, &mut encoder, &gathered_counts, &offsets, num_visible)?;
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.emit_intersections);
+            let bind = ctx.bind_group(
+                &self.emit_intersections,
+                &[
+                    &uniform_buffer,
+                    &depth_order,
+                    &offsets,
+                    &tile_counts,
+                    &rects,
+                    &isect_tiles,
+                    &isect_splats,
+                ],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = dispatch_size(num_visible, 256);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        // Tile ids 0..num_tiles, the sentinel num_tiles included.
+        let tile_bits = 32 - num_tiles.leading_zeros();
+        self.sort.sort(
+            ctx,
+            &mut encoder,
+            &isect_tiles,
+            &isect_splats,
+            num_intersections,
+            tile_bits,
+        )?;
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.tile_ranges);
+            let bind = ctx.bind_group(&self.tile_ranges, &[&uniform_buffer, &isect_tiles, &tile_ranges]);
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = dispatch_size(num_intersections, 256);
+            pass.dispatch_workgroups(gx, gy, 1);
+
+            pass.set_pipeline(&self.rasterize);
+            let bind = ctx.bind_group(
+                &self.rasterize,
+                &[
+                    &uniform_buffer,
+                    &tile_ranges,
+                    &isect_splats,
+                    &splats,
+                    &rgba,
+                    &depth,
+                    &final_t,
+                    &last,
+                ],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(tiles.0, tiles.1, 1);
+        }
+        ctx.queue.submit([encoder.finish()]);
+
+        Ok(RenderOutput {
+            width,
+            height,
+            rgba,
+            depth,
+            num_visible,
+            num_intersections,
+            uniforms: uniform_buffer,
+            compact_to_global,
+            splats,
+            isect_splats,
+            tile_ranges,
+            final_t,
+            last,
+            tiles,
+            gaussian_count: n,
+            camera: *camera,
+            settings: *settings,
+        })
+    }
+
+    /// Writes (overwrites) the gradients of one camera's render into `grads`, given the upstream
+    /// gradients `v_rgba` (`[H][W][4]` f32) and `v_depth` (`[H][W]` f32; `None` = zero). `output` must
+    /// come from [`Rasterizer::forward`] of the same Gaussians, camera and settings. Nothing is read
+    /// back; the work is queued.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        gaussians: &GpuGaussians,
+        camera: &Camera,
+        settings: &RenderSettings,
+        output: &RenderOutput,
+        v_rgba: &wgpu::Buffer,
+        v_depth: Option<&wgpu::Buffer>,
+        grads: &GpuGradients,
+    ) -> Result<()> {
+        // The render's own uniforms carry the camera and settings; these only have to agree with them.
+        ensure!(
+            *camera == output.camera && *settings == output.settings,
+            "backward: the camera or render settings differ from those of the forward pass it differentiates"
+        );
+        ensure!(
+            output.gaussian_count == gaussians.count
+                && grads.count == gaussians.count
+                && grads.sh_degree == gaussians.sh_degree,
+            "backward: the render saw {} Gaussians, the parameters hold {} (SH degree {}) and the gradients \
+             {} (SH degree {})",
+            output.gaussian_count,
+            gaussians.count,
+            gaussians.sh_degree,
+            grads.count,
+            grads.sh_degree
+        );
+        let pixels = u64::from(output.width) * u64::from(output.height);
+        ensure!(
+            v_rgba.size() >= pixels * 16,
+            "backward: v_rgba holds {} bytes, a {}×{} RGBA f32 image needs {}",
+            v_rgba.size(),
+            output.width,
+            output.height,
+            pixels * 16
+        );
+        if let Some(v) = v_depth {
+            ensure!(
+                v.size() >= pixels * 4,
+                "backward: v_depth holds {} bytes, a {}×{} f32 image needs {}",
+                v.size(),
+                output.width,
+                output.height,
+                pixels * 4
+            );
+        }
+        let nv = u64::from(output.num_visible);
+        ctx.check_storage_size(nv * SPLAT_GRADS * 4, "the per-splat gradients of this render")?;
+        let splat_grads = ctx.storage_zeroed("splat_grads", nv * SPLAT_GRADS * 4);
+        let params = ctx.uniform_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
+        let no_depth;
+        let v_depth = match v_depth {
+            Some(v) => v,
+            None => {
+                no_depth = ctx.storage_zeroed("no_v_depth", 4);
+                &no_depth
+            }
+        };
+
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        for buffer in grads.buffers() {
+            encoder.clear_buffer(buffer, 0, None);
+        }
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.rasterize_backward);
+            let bind = ctx.bind_group(
+                &self.rasterize_backward,
+                &[
+                    &output.uniforms,
+                    &params,
+                    &output.tile_ranges,
+                    &output.isect_splats,
+                    &output.splats,
+                    &output.rgba,
+                    &output.depth,
+                    &output.final_t,
+                    &output.last,
+                    v_rgba,
+                    v_depth,
+                    &splat_grads,
+                ],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(output.tiles.0, output.tiles.1, 1);
+
+            pass.set_pipeline(&self.project_backward);
+            let bind = ctx.bind_group(
+                &self.project_backward,
+                &[
+                    &output.uniforms,
+                    &gaussians.means,
+                    &gaussians.log_scales,
+                    &gaussians.quats,
+                    &gaussians.raw_opacities,
+                    &gaussians.sh,
+                    &output.compact_to_global,
+                    &splat_grads,
+                    &grads.means,
+                    &grads.log_scales,
+                    &grads.quats,
+                    &grads.raw_opacities,
+                    &grads.sh,
+                    &grads.camera,
+                    &grads.visible,
+                ],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = dispatch_size(output.num_visible, 256);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        ctx.queue.submit([encoder.finish()]);
+        Ok(())
+    }
+}

@@ -1,0 +1,195 @@
+//! NeRF-synthetic / nerfstudio `transforms*.json`: `camera_angle_x` (horizontal field of view) or
+//! `fl_x`/`fl_y`/`cx`/`cy`/`w`/`h` at the top level or per frame, and per frame a camera-to-world
+//! `transform_matrix` in OpenGL camera axes (x right, y up, z backwards), converted here to OpenCV.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use glam::Mat4;
+use serde::Deserialize;
+
+use super::Distortion;
+
+#[derive(Deserialize, Default, Clone)]
+struct Intrinsics {
+    camera_angle_x: Option<f64>,
+    camera_angle_y: Option<f64>,
+    fl_x: Option<f64>,
+    fl_y: Option<f64>,
+    cx: Option<f64>,
+    cy: Option<f64>,
+    w: Option<f64>,
+    h: Option<f64>,
+    k1: Option<f64>,
+    k2: Option<f64>,
+    p1: Option<f64>,
+    p2: Option<f64>,
+}
+
+impl Intrinsics {
+    /// Frame values override the file's.
+    fn or(self, base: &Intrinsics) -> Intrinsics {
+        Intrinsics {
+            camera_angle_x: self.camera_angle_x.or(base.camera_angle_x),
+            camera_angle_y: self.camera_angle_y.or(base.camera_angle_y),
+            fl_x: self.fl_x.or(base.fl_x),
+            fl_y: self.fl_y.or(base.fl_y),
+            cx: self.cx.or(base.cx),
+            cy: self.cy.or(base.cy),
+            w: self.w.or(base.w),
+            h: self.h.or(base.h),
+            k1: self.k1.or(base.k1),
+            k2: self.k2.or(base.k2),
+            p1: self.p1.or(base.p1),
+            p2: self.p2.or(base.p2),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct Frame {
+    file_path: String,
+    transform_matrix: serde_json::Value,
+    #[serde(flatten)]
+    intrinsics: Intrinsics,
+}
+
+#[derive(Deserialize)]
+struct TransformsFile {
+    #[serde(flatten)]
+    intrinsics: Intrinsics,
+    frames: Vec<Frame>,
+}
+
+/// One frame of a transforms file, resolved to a pinhole camera at the stored image size.
+pub(super) struct TransformsFrame {
+    pub image_path: PathBuf,
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    /// `[fx, fy, cx, cy]` in pixels.
+    pub intrinsics: [f32; 4],
+    /// Camera-to-world, OpenCV axes.
+    pub camera_to_world: Mat4,
+    pub distortion: Option<Distortion>,
+}
+
+/// `file_path` relative to the transforms file's folder; NeRF-synthetic leaves the `.png` off.
+fn resolve_image(root: &Path, file_path: &str) -> Option<PathBuf> {
+    let path = root.join(file_path);
+    if path.is_file() {
+        return Some(path);
+    }
+    ["png", "jpg", "jpeg", "PNG", "JPG"]
+        .iter()
+        .map(|ext| root.join(format!("{file_path}.{ext}")))
+        .find(|p| p.is_file())
+}
+
+fn parse_matrix(value: &serde_json::Value) -> Result<Mat4> {
+    let rows = value
+        .as_array()
+        .context("transform_matrix is not a list of rows")?;
+    anyhow::ensure!(
+        rows.len() == 4 || rows.len() == 3,
+        "transform_matrix has {} rows, expected 4 (or 3)",
+        rows.len()
+    );
+    let mut m = [[0.0f32; 4]; 4];
+    m[3] = [0.0, 0.0, 0.0, 1.0];
+    for (i, row) in rows.iter().enumerate() {
+        let row = row
+            .as_array()
+            .with_context(|| format!("transform_matrix row {i} is not a list"))?;
+        anyhow::ensure!(
+            row.len() == 4,
+            "transform_matrix row {i} has {} values, expected 4",
+            row.len()
+        );
+        for (j, v) in row.iter().enumerate() {
+            m[i][j] = v
+                .as_f64()
+                .with_context(|| format!("transform_matrix[{i}][{j}] is not a number"))?
+                as f32;
+        }
+    }
+    anyhow::ensure!(
+        m.iter().flatten().all(|v| v.is_finite()),
+        "transform_matrix holds a non-finite value"
+    );
+    Ok(Mat4::from_cols_array_2d(&m).transpose())
+}
+
+/// Reads one transforms file. `path`'s folder is the root the frames' `file_path`s are relative to.
+pub(super) fn read_transforms(path: &Path) -> Result<Vec<TransformsFrame>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file: TransformsFile = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid transforms file", path.display()))?;
+    let root = path.parent().unwrap_or(Path::new("."));
+    let gl_to_cv = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
+    let mut frames = Vec::with_capacity(file.frames.len());
+    for (i, frame) in file.frames.into_iter().enumerate() {
+        let context = || format!("{}: frame {i} (`{}`)", path.display(), frame.file_path);
+        let image_path = resolve_image(root, &frame.file_path)
+            .with_context(|| {
+                format!(
+                    "image file {} does not exist",
+                    root.join(&frame.file_path).display()
+                )
+            })
+            .with_context(context)?;
+        let k = frame.intrinsics.clone().or(&file.intrinsics);
+        let (width, height) = match (k.w, k.h) {
+            (Some(w), Some(h)) => (w as u32, h as u32),
+            _ => image::image_dimensions(&image_path)
+                .with_context(|| format!("cannot read the size of {}", image_path.display()))
+                .with_context(context)?,
+        };
+        let (w, h) = (width as f64, height as f64);
+        let fx = match (k.fl_x, k.camera_angle_x) {
+            (Some(f), _) => f,
+            (None, Some(angle)) => 0.5 * w / (0.5 * angle).tan(),
+            (None, None) => bail!("{}: neither `fl_x` nor `camera_angle_x` is given", context()),
+        };
+        let fy = match (k.fl_y, k.camera_angle_y) {
+            (Some(f), _) => f,
+            (None, Some(angle)) if k.fl_x.is_none() => 0.5 * h / (0.5 * angle).tan(),
+            _ => fx,
+        };
+        anyhow::ensure!(
+            fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite(),
+            "{}: focal length {fx}, {fy}",
+            context()
+        );
+        let cx = k.cx.unwrap_or(w / 2.0);
+        let cy = k.cy.unwrap_or(h / 2.0);
+        let c2w_gl = parse_matrix(&frame.transform_matrix).with_context(context)?;
+        let distortion = match (k.k1, k.k2, k.p1, k.p2) {
+            (None, None, None, None) => None,
+            (k1, k2, p1, p2) => {
+                let d = Distortion::Opencv {
+                    k1: k1.unwrap_or(0.0),
+                    k2: k2.unwrap_or(0.0),
+                    p1: p1.unwrap_or(0.0),
+                    p2: p2.unwrap_or(0.0),
+                };
+                (!d.is_zero()).then_some(d)
+            }
+        };
+        let name = image_path
+            .strip_prefix(root)
+            .unwrap_or(&image_path)
+            .to_string_lossy()
+            .into_owned();
+        frames.push(TransformsFrame {
+            image_path,
+            name,
+            width,
+            height,
+            intrinsics: [fx as f32, fy as f32, cx as f32, cy as f32],
+            camera_to_world: c2w_gl * gl_to_cv,
+            distortion,
+        });
+    }
+    Ok(frames)
+}

@@ -1,0 +1,600 @@
+//! The reconstruction engine: view graph, rotation averaging, registration with known rotations,
+//! triangulation and bundle adjustment (see the module documentation of [`crate::sfm`]).
+
+use anyhow::{Result, bail};
+use indicatif::ProgressBar;
+use nalgebra::{Matrix3, Vector3};
+
+use super::tracks::{Track, build_tracks};
+use super::{ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
+use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
+use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
+use crate::geometry::rotation::{RelativeRotation, RotationAveragingParams, average_rotations, rotation_angle};
+use crate::geometry::triangulate::{Ray, TriangulationChecks, View, intersect_rays, max_triangulation_angle};
+
+/// Thresholds of the reconstruction.
+#[derive(Clone, Debug)]
+pub struct IncrementalOptions {
+    /// Pairs with fewer inlier matches are not edges of the view graph.
+    pub min_pair_inliers: usize,
+    /// Pairs whose two-view rotation differs from the averaged one by more than this (degrees) are
+    /// treated as wrong and their matches are not used for tracks.
+    pub max_rotation_residual_deg: f64,
+    /// Reprojection error (pixels) above which an observation is an outlier.
+    pub max_reprojection_error: f64,
+    /// Smallest triangulation angle (degrees) of a new point.
+    pub min_triangulation_angle_deg: f64,
+    /// Fewest inlier 2-D–3-D correspondences to register an image.
+    pub min_registration_inliers: usize,
+    /// Huber threshold of bundle adjustment, pixels.
+    pub huber_threshold: f64,
+    /// Refine the shared focal length in bundle adjustment.
+    pub refine_focal: bool,
+    /// Refine the shared principal point in the final bundle adjustment.
+    pub refine_principal_point: bool,
+}
+
+impl Default for IncrementalOptions {
+    fn default() -> Self {
+        IncrementalOptions {
+            min_pair_inliers: 20,
+            max_rotation_residual_deg: 10.0,
+            max_reprojection_error: 4.0,
+            min_triangulation_angle_deg: 1.5,
+            min_registration_inliers: 12,
+            huber_threshold: 2.0,
+            refine_focal: true,
+            refine_principal_point: false,
+        }
+    }
+}
+
+struct Mapper<'a> {
+    images: &'a [ImageObservations],
+    options: &'a IncrementalOptions,
+    tracks: Vec<Track>,
+    /// Per image, per keypoint: its track.
+    track_of: Vec<Vec<Option<u32>>>,
+    averaged: Vec<Option<Matrix3<f64>>>,
+    poses: Vec<Option<Pose>>,
+    points: Vec<Option<Vector3<f64>>>,
+    intrinsics: [f64; 3],
+    /// The first registered image, held constant in bundle adjustment (the gauge).
+    anchor: usize,
+}
+
+/// Union-find components of the view graph; returns a component label per image.
+fn components(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
+    let mut label: Vec<usize> = (0..n).collect();
+    fn find(label: &mut [usize], mut x: usize) -> usize {
+        while label[x] != x {
+            label[x] = label[label[x]];
+            x = label[x];
+        }
+        x
+    }
+    for &(i, j) in edges {
+        let (a, b) = (find(&mut label, i), find(&mut label, j));
+        if a != b {
+            label[a] = b;
+        }
+    }
+    (0..n).map(|x| find(&mut label, x)).collect()
+}
+
+/// Reconstructs cameras and points from verified pairs. `focal_prior` is the initial shared focal length
+/// in pixels; the principal point starts at the image centre. Errors when fewer than two images are given,
+/// their sizes differ, or no pair of images overlaps. Images that cannot be registered keep `None` poses
+/// (see [`Reconstruction::unregistered_names`]).
+pub fn reconstruct(
+    images: &[ImageObservations],
+    pairs: &[VerifiedPair],
+    focal_prior: f64,
+    options: &IncrementalOptions,
+    progress: &ProgressBar,
+) -> Result<Reconstruction> {
+    let n = images.len();
+    if n < 2 {
+        bail!("structure from motion needs at least two images, got {n}");
+    }
+    let (width, height) = (images[0].width, images[0].height);
+    if let Some(other) = images.iter().find(|im| (im.width, im.height) != (width, height)) {
+        bail!(
+            "all images must have the same size (one shared camera): {} is {}×{}, {} is {}×{}",
+            images[0].name,
+            width,
+            height,
+            other.name,
+            other.width,
+            other.height
+        );
+    }
+    if !(focal_prior.is_finite() && focal_prior > 0.0) {
+        bail!("focal length prior must be positive, got {focal_prior}");
+    }
+    let edges: Vec<&VerifiedPair> = pairs
+        .iter()
+        .filter(|p| p.i < n && p.j < n && p.i != p.j && p.matches.len() >= options.min_pair_inliers)
+        .collect();
+    if edges.is_empty() {
+        bail!(
+            "no two images overlap: no pair has {} or more verified matches (images: {})",
+            options.min_pair_inliers,
+            images.iter().map(|im| im.name.as_str()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    // Largest connected component of the view graph.
+    let label = components(n, &edges.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>());
+    let mut sizes = std::collections::HashMap::new();
+    for &l in &label {
+        *sizes.entry(l).or_insert(0usize) += 1;
+    }
+    let main = *sizes.iter().max_by_key(|(l, s)| (**s, std::cmp::Reverse(**l))).unwrap().0;
+    let in_main: Vec<bool> = label.iter().map(|&l| l == main).collect();
+    let edges: Vec<&VerifiedPair> = edges.into_iter().filter(|p| in_main[p.i]).collect();
+
+    // Rotation averaging, rooted at the image with the most inlier matches.
+    let mut weight = vec![0.0; n];
+    for p in &edges {
+        weight[p.i] += p.matches.len() as f64;
+        weight[p.j] += p.matches.len() as f64;
+    }
+    let root = (0..n).max_by(|&a, &b| weight[a].total_cmp(&weight[b])).unwrap();
+    let relative: Vec<RelativeRotation> = edges
+        .iter()
+        .map(|p| RelativeRotation { i: p.i, j: p.j, rotation: p.rotation, weight: (p.matches.len() as f64).sqrt() })
+        .collect();
+    progress.set_message("rotation averaging");
+    let averaged = average_rotations(n, &relative, root, &RotationAveragingParams::default());
+    let consistent: Vec<&VerifiedPair> = edges
+        .iter()
+        .copied()
+        .filter(|p| match (averaged[p.i], averaged[p.j]) {
+            (Some(ri), Some(rj)) => {
+                rotation_angle(&(rj * ri.transpose()), &p.rotation).to_degrees() <= options.max_rotation_residual_deg
+            }
+            _ => false,
+        })
+        .collect();
+
+    let keypoint_counts: Vec<usize> = images.iter().map(|im| im.keypoints.len()).collect();
+    let track_pairs: Vec<(usize, usize, Vec<(u32, u32)>)> =
+        consistent.iter().map(|p| (p.i, p.j, p.matches.clone())).collect();
+    let tracks = build_tracks(&keypoint_counts, &track_pairs);
+    let mut track_of: Vec<Vec<Option<u32>>> = keypoint_counts.iter().map(|&c| vec![None; c]).collect();
+    for (t, track) in tracks.iter().enumerate() {
+        for &(im, kp) in &track.observations {
+            track_of[im][kp] = Some(t as u32);
+        }
+    }
+    let mut mapper = Mapper {
+        images,
+        options,
+        points: vec![None; tracks.len()],
+        tracks,
+        track_of,
+        averaged,
+        poses: vec![None; n],
+        intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
+        anchor: 0,
+    };
+
+    progress.set_message("initial pair");
+    let mut seeds: Vec<&VerifiedPair> = consistent.clone();
+    seeds.sort_by(|a, b| seed_score(b).total_cmp(&seed_score(a)));
+    let mut seeded = false;
+    for seed in seeds.iter().take(10) {
+        if mapper.initialize(seed) {
+            seeded = true;
+            break;
+        }
+        mapper.reset();
+    }
+    if !seeded {
+        bail!("could not find an initial image pair with enough parallax and triangulated points");
+    }
+    progress.inc(2);
+
+    progress.set_message("registering images");
+    let mut last_bundle = 2;
+    // Registered count at the last time no image could be added; a full bundle adjustment and
+    // retriangulation then get one more chance to make images registrable.
+    let mut stuck_at: Option<usize> = None;
+    let mut failed_at: Vec<usize> = vec![usize::MAX; n];
+    loop {
+        let registered = mapper.registered();
+        let mut candidates: Vec<(usize, usize)> = (0..n)
+            .filter(|&i| mapper.poses[i].is_none() && mapper.averaged[i].is_some() && failed_at[i] != registered)
+            .map(|i| (mapper.visible_points(i), i))
+            .filter(|&(count, _)| count >= options.min_registration_inliers)
+            .collect();
+        candidates.sort_by(|a, b| b.cmp(a));
+        let mut added = false;
+        for &(_, image) in candidates.iter().take(5) {
+            if mapper.register(image) {
+                added = true;
+                progress.inc(1);
+                break;
+            }
+            failed_at[image] = registered;
+        }
+        if added {
+            let registered = mapper.registered();
+            if registered as f64 >= last_bundle as f64 * 1.3 {
+                mapper.bundle(10, registered >= 4);
+                last_bundle = registered;
+            }
+            continue;
+        }
+        if stuck_at == Some(registered) {
+            break;
+        }
+        stuck_at = Some(registered);
+        mapper.bundle(30, true);
+        mapper.retriangulate();
+        failed_at.iter_mut().for_each(|f| *f = usize::MAX);
+    }
+    progress.set_message("final bundle adjustment");
+    mapper.bundle(40, true);
+    mapper.retriangulate();
+    mapper.bundle(20, true);
+    if options.refine_principal_point {
+        mapper.bundle_with_principal_point(20);
+    }
+    Ok(mapper.finish(width, height))
+}
+
+/// Prefers pairs with many inliers and a parallax of a few degrees (a stable initial triangulation).
+fn seed_score(p: &VerifiedPair) -> f64 {
+    let angle = p.median_triangulation_angle_deg;
+    let parallax = if angle < 1.0 { 0.0 } else { (angle / 5.0).min(1.0) };
+    p.matches.len() as f64 * parallax
+}
+
+impl Mapper<'_> {
+    fn registered(&self) -> usize {
+        self.poses.iter().filter(|p| p.is_some()).count()
+    }
+
+    fn reset(&mut self) {
+        self.poses.iter_mut().for_each(|p| *p = None);
+        self.points.iter_mut().for_each(|p| *p = None);
+        let [_, cx, cy] = self.intrinsics;
+        self.intrinsics = [self.intrinsics[0], cx, cy];
+    }
+
+    fn normalized(&self, image: usize, keypoint: usize) -> [f64; 2] {
+        let [f, cx, cy] = self.intrinsics;
+        let [u, v] = self.images[image].keypoints[keypoint];
+        [(u - cx) / f, (v - cy) / f]
+    }
+
+    fn view(&self, image: usize) -> Option<View> {
+        self.poses[image].map(|p| View { rotation: p.rotation, translation: p.translation })
+    }
+
+    fn checks(&self) -> TriangulationChecks {
+        TriangulationChecks {
+            min_angle: self.options.min_triangulation_angle_deg.to_radians(),
+            max_reprojection_error: self.options.max_reprojection_error,
+        }
+    }
+
+    /// Pixel reprojection error of a track observation against a point, or `None` behind the camera.
+    fn observation_error(&self, image: usize, keypoint: usize, point: &Vector3<f64>) -> Option<f64> {
+        let pose = self.poses[image]?;
+        let p = pose.rotation * point + pose.translation;
+        if p.z <= 1e-9 {
+            return None;
+        }
+        let [f, cx, cy] = self.intrinsics;
+        let [u, v] = self.images[image].keypoints[keypoint];
+        Some((f * p.x / p.z + cx - u).hypot(f * p.y / p.z + cy - v))
+    }
+
+    /// Number of keypoints of `image` whose track has a triangulated point.
+    fn visible_points(&self, image: usize) -> usize {
+        self.track_of[image].iter().filter(|t| t.is_some_and(|t| self.points[t as usize].is_some())).count()
+    }
+
+    /// Places the two images of `seed` with their averaged rotations, the first at the origin and the
+    /// second along the baseline that best satisfies the epipolar constraints, then triangulates and
+    /// bundle-adjusts them. `false` when too few points triangulate.
+    fn initialize(&mut self, seed: &VerifiedPair) -> bool {
+        let (a, b) = (seed.i, seed.j);
+        let (Some(ra), Some(rb)) = (self.averaged[a], self.averaged[b]) else { return false };
+        // (c_b − c_a) · (u × w) = 0 for world-frame bearings u, w of every inlier.
+        let mut m = Matrix3::zeros();
+        for &(ka, kb) in &seed.matches {
+            let [xa, ya] = self.normalized(a, ka as usize);
+            let [xb, yb] = self.normalized(b, kb as usize);
+            let u = ra.transpose() * Vector3::new(xa, ya, 1.0);
+            let w = rb.transpose() * Vector3::new(xb, yb, 1.0);
+            let nrm = u.cross(&w);
+            if let Some(nrm) = nrm.try_normalize(1e-12) {
+                m += nrm * nrm.transpose();
+            }
+        }
+        let eig = m.symmetric_eigen();
+        let k = eig.eigenvalues.imin();
+        let direction: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
+        let mut best: Option<(usize, Vector3<f64>)> = None;
+        for sign in [1.0, -1.0] {
+            let cb = direction * sign;
+            self.poses[a] = Some(Pose { rotation: ra, translation: Vector3::zeros() });
+            self.poses[b] = Some(Pose { rotation: rb, translation: -(rb * cb) });
+            let count = (0..self.tracks.len()).filter(|&t| self.triangulate_track(t).is_some()).count();
+            if best.is_none_or(|(c, _)| count > c) {
+                best = Some((count, cb));
+            }
+        }
+        let (_, cb) = best.unwrap();
+        self.poses[b] = Some(Pose { rotation: rb, translation: -(rb * cb) });
+        self.anchor = a;
+        for t in 0..self.tracks.len() {
+            self.points[t] = self.triangulate_track(t);
+        }
+        if self.points.iter().flatten().count() < 30 {
+            return false;
+        }
+        self.bundle(20, false);
+        self.points.iter().flatten().count() >= 30
+    }
+
+    /// Triangulates a track from its registered observations (all of them, else the best pair that
+    /// passes the checks, extended by the observations that agree with it).
+    fn triangulate_track(&self, t: usize) -> Option<Vector3<f64>> {
+        let obs: Vec<(usize, usize)> =
+            self.tracks[t].observations.iter().copied().filter(|&(im, _)| self.poses[im].is_some()).collect();
+        if obs.len() < 2 {
+            return None;
+        }
+        let checks = self.checks();
+        let solve = |subset: &[(usize, usize)]| -> Option<Vector3<f64>> {
+            let rays: Vec<Ray> = subset
+                .iter()
+                .map(|&(im, kp)| {
+                    let v = self.view(im).unwrap();
+                    let [x, y] = self.normalized(im, kp);
+                    Ray { centre: v.centre(), direction: (v.rotation.transpose() * Vector3::new(x, y, 1.0)).normalize() }
+                })
+                .collect();
+            let point = intersect_rays(&rays)?;
+            for &(im, kp) in subset {
+                if self.observation_error(im, kp, &point)? > checks.max_reprojection_error {
+                    return None;
+                }
+            }
+            let centres: Vec<Vector3<f64>> = subset.iter().map(|&(im, _)| self.view(im).unwrap().centre()).collect();
+            (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
+        };
+        if let Some(p) = solve(&obs) {
+            return Some(p);
+        }
+        if obs.len() == 2 {
+            return None;
+        }
+        // An outlier observation spoils the joint solve: take the pair (among the first few) whose point
+        // agrees with the most observations, and refit on those.
+        let mut best: Option<(usize, Vec<(usize, usize)>)> = None;
+        let limit = obs.len().min(6);
+        for x in 0..limit {
+            for y in x + 1..limit {
+                let Some(p) = solve(&[obs[x], obs[y]]) else { continue };
+                let agree: Vec<(usize, usize)> = obs
+                    .iter()
+                    .copied()
+                    .filter(|&(im, kp)| self.observation_error(im, kp, &p).is_some_and(|e| e <= checks.max_reprojection_error))
+                    .collect();
+                if best.as_ref().is_none_or(|(c, _)| agree.len() > *c) {
+                    best = Some((agree.len(), agree));
+                }
+            }
+        }
+        let (_, agree) = best?;
+        solve(&agree)
+    }
+
+    /// Registers `image` with its averaged rotation: 2-point RANSAC for the centre, then a refinement of
+    /// the full pose with the points held fixed, then new points from the tracks it completes.
+    fn register(&mut self, image: usize) -> bool {
+        let Some(rotation) = self.averaged[image] else { return false };
+        let mut points = Vec::new();
+        let mut observations = Vec::new();
+        let mut keypoints = Vec::new();
+        for (kp, track) in self.track_of[image].iter().enumerate() {
+            if let Some(p) = track.and_then(|t| self.points[t as usize]) {
+                points.push(p);
+                observations.push(self.normalized(image, kp));
+                keypoints.push(kp);
+            }
+        }
+        let focal = self.intrinsics[0];
+        let params = KnownRotationParams {
+            max_error_px: 2.0 * self.options.max_reprojection_error,
+            focal,
+            iterations: 200,
+            seed: image as u64,
+        };
+        let Some(found) = centre_from_known_rotation(&rotation, &points, &observations, &params) else {
+            return false;
+        };
+        if found.inliers.len() < self.options.min_registration_inliers {
+            return false;
+        }
+        // Full-pose refinement on the inliers (the averaged rotation may be off by a degree or two).
+        let mut problem = BundleProblem {
+            rotations: vec![rotation],
+            translations: vec![-(rotation * found.centre)],
+            intrinsics: self.intrinsics,
+            points: found.inliers.iter().map(|&k| points[k]).collect(),
+            observations: found
+                .inliers
+                .iter()
+                .enumerate()
+                .map(|(p, &k)| Observation { camera: 0, point: p, pixel: self.images[image].keypoints[keypoints[k]] })
+                .collect(),
+        };
+        let options = BundleOptions {
+            max_iterations: 10,
+            huber_threshold: self.options.huber_threshold,
+            refine_focal: false,
+            refine_principal_point: false,
+            refine_points: false,
+            constant_cameras: Vec::new(),
+            function_tolerance: 1e-6,
+        };
+        bundle_adjust(&mut problem, &options);
+        let pose = Pose { rotation: problem.rotations[0], translation: problem.translations[0] };
+        self.poses[image] = Some(pose);
+        let inliers = (0..points.len())
+            .filter(|&k| {
+                self.observation_error(image, keypoints[k], &points[k])
+                    .is_some_and(|e| e <= self.options.max_reprojection_error)
+            })
+            .count();
+        if inliers < self.options.min_registration_inliers {
+            self.poses[image] = None;
+            return false;
+        }
+        for kp in 0..self.track_of[image].len() {
+            if let Some(t) = self.track_of[image][kp]
+                && self.points[t as usize].is_none()
+            {
+                self.points[t as usize] = self.triangulate_track(t as usize);
+            }
+        }
+        true
+    }
+
+    /// Triangulates every track that has no point yet.
+    fn retriangulate(&mut self) {
+        for t in 0..self.tracks.len() {
+            if self.points[t].is_none() {
+                self.points[t] = self.triangulate_track(t);
+            }
+        }
+    }
+
+    /// The observations of point `t` that currently reproject within the threshold.
+    fn good_observations(&self, t: usize) -> Vec<(usize, usize)> {
+        let Some(p) = self.points[t] else { return Vec::new() };
+        self.tracks[t]
+            .observations
+            .iter()
+            .copied()
+            .filter(|&(im, kp)| {
+                self.observation_error(im, kp, &p).is_some_and(|e| e <= self.options.max_reprojection_error)
+            })
+            .collect()
+    }
+
+    fn bundle(&mut self, iterations: usize, refine_focal: bool) {
+        self.bundle_inner(iterations, refine_focal && self.options.refine_focal, false);
+    }
+
+    fn bundle_with_principal_point(&mut self, iterations: usize) {
+        self.bundle_inner(iterations, self.options.refine_focal, true);
+    }
+
+    /// Global bundle adjustment over the registered images and the points with two or more good
+    /// observations; afterwards points that lost support (outliers, too small an angle) are removed.
+    fn bundle_inner(&mut self, iterations: usize, refine_focal: bool, refine_principal_point: bool) {
+        let registered: Vec<usize> = (0..self.poses.len()).filter(|&i| self.poses[i].is_some()).collect();
+        let mut camera_index = vec![usize::MAX; self.poses.len()];
+        for (k, &i) in registered.iter().enumerate() {
+            camera_index[i] = k;
+        }
+        let mut point_tracks = Vec::new();
+        let mut points = Vec::new();
+        let mut observations = Vec::new();
+        for t in 0..self.tracks.len() {
+            let good = self.good_observations(t);
+            if good.len() < 2 {
+                self.points[t] = None;
+                continue;
+            }
+            let p = points.len();
+            points.push(self.points[t].unwrap());
+            point_tracks.push(t);
+            for (im, kp) in good {
+                observations.push(Observation { camera: camera_index[im], point: p, pixel: self.images[im].keypoints[kp] });
+            }
+        }
+        let mut problem = BundleProblem {
+            rotations: registered.iter().map(|&i| self.poses[i].unwrap().rotation).collect(),
+            translations: registered.iter().map(|&i| self.poses[i].unwrap().translation).collect(),
+            intrinsics: self.intrinsics,
+            points,
+            observations,
+        };
+        let constant: Vec<bool> = registered.iter().map(|&i| i == self.anchor).collect();
+        let options = BundleOptions {
+            max_iterations: iterations,
+            huber_threshold: self.options.huber_threshold,
+            refine_focal,
+            refine_principal_point,
+            refine_points: true,
+            constant_cameras: constant,
+            function_tolerance: 1e-5,
+        };
+        bundle_adjust(&mut problem, &options);
+        // Keep the focal length physical even if a degenerate configuration pulls it away.
+        if problem.intrinsics[0] > 0.0 && problem.intrinsics[0].is_finite() {
+            self.intrinsics = problem.intrinsics;
+        }
+        for (k, &i) in registered.iter().enumerate() {
+            self.poses[i] = Some(Pose { rotation: problem.rotations[k], translation: problem.translations[k] });
+        }
+        let min_angle = self.options.min_triangulation_angle_deg.to_radians();
+        for (p, &t) in point_tracks.iter().enumerate() {
+            self.points[t] = Some(problem.points[p]);
+            let good = self.good_observations(t);
+            let centres: Vec<Vector3<f64>> = good.iter().map(|&(im, _)| self.poses[im].unwrap().centre()).collect();
+            if good.len() < 2 || max_triangulation_angle(&problem.points[p], &centres) < min_angle {
+                self.points[t] = None;
+            }
+        }
+    }
+
+    fn finish(self, width: u32, height: u32) -> Reconstruction {
+        let mut points = Vec::new();
+        let mut error_sum = 0.0;
+        let mut error_count = 0usize;
+        for t in 0..self.tracks.len() {
+            let Some(position) = self.points[t] else { continue };
+            let good = self.good_observations(t);
+            if good.len() < 2 {
+                continue;
+            }
+            let errors: Vec<f64> =
+                good.iter().filter_map(|&(im, kp)| self.observation_error(im, kp, &position)).collect();
+            error_sum += errors.iter().sum::<f64>();
+            error_count += errors.len();
+            let mut color = [0u32; 3];
+            for &(im, kp) in &good {
+                let c = self.images[im].colors.get(kp).copied().unwrap_or([128, 128, 128]);
+                for ch in 0..3 {
+                    color[ch] += c[ch] as u32;
+                }
+            }
+            let count = good.len() as u32;
+            points.push(SparsePoint {
+                position,
+                color: color.map(|c| (c / count) as u8),
+                error: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
+                pixels: good.iter().map(|&(im, kp)| self.images[im].keypoints[kp]).collect(),
+                track: good,
+            });
+        }
+        Reconstruction {
+            names: self.images.iter().map(|im| im.name.clone()).collect(),
+            width,
+            height,
+            intrinsics: self.intrinsics,
+            poses: self.poses,
+            points,
+            mean_reprojection_error: if error_count == 0 { 0.0 } else { error_sum / error_count as f64 },
+        }
+    }
+}

@@ -1,0 +1,204 @@
+//! From image files to a [`Reconstruction`]: ORB features, pair selection, matching, two-view geometry
+//! and the reconstruction engine, each stage with a progress bar.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Vector2;
+use rayon::prelude::*;
+
+use super::incremental::{IncrementalOptions, reconstruct};
+use super::{ImageObservations, Reconstruction, VerifiedPair};
+use crate::features::{
+    Features, MatchParams, OrbParams, PairStrategy, default_focal_prior, detect_orb, focal_from_exif,
+    match_features, select_pairs,
+};
+use crate::geometry::ransac::RansacParams;
+use crate::geometry::two_view::estimate_two_view;
+
+/// Settings of [`estimate_cameras`].
+#[derive(Clone, Debug)]
+pub struct SfmOptions {
+    pub orb: OrbParams,
+    pub matching: MatchParams,
+    pub pairs: PairStrategy,
+    pub ransac: RansacParams,
+    pub mapper: IncrementalOptions,
+    /// Shared focal length in pixels; `None` takes the EXIF focal of the first image that has one, else
+    /// [`default_focal_prior`]. Bundle adjustment refines it either way.
+    pub focal: Option<f64>,
+    /// Show progress bars and the summary line on stderr.
+    pub progress: bool,
+}
+
+impl Default for SfmOptions {
+    fn default() -> Self {
+        SfmOptions {
+            orb: OrbParams::default(),
+            matching: MatchParams::default(),
+            pairs: PairStrategy::Auto,
+            ransac: RansacParams::default(),
+            mapper: IncrementalOptions::default(),
+            focal: None,
+            progress: true,
+        }
+    }
+}
+
+pub(crate) fn stage_bar(show: bool, len: u64, name: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>12} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(name.to_string());
+    bar
+}
+
+/// Loads and describes one image. Errors name the file.
+fn load_features(path: &Path, params: &OrbParams) -> Result<Features> {
+    let image = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    Ok(detect_orb(&image, params))
+}
+
+/// Features of every image (in parallel), with a progress bar.
+pub fn detect_all(images: &[PathBuf], params: &OrbParams, show: bool) -> Result<Vec<Features>> {
+    let bar = stage_bar(show, images.len() as u64, "features");
+    let features: Result<Vec<Features>> = images
+        .par_iter()
+        .map(|path| {
+            let f = load_features(path, params);
+            bar.inc(1);
+            f
+        })
+        .collect();
+    bar.finish();
+    features
+}
+
+/// Matches and verifies the selected pairs; pairs without a two-view geometry are left out.
+pub fn verify_pairs(
+    features: &[Features],
+    pairs: &[(usize, usize)],
+    focal: f64,
+    matching: &MatchParams,
+    ransac: &RansacParams,
+    show: bool,
+) -> Vec<VerifiedPair> {
+    let bar = stage_bar(show, pairs.len() as u64, "matching");
+    let verified: Vec<VerifiedPair> = pairs
+        .par_iter()
+        .filter_map(|&(i, j)| {
+            let (a, b) = (&features[i], &features[j]);
+            let matches = match_features(a, b, matching);
+            bar.inc(1);
+            if matches.len() < ransac.min_inliers.max(8) {
+                return None;
+            }
+            let pa: Vec<Vector2<f64>> = matches
+                .iter()
+                .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
+                .collect();
+            let pb: Vec<Vector2<f64>> = matches
+                .iter()
+                .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
+                .collect();
+            let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
+            let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
+            let geometry = estimate_two_view(&pa, &pb, ka, kb, ransac)?;
+            Some(VerifiedPair {
+                i,
+                j,
+                matches: geometry.inliers.iter().map(|&k| matches[k]).collect(),
+                rotation: geometry.rotation,
+                translation: geometry.translation,
+                median_triangulation_angle_deg: if geometry.translation_is_reliable() {
+                    geometry.median_triangulation_angle_deg
+                } else {
+                    0.0
+                },
+            })
+        })
+        .collect();
+    bar.finish();
+    verified
+}
+
+/// The image's name for reports: its file name.
+fn display_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| path.display().to_string())
+}
+
+/// Cameras and a sparse point cloud for the given image files, without learned weights. All images must
+/// have the same size. Images that cannot be registered have no pose in the result; the summary line names
+/// them.
+pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reconstruction> {
+    let start = Instant::now();
+    if images.len() < 2 {
+        bail!("structure from motion needs at least two images, got {}", images.len());
+    }
+    let features = detect_all(images, &options.orb, options.progress)?;
+    let (width, height) = (features[0].width, features[0].height);
+    for (path, f) in images.iter().zip(&features) {
+        if (f.width, f.height) != (width, height) {
+            bail!(
+                "all images must have the same size: {} is {}×{}, {} is {}×{}",
+                images[0].display(),
+                width,
+                height,
+                path.display(),
+                f.width,
+                f.height
+            );
+        }
+    }
+    let focal = options
+        .focal
+        .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
+        .unwrap_or_else(|| default_focal_prior(width, height));
+    let pairs = select_pairs(&features, options.pairs);
+    let verified = verify_pairs(&features, &pairs, focal, &options.matching, &options.ransac, options.progress);
+    let observations: Vec<ImageObservations> = images
+        .iter()
+        .zip(features)
+        .map(|(path, f)| ImageObservations {
+            name: display_name(path),
+            width: f.width,
+            height: f.height,
+            keypoints: f.keypoints.iter().map(|k| [k.x as f64, k.y as f64]).collect(),
+            colors: f.colors,
+        })
+        .collect();
+    let bar = stage_bar(options.progress, images.len() as u64, "mapping");
+    let reconstruction = reconstruct(&observations, &verified, focal, &options.mapper, &bar)?;
+    bar.finish();
+    if options.progress {
+        eprintln!("{}", summary(&reconstruction, start.elapsed().as_secs_f64()));
+    }
+    Ok(reconstruction)
+}
+
+/// The one-line summary: registered images, points, mean reprojection error, time, and the names of
+/// images left out.
+pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
+    let unregistered = reconstruction.unregistered_names();
+    let mut line = format!(
+        "registered {}/{} images, {} points, mean reprojection error {:.3} px, focal {:.1} px, {:.1} s",
+        reconstruction.registered(),
+        reconstruction.names.len(),
+        reconstruction.points.len(),
+        reconstruction.mean_reprojection_error,
+        reconstruction.intrinsics[0],
+        seconds
+    );
+    if !unregistered.is_empty() {
+        line.push_str(&format!("; not registered: {}", unregistered.join(", ")));
+    }
+    line
+}

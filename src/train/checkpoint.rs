@@ -1,0 +1,182 @@
+//! Training checkpoints: one safetensors file holding every parameter group and its two Adam moments
+//! (f32, the live rows only), the pose refiner (residuals, their Adam state and step counts, f64/u64), and
+//! the step, the Gaussian count and the SH degree in the metadata. Random numbers are derived from the
+//! run's seed and the step, so the step restores them too. Written atomically.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail, ensure};
+use safetensors::tensor::{Dtype, TensorView};
+
+use super::params::{GROUPS, HostGroups, TrainParams, group_stride};
+use super::pose::PoseRefiner;
+use crate::gpu::GpuContext;
+
+const FORMAT: &str = "nvs-train-checkpoint-1";
+
+/// The file name of the checkpoint in a run folder.
+pub fn checkpoint_path(run: &Path) -> PathBuf {
+    run.join("checkpoint.safetensors")
+}
+
+/// Everything a checkpoint holds, on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    /// Steps completed.
+    pub step: u64,
+    pub count: u32,
+    pub sh_degree: u32,
+    pub params: HostGroups,
+    pub exp_avg: HostGroups,
+    pub exp_avg_sq: HostGroups,
+    pub poses: PoseRefiner,
+}
+
+impl Checkpoint {
+    pub fn capture(ctx: &GpuContext, step: u64, params: &TrainParams, poses: &PoseRefiner) -> Checkpoint {
+        let (exp_avg, exp_avg_sq) = params.download_moments(ctx);
+        Checkpoint {
+            step,
+            count: params.count,
+            sh_degree: params.sh_degree,
+            params: params.download_params(ctx),
+            exp_avg,
+            exp_avg_sq,
+            poses: poses.clone(),
+        }
+    }
+
+    /// Uploads the parameters into buffers of `capacity` rows.
+    pub fn restore(&self, ctx: &GpuContext, capacity: u32) -> Result<TrainParams> {
+        TrainParams::from_host(ctx, self.sh_degree, self.count, capacity, &self.params, &self.exp_avg, &self.exp_avg_sq)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut views = Vec::new();
+        for (gi, &g) in GROUPS.iter().enumerate() {
+            let stride = group_stride(g, self.sh_degree) as usize;
+            for (prefix, set) in [("param", &self.params), ("exp_avg", &self.exp_avg), ("exp_avg_sq", &self.exp_avg_sq)] {
+                let view = TensorView::new(
+                    Dtype::F32,
+                    vec![self.count as usize, stride],
+                    bytemuck::cast_slice(&set[gi]),
+                )?;
+                views.push((format!("{prefix}.{}", g.name()), view));
+            }
+        }
+        let cams = self.poses.residuals.len();
+        let flat = |rows: Vec<&[f64]>| -> Vec<u8> { rows.concat().iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let pose_bytes = [
+            ("pose.residuals", flat(self.poses.residuals.iter().map(|r| &r[..]).collect())),
+            ("pose.exp_avg", flat(self.poses.adam.iter().map(|a| &a.exp_avg[..]).collect())),
+            ("pose.exp_avg_sq", flat(self.poses.adam.iter().map(|a| &a.exp_avg_sq[..]).collect())),
+        ];
+        for (name, bytes) in &pose_bytes {
+            views.push((name.to_string(), TensorView::new(Dtype::F64, vec![cams, 9], bytes)?));
+        }
+        let steps: Vec<u8> = self.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
+        views.push(("pose.steps".to_string(), TensorView::new(Dtype::U64, vec![cams], &steps)?));
+        let metadata = HashMap::from([
+            ("format".to_string(), FORMAT.to_string()),
+            ("step".to_string(), self.step.to_string()),
+            ("count".to_string(), self.count.to_string()),
+            ("sh_degree".to_string(), self.sh_degree.to_string()),
+        ]);
+        let bytes = safetensors::serialize(views, Some(metadata))?;
+        crate::io::atomic::write_bytes(path, &bytes)
+    }
+
+    pub fn load(path: &Path) -> Result<Checkpoint> {
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        Self::parse(&bytes).with_context(|| format!("{} is not a valid nvs checkpoint", path.display()))
+    }
+
+    fn parse(bytes: &[u8]) -> Result<Checkpoint> {
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes)?;
+        let meta = header.metadata().as_ref().context("no metadata")?;
+        let get = |key: &str| meta.get(key).with_context(|| format!("metadata lacks `{key}`"));
+        if get("format")? != FORMAT {
+            bail!("unknown format `{}` (expected {FORMAT})", get("format")?);
+        }
+        let step: u64 = get("step")?.parse().context("bad `step`")?;
+        let count: u32 = get("count")?.parse().context("bad `count`")?;
+        let sh_degree: u32 = get("sh_degree")?.parse().context("bad `sh_degree`")?;
+        ensure!(sh_degree <= 3, "SH degree {sh_degree} is above 3");
+        let tensors = safetensors::SafeTensors::deserialize(bytes)?;
+        let pose_tensor = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
+            let t = tensors.tensor(name).with_context(|| format!("missing tensor `{name}`"))?;
+            ensure!(t.dtype() == dtype, "tensor `{name}` is {:?}, expected {dtype:?}", t.dtype());
+            Ok(t.data().chunks_exact(8).map(|c| c.try_into().expect("8 bytes")).collect())
+        };
+        let rows = |name: &str| -> Result<Vec<Vec<f64>>> {
+            let values: Vec<f64> = pose_tensor(name, Dtype::F64)?.into_iter().map(f64::from_le_bytes).collect();
+            Ok(values.chunks_exact(9).map(|c| c.to_vec()).collect())
+        };
+        let steps: Vec<u64> = pose_tensor("pose.steps", Dtype::U64)?.into_iter().map(u64::from_le_bytes).collect();
+        let residuals = rows("pose.residuals")?;
+        let (m, v) = (rows("pose.exp_avg")?, rows("pose.exp_avg_sq")?);
+        ensure!(
+            residuals.len() == steps.len() && m.len() == steps.len() && v.len() == steps.len(),
+            "the pose tensors disagree in camera count"
+        );
+        let poses = PoseRefiner {
+            residuals: residuals.iter().map(|r| r.as_slice().try_into().expect("9 values")).collect(),
+            adam: m.into_iter().zip(v).map(|(exp_avg, exp_avg_sq)| super::adam::CpuAdam { exp_avg, exp_avg_sq }).collect(),
+            steps,
+        };
+        let mut sets: [HostGroups; 3] = std::array::from_fn(|_| std::array::from_fn(|_| Vec::new()));
+        for (gi, &g) in GROUPS.iter().enumerate() {
+            let stride = group_stride(g, sh_degree) as usize;
+            for (si, prefix) in ["param", "exp_avg", "exp_avg_sq"].iter().enumerate() {
+                let name = format!("{prefix}.{}", g.name());
+                let t = tensors.tensor(&name).with_context(|| format!("missing tensor `{name}`"))?;
+                ensure!(
+                    t.dtype() == Dtype::F32 && t.shape() == [count as usize, stride],
+                    "tensor `{name}` is {:?} {:?}, expected F32 [{count}, {stride}]",
+                    t.dtype(),
+                    t.shape()
+                );
+                sets[si][gi] = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            }
+        }
+        let [params, exp_avg, exp_avg_sq] = sets;
+        Ok(Checkpoint { step, count, sh_degree, params, exp_avg, exp_avg_sq, poses })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoint_round_trips_and_rejects_garbage() {
+        let count = 3;
+        let make = |scale: f32| -> HostGroups {
+            std::array::from_fn(|gi| {
+                (0..count * group_stride(GROUPS[gi], 3) as usize).map(|j| scale * (j as f32 + gi as f32 * 0.5)).collect()
+            })
+        };
+        let mut poses = PoseRefiner::new(2);
+        poses.residuals[1][4] = 0.1 + 1e-17;
+        poses.adam[1].exp_avg_sq[3] = 1.234_567_890_123_456_7e-9;
+        poses.steps[1] = 7;
+        let ck = Checkpoint {
+            step: 42,
+            count: count as u32,
+            sh_degree: 3,
+            params: make(1.0),
+            exp_avg: make(0.1),
+            exp_avg_sq: make(0.01),
+            poses,
+        };
+        let dir = std::env::temp_dir().join(format!("nvs-ckpt-{}", std::process::id()));
+        let path = checkpoint_path(&dir);
+        ck.save(&path).unwrap();
+        assert_eq!(Checkpoint::load(&path).unwrap(), ck);
+        std::fs::write(&path, b"not a checkpoint").unwrap();
+        let err = format!("{:#}", Checkpoint::load(&path).unwrap_err());
+        assert!(err.contains("checkpoint.safetensors"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,184 @@
+//! Every setting of a training run (written to `RUN/config.json`) and the schedules derived from them.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use super::adam::AdamHyper;
+
+/// Where the training cameras come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum InitKind {
+    /// The scene's own cameras (transforms*.json, COLMAP, poses.json).
+    Known,
+    /// The built-in feature-based SfM (COLMAP-free).
+    Features,
+    /// VGGT (COLMAP-free, needs `--weights`).
+    Vggt,
+}
+
+/// 3DGS's learning rates; the position rate decays exponentially and is multiplied by the scene extent.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearningRates {
+    pub position_init: f64,
+    pub position_final: f64,
+    pub sh_dc: f32,
+    pub sh_rest: f32,
+    pub opacity: f32,
+    pub scale: f32,
+    pub rotation: f32,
+    pub pose_init: f64,
+    pub pose_final: f64,
+}
+
+impl Default for LearningRates {
+    fn default() -> Self {
+        LearningRates {
+            position_init: 1.6e-4,
+            position_final: 1.6e-6,
+            sh_dc: 2.5e-3,
+            sh_rest: 2.5e-3 / 20.0,
+            opacity: 0.05,
+            scale: 5e-3,
+            rotation: 1e-3,
+            pose_init: 1e-4,
+            pose_final: 1e-5,
+        }
+    }
+}
+
+/// 3DGS-MCMC's settings. The refine window is given for 30 000 steps and scales with the run's steps.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct McmcSettings {
+    pub noise_lr: f32,
+    pub opacity_reg: f32,
+    pub scale_reg: f32,
+    pub refine_every: u64,
+    pub refine_start_of_30k: u64,
+    pub refine_stop_of_30k: u64,
+}
+
+impl Default for McmcSettings {
+    fn default() -> Self {
+        McmcSettings {
+            noise_lr: super::mcmc::NOISE_LR,
+            opacity_reg: 0.01,
+            scale_reg: 0.01,
+            refine_every: 100,
+            refine_start_of_30k: 500,
+            refine_stop_of_30k: 25_000,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub scene: PathBuf,
+    pub steps: u64,
+    pub downscale: Option<u32>,
+    pub max_size: Option<u32>,
+    pub max_gaussians: u32,
+    /// RGB in [0, 1]: the images' transparent pixels are composited on it and the renders use it.
+    pub background: [f32; 3],
+    pub pose_opt: bool,
+    pub init: InitKind,
+    pub weights: Option<PathBuf>,
+    /// Gaussians of a random initialisation (when the scene has no points).
+    pub random_init_count: u32,
+    pub seed: u64,
+    /// Evaluate on (up to `eval_views` of) the test views every this many steps; 0 turns it off.
+    pub eval_every: u64,
+    pub eval_views: usize,
+    /// Write a checkpoint every this many steps; 0 writes one only at the end and on Ctrl-C.
+    pub checkpoint_every: u64,
+    pub sh_degree_interval: u64,
+    pub max_sh_degree: u32,
+    pub ssim_weight: f32,
+    pub lr: LearningRates,
+    pub adam: AdamHyper,
+    pub mcmc: McmcSettings,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            scene: PathBuf::new(),
+            steps: 30_000,
+            downscale: None,
+            max_size: None,
+            max_gaussians: 1_000_000,
+            background: [1.0; 3],
+            pose_opt: false,
+            init: InitKind::Known,
+            weights: None,
+            random_init_count: 100_000,
+            seed: 0,
+            eval_every: 1000,
+            eval_views: 8,
+            checkpoint_every: 5000,
+            sh_degree_interval: 1000,
+            max_sh_degree: 3,
+            ssim_weight: 0.2,
+            lr: LearningRates::default(),
+            adam: AdamHyper::default(),
+            mcmc: McmcSettings::default(),
+        }
+    }
+}
+
+/// `exp(lerp(ln a, ln b, t))`, 3DGS's `get_expon_lr_func` without delay.
+pub fn log_lerp(a: f64, b: f64, t: f64) -> f64 {
+    let t = t.clamp(0.0, 1.0);
+    (a.ln() * (1.0 - t) + b.ln() * t).exp()
+}
+
+impl TrainConfig {
+    /// Position learning rate at `step` (1-based), before the scene-extent factor.
+    pub fn position_lr(&self, step: u64) -> f64 {
+        log_lerp(self.lr.position_init, self.lr.position_final, step as f64 / self.steps.max(1) as f64)
+    }
+
+    pub fn pose_lr(&self, step: u64) -> f64 {
+        log_lerp(self.lr.pose_init, self.lr.pose_final, step as f64 / self.steps.max(1) as f64)
+    }
+
+    /// Active SH degree at `step` (1-based): one more every `sh_degree_interval` steps (3DGS raises it at
+    /// steps 1000, 2000, 3000).
+    pub fn active_sh_degree(&self, step: u64) -> u32 {
+        (step / self.sh_degree_interval.max(1)).min(u64::from(self.max_sh_degree)) as u32
+    }
+
+    /// The refine window `(start, stop)`, scaled from 500..25 000 of 30 000 steps.
+    pub fn refine_window(&self) -> (u64, u64) {
+        let scale = |s: u64| (s as f64 * self.steps as f64 / 30_000.0).round() as u64;
+        (scale(self.mcmc.refine_start_of_30k), scale(self.mcmc.refine_stop_of_30k))
+    }
+
+    /// Whether step (1-based, after its optimiser step) relocates and grows.
+    pub fn is_refine_step(&self, step: u64) -> bool {
+        let (start, stop) = self.refine_window();
+        let every = self.mcmc.refine_every.max(1);
+        step > start && step < stop && step % every == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedules_follow_3dgs() {
+        let c = TrainConfig { steps: 30_000, ..Default::default() };
+        assert!((c.position_lr(0) - 1.6e-4).abs() < 1e-12);
+        assert!((c.position_lr(30_000) - 1.6e-6).abs() < 1e-14);
+        assert!((c.position_lr(15_000) - 1.6e-5).abs() < 1e-12);
+        assert!((c.pose_lr(30_000) - 1e-5).abs() < 1e-15);
+        assert_eq!([999, 1000, 2500, 3000, 9000].map(|s| c.active_sh_degree(s)), [0, 1, 2, 3, 3]);
+        assert_eq!(c.refine_window(), (500, 25_000));
+        assert!(c.is_refine_step(600) && !c.is_refine_step(500) && !c.is_refine_step(25_000) && !c.is_refine_step(650));
+        let short = TrainConfig { steps: 3000, ..Default::default() };
+        assert_eq!(short.refine_window(), (50, 2500));
+        assert!(short.is_refine_step(100) && short.is_refine_step(2400) && !short.is_refine_step(2500));
+    }
+}

@@ -1,0 +1,560 @@
+//! The training loop: one random training view per step, forward and backward on the GPU rasterizer,
+//! the GPU loss, the regularisers' gradients, Adam for every group, the MCMC noise, pose refinement, and
+//! every 100 steps in the window MCMC relocation and growth. Parameters never leave the GPU during a
+//! step; the opacities are read back for the sampling every 100 steps and the 12 camera-gradient floats
+//! every step when poses are refined.
+//!
+//! Random numbers are functions of (seed, step), so a resumed run draws what the straight run draws.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, ensure};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use super::adam::{AdamBuffers, AdamKernel, AdamSlot, GroupRates};
+use super::checkpoint::{Checkpoint, checkpoint_path};
+use super::config::TrainConfig;
+use super::loss::TrainingLoss;
+use super::mcmc::{McmcKernels, noise_seed};
+use super::params::{GROUPS, Group, TrainParams};
+use super::pose::PoseRefiner;
+use crate::camera::Camera;
+use crate::gpu::GpuContext;
+use crate::metrics::eval::{EvalReport, LpipsModels};
+use crate::render::Gaussians;
+use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
+use crate::scene::{Scene, View};
+
+/// The files of a run folder.
+pub fn config_path(run: &Path) -> PathBuf {
+    run.join("config.json")
+}
+pub fn cameras_path(run: &Path) -> PathBuf {
+    run.join("cameras.json")
+}
+pub fn point_cloud_path(run: &Path) -> PathBuf {
+    run.join("point_cloud.ply")
+}
+pub fn metrics_path(run: &Path) -> PathBuf {
+    run.join("metrics.json")
+}
+pub fn test_renders_dir(run: &Path) -> PathBuf {
+    run.join("renders").join("test")
+}
+
+/// `RUN/metrics.json`: the evaluation report plus the run's figures.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunMetrics {
+    #[serde(flatten)]
+    pub report: EvalReport,
+    pub steps: u64,
+    pub gaussians: u32,
+    pub train_seconds: f64,
+}
+
+/// What a finished (or interrupted) run reports.
+#[derive(Clone, Debug)]
+pub struct TrainOutcome {
+    /// Steps completed.
+    pub steps: u64,
+    pub gaussians: u32,
+    pub train_seconds: f64,
+    pub steps_per_second: f64,
+    pub interrupted: bool,
+    pub final_loss: Option<f32>,
+    pub report: Option<EvalReport>,
+}
+
+/// Peak resident memory of this process in MiB (VmHWM), where /proc is available.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
+    let mix = |v: u64| {
+        let mut z = v.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    rand::rngs::StdRng::seed_from_u64(mix(seed ^ mix(stream ^ mix(index))))
+}
+
+/// A training image on the host, 8-bit RGB (the PNG's own precision, a quarter of f32's memory).
+struct TargetImage {
+    width: u32,
+    height: u32,
+    rgb: Vec<u8>,
+}
+
+impl TargetImage {
+    fn from_f32(img: &image::Rgb32FImage) -> TargetImage {
+        TargetImage {
+            width: img.width(),
+            height: img.height(),
+            rgb: img.as_raw().iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
+        }
+    }
+
+    /// The loss's target layout: RGB f32 `[H][W][3]`.
+    fn rgb_f32(&self) -> Vec<f32> {
+        self.rgb.iter().map(|&v| f32::from(v) / 255.0).collect()
+    }
+}
+
+/// GPU views of the parameters for the rasterizer, sharing the buffers.
+pub fn gpu_view(params: &TrainParams) -> GpuGaussians {
+    let p = &params.params;
+    GpuGaussians {
+        count: params.count,
+        sh_degree: params.sh_degree,
+        means: p[Group::Means as usize].clone(),
+        log_scales: p[Group::LogScales as usize].clone(),
+        quats: p[Group::Quats as usize].clone(),
+        raw_opacities: p[Group::RawOpacities as usize].clone(),
+        sh: p[Group::Sh as usize].clone(),
+    }
+}
+
+/// Renders `camera` to 8-bit RGB.
+pub fn render_rgb8(
+    ctx: &GpuContext,
+    rasterizer: &Rasterizer,
+    gaussians: &GpuGaussians,
+    camera: &Camera,
+    settings: &RenderSettings,
+) -> Result<image::RgbImage> {
+    let out = rasterizer.forward(ctx, gaussians, camera, settings)?;
+    let rgba = out.read_rgba(ctx);
+    let raw: Vec<u8> =
+        rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    image::RgbImage::from_raw(out.width, out.height, raw).context("render has the wrong size")
+}
+
+fn to_f32(img: &image::RgbImage) -> image::Rgb32FImage {
+    image::DynamicImage::ImageRgb8(img.clone()).to_rgb32f()
+}
+
+/// The file name a view's render gets: its name with folders flattened, as PNG.
+pub fn render_file_name(view_name: &str) -> String {
+    let stem = Path::new(view_name).with_extension("");
+    format!("{}.png", stem.to_string_lossy().replace(['/', '\\'], "_"))
+}
+
+/// Renders `views` (their cameras as given), optionally writes the PNGs to `renders_dir`, and scores
+/// them against their images composited on `background` (PSNR/SSIM/LPIPS of 8-bit renders, as 3DGS
+/// scores its saved PNGs).
+pub fn evaluate_views(
+    ctx: &GpuContext,
+    rasterizer: &Rasterizer,
+    gaussians: &GpuGaussians,
+    views: &[View],
+    settings: &RenderSettings,
+    renders_dir: Option<&Path>,
+    lpips: &LpipsModels,
+) -> Result<EvalReport> {
+    ensure!(!views.is_empty(), "the scene has no test views to evaluate");
+    let bar = progress_bar(views.len() as u64, "render {bar:30} {pos}/{len} [{elapsed}<{eta}]");
+    let mut renders = Vec::with_capacity(views.len());
+    for view in views {
+        let img = render_rgb8(ctx, rasterizer, gaussians, &view.camera, settings)
+            .with_context(|| format!("rendering test view {}", view.name))?;
+        if let Some(dir) = renders_dir {
+            crate::io::atomic::save_image(&dir.join(render_file_name(&view.name)), &image::DynamicImage::ImageRgb8(img.clone()))?;
+        }
+        renders.push(img);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let names: Vec<String> = views.iter().map(|v| v.name.clone()).collect();
+    crate::metrics::eval::evaluate_pairs(
+        &names,
+        |i| Ok((to_f32(&renders[i]), views[i].load_rgb(settings.background)?)),
+        lpips,
+    )
+}
+
+fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len).with_style(
+        indicatif::ProgressStyle::with_template(template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    )
+}
+
+/// The training state of a run.
+pub struct Trainer<'a> {
+    pub config: TrainConfig,
+    pub ctx: &'a GpuContext,
+    pub rasterizer: Rasterizer,
+    pub params: TrainParams,
+    pub poses: PoseRefiner,
+    /// Steps completed.
+    pub step: u64,
+    pub extent: f32,
+    train_views: Vec<View>,
+    test_views: Vec<View>,
+    targets: Vec<TargetImage>,
+    grads: GpuGradients,
+    adam: AdamKernel,
+    adam_slots: Vec<AdamSlot>,
+    mcmc: McmcKernels,
+    losses: Vec<((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer, wgpu::Buffer)>,
+    last_loss: Option<f32>,
+}
+
+fn grads_for(ctx: &GpuContext, params: &TrainParams) -> GpuGradients {
+    let mut grads = GpuGradients::new(ctx, params.capacity, params.sh_degree);
+    grads.count = params.count;
+    grads
+}
+
+impl<'a> Trainer<'a> {
+    /// Sets up training of `scene` from `initial` Gaussians, or from `checkpoint` when resuming.
+    pub fn new(
+        ctx: &'a GpuContext,
+        config: TrainConfig,
+        scene: &Scene,
+        initial: &Gaussians,
+        checkpoint: Option<Checkpoint>,
+    ) -> Result<Trainer<'a>> {
+        let train_views: Vec<View> = scene.train_views().cloned().collect();
+        let test_views: Vec<View> = scene.test_views().cloned().collect();
+        ensure!(!train_views.is_empty(), "{}: the scene has no training views", scene.root.display());
+        let cameras: Vec<Camera> = train_views.iter().map(|v| v.camera).collect();
+        let (_, extent) = super::init::camera_extent(&cameras);
+        let bar = progress_bar(train_views.len() as u64, "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]");
+        let targets = train_views
+            .iter()
+            .map(|v| {
+                bar.inc(1);
+                Ok(TargetImage::from_f32(&v.load_rgb(config.background)?))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        bar.finish_and_clear();
+        let (params, poses, step) = match checkpoint {
+            Some(ck) => {
+                ensure!(
+                    ck.poses.residuals.len() == train_views.len(),
+                    "the checkpoint has {} training cameras, the scene {}",
+                    ck.poses.residuals.len(),
+                    train_views.len()
+                );
+                (ck.restore(ctx, ck.count)?, ck.poses.clone(), ck.step)
+            }
+            None => {
+                ensure!(initial.sh_degree == config.max_sh_degree, "initial Gaussians must store SH degree {}", config.max_sh_degree);
+                let n = (initial.len() as u32).min(config.max_gaussians);
+                let mut g = initial.clone();
+                if g.len() > n as usize {
+                    let k = g.sh_stride() * 3;
+                    g.means.truncate(n as usize);
+                    g.log_scales.truncate(n as usize);
+                    g.quats.truncate(n as usize);
+                    g.raw_opacities.truncate(n as usize);
+                    g.sh.truncate(n as usize * k);
+                }
+                (TrainParams::new(ctx, &g, n)?, PoseRefiner::new(train_views.len()), 0)
+            }
+        };
+        let grads = grads_for(ctx, &params);
+        Ok(Trainer {
+            rasterizer: Rasterizer::new(ctx)?,
+            adam: AdamKernel::new(ctx),
+            adam_slots: (0..GROUPS.len()).map(|_| AdamSlot::new(ctx)).collect(),
+            mcmc: McmcKernels::new(ctx),
+            config,
+            ctx,
+            params,
+            poses,
+            step,
+            extent,
+            train_views,
+            test_views,
+            targets,
+            grads,
+            losses: Vec::new(),
+            last_loss: None,
+        })
+    }
+
+    /// The training view of step `step` (1-based): a fresh random permutation of the views per epoch.
+    pub fn view_of_step(&self, step: u64) -> usize {
+        let n = self.train_views.len() as u64;
+        let epoch = (step - 1) / n;
+        let mut order: Vec<usize> = (0..n as usize).collect();
+        order.shuffle(&mut step_rng(self.config.seed, 1, epoch));
+        order[((step - 1) % n) as usize]
+    }
+
+    /// The camera training view `index` is rendered with (refined when pose optimisation is on).
+    pub fn train_camera(&self, index: usize) -> Camera {
+        if self.config.pose_opt { self.poses.camera(index, &self.train_views[index].camera) } else { self.train_views[index].camera }
+    }
+
+    pub fn train_views(&self) -> &[View] {
+        &self.train_views
+    }
+
+    pub fn test_views(&self) -> &[View] {
+        &self.test_views
+    }
+
+    pub fn settings(&self, step: u64) -> RenderSettings {
+        RenderSettings { background: self.config.background, active_sh_degree: self.config.active_sh_degree(step) }
+    }
+
+    fn loss_for(&mut self, width: u32, height: u32) -> Result<usize> {
+        if let Some(i) = self.losses.iter().position(|l| l.0 == (width, height)) {
+            return Ok(i);
+        }
+        let ctx = self.ctx;
+        let pixels = u64::from(width) * u64::from(height);
+        let mut loss = TrainingLoss::new(ctx, width, height)?;
+        loss.ssim_weight = self.config.ssim_weight;
+        let target = ctx.storage_zeroed("target", pixels * 12);
+        let v_rgba = ctx.storage_zeroed("v_rgba", pixels * 16);
+        let loss_out = ctx.storage_zeroed("loss", 16);
+        self.losses.push(((width, height), loss, target, v_rgba, loss_out));
+        Ok(self.losses.len() - 1)
+    }
+
+    /// One training step (`self.step + 1`). `read_loss` reads the loss value back (a GPU wait).
+    pub fn step(&mut self, read_loss: bool) -> Result<()> {
+        let ctx = self.ctx;
+        let step = self.step + 1;
+        let index = self.view_of_step(step);
+        let camera = self.train_camera(index);
+        let settings = self.settings(step);
+        let gaussians = gpu_view(&self.params);
+        self.grads.count = self.params.count;
+
+        let output = self.rasterizer.forward(ctx, &gaussians, &camera, &settings)?;
+        let li = self.loss_for(camera.width, camera.height)?;
+        let target = &self.targets[index];
+        ensure!(
+            (target.width, target.height) == (camera.width, camera.height),
+            "training image {} is {}x{} but its camera is {}x{}",
+            self.train_views[index].name,
+            target.width,
+            target.height,
+            camera.width,
+            camera.height
+        );
+        {
+            let (_, loss, target_buf, v_rgba, loss_out) = &self.losses[li];
+            ctx.queue.write_buffer(target_buf, 0, bytemuck::cast_slice(&target.rgb_f32()));
+            let mut encoder = ctx.device.create_command_encoder(&Default::default());
+            loss.record(ctx, &mut encoder, &output.rgba, target_buf, v_rgba, loss_out)?;
+            ctx.queue.submit([encoder.finish()]);
+            self.rasterizer.backward(ctx, &gaussians, &camera, &settings, &output, v_rgba, None, &self.grads)?;
+        }
+
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        let mcmc = self.config.mcmc;
+        self.mcmc.record_regularisers(
+            ctx,
+            &mut encoder,
+            &self.params,
+            &self.grads.raw_opacities,
+            &self.grads.log_scales,
+            mcmc.opacity_reg,
+            mcmc.scale_reg,
+        );
+        let lr = self.config.lr;
+        let position_lr = (self.config.position_lr(step) * f64::from(self.extent)) as f32;
+        let grad_buffers = [&self.grads.means, &self.grads.log_scales, &self.grads.quats, &self.grads.raw_opacities, &self.grads.sh];
+        for (gi, &group) in GROUPS.iter().enumerate() {
+            let stride = self.params.stride(group);
+            let rates = match group {
+                Group::Means => GroupRates::uniform(stride, position_lr),
+                Group::LogScales => GroupRates::uniform(stride, lr.scale),
+                Group::Quats => GroupRates::uniform(stride, lr.rotation),
+                Group::RawOpacities => GroupRates::uniform(stride, lr.opacity),
+                Group::Sh => GroupRates { stride, head: 3, lr_head: lr.sh_dc, lr_tail: lr.sh_rest },
+            };
+            self.adam.record(
+                ctx,
+                &mut encoder,
+                &self.adam_slots[gi],
+                AdamBuffers {
+                    param: &self.params.params[gi],
+                    grad: grad_buffers[gi],
+                    exp_avg: &self.params.exp_avg[gi],
+                    exp_avg_sq: &self.params.exp_avg_sq[gi],
+                },
+                self.params.count * stride,
+                rates,
+                self.config.adam,
+                step,
+            )?;
+        }
+        self.mcmc.record_noise(ctx, &mut encoder, &self.params, noise_seed(self.config.seed, step), mcmc.noise_lr * position_lr);
+        ctx.queue.submit([encoder.finish()]);
+
+        if self.config.pose_opt {
+            let g: Vec<f32> = ctx.read_buffer(&self.grads.camera, 12);
+            let g: [f32; 12] = g.try_into().expect("12 camera gradients");
+            let base = self.train_views[index].camera;
+            self.poses.step(index, &base, &g, self.config.pose_lr(step), self.config.adam);
+        }
+        if read_loss {
+            let l: Vec<f32> = ctx.read_buffer(&self.losses[li].4, 1);
+            self.last_loss = Some(l[0]);
+        }
+        if self.config.is_refine_step(step) {
+            let mut rng = step_rng(self.config.seed, 2, step);
+            let before = self.params.capacity;
+            super::mcmc::refine(ctx, &self.mcmc, &mut self.params, self.config.max_gaussians, &mut rng)?;
+            if self.params.capacity != before {
+                self.grads = grads_for(ctx, &self.params);
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+
+    pub fn last_loss(&self) -> Option<f32> {
+        self.last_loss
+    }
+
+    /// Mean PSNR over up to `eval_views` test views spread over the test set (a quick check while training).
+    pub fn quick_psnr(&self) -> Result<Option<f64>> {
+        let n = self.test_views.len();
+        let take = self.config.eval_views.min(n);
+        if take == 0 {
+            return Ok(None);
+        }
+        let gaussians = gpu_view(&self.params);
+        let settings = self.settings(self.step.max(1));
+        let mut sum = 0.0;
+        for k in 0..take {
+            let view = &self.test_views[k * n / take];
+            let img = render_rgb8(self.ctx, &self.rasterizer, &gaussians, &view.camera, &settings)?;
+            sum += crate::metrics::image::psnr(&to_f32(&img), &view.load_rgb(self.config.background)?);
+        }
+        Ok(Some(sum / take as f64))
+    }
+
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses)
+    }
+
+    /// The scene's views with the refined training cameras, in the poses.json format.
+    pub fn camera_entries(&self, scene: &Scene) -> Vec<crate::scene::poses_json::PoseEntry> {
+        let mut entries = scene.pose_entries();
+        let mut train = 0;
+        for (entry, view) in entries.iter_mut().zip(&scene.views) {
+            if view.split == crate::scene::Split::Train {
+                let refined = self.train_camera(train);
+                let fresh = crate::scene::poses_json::PoseEntry::from_camera(entry.file.clone(), &refined);
+                entry.camera_to_world = fresh.camera_to_world;
+                train += 1;
+            }
+        }
+        entries
+    }
+
+    /// Writes the checkpoint, the point cloud and the cameras into `run`.
+    pub fn save_state(&self, run: &Path, scene: &Scene) -> Result<()> {
+        self.checkpoint().save(&checkpoint_path(run))?;
+        crate::io::ply::write_gaussians(&point_cloud_path(run), &self.params.download(self.ctx))?;
+        crate::scene::poses_json::write_poses_json(&cameras_path(run), &self.camera_entries(scene))
+    }
+}
+
+/// Runs training into `run` (config.json written first), with checkpoints every `checkpoint_every`
+/// steps, at the end, and when `interrupt` is raised (then it stops cleanly after the step). `stop_after`
+/// ends the run early after that step (as an interruption would). Evaluates the test views at the end
+/// unless interrupted.
+pub fn train_run(
+    ctx: &GpuContext,
+    config: &TrainConfig,
+    scene: &Scene,
+    run: &Path,
+    resume: bool,
+    initial: impl FnOnce() -> Result<Gaussians>,
+    interrupt: &AtomicBool,
+    stop_after: Option<u64>,
+    lpips: &LpipsModels,
+) -> Result<TrainOutcome> {
+    std::fs::create_dir_all(run).with_context(|| format!("cannot create run folder {}", run.display()))?;
+    let checkpoint = if resume {
+        let path = checkpoint_path(run);
+        ensure!(path.is_file(), "--resume: {} has no checkpoint ({} is missing)", run.display(), path.display());
+        Some(Checkpoint::load(&path)?)
+    } else {
+        None
+    };
+    let initial = if checkpoint.is_some() { Gaussians { sh_degree: config.max_sh_degree, ..Default::default() } } else { initial()? };
+    crate::io::atomic::write_json(&config_path(run), config)?;
+    let mut trainer = Trainer::new(ctx, config.clone(), scene, &initial, checkpoint)?;
+    drop(initial);
+    let start_step = trainer.step;
+    let end = stop_after.unwrap_or(config.steps).min(config.steps);
+    let bar = progress_bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
+    bar.set_position(start_step);
+    let started = Instant::now();
+    let mut psnr: Option<f64> = None;
+    let mut interrupted = false;
+    while trainer.step < end {
+        let step = trainer.step + 1;
+        trainer.step(step % 10 == 0 || step == end)?;
+        bar.inc(1);
+        if config.eval_every > 0 && step % config.eval_every == 0 && step < config.steps {
+            psnr = trainer.quick_psnr()?;
+        }
+        if step % 10 == 0 || step == end {
+            let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            bar.set_message(format!(
+                "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s",
+                trainer.last_loss().unwrap_or(f32::NAN),
+                psnr.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
+                trainer.params.count
+            ));
+        }
+        if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
+            trainer.save_state(run, scene)?;
+        }
+        if interrupt.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+    }
+    ctx.wait();
+    let train_seconds = started.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    trainer.save_state(run, scene)?;
+    let steps_done = trainer.step - start_step;
+    let mut outcome = TrainOutcome {
+        steps: trainer.step,
+        gaussians: trainer.params.count,
+        train_seconds,
+        steps_per_second: steps_done as f64 / train_seconds.max(1e-9),
+        interrupted: interrupted || trainer.step < config.steps,
+        final_loss: trainer.last_loss(),
+        report: None,
+    };
+    if !outcome.interrupted && !trainer.test_views().is_empty() {
+        let gaussians = gpu_view(&trainer.params);
+        let report = evaluate_views(
+            ctx,
+            &trainer.rasterizer,
+            &gaussians,
+            trainer.test_views(),
+            &trainer.settings(config.steps),
+            Some(&test_renders_dir(run)),
+            lpips,
+        )?;
+        let metrics =
+            RunMetrics { report: report.clone(), steps: trainer.step, gaussians: trainer.params.count, train_seconds };
+        crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
+        outcome.report = Some(report);
+    }
+    Ok(outcome)
+}

@@ -1,0 +1,564 @@
+//! Scene loaders on the bundled scenes (scenes/) and on small bad files written to a temporary folder.
+
+use std::path::{Path, PathBuf};
+
+use glam::{Quat, Vec3};
+use nvs::scene::colmap::{ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
+use nvs::scene::poses_json::{PoseEntry, read_poses_json, write_poses_json};
+use nvs::scene::{Distortion, LoadOptions, Scene, SceneError, SceneSource, Split};
+
+fn scenes() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("nvs-scene-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn err_text(result: anyhow::Result<Scene>) -> String {
+    format!("{:#}", result.expect_err("expected an error"))
+}
+
+#[test]
+fn lego_transforms_match_its_poses_json() {
+    let scene = Scene::load(&scenes().join("lego"), &LoadOptions::default()).unwrap();
+    assert_eq!(scene.source, SceneSource::Transforms);
+    assert!(scene.ground_truth_poses);
+    assert_eq!(scene.train_views().count(), 100);
+    assert_eq!(scene.test_views().count(), 200);
+    // poses.json was converted independently (by the scene's author) from the same transforms files.
+    let entries = read_poses_json(&scenes().join("lego/poses.json")).unwrap();
+    assert_eq!(entries.len(), 300);
+    for e in &entries {
+        let view = scene
+            .views
+            .iter()
+            .find(|v| v.name == e.file)
+            .unwrap_or_else(|| panic!("no view {}", e.file));
+        assert_eq!(Some(view.split), e.split);
+        let (a, b) = (view.camera, e.camera());
+        assert_eq!((a.width, a.height), (200, 200));
+        assert!(
+            (a.fx - b.fx).abs() < 1e-3 && (a.fy - b.fy).abs() < 1e-3,
+            "{} vs {}",
+            a.fx,
+            b.fx
+        );
+        assert!((a.cx - 100.0).abs() < 1e-6 && (a.cy - 100.0).abs() < 1e-6);
+        assert!(
+            a.camera_to_world().abs_diff_eq(b.camera_to_world(), 1e-5),
+            "{}",
+            e.file
+        );
+    }
+    // OpenCV axes: every camera looks at the object near the origin (+z towards it).
+    for v in &scene.views {
+        let p = v.camera.rotation * Vec3::ZERO + v.camera.translation;
+        assert!(p.z > 2.0, "{}: origin at camera depth {}", v.name, p.z);
+        let px = v.camera.project(Vec3::ZERO).unwrap();
+        assert!(
+            (px - glam::Vec2::splat(100.0)).length() < 40.0,
+            "{}: origin projects to {px}",
+            v.name
+        );
+    }
+}
+
+#[test]
+fn rgba_is_composited_and_downscaled_with_a_box_filter() {
+    let full = Scene::load(&scenes().join("lego"), &LoadOptions::default()).unwrap();
+    let half = Scene::load(
+        &scenes().join("lego"),
+        &LoadOptions {
+            downscale: Some(2),
+            ..LoadOptions::default()
+        },
+    )
+    .unwrap();
+    let (vf, vh) = (&full.views[0], &half.views[0]);
+    assert_eq!((vh.camera.width, vh.camera.height), (100, 100));
+    assert!((vh.camera.fx * 2.0 - vf.camera.fx).abs() < 1e-4 && (vh.camera.cx - 50.0).abs() < 1e-6);
+    let black = vf.load_rgb([0.0; 3]).unwrap();
+    let white = vf.load_rgb([1.0; 3]).unwrap();
+    let raw = image::open(&vf.image_path).unwrap().to_rgba32f();
+    for (x, y) in [(0, 0), (100, 100), (90, 130), (57, 101)] {
+        let [r, g, b, a] = raw.get_pixel(x, y).0;
+        let want_white = [r * a + 1.0 - a, g * a + 1.0 - a, b * a + 1.0 - a];
+        let want_black = [r * a, g * a, b * a];
+        for c in 0..3 {
+            assert!((white.get_pixel(x, y).0[c] - want_white[c]).abs() < 1e-6);
+            assert!((black.get_pixel(x, y).0[c] - want_black[c]).abs() < 1e-6);
+        }
+    }
+    assert_eq!(
+        white.get_pixel(0, 0).0,
+        [1.0; 3],
+        "the background corner is transparent"
+    );
+    let small = vh.load_rgb([1.0; 3]).unwrap();
+    assert_eq!(small.dimensions(), (100, 100));
+    for (x, y) in [(50, 50), (45, 65), (10, 80)] {
+        for c in 0..3 {
+            let mean: f32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                .iter()
+                .map(|(dx, dy)| white.get_pixel(2 * x + dx, 2 * y + dy).0[c])
+                .sum::<f32>()
+                / 4.0;
+            assert!((small.get_pixel(x, y).0[c] - mean).abs() < 1e-6);
+        }
+    }
+    // max_size keeps the aspect ratio (fern 504x378 → 200x150) and resizes the image to match.
+    let fern = Scene::load(
+        &scenes().join("fern"),
+        &LoadOptions {
+            max_size: Some(200),
+            ..LoadOptions::default()
+        },
+    )
+    .unwrap();
+    let v = &fern.views[1];
+    assert_eq!((v.camera.width, v.camera.height), (200, 150));
+    assert_eq!(v.load_rgb([1.0; 3]).unwrap().dimensions(), (200, 150));
+    assert_eq!(
+        nvs::scene::target_size(
+            504,
+            378,
+            &LoadOptions {
+                downscale: Some(4),
+                ..Default::default()
+            }
+        ),
+        (126, 95)
+    );
+}
+
+#[test]
+fn poses_json_scenes() {
+    let fern = Scene::load(&scenes().join("fern"), &LoadOptions::default()).unwrap();
+    assert_eq!(fern.source, SceneSource::PosesJson);
+    assert!(!fern.ground_truth_poses, "LLFF poses are a COLMAP estimate");
+    assert_eq!(fern.views.len(), 20);
+    let test: Vec<&str> = fern.test_views().map(|v| v.name.as_str()).collect();
+    assert_eq!(
+        test,
+        [
+            "images_8/image000.png",
+            "images_8/image008.png",
+            "images_8/image016.png"
+        ]
+    );
+    assert!(
+        matches!(fern.views[0].distortion, Some(Distortion::SimpleRadial { k1 }) if (k1 - 0.01975).abs() < 1e-5)
+    );
+    assert!((fern.views[0].camera.fx - 407.5658).abs() < 1e-3);
+
+    let fountain = Scene::load(&scenes().join("fountain_p11"), &LoadOptions::default()).unwrap();
+    assert!(fountain.ground_truth_poses);
+    assert_eq!(fountain.views.len(), 11);
+    assert_eq!(fountain.test_views().count(), 2);
+    assert!(fountain.views.iter().all(|v| v.distortion.is_none()));
+
+    let kermit = Scene::load(&scenes().join("kermit"), &LoadOptions::default()).unwrap();
+    assert_eq!(kermit.views.len(), 9, "2 of the 11 images have no pose");
+    assert!(
+        kermit
+            .views
+            .iter()
+            .all(|v| matches!(v.distortion, Some(Distortion::Opencv { .. })))
+    );
+    let test: Vec<&str> = kermit.test_views().map(|v| v.name.as_str()).collect();
+    assert_eq!(test, ["images/kermit000.jpg", "images/kermit008.jpg"]);
+}
+
+#[test]
+fn poses_json_round_trip_and_llff_split() {
+    let dir = scratch("poses");
+    let scene = Scene::load(&scenes().join("fountain_p11"), &LoadOptions::default()).unwrap();
+    let mut entries = scene.pose_entries();
+    for e in &mut entries {
+        e.split = None;
+    }
+    let path = dir.join("poses.json");
+    write_poses_json(&path, &entries).unwrap();
+    assert_eq!(read_poses_json(&path).unwrap(), entries);
+    // Without a split key, image i of the sorted folder is a test view when i % 8 == 0.
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    for v in &scene.views {
+        std::fs::copy(&v.image_path, dir.join(&v.name)).unwrap();
+    }
+    let reloaded = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    let test: Vec<&str> = reloaded.test_views().map(|v| v.name.as_str()).collect();
+    assert_eq!(test, ["images/0000.jpg", "images/0008.jpg"]);
+    for (a, b) in reloaded.views.iter().zip(&scene.views) {
+        assert!(
+            a.camera
+                .camera_to_world()
+                .abs_diff_eq(b.camera.camera_to_world(), 1e-5)
+        );
+        assert_eq!(a.camera.fx, b.camera.fx);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn images_only_folder_reports_no_poses() {
+    let dir = scratch("images-only");
+    for i in 0..3 {
+        image::RgbImage::new(8, 6)
+            .save(dir.join(format!("img{i}.png")))
+            .unwrap();
+    }
+    let err = Scene::load(&dir, &LoadOptions::default()).unwrap_err();
+    match err.downcast_ref::<SceneError>() {
+        Some(SceneError::NoPoses { images, .. }) => assert_eq!(images.len(), 3),
+        other => panic!("expected NoPoses, got {other:?}"),
+    }
+    let empty = scratch("empty");
+    assert!(matches!(
+        Scene::load(&empty, &LoadOptions::default())
+            .unwrap_err()
+            .downcast_ref(),
+        Some(SceneError::Empty(_))
+    ));
+    let err = err_text(Scene::load(&empty.join("missing"), &LoadOptions::default()));
+    assert!(err.contains("does not exist"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&empty).unwrap();
+}
+
+fn write_transforms(dir: &Path, file: &str, body: &str) {
+    std::fs::write(dir.join(file), body).unwrap();
+}
+
+#[test]
+fn bad_transforms_files_name_the_problem() {
+    let dir = scratch("bad-transforms");
+    image::RgbaImage::new(16, 12).save(dir.join("a.png")).unwrap();
+    let frame =
+        |path: &str, matrix: &str| format!(r#"{{"file_path": "{path}", "transform_matrix": {matrix}}}"#);
+    let good = "[[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]";
+
+    write_transforms(
+        &dir,
+        "transforms_train.json",
+        &format!(
+            r#"{{"camera_angle_x": 0.7, "frames": [{}]}}"#,
+            frame("./missing", good)
+        ),
+    );
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("transforms_train.json") && err.contains("missing") && err.contains("does not exist"),
+        "{err}"
+    );
+
+    write_transforms(
+        &dir,
+        "transforms_train.json",
+        "{\n  \"camera_angle_x\": 0.7,\n  \"frames\": [\n    {,}\n]}",
+    );
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("transforms_train.json") && err.contains("line 4"),
+        "{err}"
+    );
+
+    let three_by_three = "[[1,0,0],[0,1,0],[0,0,1]]";
+    write_transforms(
+        &dir,
+        "transforms_train.json",
+        &format!(
+            r#"{{"camera_angle_x": 0.7, "frames": [{}]}}"#,
+            frame("./a", three_by_three)
+        ),
+    );
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("transform_matrix row 0 has 3 values, expected 4") && err.contains("frame 0"),
+        "{err}"
+    );
+
+    write_transforms(
+        &dir,
+        "transforms_train.json",
+        &format!(r#"{{"frames": [{}]}}"#, frame("./a", good)),
+    );
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("camera_angle_x"), "{err}");
+
+    // A good file: the OpenGL camera (looking down −z) becomes OpenCV (looking down +z).
+    write_transforms(
+        &dir,
+        "transforms_train.json",
+        &format!(r#"{{"camera_angle_x": 0.7, "frames": [{}]}}"#, frame("./a", good)),
+    );
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    let cam = scene.views[0].camera;
+    assert_eq!((cam.width, cam.height), (16, 12));
+    assert!((cam.fx - 8.0 / (0.35f32).tan()).abs() < 1e-4);
+    assert!(
+        cam.project(Vec3::new(0.0, 0.0, 0.0)).is_some(),
+        "the origin is in front of a camera at z = 3 looking down −z"
+    );
+    assert!(cam.project(Vec3::new(0.0, 0.0, 5.0)).is_none());
+    // World +y (up in OpenGL) projects above the centre (smaller pixel y, OpenCV y down).
+    assert!(cam.project(Vec3::new(0.0, 0.5, 0.0)).unwrap().y < cam.cy);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn nerfstudio_transforms_with_intrinsics_and_no_split() {
+    let dir = scratch("nerfstudio");
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..10 {
+        image::RgbImage::new(40, 30)
+            .save(dir.join(format!("images/frame_{i:05}.png")))
+            .unwrap();
+        frames.push(format!(
+            r#"{{"file_path": "images/frame_{i:05}.png", "transform_matrix": [[1,0,0,{i}],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}}"#
+        ));
+    }
+    let body = format!(
+        r#"{{"fl_x": 50.0, "fl_y": 52.0, "cx": 19.5, "cy": 15.25, "w": 40, "h": 30, "k1": 0.01, "camera_model": "OPENCV", "frames": [{}]}}"#,
+        frames.join(",")
+    );
+    write_transforms(&dir, "transforms.json", &body);
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(scene.views.len(), 10);
+    let test: Vec<&str> = scene.test_views().map(|v| v.name.as_str()).collect();
+    assert_eq!(test, ["images/frame_00000.png", "images/frame_00008.png"]);
+    let v = &scene.views[3];
+    assert_eq!(
+        (v.camera.fx, v.camera.fy, v.camera.cx, v.camera.cy),
+        (50.0, 52.0, 19.5, 15.25)
+    );
+    assert!(v.camera.centre().abs_diff_eq(Vec3::new(3.0, 0.0, 4.0), 1e-6));
+    assert!(matches!(v.distortion, Some(Distortion::Opencv { k1, .. }) if k1 == 0.01));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A COLMAP model of the first `n` lego training views (PINHOLE), with a few points.
+fn lego_colmap(n: usize) -> (ColmapModel, Vec<nvs::scene::View>) {
+    let lego = Scene::load(&scenes().join("lego"), &LoadOptions::default()).unwrap();
+    let views: Vec<_> = lego.train_views().take(n).cloned().collect();
+    let mut model = ColmapModel::default();
+    let c = views[0].camera;
+    model.cameras.insert(
+        1,
+        ColmapCamera {
+            id: 1,
+            model: "PINHOLE".into(),
+            width: 200,
+            height: 200,
+            params: vec![c.fx as f64, c.fy as f64, c.cx as f64, c.cy as f64],
+        },
+    );
+    for (i, v) in views.iter().enumerate() {
+        let q = Quat::from_mat3(&v.camera.rotation);
+        model.images.insert(
+            i as u32 + 1,
+            ColmapImage {
+                id: i as u32 + 1,
+                qvec: [q.w, q.x, q.y, q.z].map(|x| x as f64),
+                tvec: v.camera.translation.to_array().map(|x| x as f64),
+                camera_id: 1,
+                name: Path::new(&v.name)
+                    .file_name()
+                    .unwrap()
+                    .to_string_lossy()
+                    .into_owned(),
+                points2d: vec![([10.5, 20.25], 7), ([30.0, 40.0], -1)],
+            },
+        );
+    }
+    model.points = (0..5)
+        .map(|i| ColmapPoint {
+            id: 7 + i,
+            xyz: [0.1 * i as f64, -0.2, 0.3],
+            rgb: [i as u8 * 40, 100, 200],
+            error: 0.5,
+            track: vec![(1, 0), (2, 0)],
+        })
+        .collect();
+    (model, views)
+}
+
+#[test]
+fn colmap_text_and_binary_round_trip() {
+    let dir = scratch("colmap");
+    let (model, views) = lego_colmap(9);
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    for v in &views {
+        std::fs::copy(
+            &v.image_path,
+            dir.join("images").join(Path::new(&v.name).file_name().unwrap()),
+        )
+        .unwrap();
+    }
+    let sparse = dir.join("sparse/0");
+    model.write_text(&sparse).unwrap();
+    assert_eq!(ColmapModel::read_text(&sparse).unwrap(), model);
+    let text_scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(text_scene.source, SceneSource::Colmap);
+    assert_eq!(text_scene.points.as_ref().unwrap().len(), 5);
+    assert_eq!(text_scene.points.as_ref().unwrap().colors[2], [80, 100, 200]);
+    // Sorted by name: r_0, r_1, r_10, ...; i % 8 == 0 held out.
+    assert_eq!(
+        text_scene.views.iter().filter(|v| v.split == Split::Test).count(),
+        2
+    );
+    for v in &text_scene.views {
+        let original = views
+            .iter()
+            .find(|o| o.image_path.file_name() == v.image_path.file_name())
+            .unwrap();
+        assert!(
+            v.camera
+                .camera_to_world()
+                .abs_diff_eq(original.camera.camera_to_world(), 1e-5),
+            "{}",
+            v.name
+        );
+        assert_eq!(v.camera.fx, original.camera.fx);
+        assert!(v.distortion.is_none());
+    }
+
+    let bin = dir.join("bin");
+    model.write_binary(&bin).unwrap();
+    assert_eq!(ColmapModel::read_binary(&bin).unwrap(), model);
+    std::fs::remove_dir_all(&sparse).unwrap();
+    model.write_binary(&sparse).unwrap();
+    let bin_scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(bin_scene.views, text_scene.views);
+
+    // Truncated binary file.
+    let bytes = std::fs::read(bin.join("images.bin")).unwrap();
+    std::fs::write(bin.join("images.bin"), &bytes[..bytes.len() - 5]).unwrap();
+    let err = format!("{:#}", ColmapModel::read_binary(&bin).unwrap_err());
+    assert!(err.contains("images.bin") && err.contains("ends early"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn colmap_intrinsics_and_bad_models() {
+    let dir = scratch("colmap-bad");
+    let sparse = dir.join("sparse");
+    std::fs::create_dir_all(&sparse).unwrap();
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    image::RgbImage::new(64, 48)
+        .save(dir.join("images/a.png"))
+        .unwrap();
+    let images = "# comment\n1 1 0 0 0 0 0 2 1 a.png\n\n";
+    std::fs::write(sparse.join("images.txt"), images).unwrap();
+
+    std::fs::write(sparse.join("cameras.txt"), "# c\n1 FANCY_LENS 64 48 1 2 3\n").unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("cameras.txt line 2") && err.contains("unknown camera model `FANCY_LENS`"),
+        "{err}"
+    );
+
+    std::fs::write(
+        sparse.join("cameras.txt"),
+        "1 OPENCV_FISHEYE 64 48 50 50 32 24 0 0 0 0\n",
+    )
+    .unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("OPENCV_FISHEYE is not supported"), "{err}");
+
+    std::fs::write(sparse.join("cameras.txt"), "1 PINHOLE 64 48 50 50 32\n").unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("takes 4 parameters, the line has 3"), "{err}");
+
+    std::fs::write(sparse.join("cameras.txt"), "1 PINHOLE 64 48 50 five 32 24\n").unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("cameras.txt line 1") && err.contains("`five`"),
+        "{err}"
+    );
+
+    std::fs::write(sparse.join("cameras.txt"), "2 PINHOLE 64 48 50 50 32 24\n").unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("uses camera 1, which is not in the cameras file"),
+        "{err}"
+    );
+
+    // The models' intrinsics and distortion; a 2x model on a half-size image is rescaled.
+    for (line, fx, fy, cx, dist) in [
+        ("1 SIMPLE_PINHOLE 64 48 50 32 24", 50.0, 50.0, 32.0, None),
+        ("1 PINHOLE 64 48 50 51 31 23", 50.0, 51.0, 31.0, None),
+        (
+            "1 SIMPLE_RADIAL 64 48 50 32 24 0.1",
+            50.0,
+            50.0,
+            32.0,
+            Some(Distortion::SimpleRadial { k1: 0.1 }),
+        ),
+        (
+            "1 OPENCV 64 48 50 51 32 24 0.1 -0.2 0.001 0.002",
+            50.0,
+            51.0,
+            32.0,
+            Some(Distortion::Opencv {
+                k1: 0.1,
+                k2: -0.2,
+                p1: 0.001,
+                p2: 0.002,
+            }),
+        ),
+        ("1 PINHOLE 128 96 100 102 64 48", 50.0, 51.0, 32.0, None),
+    ] {
+        std::fs::write(sparse.join("cameras.txt"), format!("{line}\n")).unwrap();
+        let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+        let v = &scene.views[0];
+        assert_eq!((v.camera.width, v.camera.height), (64, 48), "{line}");
+        assert_eq!((v.camera.fx, v.camera.fy, v.camera.cx), (fx, fy, cx), "{line}");
+        assert_eq!(v.distortion, dist, "{line}");
+        assert!(v.camera.centre().abs_diff_eq(Vec3::new(0.0, 0.0, -2.0), 1e-6));
+    }
+    // A different aspect ratio is an error.
+    std::fs::write(sparse.join("cameras.txt"), "1 PINHOLE 64 64 50 50 32 32\n").unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("a.png is 64x48 but its camera is 64x64"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_poses_json_files() {
+    let dir = scratch("bad-poses");
+    image::RgbImage::new(20, 10).save(dir.join("a.png")).unwrap();
+    let entry = |matrix: &str, w: u32| {
+        format!(
+            r#"[{{"file": "a.png", "width": {w}, "height": 10, "fx": 20, "fy": 20, "cx": 10, "cy": 5, "camera_to_world": {matrix}}}]"#
+        )
+    };
+    let eye = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+    std::fs::write(dir.join("poses.json"), entry("[[1,0,0],[0,1,0],[0,0,1]]", 20)).unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("poses.json") && err.contains("line 1"), "{err}");
+    std::fs::write(
+        dir.join("poses.json"),
+        entry("[[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", 20),
+    )
+    .unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("not orthonormal") && err.contains("a.png"), "{err}");
+    std::fs::write(dir.join("poses.json"), entry(eye, 30)).unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("a.png is 20x10 but its camera is 30x10"), "{err}");
+    std::fs::write(dir.join("poses.json"), entry(eye, 20).replace("a.png", "b.png")).unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("b.png") && err.contains("does not exist"), "{err}");
+    std::fs::write(dir.join("poses.json"), entry(eye, 20)).unwrap();
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(scene.views[0].split, Split::Test);
+    let cam = scene.views[0].camera;
+    let e = PoseEntry::from_camera("a.png", &cam);
+    assert_eq!(e.camera(), cam);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
