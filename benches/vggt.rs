@@ -24,6 +24,20 @@ fn peak_rss_bytes() -> u64 {
         .unwrap_or(0)
 }
 
+/// User + system CPU seconds of this process (all threads), from /proc/self/stat (100 Hz ticks).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg").unwrap_or_default().split_whitespace().next().unwrap_or("?").to_string()
+}
+
 fn parse_dtype(s: &str) -> VggtDtype {
     match s {
         "f32" => VggtDtype::F32,
@@ -39,14 +53,18 @@ fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
     let build_s = t0.elapsed().as_secs_f64();
     let rss_weights = peak_rss_bytes();
     let images = Tensor::rand(0f32, 1.0, (frames, 3, height, width), &Device::Cpu).expect("images");
+    let load = load_average();
+    let cpu0 = cpu_seconds();
     let t1 = Instant::now();
     let out = model.forward(&images).expect("forward");
     let run_s = t1.elapsed().as_secs_f64();
+    let cpu_s = cpu_seconds() - cpu0;
     let _ = out.depth.sum_all().and_then(|t| t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>());
     println!(
-        "RESULT {dtype:?} {frames} {:.2} {:.1} {:.2} {:.2}",
+        "RESULT {dtype:?} {frames} {:.2} {:.1} {:.1} {:.2} {:.2} {load}",
         run_s / frames as f64,
         run_s,
+        cpu_s / frames as f64,
         peak_rss_bytes() as f64 / 1e9,
         rss_weights as f64 / 1e9
     );
@@ -68,8 +86,8 @@ fn main() {
     let dtypes: Vec<String> = value("--dtype").unwrap_or_else(|| "f32,bf16".into()).split(',').map(String::from).collect();
     let exe = std::env::current_exe().expect("own executable");
     println!("VGGT-1B (random weights), {width}×{height}, {} threads", rayon_threads());
-    println!("| dtype | frames | s/frame | total s | peak RSS GB | RSS after weights GB |");
-    println!("|---|---|---|---|---|---|");
+    println!("| dtype | frames | s/frame (wall) | total s | CPU s/frame | peak RSS GB | RSS after weights GB | load avg at start |");
+    println!("|---|---|---|---|---|---|---|---|");
     for dtype in &dtypes {
         for &n in &frames {
             let output = Command::new(&exe)
@@ -80,7 +98,7 @@ fn main() {
             match stdout.lines().find(|l| l.starts_with("RESULT ")) {
                 Some(line) => {
                     let f: Vec<&str> = line.split_whitespace().collect();
-                    println!("| {} | {} | {} | {} | {} | {} |", f[1], f[2], f[3], f[4], f[5], f[6]);
+                    println!("| {} | {} | {} | {} | {} | {} | {} | {} |", f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
                 }
                 None => println!("| {dtype} | {n} | failed: {} |", String::from_utf8_lossy(&output.stderr).lines().last().unwrap_or("")),
             }

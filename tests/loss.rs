@@ -25,7 +25,9 @@ fn convolve(plane: &[f64], w: usize, h: usize) -> Vec<f64> {
                 for dx in -r..=r {
                     let (sx, sy) = (x + dx, y + dy);
                     if sx >= 0 && sy >= 0 && sx < w as isize && sy < h as isize {
-                        sum += g[(dy + r) as usize] * g[(dx + r) as usize] * plane[sy as usize * w + sx as usize];
+                        sum += g[(dy + r) as usize]
+                            * g[(dx + r) as usize]
+                            * plane[sy as usize * w + sx as usize];
                     }
                 }
             }
@@ -71,7 +73,11 @@ fn reference(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f64) -> Refe
             d_xx[p] = -s / d2;
             d_xy[p] = 2.0 * n1 / (d1 * d2);
         }
-        let (g_mean, g_xx, g_xy) = (convolve(&d_mean, w, h), convolve(&d_xx, w, h), convolve(&d_xy, w, h));
+        let (g_mean, g_xx, g_xy) = (
+            convolve(&d_mean, w, h),
+            convolve(&d_xx, w, h),
+            convolve(&d_xy, w, h),
+        );
         for p in 0..w * h {
             let d_ssim = (g_mean[p] + 2.0 * xc[p] * g_xx[p] + yc[p] * g_xy[p]) / n;
             let diff = xc[p] - yc[p];
@@ -88,7 +94,13 @@ fn reference(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f64) -> Refe
     let l1 = x.iter().zip(y).map(|(a, b)| (a - b).abs()).sum::<f64>() / n;
     let mse = x.iter().zip(y).map(|(a, b)| (a - b) * (a - b)).sum::<f64>() / n;
     let ssim = ssim_sum / n;
-    Reference { loss: (1.0 - ssim_weight) * l1 + ssim_weight * (1.0 - ssim), l1, ssim, mse, grad }
+    Reference {
+        loss: (1.0 - ssim_weight) * l1 + ssim_weight * (1.0 - ssim),
+        l1,
+        ssim,
+        mse,
+        grad,
+    }
 }
 
 /// A rendered-like RGB image: a smooth pattern plus noise, and a target close to it (both in [0, 1]).
@@ -118,8 +130,10 @@ struct GpuResult {
 fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32) -> GpuResult {
     let ctx = context();
     // Alpha lanes hold junk: the loss must ignore them.
-    let rgba: Vec<f32> =
-        x.chunks(3).flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.37]).collect();
+    let rgba: Vec<f32> = x
+        .chunks(3)
+        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 0.37])
+        .collect();
     let target: Vec<f32> = y.iter().map(|&v| v as f32).collect();
     let rendered = ctx.storage_from("rendered", &rgba);
     let target = ctx.storage_from("target", &target);
@@ -128,10 +142,14 @@ fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32) -> GpuRe
     let mut loss = TrainingLoss::new(ctx, w as u32, h as u32).unwrap();
     loss.ssim_weight = ssim_weight;
     let mut encoder = ctx.device.create_command_encoder(&Default::default());
-    loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out).unwrap();
+    loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out)
+        .unwrap();
     ctx.queue.submit([encoder.finish()]);
     let stats = LossStats::from_values(&ctx.read_buffer::<f32>(&loss_out, 4)).unwrap();
-    GpuResult { stats, grad: ctx.read_buffer(&v_rendered, 4 * w * h) }
+    GpuResult {
+        stats,
+        grad: ctx.read_buffer(&v_rendered, 4 * w * h),
+    }
 }
 
 /// Largest GPU-vs-CPU gradient difference relative to the largest reference gradient.
@@ -142,10 +160,30 @@ fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64) -> (f64,
     let what = format!("{w}×{h}, noise {noise}, λ {ssim_weight}");
     let rel = |a: f32, b: f64| (f64::from(a) - b).abs() / b.abs().max(1e-3);
     let loss_error = rel(gpu.stats.loss, cpu.loss);
-    assert!(loss_error < 1e-5, "{what}: loss GPU {} vs CPU {} (rel {loss_error:e})", gpu.stats.loss, cpu.loss);
-    assert!(rel(gpu.stats.l1, cpu.l1) < 1e-5, "{what}: L1 {} vs {}", gpu.stats.l1, cpu.l1);
-    assert!(rel(gpu.stats.ssim, cpu.ssim) < 1e-5, "{what}: SSIM {} vs {}", gpu.stats.ssim, cpu.ssim);
-    assert!(rel(gpu.stats.mse, cpu.mse) < 1e-5, "{what}: MSE {} vs {}", gpu.stats.mse, cpu.mse);
+    assert!(
+        loss_error < 1e-5,
+        "{what}: loss GPU {} vs CPU {} (rel {loss_error:e})",
+        gpu.stats.loss,
+        cpu.loss
+    );
+    assert!(
+        rel(gpu.stats.l1, cpu.l1) < 1e-5,
+        "{what}: L1 {} vs {}",
+        gpu.stats.l1,
+        cpu.l1
+    );
+    assert!(
+        rel(gpu.stats.ssim, cpu.ssim) < 1e-5,
+        "{what}: SSIM {} vs {}",
+        gpu.stats.ssim,
+        cpu.ssim
+    );
+    assert!(
+        rel(gpu.stats.mse, cpu.mse) < 1e-5,
+        "{what}: MSE {} vs {}",
+        gpu.stats.mse,
+        cpu.mse
+    );
     let scale = cpu.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
     let mut grad_error = 0.0f64;
     for p in 0..w * h {
@@ -156,7 +194,10 @@ fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64) -> (f64,
             grad_error = grad_error.max((g - r).abs() / scale);
         }
     }
-    assert!(grad_error < 1e-5, "{what}: gradient differs by {grad_error:e} of its largest value {scale:e}");
+    assert!(
+        grad_error < 1e-5,
+        "{what}: gradient differs by {grad_error:e} of its largest value {scale:e}"
+    );
     (loss_error, grad_error)
 }
 
@@ -175,7 +216,10 @@ fn gpu_loss_and_gradient_match_the_cpu_reference() {
         let (l, g) = compare(w, h, noise, lambda, seed);
         worst = (worst.0.max(l), worst.1.max(g));
     }
-    println!("largest relative errors: loss {:e}, gradient {:e} (of its max)", worst.0, worst.1);
+    println!(
+        "largest relative errors: loss {:e}, gradient {:e} (of its max)",
+        worst.0, worst.1
+    );
 }
 
 #[test]
@@ -209,7 +253,9 @@ fn reference_gradient_matches_finite_differences() {
             plus[i] += eps;
             let mut minus = x.clone();
             minus[i] -= eps;
-            let numeric = (reference(&plus, &y, w, h, lambda).loss - reference(&minus, &y, w, h, lambda).loss) / (2.0 * eps);
+            let numeric = (reference(&plus, &y, w, h, lambda).loss
+                - reference(&minus, &y, w, h, lambda).loss)
+                / (2.0 * eps);
             let error = (numeric - analytic[i]).abs();
             assert!(
                 error < 1e-8 + 1e-5 * analytic[i].abs(),
@@ -245,7 +291,10 @@ fn bench_loss() {
     for size in [200u32, 400, 800] {
         let pixels = (size * size) as usize;
         let (x, y) = image_pair(size as usize, size as usize, 0.1, 1);
-        let rgba: Vec<f32> = x.chunks(3).flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 1.0]).collect();
+        let rgba: Vec<f32> = x
+            .chunks(3)
+            .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 1.0])
+            .collect();
         let target: Vec<f32> = y.iter().map(|&v| v as f32).collect();
         let rendered = ctx.storage_from("rendered", &rgba);
         let target = ctx.storage_from("target", &target);
@@ -256,12 +305,16 @@ fn bench_loss() {
         for _ in 0..7 {
             let start = std::time::Instant::now();
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
-            loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out).unwrap();
+            loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out)
+                .unwrap();
             ctx.queue.submit([encoder.finish()]);
             ctx.wait();
             times.push(start.elapsed().as_secs_f64());
         }
         times.sort_by(f64::total_cmp);
-        println!("loss + gradient {size}×{size}: {:7.2} ms (median of 7)", times[3] * 1e3);
+        println!(
+            "loss + gradient {size}×{size}: {:7.2} ms (median of 7)",
+            times[3] * 1e3
+        );
     }
 }

@@ -155,13 +155,12 @@ fn lpips_alex_reproduces_the_lpips_package() {
         // The image path maps [0, 1] to [−1, 1] (normalize=True).
         let n = in0.dims()[0];
         let from_01 = t[&format!("{group}.dist_from_01")].to_vec1::<f32>().unwrap();
-        for i in 0..n {
+        for (i, want) in from_01.iter().enumerate().take(n) {
             let to_image = |x: &Tensor| chw_to_image(&((x.get(i).unwrap() + 1.0).unwrap() / 2.0).unwrap());
             let d = lpips.distance(&to_image(in0), &to_image(in1)).unwrap();
             assert!(
-                (d - from_01[i] as f64).abs() < 1e-5,
-                "{group}[{i}]: LPIPS from [0,1] {d} vs {}",
-                from_01[i]
+                (d - *want as f64).abs() < 1e-5,
+                "{group}[{i}]: LPIPS from [0,1] {d} vs {want}"
             );
         }
     }

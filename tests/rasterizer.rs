@@ -13,6 +13,7 @@ fn context(float_atomics: bool) -> GpuContext {
 
 /// Largest violation of `|gpu − cpu| ≤ abs + rel·|cpu|`, as (excess ratio, index, gpu, cpu).
 #[derive(Debug, Default, Clone, Copy)]
+#[allow(dead_code)] // the fields are read through Debug in the messages
 struct Worst {
     ratio: f64,
     abs_error: f64,
@@ -135,9 +136,16 @@ fn upstream(pixels: usize, seed: u64) -> (Vec<[f32; 4]>, Vec<f32>) {
     (rgba, depth)
 }
 
+/// Tolerance `abs + rel·|cpu|`, where `abs` also grows with the group's largest value: a gradient is a
+/// sum over pixels, so its f32 rounding scales with the size of the terms rather than of the sum.
 fn check_group(name: &str, gpu: &[f32], cpu: &[f64], abs: f64, rel: f64) -> Worst {
-    let worst = compare(gpu.iter().map(|&v| f64::from(v)), cpu.iter().copied(), abs, rel);
     let scale = cpu.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let worst = compare(
+        gpu.iter().map(|&v| f64::from(v)),
+        cpu.iter().copied(),
+        abs + 1e-5 * scale,
+        rel,
+    );
     eprintln!(
         "  {name:<18} max |cpu| {scale:.3e}, max |err| {:.3e}, worst {worst:?}",
         worst.abs_error

@@ -183,7 +183,25 @@ fn poses_json_round_trip_and_llff_split() {
     }
     let path = dir.join("poses.json");
     write_poses_json(&path, &entries).unwrap();
-    assert_eq!(read_poses_json(&path).unwrap(), entries);
+    // serde_json's float parsing may differ from the written value in the last bit.
+    let read = read_poses_json(&path).unwrap();
+    assert_eq!(read.len(), entries.len());
+    for (r, e) in read.iter().zip(&entries) {
+        assert_eq!(
+            (&r.file, r.width, r.height, r.split, r.distortion),
+            (&e.file, e.width, e.height, e.split, e.distortion)
+        );
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1.0);
+        assert!(close(r.fx, e.fx) && close(r.fy, e.fy) && close(r.cx, e.cx) && close(r.cy, e.cy));
+        for (ra, ea) in r
+            .camera_to_world
+            .iter()
+            .flatten()
+            .zip(e.camera_to_world.iter().flatten())
+        {
+            assert!(close(*ra, *ea), "{ra} vs {ea}");
+        }
+    }
     // Without a split key, image i of the sorted folder is a test view when i % 8 == 0.
     std::fs::create_dir_all(dir.join("images")).unwrap();
     for v in &scene.views {
@@ -193,10 +211,11 @@ fn poses_json_round_trip_and_llff_split() {
     let test: Vec<&str> = reloaded.test_views().map(|v| v.name.as_str()).collect();
     assert_eq!(test, ["images/0000.jpg", "images/0008.jpg"]);
     for (a, b) in reloaded.views.iter().zip(&scene.views) {
+        // Centres around 20 m: f32 rounding of the inverse.
         assert!(
             a.camera
                 .camera_to_world()
-                .abs_diff_eq(b.camera.camera_to_world(), 1e-5)
+                .abs_diff_eq(b.camera.camera_to_world(), 1e-4)
         );
         assert_eq!(a.camera.fx, b.camera.fx);
     }
@@ -439,7 +458,18 @@ fn colmap_text_and_binary_round_trip() {
     let bytes = std::fs::read(bin.join("images.bin")).unwrap();
     std::fs::write(bin.join("images.bin"), &bytes[..bytes.len() - 5]).unwrap();
     let err = format!("{:#}", ColmapModel::read_binary(&bin).unwrap_err());
-    assert!(err.contains("images.bin") && err.contains("ends early"), "{err}");
+    assert!(
+        err.contains("images.bin") && err.contains("does not fit"),
+        "{err}"
+    );
+    let cameras = std::fs::read(bin.join("cameras.bin")).unwrap();
+    std::fs::write(bin.join("cameras.bin"), &cameras[..38]).unwrap();
+    let err = format!("{:#}", ColmapModel::read_binary(&bin).unwrap_err());
+    assert!(err.contains("cameras.bin") && err.contains("ends early"), "{err}");
+    std::fs::write(bin.join("cameras.bin"), &cameras).unwrap();
+    std::fs::write(bin.join("images.bin"), [&bytes[..], &[0u8; 3]].concat()).unwrap();
+    let err = format!("{:#}", ColmapModel::read_binary(&bin).unwrap_err());
+    assert!(err.contains("3 bytes left over"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

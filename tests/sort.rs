@@ -18,7 +18,11 @@ fn kernels() -> &'static Kernels {
     static KERNELS: OnceLock<Kernels> = OnceLock::new();
     KERNELS.get_or_init(|| {
         let ctx = GpuContext::new().expect("a GPU adapter (lavapipe in CI)");
-        Kernels { sort: RadixSort::new(&ctx), prefix_sum: PrefixSum::new(&ctx), ctx }
+        Kernels {
+            sort: RadixSort::new(&ctx),
+            prefix_sum: PrefixSum::new(&ctx),
+            ctx,
+        }
     })
 }
 
@@ -39,16 +43,24 @@ fn make_keys(pattern: Pattern, n: u32, key_bits: u32, rng: &mut StdRng) -> Vec<u
     match pattern {
         // Full 32-bit keys: bits above key_bits must be ignored by the sort.
         Pattern::Random => (0..n).map(|_| rng.random::<u32>()).collect(),
-        Pattern::FewDistinct => (0..n).map(|_| [0, mask / 2, mask][rng.random_range(0..3usize)]).collect(),
-        Pattern::Sorted => (0..n).map(|i| ((u64::from(i) * u64::from(mask)) / u64::from(n.max(1))) as u32).collect(),
-        Pattern::ReverseSorted => {
-            (0..n).map(|i| ((u64::from(n - i) * u64::from(mask)) / u64::from(n.max(1))) as u32).collect()
-        }
+        Pattern::FewDistinct => (0..n)
+            .map(|_| [0, mask / 2, mask][rng.random_range(0..3usize)])
+            .collect(),
+        Pattern::Sorted => (0..n)
+            .map(|i| ((u64::from(i) * u64::from(mask)) / u64::from(n.max(1))) as u32)
+            .collect(),
+        Pattern::ReverseSorted => (0..n)
+            .map(|i| ((u64::from(n - i) * u64::from(mask)) / u64::from(n.max(1))) as u32)
+            .collect(),
     }
 }
 
 fn mask(key_bits: u32) -> u32 {
-    if key_bits >= 32 { u32::MAX } else { (1u32 << key_bits) - 1 }
+    if key_bits >= 32 {
+        u32::MAX
+    } else {
+        (1u32 << key_bits) - 1
+    }
 }
 
 /// The oracle: a stable CPU argsort by the low `key_bits` bits.
@@ -56,7 +68,10 @@ fn cpu_sort(keys: &[u32], values: &[u32], key_bits: u32) -> (Vec<u32>, Vec<u32>)
     let mask = mask(key_bits);
     let mut order: Vec<usize> = (0..keys.len()).collect();
     order.sort_by_key(|&i| (keys[i] & mask, i));
-    (order.iter().map(|&i| keys[i]).collect(), order.iter().map(|&i| values[i]).collect())
+    (
+        order.iter().map(|&i| keys[i]).collect(),
+        order.iter().map(|&i| values[i]).collect(),
+    )
 }
 
 /// Sorts on the GPU and returns the first `n` keys and values; the buffers hold `padding` extra
@@ -71,12 +86,27 @@ fn gpu_sort(keys: &[u32], values: &[u32], key_bits: u32, padding: usize) -> (Vec
     let key_buffer = k.ctx.storage_from("keys", &padded_keys);
     let value_buffer = k.ctx.storage_from("values", &padded_values);
     let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-    k.sort.sort(&k.ctx, &mut encoder, &key_buffer, &value_buffer, n as u32, key_bits).unwrap();
+    k.sort
+        .sort(
+            &k.ctx,
+            &mut encoder,
+            &key_buffer,
+            &value_buffer,
+            n as u32,
+            key_bits,
+        )
+        .unwrap();
     k.ctx.queue.submit([encoder.finish()]);
     let out_keys: Vec<u32> = k.ctx.read_buffer(&key_buffer, n + padding);
     let out_values: Vec<u32> = k.ctx.read_buffer(&value_buffer, n + padding);
-    assert!(out_keys[n..].iter().all(|&x| x == 0xDEAD_BEEF), "keys past count were written");
-    assert!(out_values[n..].iter().all(|&x| x == 0xFEED_F00D), "values past count were written");
+    assert!(
+        out_keys[n..].iter().all(|&x| x == 0xDEAD_BEEF),
+        "keys past count were written"
+    );
+    assert!(
+        out_values[n..].iter().all(|&x| x == 0xFEED_F00D),
+        "values past count were written"
+    );
     (out_keys[..n].to_vec(), out_values[..n].to_vec())
 }
 
@@ -93,9 +123,14 @@ fn check_sort(pattern: Pattern, n: u32, key_bits: u32, seed: u64) {
     for i in 1..gpu_keys.len() {
         let (a, b) = (gpu_keys[i - 1] & mask, gpu_keys[i] & mask);
         assert!(a <= b, "{what}: not ascending at {i}: {a} then {b}");
-        assert!(a < b || gpu_values[i - 1] < gpu_values[i], "{what}: not stable at {i}");
+        assert!(
+            a < b || gpu_values[i - 1] < gpu_values[i],
+            "{what}: not stable at {i}"
+        );
     }
-    if let Some(i) = (0..cpu_keys.len()).find(|&i| gpu_keys[i] != cpu_keys[i] || gpu_values[i] != cpu_values[i]) {
+    if let Some(i) =
+        (0..cpu_keys.len()).find(|&i| gpu_keys[i] != cpu_keys[i] || gpu_values[i] != cpu_values[i])
+    {
         panic!(
             "{what}: first mismatch at {i}: GPU ({}, {}) vs CPU ({}, {})",
             gpu_keys[i], gpu_values[i], cpu_keys[i], cpu_values[i]
@@ -106,7 +141,12 @@ fn check_sort(pattern: Pattern, n: u32, key_bits: u32, seed: u64) {
 #[test]
 fn sort_small_sizes_every_pattern_and_width() {
     for (s, &n) in SIZES[..4].iter().enumerate() {
-        for pattern in [Pattern::Random, Pattern::FewDistinct, Pattern::Sorted, Pattern::ReverseSorted] {
+        for pattern in [
+            Pattern::Random,
+            Pattern::FewDistinct,
+            Pattern::Sorted,
+            Pattern::ReverseSorted,
+        ] {
             for key_bits in [4, 13, 32] {
                 check_sort(pattern, n, key_bits, s as u64 * 100 + u64::from(key_bits));
             }
@@ -132,7 +172,10 @@ fn sort_carries_arbitrary_values_and_odd_widths() {
         let keys: Vec<u32> = (0..n).map(|_| rng.random::<u32>()).collect();
         let values: Vec<u32> = (0..n).map(|_| rng.random::<u32>()).collect();
         let gpu = gpu_sort(&keys, &values, key_bits, 0);
-        assert!(gpu == cpu_sort(&keys, &values, key_bits), "n = {n}, key_bits = {key_bits}");
+        assert!(
+            gpu == cpu_sort(&keys, &values, key_bits),
+            "n = {n}, key_bits = {key_bits}"
+        );
     }
 }
 
@@ -143,7 +186,9 @@ fn two_sorts_chained_in_one_encoder() {
     let k = kernels();
     let mut rng = StdRng::seed_from_u64(11);
     let n = 20_000u32;
-    let depth_keys: Vec<u32> = (0..n).map(|_| rng.random_range(0.0f32..100.0).to_bits()).collect();
+    let depth_keys: Vec<u32> = (0..n)
+        .map(|_| rng.random_range(0.0f32..100.0).to_bits())
+        .collect();
     let tile_of: Vec<u32> = (0..n).map(|_| rng.random_range(0..300u32)).collect();
     let indices: Vec<u32> = (0..n).collect();
 
@@ -152,8 +197,12 @@ fn two_sorts_chained_in_one_encoder() {
     let other_keys = k.ctx.storage_from("other keys", &tile_of);
     let other_values = k.ctx.storage_from("other values", &indices);
     let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-    k.sort.sort(&k.ctx, &mut encoder, &depth_buffer, &index_buffer, n, 32).unwrap();
-    k.sort.sort(&k.ctx, &mut encoder, &other_keys, &other_values, n, 9).unwrap();
+    k.sort
+        .sort(&k.ctx, &mut encoder, &depth_buffer, &index_buffer, n, 32)
+        .unwrap();
+    k.sort
+        .sort(&k.ctx, &mut encoder, &other_keys, &other_values, n, 9)
+        .unwrap();
     k.ctx.queue.submit([encoder.finish()]);
     let by_depth: Vec<u32> = k.ctx.read_buffer(&index_buffer, n as usize);
     let by_tile: Vec<u32> = k.ctx.read_buffer(&other_values, n as usize);
@@ -167,13 +216,25 @@ fn sort_rejects_bad_arguments() {
     let small = k.ctx.storage_zeroed("small", 16);
     let other = k.ctx.storage_zeroed("other", 16);
     let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-    let too_wide = k.sort.sort(&k.ctx, &mut encoder, &small, &other, 4, 33).unwrap_err();
+    let too_wide = k
+        .sort
+        .sort(&k.ctx, &mut encoder, &small, &other, 4, 33)
+        .unwrap_err();
     assert!(too_wide.to_string().contains("key_bits"), "{too_wide}");
-    let too_short = k.sort.sort(&k.ctx, &mut encoder, &small, &other, 5, 8).unwrap_err();
+    let too_short = k
+        .sort
+        .sort(&k.ctx, &mut encoder, &small, &other, 5, 8)
+        .unwrap_err();
     assert!(too_short.to_string().contains("bytes"), "{too_short}");
-    let same = k.sort.sort(&k.ctx, &mut encoder, &small, &small, 4, 8).unwrap_err();
+    let same = k
+        .sort
+        .sort(&k.ctx, &mut encoder, &small, &small, 4, 8)
+        .unwrap_err();
     assert!(same.to_string().contains("different"), "{same}");
-    let huge = k.sort.sort(&k.ctx, &mut encoder, &small, &other, u32::MAX, 8).unwrap_err();
+    let huge = k
+        .sort
+        .sort(&k.ctx, &mut encoder, &small, &other, u32::MAX, 8)
+        .unwrap_err();
     assert!(huge.to_string().contains("limit"), "{huge}");
 }
 
@@ -185,10 +246,15 @@ fn check_prefix_sum(values: &[u32], kind: ScanKind) {
     sentinel.push(0xABCD_EF01);
     let output = k.ctx.storage_from("scan output", &sentinel);
     let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-    k.prefix_sum.record(&k.ctx, &mut encoder, &input, &output, n as u32, kind).unwrap();
+    k.prefix_sum
+        .record(&k.ctx, &mut encoder, &input, &output, n as u32, kind)
+        .unwrap();
     k.ctx.queue.submit([encoder.finish()]);
     let gpu: Vec<u32> = k.ctx.read_buffer(&output, n + 1);
-    assert_eq!(gpu[n], 0xABCD_EF01, "{kind:?} n = {n}: element past count was written");
+    assert_eq!(
+        gpu[n], 0xABCD_EF01,
+        "{kind:?} n = {n}: element past count was written"
+    );
     let mut running = 0u32;
     for (i, &v) in values.iter().enumerate() {
         let expected = match kind {
@@ -242,11 +308,15 @@ fn bench_sort_and_prefix_sum() {
                 let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
                 encoder.clear_buffer(&key_buffer, 0, None);
                 k.ctx.queue.submit([encoder.finish()]);
-                k.ctx.queue.write_buffer(&key_buffer, 0, bytemuck::cast_slice(&keys));
+                k.ctx
+                    .queue
+                    .write_buffer(&key_buffer, 0, bytemuck::cast_slice(&keys));
                 k.ctx.wait();
                 let start = std::time::Instant::now();
                 let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-                k.sort.sort(&k.ctx, &mut encoder, &key_buffer, &value_buffer, n, key_bits).unwrap();
+                k.sort
+                    .sort(&k.ctx, &mut encoder, &key_buffer, &value_buffer, n, key_bits)
+                    .unwrap();
                 k.ctx.queue.submit([encoder.finish()]);
                 k.ctx.wait();
                 times.push(start.elapsed().as_secs_f64());
@@ -264,7 +334,9 @@ fn bench_sort_and_prefix_sum() {
         for _ in 0..5 {
             let start = std::time::Instant::now();
             let mut encoder = k.ctx.device.create_command_encoder(&Default::default());
-            k.prefix_sum.exclusive(&k.ctx, &mut encoder, &value_buffer, &output, n).unwrap();
+            k.prefix_sum
+                .exclusive(&k.ctx, &mut encoder, &value_buffer, &output, n)
+                .unwrap();
             k.ctx.queue.submit([encoder.finish()]);
             k.ctx.wait();
             times.push(start.elapsed().as_secs_f64());

@@ -3,6 +3,7 @@
 //! are listed.
 
 mod bench;
+mod eval_poses;
 mod poses;
 
 use clap::{Parser, Subcommand};
@@ -24,6 +25,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Cameras for a folder of photos without COLMAP: poses.json, points.ply and a COLMAP text model.
     Poses(poses::PosesArgs),
+    /// Pose accuracy of an estimated poses.json against a reference: RRA/RTA@5/15, AUC@30, centre error.
+    EvalPoses(eval_poses::EvalPosesArgs),
 }
 
 /// Parses the command line, runs the subcommand and returns the process exit code. Errors are printed
@@ -34,6 +37,7 @@ pub fn main() -> i32 {
     let result: anyhow::Result<()> = match cli.command {
         Command::Bench(args) => bench::run(args),
         Command::Poses(args) => poses::run(args),
+        Command::EvalPoses(args) => eval_poses::run(args),
     };
     match result {
         Ok(()) => 0,

@@ -401,8 +401,9 @@ fn steered_brief(smoothed: &GrayImage, x: i32, y: i32, angle: f32) -> [u64; 4] {
     let (w, h) = (smoothed.width() as i32, smoothed.height() as i32);
     let sample = |px: i8, py: i8| -> u8 {
         let (px, py) = (px as f32, py as f32);
-        let sx = (x + (px * cos - py * sin).round() as i32).clamp(0, w - 1);
-        let sy = (y + (px * sin + py * cos).round() as i32).clamp(0, h - 1);
+        // Round to nearest by truncating a positive value (`round()` is a libm call without SSE4.1).
+        let sx = (x + ((px * cos - py * sin) + 64.5) as i32 - 64).clamp(0, w - 1);
+        let sy = (y + ((px * sin + py * cos) + 64.5) as i32 - 64).clamp(0, h - 1);
         raw[(sy * stride + sx) as usize]
     };
     let mut descriptor = [0u64; 4];

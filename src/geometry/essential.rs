@@ -85,23 +85,36 @@ const QUADRATIC: [usize; 10] = [10, 11, 12, 13, 14, 15, 16, 17, 18, 19];
 
 type Poly = [f64; 20];
 
-/// Product table: for monomials `i` (quadratic or lower) and `j` (linear or lower), the index of their product.
-const fn product_index(i: usize, j: usize) -> usize {
-    let a = MONOMIALS[i];
-    let b = MONOMIALS[j];
-    monomial_index((a.0 + b.0, a.1 + b.1, a.2 + b.2))
-}
+/// Product table: `PRODUCT[i][j]` is the index of `QUADRATIC[i] * LINEAR[j]`.
+const PRODUCT: [[usize; 4]; 10] = {
+    let mut table = [[0usize; 4]; 10];
+    let mut i = 0;
+    while i < 10 {
+        let mut j = 0;
+        while j < 4 {
+            let a = MONOMIALS[QUADRATIC[i]];
+            let b = MONOMIALS[LINEAR[j]];
+            table[i][j] = monomial_index((a.0 + b.0, a.1 + b.1, a.2 + b.2));
+            j += 1;
+        }
+        i += 1;
+    }
+    table
+};
 
 /// `p * q` where `p` has degree ≤ 2 and `q` degree ≤ 1.
 fn poly_mul(p: &Poly, q: &Poly) -> Poly {
     let mut out = [0.0; 20];
-    for &i in &QUADRATIC {
-        if p[i] == 0.0 {
+    for (qi, &i) in QUADRATIC.iter().enumerate() {
+        let pi = p[i];
+        if pi == 0.0 {
             continue;
         }
-        for &j in &LINEAR {
-            out[product_index(i, j)] += p[i] * q[j];
-        }
+        let row = &PRODUCT[qi];
+        out[row[0]] += pi * q[16];
+        out[row[1]] += pi * q[17];
+        out[row[2]] += pi * q[18];
+        out[row[3]] += pi * q[19];
     }
     out
 }
@@ -315,8 +328,9 @@ pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
             }
             rhs[eq] = -constant;
         }
-        let svd = lhs.svd(true, true);
-        let Ok(sol) = svd.solve(&rhs, 1e-12) else {
+        // Least squares by QR (cheaper than an SVD per root, and accurate).
+        let qr = lhs.qr();
+        let Some(sol) = qr.r().solve_upper_triangular(&(qr.q().transpose() * rhs)) else {
             continue;
         };
         let (y, z) = (sol[0], sol[1]);

@@ -121,10 +121,15 @@ struct Conv {
     padding: usize,
 }
 
+/// A stage's optional max-pool `(kernel, stride)` and its convolutions, in order.
+struct LoadedStage {
+    pool: Option<(usize, usize)>,
+    convs: Vec<Conv>,
+}
+
 pub struct Lpips {
     net: LpipsNet,
-    /// Convolutions of each stage, in order.
-    stages: Vec<(Option<(usize, usize)>, Vec<Conv>)>,
+    stages: Vec<LoadedStage>,
     /// `[1, C, 1, 1]` per layer.
     lins: Vec<Tensor>,
     shift: Tensor,
@@ -232,7 +237,10 @@ impl Lpips {
                 path.display(),
                 lins[layer].dims()
             );
-            stages.push((stage.pool, convs));
+            stages.push(LoadedStage {
+                pool: stage.pool,
+                convs,
+            });
         }
         let shift = Tensor::from_slice(&SHIFT, (1, 3, 1, 1), &device)?;
         let scale = Tensor::from_slice(&SCALE, (1, 3, 1, 1), &device)?;
@@ -254,11 +262,11 @@ impl Lpips {
     pub fn features(&self, x: &Tensor) -> Result<Vec<Tensor>> {
         let mut h = x.broadcast_sub(&self.shift)?.broadcast_div(&self.scale)?;
         let mut taps = Vec::with_capacity(5);
-        for (pool, convs) in &self.stages {
-            if let Some((k, s)) = pool {
-                h = h.max_pool2d_with_stride((*k, *k), (*s, *s))?;
+        for stage in &self.stages {
+            if let Some((k, s)) = stage.pool {
+                h = h.max_pool2d_with_stride((k, k), (s, s))?;
             }
-            for conv in convs {
+            for conv in &stage.convs {
                 h = h
                     .conv2d(&conv.weight, conv.padding, conv.stride, 1, 1)?
                     .broadcast_add(&conv.bias)?

@@ -6,6 +6,7 @@
 pub mod eval;
 pub mod image;
 pub mod lpips;
+pub mod poses;
 
 pub use eval::{EvalReport, ImageScores, LpipsModels, LpipsOptions, evaluate_dirs, evaluate_pairs};
 pub use self::image::{psnr, ssim};

@@ -53,7 +53,11 @@ impl PrefixSum {
         let source = format!("{WORKGROUP_SCAN_WGSL}\n{PREFIX_SUM_WGSL}");
         PrefixSum {
             scan_blocks: ctx.compute_pipeline("prefix_sum_scan_blocks", &source, "scan_blocks"),
-            add_block_offsets: ctx.compute_pipeline("prefix_sum_add_block_offsets", &source, "add_block_offsets"),
+            add_block_offsets: ctx.compute_pipeline(
+                "prefix_sum_add_block_offsets",
+                &source,
+                "add_block_offsets",
+            ),
             levels: Mutex::new(Vec::new()),
         }
     }
@@ -99,7 +103,10 @@ impl PrefixSum {
         }
         let bytes = u64::from(count) * 4;
         ctx.check_storage_size(bytes, "prefix sum")?;
-        ensure!(input != output, "prefix sum: input and output must be different buffers");
+        ensure!(
+            input != output,
+            "prefix sum: input and output must be different buffers"
+        );
         ensure!(
             input.size() >= bytes && output.size() >= bytes,
             "prefix sum of {count} values needs {bytes}-byte buffers; got input {} and output {} bytes",
@@ -167,7 +174,11 @@ impl PrefixSum {
         let level = &levels[0];
         let (gx, gy) = dispatch_size(blocks, 1);
         pass.set_pipeline(&self.scan_blocks);
-        pass.set_bind_group(0, &ctx.bind_group(&self.scan_blocks, &[input, output, &level.block_sums, &params]), &[]);
+        pass.set_bind_group(
+            0,
+            &ctx.bind_group(&self.scan_blocks, &[input, output, &level.block_sums, &params]),
+            &[],
+        );
         pass.dispatch_workgroups(gx, gy, 1);
         if blocks > 1 {
             self.record_in_pass(
@@ -212,6 +223,7 @@ impl<'a> ScanHandle<'a> {
         output: &wgpu::Buffer,
         count: u32,
     ) {
-        self.prefix_sum.record_in_pass(ctx, pass, &self.levels, input, output, count, ScanKind::Exclusive);
+        self.prefix_sum
+            .record_in_pass(ctx, pass, &self.levels, input, output, count, ScanKind::Exclusive);
     }
 }

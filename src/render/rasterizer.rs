@@ -38,6 +38,9 @@ const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward
 pub const TILE_SIZE: u32 = 16;
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
 const SPLAT_FLOATS: u64 = 10;
+/// Smallest buffer bound anywhere: one element of the largest element type (`Splat`, 40 bytes), so
+/// empty scenes and renders without intersections still bind.
+const MIN_BINDING_BYTES: u64 = 64;
 /// Gradient components per visible splat between the two backward kernels.
 const SPLAT_GRADS: u64 = 10;
 /// f32 values of the camera gradient: ∂L/∂R row-major (9), then ∂L/∂t (3).
@@ -144,14 +147,22 @@ impl GpuGaussians {
         g.validate().context("uploading Gaussians to the GPU")?;
         let count = u32::try_from(g.len()).context("more than 2³² Gaussians")?;
         check_gaussian_sizes(ctx, u64::from(count), g.sh_degree)?;
+        // An empty scene still binds buffers of at least one element (16 bytes for the vec4 quaternions).
+        let buffer = |label: &str, data: &[f32]| {
+            if data.is_empty() {
+                ctx.storage_zeroed(label, MIN_BINDING_BYTES)
+            } else {
+                ctx.storage_from(label, data)
+            }
+        };
         Ok(GpuGaussians {
             count,
             sh_degree: g.sh_degree,
-            means: ctx.storage_from("means", &g.means),
-            log_scales: ctx.storage_from("log_scales", &g.log_scales),
-            quats: ctx.storage_from("quats", &g.quats),
-            raw_opacities: ctx.storage_from("raw_opacities", &g.raw_opacities),
-            sh: ctx.storage_from("sh", &g.sh),
+            means: buffer("means", g.means.as_flattened()),
+            log_scales: buffer("log_scales", g.log_scales.as_flattened()),
+            quats: buffer("quats", g.quats.as_flattened()),
+            raw_opacities: buffer("raw_opacities", &g.raw_opacities),
+            sh: buffer("sh", &g.sh),
         })
     }
 
@@ -167,6 +178,11 @@ impl GpuGaussians {
             sh: ctx.read_buffer(&self.sh, n * sh_coeffs(self.sh_degree) * 3),
         }
     }
+}
+
+/// A zeroed storage buffer of `bytes`, at least [`MIN_BINDING_BYTES`].
+fn zeroed(ctx: &GpuContext, label: &str, bytes: u64) -> wgpu::Buffer {
+    ctx.storage_zeroed(label, bytes.max(MIN_BINDING_BYTES))
 }
 
 /// Checks that per-Gaussian buffers of `count` Gaussians fit the adapter's storage bindings.
@@ -273,13 +289,13 @@ impl GpuGradients {
         GpuGradients {
             count,
             sh_degree,
-            means: ctx.storage_zeroed("grad_means", n * 12),
-            log_scales: ctx.storage_zeroed("grad_log_scales", n * 12),
-            quats: ctx.storage_zeroed("grad_quats", n * 16),
-            raw_opacities: ctx.storage_zeroed("grad_raw_opacities", n * 4),
-            sh: ctx.storage_zeroed("grad_sh", n * k * 12),
-            camera: ctx.storage_zeroed("grad_camera", CAMERA_GRADS as u64 * 4),
-            visible: ctx.storage_zeroed("visible", n * 4),
+            means: zeroed(ctx, "grad_means", n * 12),
+            log_scales: zeroed(ctx, "grad_log_scales", n * 12),
+            quats: zeroed(ctx, "grad_quats", n * 16),
+            raw_opacities: zeroed(ctx, "grad_raw_opacities", n * 4),
+            sh: zeroed(ctx, "grad_sh", n * k * 12),
+            camera: zeroed(ctx, "grad_camera", CAMERA_GRADS as u64 * 4),
+            visible: zeroed(ctx, "visible", n * 4),
         }
     }
 
@@ -426,13 +442,13 @@ impl Rasterizer {
         let uniform_buffer = ctx.uniform_from("render_uniforms", &uniforms);
 
         let n64 = u64::from(n);
-        let counters = ctx.storage_zeroed("render_counters", 12);
-        let compact_to_global = ctx.storage_zeroed("compact_to_global", n64 * 4);
-        let depth_keys = ctx.storage_zeroed("depth_keys", n64 * 4);
-        let depth_order = ctx.storage_zeroed("depth_order", n64 * 4);
-        let tile_counts = ctx.storage_zeroed("tile_counts", n64 * 4);
-        let rects = ctx.storage_zeroed("tile_rects", n64 * 8);
-        let splats = ctx.storage_zeroed("splats", n64 * SPLAT_FLOATS * 4);
+        let counters = zeroed(ctx, "render_counters", 12);
+        let compact_to_global = zeroed(ctx, "compact_to_global", n64 * 4);
+        let depth_keys = zeroed(ctx, "depth_keys", n64 * 4);
+        let depth_order = zeroed(ctx, "depth_order", n64 * 4);
+        let tile_counts = zeroed(ctx, "tile_counts", n64 * 4);
+        let rects = zeroed(ctx, "tile_rects", n64 * 8);
+        let splats = zeroed(ctx, "splats", n64 * SPLAT_FLOATS * 4);
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         {
@@ -479,15 +495,15 @@ impl Rasterizer {
         ctx.queue
             .write_buffer(&uniform_buffer, 0, bytemuck::bytes_of(&uniforms));
 
-        let gathered_counts = ctx.storage_zeroed("gathered_tile_counts", u64::from(num_visible) * 4);
-        let offsets = ctx.storage_zeroed("intersection_offsets", u64::from(num_visible) * 4);
-        let isect_tiles = ctx.storage_zeroed("isect_tiles", ni64 * 4);
-        let isect_splats = ctx.storage_zeroed("isect_splats", ni64 * 4);
-        let tile_ranges = ctx.storage_zeroed("tile_ranges", u64::from(num_tiles + 1) * 8);
-        let rgba = ctx.storage_zeroed("rgba", pixels * 16);
-        let depth = ctx.storage_zeroed("depth", pixels * 4);
-        let final_t = ctx.storage_zeroed("final_transmittance", pixels * 4);
-        let last = ctx.storage_zeroed("last_contributor", pixels * 4);
+        let gathered_counts = zeroed(ctx, "gathered_tile_counts", u64::from(num_visible) * 4);
+        let offsets = zeroed(ctx, "intersection_offsets", u64::from(num_visible) * 4);
+        let isect_tiles = zeroed(ctx, "isect_tiles", ni64 * 4);
+        let isect_splats = zeroed(ctx, "isect_splats", ni64 * 4);
+        let tile_ranges = zeroed(ctx, "tile_ranges", u64::from(num_tiles + 1) * 8);
+        let rgba = zeroed(ctx, "rgba", pixels * 16);
+        let depth = zeroed(ctx, "depth", pixels * 4);
+        let final_t = zeroed(ctx, "final_transmittance", pixels * 4);
+        let last = zeroed(ctx, "last_contributor", pixels * 4);
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         self.sort
@@ -636,7 +652,7 @@ impl Rasterizer {
         }
         let nv = u64::from(output.num_visible);
         ctx.check_storage_size(nv * SPLAT_GRADS * 4, "the per-splat gradients of this render")?;
-        let splat_grads = ctx.storage_zeroed("splat_grads", nv * SPLAT_GRADS * 4);
+        let splat_grads = zeroed(ctx, "splat_grads", nv * SPLAT_GRADS * 4);
         let params = ctx.uniform_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
         let no_depth;
         let v_depth = match v_depth {

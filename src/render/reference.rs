@@ -2,11 +2,14 @@
 //! tests are checked against, not a training backend.
 //!
 //! It implements the maths of the [`render`](crate::render) module doc line by line, in f64 from the
-//! f32 inputs: [`project`] is steps 1–10 for one Gaussian, [`render`] composites every pixel over the
-//! visible Gaussians of its tile in ascending camera z (ties by index), and [`render_backward`] is the
-//! hand-derived chain rule of both (per pixel a back-to-front pass over the contributions the forward
-//! replay recorded, then one vector-Jacobian product per Gaussian). The `*_f64` variants take
-//! [`Scene64`] / [`Camera64`] so finite differences can perturb parameters below f32 resolution.
+//! f32 inputs: [`project`] / [`project_all`] are steps 1–10 per Gaussian, [`render`] composites every
+//! pixel over the visible Gaussians of its tile in ascending camera z (ties by index), and
+//! [`render_backward`] is the hand-derived chain rule of both (per pixel a back-to-front pass over the
+//! contributions the forward replay recorded, then one vector-Jacobian product per Gaussian; the
+//! intermediate per-Gaussian gradients are returned too). The `*_f64` variants take [`Scene64`] /
+//! [`Camera64`] so finite differences can perturb parameters below f32 resolution; [`branches`] tells
+//! whether a perturbation crossed a discontinuity. [`random_scene`] and [`test_camera`] make
+//! deterministic test inputs. Everything panics on inconsistent array lengths (it is a test oracle).
 //!
 //! Points the contract leaves open, resolved as graphdeco / gsplat / brush do:
 //! - "any parameter is non-finite" means the mean, log-scales, quaternion, raw opacity and the SH
@@ -371,7 +374,8 @@ fn project_state(scene: &Scene64, index: usize, camera: &Camera64, degree: u32) 
     })
 }
 
-/// Projects Gaussian `index`; `None` when it is culled. Panics when `index` is out of range.
+/// Projects Gaussian `index`; `None` when it is culled. Panics when `index` is out of range. Converts
+/// the whole scene to f64: use [`project_all`] for many.
 pub fn project(
     gaussians: &Gaussians,
     index: usize,
@@ -381,6 +385,16 @@ pub fn project(
     let scene = Scene64::from_gaussians(gaussians);
     let degree = active_sh_degree.min(scene.sh_degree);
     project_state(&scene, index, &Camera64::from(camera), degree).map(|state| state.public)
+}
+
+/// [`project`] of every Gaussian (`None` where culled), converting the scene once.
+pub fn project_all(gaussians: &Gaussians, camera: &Camera, active_sh_degree: u32) -> Vec<Option<Projected>> {
+    let scene = Scene64::from_gaussians(gaussians);
+    let degree = active_sh_degree.min(scene.sh_degree);
+    let camera = Camera64::from(camera);
+    (0..scene.len())
+        .map(|i| project_state(&scene, i, &camera, degree).map(|state| state.public))
+        .collect()
 }
 
 /// The projections of a scene and, per tile, its visible Gaussians in ascending depth (ties by index).
@@ -716,8 +730,18 @@ pub fn render_backward_f64(
     let degree = active_sh_degree.min(scene.sh_degree);
     let frame = Frame::new(scene, camera, degree);
     let mut projected = vec![ProjectedGradient::default(); scene.len()];
-    for pixel in 0..pixel_count {
-        let trace = trace_pixel(&frame, camera, pixel, options);
+    // Traces in parallel a band at a time; accumulation stays sequential in pixel order (deterministic).
+    let band = 4096;
+    let traces = (0..pixel_count).step_by(band).flat_map(|start| {
+        let pixels = start..(start + band).min(pixel_count);
+        let traces: Vec<PixelTrace> = pixels
+            .clone()
+            .into_par_iter()
+            .map(|pixel| trace_pixel(&frame, camera, pixel, options))
+            .collect();
+        pixels.zip(traces)
+    });
+    for (pixel, trace) in traces {
         let [vr, vg, vb, v_alpha_out] = v_rgba[pixel];
         let v_rgb = Vector3::new(vr, vg, vb);
         let v_pixel_depth = v_depth[pixel];

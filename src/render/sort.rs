@@ -83,13 +83,19 @@ impl RadixSort {
         count: u32,
         key_bits: u32,
     ) -> Result<()> {
-        ensure!(key_bits <= 32, "radix sort: key_bits is {key_bits}, at most 32 are possible");
+        ensure!(
+            key_bits <= 32,
+            "radix sort: key_bits is {key_bits}, at most 32 are possible"
+        );
         if count <= 1 || key_bits == 0 {
             return Ok(());
         }
         let bytes = u64::from(count) * 4;
         ctx.check_storage_size(bytes, "radix sort")?;
-        ensure!(keys != values, "radix sort: keys and values must be different buffers");
+        ensure!(
+            keys != values,
+            "radix sort: keys and values must be different buffers"
+        );
         ensure!(
             keys.size() >= bytes && values.size() >= bytes,
             "radix sort of {count} pairs needs {bytes}-byte buffers; got keys {} and values {} bytes",
@@ -133,7 +139,12 @@ impl RadixSort {
                 let bits = (key_bits - shift).min(RADIX_BITS);
                 let params = ctx.uniform_from(
                     "radix_sort_params",
-                    &SortParams { count, shift, mask: (1 << bits) - 1, num_blocks },
+                    &SortParams {
+                        count,
+                        shift,
+                        mask: (1 << bits) - 1,
+                        num_blocks,
+                    },
                 );
                 let (src_keys, src_values, dst_keys, dst_values) = if p % 2 == 0 {
                     (keys, values, &scratch.keys, &scratch.values)
@@ -147,13 +158,26 @@ impl RadixSort {
                     &[],
                 );
                 pass.dispatch_workgroups(gx, gy, 1);
-                scan.exclusive_in_pass(ctx, &mut pass, &scratch.histogram, &scratch.digit_offsets, histogram_len);
+                scan.exclusive_in_pass(
+                    ctx,
+                    &mut pass,
+                    &scratch.histogram,
+                    &scratch.digit_offsets,
+                    histogram_len,
+                );
                 pass.set_pipeline(&self.scatter);
                 pass.set_bind_group(
                     0,
                     &ctx.bind_group(
                         &self.scatter,
-                        &[src_keys, src_values, &scratch.digit_offsets, dst_keys, dst_values, &params],
+                        &[
+                            src_keys,
+                            src_values,
+                            &scratch.digit_offsets,
+                            dst_keys,
+                            dst_values,
+                            &params,
+                        ],
                     ),
                     &[],
                 );

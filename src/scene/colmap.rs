@@ -391,7 +391,7 @@ fn read_images_text(path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
             i += 1;
             let p: Vec<&str> = pl.split_whitespace().collect();
             anyhow::ensure!(
-                p.len() % 3 == 0,
+                p.len().is_multiple_of(3),
                 "{} line {pl_no}: POINTS2D must be triples (X Y POINT3D_ID), found {} values",
                 path.display(),
                 p.len()
@@ -426,7 +426,7 @@ fn read_points_text(path: &Path) -> Result<Vec<ColmapPoint>> {
         }
         let f: Vec<&str> = line.split_whitespace().collect();
         anyhow::ensure!(
-            f.len() >= 8 && (f.len() - 8) % 2 == 0,
+            f.len() >= 8 && (f.len() - 8).is_multiple_of(2),
             "{} line {line_no}: a point line needs POINT3D_ID X Y Z R G B ERROR and (IMAGE_ID, POINT2D_IDX) pairs, \
              found {} fields",
             path.display(),

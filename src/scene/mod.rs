@@ -165,7 +165,11 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// The LLFF holdout: view `i` of the sorted list is a test view when `i % 8 == 0`.
 pub fn llff_split(index: usize) -> Split {
-    if index % 8 == 0 { Split::Test } else { Split::Train }
+    if index.is_multiple_of(8) {
+        Split::Test
+    } else {
+        Split::Train
+    }
 }
 
 /// The image size after `downscale` then `max_size`.

@@ -14,7 +14,9 @@
 //! `∂s/∂a = (2μy(n2 − n1) − 2μx·s·(d2 − d1)) / (d1·d2)`, `∂s/∂Exx = −s/d2`, `∂s/∂Exy = 2·n1/(d1·d2)`, and
 //! since the window is symmetric the adjoint of the convolution is the same convolution, so
 //! `∂SSIM/∂x = (G∗∂s/∂a + 2x·G∗∂s/∂Exx + y·G∗∂s/∂Exy) / N`. Every convolution runs as a horizontal then a
-//! vertical 11-tap pass (exact for zero padding, because the window is separable).
+//! vertical 11-tap pass (exact for zero padding, because the window is separable). In f32 the kernels
+//! evaluate the same quantities in a form without large cancellations near convergence (through
+//! `(μx − μy)²` and the blurred `(x − y)²`; see `shaders/loss.wgsl`).
 
 use anyhow::{Result, ensure};
 
@@ -69,7 +71,12 @@ impl LossStats {
     /// Reads the 4 values of a loss buffer (as returned by `GpuContext::read_buffer::<f32>(buf, 4)`).
     pub fn from_values(values: &[f32]) -> Option<LossStats> {
         match values {
-            [loss, l1, ssim, mse, ..] => Some(LossStats { loss: *loss, l1: *l1, ssim: *ssim, mse: *mse }),
+            [loss, l1, ssim, mse, ..] => Some(LossStats {
+                loss: *loss,
+                l1: *l1,
+                ssim: *ssim,
+                mse: *mse,
+            }),
             _ => None,
         }
     }
@@ -100,9 +107,15 @@ impl TrainingLoss {
     /// Builds the pipelines and allocates `8·16·W·H` bytes of intermediates. Fails when a plane exceeds
     /// the adapter's storage binding limit or the size is zero.
     pub fn new(ctx: &GpuContext, width: u32, height: u32) -> Result<TrainingLoss> {
-        ensure!(width > 0 && height > 0, "training loss: image size {width}×{height} is empty");
+        ensure!(
+            width > 0 && height > 0,
+            "training loss: image size {width}×{height} is empty"
+        );
         let pixels = u64::from(width) * u64::from(height);
-        ensure!(pixels <= u64::from(u32::MAX / 4), "training loss: image {width}×{height} is too large");
+        ensure!(
+            pixels <= u64::from(u32::MAX / 4),
+            "training loss: image {width}×{height} is too large"
+        );
         ctx.check_storage_size(pixels * 16, "training loss (RGBA f32 image)")?;
         let window = ssim_window()
             .iter()
@@ -117,10 +130,16 @@ impl TrainingLoss {
             ssim_weight: DEFAULT_SSIM_WEIGHT,
             blur_rows_stats: ctx.compute_pipeline("loss_blur_rows_stats", &source, "blur_rows_stats"),
             ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &source, "ssim_terms"),
-            blur_rows_partials: ctx.compute_pipeline("loss_blur_rows_partials", &source, "blur_rows_partials"),
+            blur_rows_partials: ctx.compute_pipeline(
+                "loss_blur_rows_partials",
+                &source,
+                "blur_rows_partials",
+            ),
             gradient: ctx.compute_pipeline("loss_gradient", &source, "gradient"),
             finish: ctx.compute_pipeline("loss_finish", &source, "finish"),
-            planes: (0..8).map(|_| ctx.storage_zeroed("loss_plane", pixels * 16)).collect(),
+            planes: (0..8)
+                .map(|_| ctx.storage_zeroed("loss_plane", pixels * 16))
+                .collect(),
             partials: ctx.storage_zeroed("loss_partials", u64::from(num_groups) * 2 * 16),
         })
     }
@@ -148,10 +167,22 @@ impl TrainingLoss {
     ) -> Result<()> {
         let pixels = u64::from(self.width) * u64::from(self.height);
         let size = format!("{}×{}", self.width, self.height);
-        ensure!(rendered.size() >= pixels * 16, "training loss: rendered buffer is smaller than {size} RGBA f32");
-        ensure!(target.size() >= pixels * 12, "training loss: target buffer is smaller than {size} RGB f32");
-        ensure!(v_rendered.size() >= pixels * 16, "training loss: gradient buffer is smaller than {size} RGBA f32");
-        ensure!(loss_out.size() >= 4, "training loss: the loss buffer must hold at least one f32");
+        ensure!(
+            rendered.size() >= pixels * 16,
+            "training loss: rendered buffer is smaller than {size} RGBA f32"
+        );
+        ensure!(
+            target.size() >= pixels * 12,
+            "training loss: target buffer is smaller than {size} RGB f32"
+        );
+        ensure!(
+            v_rendered.size() >= pixels * 16,
+            "training loss: gradient buffer is smaller than {size} RGBA f32"
+        );
+        ensure!(
+            loss_out.size() >= 4,
+            "training loss: the loss buffer must hold at least one f32"
+        );
         ensure!(
             v_rendered != rendered && v_rendered != target,
             "training loss: the gradient buffer must differ from the images"
@@ -180,14 +211,35 @@ impl TrainingLoss {
             pass.dispatch_workgroups(groups.0, groups.1, 1);
         };
         // Planes 0..5: blurred x, y, x², y², xy; 5..8: the SSIM partials; then 0..3: their row blurs.
-        run(&self.blur_rows_stats, &[rendered, target, &p[0], &p[1], &p[2], &p[3], &p[4], &params], (gx, gy));
-        run(&self.ssim_terms, &[&p[0], &p[1], &p[2], &p[3], &p[4], &p[5], &p[6], &p[7], &params], (gx, gy));
+        run(
+            &self.blur_rows_stats,
+            &[rendered, target, &p[0], &p[1], &p[2], &p[3], &p[4], &params],
+            (gx, gy),
+        );
+        run(
+            &self.ssim_terms,
+            &[&p[0], &p[1], &p[2], &p[3], &p[4], &p[5], &p[6], &p[7], &params],
+            (gx, gy),
+        );
         run(
             &self.blur_rows_partials,
             &[&p[5], &p[6], &p[7], &p[0], &p[1], &p[2], &self.partials, &params],
             (gx, gy),
         );
-        run(&self.gradient, &[&p[0], &p[1], &p[2], rendered, target, v_rendered, &self.partials, &params], (gx, gy));
+        run(
+            &self.gradient,
+            &[
+                &p[0],
+                &p[1],
+                &p[2],
+                rendered,
+                target,
+                v_rendered,
+                &self.partials,
+                &params,
+            ],
+            (gx, gy),
+        );
         run(&self.finish, &[&self.partials, loss_out, &params], (1, 1));
         Ok(())
     }

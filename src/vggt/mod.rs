@@ -265,6 +265,11 @@ impl Vggt {
     pub fn preprocess(&self, images: &[image::DynamicImage]) -> Result<(Tensor, usize, usize, Vec<Vec<[u8; 3]>>)> {
         let first = images.first().context("VGGT needs at least one image")?;
         let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        let (tensor, colors) = self.preprocess_at(images, w, h)?;
+        Ok((tensor, w, h, colors))
+    }
+
+    fn preprocess_at(&self, images: &[image::DynamicImage], w: usize, h: usize) -> Result<(Tensor, Vec<Vec<[u8; 3]>>)> {
         let mut data = Vec::with_capacity(images.len() * 3 * h * w);
         let mut colors = Vec::with_capacity(images.len());
         for image in images {
@@ -277,13 +282,48 @@ impl Vggt {
             );
             data.extend_from_slice(&chw);
         }
-        Ok((Tensor::from_vec(data, (images.len(), 3, h, w), &self.device)?, w, h, colors))
+        Ok((Tensor::from_vec(data, (images.len(), 3, h, w), &self.device)?, colors))
     }
 
     /// Cameras, depth and points for `images` in one pass (all frames attend to each other).
     pub fn predict(&self, images: &[image::DynamicImage]) -> Result<VggtPrediction> {
+        let first = images.first().context("VGGT needs at least one image")?;
+        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        self.predict_at(images, w, h)
+    }
+
+    /// Like [`Vggt::predict`], but more than `chunk_size` images are processed in chunks of
+    /// `chunk_size` that share `overlap` images with the previous chunk; each chunk is brought into
+    /// the first chunk's frame by the Sim(3) (Umeyama) that best maps the shared cameras' centres
+    /// and depth points onto the previous chunk's. `overlap` must be at least 1 and below `chunk_size`.
+    pub fn predict_chunked(&self, images: &[image::DynamicImage], chunk_size: usize, overlap: usize) -> Result<VggtPrediction> {
+        let first = images.first().context("VGGT needs at least one image")?;
+        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        if images.len() <= chunk_size {
+            return self.predict_at(images, w, h);
+        }
+        if overlap == 0 || overlap >= chunk_size {
+            bail!("VGGT chunks of {chunk_size} images need an overlap between 1 and {}, got {overlap}", chunk_size - 1);
+        }
+        let mut merged = self.predict_at(&images[..chunk_size], w, h)?;
+        let mut next = chunk_size - overlap;
+        while merged.frames.len() < images.len() {
+            let end = (next + chunk_size).min(images.len());
+            let mut chunk = self.predict_at(&images[next..end], w, h)?;
+            let shared = merged.frames.len() - next;
+            let sim = align_chunk(&merged.frames[next..], &chunk.frames[..shared], w)
+                .with_context(|| format!("cannot align VGGT chunk of images {next}..{end} to the previous one"))?;
+            for frame in chunk.frames.drain(..).skip(shared) {
+                merged.frames.push(apply_similarity(frame, &sim));
+            }
+            next = end.saturating_sub(overlap).max(next + 1);
+        }
+        Ok(merged)
+    }
+
+    fn predict_at(&self, images: &[image::DynamicImage], w: usize, h: usize) -> Result<VggtPrediction> {
         let start = Instant::now();
-        let (tensor, w, h, colors) = self.preprocess(images)?;
+        let (tensor, colors) = self.preprocess_at(images, w, h)?;
         let progress = indicatif::ProgressBar::new((self.config.depth + 3) as u64);
         progress.set_style(
             indicatif::ProgressStyle::with_template("vggt {bar:30} {pos}/{len} [{elapsed}<{eta}]")
@@ -302,6 +342,69 @@ impl Vggt {
         }
         Ok(prediction)
     }
+}
+
+/// Pixels sampled per shared frame for the chunk alignment (a regular grid, confident pixels only).
+const ALIGN_GRID: usize = 16;
+
+/// The Sim(3) taking `chunk`'s world onto `reference`'s, from the same images' camera centres and
+/// depth points (pixels on a grid whose depth confidence is at least the frame's median in both).
+fn align_chunk(reference: &[VggtFrame], chunk: &[VggtFrame], w: usize) -> Result<crate::geometry::umeyama::Similarity3> {
+    use nalgebra::Vector3;
+    let to_na = |v: Vec3| Vector3::new(v.x as f64, v.y as f64, v.z as f64);
+    let (mut src, mut dst) = (Vec::new(), Vec::new());
+    for (a, b) in reference.iter().zip(chunk) {
+        src.push(to_na(b.model_camera.centre()));
+        dst.push(to_na(a.model_camera.centre()));
+        let median = |f: &VggtFrame| {
+            let mut c = f.depth_confidence.clone();
+            let k = c.len() / 2;
+            *c.select_nth_unstable_by(k, f32::total_cmp).1
+        };
+        let (ma, mb) = (median(a), median(b));
+        let h = a.depth.len() / w;
+        for v in (h / (2 * ALIGN_GRID)..h).step_by((h / ALIGN_GRID).max(1)) {
+            for u in (w / (2 * ALIGN_GRID)..w).step_by((w / ALIGN_GRID).max(1)) {
+                let i = v * w + u;
+                let ok = |f: &VggtFrame, m: f32| f.depth_confidence[i] >= m && f.depth[i].is_finite() && f.depth[i] > 0.0;
+                if ok(a, ma) && ok(b, mb) {
+                    src.push(to_na(pose::unproject_pixel(&b.model_camera, u, v, b.depth[i])));
+                    dst.push(to_na(pose::unproject_pixel(&a.model_camera, u, v, a.depth[i])));
+                }
+            }
+        }
+    }
+    crate::geometry::umeyama::umeyama(&src, &dst, true)
+        .with_context(|| format!("degenerate correspondences ({} points from {} shared images)", src.len(), chunk.len()))
+}
+
+/// Moves a frame's camera, depth and points by the world similarity `x ↦ s·R·x + t`.
+fn apply_similarity(mut frame: VggtFrame, sim: &crate::geometry::umeyama::Similarity3) -> VggtFrame {
+    let r = sim.rotation;
+    let rot = glam::Mat3::from_cols_array(&[
+        r[(0, 0)] as f32,
+        r[(1, 0)] as f32,
+        r[(2, 0)] as f32,
+        r[(0, 1)] as f32,
+        r[(1, 1)] as f32,
+        r[(2, 1)] as f32,
+        r[(0, 2)] as f32,
+        r[(1, 2)] as f32,
+        r[(2, 2)] as f32,
+    ]);
+    let t = Vec3::new(sim.translation.x as f32, sim.translation.y as f32, sim.translation.z as f32);
+    let s = sim.scale as f32;
+    // Camera coordinates scale by s: p_cam' = R_c·Rᵀ·(x' − t) + s·t_c.
+    for cam in [&mut frame.camera, &mut frame.model_camera] {
+        let rc = cam.rotation * rot.transpose();
+        cam.translation = s * cam.translation - rc * t;
+        cam.rotation = rc;
+    }
+    frame.depth.iter_mut().for_each(|d| *d *= s);
+    for p in &mut frame.world_points {
+        *p = (s * (rot * Vec3::from_array(*p)) + t).to_array();
+    }
+    frame
 }
 
 fn output_to_prediction(

@@ -1,0 +1,79 @@
+//! `nvs eval-poses EST GT [--json F]`: pose accuracy of an estimated poses.json against a reference one.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Result, bail};
+use nalgebra::{Matrix3, Vector3};
+
+use crate::metrics::poses::{PoseSample, evaluate_poses, format_table};
+use crate::scene::poses_json::{PoseEntry, read_poses_json};
+
+#[derive(clap::Args, Debug)]
+pub struct EvalPosesArgs {
+    /// Estimated poses.json.
+    pub estimated: PathBuf,
+    /// Reference poses.json; every image in it is scored (missing estimates count as failures).
+    pub reference: PathBuf,
+    /// Also write the metrics as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn sample(entry: &PoseEntry) -> PoseSample {
+    let m = entry.camera_to_world;
+    let r_c2w = Matrix3::new(m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]);
+    let centre = Vector3::new(m[0][3], m[1][3], m[2][3]);
+    let rotation = r_c2w.transpose();
+    PoseSample { rotation, translation: -(rotation * centre), focal: (entry.fx + entry.fy) / 2.0, width: entry.width as f64 }
+}
+
+fn file_name(file: &str) -> &str {
+    Path::new(file).file_name().and_then(|n| n.to_str()).unwrap_or(file)
+}
+
+/// For each reference entry, the estimated entry of the same image: same `file`, else the same file name
+/// when that name is unique among the estimates (the two files may be relative to different folders).
+pub fn pair_entries<'a>(estimated: &'a [PoseEntry], reference: &[PoseEntry]) -> Vec<Option<&'a PoseEntry>> {
+    reference
+        .iter()
+        .map(|r| {
+            estimated.iter().find(|e| e.file == r.file).or_else(|| {
+                let name = file_name(&r.file);
+                let mut same = estimated.iter().filter(|e| file_name(&e.file) == name);
+                match (same.next(), same.next()) {
+                    (Some(e), None) => Some(e),
+                    _ => None,
+                }
+            })
+        })
+        .collect()
+}
+
+pub fn run(args: EvalPosesArgs) -> Result<()> {
+    let estimated = read_poses_json(&args.estimated)?;
+    let reference = read_poses_json(&args.reference)?;
+    if reference.len() < 2 {
+        bail!("{} holds {} pose(s); at least two are needed to score pairs", args.reference.display(), reference.len());
+    }
+    let matched = pair_entries(&estimated, &reference);
+    if matched.iter().all(|m| m.is_none()) {
+        bail!(
+            "no image of {} appears in {} (matched by file, then by file name)",
+            args.reference.display(),
+            args.estimated.display()
+        );
+    }
+    let est: Vec<Option<PoseSample>> = matched.iter().map(|m| m.map(sample)).collect();
+    let refs: Vec<PoseSample> = reference.iter().map(sample).collect();
+    let metrics = evaluate_poses(&est, &refs);
+    println!("{}", format_table(&metrics));
+    let missing: Vec<&str> =
+        reference.iter().zip(&matched).filter(|(_, m)| m.is_none()).map(|(r, _)| r.file.as_str()).collect();
+    if !missing.is_empty() {
+        println!("not registered: {}", missing.join(", "));
+    }
+    if let Some(path) = &args.json {
+        crate::io::atomic::write_json(path, &metrics)?;
+    }
+    Ok(())
+}

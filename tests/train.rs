@@ -1,0 +1,335 @@
+//! Training end to end on tiny synthetic scenes (lavapipe-sized): the loss falls, the run folder holds its
+//! files and the PLY round-trips, resuming equals training straight through, and pose refinement brings
+//! perturbed cameras back.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use glam::{Mat4, Vec3};
+use nvs::camera::Camera;
+use nvs::gpu::GpuContext;
+use nvs::metrics::eval::LpipsModels;
+use nvs::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
+use nvs::render::{Gaussians, gaussians::rgb_to_sh_dc};
+use nvs::scene::poses_json::{PoseEntry, write_poses_json};
+use nvs::scene::{LoadOptions, Scene, Split};
+use nvs::train::checkpoint::{Checkpoint, checkpoint_path};
+use nvs::train::config::TrainConfig;
+use nvs::train::pose::pose_error;
+use nvs::train::trainer::{Trainer, cameras_path, config_path, metrics_path, point_cloud_path, train_run};
+use rand::{RngExt, SeedableRng};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("nvs-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A colourful blob of `n` opaque Gaussians in the unit ball (SH degree 3, view-independent).
+fn object(n: usize, seed: u64) -> Gaussians {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut g = Gaussians {
+        sh_degree: 3,
+        ..Default::default()
+    };
+    while g.len() < n {
+        let p: [f32; 3] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        if p.iter().map(|v| v * v).sum::<f32>() > 1.0 {
+            continue;
+        }
+        g.means.push(p);
+        g.log_scales
+            .push(std::array::from_fn(|_| rng.random_range(0.06f32..0.16).ln()));
+        g.quats.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+        g.raw_opacities.push(rng.random_range(1.0..4.0));
+        let mut sh = vec![0.0; 48];
+        for c in 0..3 {
+            sh[c] = rgb_to_sh_dc(rng.random_range(0.0..1.0));
+        }
+        g.sh.extend(sh);
+    }
+    g
+}
+
+/// Cameras on a sphere of radius 4 looking at the origin (OpenCV axes).
+fn orbit_cameras(count: usize, size: u32) -> Vec<Camera> {
+    (0..count)
+        .map(|i| {
+            let a = i as f32 * 2.399_963; // golden angle
+            let y = 0.8 - 1.6 * (i as f32 + 0.5) / count as f32;
+            let r = (1.0 - y * y).sqrt();
+            let centre = Vec3::new(r * a.cos(), y, r * a.sin()) * 4.0;
+            // OpenCV axes: z towards the origin, x = z × up, y = z × x (down).
+            let z = (-centre).normalize();
+            let x = z.cross(Vec3::Y).normalize();
+            let y = z.cross(x);
+            let c2w = Mat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), centre.extend(1.0));
+            let f = size as f32 * 1.2;
+            Camera::from_camera_to_world(size, size, [f, f, size as f32 / 2.0, size as f32 / 2.0], c2w)
+        })
+        .collect()
+}
+
+/// Renders `truth` from `cameras` into `dir` (PNGs + poses.json, every 4th view a test view) and loads it.
+fn synthetic_scene(ctx: &GpuContext, dir: &Path, truth: &Gaussians, cameras: &[Camera]) -> Scene {
+    std::fs::create_dir_all(dir).unwrap();
+    let raster = Rasterizer::new(ctx).unwrap();
+    let gpu = GpuGaussians::upload(ctx, truth).unwrap();
+    let settings = RenderSettings {
+        background: [1.0; 3],
+        active_sh_degree: 0,
+    };
+    let mut entries = Vec::new();
+    for (i, cam) in cameras.iter().enumerate() {
+        let img = nvs::train::trainer::render_rgb8(ctx, &raster, &gpu, cam, &settings).unwrap();
+        let file = format!("view_{i:02}.png");
+        img.save(dir.join(&file)).unwrap();
+        let split = if i % 4 == 0 { Split::Test } else { Split::Train };
+        entries.push(PoseEntry {
+            split: Some(split),
+            ..PoseEntry::from_camera(file, cam)
+        });
+    }
+    write_poses_json(&dir.join("poses.json"), &entries).unwrap();
+    Scene::load(dir, &LoadOptions::default()).unwrap()
+}
+
+fn small_config(scene: &Path, steps: u64) -> TrainConfig {
+    let mut config = TrainConfig {
+        scene: scene.to_path_buf(),
+        steps,
+        max_gaussians: 600,
+        random_init_count: 400,
+        eval_every: 0,
+        checkpoint_every: 0,
+        sh_degree_interval: 40,
+        seed: 5,
+        ..Default::default()
+    };
+    config.mcmc.refine_every = 20;
+    config
+}
+
+fn random_init(scene: &Scene, config: &TrainConfig) -> Gaussians {
+    let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
+    nvs::train::init::random_in_camera_bounds(&cams, config.random_init_count as usize, &mut rng)
+}
+
+#[test]
+fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
+    let ctx = GpuContext::new().unwrap();
+    let dir = temp_dir("e2e");
+    let scene = synthetic_scene(&ctx, &dir.join("scene"), &object(300, 1), &orbit_cameras(16, 40));
+    let config = small_config(&scene.root, 240);
+    let run = dir.join("run");
+    // The loss of the first steps, for comparison.
+    let mut first = Trainer::new(&ctx, config.clone(), &scene, &random_init(&scene, &config), None).unwrap();
+    let mut early = Vec::new();
+    for _ in 0..12 {
+        first.step(true).unwrap();
+        early.push(first.last_loss().unwrap());
+    }
+    drop(first);
+    let never = AtomicBool::new(false);
+    let outcome = train_run(
+        &ctx,
+        &config,
+        &scene,
+        &run,
+        false,
+        || Ok(random_init(&scene, &config)),
+        &never,
+        None,
+        &LpipsModels::none("not needed in tests"),
+    )
+    .unwrap();
+    let early_mean = early.iter().sum::<f32>() / early.len() as f32;
+    let final_loss = outcome.final_loss.unwrap();
+    assert!(final_loss < 0.6 * early_mean, "loss {early_mean} → {final_loss}");
+    assert_eq!(outcome.steps, 240);
+    assert!(!outcome.interrupted);
+    // MCMC grew the count towards the cap.
+    assert!(
+        outcome.gaussians > 400 && outcome.gaussians <= 600,
+        "{} Gaussians",
+        outcome.gaussians
+    );
+    let report = outcome.report.unwrap();
+    assert_eq!(report.views, 4);
+    assert!(report.psnr > 17.0, "test PSNR {}", report.psnr);
+
+    // The run folder.
+    for path in [
+        config_path(&run),
+        cameras_path(&run),
+        point_cloud_path(&run),
+        metrics_path(&run),
+        checkpoint_path(&run),
+    ] {
+        assert!(path.is_file(), "{} is missing", path.display());
+    }
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(metrics_path(&run)).unwrap()).unwrap();
+    for key in [
+        "psnr",
+        "ssim",
+        "lpips_alex",
+        "lpips_vgg",
+        "views",
+        "steps",
+        "gaussians",
+        "train_seconds",
+    ] {
+        assert!(metrics.get(key).is_some(), "metrics.json lacks {key}");
+    }
+    assert!(metrics["lpips_alex"].is_null() && metrics["steps"] == 240);
+    let saved: TrainConfig =
+        serde_json::from_str(&std::fs::read_to_string(config_path(&run)).unwrap()).unwrap();
+    assert_eq!(saved, config);
+    let cams = nvs::scene::poses_json::read_poses_json(&cameras_path(&run)).unwrap();
+    assert_eq!(cams.len(), 16);
+    // PLY round trip: the file holds exactly the checkpoint's parameters.
+    let ply = nvs::io::ply::read_gaussians(&point_cloud_path(&run)).unwrap();
+    let ck = Checkpoint::load(&checkpoint_path(&run)).unwrap();
+    let from_ck = nvs::train::params::groups_to_gaussians(3, &ck.params);
+    assert_eq!(ply, from_ck);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn resume_continues_like_a_straight_run() {
+    let ctx = GpuContext::new().unwrap();
+    let dir = temp_dir("resume");
+    let scene = synthetic_scene(&ctx, &dir.join("scene"), &object(200, 2), &orbit_cameras(8, 32));
+    let mut config = small_config(&scene.root, 60);
+    config.pose_opt = true;
+    let lpips = LpipsModels::none("not needed in tests");
+    let never = AtomicBool::new(false);
+    let init = || Ok(random_init(&scene, &config));
+    let straight = dir.join("straight");
+    train_run(
+        &ctx, &config, &scene, &straight, false, init, &never, None, &lpips,
+    )
+    .unwrap();
+    let split = dir.join("split");
+    let part = train_run(
+        &ctx,
+        &config,
+        &scene,
+        &split,
+        false,
+        init,
+        &never,
+        Some(30),
+        &lpips,
+    )
+    .unwrap();
+    assert!(part.interrupted && part.steps == 30 && part.report.is_none());
+    let rest = train_run(&ctx, &config, &scene, &split, true, init, &never, None, &lpips).unwrap();
+    assert_eq!(rest.steps, 60);
+    let a = Checkpoint::load(&checkpoint_path(&straight)).unwrap();
+    let b = Checkpoint::load(&checkpoint_path(&split)).unwrap();
+    assert_eq!((a.step, a.count), (b.step, b.count));
+    // GPU float atomics add in any order, so equal within float tolerance, not bit for bit.
+    for gi in 0..5 {
+        let worst = a.params[gi]
+            .iter()
+            .zip(&b.params[gi])
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-3, "group {gi} differs by {worst}");
+        let worst_m = a.exp_avg[gi]
+            .iter()
+            .zip(&b.exp_avg[gi])
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        let scale = a.exp_avg[gi].iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        assert!(
+            worst_m <= 1e-2 * scale + 1e-9,
+            "exp_avg of group {gi} differs by {worst_m} (scale {scale})"
+        );
+    }
+    for (ra, rb) in a.poses.residuals.iter().zip(&b.poses.residuals) {
+        for (x, y) in ra.iter().zip(rb) {
+            assert!((x - y).abs() < 1e-4, "pose residuals {x} vs {y}");
+        }
+    }
+    assert_eq!(a.poses.steps, b.poses.steps);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn pose_refinement_recovers_perturbed_cameras() {
+    let ctx = GpuContext::new().unwrap();
+    let dir = temp_dir("pose");
+    let truth = object(400, 3);
+    let cameras = orbit_cameras(5, 48);
+    let scene = synthetic_scene(&ctx, &dir.join("scene"), &truth, &cameras);
+    // Perturb the training cameras: 2° about a random axis and 2 % of the extent (radius 4).
+    let mut noisy = scene.clone();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    for view in noisy.views.iter_mut().filter(|v| v.split == Split::Train) {
+        let axis = Vec3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        )
+        .normalize();
+        let shift = Vec3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        )
+        .normalize()
+            * 0.08;
+        let c2w = view.camera.camera_to_world()
+            * Mat4::from_translation(shift)
+            * Mat4::from_axis_angle(axis, 2f32.to_radians());
+        view.camera = Camera::from_camera_to_world(
+            view.camera.width,
+            view.camera.height,
+            [view.camera.fx, view.camera.fy, view.camera.cx, view.camera.cy],
+            c2w,
+        );
+    }
+    // Gaussians frozen (every Gaussian learning rate 0, no noise, no regularisers, no refinement).
+    let mut config = small_config(&scene.root, 600);
+    config.pose_opt = true;
+    config.lr.position_init = 1e-30;
+    config.lr.position_final = 1e-30;
+    config.lr.sh_dc = 0.0;
+    config.lr.sh_rest = 0.0;
+    config.lr.opacity = 0.0;
+    config.lr.scale = 0.0;
+    config.lr.rotation = 0.0;
+    config.mcmc.noise_lr = 0.0;
+    config.mcmc.opacity_reg = 0.0;
+    config.mcmc.scale_reg = 0.0;
+    config.mcmc.refine_every = 1_000_000;
+    config.lr.pose_init = 2e-3;
+    config.lr.pose_final = 2e-4;
+    let mut trainer = Trainer::new(&ctx, config, &noisy, &truth, None).unwrap();
+    let truth_cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+    let errors = |t: &Trainer| -> (f64, f64) {
+        let errs: Vec<(f64, f64)> = (0..truth_cams.len())
+            .map(|i| pose_error(&t.train_camera(i), &truth_cams[i]))
+            .collect();
+        let n = errs.len() as f64;
+        (
+            errs.iter().map(|e| e.0).sum::<f64>() / n,
+            errs.iter().map(|e| e.1).sum::<f64>() / n,
+        )
+    };
+    let (angle0, dist0) = errors(&trainer);
+    assert!((angle0 - 2.0).abs() < 0.2, "initial rotation error {angle0}°");
+    for _ in 0..600 {
+        trainer.step(false).unwrap();
+    }
+    let (angle1, dist1) = errors(&trainer);
+    eprintln!("pose refinement: rotation {angle0:.3}° → {angle1:.3}°, centre {dist0:.4} → {dist1:.4}");
+    assert!(angle1 < 0.25 * angle0, "rotation error {angle0}° → {angle1}°");
+    assert!(dist1 < 0.25 * dist0, "centre error {dist0} → {dist1}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
