@@ -1,12 +1,17 @@
 // One pass of a stable least-significant-digit radix sort of (u32 key, u32 value) pairs, 4 bits per pass
-// (driver: src/render/sort.rs). Blocks of 1024 pairs, one per 256-invocation workgroup (4 per invocation).
-// `count_digits` writes each block's digit histogram digit-major, `histogram[digit · num_blocks + block]`,
-// so one exclusive scan of the whole histogram gives every (digit, block) its first output slot.
-// `scatter` ranks each pair stably inside its block and writes it to that slot plus its rank.
-// Shared memory only (the workgroup scan is prepended), so any adapter runs it.
+// (driver: src/render/sort.rs). Blocks of 4096 pairs, one per 256-invocation workgroup, 16 consecutive
+// pairs per invocation. `count_digits` writes each block's digit histogram digit-major,
+// `histogram[digit · num_blocks + block]`, so one exclusive scan of the whole histogram gives every
+// (digit, block) its first output slot; `scatter` ranks each pair stably inside its block and writes it
+// to that slot plus its rank. Shared memory only, no subgroup operations, so any adapter runs it.
+//
+// On a CPU adapter (lavapipe) every shared or global access costs a per-lane loop, while register
+// arithmetic is vectorised, so each invocation keeps its 16 digit counters in registers, packed as 16-bit
+// fields (digits 2w and 2w + 1 in word w) of two vec4<u32>. A field never overflows: a block has 4096 pairs.
 
-const PER_THREAD: u32 = 4u;
-const BLOCK: u32 = 1024u;
+const WG: u32 = 256u;
+const PER_THREAD: u32 = 16u;
+const BLOCK: u32 = 4096u;
 const BINS: u32 = 16u;
 
 struct SortParams {
@@ -17,11 +22,37 @@ struct SortParams {
     num_blocks: u32,
 }
 
+// Packed counters of digits 0..7 (`low`) and 8..15 (`high`).
+struct Packed {
+    low: vec4<u32>,
+    high: vec4<u32>,
+}
+
+fn packed_increment(counts: Packed, digit: u32) -> Packed {
+    let word = vec4<u32>(digit >> 1u);
+    let one = vec4<u32>(1u << (16u * (digit & 1u)));
+    let zero = vec4<u32>(0u);
+    return Packed(
+        counts.low + select(zero, one, word == vec4<u32>(0u, 1u, 2u, 3u)),
+        counts.high + select(zero, one, word == vec4<u32>(4u, 5u, 6u, 7u)),
+    );
+}
+
+fn pick(v: vec4<u32>, i: u32) -> u32 {
+    return select(select(v.x, v.y, i == 1u), select(v.z, v.w, i == 3u), i >= 2u);
+}
+
+fn packed_field(counts: Packed, digit: u32) -> u32 {
+    let word = digit >> 1u;
+    let w = pick(select(counts.low, counts.high, word >= 4u), word & 3u);
+    return (w >> (16u * (digit & 1u))) & 0xFFFFu;
+}
+
 @group(0) @binding(0) var<storage, read> count_keys: array<u32>;
 @group(0) @binding(1) var<storage, read_write> histogram: array<u32>;
 @group(0) @binding(2) var<uniform> count_params: SortParams;
 
-var<workgroup> block_histogram: array<atomic<u32>, 16>;
+var<workgroup> block_counts: array<atomic<u32>, 8>;
 
 @compute @workgroup_size(256)
 fn count_digits(
@@ -29,25 +60,36 @@ fn count_digits(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) t: u32,
 ) {
+    let params = count_params;
     let block = wid.x + wid.y * nwg.x;
-    if block >= count_params.num_blocks {
+    if block >= params.num_blocks {
         return;
     }
-    if t < BINS {
-        atomicStore(&block_histogram[t], 0u);
+    if t < 8u {
+        atomicStore(&block_counts[t], 0u);
     }
-    workgroupBarrier();
-    // Order does not matter for counting: stride by the workgroup size so neighbours read neighbours.
+    var counts = Packed(vec4<u32>(0u), vec4<u32>(0u));
+    // Order does not matter for counting: stride by the workgroup size.
     for (var j = 0u; j < PER_THREAD; j++) {
-        let i = block * BLOCK + j * SCAN_WG + t;
-        if i < count_params.count {
-            let digit = (count_keys[i] >> count_params.shift) & count_params.mask;
-            atomicAdd(&block_histogram[digit], 1u);
+        let i = block * BLOCK + j * WG + t;
+        if i < params.count {
+            counts = packed_increment(counts, (count_keys[i] >> params.shift) & params.mask);
         }
     }
     workgroupBarrier();
+    // Packed adds are exact: no field of the block total exceeds 4096.
+    atomicAdd(&block_counts[0], counts.low.x);
+    atomicAdd(&block_counts[1], counts.low.y);
+    atomicAdd(&block_counts[2], counts.low.z);
+    atomicAdd(&block_counts[3], counts.low.w);
+    atomicAdd(&block_counts[4], counts.high.x);
+    atomicAdd(&block_counts[5], counts.high.y);
+    atomicAdd(&block_counts[6], counts.high.z);
+    atomicAdd(&block_counts[7], counts.high.w);
+    workgroupBarrier();
     if t < BINS {
-        histogram[t * count_params.num_blocks + block] = atomicLoad(&block_histogram[t]);
+        let word = atomicLoad(&block_counts[t >> 1u]);
+        histogram[t * params.num_blocks + block] = (word >> (16u * (t & 1u))) & 0xFFFFu;
     }
 }
 
@@ -56,15 +98,15 @@ fn count_digits(
 @group(0) @binding(2) var<storage, read> digit_offsets: array<u32>;
 @group(0) @binding(3) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(4) var<storage, read_write> values_out: array<u32>;
-@group(0) @binding(5) var<uniform> params: SortParams;
+@group(0) @binding(5) var<uniform> scatter_params: SortParams;
 
-// Per (digit, invocation) counts, digit-major: after the scan, entry [d][t] is the block-local output
-// slot of invocation t's first pair with digit d.
-var<workgroup> digit_counts: array<u32, 4096>;
-// The block's keys and values, staged so that global reads are contiguous across invocations while each
-// invocation still owns 4 consecutive pairs (which is what makes the ranking stable).
-var<workgroup> staged_keys: array<u32, 1024>;
-var<workgroup> staged_values: array<u32, 1024>;
+// Per invocation packed counts, then (scanned in place) the packed count of the same digits among
+// all earlier invocations of the block.
+var<workgroup> invocation_counts: array<Packed, 256>;
+// Totals of the 16 runs of 16 invocations, then their exclusive scan.
+var<workgroup> run_counts: array<Packed, 16>;
+// First output slot of each digit of this block.
+var<workgroup> digit_base: array<u32, 16>;
 
 @compute @workgroup_size(256)
 fn scatter(
@@ -72,62 +114,59 @@ fn scatter(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) t: u32,
 ) {
+    let params = scatter_params;
     let block = wid.x + wid.y * nwg.x;
     if block >= params.num_blocks {
         return;
     }
-    let block_start = block * BLOCK;
+    if t < BINS {
+        digit_base[t] = digit_offsets[t * params.num_blocks + block];
+    }
+    let base = block * BLOCK + t * PER_THREAD;
+    var counts = Packed(vec4<u32>(0u), vec4<u32>(0u));
     for (var j = 0u; j < PER_THREAD; j++) {
-        let local = j * SCAN_WG + t;
-        let i = block_start + local;
+        let i = base + j;
         if i < params.count {
-            staged_keys[local] = keys_in[i];
-            staged_values[local] = values_in[i];
+            counts = packed_increment(counts, (keys_in[i] >> params.shift) & params.mask);
         }
     }
-    for (var d = 0u; d < BINS; d++) {
-        digit_counts[d * SCAN_WG + t] = 0u;
-    }
+    invocation_counts[t] = counts;
     workgroupBarrier();
 
-    var digits: array<u32, 4>;
-    var ranks: array<u32, 4>;
-    for (var j = 0u; j < PER_THREAD; j++) {
-        let local = t * PER_THREAD + j;
-        if block_start + local < params.count {
-            let digit = (staged_keys[local] >> params.shift) & params.mask;
-            let slot = digit * SCAN_WG + t;
-            digits[j] = digit;
-            ranks[j] = digit_counts[slot];
-            digit_counts[slot] = ranks[j] + 1u;
+    // Exclusive scan over invocations: 16 runs of 16 serially, then the 16 run totals.
+    if t < 16u {
+        var running = Packed(vec4<u32>(0u), vec4<u32>(0u));
+        for (var k = 0u; k < 16u; k++) {
+            let c = invocation_counts[t * 16u + k];
+            invocation_counts[t * 16u + k] = running;
+            running = Packed(running.low + c.low, running.high + c.high);
+        }
+        run_counts[t] = running;
+    }
+    workgroupBarrier();
+    if t == 0u {
+        var running = Packed(vec4<u32>(0u), vec4<u32>(0u));
+        for (var k = 0u; k < 16u; k++) {
+            let c = run_counts[k];
+            run_counts[k] = running;
+            running = Packed(running.low + c.low, running.high + c.high);
         }
     }
     workgroupBarrier();
 
-    // Exclusive scan of the 4096 counts in their digit-major order: 16 consecutive entries per invocation.
-    let run_start = t * BINS;
-    var run: array<u32, 16>;
-    var run_sum = 0u;
-    for (var k = 0u; k < BINS; k++) {
-        run[k] = digit_counts[run_start + k];
-        run_sum += run[k];
-    }
-    // Every invocation has read its run before the scan's first barrier; writes come after it.
-    var running = workgroup_exclusive_scan(t, run_sum).exclusive;
-    for (var k = 0u; k < BINS; k++) {
-        digit_counts[run_start + k] = running;
-        running += run[k];
-    }
-    workgroupBarrier();
-
+    let before = invocation_counts[t];
+    let run_before = run_counts[t / 16u];
+    // Per digit: pairs of this block with that digit before this invocation's next one.
+    var seen = Packed(before.low + run_before.low, before.high + run_before.high);
     for (var j = 0u; j < PER_THREAD; j++) {
-        let local = t * PER_THREAD + j;
-        if block_start + local < params.count {
-            let digit = digits[j];
-            let within_digit = digit_counts[digit * SCAN_WG + t] - digit_counts[digit * SCAN_WG] + ranks[j];
-            let dest = digit_offsets[digit * params.num_blocks + block] + within_digit;
-            keys_out[dest] = staged_keys[local];
-            values_out[dest] = staged_values[local];
+        let i = base + j;
+        if i < params.count {
+            let key = keys_in[i];
+            let digit = (key >> params.shift) & params.mask;
+            let dest = digit_base[digit] + packed_field(seen, digit);
+            keys_out[dest] = key;
+            values_out[dest] = values_in[i];
+            seen = packed_increment(seen, digit);
         }
     }
 }

@@ -84,7 +84,11 @@ fn ssim_and_psnr_reproduce_the_3dgs_fixture() {
         );
         let mse = nvs::metrics::image::mse(&a, &b);
         assert!((mse - scalar(&t, &format!("pair{pair}.mse_f64"))).abs() < 1e-12);
-        println!("pair {pair}: SSIM {s:.9} (fixture {s_ref:.9}), PSNR {p:.6} (fixture {p_ref:.6})");
+        println!(
+            "pair {pair}: SSIM {s:.9} (fixture {s_ref:.9}, |diff| {:.1e}), PSNR {p:.6} (|diff| {:.1e})",
+            (s - s_ref).abs(),
+            (p - p_ref).abs()
+        );
     }
     // The whole map, for pair 0 (the fixture keeps only this one).
     let a = chw_to_image(&t["pair0.img1"]);
@@ -150,7 +154,10 @@ fn lpips_alex_reproduces_the_lpips_package() {
         let want = t[&format!("{group}.dist")].to_vec1::<f32>().unwrap();
         for (g, w) in dist.iter().zip(&want) {
             assert!((g - *w as f64).abs() < 1e-5, "{group}: LPIPS {g} vs fixture {w}");
-            println!("{group}: LPIPS {g:.7} (fixture {w:.7})");
+            println!(
+                "{group}: LPIPS {g:.7} (fixture {w:.7}, |diff| {:.1e})",
+                (g - *w as f64).abs()
+            );
         }
         // The image path maps [0, 1] to [−1, 1] (normalize=True).
         let n = in0.dims()[0];
@@ -255,6 +262,72 @@ fn evaluation_report_with_and_without_lpips() {
     );
     assert!(err.contains("extra.png"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// VGG16 with random weights (torchvision names): checks the trunk's layout (pools between the five
+/// stages, 64/128/256/512/512 channels) and the distance's basic properties. No VGG reference numbers
+/// exist in the fixtures, so its values are not compared with PyTorch here.
+#[test]
+fn lpips_vgg_layout_with_random_weights() {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let convs = [
+        (0, 3, 64),
+        (2, 64, 64),
+        (5, 64, 128),
+        (7, 128, 128),
+        (10, 128, 256),
+        (12, 256, 256),
+        (14, 256, 256),
+        (17, 256, 512),
+        (19, 512, 512),
+        (21, 512, 512),
+        (24, 512, 512),
+        (26, 512, 512),
+        (28, 512, 512),
+    ];
+    let mut tensors = HashMap::new();
+    for (index, cin, cout) in convs {
+        let bound = (6.0 / (cin as f32 * 9.0)).sqrt();
+        let w: Vec<f32> = (0..cout * cin * 9)
+            .map(|_| rng.random_range(-bound..bound))
+            .collect();
+        let b: Vec<f32> = (0..cout).map(|_| rng.random_range(-0.01..0.01)).collect();
+        tensors.insert(
+            format!("features.{index}.weight"),
+            Tensor::from_vec(w, (cout, cin, 3, 3), &Device::Cpu).unwrap(),
+        );
+        tensors.insert(
+            format!("features.{index}.bias"),
+            Tensor::from_vec(b, cout, &Device::Cpu).unwrap(),
+        );
+    }
+    let path = scratch("vgg").join("vgg_random.safetensors");
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    let vgg = Lpips::load(LpipsNet::Vgg, Some(&path)).unwrap();
+    let a = Rgb32FImage::from_fn(48, 32, |x, y| {
+        image::Rgb([x as f32 / 48.0, y as f32 / 32.0, ((x * y) % 5) as f32 / 5.0])
+    });
+    let b = Rgb32FImage::from_fn(48, 32, |x, y| image::Rgb([y as f32 / 32.0, x as f32 / 48.0, 0.3]));
+    let feats = vgg
+        .features(&nvs::metrics::lpips::image_to_tensor(&a, &Device::Cpu).unwrap())
+        .unwrap();
+    let shapes: Vec<Vec<usize>> = feats.iter().map(|f| f.dims().to_vec()).collect();
+    assert_eq!(
+        shapes,
+        [
+            vec![1, 64, 32, 48],
+            vec![1, 128, 16, 24],
+            vec![1, 256, 8, 12],
+            vec![1, 512, 4, 6],
+            vec![1, 512, 2, 3]
+        ]
+    );
+    assert_eq!(vgg.distance(&a, &a).unwrap(), 0.0);
+    let ab = vgg.distance(&a, &b).unwrap();
+    let ba = vgg.distance(&b, &a).unwrap();
+    assert!(ab > 0.0 && (ab - ba).abs() < 1e-6 * ab, "{ab} vs {ba}");
+    std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
 }
 
 fn sample_gaussians(n: usize, sh_degree: u32) -> Gaussians {

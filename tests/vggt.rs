@@ -245,3 +245,26 @@ fn vggt_predict_matches_forward_and_scales_cameras() {
     assert!((px.x - u).abs() < 1e-2 && (px.y - v).abs() < 1e-2, "{px} vs ({u}, {v})");
     assert_eq!(cloud.colors[0], frame0.colors[i]);
 }
+
+#[test]
+fn vggt_predict_chunked_merges_overlapping_chunks() {
+    let model = tiny(VggtDtype::F32);
+    let images: Vec<_> = (0..4).map(|i| test_image(98, 70, i as f32)).collect();
+    // A chunk as large as the set is one pass.
+    let whole = model.predict(&images).unwrap();
+    let one_pass = model.predict_chunked(&images, 4, 1).unwrap();
+    assert_eq!(whole.frames[3].pose_encoding, one_pass.frames[3].pose_encoding);
+    // Chunks [0,3) and [1,4): the first three frames come from the first pass unchanged; the fourth
+    // is brought into the first pass's frame.
+    let chunked = model.predict_chunked(&images, 3, 2).unwrap();
+    let first = model.predict(&images[..3]).unwrap();
+    assert_eq!(chunked.frames.len(), 4);
+    for f in 0..3 {
+        assert_eq!(chunked.frames[f].pose_encoding, first.frames[f].pose_encoding);
+        assert_eq!(chunked.frames[f].depth, first.frames[f].depth);
+    }
+    let last = &chunked.frames[3];
+    assert!(last.depth.iter().all(|d| d.is_finite()));
+    assert!(model.predict_chunked(&images, 3, 3).is_err());
+    assert!(model.predict_chunked(&images, 3, 0).is_err());
+}

@@ -7,8 +7,8 @@ fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics,
     let intrinsics = SharedIntrinsics { focal: 300.0, cx: 160.0, cy: 120.0, width: 320, height: 240 };
     let poses: Vec<Pose> = (0..cameras)
         .map(|k| {
-            let a = 0.08 * k as f64;
-            let centre = Vector3::new(4.0 * a.sin(), 0.1 * k as f64, -4.0 * a.cos());
+            let a = 0.15 * k as f64;
+            let centre = Vector3::new(4.0 * a.sin(), 0.8 * (k % 3) as f64 - 0.8, -4.0 * a.cos());
             let z = (-centre).normalize();
             let x = Vector3::y().cross(&z).normalize();
             let y = z.cross(&x);
@@ -64,8 +64,9 @@ fn loss_gradient_matches_finite_differences() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let (mut poses, intrinsics, matches) = scene(&mut rng, 4);
     for p in poses.iter_mut().skip(1) {
-        p.rotation = exp_so3(&Vector3::new(0.01, -0.02, 0.015)) * p.rotation;
-        p.translation += Vector3::new(0.05, -0.03, 0.02);
+        let omega = Vector3::new(rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03));
+        p.rotation = exp_so3(&omega) * p.rotation;
+        p.translation += Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), 0.05);
     }
     let refs: Vec<&PairMatches> = matches.iter().collect();
     let weights: Vec<Vec<f64>> = matches.iter().map(|m| (0..m.points_i.len()).map(|k| 0.5 + (k % 3) as f64 * 0.25).collect()).collect();
@@ -148,6 +149,7 @@ fn alignment_reduces_epipolar_error_of_perturbed_cameras() {
             .map(|k| rotation_angle(&(p[k].rotation * p[0].rotation.transpose()), &(truth[k].rotation * truth[0].rotation.transpose())))
             .sum::<f64>()
     };
+    eprintln!("{} {} {} {:?}", rel_error(&result.poses), rel_error(&poses), result.base_learning_rate, result.intrinsics);
     assert!(rel_error(&result.poses) < rel_error(&poses));
     // No pair under the rotation limit: nothing to do.
     assert!(global_alignment(&poses, start, &matches, &AlignOptions { max_pair_rotation_deg: 0.0, ..Default::default() }).is_none());

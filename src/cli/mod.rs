@@ -3,8 +3,11 @@
 //! are listed.
 
 mod bench;
+mod eval;
 mod eval_poses;
 mod poses;
+mod render;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -27,6 +30,12 @@ pub enum Command {
     Poses(poses::PosesArgs),
     /// Pose accuracy of an estimated poses.json against a reference: RRA/RTA@5/15, AUC@30, centre error.
     EvalPoses(eval_poses::EvalPosesArgs),
+    /// Trains 3D Gaussians (3DGS-MCMC, pose refinement) on a scene into a run folder.
+    Train(train::TrainArgs),
+    /// Renders a run (or a 3DGS PLY) from its test cameras, an orbit, or a poses.json, to PNGs.
+    Render(render::RenderArgs),
+    /// PSNR, SSIM, LPIPS of a run's test views (rewrites metrics.json), or of --renders against --gt.
+    Eval(eval::EvalArgs),
 }
 
 /// Parses the command line, runs the subcommand and returns the process exit code. Errors are printed
@@ -38,6 +47,9 @@ pub fn main() -> i32 {
         Command::Bench(args) => bench::run(args),
         Command::Poses(args) => poses::run(args),
         Command::EvalPoses(args) => eval_poses::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Render(args) => render::run(args),
+        Command::Eval(args) => eval::run(args),
     };
     match result {
         Ok(()) => 0,

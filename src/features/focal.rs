@@ -54,3 +54,72 @@ pub fn focal_from_exif(path: &Path, width: u32, height: u32) -> Option<f64> {
     let focal = focal_mm * pixels_per_mm * width as f64 / sensor_width_px;
     (focal.is_finite() && focal > 0.0).then_some(focal)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A JPEG with an EXIF block holding `fields`, built with kamadak-exif's writer.
+    fn jpeg_with_exif(path: &Path, fields: &[exif::Field]) {
+        let mut jpeg = Vec::new();
+        image::DynamicImage::new_rgb8(64, 48)
+            .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)
+            .unwrap();
+        let mut writer = exif::experimental::Writer::new();
+        for f in fields {
+            writer.push_field(f);
+        }
+        let mut tiff = std::io::Cursor::new(Vec::new());
+        writer.write(&mut tiff, false).unwrap();
+        let tiff = tiff.into_inner();
+        // SOI, then an APP1 "Exif" segment, then the rest of the JPEG.
+        let mut out = vec![0xff, 0xd8, 0xff, 0xe1];
+        out.extend_from_slice(&((tiff.len() + 8) as u16).to_be_bytes());
+        out.extend_from_slice(b"Exif\0\0");
+        out.extend_from_slice(&tiff);
+        out.extend_from_slice(&jpeg[2..]);
+        std::fs::write(path, out).unwrap();
+    }
+
+    fn field(tag: exif::Tag, value: exif::Value) -> exif::Field {
+        exif::Field { tag, ifd_num: exif::In::PRIMARY, value }
+    }
+
+    #[test]
+    fn focal_from_35mm_equivalent_and_from_the_focal_plane() {
+        let dir = std::env::temp_dir().join(format!("nvs-focal-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = dir.join("f35.jpg");
+        jpeg_with_exif(&a, &[field(exif::Tag::FocalLengthIn35mmFilm, exif::Value::Short(vec![36]))]);
+        // 36 mm equivalent on a 3:2 image: the focal length equals the width.
+        let f = focal_from_exif(&a, 600, 400).unwrap();
+        assert!((f - 600.0).abs() < 1e-6, "{f}");
+
+        let b = dir.join("plane.jpg");
+        jpeg_with_exif(&b, &[
+            field(exif::Tag::FocalLength, exif::Value::Rational(vec![exif::Rational { num: 5, denom: 1 }])),
+            field(exif::Tag::FocalPlaneXResolution, exif::Value::Rational(vec![exif::Rational { num: 200, denom: 1 }])),
+            field(exif::Tag::FocalPlaneResolutionUnit, exif::Value::Short(vec![4])),
+            field(exif::Tag::PixelXDimension, exif::Value::Long(vec![4000])),
+        ]);
+        // 5 mm × 200 px/mm = 1000 px on the 4000 px sensor image, so 250 px at 1000 px wide.
+        let f = focal_from_exif(&b, 1000, 750).unwrap();
+        assert!((f - 250.0).abs() < 1e-6, "{f}");
+
+        // No EXIF, missing file, not an image: None.
+        let c = dir.join("plain.png");
+        image::DynamicImage::new_rgb8(8, 8).save(&c).unwrap();
+        assert!(focal_from_exif(&c, 8, 8).is_none());
+        assert!(focal_from_exif(&dir.join("missing.jpg"), 8, 8).is_none());
+        let d = dir.join("garbage.jpg");
+        std::fs::write(&d, b"not a jpeg").unwrap();
+        assert!(focal_from_exif(&d, 8, 8).is_none());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn default_prior_is_colmaps() {
+        assert_eq!(default_focal_prior(400, 300), 480.0);
+        assert_eq!(default_focal_prior(378, 504), 1.2 * 504.0);
+    }
+}

@@ -38,7 +38,8 @@ struct RowBest {
 }
 
 /// Scans `queries` against all of `train`: per query the two nearest distances, and per train descriptor
-/// the nearest query (`(distance, query index)`, merged into `column_best`).
+/// the nearest query (`(distance, query index)`, merged into `column_best`). Four queries at a time, so each
+/// train descriptor is loaded and its column minimum updated once per four distances.
 #[inline(always)]
 fn scan_rows(
     queries: &[[u64; 4]],
@@ -47,8 +48,46 @@ fn scan_rows(
     rows: &mut Vec<RowBest>,
     column_best: &mut [(u32, u32)],
 ) {
-    for (qi, q) in queries.iter().enumerate() {
-        let query_index = (first_query + qi) as u32;
+    let mut blocks = queries.chunks_exact(4);
+    let mut block_start = first_query;
+    for block in &mut blocks {
+        let q = [block[0], block[1], block[2], block[3]];
+        let mut best = [u32::MAX; 4];
+        let mut second = [u32::MAX; 4];
+        let mut best_index = [0u32; 4];
+        for (ti, t) in train.iter().enumerate() {
+            let d = [hamming(&q[0], t), hamming(&q[1], t), hamming(&q[2], t), hamming(&q[3], t)];
+            for k in 0..4 {
+                if d[k] < second[k] {
+                    if d[k] < best[k] {
+                        second[k] = best[k];
+                        best[k] = d[k];
+                        best_index[k] = ti as u32;
+                    } else {
+                        second[k] = d[k];
+                    }
+                }
+            }
+            // Column minimum over the block; on ties the lower query index wins.
+            let (mut dmin, mut kmin) = (d[0], 0);
+            for (k, &dk) in d.iter().enumerate().skip(1) {
+                if dk < dmin {
+                    dmin = dk;
+                    kmin = k;
+                }
+            }
+            let col = &mut column_best[ti];
+            if dmin < col.0 {
+                *col = (dmin, (block_start + kmin) as u32);
+            }
+        }
+        for k in 0..4 {
+            rows.push(RowBest { best: best[k], best_index: best_index[k], second: second[k] });
+        }
+        block_start += 4;
+    }
+    for (qi, q) in blocks.remainder().iter().enumerate() {
+        let query_index = (block_start + qi) as u32;
         let (mut best, mut second, mut best_index) = (u32::MAX, u32::MAX, 0u32);
         for (ti, t) in train.iter().enumerate() {
             let d = hamming(q, t);
@@ -146,4 +185,102 @@ pub fn match_descriptors(a: &[[u64; 4]], b: &[[u64; 4]], params: &MatchParams) -
         matches.push((qi as u32, row.best_index));
     }
     matches
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::orb::tests::Lcg;
+
+    fn random_descriptors(n: usize, seed: u64) -> Vec<[u64; 4]> {
+        let mut rng = Lcg(seed);
+        let mut word = move || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
+        (0..n).map(|_| [word(), word(), word(), word()]).collect()
+    }
+
+    fn flip(d: &[u64; 4], bits: &[usize]) -> [u64; 4] {
+        let mut out = *d;
+        for &b in bits {
+            out[b / 64] ^= 1u64 << (b % 64);
+        }
+        out
+    }
+
+    /// Straightforward O(n²) reference of the same rules.
+    fn reference(a: &[[u64; 4]], b: &[[u64; 4]], p: &MatchParams) -> Vec<(u32, u32)> {
+        let mut out = Vec::new();
+        for (i, da) in a.iter().enumerate() {
+            let mut dists: Vec<(u32, usize)> = b.iter().enumerate().map(|(j, db)| (hamming(da, db), j)).collect();
+            dists.sort();
+            let (best, j) = dists[0];
+            let second = dists.get(1).map_or(u32::MAX, |d| d.0);
+            if best > p.max_distance || (second != u32::MAX && best as f32 >= p.ratio * second as f32) {
+                continue;
+            }
+            if p.mutual {
+                let back = a.iter().enumerate().map(|(k, dk)| (hamming(dk, &b[j]), k)).min().unwrap();
+                if back.1 != i {
+                    continue;
+                }
+            }
+            out.push((i as u32, j as u32));
+        }
+        out
+    }
+
+    #[test]
+    fn hamming_counts_differing_bits() {
+        let d = [0u64, u64::MAX, 0x0f0f, 1 << 63];
+        assert_eq!(hamming(&d, &d), 0);
+        assert_eq!(hamming(&d, &flip(&d, &[0, 70, 200, 255])), 4);
+        assert_eq!(hamming(&[0; 4], &[u64::MAX; 4]), 256);
+    }
+
+    #[test]
+    fn ratio_test_rejects_ambiguous_matches() {
+        let base = random_descriptors(1, 1)[0];
+        let a = vec![base];
+        // Nearest at 4 bits, second at 5: 4 ≥ 0.8 × 5, ambiguous.
+        let b = vec![flip(&base, &[1, 2, 3, 4]), flip(&base, &[10, 11, 12, 13, 14])];
+        assert!(match_descriptors(&a, &b, &MatchParams::default()).is_empty());
+        // Second at 6 bits: 4 < 4.8, accepted.
+        let b = vec![flip(&base, &[1, 2, 3, 4]), flip(&base, &[10, 11, 12, 13, 14, 15])];
+        assert_eq!(match_descriptors(&a, &b, &MatchParams::default()), vec![(0, 0)]);
+        // Beyond the distance limit.
+        let far: Vec<usize> = (0..100).collect();
+        let b = vec![flip(&base, &far)];
+        assert!(match_descriptors(&a, &b, &MatchParams::default()).is_empty());
+    }
+
+    #[test]
+    fn mutual_check_keeps_only_the_closer_query() {
+        let base = random_descriptors(1, 2)[0];
+        let a = vec![flip(&base, &[1, 2]), flip(&base, &[5])];
+        let b = vec![base, random_descriptors(1, 3)[0]];
+        // Both queries' nearest is b[0]; only a[1] (1 bit) is b[0]'s nearest.
+        assert_eq!(match_descriptors(&a, &b, &MatchParams::default()), vec![(1, 0)]);
+        let one_way = MatchParams { mutual: false, ..Default::default() };
+        assert_eq!(match_descriptors(&a, &b, &one_way), vec![(0, 0), (1, 0)]);
+    }
+
+    #[test]
+    fn agrees_with_the_reference_across_chunks() {
+        // More than one 256-row chunk, with planted near-duplicates among random descriptors.
+        let b = random_descriptors(700, 4);
+        let mut a = random_descriptors(900, 5);
+        for (k, i) in (0..900).step_by(3).enumerate() {
+            a[i] = flip(&b[(k * 3) % 700], &[(k * 13) % 256, (k * 29 + 5) % 256, (k * 31 + 9) % 256]);
+        }
+        for params in [
+            MatchParams::default(),
+            MatchParams { mutual: false, ..Default::default() },
+            MatchParams { ratio: 0.6, max_distance: 40, mutual: true },
+        ] {
+            let fast = match_descriptors(&a, &b, &params);
+            assert_eq!(fast, reference(&a, &b, &params), "{params:?}");
+            assert!(fast.len() > 200);
+        }
+        assert!(match_descriptors(&a, &[], &MatchParams::default()).is_empty());
+        assert!(match_descriptors(&[], &b, &MatchParams::default()).is_empty());
+    }
 }

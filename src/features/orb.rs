@@ -208,29 +208,33 @@ pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
     let quotas = level_quotas(params.n_features, params.scale_factor.max(1.0001), params.n_levels);
     let min_side = 2 * params.edge_threshold + 8;
 
-    let per_level: Vec<Vec<(Keypoint, [u64; 4])>> = quotas
+    // The pyramid, each level resized from the previous one (bilinear with area support), as in ORB-SLAM.
+    let scale_factor = params.scale_factor.max(1.0001);
+    let mut levels: Vec<(usize, GrayImage)> = Vec::with_capacity(params.n_levels);
+    for level in 0..params.n_levels {
+        let scale = scale_factor.powi(level as i32);
+        let lw = (width as f32 / scale).round() as u32;
+        let lh = (height as f32 / scale).round() as u32;
+        if lw < min_side || lh < min_side {
+            break;
+        }
+        let image = match levels.last() {
+            None => gray.clone(),
+            Some((_, previous)) => image::imageops::resize(previous, lw, lh, FilterType::Triangle),
+        };
+        levels.push((level, image));
+    }
+    let per_level: Vec<Vec<(Keypoint, [u64; 4])>> = levels
         .par_iter()
-        .enumerate()
-        .map(|(level, &quota)| {
-            let scale = params.scale_factor.max(1.0001).powi(level as i32);
-            let lw = (width as f32 / scale).round() as u32;
-            let lh = (height as f32 / scale).round() as u32;
-            if lw < min_side || lh < min_side || quota == 0 {
-                return Vec::new();
-            }
-            let level_image = if level == 0 {
-                gray.clone()
-            } else {
-                image::imageops::resize(&gray, lw, lh, FilterType::Triangle)
-            };
-            let sx = width as f32 / lw as f32;
-            let sy = height as f32 / lh as f32;
-            detect_level(&level_image, quota, params)
+        .map(|(level, level_image)| {
+            let sx = width as f32 / level_image.width() as f32;
+            let sy = height as f32 / level_image.height() as f32;
+            detect_level(level_image, quotas[*level], params)
                 .into_iter()
                 .map(|(mut kp, d)| {
                     kp.x = (kp.x + 0.5) * sx;
                     kp.y = (kp.y + 0.5) * sy;
-                    kp.octave = level as u8;
+                    kp.octave = *level as u8;
                     (kp, d)
                 })
                 .collect()
@@ -247,12 +251,11 @@ pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
     features
 }
 
-/// A FAST corner at integer level coordinates with its FAST score.
+/// A FAST corner at integer level coordinates with its Harris response.
 #[derive(Clone, Copy)]
 struct Candidate {
     x: u32,
     y: u32,
-    fast_score: u8,
     harris: f32,
 }
 
@@ -262,61 +265,50 @@ struct Candidate {
 fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Keypoint, [u64; 4])> {
     let (w, h) = level.dimensions();
     let edge = params.edge_threshold;
-    let low = params.min_fast_threshold.min(params.fast_threshold);
-    let corners = imageproc::corners::corners_fast9(level, low);
-    if corners.is_empty() {
+    if quota == 0 || w < 2 * edge + 1 || h < 2 * edge + 1 {
         return Vec::new();
     }
-    // 3×3 non-maximum suppression on the FAST score.
-    let mut score_map = vec![0u8; (w * h) as usize];
-    for c in &corners {
-        score_map[(c.y * w + c.x) as usize] = c.score as u8;
+    let high = params.fast_threshold.max(params.min_fast_threshold);
+    let low = params.min_fast_threshold.min(params.fast_threshold);
+    // Grid cells about the size that gives one keypoint per cell at the quota.
+    let (inner_w, inner_h) = (w - 2 * edge, h - 2 * edge);
+    let cell = (((inner_w as f64 * inner_h as f64 / quota as f64).sqrt().floor()) as u32).max(8);
+    let cells_x = inner_w.div_ceil(cell).max(1);
+    let cells_y = inner_h.div_ceil(cell).max(1);
+    let mut cells: Vec<Vec<Candidate>> = vec![Vec::new(); (cells_x * cells_y) as usize];
+    let cell_of = |x: u32, y: u32| {
+        let inside = x >= edge && y >= edge && x < w - edge && y < h - edge;
+        inside.then(|| (((y - edge) / cell).min(cells_y - 1) * cells_x + ((x - edge) / cell).min(cells_x - 1)) as usize)
+    };
+    for c in fast_with_suppression(level, high) {
+        if let Some(k) = cell_of(c.x, c.y) {
+            cells[k].push(c);
+        }
     }
-    let mut candidates: Vec<Candidate> = corners
-        .iter()
-        .filter(|c| c.x >= edge && c.y >= edge && c.x < w - edge && c.y < h - edge)
-        .filter(|c| {
-            let s = c.score as u8;
-            let (x, y) = (c.x as i64, c.y as i64);
-            for dy in -1..=1i64 {
-                for dx in -1..=1i64 {
-                    if dx == 0 && dy == 0 {
-                        continue;
-                    }
-                    let n = score_map[((y + dy) * w as i64 + x + dx) as usize];
-                    // Ties: keep the first in scan order so plateaus give one corner.
-                    if n > s || (n == s && (dy < 0 || (dy == 0 && dx < 0))) {
-                        return false;
+    // Cells where the high threshold finds nothing are searched again with the low one (ORB-SLAM's rule);
+    // the crop has a 3 px margin because FAST needs a radius-3 circle.
+    if low < high {
+        for cy in 0..cells_y {
+            for cx in 0..cells_x {
+                let k = (cy * cells_x + cx) as usize;
+                if !cells[k].is_empty() {
+                    continue;
+                }
+                let x0 = edge + cx * cell - 3;
+                let y0 = edge + cy * cell - 3;
+                let x1 = (edge + (cx + 1) * cell + 3).min(w);
+                let y1 = (edge + (cy + 1) * cell + 3).min(h);
+                let crop = image::imageops::crop_imm(level, x0, y0, x1 - x0, y1 - y0).to_image();
+                for mut c in fast_with_suppression(&crop, low) {
+                    c.x += x0;
+                    c.y += y0;
+                    if cell_of(c.x, c.y) == Some(k) {
+                        cells[k].push(c);
                     }
                 }
             }
-            true
-        })
-        .map(|c| Candidate { x: c.x, y: c.y, fast_score: c.score as u8, harris: 0.0 })
-        .collect();
-    if candidates.is_empty() {
-        return Vec::new();
-    }
-
-    // Grid cells about the size that gives one keypoint per cell at the quota.
-    let inner_w = (w - 2 * edge) as f64;
-    let inner_h = (h - 2 * edge) as f64;
-    let cell = ((inner_w * inner_h / quota as f64).sqrt().floor() as u32).max(8);
-    let cells_x = (inner_w as u32).div_ceil(cell).max(1);
-    let cells_y = (inner_h as u32).div_ceil(cell).max(1);
-    let mut cells: Vec<Vec<Candidate>> = vec![Vec::new(); (cells_x * cells_y) as usize];
-    for c in &candidates {
-        let cx = ((c.x - edge) / cell).min(cells_x - 1);
-        let cy = ((c.y - edge) / cell).min(cells_y - 1);
-        cells[(cy * cells_x + cx) as usize].push(*c);
-    }
-    // Per cell: the high FAST threshold if it finds anything there, else the low one (ORB-SLAM's rule).
-    for cell_candidates in &mut cells {
-        if cell_candidates.iter().any(|c| c.fast_score >= params.fast_threshold) {
-            cell_candidates.retain(|c| c.fast_score >= params.fast_threshold);
         }
     }
-    candidates.clear();
     let mut cells: Vec<Vec<Candidate>> = cells
         .into_iter()
         .filter(|c| !c.is_empty())
@@ -348,6 +340,38 @@ fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Key
             let kp = Keypoint { x: c.x as f32, y: c.y as f32, octave: 0, angle, response: c.harris };
             (kp, descriptor)
         })
+        .collect()
+}
+
+/// FAST-9 corners at `threshold` that are maxima of the FAST score in their 3×3 neighbourhood (on ties the
+/// first in scan order is kept, so a plateau gives one corner).
+fn fast_with_suppression(image: &GrayImage, threshold: u8) -> Vec<Candidate> {
+    let (w, h) = image.dimensions();
+    let corners = imageproc::corners::corners_fast9(image, threshold);
+    let mut score_map = vec![0u8; (w * h) as usize];
+    for c in &corners {
+        score_map[(c.y * w + c.x) as usize] = c.score as u8;
+    }
+    corners
+        .iter()
+        .filter(|c| {
+            let s = c.score as u8;
+            let (x, y) = (c.x as i64, c.y as i64);
+            for dy in -1..=1i64 {
+                for dx in -1..=1i64 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let n = score_map[(ny * w as i64 + nx) as usize];
+                    if n > s || (n == s && (dy < 0 || (dy == 0 && dx < 0))) {
+                        return false;
+                    }
+                }
+            }
+            true
+        })
+        .map(|c| Candidate { x: c.x, y: c.y, harris: 0.0 })
         .collect()
 }
 
@@ -393,22 +417,47 @@ fn intensity_centroid_angle(image: &GrayImage, x: i32, y: i32) -> f32 {
     m01.atan2(m10) as f32
 }
 
-/// 256 intensity comparisons of the smoothed level at the pattern rotated by `angle`.
+/// Angle bins of the pre-rotated patterns: 4° each, so a sample moves by at most 0.45 px against exact
+/// rotation (the pixel rounding already moves it by up to 0.7 px).
+const ANGLE_BINS: usize = 90;
+
+/// The test pattern rotated to the centre of each angle bin, as integer pixel offsets `[dx1, dy1, dx2, dy2]`.
+fn rotated_patterns() -> &'static [[[i8; 4]; 256]; ANGLE_BINS] {
+    static TABLE: OnceLock<Box<[[[i8; 4]; 256]; ANGLE_BINS]>> = OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut table = Box::new([[[0i8; 4]; 256]; ANGLE_BINS]);
+        for (bin, rotated) in table.iter_mut().enumerate() {
+            let angle = bin as f64 * std::f64::consts::TAU / ANGLE_BINS as f64;
+            let (sin, cos) = angle.sin_cos();
+            let rot = |x: i8, y: i8| {
+                let (x, y) = (x as f64, y as f64);
+                ((x * cos - y * sin).round() as i8, (x * sin + y * cos).round() as i8)
+            };
+            for (r, [x1, y1, x2, y2]) in rotated.iter_mut().zip(test_pattern()) {
+                let (a, b) = rot(*x1, *y1);
+                let (c, d) = rot(*x2, *y2);
+                *r = [a, b, c, d];
+            }
+        }
+        table
+    })
+}
+
+/// 256 intensity comparisons of the smoothed level at the pattern rotated by `angle` (nearest 4° bin).
+/// The keypoint lies at least `edge_threshold` ≥ 14 px inside the level, so every sample is in bounds.
 fn steered_brief(smoothed: &GrayImage, x: i32, y: i32, angle: f32) -> [u64; 4] {
-    let (sin, cos) = angle.sin_cos();
+    let turns = (angle as f64 / std::f64::consts::TAU).rem_euclid(1.0);
+    let bin = ((turns * ANGLE_BINS as f64).round() as usize) % ANGLE_BINS;
     let raw = smoothed.as_raw();
-    let stride = smoothed.width() as i32;
     let (w, h) = (smoothed.width() as i32, smoothed.height() as i32);
-    let sample = |px: i8, py: i8| -> u8 {
-        let (px, py) = (px as f32, py as f32);
-        // Round to nearest by truncating a positive value (`round()` is a libm call without SSE4.1).
-        let sx = (x + ((px * cos - py * sin) + 64.5) as i32 - 64).clamp(0, w - 1);
-        let sy = (y + ((px * sin + py * cos) + 64.5) as i32 - 64).clamp(0, h - 1);
-        raw[(sy * stride + sx) as usize]
+    let at = |dx: i8, dy: i8| {
+        let sx = (x + dx as i32).clamp(0, w - 1);
+        let sy = (y + dy as i32).clamp(0, h - 1);
+        raw[(sy * w + sx) as usize]
     };
     let mut descriptor = [0u64; 4];
-    for (i, [x1, y1, x2, y2]) in test_pattern().iter().enumerate() {
-        if sample(*x1, *y1) < sample(*x2, *y2) {
+    for (i, [x1, y1, x2, y2]) in rotated_patterns()[bin].iter().enumerate() {
+        if at(*x1, *y1) < at(*x2, *y2) {
             descriptor[i / 64] |= 1u64 << (i % 64);
         }
     }

@@ -1,7 +1,7 @@
 //! Which image pairs to match: all of them for small sets, a bag-of-binary-words similarity (plus a short
 //! sequence window) for large ones.
 
-use super::matching::hamming;
+use super::matching::{MatchParams, hamming, match_descriptors};
 use super::orb::Features;
 use rayon::prelude::*;
 
@@ -43,6 +43,41 @@ pub fn select_pairs(features: &[Features], strategy: PairStrategy) -> Vec<(usize
     pairs.sort_unstable();
     pairs.dedup();
     pairs
+}
+
+/// Descriptors of the first image of a pair used by [`quick_match_count`].
+pub const QUICK_MATCH_SAMPLES: usize = 256;
+
+/// A cheap overlap test for a pair: an evenly spaced sample of [`QUICK_MATCH_SAMPLES`] descriptors of `a`
+/// (all levels and the whole image, since keypoints are stored level by level) matched against all of `b`
+/// with the ratio test of `params` (no mutual check). About `QUICK_MATCH_SAMPLES / a.len()` of the cost of
+/// [`crate::features::match_features`]; the count scales with the full match count by roughly that fraction.
+pub fn quick_match_count(a: &Features, b: &Features, params: &MatchParams) -> usize {
+    if a.descriptors.is_empty() || b.descriptors.is_empty() {
+        return 0;
+    }
+    let step = (a.descriptors.len() / QUICK_MATCH_SAMPLES).max(1);
+    let sample: Vec<[u64; 4]> = a.descriptors.iter().step_by(step).copied().collect();
+    let one_way = MatchParams { mutual: false, ..params.clone() };
+    match_descriptors(&sample, &b.descriptors, &one_way).len()
+}
+
+/// Keeps the pairs whose [`quick_match_count`] reaches `min_quick_matches` (in parallel over pairs).
+///
+/// Use it before full matching of large exhaustive sets: pairs of images that do not overlap give 0–2 quick
+/// matches, pairs with enough overlap for a verified two-view geometry (≥ 15 inliers among ~2000
+/// keypoints) typically give 4 or more.
+pub fn filter_pairs_by_quick_matches(
+    features: &[Features],
+    pairs: &[(usize, usize)],
+    min_quick_matches: usize,
+    params: &MatchParams,
+) -> Vec<(usize, usize)> {
+    pairs
+        .par_iter()
+        .filter(|&&(i, j)| quick_match_count(&features[i], &features[j], params) >= min_quick_matches)
+        .copied()
+        .collect()
 }
 
 /// Number of visual words in the vocabulary of [`global_descriptors`].
@@ -150,4 +185,80 @@ fn similar_pairs(features: &[Features], neighbors: usize) -> Vec<(usize, usize)>
             scores.into_iter().map(move |(_, j)| (i.min(j), i.max(j))).collect::<Vec<_>>()
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::orb::{Keypoint, tests::Lcg};
+
+    /// Images whose descriptors are noisy copies of one of two groups' descriptor pools.
+    fn grouped_features(n: usize) -> Vec<Features> {
+        let mut rng = Lcg(17);
+        let mut word = || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
+        let pools: Vec<Vec<[u64; 4]>> =
+            (0..2).map(|_| (0..300).map(|_| [word(), word(), word(), word()]).collect()).collect();
+        let mut rng = Lcg(23);
+        (0..n)
+            .map(|i| {
+                let pool = &pools[i % 2];
+                let descriptors: Vec<[u64; 4]> = (0..200)
+                    .map(|_| {
+                        let mut d = pool[(rng.next() * pool.len() as f64) as usize];
+                        for _ in 0..8 {
+                            let bit = (rng.next() * 256.0) as usize;
+                            d[bit / 64] ^= 1 << (bit % 64);
+                        }
+                        d
+                    })
+                    .collect();
+                let kp = Keypoint { x: 1.0, y: 1.0, octave: 0, angle: 0.0, response: 1.0 };
+                Features {
+                    width: 100,
+                    height: 100,
+                    keypoints: vec![kp; descriptors.len()],
+                    colors: vec![[0; 3]; descriptors.len()],
+                    descriptors,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn exhaustive_and_sequential_pairs() {
+        let f = vec![Features::default(); 5];
+        let all = select_pairs(&f, PairStrategy::Exhaustive);
+        assert_eq!(all.len(), 10);
+        assert!(all.iter().all(|&(i, j)| i < j && j < 5));
+        assert_eq!(select_pairs(&f, PairStrategy::Sequential { window: 2 }), vec![
+            (0, 1),
+            (0, 2),
+            (1, 2),
+            (1, 3),
+            (2, 3),
+            (2, 4),
+            (3, 4)
+        ]);
+        assert_eq!(select_pairs(&f, PairStrategy::Auto), all);
+        assert!(select_pairs(&f[..1], PairStrategy::Exhaustive).is_empty());
+        assert!(select_pairs(&[], PairStrategy::Similarity { neighbors: 3 }).is_empty());
+    }
+
+    #[test]
+    fn similarity_pairs_images_of_the_same_group() {
+        let f = grouped_features(12);
+        let pairs = select_pairs(&f, PairStrategy::Similarity { neighbors: 3 });
+        assert!(pairs.len() >= 12 * 3 / 2);
+        for &(i, j) in &pairs {
+            assert_eq!(i % 2, j % 2, "pair ({i}, {j}) crosses the groups");
+        }
+        let g = global_descriptors(&f);
+        let dot = |a: &Vec<f32>, b: &Vec<f32>| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+        assert!((dot(&g[0], &g[0]) - 1.0).abs() < 1e-4);
+        assert!(dot(&g[0], &g[2]) > dot(&g[0], &g[1]));
+        // Images without features get a zero vector and no panic.
+        let empty = vec![Features::default(); 3];
+        assert!(global_descriptors(&empty).iter().all(|v| v.iter().all(|x| *x == 0.0)));
+        assert_eq!(select_pairs(&empty, PairStrategy::Similarity { neighbors: 1 }).len(), 2);
+    }
 }

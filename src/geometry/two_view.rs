@@ -334,3 +334,147 @@ pub fn estimate_two_view(
         iterations: ransac.iterations,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+        }
+        fn gaussian(&mut self) -> f64 {
+            let (u1, u2) = (self.next().max(1e-300), self.next());
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        }
+    }
+
+    const K_A: [f64; 4] = [520.0, 520.0, 320.5, 240.5];
+    const K_B: [f64; 4] = [480.0, 482.0, 300.0, 250.0];
+
+    fn project(k: [f64; 4], p: &Vector3<f64>) -> Vector2<f64> {
+        Vector2::new(k[0] * p.x / p.z + k[2], k[1] * p.y / p.z + k[3])
+    }
+
+    /// `n_in` true correspondences with Gaussian pixel noise plus `n_out` random ones, shuffled together.
+    /// Returns the points, the true pose and which indices are true.
+    #[allow(clippy::type_complexity)]
+    fn scene(
+        n_in: usize,
+        n_out: usize,
+        noise_px: f64,
+        translation: Vector3<f64>,
+        seed: u64,
+    ) -> (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Matrix3<f64>, Vector3<f64>, Vec<bool>) {
+        let mut rng = Lcg(seed);
+        let rotation = *Rotation3::from_euler_angles(0.05, -0.25, 0.1).matrix();
+        let (mut a, mut b, mut truth): (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Vec<bool>) = (Vec::new(), Vec::new(), Vec::new());
+        while truth.len() < n_in + n_out {
+            let (n_true, n_false) = (truth.iter().filter(|&&t| t).count(), truth.iter().filter(|&&t| !t).count());
+            let want_outlier = rng.next() * ((n_in + n_out) as f64) < n_out as f64;
+            if (want_outlier && n_false < n_out) || n_true >= n_in {
+                a.push(Vector2::new(rng.next() * 640.0, rng.next() * 480.0));
+                b.push(Vector2::new(rng.next() * 600.0, rng.next() * 500.0));
+                truth.push(false);
+                continue;
+            }
+            let p = Vector3::new(rng.next() * 6.0 - 3.0, rng.next() * 4.0 - 2.0, 4.0 + rng.next() * 6.0);
+            let q = rotation * p + translation;
+            let (pa, pb) = (project(K_A, &p), project(K_B, &q));
+            if q.z < 1.0 || pa.x < 0.0 || pa.x > 640.0 || pb.x < 0.0 || pb.x > 600.0 || pb.y < 0.0 || pb.y > 500.0 {
+                continue;
+            }
+            a.push(pa + noise_px * Vector2::new(rng.gaussian(), rng.gaussian()));
+            b.push(pb + noise_px * Vector2::new(rng.gaussian(), rng.gaussian()));
+            truth.push(true);
+        }
+        (a, b, rotation, translation.normalize(), truth)
+    }
+
+    fn angle_deg(r: &Matrix3<f64>) -> f64 {
+        ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    }
+
+    #[test]
+    fn recovers_pose_with_noise_and_outliers() {
+        for (noise, outlier_fraction, seed) in [(0.0, 0.0, 1u64), (0.5, 0.3, 2), (1.0, 0.5, 3), (1.0, 0.65, 4)] {
+            let n = 400;
+            let n_out = (n as f64 * outlier_fraction) as usize;
+            let t = Vector3::new(1.0, 0.1, 0.2);
+            let (a, b, r, t, truth) = scene(n - n_out, n_out, noise, t, seed);
+            let params = RansacParams { min_inlier_ratio: 0.2, ..Default::default() };
+            let g = estimate_two_view(&a, &b, K_A, K_B, &params).expect("geometry");
+            let rot_err = angle_deg(&(r.transpose() * g.rotation));
+            let t_err = g.translation.dot(&t).clamp(-1.0, 1.0).acos().to_degrees();
+            let found_true = g.inliers.iter().filter(|&&i| truth[i]).count();
+            let found_false = g.inliers.len() - found_true;
+            eprintln!(
+                "noise {noise} px, {n_out} outliers: rotation error {rot_err:.4}°, translation {t_err:.4}°, \
+                 {found_true}/{} true inliers, {found_false} false, {} iterations",
+                n - n_out,
+                g.iterations
+            );
+            let (max_rot, max_t) = if noise == 0.0 { (1e-6, 1e-5) } else { (0.2 * noise + 0.3, 1.0 * noise + 1.0) };
+            assert!(rot_err < max_rot && t_err < max_t, "rotation {rot_err}°, translation {t_err}°");
+            assert!(found_true as f64 >= 0.95 * (n - n_out) as f64, "{found_true} true inliers found");
+            // Random outliers pass a 4 px Sampson test only when they happen to fall near an epipolar line.
+            assert!(found_false as f64 <= 0.1 * n_out as f64 + 1.0, "{found_false} outliers accepted");
+            assert!((g.rotation.determinant() - 1.0).abs() < 1e-9 && (g.translation.norm() - 1.0).abs() < 1e-9);
+            let e = essential_from_pose(&g.rotation, &g.translation);
+            assert!((e - g.essential).norm() < 1e-9);
+            assert!(g.median_triangulation_angle_deg > 1.0);
+            assert!(g.translation_is_reliable());
+        }
+    }
+
+    #[test]
+    fn cheirality_picks_the_pose_with_points_in_front() {
+        // Camera b behind camera a along the optical axis (forward motion reversed): the sign of t matters.
+        let (a, b, r, t, _) = scene(200, 0, 0.2, Vector3::new(0.1, -0.05, -1.0), 5);
+        let g = estimate_two_view(&a, &b, K_A, K_B, &RansacParams::default()).unwrap();
+        assert!(g.translation.dot(&t) > 0.99, "t = {} vs {}", g.translation, t);
+        assert!(angle_deg(&(r.transpose() * g.rotation)) < 0.5);
+        assert!(g.inliers.len() >= 190);
+    }
+
+    #[test]
+    fn pure_rotation_is_flagged_by_the_homography_check() {
+        let (a, b, _, _, _) = scene(300, 0, 0.3, Vector3::zeros(), 6);
+        let g = estimate_two_view(&a, &b, K_A, K_B, &RansacParams::default());
+        if let Some(g) = g {
+            assert!(g.homography_inliers >= 290, "{} homography inliers", g.homography_inliers);
+            assert!(g.is_planar_or_panoramic());
+            assert!(!g.translation_is_reliable(), "parallax {}°", g.median_triangulation_angle_deg);
+        }
+    }
+
+    #[test]
+    fn random_correspondences_and_bad_input_give_none() {
+        let mut rng = Lcg(8);
+        let a: Vec<Vector2<f64>> = (0..300).map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0)).collect();
+        let b: Vec<Vector2<f64>> = (0..300).map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0)).collect();
+        let params = RansacParams { max_iterations: 500, ..Default::default() };
+        assert!(estimate_two_view(&a, &b, K_A, K_B, &params).is_none());
+        assert!(estimate_two_view(&a[..4], &b[..4], K_A, K_B, &params).is_none());
+        assert!(estimate_two_view(&a[..10], &b[..9], K_A, K_B, &params).is_none());
+        assert!(estimate_two_view(&[], &[], K_A, K_B, &params).is_none());
+        assert!(estimate_two_view(&a, &b, [0.0, 500.0, 1.0, 1.0], K_B, &params).is_none());
+        assert!(estimate_two_view(&a, &b, [f64::NAN, 500.0, 1.0, 1.0], K_B, &params).is_none());
+        // Identical points everywhere: degenerate, no panic.
+        let same = vec![Vector2::new(100.0, 100.0); 50];
+        assert!(estimate_two_view(&same, &same, K_A, K_B, &params).is_none());
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_result() {
+        let (a, b, ..) = scene(150, 100, 0.8, Vector3::new(0.5, 0.5, 0.1), 9);
+        let p = RansacParams::default();
+        let g1 = estimate_two_view(&a, &b, K_A, K_B, &p).unwrap();
+        let g2 = estimate_two_view(&a, &b, K_A, K_B, &p).unwrap();
+        assert_eq!(g1.inliers, g2.inliers);
+        assert_eq!(g1.rotation, g2.rotation);
+    }
+}

@@ -1,7 +1,8 @@
 //! GPU prefix sums (scans) of `u32`, recorded into a caller's command encoder.
 //!
-//! Hierarchical: each workgroup scans a block of [`SCAN_BLOCK`] values and writes the block's total; the
-//! totals are scanned the same way (recursively, until one block remains) and added back onto each block.
+//! Hierarchical reduce-then-scan: each workgroup sums a block of [`SCAN_BLOCK`] values; the block totals
+//! are scanned the same way (recursively, until one block remains) into per-block offsets; then each
+//! block is scanned and its offset added (three reads or writes per value in all).
 //! Workgroup scans use shared memory only (`shaders/prefix_sum_workgroup.wgsl`), so no subgroup feature
 //! is needed. Sums wrap modulo 2³² like `u32::wrapping_add`.
 
@@ -11,11 +12,11 @@ use anyhow::{Result, ensure};
 
 use crate::gpu::{GpuContext, dispatch_size};
 
-/// Values scanned by one workgroup (256 invocations × 4 values).
-pub const SCAN_BLOCK: u32 = 1024;
+/// Values scanned by one workgroup (256 invocations × 16 consecutive values).
+pub const SCAN_BLOCK: u32 = 4096;
 
-/// The shared-memory workgroup scan that both the prefix sum and the radix sort prepend to their shaders.
-pub(crate) const WORKGROUP_SCAN_WGSL: &str = include_str!("../../shaders/prefix_sum_workgroup.wgsl");
+/// The shared-memory workgroup scan prepended to the scan shader.
+const WORKGROUP_SCAN_WGSL: &str = include_str!("../../shaders/prefix_sum_workgroup.wgsl");
 const PREFIX_SUM_WGSL: &str = include_str!("../../shaders/prefix_sum.wgsl");
 
 /// Whether element `i` of the output includes input `i` (inclusive) or only inputs `0..i` (exclusive).
@@ -31,10 +32,10 @@ struct ScanParams {
     count: u32,
     inclusive: u32,
     num_blocks: u32,
-    _pad: u32,
+    has_offsets: u32,
 }
 
-/// Scratch of one level of the hierarchy: the block totals and their exclusive scan.
+/// Scratch of one level of the hierarchy: the block totals and their exclusive scan (the block offsets).
 struct Level {
     capacity: u32,
     block_sums: wgpu::Buffer,
@@ -43,8 +44,8 @@ struct Level {
 
 /// The scan pipelines (built once per [`GpuContext`]) and a growing cache of scratch buffers.
 pub struct PrefixSum {
+    reduce_blocks: wgpu::ComputePipeline,
     scan_blocks: wgpu::ComputePipeline,
-    add_block_offsets: wgpu::ComputePipeline,
     levels: Mutex<Vec<Level>>,
 }
 
@@ -52,12 +53,8 @@ impl PrefixSum {
     pub fn new(ctx: &GpuContext) -> PrefixSum {
         let source = format!("{WORKGROUP_SCAN_WGSL}\n{PREFIX_SUM_WGSL}");
         PrefixSum {
+            reduce_blocks: ctx.compute_pipeline("prefix_sum_reduce_blocks", &source, "reduce_blocks"),
             scan_blocks: ctx.compute_pipeline("prefix_sum_scan_blocks", &source, "scan_blocks"),
-            add_block_offsets: ctx.compute_pipeline(
-                "prefix_sum_add_block_offsets",
-                &source,
-                "add_block_offsets",
-            ),
             levels: Mutex::new(Vec::new()),
         }
     }
@@ -168,19 +165,19 @@ impl PrefixSum {
                 count,
                 inclusive: u32::from(kind == ScanKind::Inclusive),
                 num_blocks: blocks,
-                _pad: 0,
+                has_offsets: u32::from(blocks > 1),
             },
         );
         let level = &levels[0];
         let (gx, gy) = dispatch_size(blocks, 1);
-        pass.set_pipeline(&self.scan_blocks);
-        pass.set_bind_group(
-            0,
-            &ctx.bind_group(&self.scan_blocks, &[input, output, &level.block_sums, &params]),
-            &[],
-        );
-        pass.dispatch_workgroups(gx, gy, 1);
         if blocks > 1 {
+            pass.set_pipeline(&self.reduce_blocks);
+            pass.set_bind_group(
+                0,
+                &ctx.bind_group(&self.reduce_blocks, &[input, &level.block_sums, &params]),
+                &[],
+            );
+            pass.dispatch_workgroups(gx, gy, 1);
             self.record_in_pass(
                 ctx,
                 pass,
@@ -190,14 +187,15 @@ impl PrefixSum {
                 blocks,
                 ScanKind::Exclusive,
             );
-            pass.set_pipeline(&self.add_block_offsets);
-            pass.set_bind_group(
-                0,
-                &ctx.bind_group(&self.add_block_offsets, &[output, &level.scanned_sums, &params]),
-                &[],
-            );
-            pass.dispatch_workgroups(gx, gy, 1);
         }
+        // With one block the offsets are not read; the binding only has to be valid.
+        pass.set_pipeline(&self.scan_blocks);
+        pass.set_bind_group(
+            0,
+            &ctx.bind_group(&self.scan_blocks, &[input, &level.scanned_sums, output, &params]),
+            &[],
+        );
+        pass.dispatch_workgroups(gx, gy, 1);
     }
 }
 

@@ -361,6 +361,10 @@ impl Rasterizer {
              limit (max_storage_buffers_per_shader_stage = {have})"
         );
         let with_common = |source: &str| format!("{COMMON_WGSL}\n{source}");
+        let raster_src = match std::env::var("NVS_RASTER_WGSL") {
+            Ok(path) => std::fs::read_to_string(path).unwrap(),
+            Err(_) => RASTERIZE_WGSL.to_string(),
+        };
         let map = with_common(MAP_INTERSECTIONS_WGSL);
         Ok(Rasterizer {
             project_forward: ctx.compute_pipeline(
@@ -371,7 +375,7 @@ impl Rasterizer {
             gather_counts: ctx.compute_pipeline("gather_counts", &map, "gather_counts"),
             emit_intersections: ctx.compute_pipeline("emit_intersections", &map, "emit_intersections"),
             tile_ranges: ctx.compute_pipeline("tile_ranges", &map, "tile_ranges_from_sorted"),
-            rasterize: ctx.compute_pipeline("rasterize", &with_common(RASTERIZE_WGSL), "rasterize"),
+            rasterize: ctx.compute_pipeline("rasterize", &with_common(&raster_src), "rasterize"),
             rasterize_backward: ctx.compute_pipeline(
                 "rasterize_backward",
                 &rasterize_backward_wgsl(ctx.float_atomics, ctx.subgroups),
@@ -505,9 +509,23 @@ impl Rasterizer {
         let final_t = zeroed(ctx, "final_transmittance", pixels * 4);
         let last = zeroed(ctx, "last_contributor", pixels * 4);
 
+        let profile = std::env::var_os("NVS_PROFILE").is_some();
+        let mut prof = std::time::Instant::now();
+        macro_rules! checkpoint {
+            ($encoder:ident, $stage:expr) => {
+                if profile {
+                    let done = std::mem::replace(&mut $encoder, ctx.device.create_command_encoder(&Default::default()));
+                    ctx.queue.submit([done.finish()]);
+                    ctx.wait();
+                    eprintln!("  {:>8.2} ms  {}", prof.elapsed().as_secs_f64() * 1e3, $stage);
+                    prof = std::time::Instant::now();
+                }
+            };
+        }
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         self.sort
             .sort(ctx, &mut encoder, &depth_keys, &depth_order, num_visible, 32)?;
+        checkpoint!(encoder, "depth sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.gather_counts);
@@ -519,8 +537,10 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
+        checkpoint!(encoder, "gather");
         self.prefix_sum
             .exclusive(ctx, &mut encoder, &gathered_counts, &offsets, num_visible)?;
+        checkpoint!(encoder, "scan");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.emit_intersections);
@@ -540,6 +560,7 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
+        checkpoint!(encoder, "emit");
         // Tile ids 0..num_tiles, the sentinel num_tiles included.
         let tile_bits = 32 - num_tiles.leading_zeros();
         self.sort.sort(
@@ -550,6 +571,7 @@ impl Rasterizer {
             num_intersections,
             tile_bits,
         )?;
+        checkpoint!(encoder, "tile sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.tile_ranges);
@@ -557,7 +579,9 @@ impl Rasterizer {
             pass.set_bind_group(0, &bind, &[]);
             let (gx, gy) = dispatch_size(num_intersections, 256);
             pass.dispatch_workgroups(gx, gy, 1);
-
+            drop(pass);
+            checkpoint!(encoder, "ranges");
+            let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.rasterize);
             let bind = ctx.bind_group(
                 &self.rasterize,
@@ -575,6 +599,7 @@ impl Rasterizer {
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(tiles.0, tiles.1, 1);
         }
+        checkpoint!(encoder, "rasterize");
         ctx.queue.submit([encoder.finish()]);
 
         Ok(RenderOutput {

@@ -4,7 +4,7 @@
 //! Least-significant digit first, [`RADIX_BITS`] bits per pass, only as many passes as the caller's
 //! `key_bits` need (8 for f32 depth bits, 4 for 13-bit tile ids). Each pass: a per-block digit histogram
 //! (`count_digits`), one exclusive [`PrefixSum`] over all histograms, and a stable in-block scatter
-//! (`shaders/sort.wgsl`). Shared-memory scans only, no subgroup operations, so it runs on any adapter
+//! (`shaders/sort.wgsl`). Shared memory only, no subgroup operations, so it runs on any adapter
 //! (lavapipe's subgroup size of 8 included). Scratch buffers are cached and grow with the largest count.
 
 use std::sync::Mutex;
@@ -12,12 +12,12 @@ use std::sync::Mutex;
 use anyhow::{Result, ensure};
 
 use crate::gpu::{GpuContext, dispatch_size};
-use crate::render::prefix_sum::{PrefixSum, ScanHandle, WORKGROUP_SCAN_WGSL};
+use crate::render::prefix_sum::{PrefixSum, ScanHandle};
 
 /// Key bits consumed per pass.
 pub const RADIX_BITS: u32 = 4;
-/// Pairs handled by one workgroup (256 invocations × 4).
-pub const SORT_BLOCK: u32 = 1024;
+/// Pairs handled by one workgroup (256 invocations × 16 consecutive pairs).
+pub const SORT_BLOCK: u32 = 4096;
 const BINS: u32 = 1 << RADIX_BITS;
 
 const SORT_WGSL: &str = include_str!("../../shaders/sort.wgsl");
@@ -50,10 +50,9 @@ pub struct RadixSort {
 
 impl RadixSort {
     pub fn new(ctx: &GpuContext) -> RadixSort {
-        let source = format!("{WORKGROUP_SCAN_WGSL}\n{SORT_WGSL}");
         RadixSort {
-            count_digits: ctx.compute_pipeline("radix_sort_count_digits", &source, "count_digits"),
-            scatter: ctx.compute_pipeline("radix_sort_scatter", &source, "scatter"),
+            count_digits: ctx.compute_pipeline("radix_sort_count_digits", SORT_WGSL, "count_digits"),
+            scatter: ctx.compute_pipeline("radix_sort_scatter", SORT_WGSL, "scatter"),
             prefix_sum: PrefixSum::new(ctx),
             scratch: Mutex::new(None),
         }

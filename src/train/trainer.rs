@@ -53,7 +53,8 @@ pub struct RunMetrics {
     pub report: EvalReport,
     pub steps: u64,
     pub gaussians: u32,
-    pub train_seconds: f64,
+    /// Wall time of training (null when unknown, e.g. re-evaluated without an earlier metrics.json).
+    pub train_seconds: Option<f64>,
 }
 
 /// What a finished (or interrupted) run reports.
@@ -552,7 +553,12 @@ pub fn train_run(
             lpips,
         )?;
         let metrics =
-            RunMetrics { report: report.clone(), steps: trainer.step, gaussians: trainer.params.count, train_seconds };
+            RunMetrics {
+            report: report.clone(),
+            steps: trainer.step,
+            gaussians: trainer.params.count,
+            train_seconds: Some(train_seconds),
+        };
         crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
         outcome.report = Some(report);
     }

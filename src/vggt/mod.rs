@@ -480,3 +480,49 @@ impl VggtPrediction {
         cloud
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::umeyama::Similarity3;
+
+    fn frame(enc: [f32; 9], w: usize, h: usize, seed: f32) -> VggtFrame {
+        let model_camera = pose::pose_encoding_to_camera(&enc, h, w);
+        let depth: Vec<f32> = (0..w * h).map(|i| 2.0 + (i as f32 * 0.37 + seed).sin() * 0.5).collect();
+        let world_points = (0..w * h).map(|i| pose::unproject_pixel(&model_camera, i % w, i / w, depth[i]).to_array()).collect();
+        VggtFrame {
+            camera: model_camera.scaled(2 * w as u32, 2 * h as u32),
+            model_camera,
+            pose_encoding: enc,
+            depth,
+            depth_confidence: vec![2.0; w * h],
+            world_points,
+            world_points_confidence: vec![2.0; w * h],
+            colors: vec![[0, 0, 0]; w * h],
+        }
+    }
+
+    #[test]
+    fn vggt_chunk_alignment_recovers_a_known_similarity() {
+        let (w, h) = (40, 30);
+        let reference = vec![
+            frame([0.1, -0.2, 0.3, 0.1, 0.2, -0.1, 0.9, 1.1, 1.3], w, h, 0.0),
+            frame([0.5, 0.1, -0.2, -0.2, 0.1, 0.05, 0.95, 1.0, 1.2], w, h, 1.0),
+        ];
+        let rotation = nalgebra::Rotation3::from_euler_angles(0.3, -0.5, 0.8).into_inner();
+        let sim = Similarity3 { scale: 1.7, rotation, translation: nalgebra::Vector3::new(0.4, -1.0, 2.0) };
+        let moved: Vec<VggtFrame> = reference.iter().cloned().map(|f| apply_similarity(f, &sim)).collect();
+        // The moved frame is self-consistent: its depth unprojects onto its moved world points.
+        let i = 17 * w + 11;
+        let p = pose::unproject_pixel(&moved[1].model_camera, 11, 17, moved[1].depth[i]);
+        assert!((p - Vec3::from_array(moved[1].world_points[i])).length() < 1e-4);
+        let back = align_chunk(&reference, &moved, w).unwrap();
+        assert!((back.scale * sim.scale - 1.0).abs() < 1e-4, "{}", back.scale);
+        for (a, b) in reference.iter().zip(moved.into_iter().map(|f| apply_similarity(f, &back))) {
+            assert!(a.model_camera.rotation.abs_diff_eq(b.model_camera.rotation, 1e-4));
+            assert!(a.model_camera.translation.abs_diff_eq(b.model_camera.translation, 1e-3));
+            assert!(a.camera.translation.abs_diff_eq(b.camera.translation, 1e-3));
+            assert!(a.depth.iter().zip(&b.depth).all(|(x, y)| (x - y).abs() < 1e-4));
+        }
+    }
+}

@@ -1,0 +1,106 @@
+//! `nvs eval RUN` (re)computes `RUN/metrics.json` from the test views; `nvs eval --renders DIR --gt DIR`
+//! scores a folder of renders against a folder of ground-truth images. PSNR, SSIM, LPIPS-alex and
+//! LPIPS-vgg (null with the reason when the trunk weights are missing), as a table and JSON.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail, ensure};
+
+use crate::gpu::GpuContext;
+use crate::metrics::eval::{LpipsModels, LpipsOptions, evaluate_dirs};
+use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
+use crate::scene::{LoadOptions, Scene};
+use crate::train::config::TrainConfig;
+use crate::train::trainer::{RunMetrics, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir};
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// A run folder of `nvs train` (its config.json names the scene).
+    pub run: Option<PathBuf>,
+    /// Score the images of this folder instead of rendering a run (with --gt).
+    #[arg(long, requires = "gt", conflicts_with = "run")]
+    pub renders: Option<PathBuf>,
+    /// Ground-truth images, matched to --renders by file stem.
+    #[arg(long, requires = "renders")]
+    pub gt: Option<PathBuf>,
+    /// JSON output for --renders/--gt (default: DIR/metrics.json of the renders).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Background the ground truth's transparent pixels are composited on in --renders mode.
+    #[arg(long, value_enum, default_value = "white")]
+    pub background: super::train::BackgroundArg,
+    /// Skip LPIPS (reported as null).
+    #[arg(long)]
+    pub no_lpips: bool,
+    /// torchvision AlexNet checkpoint (default: $TORCH_HOME/hub/checkpoints/alexnet-owt-7be5be79.pth).
+    #[arg(long)]
+    pub alex_weights: Option<PathBuf>,
+    /// torchvision VGG16 checkpoint (default: $TORCH_HOME/hub/checkpoints/vgg16-397923af.pth).
+    #[arg(long)]
+    pub vgg_weights: Option<PathBuf>,
+    /// Print the per-image table.
+    #[arg(long)]
+    pub table: bool,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let lpips = LpipsModels::load(&LpipsOptions {
+        disabled: args.no_lpips,
+        alex_trunk: args.alex_weights.clone(),
+        vgg_trunk: args.vgg_weights.clone(),
+    });
+    if let (Some(renders), Some(gt)) = (&args.renders, &args.gt) {
+        let report = evaluate_dirs(renders, gt, args.background.rgb(), &lpips)?;
+        let json = args.json.clone().unwrap_or_else(|| renders.join("metrics.json"));
+        report.write_json(&json)?;
+        print!("{}", report.table());
+        eprintln!("{} → {}", report.summary(), json.display());
+        return Ok(());
+    }
+    let Some(run) = &args.run else { bail!("give a run folder, or --renders DIR --gt DIR") };
+    let path = config_path(run);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run folder: cannot read {}", run.display(), path.display()))?;
+    let config: TrainConfig = serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
+    let options = LoadOptions { downscale: config.downscale, max_size: config.max_size, background: config.background };
+    let scene = Scene::load(&config.scene, &options).with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
+    let test: Vec<_> = scene.test_views().cloned().collect();
+    ensure!(!test.is_empty(), "{} has no test views", config.scene.display());
+    let ply = point_cloud_path(run);
+    let gaussians = crate::io::ply::read_gaussians(&ply).with_context(|| format!("reading {}", ply.display()))?;
+    let ctx = GpuContext::new()?;
+    let rasterizer = Rasterizer::new(&ctx)?;
+    let gpu = GpuGaussians::upload(&ctx, &gaussians)?;
+    let settings = RenderSettings { background: config.background, active_sh_degree: config.active_sh_degree(config.steps) };
+    let report = evaluate_views(&ctx, &rasterizer, &gpu, &test, &settings, Some(&test_renders_dir(run)), &lpips)?;
+    // Keep the run's own figures from an earlier metrics.json (train_seconds is null without one).
+    let previous: Option<RunMetrics> =
+        std::fs::read_to_string(metrics_path(run)).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let metrics = RunMetrics {
+        report: report.clone(),
+        steps: previous.as_ref().map(|m| m.steps).unwrap_or(config.steps),
+        gaussians: gaussians.len() as u32,
+        train_seconds: previous.as_ref().and_then(|m| m.train_seconds),
+    };
+    crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
+    if args.table {
+        print!("{}", report.table());
+    } else {
+        println!("{:>8}  {:>7}  {:>10}  {:>9}  {:>5}", "PSNR", "SSIM", "LPIPS-alex", "LPIPS-vgg", "views");
+        let opt = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into());
+        println!(
+            "{:>8.3}  {:>7.4}  {:>10}  {:>9}  {:>5}",
+            report.psnr,
+            report.ssim,
+            opt(report.lpips_alex),
+            opt(report.lpips_vgg),
+            report.views
+        );
+        for (net, why) in [("alex", &report.lpips_alex_unavailable), ("vgg", &report.lpips_vgg_unavailable)] {
+            if let Some(why) = why {
+                println!("LPIPS-{net} unavailable: {why}");
+            }
+        }
+    }
+    eprintln!("{} → {}", report.summary(), metrics_path(run).display());
+    Ok(())
+}

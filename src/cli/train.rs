@@ -1,0 +1,237 @@
+//! `nvs train SCENE --out RUN [...]`: 3DGS-MCMC training with pose refinement into a run folder.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+use rand::SeedableRng;
+
+use crate::camera::Camera;
+use crate::gpu::GpuContext;
+use crate::metrics::eval::{LpipsModels, LpipsOptions};
+use crate::scene::{LoadOptions, Scene, SceneError, SceneSource};
+use crate::train::config::{InitKind, TrainConfig};
+use crate::train::trainer::{config_path, peak_rss_mib, train_run};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackgroundArg {
+    White,
+    Black,
+}
+
+impl BackgroundArg {
+    pub fn rgb(self) -> [f32; 3] {
+        match self {
+            BackgroundArg::White => [1.0; 3],
+            BackgroundArg::Black => [0.0; 3],
+        }
+    }
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Scene folder: transforms*.json, a COLMAP sparse/0 (or sparse) model, poses.json, or images only.
+    pub scene: PathBuf,
+    /// Run folder: config.json, cameras.json, point_cloud.ply, metrics.json, checkpoint, renders.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training steps.
+    #[arg(long, default_value_t = 30_000)]
+    pub steps: u64,
+    /// Divide the image size by this integer factor.
+    #[arg(long)]
+    pub downscale: Option<u32>,
+    /// Then shrink so that the longer side is at most this many pixels.
+    #[arg(long)]
+    pub max_size: Option<u32>,
+    /// Upper bound on the Gaussian count (MCMC grows by 5 % per refinement up to it).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub max_gaussians: u32,
+    /// Background colour (default: white for Blender/NeRF-synthetic scenes, black otherwise).
+    #[arg(long, value_enum)]
+    pub background: Option<BackgroundArg>,
+    /// Per-camera pose refinement (default: on for estimated poses, off for ground truth).
+    #[arg(long, value_enum)]
+    pub pose_opt: Option<OnOff>,
+    /// Where the cameras come from: the scene's own (known), or the COLMAP-free path (features, vggt).
+    #[arg(long, value_enum, default_value = "known")]
+    pub init: InitKind,
+    /// VGGT weights for `--init vggt`.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Continue the run in --out from its checkpoint, with the settings of its config.json.
+    #[arg(long)]
+    pub resume: bool,
+    /// Quick PSNR on a few test views every N steps (0: never).
+    #[arg(long, default_value_t = 1000)]
+    pub eval_every: u64,
+    /// Write a checkpoint every N steps (0: only at the end and on Ctrl-C).
+    #[arg(long, default_value_t = 5000)]
+    pub checkpoint_every: u64,
+    /// Random initial Gaussians when the scene has no points (capped by --max-gaussians).
+    #[arg(long, default_value_t = 100_000)]
+    pub init_count: u32,
+    /// Seed of every random choice (initialisation, view order, MCMC sampling and noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Loads the scene with its cameras; a folder of images only goes through the COLMAP-free path.
+fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
+    let estimate = |folder: &Path| -> Result<Scene> {
+        match args.init {
+            InitKind::Vggt => bail!(
+                "--init vggt is not available yet: the VGGT port (nvs::vggt) has no camera-prediction API in \
+                 this build; use --init features"
+            ),
+            InitKind::Known | InitKind::Features => {}
+        }
+        let mut images = crate::scene::list_images(folder)?;
+        if images.is_empty() && folder.join("images").is_dir() {
+            images = crate::scene::list_images(&folder.join("images"))?;
+        }
+        eprintln!("estimating cameras for {} images of {} (COLMAP-free, features)", images.len(), folder.display());
+        let reconstruction = crate::sfm::estimate_cameras(&images, &crate::sfm::SfmOptions::default())
+            .with_context(|| format!("estimating cameras for {}", folder.display()))?;
+        // poses.json with absolute image paths, so the scene loads from the run folder.
+        let files: Vec<String> = images
+            .iter()
+            .map(|p| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()).to_string_lossy().into_owned())
+            .collect();
+        let dir = args.out.join("sfm");
+        crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
+        Scene::load(&dir, options).with_context(|| format!("loading the estimated cameras in {}", dir.display()))
+    };
+    if args.init == InitKind::Features || args.init == InitKind::Vggt {
+        return estimate(&args.scene);
+    }
+    match Scene::load(&args.scene, options) {
+        Ok(scene) => Ok(scene),
+        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => estimate(&args.scene),
+        Err(e) => Err(e),
+    }
+}
+
+fn background_of(args: &TrainArgs) -> [f32; 3] {
+    match args.background {
+        Some(b) => b.rgb(),
+        None => {
+            let blender = args.scene.join("transforms_train.json").is_file() || args.scene.join("transforms.json").is_file();
+            if blender { [1.0; 3] } else { [0.0; 3] }
+        }
+    }
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let config = if args.resume {
+        let path = config_path(&args.out);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("--resume: cannot read {}", path.display()))?;
+        let config: TrainConfig = serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
+        eprintln!("resuming {} with the settings of {}", args.out.display(), path.display());
+        config
+    } else {
+        TrainConfig {
+            scene: args.scene.clone(),
+            steps: args.steps,
+            downscale: args.downscale,
+            max_size: args.max_size,
+            max_gaussians: args.max_gaussians,
+            background: background_of(&args),
+            pose_opt: false,
+            init: args.init,
+            weights: args.weights.clone(),
+            random_init_count: args.init_count,
+            seed: args.seed,
+            eval_every: args.eval_every,
+            checkpoint_every: args.checkpoint_every,
+            ..TrainConfig::default()
+        }
+    };
+    anyhow::ensure!(config.steps > 0, "--steps must be at least 1");
+    anyhow::ensure!(config.max_gaussians > 0, "--max-gaussians must be at least 1");
+    let options = LoadOptions { downscale: config.downscale, max_size: config.max_size, background: config.background };
+    let scene_args = TrainArgs { scene: config.scene.clone(), init: config.init, ..args };
+    let scene = load_scene(&scene_args, &options)?;
+    let mut config = config;
+    if !scene_args.resume {
+        config.pose_opt = match scene_args.pose_opt {
+            Some(OnOff::On) => true,
+            Some(OnOff::Off) => false,
+            None => !scene.ground_truth_poses,
+        };
+    }
+    let train_count = scene.train_views().count();
+    let test_count = scene.test_views().count();
+    eprintln!(
+        "{}: {} training and {} test views at {}x{}, {} poses ({}), pose refinement {}",
+        config.scene.display(),
+        train_count,
+        test_count,
+        scene.views[0].camera.width,
+        scene.views[0].camera.height,
+        if scene.ground_truth_poses { "ground-truth" } else { "estimated" },
+        match scene.source {
+            SceneSource::Transforms => "transforms.json",
+            SceneSource::Colmap => "COLMAP",
+            SceneSource::PosesJson => "poses.json",
+        },
+        if config.pose_opt { "on" } else { "off" }
+    );
+
+    let ctx = GpuContext::new()?;
+    eprintln!("adapter: {}", ctx.describe());
+    let interrupt = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupt.clone();
+        ctrlc::set_handler(move || {
+            eprintln!("\ninterrupted: finishing the step and writing a checkpoint");
+            flag.store(true, Ordering::SeqCst);
+        })
+        .context("cannot install the Ctrl-C handler")?;
+    }
+    let initial = || -> Result<crate::render::Gaussians> {
+        let g = match &scene.points {
+            Some(points) if !points.is_empty() => {
+                eprintln!("initialising from {} scene points", points.len());
+                crate::train::init::from_points(points)
+            }
+            _ => {
+                let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+                let n = config.random_init_count.min(config.max_gaussians) as usize;
+                eprintln!("initialising {n} random Gaussians inside the camera bounds");
+                let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
+                crate::train::init::random_in_camera_bounds(&cams, n, &mut rng)
+            }
+        };
+        Ok(g)
+    };
+    let lpips = LpipsModels::load(&LpipsOptions::default());
+    let outcome = train_run(&ctx, &config, &scene, &scene_args.out, scene_args.resume, initial, &interrupt, None, &lpips)?;
+    let memory = peak_rss_mib().map(|m| format!(", peak memory {m:.0} MiB")).unwrap_or_default();
+    let quality = outcome
+        .report
+        .as_ref()
+        .map(|r| format!("; test PSNR {:.2} dB, SSIM {:.4} over {} views", r.psnr, r.ssim, r.views))
+        .unwrap_or_default();
+    eprintln!(
+        "{} {} of {} steps in {:.1} s ({:.2} steps/s), {} Gaussians{memory}{quality} → {}",
+        if outcome.interrupted { "stopped after" } else { "trained" },
+        outcome.steps,
+        config.steps,
+        outcome.train_seconds,
+        outcome.steps_per_second,
+        outcome.gaussians,
+        scene_args.out.display()
+    );
+    if outcome.interrupted {
+        eprintln!("continue with: nvs train {} --out {} --resume", config.scene.display(), scene_args.out.display());
+    }
+    Ok(())
+}
