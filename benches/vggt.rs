@@ -35,7 +35,12 @@ fn cpu_seconds() -> f64 {
 }
 
 fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg").unwrap_or_default().split_whitespace().next().unwrap_or("?").to_string()
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .next()
+        .unwrap_or("?")
+        .to_string()
 }
 
 fn parse_dtype(s: &str) -> VggtDtype {
@@ -59,7 +64,10 @@ fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
     let out = model.forward(&images).expect("forward");
     let run_s = t1.elapsed().as_secs_f64();
     let cpu_s = cpu_seconds() - cpu0;
-    let _ = out.depth.sum_all().and_then(|t| t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>());
+    let _ = out
+        .depth
+        .sum_all()
+        .and_then(|t| t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>());
     println!(
         "RESULT {dtype:?} {frames} {:.2} {:.1} {:.1} {:.2} {:.2} {load}",
         run_s / frames as f64,
@@ -73,38 +81,77 @@ fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
-    let width: usize = value("--width").map(|v| v.parse().expect("--width")).unwrap_or(518);
-    let height: usize = value("--height").map(|v| v.parse().expect("--height")).unwrap_or(392);
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let width: usize = value("--width")
+        .map(|v| v.parse().expect("--width"))
+        .unwrap_or(518);
+    let height: usize = value("--height")
+        .map(|v| v.parse().expect("--height"))
+        .unwrap_or(392);
     if let Some(spec) = value("--child") {
         let (dtype, frames) = spec.split_once(':').expect("--child DTYPE:FRAMES");
         child(parse_dtype(dtype), frames.parse().expect("frames"), width, height);
         return;
     }
-    let frames: Vec<usize> =
-        value("--frames").unwrap_or_else(|| "2,4,8".into()).split(',').map(|f| f.parse().expect("--frames")).collect();
-    let dtypes: Vec<String> = value("--dtype").unwrap_or_else(|| "f32,bf16".into()).split(',').map(String::from).collect();
+    let frames: Vec<usize> = value("--frames")
+        .unwrap_or_else(|| "2,4,8".into())
+        .split(',')
+        .map(|f| f.parse().expect("--frames"))
+        .collect();
+    let dtypes: Vec<String> = value("--dtype")
+        .unwrap_or_else(|| "f32,bf16".into())
+        .split(',')
+        .map(String::from)
+        .collect();
     let exe = std::env::current_exe().expect("own executable");
-    println!("VGGT-1B (random weights), {width}×{height}, {} threads", rayon_threads());
-    println!("| dtype | frames | s/frame (wall) | total s | CPU s/frame | peak RSS GB | RSS after weights GB | load avg at start |");
+    println!(
+        "VGGT-1B (random weights), {width}×{height}, {} threads",
+        rayon_threads()
+    );
+    println!(
+        "| dtype | frames | s/frame (wall) | total s | CPU s/frame | peak RSS GB | RSS after weights GB | load avg at start |"
+    );
     println!("|---|---|---|---|---|---|---|---|");
     for dtype in &dtypes {
         for &n in &frames {
             let output = Command::new(&exe)
-                .args(["--child", &format!("{dtype}:{n}"), "--width", &width.to_string(), "--height", &height.to_string()])
+                .args([
+                    "--child",
+                    &format!("{dtype}:{n}"),
+                    "--width",
+                    &width.to_string(),
+                    "--height",
+                    &height.to_string(),
+                ])
                 .output()
                 .expect("run child");
             let stdout = String::from_utf8_lossy(&output.stdout);
             match stdout.lines().find(|l| l.starts_with("RESULT ")) {
                 Some(line) => {
                     let f: Vec<&str> = line.split_whitespace().collect();
-                    println!("| {} | {} | {} | {} | {} | {} | {} | {} |", f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
+                    println!(
+                        "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                        f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
+                    );
                 }
-                None => println!("| {dtype} | {n} | failed: {} |", String::from_utf8_lossy(&output.stderr).lines().last().unwrap_or("")),
+                None => println!(
+                    "| {dtype} | {n} | failed: {} |",
+                    String::from_utf8_lossy(&output.stderr)
+                        .lines()
+                        .last()
+                        .unwrap_or("")
+                ),
             }
         }
     }
-    println!("reference (PyTorch, f32): 45.9 s/frame at 2 frames (6.4 GB), 34.7 s/frame at 4 frames (7.2 GB)");
+    println!(
+        "reference (PyTorch, f32): 45.9 s/frame at 2 frames (6.4 GB), 34.7 s/frame at 4 frames (7.2 GB)"
+    );
 }
 
 fn rayon_threads() -> usize {

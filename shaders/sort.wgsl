@@ -1,9 +1,9 @@
 // One pass of a stable least-significant-digit radix sort of (u32 key, u32 value) pairs, 4 bits per pass
 // (driver: src/render/sort.rs). Blocks of 4096 pairs, one per 256-invocation workgroup, 16 consecutive
-// pairs per invocation. `count_digits` writes each block's digit histogram digit-major,
-// `histogram[digit · num_blocks + block]`, so one exclusive scan of the whole histogram gives every
-// (digit, block) its first output slot; `scatter` ranks each pair stably inside its block and writes it
-// to that slot plus its rank. Shared memory only, no subgroup operations, so any adapter runs it.
+// pairs per invocation. `count_digits` writes each invocation's digit counts and each block's digit
+// histogram digit-major, `histogram[digit · num_blocks + block]`, so one exclusive scan of the whole
+// histogram gives every (digit, block) its first output slot; `scatter` scans the invocations' counts to
+// rank each pair stably inside its block and writes it to that slot plus its rank. Shared memory only, no subgroup operations, so any adapter runs it.
 //
 // On a CPU adapter (lavapipe) every shared or global access costs a per-lane loop, while register
 // arithmetic is vectorised, so each invocation keeps its 16 digit counters in registers, packed as 16-bit
@@ -50,7 +50,9 @@ fn packed_field(counts: Packed, digit: u32) -> u32 {
 
 @group(0) @binding(0) var<storage, read> count_keys: array<u32>;
 @group(0) @binding(1) var<storage, read_write> histogram: array<u32>;
-@group(0) @binding(2) var<uniform> count_params: SortParams;
+// [block · 256 + invocation]: the counts of the invocation's 16 pairs, reused by `scatter`.
+@group(0) @binding(2) var<storage, read_write> count_per_invocation: array<Packed>;
+@group(0) @binding(3) var<uniform> count_params: SortParams;
 
 var<workgroup> block_counts: array<atomic<u32>, 8>;
 
@@ -69,13 +71,14 @@ fn count_digits(
         atomicStore(&block_counts[t], 0u);
     }
     var counts = Packed(vec4<u32>(0u), vec4<u32>(0u));
-    // Order does not matter for counting: stride by the workgroup size.
+    let base = block * BLOCK + t * PER_THREAD;
     for (var j = 0u; j < PER_THREAD; j++) {
-        let i = block * BLOCK + j * WG + t;
+        let i = base + j;
         if i < params.count {
             counts = packed_increment(counts, (count_keys[i] >> params.shift) & params.mask);
         }
     }
+    count_per_invocation[block * WG + t] = counts;
     workgroupBarrier();
     // Packed adds are exact: no field of the block total exceeds 4096.
     atomicAdd(&block_counts[0], counts.low.x);
@@ -96,9 +99,10 @@ fn count_digits(
 @group(0) @binding(0) var<storage, read> keys_in: array<u32>;
 @group(0) @binding(1) var<storage, read> values_in: array<u32>;
 @group(0) @binding(2) var<storage, read> digit_offsets: array<u32>;
-@group(0) @binding(3) var<storage, read_write> keys_out: array<u32>;
-@group(0) @binding(4) var<storage, read_write> values_out: array<u32>;
-@group(0) @binding(5) var<uniform> scatter_params: SortParams;
+@group(0) @binding(3) var<storage, read> scatter_counts: array<Packed>;
+@group(0) @binding(4) var<storage, read_write> keys_out: array<u32>;
+@group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
+@group(0) @binding(6) var<uniform> scatter_params: SortParams;
 
 // Per invocation packed counts, then (scanned in place) the packed count of the same digits among
 // all earlier invocations of the block.
@@ -123,14 +127,7 @@ fn scatter(
         digit_base[t] = digit_offsets[t * params.num_blocks + block];
     }
     let base = block * BLOCK + t * PER_THREAD;
-    var counts = Packed(vec4<u32>(0u), vec4<u32>(0u));
-    for (var j = 0u; j < PER_THREAD; j++) {
-        let i = base + j;
-        if i < params.count {
-            counts = packed_increment(counts, (keys_in[i] >> params.shift) & params.mask);
-        }
-    }
-    invocation_counts[t] = counts;
+    invocation_counts[t] = scatter_counts[block * WG + t];
     workgroupBarrier();
 
     // Exclusive scan over invocations: 16 runs of 16 serially, then the 16 run totals.

@@ -16,6 +16,7 @@ pub mod io;
 pub mod metrics;
 pub mod render;
 pub mod scene;
+pub mod sessions;
 pub mod sfm;
 pub mod train;
 pub mod vggt;

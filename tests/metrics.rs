@@ -453,3 +453,43 @@ fn point_cloud_ply_round_trip() {
     assert_eq!(read.colors, vec![[128; 3]; 2]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Timing figures (run with `--ignored --nocapture`): SSIM and LPIPS-alex (random trunk; the real one has
+/// the same shapes) on 200×200 and 400×400 images.
+#[test]
+#[ignore]
+fn metric_timings() {
+    let alex = random_alex();
+    for size in [200u32, 400, 800] {
+        let a = Rgb32FImage::from_fn(size, size, |x, y| {
+            image::Rgb([(x % 17) as f32 / 17.0, (y % 13) as f32 / 13.0, 0.5])
+        });
+        let b = Rgb32FImage::from_fn(size, size, |x, y| {
+            image::Rgb([(x % 19) as f32 / 19.0, (y % 11) as f32 / 11.0, 0.4])
+        });
+        let t = std::time::Instant::now();
+        let s = ssim(&a, &b);
+        let ssim_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
+        let d = alex.distance(&a, &b).unwrap();
+        let alex_ms = t.elapsed().as_secs_f64() * 1e3;
+        println!("{size}x{size}: SSIM {ssim_ms:.1} ms ({s:.4}), LPIPS-alex {alex_ms:.1} ms ({d:.4})");
+    }
+    // Why LPIPS convolves by im2col + matmul: AlexNet's conv3 at 400×400 (64→192, 5×5, 49×49 output).
+    let x = Tensor::randn(0f32, 1.0, (1, 64, 49, 49), &Device::Cpu).unwrap();
+    let k = Tensor::randn(0f32, 0.1, (192, 64, 5, 5), &Device::Cpu).unwrap();
+    let t = std::time::Instant::now();
+    let direct = x.conv2d(&k, 2, 1, 1, 1).unwrap();
+    let direct_ms = t.elapsed().as_secs_f64() * 1e3;
+    let cols = Tensor::randn(0f32, 1.0, (64 * 25, 49 * 49), &Device::Cpu).unwrap();
+    let t = std::time::Instant::now();
+    let product = k.reshape((192, 64 * 25)).unwrap().matmul(&cols).unwrap();
+    let matmul_ms = t.elapsed().as_secs_f64() * 1e3;
+    assert_eq!(
+        (direct.elem_count(), product.elem_count()),
+        (192 * 49 * 49, 192 * 49 * 49)
+    );
+    println!(
+        "conv 64->192 5x5 at 49x49: candle conv2d {direct_ms:.1} ms, the same product as one matmul {matmul_ms:.1} ms"
+    );
+}

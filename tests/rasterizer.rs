@@ -154,16 +154,26 @@ fn check_group(name: &str, gpu: &[f32], cpu: &[f64], abs: f64, rel: f64) -> Wors
     worst
 }
 
-fn backward_case(
+/// How the kernels are built: float atomics native or CAS, subgroup sums or none, pixel quads per
+/// invocation (lavapipe's defaults are native, subgroups, 4).
+#[derive(Clone, Copy, Debug)]
+struct Variant {
     float_atomics: bool,
-    n: usize,
-    sh_degree: u32,
-    size: (u32, u32),
-    seed: u64,
-    with_depth: bool,
-) {
-    let ctx = context(float_atomics);
-    let rasterizer = Rasterizer::new(&ctx).unwrap();
+    subgroups: bool,
+    quads: u32,
+}
+
+const DEFAULT: Variant = Variant { float_atomics: true, subgroups: true, quads: 4 };
+
+fn variant_context(variant: Variant) -> (GpuContext, Rasterizer) {
+    let mut ctx = context(variant.float_atomics);
+    ctx.subgroups &= variant.subgroups;
+    let rasterizer = Rasterizer::with_pixel_quads(&ctx, variant.quads).unwrap();
+    (ctx, rasterizer)
+}
+
+fn backward_case(variant: Variant, n: usize, sh_degree: u32, size: (u32, u32), seed: u64, with_depth: bool) {
+    let (ctx, rasterizer) = variant_context(variant);
     let camera = reference::test_camera(size.0, size.1, seed);
     let scene = reference::random_scene(n, sh_degree, seed + 1, &camera);
     let background = [0.3, 0.1, 0.6];
@@ -204,8 +214,8 @@ fn backward_case(
         &v_depth.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(),
     );
     eprintln!(
-        "backward n={n} sh={sh_degree} {}×{} native_atomics={} depth={with_depth}: visible {}",
-        size.0, size.1, ctx.float_atomics, out.num_visible
+        "backward n={n} sh={sh_degree} {}×{} {variant:?} depth={with_depth}: visible {}",
+        size.0, size.1, out.num_visible
     );
     let (abs, rel) = (1e-4, 1e-3);
     let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<_>>();
@@ -257,15 +267,48 @@ fn backward_case(
 
 #[test]
 fn gradients_match_reference_native_atomics() {
-    backward_case(true, 1, 0, (37, 29), 11, true);
-    backward_case(true, 16, 3, (64, 48), 12, true);
-    backward_case(true, 200, 3, (90, 70), 13, false);
+    backward_case(DEFAULT, 1, 0, (37, 29), 11, true);
+    backward_case(DEFAULT, 16, 3, (64, 48), 12, true);
+    backward_case(DEFAULT, 200, 3, (90, 70), 13, false);
+    backward_case(DEFAULT, 3000, 3, (100, 84), 14, true);
 }
 
 #[test]
 fn gradients_match_reference_cas_atomics() {
-    backward_case(false, 16, 1, (50, 40), 21, true);
-    backward_case(false, 200, 3, (90, 70), 22, true);
+    let cas = Variant {
+        float_atomics: false,
+        ..DEFAULT
+    };
+    backward_case(cas, 16, 1, (50, 40), 21, true);
+    backward_case(cas, 200, 3, (90, 70), 22, true);
+}
+
+#[test]
+fn other_kernel_variants_match_reference() {
+    for (i, variant) in [
+        Variant {
+            float_atomics: true,
+            subgroups: false,
+            quads: 1,
+        },
+        Variant {
+            float_atomics: false,
+            subgroups: false,
+            quads: 2,
+        },
+        Variant {
+            float_atomics: true,
+            subgroups: true,
+            quads: 1,
+        },
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (ctx, rasterizer) = variant_context(variant);
+        forward_case(&ctx, &rasterizer, 400, 3, (75, 61), 61 + i as u64);
+        backward_case(variant, 150, 2, (70, 52), 71 + i as u64, true);
+    }
 }
 
 /// Every value of the image, depth and every gradient is finite.

@@ -13,7 +13,8 @@ fn dir() -> PathBuf {
 }
 
 fn tiny_config() -> VggtConfig {
-    VggtConfig::from_reference_json(&std::fs::read_to_string(dir().join("vggt_tiny_config.json")).unwrap()).unwrap()
+    VggtConfig::from_reference_json(&std::fs::read_to_string(dir().join("vggt_tiny_config.json")).unwrap())
+        .unwrap()
 }
 
 fn tiny(dtype: VggtDtype) -> Vggt {
@@ -25,16 +26,30 @@ fn io() -> HashMap<String, Tensor> {
 }
 
 fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
 }
 
 /// Asserts `|got − want| ≤ atol + rtol·|want|` everywhere; returns the largest absolute and relative error.
 fn check(name: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) -> (f32, f32) {
-    assert_eq!(got.len(), want.len(), "{name}: {} values, expected {}", got.len(), want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{name}: {} values, expected {}",
+        got.len(),
+        want.len()
+    );
     let (mut abs, mut rel) = (0f32, 0f32);
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         let d = (g - w).abs();
-        assert!(d <= atol + rtol * w.abs(), "{name}[{i}]: got {g}, expected {w} (diff {d})");
+        assert!(
+            d <= atol + rtol * w.abs(),
+            "{name}[{i}]: got {g}, expected {w} (diff {d})"
+        );
         abs = abs.max(d);
         rel = rel.max(d / w.abs().max(1e-3));
     }
@@ -44,17 +59,57 @@ fn check(name: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) -> (f32, f
 
 /// Compares every output of one fixture case; `(atol, rtol)` for values, looser for exp-activated ones.
 fn compare_case(model: &Vggt, io: &HashMap<String, Tensor>, prefix: &str, atol: f32, rtol: f32) {
-    let t = |n: &str| io.get(&format!("{prefix}{n}")).unwrap_or_else(|| panic!("no {prefix}{n}")).clone();
+    let t = |n: &str| {
+        io.get(&format!("{prefix}{n}"))
+            .unwrap_or_else(|| panic!("no {prefix}{n}"))
+            .clone()
+    };
     let images = t("images");
     let (s, _, h, w) = images.dims4().unwrap();
     let out = model.forward(&images).unwrap();
-    check(&format!("{prefix}pose_enc"), &values(&out.pose_enc), &values(&t("pose_enc")), atol, rtol);
+    check(
+        &format!("{prefix}pose_enc"),
+        &values(&out.pose_enc),
+        &values(&t("pose_enc")),
+        atol,
+        rtol,
+    );
     let list = Tensor::stack(&out.pose_enc_list, 0).unwrap();
-    check(&format!("{prefix}pose_enc_list"), &values(&list), &values(&t("pose_enc_list")), atol, rtol);
-    check(&format!("{prefix}depth"), &values(&out.depth), &values(&t("depth")), atol, rtol);
-    check(&format!("{prefix}depth_conf"), &values(&out.depth_conf), &values(&t("depth_conf")), atol, rtol);
-    check(&format!("{prefix}world_points"), &values(&out.world_points), &values(&t("world_points")), atol, rtol);
-    check(&format!("{prefix}world_points_conf"), &values(&out.world_points_conf), &values(&t("world_points_conf")), atol, rtol);
+    check(
+        &format!("{prefix}pose_enc_list"),
+        &values(&list),
+        &values(&t("pose_enc_list")),
+        atol,
+        rtol,
+    );
+    check(
+        &format!("{prefix}depth"),
+        &values(&out.depth),
+        &values(&t("depth")),
+        atol,
+        rtol,
+    );
+    check(
+        &format!("{prefix}depth_conf"),
+        &values(&out.depth_conf),
+        &values(&t("depth_conf")),
+        atol,
+        rtol,
+    );
+    check(
+        &format!("{prefix}world_points"),
+        &values(&out.world_points),
+        &values(&t("world_points")),
+        atol,
+        rtol,
+    );
+    check(
+        &format!("{prefix}world_points_conf"),
+        &values(&out.world_points_conf),
+        &values(&t("world_points_conf")),
+        atol,
+        rtol,
+    );
     // Cameras decoded from our pose encoding.
     let pose: Vec<Vec<f32>> = out.pose_enc.to_vec2().unwrap();
     let (mut ext, mut int) = (Vec::new(), Vec::new());
@@ -63,9 +118,21 @@ fn compare_case(model: &Vggt, io: &HashMap<String, Tensor>, prefix: &str, atol: 
         ext.extend(e.iter().flatten().map(|&x| x as f32));
         int.extend(k.iter().flatten().map(|&x| x as f32));
     }
-    check(&format!("{prefix}extrinsic"), &ext, &values(&t("extrinsic")), atol, rtol);
+    check(
+        &format!("{prefix}extrinsic"),
+        &ext,
+        &values(&t("extrinsic")),
+        atol,
+        rtol,
+    );
     // Focal lengths go through 1/tan(fov/2): relative tolerance.
-    check(&format!("{prefix}intrinsic"), &int, &values(&t("intrinsic")), atol, rtol.max(atol * 10.0));
+    check(
+        &format!("{prefix}intrinsic"),
+        &int,
+        &values(&t("intrinsic")),
+        atol,
+        rtol.max(atol * 10.0),
+    );
     assert_eq!(out.depth.dims(), &[s, h, w]);
 }
 
@@ -91,9 +158,27 @@ fn vggt_bf16_outputs_match_reference_loosely() {
 fn vggt_chunking_does_not_change_outputs() {
     let io = io();
     let images = &io["images"];
-    let one = tiny(VggtDtype::F32).with_options(VggtOptions { frame_chunk: 1, head_chunk: 1 }).forward(images).unwrap();
-    let all = tiny(VggtDtype::F32).with_options(VggtOptions { frame_chunk: 3, head_chunk: 3 }).forward(images).unwrap();
-    for (a, b) in [(&one.pose_enc, &all.pose_enc), (&one.depth, &all.depth), (&one.world_points, &all.world_points)] {
+    let one = tiny(VggtDtype::F32)
+        .with_options(VggtOptions {
+            frame_chunk: 1,
+            head_chunk: 1,
+            long_side: 518,
+        })
+        .forward(images)
+        .unwrap();
+    let all = tiny(VggtDtype::F32)
+        .with_options(VggtOptions {
+            frame_chunk: 3,
+            head_chunk: 3,
+            long_side: 518,
+        })
+        .forward(images)
+        .unwrap();
+    for (a, b) in [
+        (&one.pose_enc, &all.pose_enc),
+        (&one.depth, &all.depth),
+        (&one.world_points, &all.world_points),
+    ] {
         check("chunked", &values(a), &values(b), 1e-5, 1e-5);
     }
 }
@@ -120,7 +205,13 @@ fn vggt_depth_unprojection_matches_reference() {
             }
         }
         assert_eq!(got.len(), s * h * w * 3);
-        check(&format!("{prefix}world_points_from_depth"), &got, &values(&t("world_points_from_depth")), 1e-4, 1e-3);
+        check(
+            &format!("{prefix}world_points_from_depth"),
+            &got,
+            &values(&t("world_points_from_depth")),
+            1e-4,
+            1e-3,
+        );
     }
 }
 
@@ -154,7 +245,12 @@ fn vggt_tiny_expected_keys_equal_fixture_parameter_list() {
         .as_array()
         .unwrap()
         .iter()
-        .map(|p| (p[0].as_str().unwrap().to_string(), serde_json::from_value(p[1].clone()).unwrap()))
+        .map(|p| {
+            (
+                p[0].as_str().unwrap().to_string(),
+                serde_json::from_value(p[1].clone()).unwrap(),
+            )
+        })
         .collect();
     let mut expected = tiny_config().expected_tensors();
     let mut listed_sorted = listed;
@@ -166,23 +262,49 @@ fn vggt_tiny_expected_keys_equal_fixture_parameter_list() {
 #[test]
 fn vggt_load_errors_name_the_file_and_tensor() {
     let missing = dir().join("no_such_model.safetensors");
-    let err = format!("{:#}", Vggt::load(&missing, tiny_config(), VggtDtype::F32).err().unwrap());
-    assert!(err.contains("not found") && err.contains("no_such_model.safetensors"), "{err}");
+    let err = format!(
+        "{:#}",
+        Vggt::load(&missing, tiny_config(), VggtDtype::F32).err().unwrap()
+    );
+    assert!(
+        err.contains("not found") && err.contains("no_such_model.safetensors"),
+        "{err}"
+    );
 
     let not_safetensors = dir().join("vggt_1b_keys.txt");
-    let err = format!("{:#}", Vggt::load(&not_safetensors, tiny_config(), VggtDtype::F32).err().unwrap());
-    assert!(err.contains("vggt_1b_keys.txt") && err.contains("safetensors"), "{err}");
+    let err = format!(
+        "{:#}",
+        Vggt::load(&not_safetensors, tiny_config(), VggtDtype::F32)
+            .err()
+            .unwrap()
+    );
+    assert!(
+        err.contains("vggt_1b_keys.txt") && err.contains("safetensors"),
+        "{err}"
+    );
 
     // A safetensors file without the model: the first expected tensor is reported missing.
     let io_file = dir().join("vggt_tiny_io.safetensors");
-    let err = format!("{:#}", Vggt::load(&io_file, tiny_config(), VggtDtype::F32).err().unwrap());
-    assert!(err.contains("missing tensor aggregator.camera_token") && err.contains("vggt_tiny_io.safetensors"), "{err}");
+    let err = format!(
+        "{:#}",
+        Vggt::load(&io_file, tiny_config(), VggtDtype::F32).err().unwrap()
+    );
+    assert!(
+        err.contains("missing tensor aggregator.camera_token") && err.contains("vggt_tiny_io.safetensors"),
+        "{err}"
+    );
 
     // The tiny weights read with the 1B config: the first mis-shaped tensor is named.
     let tiny_file = dir().join("vggt_tiny.safetensors");
-    let err = format!("{:#}", Vggt::load(&tiny_file, VggtConfig::vggt_1b(), VggtDtype::F32).err().unwrap());
+    let err = format!(
+        "{:#}",
+        Vggt::load(&tiny_file, VggtConfig::vggt_1b(), VggtDtype::F32)
+            .err()
+            .unwrap()
+    );
     assert!(
-        err.contains("aggregator.camera_token has shape [1, 2, 1, 64], expected [1, 2, 1, 1024]") && err.contains("vggt_tiny.safetensors"),
+        err.contains("aggregator.camera_token has shape [1, 2, 1, 64], expected [1, 2, 1, 1024]")
+            && err.contains("vggt_tiny.safetensors"),
         "{err}"
     );
 }
@@ -195,33 +317,41 @@ fn test_image(width: u32, height: u32, phase: f32) -> image::DynamicImage {
     }))
 }
 
+/// The tiny model at a small input size (long side 98) so the `predict` tests stay quick.
+fn tiny_small() -> Vggt {
+    tiny(VggtDtype::F32).with_options(VggtOptions {
+        long_side: 98,
+        ..VggtOptions::default()
+    })
+}
+
 #[test]
 fn vggt_predict_matches_forward_and_scales_cameras() {
-    let model = tiny(VggtDtype::F32);
+    let model = tiny_small();
     assert_eq!(nvs::vggt::model_size(1036, 728, 518, 14), (518, 364));
     assert_eq!(nvs::vggt::model_size(300, 400, 518, 14), (392, 518));
     // Images already at the model size: predict's resize is the identity, so it equals forward.
-    let images = vec![test_image(518, 364, 0.0), test_image(518, 364, 1.0)];
+    let images = vec![test_image(98, 70, 0.0), test_image(98, 70, 1.0)];
     let prediction = model.predict(&images).unwrap();
-    assert_eq!((prediction.model_width, prediction.model_height), (518, 364));
-    let (tensor, _, _, _) = model.preprocess(&images).unwrap();
+    assert_eq!((prediction.model_width, prediction.model_height), (98, 70));
+    let tensor = model.preprocess(&images).unwrap().images;
     let out = model.forward(&tensor).unwrap();
     let depth = values(&out.depth);
     let pose: Vec<Vec<f32>> = out.pose_enc.to_vec2().unwrap();
     for (f, frame) in prediction.frames.iter().enumerate() {
         assert_eq!(frame.pose_encoding.to_vec(), pose[f]);
-        assert_eq!(frame.depth, depth[f * 518 * 364..(f + 1) * 518 * 364].to_vec());
+        assert_eq!(frame.depth, depth[f * 98 * 70..(f + 1) * 98 * 70].to_vec());
         assert_eq!(frame.camera, frame.model_camera);
-        assert_eq!((frame.camera.cx, frame.camera.cy), (259.0, 182.0));
+        assert_eq!((frame.camera.cx, frame.camera.cy), (49.0, 35.0));
     }
     // Twice the size: same model input, intrinsics doubled, pose unchanged.
-    let big = vec![test_image(1036, 728, 0.0), test_image(1036, 728, 1.0)];
+    let big = vec![test_image(196, 140, 0.0), test_image(196, 140, 1.0)];
     let big_prediction = model.predict(&big).unwrap();
     for frame in &big_prediction.frames {
         let (c, m) = (frame.camera, frame.model_camera);
-        assert_eq!((c.width, c.height), (1036, 728));
+        assert_eq!((c.width, c.height), (196, 140));
         assert!((c.fx - 2.0 * m.fx).abs() < 1e-3 * m.fx && (c.fy - 2.0 * m.fy).abs() < 1e-3 * m.fy);
-        assert_eq!((c.cx, c.cy), (518.0, 364.0));
+        assert_eq!((c.cx, c.cy), (98.0, 70.0));
         assert_eq!((c.rotation, c.translation), (m.rotation, m.translation));
     }
     // The point cloud: confidence-filtered, each point projects back onto its pixel.
@@ -230,25 +360,39 @@ fn vggt_predict_matches_forward_and_scales_cameras() {
     let kept: usize = prediction
         .frames
         .iter()
-        .map(|f| f.depth_confidence.iter().zip(&f.depth).filter(|(c, d)| **c >= threshold && d.is_finite() && **d > 0.0).count())
+        .map(|f| {
+            f.depth_confidence
+                .iter()
+                .zip(&f.depth)
+                .filter(|(c, d)| **c >= threshold && d.is_finite() && **d > 0.0)
+                .count()
+        })
         .sum();
     assert_eq!(cloud.positions.len(), kept);
-    assert!(kept > 0 && kept < 2 * 518 * 364);
+    assert!(kept > 0 && kept < 2 * 98 * 70);
     assert_eq!(cloud.colors.len(), kept);
     let capped = prediction.point_cloud(threshold, Some(1000));
     assert_eq!(capped.positions.len(), 1000);
     let frame0 = &prediction.frames[0];
     let first = cloud.positions[0];
     let px = frame0.model_camera.project(first).unwrap();
-    let i = frame0.depth_confidence.iter().zip(&frame0.depth).position(|(c, d)| *c >= threshold && d.is_finite() && *d > 0.0).unwrap();
-    let (u, v) = ((i % 518) as f32 + 0.5, (i / 518) as f32 + 0.5);
-    assert!((px.x - u).abs() < 1e-2 && (px.y - v).abs() < 1e-2, "{px} vs ({u}, {v})");
+    let i = frame0
+        .depth_confidence
+        .iter()
+        .zip(&frame0.depth)
+        .position(|(c, d)| *c >= threshold && d.is_finite() && *d > 0.0)
+        .unwrap();
+    let (u, v) = ((i % 98) as f32 + 0.5, (i / 98) as f32 + 0.5);
+    assert!(
+        (px.x - u).abs() < 1e-2 && (px.y - v).abs() < 1e-2,
+        "{px} vs ({u}, {v})"
+    );
     assert_eq!(cloud.colors[0], frame0.colors[i]);
 }
 
 #[test]
 fn vggt_predict_chunked_merges_overlapping_chunks() {
-    let model = tiny(VggtDtype::F32);
+    let model = tiny_small();
     let images: Vec<_> = (0..4).map(|i| test_image(98, 70, i as f32)).collect();
     // A chunk as large as the set is one pass.
     let whole = model.predict(&images).unwrap();

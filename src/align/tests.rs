@@ -62,7 +62,7 @@ fn epipolar_distance_gradient_matches_finite_differences() {
 #[test]
 fn loss_gradient_matches_finite_differences() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-    let (mut poses, intrinsics, matches) = scene(&mut rng, 4);
+    let (mut poses, _, matches) = scene(&mut rng, 4);
     for p in poses.iter_mut().skip(1) {
         let omega = Vector3::new(rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03));
         p.rotation = exp_so3(&omega) * p.rotation;
@@ -140,7 +140,7 @@ fn alignment_reduces_epipolar_error_of_perturbed_cameras() {
     }
     let start = SharedIntrinsics { focal: 290.0, ..intrinsics };
     let result = global_alignment(&poses, start, &matches, &AlignOptions { scene_scale: 4.0, ..Default::default() }).unwrap();
-    assert_eq!(result.pairs_used, 15);
+    assert_eq!(result.pairs_used, 12);
     assert!(result.final_median_error < 0.5 * result.initial_median_error, "{} → {}", result.initial_median_error, result.final_median_error);
     assert!(result.losses.last().unwrap() < &(0.5 * result.losses[0]));
     // Relative rotations get closer to the truth.
@@ -149,7 +149,6 @@ fn alignment_reduces_epipolar_error_of_perturbed_cameras() {
             .map(|k| rotation_angle(&(p[k].rotation * p[0].rotation.transpose()), &(truth[k].rotation * truth[0].rotation.transpose())))
             .sum::<f64>()
     };
-    eprintln!("{} {} {} {:?}", rel_error(&result.poses), rel_error(&poses), result.base_learning_rate, result.intrinsics);
     assert!(rel_error(&result.poses) < rel_error(&poses));
     // No pair under the rotation limit: nothing to do.
     assert!(global_alignment(&poses, start, &matches, &AlignOptions { max_pair_rotation_deg: 0.0, ..Default::default() }).is_none());

@@ -4,6 +4,7 @@
 
 mod bench;
 mod eval;
+mod eval_geometry;
 mod eval_poses;
 mod poses;
 mod render;
@@ -30,6 +31,8 @@ pub enum Command {
     Poses(poses::PosesArgs),
     /// Pose accuracy of an estimated poses.json against a reference: RRA/RTA@5/15, AUC@30, centre error.
     EvalPoses(eval_poses::EvalPosesArgs),
+    /// Accuracy, Completeness, Chamfer and colour distances of a point-cloud PLY against a reference PLY.
+    EvalGeometry(eval_geometry::EvalGeometryArgs),
     /// Trains 3D Gaussians (3DGS-MCMC, pose refinement) on a scene into a run folder.
     Train(train::TrainArgs),
     /// Renders a run (or a 3DGS PLY) from its test cameras, an orbit, or a poses.json, to PNGs.
@@ -47,6 +50,7 @@ pub fn main() -> i32 {
         Command::Bench(args) => bench::run(args),
         Command::Poses(args) => poses::run(args),
         Command::EvalPoses(args) => eval_poses::run(args),
+        Command::EvalGeometry(args) => eval_geometry::run(args),
         Command::Train(args) => train::run(args),
         Command::Render(args) => render::run(args),
         Command::Eval(args) => eval::run(args),

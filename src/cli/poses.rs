@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail};
 use crate::sfm::export::write_reconstruction;
 use crate::sfm::{SfmOptions, estimate_cameras};
 
+
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PoseInit {
     /// ORB features and global SfM (no model weights).
@@ -45,9 +46,10 @@ pub fn run(args: PosesArgs) -> Result<()> {
             let options = SfmOptions { focal: args.focal, ..SfmOptions::default() };
             estimate_cameras(&images, &options).with_context(|| format!("estimating cameras for {}", args.folder.display()))?
         }
-        PoseInit::Vggt => bail!(
-            "--init vggt is not available yet: the VGGT port (nvs::vggt) has no camera-prediction API in this build"
-        ),
+        PoseInit::Vggt => {
+            let weights = args.weights.as_deref().context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?;
+            crate::sfm::estimate_cameras_vggt(&images, weights, true)?
+        }
     };
     let files: Vec<String> = images
         .iter()

@@ -32,7 +32,9 @@ pub fn focal_from_exif(path: &Path, width: u32, height: u32) -> Option<f64> {
         return None;
     }
     let file = std::fs::File::open(path).ok()?;
-    let exif = exif::Reader::new().read_from_container(&mut std::io::BufReader::new(file)).ok()?;
+    let exif = exif::Reader::new()
+        .read_from_container(&mut std::io::BufReader::new(file))
+        .ok()?;
     if let Some(f35) = field_f64(&exif, exif::Tag::FocalLengthIn35mmFilm) {
         let diagonal_px = (width as f64).hypot(height as f64);
         return Some(f35 * diagonal_px / FULL_FRAME_DIAGONAL_MM);
@@ -44,10 +46,10 @@ pub fn focal_from_exif(path: &Path, width: u32, height: u32) -> Option<f64> {
         .and_then(|f| f.value.get_uint(0))
         .unwrap_or(2)
     {
-        3 => 10.0,   // centimetre
-        4 => 1.0,    // millimetre
-        5 => 1e-3,   // micrometre
-        _ => 25.4,   // inch (the EXIF default)
+        3 => 10.0, // centimetre
+        4 => 1.0,  // millimetre
+        5 => 1e-3, // micrometre
+        _ => 25.4, // inch (the EXIF default)
     };
     let pixels_per_mm = resolution / unit_mm;
     let sensor_width_px = field_f64(&exif, exif::Tag::PixelXDimension).unwrap_or(width as f64);
@@ -82,7 +84,11 @@ mod tests {
     }
 
     fn field(tag: exif::Tag, value: exif::Value) -> exif::Field {
-        exif::Field { tag, ifd_num: exif::In::PRIMARY, value }
+        exif::Field {
+            tag,
+            ifd_num: exif::In::PRIMARY,
+            value,
+        }
     }
 
     #[test]
@@ -90,18 +96,33 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("nvs-focal-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let a = dir.join("f35.jpg");
-        jpeg_with_exif(&a, &[field(exif::Tag::FocalLengthIn35mmFilm, exif::Value::Short(vec![36]))]);
+        jpeg_with_exif(
+            &a,
+            &[field(
+                exif::Tag::FocalLengthIn35mmFilm,
+                exif::Value::Short(vec![36]),
+            )],
+        );
         // 36 mm equivalent on a 3:2 image: the focal length equals the width.
         let f = focal_from_exif(&a, 600, 400).unwrap();
         assert!((f - 600.0).abs() < 1e-6, "{f}");
 
         let b = dir.join("plane.jpg");
-        jpeg_with_exif(&b, &[
-            field(exif::Tag::FocalLength, exif::Value::Rational(vec![exif::Rational { num: 5, denom: 1 }])),
-            field(exif::Tag::FocalPlaneXResolution, exif::Value::Rational(vec![exif::Rational { num: 200, denom: 1 }])),
-            field(exif::Tag::FocalPlaneResolutionUnit, exif::Value::Short(vec![4])),
-            field(exif::Tag::PixelXDimension, exif::Value::Long(vec![4000])),
-        ]);
+        jpeg_with_exif(
+            &b,
+            &[
+                field(
+                    exif::Tag::FocalLength,
+                    exif::Value::Rational(vec![exif::Rational { num: 5, denom: 1 }]),
+                ),
+                field(
+                    exif::Tag::FocalPlaneXResolution,
+                    exif::Value::Rational(vec![exif::Rational { num: 200, denom: 1 }]),
+                ),
+                field(exif::Tag::FocalPlaneResolutionUnit, exif::Value::Short(vec![4])),
+                field(exif::Tag::PixelXDimension, exif::Value::Long(vec![4000])),
+            ],
+        );
         // 5 mm × 200 px/mm = 1000 px on the 4000 px sensor image, so 250 px at 1000 px wide.
         let f = focal_from_exif(&b, 1000, 750).unwrap();
         assert!((f - 250.0).abs() < 1e-6, "{f}");

@@ -16,7 +16,11 @@ pub struct MatchParams {
 
 impl Default for MatchParams {
     fn default() -> Self {
-        Self { ratio: 0.8, max_distance: 80, mutual: true }
+        Self {
+            ratio: 0.8,
+            max_distance: 80,
+            mutual: true,
+        }
     }
 }
 
@@ -56,7 +60,12 @@ fn scan_rows(
         let mut second = [u32::MAX; 4];
         let mut best_index = [0u32; 4];
         for (ti, t) in train.iter().enumerate() {
-            let d = [hamming(&q[0], t), hamming(&q[1], t), hamming(&q[2], t), hamming(&q[3], t)];
+            let d = [
+                hamming(&q[0], t),
+                hamming(&q[1], t),
+                hamming(&q[2], t),
+                hamming(&q[3], t),
+            ];
             for k in 0..4 {
                 if d[k] < second[k] {
                     if d[k] < best[k] {
@@ -82,7 +91,11 @@ fn scan_rows(
             }
         }
         for k in 0..4 {
-            rows.push(RowBest { best: best[k], best_index: best_index[k], second: second[k] });
+            rows.push(RowBest {
+                best: best[k],
+                best_index: best_index[k],
+                second: second[k],
+            });
         }
         block_start += 4;
     }
@@ -105,7 +118,11 @@ fn scan_rows(
                 *col = (d, query_index);
             }
         }
-        rows.push(RowBest { best, best_index, second });
+        rows.push(RowBest {
+            best,
+            best_index,
+            second,
+        });
     }
 }
 
@@ -152,7 +169,9 @@ pub fn match_descriptors(a: &[[u64; 4]], b: &[[u64; 4]], params: &MatchParams) -
         return Vec::new();
     }
     const CHUNK: usize = 256;
-    let chunks: Vec<(Vec<RowBest>, Vec<(u32, u32)>)> = a
+    // Per chunk of queries: their row results and the chunk's column minima.
+    type ChunkResult = (Vec<RowBest>, Vec<(u32, u32)>);
+    let chunks: Vec<ChunkResult> = a
         .par_chunks(CHUNK)
         .enumerate()
         .map(|(ci, queries)| {
@@ -194,7 +213,8 @@ mod tests {
 
     fn random_descriptors(n: usize, seed: u64) -> Vec<[u64; 4]> {
         let mut rng = Lcg(seed);
-        let mut word = move || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
+        let mut word =
+            move || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
         (0..n).map(|_| [word(), word(), word(), word()]).collect()
     }
 
@@ -210,7 +230,8 @@ mod tests {
     fn reference(a: &[[u64; 4]], b: &[[u64; 4]], p: &MatchParams) -> Vec<(u32, u32)> {
         let mut out = Vec::new();
         for (i, da) in a.iter().enumerate() {
-            let mut dists: Vec<(u32, usize)> = b.iter().enumerate().map(|(j, db)| (hamming(da, db), j)).collect();
+            let mut dists: Vec<(u32, usize)> =
+                b.iter().enumerate().map(|(j, db)| (hamming(da, db), j)).collect();
             dists.sort();
             let (best, j) = dists[0];
             let second = dists.get(1).map_or(u32::MAX, |d| d.0);
@@ -218,7 +239,12 @@ mod tests {
                 continue;
             }
             if p.mutual {
-                let back = a.iter().enumerate().map(|(k, dk)| (hamming(dk, &b[j]), k)).min().unwrap();
+                let back = a
+                    .iter()
+                    .enumerate()
+                    .map(|(k, dk)| (hamming(dk, &b[j]), k))
+                    .min()
+                    .unwrap();
                 if back.1 != i {
                     continue;
                 }
@@ -259,7 +285,10 @@ mod tests {
         let b = vec![base, random_descriptors(1, 3)[0]];
         // Both queries' nearest is b[0]; only a[1] (1 bit) is b[0]'s nearest.
         assert_eq!(match_descriptors(&a, &b, &MatchParams::default()), vec![(1, 0)]);
-        let one_way = MatchParams { mutual: false, ..Default::default() };
+        let one_way = MatchParams {
+            mutual: false,
+            ..Default::default()
+        };
         assert_eq!(match_descriptors(&a, &b, &one_way), vec![(0, 0), (1, 0)]);
     }
 
@@ -269,12 +298,22 @@ mod tests {
         let b = random_descriptors(700, 4);
         let mut a = random_descriptors(900, 5);
         for (k, i) in (0..900).step_by(3).enumerate() {
-            a[i] = flip(&b[(k * 3) % 700], &[(k * 13) % 256, (k * 29 + 5) % 256, (k * 31 + 9) % 256]);
+            a[i] = flip(
+                &b[(k * 3) % 700],
+                &[(k * 13) % 256, (k * 29 + 5) % 256, (k * 31 + 9) % 256],
+            );
         }
         for params in [
             MatchParams::default(),
-            MatchParams { mutual: false, ..Default::default() },
-            MatchParams { ratio: 0.6, max_distance: 40, mutual: true },
+            MatchParams {
+                mutual: false,
+                ..Default::default()
+            },
+            MatchParams {
+                ratio: 0.6,
+                max_distance: 40,
+                mutual: true,
+            },
         ] {
             let fast = match_descriptors(&a, &b, &params);
             assert_eq!(fast, reference(&a, &b, &params), "{params:?}");

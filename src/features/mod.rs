@@ -10,4 +10,6 @@ pub mod pairs;
 pub use focal::{default_focal_prior, focal_from_exif};
 pub use matching::{MatchParams, hamming, match_descriptors, match_features};
 pub use orb::{Features, Keypoint, OrbParams, detect_orb};
-pub use pairs::{PairStrategy, filter_pairs_by_quick_matches, global_descriptors, quick_match_count, select_pairs};
+pub use pairs::{
+    PairStrategy, filter_pairs_by_quick_matches, global_descriptors, quick_match_count, select_pairs,
+};

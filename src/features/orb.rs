@@ -70,6 +70,10 @@ pub struct OrbParams {
     pub edge_threshold: u32,
     /// Harris `k`.
     pub harris_k: f32,
+    /// For images with transparency: drop keypoints within 4 level pixels of a transparent pixel (points on
+    /// the silhouette, which is no fixed 3D point). Off by default: on the NeRF-synthetic lego it lowered
+    /// the share of correct two-view geometries (fewer keypoints on a weakly textured object).
+    pub reject_silhouette: bool,
 }
 
 impl Default for OrbParams {
@@ -82,12 +86,16 @@ impl Default for OrbParams {
             min_fast_threshold: 7,
             edge_threshold: 19,
             harris_k: 0.04,
+            reject_silhouette: false,
         }
     }
 }
 
 /// Radius of the orientation patch (31×31 circle) and extent of the test pattern.
 const PATCH_RADIUS: i32 = 15;
+/// Keypoints of images with alpha need every pixel within this many level pixels to be opaque (alpha ≥ 128):
+/// the FAST circle (radius 3) plus one pixel.
+const OPAQUE_RADIUS: u32 = 4;
 /// Harris window (7×7, as in OpenCV's ORB).
 const HARRIS_HALF_BLOCK: i32 = 3;
 /// Gaussian smoothing of the level before descriptor tests (OpenCV ORB: 7×7, σ = 2).
@@ -200,16 +208,31 @@ fn level_quotas(n_features: usize, scale_factor: f32, n_levels: usize) -> Vec<us
 /// Deterministic: the same image and parameters always give the same output.
 pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
     let (width, height) = (image.width(), image.height());
-    let mut features = Features { width, height, ..Default::default() };
+    let mut features = Features {
+        width,
+        height,
+        ..Default::default()
+    };
     if width == 0 || height == 0 || params.n_features == 0 || params.n_levels == 0 {
         return features;
     }
     let (rgb, gray) = composite_on_white(image);
-    let quotas = level_quotas(params.n_features, params.scale_factor.max(1.0001), params.n_levels);
+    let quotas = level_quotas(
+        params.n_features,
+        params.scale_factor.max(1.0001),
+        params.n_levels,
+    );
     let min_side = 2 * params.edge_threshold + 8;
 
     // The pyramid, each level resized from the previous one (bilinear with area support), as in ORB-SLAM.
     let scale_factor = params.scale_factor.max(1.0001);
+    // Alpha pyramid when silhouette keypoints are rejected: an occluding contour slides over the object as the
+    // view changes, so keypoints on it are no fixed 3D point.
+    let alpha = (params.reject_silhouette && image.color().has_alpha()).then(|| {
+        let rgba = image.to_rgba8();
+        GrayImage::from_fn(width, height, |x, y| Luma([rgba.get_pixel(x, y)[3]]))
+    });
+    let mut alpha_levels: Vec<GrayImage> = Vec::new();
     let mut levels: Vec<(usize, GrayImage)> = Vec::with_capacity(params.n_levels);
     for level in 0..params.n_levels {
         let scale = scale_factor.powi(level as i32);
@@ -223,13 +246,20 @@ pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
             Some((_, previous)) => image::imageops::resize(previous, lw, lh, FilterType::Triangle),
         };
         levels.push((level, image));
+        if let Some(alpha) = &alpha {
+            let a = match alpha_levels.last() {
+                None => alpha.clone(),
+                Some(previous) => image::imageops::resize(previous, lw, lh, FilterType::Triangle),
+            };
+            alpha_levels.push(a);
+        }
     }
     let per_level: Vec<Vec<(Keypoint, [u64; 4])>> = levels
         .par_iter()
         .map(|(level, level_image)| {
             let sx = width as f32 / level_image.width() as f32;
             let sy = height as f32 / level_image.height() as f32;
-            detect_level(level_image, quotas[*level], params)
+            detect_level(level_image, alpha_levels.get(*level), quotas[*level], params)
                 .into_iter()
                 .map(|(mut kp, d)| {
                     kp.x = (kp.x + 0.5) * sx;
@@ -262,7 +292,12 @@ struct Candidate {
 /// Finds up to `quota` keypoints on one level: FAST-9 with non-maximum suppression, Harris ranking inside
 /// grid cells, cells taken round-robin (each cell's best, then each cell's second best, ...) so that the
 /// keypoints spread over the level. Returned keypoints have integer level pixel indices in `x`, `y`.
-fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Keypoint, [u64; 4])> {
+fn detect_level(
+    level: &GrayImage,
+    alpha: Option<&GrayImage>,
+    quota: usize,
+    params: &OrbParams,
+) -> Vec<(Keypoint, [u64; 4])> {
     let (w, h) = level.dimensions();
     let edge = params.edge_threshold;
     if quota == 0 || w < 2 * edge + 1 || h < 2 * edge + 1 {
@@ -276,9 +311,17 @@ fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Key
     let cells_x = inner_w.div_ceil(cell).max(1);
     let cells_y = inner_h.div_ceil(cell).max(1);
     let mut cells: Vec<Vec<Candidate>> = vec![Vec::new(); (cells_x * cells_y) as usize];
+    let opaque = |x: u32, y: u32| {
+        alpha.is_none_or(|a| {
+            (y - OPAQUE_RADIUS..=y + OPAQUE_RADIUS)
+                .all(|yy| (x - OPAQUE_RADIUS..=x + OPAQUE_RADIUS).all(|xx| a.get_pixel(xx, yy)[0] >= 128))
+        })
+    };
     let cell_of = |x: u32, y: u32| {
-        let inside = x >= edge && y >= edge && x < w - edge && y < h - edge;
-        inside.then(|| (((y - edge) / cell).min(cells_y - 1) * cells_x + ((x - edge) / cell).min(cells_x - 1)) as usize)
+        let inside = x >= edge && y >= edge && x < w - edge && y < h - edge && opaque(x, y);
+        inside.then(|| {
+            (((y - edge) / cell).min(cells_y - 1) * cells_x + ((x - edge) / cell).min(cells_x - 1)) as usize
+        })
     };
     for c in fast_with_suppression(level, high) {
         if let Some(k) = cell_of(c.x, c.y) {
@@ -337,7 +380,13 @@ fn detect_level(level: &GrayImage, quota: usize, params: &OrbParams) -> Vec<(Key
         .map(|c| {
             let angle = intensity_centroid_angle(level, c.x as i32, c.y as i32);
             let descriptor = steered_brief(&smoothed, c.x as i32, c.y as i32, angle);
-            let kp = Keypoint { x: c.x as f32, y: c.y as f32, octave: 0, angle, response: c.harris };
+            let kp = Keypoint {
+                x: c.x as f32,
+                y: c.y as f32,
+                octave: 0,
+                angle,
+                response: c.harris,
+            };
             (kp, descriptor)
         })
         .collect()
@@ -371,7 +420,11 @@ fn fast_with_suppression(image: &GrayImage, threshold: u8) -> Vec<Candidate> {
             }
             true
         })
-        .map(|c| Candidate { x: c.x, y: c.y, harris: 0.0 })
+        .map(|c| Candidate {
+            x: c.x,
+            y: c.y,
+            harris: 0.0,
+        })
         .collect()
 }
 
@@ -431,7 +484,10 @@ fn rotated_patterns() -> &'static [[[i8; 4]; 256]; ANGLE_BINS] {
             let (sin, cos) = angle.sin_cos();
             let rot = |x: i8, y: i8| {
                 let (x, y) = (x as f64, y as f64);
-                ((x * cos - y * sin).round() as i8, (x * sin + y * cos).round() as i8)
+                (
+                    (x * cos - y * sin).round() as i8,
+                    (x * sin + y * cos).round() as i8,
+                )
             };
             for (r, [x1, y1, x2, y2]) in rotated.iter_mut().zip(test_pattern()) {
                 let (a, b) = rot(*x1, *y1);
@@ -477,7 +533,10 @@ pub(crate) mod tests {
     pub(crate) struct Lcg(pub u64);
     impl Lcg {
         pub(crate) fn next(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
         }
     }
@@ -493,7 +552,11 @@ pub(crate) mod tests {
         let area = (width * height) as f64;
         let shapes = (area / 900.0) as usize;
         for _ in 0..shapes {
-            let color = Rgb([(rng.next() * 255.0) as u8, (rng.next() * 255.0) as u8, (rng.next() * 255.0) as u8]);
+            let color = Rgb([
+                (rng.next() * 255.0) as u8,
+                (rng.next() * 255.0) as u8,
+                (rng.next() * 255.0) as u8,
+            ]);
             let cx = (rng.next() * width as f64) as i32;
             let cy = (rng.next() * height as f64) as i32;
             let size = 4.0 + rng.next() * 28.0;
@@ -553,10 +616,27 @@ pub(crate) mod tests {
     }
 
     /// Similarity about the image centre (COLMAP coordinates): rotation by `degrees`, then scaling.
-    pub(crate) fn similarity(width: f64, height: f64, degrees: f64, scale: f64, out_w: f64, out_h: f64) -> Matrix3<f64> {
+    pub(crate) fn similarity(
+        width: f64,
+        height: f64,
+        degrees: f64,
+        scale: f64,
+        out_w: f64,
+        out_h: f64,
+    ) -> Matrix3<f64> {
         let (s, c) = degrees.to_radians().sin_cos();
         let to_origin = Matrix3::new(1.0, 0.0, -width / 2.0, 0.0, 1.0, -height / 2.0, 0.0, 0.0, 1.0);
-        let rot = Matrix3::new(scale * c, -scale * s, 0.0, scale * s, scale * c, 0.0, 0.0, 0.0, 1.0);
+        let rot = Matrix3::new(
+            scale * c,
+            -scale * s,
+            0.0,
+            scale * s,
+            scale * c,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        );
         let back = Matrix3::new(1.0, 0.0, out_w / 2.0, 0.0, 1.0, out_h / 2.0, 0.0, 0.0, 1.0);
         back * rot * to_origin
     }
@@ -574,31 +654,55 @@ pub(crate) mod tests {
                 ((p.x / p.z - kb.x as f64).powi(2) + (p.y / p.z - kb.y as f64).powi(2)).sqrt() < tol
             })
             .count();
-        (correct as f64 / matches.len().max(1) as f64, correct, matches.len())
+        (
+            correct as f64 / matches.len().max(1) as f64,
+            correct,
+            matches.len(),
+        )
     }
 
     fn repeatability(degrees: f64, scale: f64) -> (f64, usize, usize) {
         let (w, h) = (480u32, 360u32);
         let base = synthetic_scene(w, h, 42);
         // Canvas large enough for the rotated image.
-        let (ow, oh) = if (degrees - 90.0).abs() < 1e-9 { (h, w) } else { (w, h) };
-        let (ow, oh) = ((ow as f64 * scale).round() as u32, (oh as f64 * scale).round() as u32);
+        let (ow, oh) = if (degrees - 90.0).abs() < 1e-9 {
+            (h, w)
+        } else {
+            (w, h)
+        };
+        let (ow, oh) = (
+            (ow as f64 * scale).round() as u32,
+            (oh as f64 * scale).round() as u32,
+        );
         let t = similarity(w as f64, h as f64, degrees, scale, ow as f64, oh as f64);
         let warped = warp(&base, &t.try_inverse().unwrap(), ow, oh);
-        let params = OrbParams { n_features: 2000, ..Default::default() };
+        let params = OrbParams {
+            n_features: 2000,
+            ..Default::default()
+        };
         let a = detect_orb(&DynamicImage::ImageRgb8(base), &params);
         let b = detect_orb(&DynamicImage::ImageRgb8(warped), &params);
-        assert!(a.len() > 1000 && b.len() > 500, "{} and {} keypoints", a.len(), b.len());
+        assert!(
+            a.len() > 1000 && b.len() > 500,
+            "{} and {} keypoints",
+            a.len(),
+            b.len()
+        );
         correct_matches(&a, &b, &t)
     }
 
     #[test]
     fn orb_is_repeatable_under_rotation_and_scale() {
-        for (degrees, scale, min_fraction, min_correct) in
-            [(0.0, 1.0, 0.99, 1500), (30.0, 1.0, 0.9, 500), (90.0, 1.0, 0.97, 1200), (0.0, 0.7, 0.93, 500)]
-        {
+        for (degrees, scale, min_fraction, min_correct) in [
+            (0.0, 1.0, 0.99, 1500),
+            (30.0, 1.0, 0.9, 500),
+            (90.0, 1.0, 0.97, 1200),
+            (0.0, 0.7, 0.93, 500),
+        ] {
             let (fraction, correct, total) = repeatability(degrees, scale);
-            eprintln!("rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})");
+            eprintln!(
+                "rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})"
+            );
             assert!(
                 fraction >= min_fraction && correct >= min_correct,
                 "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
@@ -609,7 +713,10 @@ pub(crate) mod tests {
     #[test]
     fn keypoints_are_in_original_pixels_with_colmap_centres_and_spread_out() {
         let (w, h) = (480u32, 360u32);
-        let f = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)), &OrbParams::default());
+        let f = detect_orb(
+            &DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)),
+            &OrbParams::default(),
+        );
         assert_eq!((f.width, f.height), (w, h));
         assert_eq!(f.keypoints.len(), f.descriptors.len());
         assert_eq!(f.keypoints.len(), f.colors.len());
@@ -635,7 +742,10 @@ pub(crate) mod tests {
         let (min, max) = (*counts.iter().min().unwrap(), *counts.iter().max().unwrap());
         assert!(min * 4 > max, "uneven spread {counts:?}");
         // Deterministic.
-        let again = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)), &OrbParams::default());
+        let again = detect_orb(
+            &DynamicImage::ImageRgb8(synthetic_scene(w, h, 7)),
+            &OrbParams::default(),
+        );
         assert_eq!(f.descriptors, again.descriptors);
         assert_eq!(f.keypoints, again.keypoints);
     }
@@ -669,7 +779,10 @@ pub(crate) mod tests {
         let distinct: std::collections::BTreeSet<[i8; 4]> = p.iter().copied().collect();
         assert_eq!(distinct.len(), 256);
         // Every bit of the descriptor varies over a textured image (no constant tests).
-        let f = detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(320, 240, 3)), &OrbParams::default());
+        let f = detect_orb(
+            &DynamicImage::ImageRgb8(synthetic_scene(320, 240, 3)),
+            &OrbParams::default(),
+        );
         let mut ones = [0usize; 256];
         for d in &f.descriptors {
             for (bit, o) in ones.iter_mut().enumerate() {
@@ -678,7 +791,10 @@ pub(crate) mod tests {
         }
         let n = f.len();
         // Steering biases some tests (Rublee et al. §4.2), but none may be nearly constant.
-        assert!(ones.iter().all(|&o| o > n * 3 / 100 && o < n * 97 / 100), "bit frequencies {ones:?}");
+        assert!(
+            ones.iter().all(|&o| o > n * 3 / 100 && o < n * 97 / 100),
+            "bit frequencies {ones:?}"
+        );
     }
 
     #[test]
@@ -700,11 +816,37 @@ pub(crate) mod tests {
         assert!(f.len() > 200, "{} keypoints", f.len());
         for (kp, c) in f.keypoints.iter().zip(&f.colors) {
             // 19 px border plus the 1.2^7 level scale at the half boundary.
-            assert!(kp.x < (w / 2) as f32 + 4.0, "keypoint at x = {} on the transparent half", kp.x);
+            assert!(
+                kp.x < (w / 2) as f32 + 4.0,
+                "keypoint at x = {} on the transparent half",
+                kp.x
+            );
             if kp.x < (w / 2) as f32 - 1.0 {
                 let p = texture.get_pixel(kp.x as u32, kp.y as u32);
                 assert_eq!(*c, [p[0], p[1], p[2]]);
             }
+        }
+    }
+
+    #[test]
+    fn silhouette_rejection_keeps_keypoints_away_from_transparent_pixels() {
+        let (w, h) = (320u32, 240u32);
+        let texture = synthetic_scene(w, h, 5);
+        // An opaque disc of radius 90 on a transparent background.
+        let rgba = RgbaImage::from_fn(w, h, |x, y| {
+            let p = texture.get_pixel(x, y);
+            let r2 = (x as f32 - 160.0).powi(2) + (y as f32 - 120.0).powi(2);
+            Rgba([p[0], p[1], p[2], if r2 < 90.0 * 90.0 { 255 } else { 0 }])
+        });
+        let image = DynamicImage::ImageRgba8(rgba);
+        let all = detect_orb(&image, &OrbParams::default());
+        let inner = detect_orb(&image, &OrbParams { reject_silhouette: true, ..Default::default() });
+        let radius = |k: &Keypoint| ((k.x - 160.0).powi(2) + (k.y - 120.0).powi(2)).sqrt();
+        assert!(all.keypoints.iter().any(|k| (radius(k) - 90.0).abs() < 2.0), "the rim gives corners");
+        assert!(inner.len() > 100);
+        for k in &inner.keypoints {
+            let margin = 4.0 * 1.2f32.powi(k.octave as i32);
+            assert!(radius(k) < 90.0 - margin + 1.5, "keypoint at radius {} (octave {})", radius(k), k.octave);
         }
     }
 
@@ -718,7 +860,10 @@ pub(crate) mod tests {
         }
         let blank = DynamicImage::ImageLuma8(GrayImage::from_pixel(300, 200, Luma([128])));
         assert!(detect_orb(&blank, &params).is_empty());
-        let none = OrbParams { n_features: 0, ..Default::default() };
+        let none = OrbParams {
+            n_features: 0,
+            ..Default::default()
+        };
         assert!(detect_orb(&DynamicImage::ImageRgb8(synthetic_scene(100, 100, 1)), &none).is_empty());
     }
 

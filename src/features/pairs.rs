@@ -27,9 +27,9 @@ pub fn select_pairs(features: &[Features], strategy: PairStrategy) -> Vec<(usize
     let n = features.len();
     let mut pairs: Vec<(usize, usize)> = match strategy {
         PairStrategy::Exhaustive => (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect(),
-        PairStrategy::Sequential { window } => {
-            (0..n).flat_map(|i| (i + 1..n.min(i + 1 + window)).map(move |j| (i, j))).collect()
-        }
+        PairStrategy::Sequential { window } => (0..n)
+            .flat_map(|i| (i + 1..n.min(i + 1 + window)).map(move |j| (i, j)))
+            .collect(),
         PairStrategy::Similarity { neighbors } => similar_pairs(features, neighbors),
         PairStrategy::Auto => {
             if n <= AUTO_EXHAUSTIVE_MAX_IMAGES {
@@ -58,15 +58,18 @@ pub fn quick_match_count(a: &Features, b: &Features, params: &MatchParams) -> us
     }
     let step = (a.descriptors.len() / QUICK_MATCH_SAMPLES).max(1);
     let sample: Vec<[u64; 4]> = a.descriptors.iter().step_by(step).copied().collect();
-    let one_way = MatchParams { mutual: false, ..params.clone() };
+    let one_way = MatchParams {
+        mutual: false,
+        ..params.clone()
+    };
     match_descriptors(&sample, &b.descriptors, &one_way).len()
 }
 
 /// Keeps the pairs whose [`quick_match_count`] reaches `min_quick_matches` (in parallel over pairs).
 ///
-/// Use it before full matching of large exhaustive sets: pairs of images that do not overlap give 0–2 quick
-/// matches, pairs with enough overlap for a verified two-view geometry (≥ 15 inliers among ~2000
-/// keypoints) typically give 4 or more.
+/// Use it before full matching of large exhaustive sets. The threshold depends on the images: unrelated
+/// pictures with generic corners (man-made objects, silhouettes on a plain background) still give tens of
+/// quick matches, so set it from the distribution of counts rather than as a constant.
 pub fn filter_pairs_by_quick_matches(
     features: &[Features],
     pairs: &[(usize, usize)],
@@ -148,7 +151,11 @@ pub fn global_descriptors(features: &[Features]) -> Vec<Vec<f32>> {
     let idf: Vec<f32> = (0..VOCABULARY_SIZE)
         .map(|w| {
             let df = histograms.iter().filter(|h| h[w] > 0.0).count() as f32;
-            if df > 0.0 { (n_images / df).ln() + 1e-3 } else { 0.0 }
+            if df > 0.0 {
+                (n_images / df).ln() + 1e-3
+            } else {
+                0.0
+            }
         })
         .collect();
     histograms
@@ -178,11 +185,23 @@ fn similar_pairs(features: &[Features], neighbors: usize) -> Vec<(usize, usize)>
         .flat_map_iter(|i| {
             let mut scores: Vec<(f32, usize)> = (0..n)
                 .filter(|&j| j != i)
-                .map(|j| (descriptors[i].iter().zip(&descriptors[j]).map(|(a, b)| a * b).sum::<f32>(), j))
+                .map(|j| {
+                    (
+                        descriptors[i]
+                            .iter()
+                            .zip(&descriptors[j])
+                            .map(|(a, b)| a * b)
+                            .sum::<f32>(),
+                        j,
+                    )
+                })
                 .collect();
             scores.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
             scores.truncate(neighbors);
-            scores.into_iter().map(move |(_, j)| (i.min(j), i.max(j))).collect::<Vec<_>>()
+            scores
+                .into_iter()
+                .map(move |(_, j)| (i.min(j), i.max(j)))
+                .collect::<Vec<_>>()
         })
         .collect()
 }
@@ -195,9 +214,11 @@ mod tests {
     /// Images whose descriptors are noisy copies of one of two groups' descriptor pools.
     fn grouped_features(n: usize) -> Vec<Features> {
         let mut rng = Lcg(17);
-        let mut word = || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
-        let pools: Vec<Vec<[u64; 4]>> =
-            (0..2).map(|_| (0..300).map(|_| [word(), word(), word(), word()]).collect()).collect();
+        let mut word =
+            || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
+        let pools: Vec<Vec<[u64; 4]>> = (0..2)
+            .map(|_| (0..300).map(|_| [word(), word(), word(), word()]).collect())
+            .collect();
         let mut rng = Lcg(23);
         (0..n)
             .map(|i| {
@@ -212,7 +233,13 @@ mod tests {
                         d
                     })
                     .collect();
-                let kp = Keypoint { x: 1.0, y: 1.0, octave: 0, angle: 0.0, response: 1.0 };
+                let kp = Keypoint {
+                    x: 1.0,
+                    y: 1.0,
+                    octave: 0,
+                    angle: 0.0,
+                    response: 1.0,
+                };
                 Features {
                     width: 100,
                     height: 100,
@@ -230,15 +257,10 @@ mod tests {
         let all = select_pairs(&f, PairStrategy::Exhaustive);
         assert_eq!(all.len(), 10);
         assert!(all.iter().all(|&(i, j)| i < j && j < 5));
-        assert_eq!(select_pairs(&f, PairStrategy::Sequential { window: 2 }), vec![
-            (0, 1),
-            (0, 2),
-            (1, 2),
-            (1, 3),
-            (2, 3),
-            (2, 4),
-            (3, 4)
-        ]);
+        assert_eq!(
+            select_pairs(&f, PairStrategy::Sequential { window: 2 }),
+            vec![(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4)]
+        );
         assert_eq!(select_pairs(&f, PairStrategy::Auto), all);
         assert!(select_pairs(&f[..1], PairStrategy::Exhaustive).is_empty());
         assert!(select_pairs(&[], PairStrategy::Similarity { neighbors: 3 }).is_empty());
@@ -258,7 +280,49 @@ mod tests {
         assert!(dot(&g[0], &g[2]) > dot(&g[0], &g[1]));
         // Images without features get a zero vector and no panic.
         let empty = vec![Features::default(); 3];
-        assert!(global_descriptors(&empty).iter().all(|v| v.iter().all(|x| *x == 0.0)));
-        assert_eq!(select_pairs(&empty, PairStrategy::Similarity { neighbors: 1 }).len(), 2);
+        assert!(
+            global_descriptors(&empty)
+                .iter()
+                .all(|v| v.iter().all(|x| *x == 0.0))
+        );
+        assert_eq!(
+            select_pairs(&empty, PairStrategy::Similarity { neighbors: 1 }).len(),
+            2
+        );
+    }
+}
+
+#[cfg(test)]
+mod quick_tests {
+    use super::*;
+    use crate::features::orb::tests::{similarity, synthetic_scene, warp};
+    use crate::features::{OrbParams, detect_orb};
+    use image::DynamicImage;
+
+    #[test]
+    fn quick_matches_separate_overlapping_from_unrelated_images() {
+        let base = synthetic_scene(400, 300, 11);
+        let t = similarity(400.0, 300.0, 20.0, 0.9, 400.0, 300.0);
+        let moved = warp(&base, &t.try_inverse().unwrap(), 400, 300);
+        let other = synthetic_scene(400, 300, 12);
+        let params = OrbParams {
+            n_features: 2000,
+            ..Default::default()
+        };
+        let f: Vec<Features> = [base, moved, other]
+            .into_iter()
+            .map(|im| detect_orb(&DynamicImage::ImageRgb8(im), &params))
+            .collect();
+        let m = MatchParams::default();
+        let overlap = quick_match_count(&f[0], &f[1], &m);
+        let unrelated = quick_match_count(&f[0], &f[2], &m);
+        eprintln!("quick matches: overlapping {overlap}, unrelated {unrelated}");
+        assert!(
+            overlap >= 40 && unrelated <= 3,
+            "overlapping {overlap}, unrelated {unrelated}"
+        );
+        let kept = filter_pairs_by_quick_matches(&f, &[(0, 1), (0, 2), (1, 2)], 4, &m);
+        assert_eq!(kept, vec![(0, 1)]);
+        assert_eq!(quick_match_count(&Features::default(), &f[0], &m), 0);
     }
 }

@@ -22,7 +22,19 @@ pub fn fundamental_from_essential(
     intrinsics_a: [f64; 4],
     intrinsics_b: [f64; 4],
 ) -> Matrix3<f64> {
-    let k_inv = |k: [f64; 4]| Matrix3::new(1.0 / k[0], 0.0, -k[2] / k[0], 0.0, 1.0 / k[1], -k[3] / k[1], 0.0, 0.0, 1.0);
+    let k_inv = |k: [f64; 4]| {
+        Matrix3::new(
+            1.0 / k[0],
+            0.0,
+            -k[2] / k[0],
+            0.0,
+            1.0 / k[1],
+            -k[3] / k[1],
+            0.0,
+            0.0,
+            1.0,
+        )
+    };
     k_inv(intrinsics_b).transpose() * essential * k_inv(intrinsics_a)
 }
 
@@ -36,7 +48,11 @@ pub fn sampson_error_sq(f: &Matrix3<f64>, a: &Vector2<f64>, b: &Vector2<f64>) ->
     let ftb = f.transpose() * hb;
     let num = hb.dot(&fa);
     let den = fa.x * fa.x + fa.y * fa.y + ftb.x * ftb.x + ftb.y * ftb.y;
-    if den <= f64::MIN_POSITIVE { f64::INFINITY } else { num * num / den }
+    if den <= f64::MIN_POSITIVE {
+        f64::INFINITY
+    } else {
+        num * num / den
+    }
 }
 
 // ---- polynomials in (x, y, z) of degree ≤ 3 for the five-point constraints ----
@@ -188,7 +204,10 @@ fn five_point_nullspace(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<[[f64;
 /// All essential matrices (up to 10) consistent with five correspondences in normalised coordinates
 /// (Nistér 2004; action-matrix formulation of Stewénius et al. 2006). Each is scaled to unit Frobenius norm.
 pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
-    assert!(a.len() == 5 && b.len() == 5, "five_point needs exactly five correspondences");
+    assert!(
+        a.len() == 5 && b.len() == 5,
+        "five_point needs exactly five correspondences"
+    );
     let Some(basis) = five_point_nullspace(a, b) else {
         return Vec::new();
     };
@@ -219,8 +238,8 @@ pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
     for i in 0..3 {
         for j in i..3 {
             let mut s = [0.0; 20];
-            for k in 0..3 {
-                poly_add(&mut s, &poly_mul(&e[i][k], &e[j][k]), 1.0);
+            for (eik, ejk) in e[i].iter().zip(&e[j]) {
+                poly_add(&mut s, &poly_mul(eik, ejk), 1.0);
             }
             eet[i][j] = s;
             eet[j][i] = s;
@@ -242,7 +261,9 @@ pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
     // Gauss–Jordan on the 10 cubic columns: cubic_k = -Σ B[k][l] basis_l.
     let mut m = constraints;
     for col in 0..10 {
-        let pivot = (col..10).max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs())).unwrap_or(col);
+        let pivot = (col..10)
+            .max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))
+            .unwrap_or(col);
         if m[pivot][col].abs() < 1e-14 {
             return Vec::new();
         }
@@ -273,8 +294,14 @@ pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
         }
         r
     };
-    let rows_from_cubic: [(usize, (u8, u8, u8)); 6] =
-        [(0, (3, 0, 0)), (1, (2, 1, 0)), (2, (1, 2, 0)), (3, (2, 0, 1)), (4, (1, 1, 1)), (5, (1, 0, 2))];
+    let rows_from_cubic: [(usize, (u8, u8, u8)); 6] = [
+        (0, (3, 0, 0)),
+        (1, (2, 1, 0)),
+        (2, (1, 2, 0)),
+        (3, (2, 0, 1)),
+        (4, (1, 1, 1)),
+        (5, (1, 0, 2)),
+    ];
     for (row, cubic) in rows_from_cubic {
         let r = reduced_row(cubic);
         for l in 0..10 {
@@ -372,7 +399,11 @@ pub fn eight_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix3<f64
         ata += row * row.transpose();
     }
     let eig = ata.symmetric_eigen();
-    let (min_index, _) = eig.eigenvalues.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1))?;
+    let (min_index, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .min_by(|x, y| x.1.total_cmp(y.1))?;
     let v = eig.eigenvectors.column(min_index);
     let e = Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]);
     let svd = e.svd(true, true);
@@ -428,12 +459,20 @@ pub fn triangulate_depths(
 
 /// Whether a correspondence triangulates in front of both cameras, with a depth under `max_depth` times the
 /// baseline (points at near-infinite depth carry no information about `t` and flip sign easily).
-pub fn in_front(rotation: &Matrix3<f64>, translation: &Vector3<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> bool {
+pub fn in_front(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    a: &Vector2<f64>,
+    b: &Vector2<f64>,
+) -> bool {
     const MAX_DEPTH_OVER_BASELINE: f64 = 1000.0;
     let baseline = translation.norm();
     match triangulate_depths(rotation, translation, a, b) {
         Some((da, db, _)) => {
-            da > 0.0 && db > 0.0 && da < MAX_DEPTH_OVER_BASELINE * baseline && db < MAX_DEPTH_OVER_BASELINE * baseline
+            da > 0.0
+                && db > 0.0
+                && da < MAX_DEPTH_OVER_BASELINE * baseline
+                && db < MAX_DEPTH_OVER_BASELINE * baseline
         }
         None => false,
     }
@@ -448,7 +487,8 @@ pub fn pose_from_essential(
     indices: &[usize],
 ) -> Option<(Matrix3<f64>, Vector3<f64>, Vec<bool>)> {
     let candidates = decompose_essential(essential)?;
-    let mut best: Option<(usize, Matrix3<f64>, Vector3<f64>, Vec<bool>)> = None;
+    type Scored = (usize, Matrix3<f64>, Vector3<f64>, Vec<bool>);
+    let mut best: Option<Scored> = None;
     for (r, t) in candidates {
         let mask: Vec<bool> = indices.iter().map(|&i| in_front(&r, &t, &a[i], &b[i])).collect();
         let count = mask.iter().filter(|&&m| m).count();
@@ -465,13 +505,20 @@ mod tests {
     use nalgebra::Rotation3;
 
     /// Deterministic scene: points in front of camera a, a known pose, their normalised projections.
-    pub(crate) fn synthetic_pair(
-        n: usize,
-        seed: u64,
-    ) -> (Matrix3<f64>, Vector3<f64>, Vec<Vector3<f64>>, Vec<Vector2<f64>>, Vec<Vector2<f64>>) {
+    type Scene = (
+        Matrix3<f64>,
+        Vector3<f64>,
+        Vec<Vector3<f64>>,
+        Vec<Vector2<f64>>,
+        Vec<Vector2<f64>>,
+    );
+
+    pub(crate) fn synthetic_pair(n: usize, seed: u64) -> Scene {
         let mut s = seed;
         let mut next = move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64) / ((1u64 << 53) as f64)
         };
         let rotation = *Rotation3::from_euler_angles(0.1 + 0.2 * next(), -0.3 * next(), 0.15).matrix();
@@ -508,14 +555,22 @@ mod tests {
             // Every solution satisfies the five constraints and is an essential matrix.
             for e in &solutions {
                 for k in 0..5 {
-                    let res = Vector3::new(pb[k].x, pb[k].y, 1.0).dot(&(e * Vector3::new(pa[k].x, pa[k].y, 1.0)));
+                    let res =
+                        Vector3::new(pb[k].x, pb[k].y, 1.0).dot(&(e * Vector3::new(pa[k].x, pa[k].y, 1.0)));
                     assert!(res.abs() < 1e-8, "seed {seed}: epipolar residual {res}");
                 }
                 assert!(e.determinant().abs() < 1e-8);
                 let constraint = 2.0 * e * e.transpose() * e - (e * e.transpose()).trace() * e;
-                assert!(constraint.norm() < 1e-7, "seed {seed}: trace constraint {}", constraint.norm());
+                assert!(
+                    constraint.norm() < 1e-7,
+                    "seed {seed}: trace constraint {}",
+                    constraint.norm()
+                );
             }
-            let best = solutions.iter().map(|e| (e - truth).norm().min((e + truth).norm())).fold(f64::MAX, f64::min);
+            let best = solutions
+                .iter()
+                .map(|e| (e - truth).norm().min((e + truth).norm()))
+                .fold(f64::MAX, f64::min);
             assert!(best < 1e-6, "seed {seed}: closest solution off by {best}");
         }
     }
@@ -535,7 +590,11 @@ mod tests {
             .iter()
             .map(|(r, t)| (0..pa.len()).filter(|&i| in_front(r, t, &pa[i], &pb[i])).count())
             .collect();
-        assert_eq!(in_front_counts.iter().filter(|&&c| c == pa.len()).count(), 1, "{in_front_counts:?}");
+        assert_eq!(
+            in_front_counts.iter().filter(|&&c| c == pa.len()).count(),
+            1,
+            "{in_front_counts:?}"
+        );
     }
 
     #[test]

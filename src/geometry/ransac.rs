@@ -12,7 +12,8 @@ pub struct RansacParams {
     pub confidence: f64,
     /// At least this many iterations (helps low inlier ratios that look good early).
     pub min_iterations: usize,
-    /// At most this many iterations.
+    /// At most this many iterations (1000 finds an all-inlier sample with probability 0.99 at an inlier
+    /// ratio of 0.35; each iteration costs ~20 µs, so unmatched pairs stay cheap).
     pub max_iterations: usize,
     /// Fewer inliers than this: no geometry.
     pub min_inliers: usize,
@@ -31,7 +32,7 @@ impl Default for RansacParams {
             max_error_px: 4.0,
             confidence: 0.999,
             min_iterations: 30,
-            max_iterations: 5000,
+            max_iterations: 1000,
             min_inliers: 15,
             min_inlier_ratio: 0.25,
             check_homography: true,
@@ -47,6 +48,10 @@ pub trait Estimator {
     fn sample_size(&self) -> usize;
     /// Number of data points.
     fn len(&self) -> usize;
+    /// Whether there are no data points.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
     /// Models through a minimal sample (possibly several, possibly none).
     fn fit_minimal(&self, sample: &[usize], models: &mut Vec<Self::Model>);
     /// Least-squares model through many points (local optimisation); `None` when it cannot be fitted.
@@ -75,7 +80,11 @@ pub fn required_iterations(inlier_ratio: f64, sample_size: usize, confidence: f6
         return usize::MAX;
     }
     let n = (1.0 - confidence).ln() / (1.0 - good).ln();
-    if n.is_finite() { n.ceil().max(1.0) as usize } else { usize::MAX }
+    if n.is_finite() {
+        n.ceil().max(1.0) as usize
+    } else {
+        usize::MAX
+    }
 }
 
 fn score<E: Estimator>(est: &E, model: &E::Model, threshold_sq: f64) -> (f64, usize) {
@@ -94,7 +103,9 @@ fn score<E: Estimator>(est: &E, model: &E::Model, threshold_sq: f64) -> (f64, us
 }
 
 fn inliers_of<E: Estimator>(est: &E, model: &E::Model, threshold_sq: f64) -> Vec<usize> {
-    (0..est.len()).filter(|&i| est.error_sq(model, i) < threshold_sq).collect()
+    (0..est.len())
+        .filter(|&i| est.error_sq(model, i) < threshold_sq)
+        .collect()
 }
 
 /// LO-MSAC with a seeded sampler. `threshold` is in the estimator's error units. Returns the model with the
@@ -143,7 +154,9 @@ pub fn lo_msac<E: Estimator>(
                 if inliers.len() <= s {
                     break;
                 }
-                let Some(refit) = est.fit_nonminimal(&inliers) else { break };
+                let Some(refit) = est.fit_nonminimal(&inliers) else {
+                    break;
+                };
                 let (c, k) = score(est, &refit, threshold_sq);
                 if c >= best_cost {
                     break;
@@ -156,7 +169,11 @@ pub fn lo_msac<E: Estimator>(
     }
     let (_, _, model) = best?;
     let inliers = inliers_of(est, &model, threshold_sq);
-    Some(RansacResult { model, inliers, iterations })
+    Some(RansacResult {
+        model,
+        inliers,
+        iterations,
+    })
 }
 
 #[cfg(test)]
@@ -223,8 +240,16 @@ mod tests {
         let r1 = lo_msac(&est, 0.05, &params).unwrap();
         let r2 = lo_msac(&est, 0.05, &params).unwrap();
         assert_eq!(r1.inliers, r2.inliers, "same seed, same result");
-        assert!((r1.model.0 - 2.0).abs() < 0.01 && (r1.model.1 + 1.0).abs() < 0.03, "{:?}", r1.model);
-        assert!(r1.inliers.len() >= 60 && r1.inliers.len() <= 63, "{}", r1.inliers.len());
+        assert!(
+            (r1.model.0 - 2.0).abs() < 0.01 && (r1.model.1 + 1.0).abs() < 0.03,
+            "{:?}",
+            r1.model
+        );
+        assert!(
+            r1.inliers.len() >= 60 && r1.inliers.len() <= 63,
+            "{}",
+            r1.inliers.len()
+        );
     }
 
     #[test]
@@ -237,7 +262,9 @@ mod tests {
 
     #[test]
     fn too_few_points_gives_none() {
-        let est = LineFit { points: vec![(0.0, 0.0)] };
+        let est = LineFit {
+            points: vec![(0.0, 0.0)],
+        };
         assert!(lo_msac(&est, 0.1, &RansacParams::default()).is_none());
     }
 }

@@ -3,7 +3,7 @@
 //! scenes and pure rotations.
 
 use super::essential::{
-    eight_point, essential_from_pose, five_point, fundamental_from_essential, in_front, pose_from_essential,
+    eight_point, essential_from_pose, five_point, fundamental_from_essential, pose_from_essential,
     sampson_error_sq, triangulate_depths,
 };
 use super::ransac::{Estimator, RansacParams, lo_msac};
@@ -72,7 +72,10 @@ struct EssentialEstimator<'a>(&'a Correspondences<'a>);
 impl EssentialEstimator<'_> {
     fn model(&self, essential: Matrix3<f64>) -> EssentialModel {
         let c = self.0;
-        EssentialModel { essential, fundamental: fundamental_from_essential(&essential, c.intrinsics_a, c.intrinsics_b) }
+        EssentialModel {
+            essential,
+            fundamental: fundamental_from_essential(&essential, c.intrinsics_a, c.intrinsics_b),
+        }
     }
 }
 
@@ -108,13 +111,17 @@ fn homography_from_four(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix
     for k in 0..4 {
         let (x, y, u, v) = (a[k].x, a[k].y, b[k].x, b[k].y);
         let r = 2 * k;
-        m.row_mut(r).copy_from_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]);
-        m.row_mut(r + 1).copy_from_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]);
+        m.row_mut(r)
+            .copy_from_slice(&[x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]);
+        m.row_mut(r + 1)
+            .copy_from_slice(&[0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]);
         rhs[r] = u;
         rhs[r + 1] = v;
     }
     let h = m.lu().solve(&rhs)?;
-    h.iter().all(|v| v.is_finite()).then(|| Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0))
+    h.iter()
+        .all(|v| v.is_finite())
+        .then(|| Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0))
 }
 
 impl Estimator for HomographyEstimator<'_> {
@@ -139,7 +146,11 @@ impl Estimator for HomographyEstimator<'_> {
             ata += r1 * r1.transpose() + r2 * r2.transpose();
         }
         let eig = ata.symmetric_eigen();
-        let (k, _) = eig.eigenvalues.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1))?;
+        let (k, _) = eig
+            .eigenvalues
+            .iter()
+            .enumerate()
+            .min_by(|x, y| x.1.total_cmp(y.1))?;
         let h = eig.eigenvectors.column(k);
         Some(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]))
     }
@@ -169,7 +180,11 @@ fn sampson_residuals(
     indices: &[usize],
     out: &mut Vec<f64>,
 ) {
-    let f = fundamental_from_essential(&essential_from_pose(rotation, translation), c.intrinsics_a, c.intrinsics_b);
+    let f = fundamental_from_essential(
+        &essential_from_pose(rotation, translation),
+        c.intrinsics_a,
+        c.intrinsics_b,
+    );
     out.clear();
     for &i in indices {
         let (a, b) = (c.pixels_a[i], c.pixels_b[i]);
@@ -197,14 +212,22 @@ fn refine_pose(
     }
     let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &SVector<f64, 5>| {
         // Tangent basis of the unit sphere at t.
-        let helper = if t.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let helper = if t.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
         let b1 = t.cross(&helper).normalize();
         let b2 = t.cross(&b1);
         let r_new = rotation_exp(&Vector3::new(d[0], d[1], d[2])) * r;
         let t_new = (t + d[3] * b1 + d[4] * b2).normalize();
         (r_new, t_new)
     };
-    let cauchy_cost = |res: &[f64]| res.iter().map(|r| (1.0 + (r / scale_px).powi(2)).ln()).sum::<f64>();
+    let cauchy_cost = |res: &[f64]| {
+        res.iter()
+            .map(|r| (1.0 + (r / scale_px).powi(2)).ln())
+            .sum::<f64>()
+    };
     let (mut r, mut t) = (rotation, translation);
     let mut res = Vec::new();
     let mut res_step = Vec::new();
@@ -292,22 +315,33 @@ pub fn estimate_two_view(
     };
     let threshold = params.max_error_px;
     let ransac = lo_msac(&EssentialEstimator(&c), threshold, params)?;
-    let min_count = params.min_inliers.max((params.min_inlier_ratio * n as f64).ceil() as usize).max(5);
+    let min_count = params
+        .min_inliers
+        .max((params.min_inlier_ratio * n as f64).ceil() as usize)
+        .max(5);
     if ransac.inliers.len() < min_count {
         return None;
     }
     let (r0, t0, mask) = pose_from_essential(&ransac.model.essential, &c.norm_a, &c.norm_b, &ransac.inliers)?;
-    let front: Vec<usize> = ransac.inliers.iter().zip(&mask).filter(|(_, m)| **m).map(|(i, _)| *i).collect();
-    let (rotation, translation) = refine_pose(&c, r0, t0, &front, threshold);
-
-    // Final inliers under the refined pose: epipolar and cheirality.
-    let essential = essential_from_pose(&rotation, &translation);
-    let fundamental = fundamental_from_essential(&essential, intrinsics_a, intrinsics_b);
-    let threshold_sq = threshold * threshold;
-    let inliers: Vec<usize> = (0..n)
-        .filter(|&i| sampson_error_sq(&fundamental, &points_a[i], &points_b[i]) < threshold_sq)
-        .filter(|&i| in_front(&rotation, &translation, &c.norm_a[i], &c.norm_b[i]))
+    let front: Vec<usize> = ransac
+        .inliers
+        .iter()
+        .zip(&mask)
+        .filter(|(_, m)| **m)
+        .map(|(i, _)| *i)
         .collect();
+    let (refined_r, refined_t) = refine_pose(&c, r0, t0, &front, threshold);
+
+    // Final inliers under the refined pose: epipolar, then cheirality. The Sampson error cannot tell t from
+    // -t (nor the twisted pair), so the decomposition is chosen again on the refined essential matrix.
+    let refined_e = essential_from_pose(&refined_r, &refined_t);
+    let fundamental = fundamental_from_essential(&refined_e, intrinsics_a, intrinsics_b);
+    let threshold_sq = threshold * threshold;
+    let epipolar: Vec<usize> =
+        (0..n).filter(|&i| sampson_error_sq(&fundamental, &points_a[i], &points_b[i]) < threshold_sq).collect();
+    let (rotation, translation, mask) = pose_from_essential(&refined_e, &c.norm_a, &c.norm_b, &epipolar)?;
+    let essential = essential_from_pose(&rotation, &translation);
+    let inliers: Vec<usize> = epipolar.iter().zip(&mask).filter(|(_, m)| **m).map(|(i, _)| *i).collect();
     if inliers.len() < min_count {
         return None;
     }
@@ -343,7 +377,10 @@ mod tests {
     struct Lcg(u64);
     impl Lcg {
         fn next(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
         }
         fn gaussian(&mut self) -> f64 {
@@ -368,12 +405,22 @@ mod tests {
         noise_px: f64,
         translation: Vector3<f64>,
         seed: u64,
-    ) -> (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Matrix3<f64>, Vector3<f64>, Vec<bool>) {
+    ) -> (
+        Vec<Vector2<f64>>,
+        Vec<Vector2<f64>>,
+        Matrix3<f64>,
+        Vector3<f64>,
+        Vec<bool>,
+    ) {
         let mut rng = Lcg(seed);
         let rotation = *Rotation3::from_euler_angles(0.05, -0.25, 0.1).matrix();
-        let (mut a, mut b, mut truth): (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Vec<bool>) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut a, mut b, mut truth): (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Vec<bool>) =
+            (Vec::new(), Vec::new(), Vec::new());
         while truth.len() < n_in + n_out {
-            let (n_true, n_false) = (truth.iter().filter(|&&t| t).count(), truth.iter().filter(|&&t| !t).count());
+            let (n_true, n_false) = (
+                truth.iter().filter(|&&t| t).count(),
+                truth.iter().filter(|&&t| !t).count(),
+            );
             let want_outlier = rng.next() * ((n_in + n_out) as f64) < n_out as f64;
             if (want_outlier && n_false < n_out) || n_true >= n_in {
                 a.push(Vector2::new(rng.next() * 640.0, rng.next() * 480.0));
@@ -381,10 +428,21 @@ mod tests {
                 truth.push(false);
                 continue;
             }
-            let p = Vector3::new(rng.next() * 6.0 - 3.0, rng.next() * 4.0 - 2.0, 4.0 + rng.next() * 6.0);
+            let p = Vector3::new(
+                rng.next() * 6.0 - 3.0,
+                rng.next() * 4.0 - 2.0,
+                4.0 + rng.next() * 6.0,
+            );
             let q = rotation * p + translation;
             let (pa, pb) = (project(K_A, &p), project(K_B, &q));
-            if q.z < 1.0 || pa.x < 0.0 || pa.x > 640.0 || pb.x < 0.0 || pb.x > 600.0 || pb.y < 0.0 || pb.y > 500.0 {
+            if q.z < 1.0
+                || pa.x < 0.0
+                || pa.x > 640.0
+                || pb.x < 0.0
+                || pb.x > 600.0
+                || pb.y < 0.0
+                || pb.y > 500.0
+            {
                 continue;
             }
             a.push(pa + noise_px * Vector2::new(rng.gaussian(), rng.gaussian()));
@@ -400,12 +458,17 @@ mod tests {
 
     #[test]
     fn recovers_pose_with_noise_and_outliers() {
-        for (noise, outlier_fraction, seed) in [(0.0, 0.0, 1u64), (0.5, 0.3, 2), (1.0, 0.5, 3), (1.0, 0.65, 4)] {
+        for (noise, outlier_fraction, seed) in
+            [(0.0, 0.0, 1u64), (0.5, 0.3, 2), (1.0, 0.5, 3), (1.0, 0.65, 4)]
+        {
             let n = 400;
             let n_out = (n as f64 * outlier_fraction) as usize;
             let t = Vector3::new(1.0, 0.1, 0.2);
             let (a, b, r, t, truth) = scene(n - n_out, n_out, noise, t, seed);
-            let params = RansacParams { min_inlier_ratio: 0.2, ..Default::default() };
+            let params = RansacParams {
+                min_inlier_ratio: 0.2,
+                ..Default::default()
+            };
             let g = estimate_two_view(&a, &b, K_A, K_B, &params).expect("geometry");
             let rot_err = angle_deg(&(r.transpose() * g.rotation));
             let t_err = g.translation.dot(&t).clamp(-1.0, 1.0).acos().to_degrees();
@@ -417,12 +480,27 @@ mod tests {
                 n - n_out,
                 g.iterations
             );
-            let (max_rot, max_t) = if noise == 0.0 { (1e-6, 1e-5) } else { (0.2 * noise + 0.3, 1.0 * noise + 1.0) };
-            assert!(rot_err < max_rot && t_err < max_t, "rotation {rot_err}°, translation {t_err}°");
-            assert!(found_true as f64 >= 0.95 * (n - n_out) as f64, "{found_true} true inliers found");
+            let (max_rot, max_t) = if noise == 0.0 {
+                (1e-6, 1e-5)
+            } else {
+                (0.2 * noise + 0.3, 1.0 * noise + 1.0)
+            };
+            assert!(
+                rot_err < max_rot && t_err < max_t,
+                "rotation {rot_err}°, translation {t_err}°"
+            );
+            assert!(
+                found_true as f64 >= 0.95 * (n - n_out) as f64,
+                "{found_true} true inliers found"
+            );
             // Random outliers pass a 4 px Sampson test only when they happen to fall near an epipolar line.
-            assert!(found_false as f64 <= 0.1 * n_out as f64 + 1.0, "{found_false} outliers accepted");
-            assert!((g.rotation.determinant() - 1.0).abs() < 1e-9 && (g.translation.norm() - 1.0).abs() < 1e-9);
+            assert!(
+                found_false as f64 <= 0.1 * n_out as f64 + 1.0,
+                "{found_false} outliers accepted"
+            );
+            assert!(
+                (g.rotation.determinant() - 1.0).abs() < 1e-9 && (g.translation.norm() - 1.0).abs() < 1e-9
+            );
             let e = essential_from_pose(&g.rotation, &g.translation);
             assert!((e - g.essential).norm() < 1e-9);
             assert!(g.median_triangulation_angle_deg > 1.0);
@@ -445,18 +523,33 @@ mod tests {
         let (a, b, _, _, _) = scene(300, 0, 0.3, Vector3::zeros(), 6);
         let g = estimate_two_view(&a, &b, K_A, K_B, &RansacParams::default());
         if let Some(g) = g {
-            assert!(g.homography_inliers >= 290, "{} homography inliers", g.homography_inliers);
+            assert!(
+                g.homography_inliers >= 290,
+                "{} homography inliers",
+                g.homography_inliers
+            );
             assert!(g.is_planar_or_panoramic());
-            assert!(!g.translation_is_reliable(), "parallax {}°", g.median_triangulation_angle_deg);
+            assert!(
+                !g.translation_is_reliable(),
+                "parallax {}°",
+                g.median_triangulation_angle_deg
+            );
         }
     }
 
     #[test]
     fn random_correspondences_and_bad_input_give_none() {
         let mut rng = Lcg(8);
-        let a: Vec<Vector2<f64>> = (0..300).map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0)).collect();
-        let b: Vec<Vector2<f64>> = (0..300).map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0)).collect();
-        let params = RansacParams { max_iterations: 500, ..Default::default() };
+        let a: Vec<Vector2<f64>> = (0..300)
+            .map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0))
+            .collect();
+        let b: Vec<Vector2<f64>> = (0..300)
+            .map(|_| Vector2::new(rng.next() * 640.0, rng.next() * 480.0))
+            .collect();
+        let params = RansacParams {
+            max_iterations: 500,
+            ..Default::default()
+        };
         assert!(estimate_two_view(&a, &b, K_A, K_B, &params).is_none());
         assert!(estimate_two_view(&a[..4], &b[..4], K_A, K_B, &params).is_none());
         assert!(estimate_two_view(&a[..10], &b[..9], K_A, K_B, &params).is_none());

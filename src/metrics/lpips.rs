@@ -267,10 +267,7 @@ impl Lpips {
                 h = h.max_pool2d_with_stride((k, k), (s, s))?;
             }
             for conv in &stage.convs {
-                h = h
-                    .conv2d(&conv.weight, conv.padding, conv.stride, 1, 1)?
-                    .broadcast_add(&conv.bias)?
-                    .relu()?;
+                h = conv2d_im2col(&h, conv)?.broadcast_add(&conv.bias)?.relu()?;
             }
             taps.push(h.clone());
         }
@@ -318,6 +315,56 @@ impl Lpips {
         let tb = image_to_tensor(b, &self.device)?;
         Ok(self.distance_tensors(&ta, &tb)?[0])
     }
+}
+
+/// Convolution as im2col + one matrix product per block of output rows: candle's CPU `conv2d` is a
+/// direct loop several times slower than its matmul. Blocks keep the column matrix under ~128 MiB.
+fn conv2d_im2col(x: &Tensor, conv: &Conv) -> Result<Tensor> {
+    use rayon::prelude::*;
+    let (n, c, h, w) = x.dims4()?;
+    let (cout, cin, kh, kw) = conv.weight.dims4()?;
+    anyhow::ensure!(cin == c, "convolution expects {cin} input channels, got {c}");
+    let (s, p) = (conv.stride, conv.padding);
+    anyhow::ensure!(
+        h + 2 * p >= kh && w + 2 * p >= kw,
+        "image {w}x{h} is too small for a {kw}x{kh} kernel"
+    );
+    let (ho, wo) = ((h + 2 * p - kh) / s + 1, (w + 2 * p - kw) / s + 1);
+    let k = c * kh * kw;
+    let weight = conv.weight.reshape((cout, k))?;
+    let data = x.flatten_all()?.to_vec1::<f32>()?;
+    let rows_per_block = ((32 << 20) / (k * wo)).max(1);
+    let mut images = Vec::with_capacity(n);
+    for image in data.chunks(c * h * w) {
+        let mut blocks = Vec::new();
+        for y0 in (0..ho).step_by(rows_per_block) {
+            let y1 = (y0 + rows_per_block).min(ho);
+            let cols_n = (y1 - y0) * wo;
+            let mut cols = vec![0f32; k * cols_n];
+            cols.par_chunks_mut(cols_n).enumerate().for_each(|(row, dst)| {
+                let (ci, i, j) = (row / (kh * kw), (row / kw) % kh, row % kw);
+                let plane = &image[ci * h * w..(ci + 1) * h * w];
+                for oy in y0..y1 {
+                    let iy = (oy * s + i) as isize - p as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    let out = &mut dst[(oy - y0) * wo..(oy - y0 + 1) * wo];
+                    for (ox, o) in out.iter_mut().enumerate() {
+                        let ix = (ox * s + j) as isize - p as isize;
+                        if ix >= 0 && ix < w as isize {
+                            *o = src[ix as usize];
+                        }
+                    }
+                }
+            });
+            let cols = Tensor::from_vec(cols, (k, cols_n), x.device())?;
+            blocks.push(weight.matmul(&cols)?);
+        }
+        images.push(Tensor::cat(&blocks, 1)?.reshape((1, cout, ho, wo))?);
+    }
+    Ok(Tensor::cat(&images, 0)?)
 }
 
 fn unit_normalise(f: &Tensor) -> candle_core::Result<Tensor> {

@@ -4,6 +4,7 @@
 //! `Rgb32FImage::from_raw(width, height, data)`.
 
 pub mod eval;
+pub mod geometry;
 pub mod image;
 pub mod lpips;
 pub mod poses;

@@ -34,6 +34,14 @@ const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
 const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
 
+fn cpu_ms() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let ticks: f64 = fields.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
+        + fields.get(12).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    ticks * 10.0
+}
+
 /// Side of the square screen tiles, in pixels.
 pub const TILE_SIZE: u32 = 16;
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
@@ -73,9 +81,56 @@ fn float_atomic_wgsl(native: bool, names: &[&str]) -> String {
     out
 }
 
+/// Pixel quads (vec4 of 4 pixels) each rasterizer invocation owns: many on CPU adapters, where a
+/// workgroup-memory load costs as much as a vec4 of arithmetic; one elsewhere.
+pub fn default_pixel_quads(ctx: &GpuContext) -> u32 {
+    if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu {
+        4
+    } else {
+        1
+    }
+}
+
+/// Repeats the per-quad parts of a rasterizer kernel for `quads` quads: each line containing `@q` and
+/// each block between `//@quads{` and `//@}` once per quad with `@q` replaced by its number; `@QUADS`
+/// and `@THREADS` become the quad count and the invocations per tile (`64 / quads`).
+fn expand_quads(source: &str, quads: u32) -> String {
+    let mut out = String::new();
+    let mut block: Option<Vec<&str>> = None;
+    let repeat = |out: &mut String, lines: &[&str]| {
+        for q in 0..quads {
+            for line in lines {
+                out.push_str(&line.replace("@q", &q.to_string()));
+                out.push('\n');
+            }
+        }
+    };
+    for line in source.lines() {
+        match (line.trim(), block.as_mut()) {
+            ("//@quads{", None) => block = Some(Vec::new()),
+            ("//@}", Some(lines)) => {
+                let lines = std::mem::take(lines);
+                repeat(&mut out, &lines);
+                block = None;
+            }
+            (_, Some(lines)) => lines.push(line),
+            _ if line.contains("@q") => repeat(&mut out, &[line]),
+            _ => {
+                out.push_str(
+                    &line
+                        .replace("@QUADS", &quads.to_string())
+                        .replace("@THREADS", &(64 / quads).to_string()),
+                );
+                out.push('\n');
+            }
+        }
+    }
+    out
+}
+
 /// The per-splat reduction of `rasterize_backward`: a subgroup sum and one lane's workgroup atomics
 /// where subgroups exist, else every contributing invocation's own workgroup atomics.
-fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool) -> String {
+fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool, quads: u32) -> String {
     let accumulate = if subgroups {
         "fn accumulate(j: u32, g0: vec4<f32>, g1: vec4<f32>, g2: vec2<f32>, contributes: bool, lane: u32) {
     if subgroupAny(contributes) {
@@ -94,7 +149,8 @@ fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool) -> String {
     }
 }"
     };
-    let body = RASTERIZE_BACKWARD_WGSL
+    let src = std::env::var("NVS_RB_WGSL").map(|p| std::fs::read_to_string(p).unwrap()).unwrap_or(RASTERIZE_BACKWARD_WGSL.to_string());
+    let body = expand_quads(&src, quads)
         .replace("//ACCUMULATE", accumulate)
         .replace(
             "//LANE_BUILTIN",
@@ -352,8 +408,19 @@ pub struct Rasterizer {
 const MAX_STORAGE_BINDINGS: u32 = 14;
 
 impl Rasterizer {
-    /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`).
+    /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`, the
+    /// pixels per invocation [`default_pixel_quads`]).
     pub fn new(ctx: &GpuContext) -> Result<Rasterizer> {
+        Self::with_pixel_quads(ctx, default_pixel_quads(ctx))
+    }
+
+    /// [`Rasterizer::new`] with `quads` (1, 2 or 4) vec4 quads of pixels per rasterizer invocation: a
+    /// tuning knob; every choice renders the same image.
+    pub fn with_pixel_quads(ctx: &GpuContext, quads: u32) -> Result<Rasterizer> {
+        ensure!(
+            matches!(quads, 1 | 2 | 4),
+            "pixel quads per invocation must be 1, 2 or 4, not {quads}"
+        );
         let have = ctx.limits.max_storage_buffers_per_shader_stage;
         ensure!(
             have >= MAX_STORAGE_BINDINGS,
@@ -361,10 +428,6 @@ impl Rasterizer {
              limit (max_storage_buffers_per_shader_stage = {have})"
         );
         let with_common = |source: &str| format!("{COMMON_WGSL}\n{source}");
-        let raster_src = match std::env::var("NVS_RASTER_WGSL") {
-            Ok(path) => std::fs::read_to_string(path).unwrap(),
-            Err(_) => RASTERIZE_WGSL.to_string(),
-        };
         let map = with_common(MAP_INTERSECTIONS_WGSL);
         Ok(Rasterizer {
             project_forward: ctx.compute_pipeline(
@@ -375,10 +438,14 @@ impl Rasterizer {
             gather_counts: ctx.compute_pipeline("gather_counts", &map, "gather_counts"),
             emit_intersections: ctx.compute_pipeline("emit_intersections", &map, "emit_intersections"),
             tile_ranges: ctx.compute_pipeline("tile_ranges", &map, "tile_ranges_from_sorted"),
-            rasterize: ctx.compute_pipeline("rasterize", &with_common(&raster_src), "rasterize"),
+            rasterize: ctx.compute_pipeline(
+                "rasterize",
+                &with_common(&expand_quads(&std::env::var("NVS_R_WGSL").map(|p| std::fs::read_to_string(p).unwrap()).unwrap_or(RASTERIZE_WGSL.to_string()), quads)),
+                "rasterize",
+            ),
             rasterize_backward: ctx.compute_pipeline(
                 "rasterize_backward",
-                &rasterize_backward_wgsl(ctx.float_atomics, ctx.subgroups),
+                &rasterize_backward_wgsl(ctx.float_atomics, ctx.subgroups, quads),
                 "rasterize_backward",
             ),
             project_backward: ctx.compute_pipeline(
@@ -511,13 +578,21 @@ impl Rasterizer {
 
         let profile = std::env::var_os("NVS_PROFILE").is_some();
         let mut prof = std::time::Instant::now();
+        let mut prof_cpu = cpu_ms();
         macro_rules! checkpoint {
             ($encoder:ident, $stage:expr) => {
                 if profile {
-                    let done = std::mem::replace(&mut $encoder, ctx.device.create_command_encoder(&Default::default()));
+                    let done = std::mem::replace(
+                        &mut $encoder,
+                        ctx.device.create_command_encoder(&Default::default()),
+                    );
                     ctx.queue.submit([done.finish()]);
                     ctx.wait();
-                    eprintln!("  {:>8.2} ms  {}", prof.elapsed().as_secs_f64() * 1e3, $stage);
+                    eprintln!(
+                        "  {:>8.2} ms  {}",
+                        prof.elapsed().as_secs_f64() * 1e3,
+                        $stage
+                    );
                     prof = std::time::Instant::now();
                 }
             };
@@ -714,6 +789,15 @@ impl Rasterizer {
             );
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(output.tiles.0, output.tiles.1, 1);
+            if std::env::var_os("NVS_PROFILE").is_some() {
+                drop(pass);
+                let t0 = std::time::Instant::now();
+                let c0 = cpu_ms();
+                ctx.queue.submit([std::mem::replace(&mut encoder, ctx.device.create_command_encoder(&Default::default())).finish()]);
+                ctx.wait();
+                eprintln!("  {:>8.2} ms  (cpu {:.0} ms) rasterize backward", t0.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
+                pass = encoder.begin_compute_pass(&Default::default());
+            }
 
             pass.set_pipeline(&self.project_backward);
             let bind = ctx.bind_group(
@@ -740,7 +824,13 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(output.num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
+        let t0 = std::time::Instant::now();
+        let c0 = cpu_ms();
         ctx.queue.submit([encoder.finish()]);
+        if std::env::var_os("NVS_PROFILE").is_some() {
+            ctx.wait();
+            eprintln!("  {:>8.2} ms  (cpu {:.0} ms) project backward", t0.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
+        }
         Ok(())
     }
 }

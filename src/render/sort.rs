@@ -38,6 +38,8 @@ struct Scratch {
     values: wgpu::Buffer,
     histogram: wgpu::Buffer,
     digit_offsets: wgpu::Buffer,
+    /// Digit counts of each invocation's 16 pairs, packed into 32 bytes.
+    invocation_counts: wgpu::Buffer,
 }
 
 /// The sort pipelines, built once per [`GpuContext`], and a growing cache of scratch buffers.
@@ -121,6 +123,10 @@ impl RadixSort {
                 values: ctx.storage_zeroed("radix_sort_values", pair_bytes),
                 histogram: ctx.storage_zeroed("radix_sort_histogram", histogram_bytes),
                 digit_offsets: ctx.storage_zeroed("radix_sort_digit_offsets", histogram_bytes),
+                invocation_counts: ctx.storage_zeroed(
+                    "radix_sort_invocation_counts",
+                    u64::from(capacity.div_ceil(SORT_BLOCK)) * u64::from(SORT_BLOCK / 16) * 32,
+                ),
             });
         }
         let scratch = cache.as_ref().expect("scratch was just created");
@@ -153,7 +159,10 @@ impl RadixSort {
                 pass.set_pipeline(&self.count_digits);
                 pass.set_bind_group(
                     0,
-                    &ctx.bind_group(&self.count_digits, &[src_keys, &scratch.histogram, &params]),
+                    &ctx.bind_group(
+                        &self.count_digits,
+                        &[src_keys, &scratch.histogram, &scratch.invocation_counts, &params],
+                    ),
                     &[],
                 );
                 pass.dispatch_workgroups(gx, gy, 1);
@@ -173,6 +182,7 @@ impl RadixSort {
                             src_keys,
                             src_values,
                             &scratch.digit_offsets,
+                            &scratch.invocation_counts,
                             dst_keys,
                             dst_values,
                             &params,

@@ -445,6 +445,7 @@ fn load_poses_json(root: &Path) -> Result<Scene> {
     // The LLFF rule counts every image of the folder the posed files live in, so unposed images keep
     // their slot (kermit: 11 images, 9 posed).
     let mut views = Vec::with_capacity(entries.len());
+    let mut folder_listings: std::collections::HashMap<PathBuf, Vec<PathBuf>> = Default::default();
     for (i, e) in entries.iter().enumerate() {
         let image_path = root.join(&e.file);
         anyhow::ensure!(
@@ -456,9 +457,15 @@ fn load_poses_json(root: &Path) -> Result<Scene> {
         let split = match e.split {
             Some(s) => s,
             None => {
-                let dir = image_path.parent().unwrap_or(root);
-                let all = list_images(dir)?;
-                let index = all.iter().position(|p| p == &image_path).unwrap_or(i);
+                let dir = image_path.parent().unwrap_or(root).to_path_buf();
+                if !folder_listings.contains_key(&dir) {
+                    let listing = list_images(&dir)?;
+                    folder_listings.insert(dir.clone(), listing);
+                }
+                let index = folder_listings[&dir]
+                    .iter()
+                    .position(|p| p == &image_path)
+                    .unwrap_or(i);
                 llff_split(index)
             }
         };

@@ -6,7 +6,7 @@ use indicatif::ProgressBar;
 use nalgebra::{Matrix3, Vector3};
 
 use super::tracks::{Track, build_tracks};
-use super::{ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
+use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
 use crate::geometry::rotation::{RelativeRotation, RotationAveragingParams, average_rotations, rotation_angle};
@@ -132,6 +132,12 @@ pub fn reconstruct(
     let main = *sizes.iter().max_by_key(|(l, s)| (**s, std::cmp::Reverse(**l))).unwrap().0;
     let in_main: Vec<bool> = label.iter().map(|&l| l == main).collect();
     let edges: Vec<&VerifiedPair> = edges.into_iter().filter(|p| in_main[p.i]).collect();
+    let mut graph = GraphStats {
+        verified_pairs: pairs.len(),
+        edges: edges.len(),
+        component_images: in_main.iter().filter(|&&m| m).count(),
+        ..GraphStats::default()
+    };
 
     // Rotation averaging, rooted at the image with the most inlier matches.
     let mut weight = vec![0.0; n];
@@ -157,6 +163,7 @@ pub fn reconstruct(
         })
         .collect();
 
+    graph.consistent_edges = consistent.len();
     let keypoint_counts: Vec<usize> = images.iter().map(|im| im.keypoints.len()).collect();
     let track_pairs: Vec<(usize, usize, Vec<(u32, u32)>)> =
         consistent.iter().map(|p| (p.i, p.j, p.matches.clone())).collect();
@@ -167,6 +174,7 @@ pub fn reconstruct(
             track_of[im][kp] = Some(t as u32);
         }
     }
+    graph.tracks = tracks.len();
     let mut mapper = Mapper {
         images,
         options,
@@ -241,7 +249,27 @@ pub fn reconstruct(
     if options.refine_principal_point {
         mapper.bundle_with_principal_point(20);
     }
-    Ok(mapper.finish(width, height))
+    let mut reconstruction = mapper.finish(width, height);
+    let mut linked = vec![false; n];
+    for p in &consistent {
+        linked[p.i] = true;
+        linked[p.j] = true;
+    }
+    reconstruction.unregistered_reasons = (0..n)
+        .map(|i| {
+            reconstruction.poses[i].is_none().then(|| {
+                if !in_main[i] {
+                    "no verified overlap with the main group of images".to_string()
+                } else if !linked[i] {
+                    "its pairs disagree with the averaged rotations".to_string()
+                } else {
+                    "too few 2-D–3-D correspondences to register".to_string()
+                }
+            })
+        })
+        .collect();
+    reconstruction.graph = graph;
+    Ok(reconstruction)
 }
 
 /// Prefers pairs with many inliers and a parallax of a few degrees (a stable initial triangulation).
@@ -595,6 +623,8 @@ impl Mapper<'_> {
             poses: self.poses,
             points,
             mean_reprojection_error: if error_count == 0 { 0.0 } else { error_sum / error_count as f64 },
+            unregistered_reasons: vec![None; self.images.len()],
+            graph: GraphStats::default(),
         }
     }
 }

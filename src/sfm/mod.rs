@@ -18,11 +18,13 @@ pub mod export;
 pub mod incremental;
 pub mod pipeline;
 pub mod tracks;
+pub mod vggt_init;
 
 use nalgebra::{Matrix3, Vector3};
 
 pub use incremental::{IncrementalOptions, reconstruct};
 pub use pipeline::{SfmOptions, estimate_cameras};
+pub use vggt_init::estimate_cameras_vggt;
 
 /// What the reconstruction needs to know about one image: its size and keypoints (pixels, centre of
 /// pixel (0,0) at (0.5, 0.5)) with their colours.
@@ -85,6 +87,21 @@ pub struct Reconstruction {
     pub points: Vec<SparsePoint>,
     /// Mean reprojection error in pixels over all observations of the points.
     pub mean_reprojection_error: f64,
+    /// Per image: why it has no pose (`None` when registered).
+    pub unregistered_reasons: Vec<Option<String>>,
+    /// View-graph figures: verified pairs given, edges with enough inliers, edges consistent with the
+    /// averaged rotations, images in the largest connected component, tracks.
+    pub graph: GraphStats,
+}
+
+/// Figures about the view graph of a reconstruction.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct GraphStats {
+    pub verified_pairs: usize,
+    pub edges: usize,
+    pub consistent_edges: usize,
+    pub component_images: usize,
+    pub tracks: usize,
 }
 
 impl Reconstruction {
@@ -119,6 +136,15 @@ impl Reconstruction {
     /// Number of registered images.
     pub fn registered(&self) -> usize {
         self.poses.iter().filter(|p| p.is_some()).count()
+    }
+
+    /// Names of the images without a pose, each with the reason.
+    pub fn unregistered_with_reasons(&self) -> Vec<String> {
+        self.names
+            .iter()
+            .zip(&self.unregistered_reasons)
+            .filter_map(|(n, r)| r.as_ref().map(|r| format!("{n} ({r})")))
+            .collect()
     }
 
     /// Names of the images without a pose.

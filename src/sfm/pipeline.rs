@@ -144,6 +144,7 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         bail!("structure from motion needs at least two images, got {}", images.len());
     }
     let features = detect_all(images, &options.orb, options.progress)?;
+    let features_seconds = start.elapsed().as_secs_f64();
     let (width, height) = (features[0].width, features[0].height);
     for (path, f) in images.iter().zip(&features) {
         if (f.width, f.height) != (width, height) {
@@ -164,6 +165,7 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         .unwrap_or_else(|| default_focal_prior(width, height));
     let pairs = select_pairs(&features, options.pairs);
     let verified = verify_pairs(&features, &pairs, focal, &options.matching, &options.ransac, options.progress);
+    let matching_seconds = start.elapsed().as_secs_f64() - features_seconds;
     let observations: Vec<ImageObservations> = images
         .iter()
         .zip(features)
@@ -179,7 +181,15 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
     let reconstruction = reconstruct(&observations, &verified, focal, &options.mapper, &bar)?;
     bar.finish();
     if options.progress {
-        eprintln!("{}", summary(&reconstruction, start.elapsed().as_secs_f64()));
+        let total = start.elapsed().as_secs_f64();
+        eprintln!(
+            "{} (features {:.1} s, matching {} pairs {:.1} s, mapping {:.1} s)",
+            summary(&reconstruction, total),
+            features_seconds,
+            pairs.len(),
+            matching_seconds,
+            total - features_seconds - matching_seconds
+        );
     }
     Ok(reconstruction)
 }
@@ -187,15 +197,26 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
 /// The one-line summary: registered images, points, mean reprojection error, time, and the names of
 /// images left out.
 pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
-    let unregistered = reconstruction.unregistered_names();
+    let unregistered = reconstruction.unregistered_with_reasons();
+    let g = &reconstruction.graph;
+    let error = if reconstruction.mean_reprojection_error.is_finite() {
+        format!("{:.3} px", reconstruction.mean_reprojection_error)
+    } else {
+        "n/a".to_string()
+    };
     let mut line = format!(
-        "registered {}/{} images, {} points, mean reprojection error {:.3} px, focal {:.1} px, {:.1} s",
+        "registered {}/{} images, {} points, mean reprojection error {error}, focal {:.1} px, {:.1} s \
+         [view graph: {} verified pairs, {} edges, {} consistent, {} images connected, {} tracks]",
         reconstruction.registered(),
         reconstruction.names.len(),
         reconstruction.points.len(),
-        reconstruction.mean_reprojection_error,
         reconstruction.intrinsics[0],
-        seconds
+        seconds,
+        g.verified_pairs,
+        g.edges,
+        g.consistent_edges,
+        g.component_images,
+        g.tracks
     );
     if !unregistered.is_empty() {
         line.push_str(&format!("; not registered: {}", unregistered.join(", ")));

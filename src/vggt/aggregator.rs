@@ -32,13 +32,24 @@ impl Dino {
         let d = c.dino_dim;
         let p = c.patch_size;
         let grid = c.img_size / p;
-        let proj_weight = w.heavy(&[d, 3, p, p], "patch_embed.proj.weight")?.reshape((d, 3 * p * p))?;
+        let proj_weight = w
+            .heavy(&[d, 3, p, p], "patch_embed.proj.weight")?
+            .reshape((d, 3 * p * p))?;
         let proj_bias = w.heavy(&[d], "patch_embed.proj.bias")?;
         let proj = Linear::new(proj_weight, Some(proj_bias));
         let pos = w.small(&[1, 1 + grid * grid, d], "pos_embed")?;
         let pos_embed = pos.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
         let blocks = (0..c.dino_depth)
-            .map(|i| Block::load(&w.pp(format!("blocks.{i}")), d, c.dino_heads, c.mlp_ratio, false, 1e-6))
+            .map(|i| {
+                Block::load(
+                    &w.pp(format!("blocks.{i}")),
+                    d,
+                    c.dino_heads,
+                    c.mlp_ratio,
+                    false,
+                    1e-6,
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Dino {
             patch: p,
@@ -88,7 +99,9 @@ impl Dino {
         let x = self.patchify(images)?;
         let cls = self.cls_token.broadcast_as((s, 1, self.dim))?;
         let x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.position_embedding(h, w)?)?;
-        let regs = self.register_tokens.broadcast_as((s, self.register_tokens.dim(1)?, self.dim))?;
+        let regs = self
+            .register_tokens
+            .broadcast_as((s, self.register_tokens.dim(1)?, self.dim))?;
         Tensor::cat(&[&x.narrow(1, 0, 1)?, &regs, &x.narrow(1, 1, h * w)?], 1)
     }
 
@@ -127,7 +140,16 @@ impl Aggregator {
         let e = c.embed_dim;
         let blocks = |kind: &str| {
             (0..c.depth)
-                .map(|i| Block::load(&w.pp(format!("{kind}.{i}")), e, c.num_heads, c.mlp_ratio, true, 1e-5))
+                .map(|i| {
+                    Block::load(
+                        &w.pp(format!("{kind}.{i}")),
+                        e,
+                        c.num_heads,
+                        c.mlp_ratio,
+                        true,
+                        1e-5,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()
         };
         Ok(Aggregator {
@@ -151,7 +173,10 @@ impl Aggregator {
         let dev = images.device();
         let mean = Tensor::from_slice(&IMAGENET_MEAN, (1, 3, 1, 1), dev)?;
         let std = Tensor::from_slice(&IMAGENET_STD, (1, 3, 1, 1), dev)?;
-        images.to_dtype(DType::F32)?.broadcast_sub(&mean)?.broadcast_div(&std)
+        images
+            .to_dtype(DType::F32)?
+            .broadcast_sub(&mean)?
+            .broadcast_div(&std)
     }
 
     /// RoPE positions of one frame: special tokens at (0, 0), patches at (row + 1, col + 1).
@@ -183,10 +208,20 @@ impl Aggregator {
             if s == 1 {
                 return Ok(first);
             }
-            let others = t.narrow(1, 1, 1)?.reshape((1, n, e))?.broadcast_as((s - 1, n, e))?;
+            let others = t
+                .narrow(1, 1, 1)?
+                .reshape((1, n, e))?
+                .broadcast_as((s - 1, n, e))?;
             Tensor::cat(&[&first, &others], 0)
         };
-        Tensor::cat(&[&special(&self.camera_token)?, &special(&self.register_token)?, &patches], 1)
+        Tensor::cat(
+            &[
+                &special(&self.camera_token)?,
+                &special(&self.register_token)?,
+                &patches,
+            ],
+            1,
+        )
     }
 
     /// Runs the alternating attention and keeps the AA iterations in `keep`.
@@ -220,12 +255,18 @@ impl Aggregator {
             tokens = Tensor::cat(&out, 0)?;
             drop(out);
             let frame_out = keep.contains(&i).then(|| tokens.clone());
-            tokens = self.global_blocks[i].forward(&tokens.reshape((1, s * n, e))?, Some(&global_rope))?.reshape((s, n, e))?;
+            tokens = self.global_blocks[i]
+                .forward(&tokens.reshape((1, s * n, e))?, Some(&global_rope))?
+                .reshape((s, n, e))?;
             if let Some(frame_out) = frame_out {
                 layers.insert(i, Tensor::cat(&[&frame_out, &tokens], 2)?.to_dtype(self.heavy)?);
             }
             progress.inc(1);
         }
-        Ok(Aggregated { layers, patch_h: h, patch_w: w })
+        Ok(Aggregated {
+            layers,
+            patch_h: h,
+            patch_w: w,
+        })
     }
 }

@@ -28,7 +28,16 @@ impl CameraHead {
         Ok(CameraHead {
             token_norm: LayerNorm::load(&w.pp("token_norm"), dim, 1e-5)?,
             trunk: (0..c.camera_trunk_depth)
-                .map(|i| Block::load(&w.pp(format!("trunk.{i}")), dim, c.camera_heads, c.mlp_ratio, false, 1e-5))
+                .map(|i| {
+                    Block::load(
+                        &w.pp(format!("trunk.{i}")),
+                        dim,
+                        c.camera_heads,
+                        c.mlp_ratio,
+                        false,
+                        1e-5,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()?,
             trunk_norm: LayerNorm::load(&w.pp("trunk_norm"), dim, 1e-5)?,
             adaln_norm: LayerNorm::no_affine(dim, 1e-6, w.device())?,
@@ -53,7 +62,10 @@ impl CameraHead {
                 Some(r) => r.clone(),
             };
             let e = self.embed_pose.forward(&input)?.to_dtype(DType::F32)?;
-            let m = self.modulation.forward(&candle_nn::ops::silu(&e)?)?.to_dtype(DType::F32)?;
+            let m = self
+                .modulation
+                .forward(&candle_nn::ops::silu(&e)?)?
+                .to_dtype(DType::F32)?;
             let shift = m.narrow(D::Minus1, 0, dim)?;
             let scale = m.narrow(D::Minus1, dim, dim)?;
             let gate = m.narrow(D::Minus1, 2 * dim, dim)?;
@@ -62,12 +74,21 @@ impl CameraHead {
             for block in &self.trunk {
                 x = block.forward(&x, None)?;
             }
-            let delta = self.pose_branch.forward(&self.trunk_norm.forward(&x)?)?.to_dtype(DType::F32)?;
+            let delta = self
+                .pose_branch
+                .forward(&self.trunk_norm.forward(&x)?)?
+                .to_dtype(DType::F32)?;
             let next = match raw {
                 None => delta,
                 Some(r) => (r + delta)?,
             };
-            let activated = Tensor::cat(&[next.narrow(D::Minus1, 0, 7)?, next.narrow(D::Minus1, 7, 2)?.relu()?], D::Minus1)?;
+            let activated = Tensor::cat(
+                &[
+                    next.narrow(D::Minus1, 0, 7)?,
+                    next.narrow(D::Minus1, 7, 2)?.relu()?,
+                ],
+                D::Minus1,
+            )?;
             outputs.push(activated.reshape((s, 9))?);
             raw = Some(next);
         }

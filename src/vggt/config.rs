@@ -67,26 +67,35 @@ impl VggtConfig {
         let num = |path: &[&str]| -> Result<f64> {
             let mut node = &v;
             for key in path {
-                node = node.get(key).with_context(|| format!("config has no field {}", path.join(".")))?;
+                node = node
+                    .get(key)
+                    .with_context(|| format!("config has no field {}", path.join(".")))?;
             }
-            node.as_f64().with_context(|| format!("config field {} is not a number", path.join(".")))
+            node.as_f64()
+                .with_context(|| format!("config field {} is not a number", path.join(".")))
         };
         let int = |path: &[&str]| -> Result<usize> {
             let x = num(path)?;
             if x < 0.0 || x.fract() != 0.0 {
-                bail!("config field {} = {x} is not a non-negative integer", path.join("."));
+                bail!(
+                    "config field {} = {x} is not a non-negative integer",
+                    path.join(".")
+                );
             }
             Ok(x as usize)
         };
         let four = |path: &[&str]| -> Result<[usize; 4]> {
             let mut node = &v;
             for key in path {
-                node = node.get(key).with_context(|| format!("config has no field {}", path.join(".")))?;
+                node = node
+                    .get(key)
+                    .with_context(|| format!("config has no field {}", path.join(".")))?;
             }
             let list: Vec<usize> = serde_json::from_value(node.clone())
                 .with_context(|| format!("config field {} is not a list of integers", path.join(".")))?;
-            list.try_into()
-                .map_err(|l: Vec<usize>| anyhow::anyhow!("config field {} has {} entries, not 4", path.join("."), l.len()))
+            list.try_into().map_err(|l: Vec<usize>| {
+                anyhow::anyhow!("config field {} has {} entries, not 4", path.join("."), l.len())
+            })
         };
         let config = VggtConfig {
             patch_size: int(&["patch_size"])?,
@@ -121,21 +130,42 @@ impl VggtConfig {
     /// Checks the sizes are consistent (head dims even for RoPE, layer indices in range, …).
     pub fn validate(&self) -> Result<()> {
         if self.embed_dim != self.dino_dim {
-            bail!("config: aggregator width {} differs from DINO width {}", self.embed_dim, self.dino_dim);
+            bail!(
+                "config: aggregator width {} differs from DINO width {}",
+                self.embed_dim,
+                self.dino_dim
+            );
         }
-        if self.embed_dim % self.num_heads != 0 || (self.embed_dim / self.num_heads) % 4 != 0 {
-            bail!("config: head dim {}/{} must be a multiple of 4 for 2D RoPE", self.embed_dim, self.num_heads);
+        if !self.embed_dim.is_multiple_of(self.num_heads)
+            || !(self.embed_dim / self.num_heads).is_multiple_of(4)
+        {
+            bail!(
+                "config: head dim {}/{} must be a multiple of 4 for 2D RoPE",
+                self.embed_dim,
+                self.num_heads
+            );
         }
-        if self.dino_dim % self.dino_heads != 0 || (2 * self.embed_dim) % self.camera_heads != 0 {
+        if !self.dino_dim.is_multiple_of(self.dino_heads)
+            || !(2 * self.embed_dim).is_multiple_of(self.camera_heads)
+        {
             bail!("config: widths are not divisible by the head counts");
         }
         if self.dpt_layers.iter().any(|&l| l >= self.depth) {
-            bail!("config: DPT layers {:?} out of range for depth {}", self.dpt_layers, self.depth);
+            bail!(
+                "config: DPT layers {:?} out of range for depth {}",
+                self.dpt_layers,
+                self.depth
+            );
         }
-        if self.img_size % self.patch_size != 0 || self.patch_size == 0 {
-            bail!("config: img_size {} is not a multiple of patch_size {}", self.img_size, self.patch_size);
+        if self.patch_size == 0 || !self.img_size.is_multiple_of(self.patch_size) {
+            bail!(
+                "config: img_size {} is not a multiple of patch_size {}",
+                self.img_size,
+                self.patch_size
+            );
         }
-        if self.dpt_features % 2 != 0 || self.dpt_out_channels.iter().any(|c| c % 4 != 0) {
+        if !self.dpt_features.is_multiple_of(2) || self.dpt_out_channels.iter().any(|c| !c.is_multiple_of(4))
+        {
             bail!("config: DPT widths must be multiples of 4 (sin-cos position embedding)");
         }
         Ok(())
@@ -154,13 +184,19 @@ impl VggtConfig {
         let d = self.dino_dim;
         let grid = self.img_size / self.patch_size;
         add("aggregator.camera_token".into(), &[1, 2, 1, c]);
-        add("aggregator.register_token".into(), &[1, 2, self.aggregator_registers, c]);
+        add(
+            "aggregator.register_token".into(),
+            &[1, 2, self.aggregator_registers, c],
+        );
         let pe = "aggregator.patch_embed";
         add(format!("{pe}.cls_token"), &[1, 1, d]);
         add(format!("{pe}.pos_embed"), &[1, 1 + grid * grid, d]);
         add(format!("{pe}.register_tokens"), &[1, self.dino_registers, d]);
         add(format!("{pe}.mask_token"), &[1, d]);
-        add(format!("{pe}.patch_embed.proj.weight"), &[d, 3, self.patch_size, self.patch_size]);
+        add(
+            format!("{pe}.patch_embed.proj.weight"),
+            &[d, 3, self.patch_size, self.patch_size],
+        );
         add(format!("{pe}.patch_embed.proj.bias"), &[d]);
         let block = |add: &mut dyn FnMut(String, &[usize]), p: &str, dim: usize, qk: Option<usize>| {
             let hidden = dim * self.mlp_ratio;
@@ -223,7 +259,10 @@ impl VggtConfig {
                 add(format!("{head}.projects.{k}.bias"), &[ch]);
             }
             for (k, kernel) in [(0, 4), (1, 2), (3, 3)] {
-                add(format!("{head}.resize_layers.{k}.weight"), &[oc[k], oc[k], kernel, kernel]);
+                add(
+                    format!("{head}.resize_layers.{k}.weight"),
+                    &[oc[k], oc[k], kernel, kernel],
+                );
                 add(format!("{head}.resize_layers.{k}.bias"), &[oc[k]]);
             }
             for (k, &ch) in oc.iter().enumerate() {
@@ -243,9 +282,15 @@ impl VggtConfig {
             }
             add(format!("{head}.scratch.output_conv1.weight"), &[f / 2, f, 3, 3]);
             add(format!("{head}.scratch.output_conv1.bias"), &[f / 2]);
-            add(format!("{head}.scratch.output_conv2.0.weight"), &[32, f / 2, 3, 3]);
+            add(
+                format!("{head}.scratch.output_conv2.0.weight"),
+                &[32, f / 2, 3, 3],
+            );
             add(format!("{head}.scratch.output_conv2.0.bias"), &[32]);
-            add(format!("{head}.scratch.output_conv2.2.weight"), &[out_dim, 32, 1, 1]);
+            add(
+                format!("{head}.scratch.output_conv2.2.weight"),
+                &[out_dim, 32, 1, 1],
+            );
             add(format!("{head}.scratch.output_conv2.2.bias"), &[out_dim]);
         }
         out
@@ -259,7 +304,11 @@ mod tests {
     #[test]
     fn vggt_1b_parameter_count_matches_reference() {
         // 1,190,596,120 elements without the track head (vggt_1b_keys.txt, fixtures README §1.1).
-        let total: usize = VggtConfig::vggt_1b().expected_tensors().iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+        let total: usize = VggtConfig::vggt_1b()
+            .expected_tensors()
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum();
         assert_eq!(total, 1_190_596_120);
         assert_eq!(VggtConfig::vggt_1b().expected_tensors().len(), 1403);
     }

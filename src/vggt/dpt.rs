@@ -17,8 +17,17 @@ struct Conv {
 impl Conv {
     fn load(w: &Weights, cin: usize, cout: usize, k: usize, stride: usize, bias: bool) -> Result<Conv> {
         let weight = w.heavy(&[cout, cin, k, k], "weight")?;
-        let bias = if bias { Some(w.heavy(&[cout], "bias")?.reshape((1, cout, 1, 1))?) } else { None };
-        Ok(Conv { weight, bias, stride, padding: k / 2 })
+        let bias = if bias {
+            Some(w.heavy(&[cout], "bias")?.reshape((1, cout, 1, 1))?)
+        } else {
+            None
+        };
+        Ok(Conv {
+            weight,
+            bias,
+            stride,
+            padding: k / 2,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -28,14 +37,18 @@ impl Conv {
             // 1×1 convolution as one matrix product over all pixels.
             let (n, _, h, w) = x.dims4()?;
             let rows = x.permute((0, 2, 3, 1))?.reshape((n * h * w, cin))?;
-            rows.matmul(&self.weight.reshape((cout, cin))?.t()?)?.reshape((n, h, w, cout))?.permute((0, 3, 1, 2))?
+            rows.matmul(&self.weight.reshape((cout, cin))?.t()?)?
+                .reshape((n, h, w, cout))?
+                .permute((0, 3, 1, 2))?
         } else if self.weight.dtype() == DType::F32 {
             x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         } else {
             // candle's CPU conv2d has no bf16 kernel: convolve in f32 from the bf16 weights and
             // keep the activation between layers in bf16.
             let w32 = self.weight.to_dtype(DType::F32)?;
-            x.to_dtype(DType::F32)?.conv2d(&w32, self.padding, self.stride, 1, 1)?.to_dtype(x.dtype())?
+            x.to_dtype(DType::F32)?
+                .conv2d(&w32, self.padding, self.stride, 1, 1)?
+                .to_dtype(x.dtype())?
         };
         match &self.bias {
             Some(b) => y.broadcast_add(b),
@@ -56,7 +69,11 @@ struct PatchConvTranspose {
 impl PatchConvTranspose {
     fn load(w: &Weights, c: usize, k: usize) -> Result<PatchConvTranspose> {
         let weight = w.heavy(&[c, c, k, k], "weight")?.reshape((c, c * k * k))?;
-        Ok(PatchConvTranspose { weight, bias: w.heavy(&[c], "bias")?.reshape((1, c, 1, 1))?, k })
+        Ok(PatchConvTranspose {
+            weight,
+            bias: w.heavy(&[c], "bias")?.reshape((1, c, 1, 1))?,
+            k,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -82,7 +99,10 @@ struct ResidualUnit {
 
 impl ResidualUnit {
     fn load(w: &Weights, f: usize) -> Result<ResidualUnit> {
-        Ok(ResidualUnit { conv1: Conv::load(&w.pp("conv1"), f, f, 3, 1, true)?, conv2: Conv::load(&w.pp("conv2"), f, f, 3, 1, true)? })
+        Ok(ResidualUnit {
+            conv1: Conv::load(&w.pp("conv1"), f, f, 3, 1, true)?,
+            conv2: Conv::load(&w.pp("conv2"), f, f, 3, 1, true)?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -101,7 +121,11 @@ struct FusionBlock {
 impl FusionBlock {
     fn load(w: &Weights, f: usize, has_residual: bool) -> Result<FusionBlock> {
         Ok(FusionBlock {
-            unit1: if has_residual { Some(ResidualUnit::load(&w.pp("resConfUnit1"), f)?) } else { None },
+            unit1: if has_residual {
+                Some(ResidualUnit::load(&w.pp("resConfUnit1"), f)?)
+            } else {
+                None
+            },
             unit2: ResidualUnit::load(&w.pp("resConfUnit2"), f)?,
             out_conv: Conv::load(&w.pp("out_conv"), f, f, 1, 1, true)?,
         })
@@ -121,7 +145,9 @@ impl FusionBlock {
 /// Bilinear resize with `align_corners=True`, computed in f32.
 fn bilinear_align_corners(x: &Tensor, (h, w): (usize, usize)) -> Result<Tensor> {
     let dtype = x.dtype();
-    x.to_dtype(DType::F32)?.upsample_bilinear2d(h, w, true)?.to_dtype(dtype)
+    x.to_dtype(DType::F32)?
+        .upsample_bilinear2d(h, w, true)?
+        .to_dtype(dtype)
 }
 
 /// `0.1 ·` the UV sin-cos position embedding `[C, h, w]` of a feature map, for an image of aspect
@@ -143,14 +169,16 @@ pub(crate) fn uv_position_embedding(channels: usize, h: usize, w: usize, aspect:
     };
     let (u, v) = (linspace(span_x, w), linspace(span_y, h));
     let quarter = channels / 4;
-    let omega: Vec<f64> = (0..quarter).map(|k| 1.0 / 100f64.powf(k as f64 / quarter as f64)).collect();
+    let omega: Vec<f64> = (0..quarter)
+        .map(|k| 1.0 / 100f64.powf(k as f64 / quarter as f64))
+        .collect();
     let mut out = vec![0f32; channels * h * w];
     let plane = h * w;
-    for y in 0..h {
-        for x in 0..w {
+    for (y, vy) in v.iter().enumerate() {
+        for (x, ux) in u.iter().enumerate() {
             let px = y * w + x;
             for (k, om) in omega.iter().enumerate() {
-                let (ax, ay) = (u[x] * om, v[y] * om);
+                let (ax, ay) = (ux * om, vy * om);
                 out[k * plane + px] = 0.1 * ax.sin() as f32;
                 out[(quarter + k) * plane + px] = 0.1 * ax.cos() as f32;
                 out[(2 * quarter + k) * plane + px] = 0.1 * ay.sin() as f32;
@@ -206,12 +234,18 @@ impl DptHead {
         let s32 = s.f32();
         Ok(DptHead {
             norm: LayerNorm::load(&w.pp("norm"), dim, 1e-5)?,
-            projects: (0..4).map(|k| Conv::load(&w.pp(format!("projects.{k}")), dim, oc[k], 1, 1, true)).collect::<Result<_>>()?,
+            projects: (0..4)
+                .map(|k| Conv::load(&w.pp(format!("projects.{k}")), dim, oc[k], 1, 1, true))
+                .collect::<Result<_>>()?,
             up4: PatchConvTranspose::load(&w.pp("resize_layers.0"), oc[0], 4)?,
             up2: PatchConvTranspose::load(&w.pp("resize_layers.1"), oc[1], 2)?,
             down2: Conv::load(&w.pp("resize_layers.3"), oc[3], oc[3], 3, 2, true)?,
-            layer_rn: (0..4).map(|k| Conv::load(&s.pp(format!("layer{}_rn", k + 1)), oc[k], f, 3, 1, false)).collect::<Result<_>>()?,
-            refine: (1..=4).map(|r| FusionBlock::load(&s.pp(format!("refinenet{r}")), f, r != 4)).collect::<Result<_>>()?,
+            layer_rn: (0..4)
+                .map(|k| Conv::load(&s.pp(format!("layer{}_rn", k + 1)), oc[k], f, 3, 1, false))
+                .collect::<Result<_>>()?,
+            refine: (1..=4)
+                .map(|r| FusionBlock::load(&s.pp(format!("refinenet{r}")), f, r != 4))
+                .collect::<Result<_>>()?,
             output_conv1: Conv::load(&s.pp("output_conv1"), f, f / 2, 3, 1, true)?,
             output_conv2a: Conv::load(&s32.pp("output_conv2.0"), f / 2, 32, 3, 1, true)?,
             output_conv2b: Conv::load(&s32.pp("output_conv2.2"), 32, out_dim, 1, 1, true)?,
@@ -242,8 +276,12 @@ impl DptHead {
         let aspect = ww as f64 / hh as f64;
         let mut pyramid = Vec::with_capacity(4);
         for (k, layer) in self.layers.iter().enumerate() {
-            let tokens = layers.get(layer).ok_or_else(|| candle_core::Error::Msg(format!("layer {layer} was not kept")))?;
-            let x = tokens.narrow(0, start, len)?.narrow(1, self.patch_start, patch_h * patch_w)?;
+            let tokens = layers
+                .get(layer)
+                .ok_or_else(|| candle_core::Error::Msg(format!("layer {layer} was not kept")))?;
+            let x = tokens
+                .narrow(0, start, len)?
+                .narrow(1, self.patch_start, patch_h * patch_w)?;
             let x = self.norm.forward(&x)?;
             let dim = x.dim(2)?;
             let x = x.permute((0, 2, 1))?.reshape((len, dim, patch_h, patch_w))?;
@@ -259,7 +297,11 @@ impl DptHead {
             }
             pyramid.push(x);
         }
-        let rn: Vec<Tensor> = pyramid.iter().zip(&self.layer_rn).map(|(x, conv)| conv.forward(x)).collect::<Result<_>>()?;
+        let rn: Vec<Tensor> = pyramid
+            .iter()
+            .zip(&self.layer_rn)
+            .map(|(x, conv)| conv.forward(x))
+            .collect::<Result<_>>()?;
         drop(pyramid);
         let size = |t: &Tensor| -> Result<(usize, usize)> { Ok((t.dim(2)?, t.dim(3)?)) };
         let r4 = self.refine[3].forward(&rn[3], None, size(&rn[2])?)?;
@@ -268,7 +310,10 @@ impl DptHead {
         let (h1, w1) = size(&rn[0])?;
         let r1 = self.refine[0].forward(&r2, Some(&rn[0]), (2 * h1, 2 * w1))?;
         if let Some(t) = trace.as_deref_mut() {
-            t.refined = [&r4, &r3, &r2, &r1].iter().map(|x| x.to_dtype(DType::F32)).collect::<Result<_>>()?;
+            t.refined = [&r4, &r3, &r2, &r1]
+                .iter()
+                .map(|x| x.to_dtype(DType::F32))
+                .collect::<Result<_>>()?;
         }
         drop((r4, r3, r2, rn));
         let out = self.output_conv1.forward(&r1)?;
@@ -276,8 +321,10 @@ impl DptHead {
             t.output_conv1 = Some(out.to_dtype(DType::F32)?);
         }
         let out = Self::add_position_embedding(&bilinear_align_corners(&out, (hh, ww))?, aspect)?;
-        let out = self.output_conv2b.forward(&self.output_conv2a.forward(&out.to_dtype(DType::F32)?)?.relu()?)?;
-        if let Some(t) = trace.as_deref_mut() {
+        let out = self
+            .output_conv2b
+            .forward(&self.output_conv2a.forward(&out.to_dtype(DType::F32)?)?.relu()?)?;
+        if let Some(t) = trace {
             t.output_conv2 = Some(out.clone());
         }
         let channels = out.dim(1)?;

@@ -22,16 +22,23 @@ pub(crate) struct Weights<'a> {
 
 impl<'a> Weights<'a> {
     pub fn pp(&self, name: impl ToString) -> Weights<'a> {
-        Weights { vb: self.vb.pp(name), heavy: self.heavy }
+        Weights {
+            vb: self.vb.pp(name),
+            heavy: self.heavy,
+        }
     }
 
     /// The same loader with every tensor in f32 (parts the references keep in f32).
     pub fn f32(&self) -> Weights<'a> {
-        Weights { vb: self.vb.clone(), heavy: DType::F32 }
+        Weights {
+            vb: self.vb.clone(),
+            heavy: DType::F32,
+        }
     }
 
     pub fn get(&self, shape: &[usize], name: &str, dtype: DType) -> Result<Tensor> {
-        self.vb.get_with_hints_dtype(shape, name, Default::default(), dtype)
+        self.vb
+            .get_with_hints_dtype(shape, name, Default::default(), dtype)
     }
 
     pub fn small(&self, shape: &[usize], name: &str) -> Result<Tensor> {
@@ -61,7 +68,11 @@ impl Linear {
 
     pub fn load(w: &Weights, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
         let weight = w.heavy(&[out_dim, in_dim], "weight")?;
-        let bias = if bias { Some(w.heavy(&[out_dim], "bias")?) } else { None };
+        let bias = if bias {
+            Some(w.heavy(&[out_dim], "bias")?)
+        } else {
+            None
+        };
         Ok(Linear { weight, bias })
     }
 
@@ -95,7 +106,11 @@ pub(crate) struct LayerNorm {
 
 impl LayerNorm {
     pub fn load(w: &Weights, dim: usize, eps: f64) -> Result<LayerNorm> {
-        Ok(LayerNorm { weight: w.small(&[dim], "weight")?, bias: w.small(&[dim], "bias")?, eps })
+        Ok(LayerNorm {
+            weight: w.small(&[dim], "weight")?,
+            bias: w.small(&[dim], "bias")?,
+            eps,
+        })
     }
 
     pub fn no_affine(dim: usize, eps: f64, device: &Device) -> Result<LayerNorm> {
@@ -127,8 +142,9 @@ impl Rope2d {
         let quarter = head_dim / 4;
         let half = (head_dim / 2) as f32;
         // As the reference: f32 inverse frequencies base^(−2k/half), angles in f32.
-        let inv_freq: Vec<f32> =
-            (0..quarter).map(|k| 1.0 / (freq as f32).powf((2 * k) as f32 / half)).collect();
+        let inv_freq: Vec<f32> = (0..quarter)
+            .map(|k| 1.0 / (freq as f32).powf((2 * k) as f32 / half))
+            .collect();
         let table = |pick: &dyn Fn(&(u32, u32)) -> u32, f: fn(f32) -> f32| -> Result<Tensor> {
             let data: Vec<f32> = positions
                 .iter()
@@ -182,7 +198,11 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
         outs.push(probs.matmul(v)?);
         start += len;
     }
-    if outs.len() == 1 { Ok(outs.pop().expect("one block")) } else { Tensor::cat(&outs, 2) }
+    if outs.len() == 1 {
+        Ok(outs.pop().expect("one block"))
+    } else {
+        Tensor::cat(&outs, 2)
+    }
 }
 
 /// Multi-head self-attention with a fused qkv projection, optional per-head qk LayerNorm and RoPE.
@@ -199,7 +219,10 @@ impl Attention {
     pub fn load(w: &Weights, dim: usize, heads: usize, qk_norm: bool) -> Result<Attention> {
         let head_dim = dim / heads;
         let (q_norm, k_norm) = if qk_norm {
-            (Some(LayerNorm::load(&w.pp("q_norm"), head_dim, 1e-5)?), Some(LayerNorm::load(&w.pp("k_norm"), head_dim, 1e-5)?))
+            (
+                Some(LayerNorm::load(&w.pp("q_norm"), head_dim, 1e-5)?),
+                Some(LayerNorm::load(&w.pp("k_norm"), head_dim, 1e-5)?),
+            )
         } else {
             (None, None)
         };
@@ -265,7 +288,10 @@ pub(crate) struct Mlp {
 
 impl Mlp {
     pub fn load(w: &Weights, dim: usize, hidden: usize, out: usize) -> Result<Mlp> {
-        Ok(Mlp { fc1: Linear::load(&w.pp("fc1"), dim, hidden, true)?, fc2: Linear::load(&w.pp("fc2"), hidden, out, true)? })
+        Ok(Mlp {
+            fc1: Linear::load(&w.pp("fc1"), dim, hidden, true)?,
+            fc2: Linear::load(&w.pp("fc2"), hidden, out, true)?,
+        })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -285,7 +311,14 @@ pub(crate) struct Block {
 }
 
 impl Block {
-    pub fn load(w: &Weights, dim: usize, heads: usize, mlp_ratio: usize, qk_norm: bool, eps: f64) -> Result<Block> {
+    pub fn load(
+        w: &Weights,
+        dim: usize,
+        heads: usize,
+        mlp_ratio: usize,
+        qk_norm: bool,
+        eps: f64,
+    ) -> Result<Block> {
         Ok(Block {
             norm1: LayerNorm::load(&w.pp("norm1"), dim, eps)?,
             attn: Attention::load(&w.pp("attn"), dim, heads, qk_norm)?,
@@ -301,7 +334,10 @@ impl Block {
         let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
         let x = (x + a.broadcast_mul(&self.ls1)?)?;
         let m = chunked_rows(&x, |rows| {
-            self.mlp.forward(&self.norm2.forward(rows)?)?.to_dtype(DType::F32)?.broadcast_mul(&self.ls2)
+            self.mlp
+                .forward(&self.norm2.forward(rows)?)?
+                .to_dtype(DType::F32)?
+                .broadcast_mul(&self.ls2)
         })?;
         x + m
     }
@@ -322,11 +358,25 @@ mod tests {
         let s = (q.matmul(&k.t().unwrap()).unwrap() / (8f64).sqrt()).unwrap();
         let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
         let reference = p.matmul(&v).unwrap();
-        let diff = (full - &reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (full - &reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "{diff}");
         // A budget of 7 query rows per block: 8 blocks, the last one short.
         let blocked = attention_in_blocks(&q, &k, &v, 7 * 2 * 3 * 70 * 4).unwrap();
-        let diff = (blocked - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (blocked - reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "{diff}");
     }
 }

@@ -101,6 +101,16 @@ pub struct VggtPrediction {
     pub frames: Vec<VggtFrame>,
 }
 
+/// Model input made by [`Vggt::preprocess`].
+pub struct Preprocessed {
+    /// `[S, 3, height, width]` in [0, 1].
+    pub images: Tensor,
+    pub width: usize,
+    pub height: usize,
+    /// Per image, the resized colours (row-major, 8-bit).
+    pub colors: Vec<Vec<[u8; 3]>>,
+}
+
 /// Coloured points.
 #[derive(Clone, Debug, Default)]
 pub struct PointCloud {
@@ -113,7 +123,11 @@ pub struct PointCloud {
 pub fn model_size(width: u32, height: u32, long_side: usize, patch: usize) -> (usize, usize) {
     let (w, h) = (width as f64, height as f64);
     let round14 = |x: f64| (((x / patch as f64).round_ties_even()) as usize).max(1) * patch;
-    if width >= height { (long_side, round14(h * long_side as f64 / w)) } else { (round14(w * long_side as f64 / h), long_side) }
+    if width >= height {
+        (long_side, round14(h * long_side as f64 / w))
+    } else {
+        (round14(w * long_side as f64 / h), long_side)
+    }
 }
 
 /// Resizes an RGB image to `width × height` with PIL's antialiased bicubic filter, as f32 `[3, H, W]`
@@ -138,12 +152,23 @@ pub struct VggtOptions {
     pub frame_chunk: usize,
     /// Frames per DPT-head call.
     pub head_chunk: usize,
+    /// Long side of the model input in `predict` (VGGT-X: 518, the training resolution).
+    pub long_side: usize,
 }
 
 impl Default for VggtOptions {
     fn default() -> Self {
-        VggtOptions { frame_chunk: 8, head_chunk: 1 }
+        VggtOptions {
+            frame_chunk: 8,
+            head_chunk: 1,
+            long_side: 518,
+        }
     }
+}
+
+/// The first CUDA GPU when the crate is built with the `cuda` feature and one is present, else the CPU.
+fn compute_device() -> Device {
+    Device::cuda_if_available(0).unwrap_or(Device::Cpu)
 }
 
 pub struct Vggt {
@@ -163,20 +188,29 @@ impl Vggt {
     pub fn load(path: &Path, config: VggtConfig, dtype: VggtDtype) -> Result<Vggt> {
         config.validate()?;
         let st = weights::open_checked(path, &config)?;
-        let device = Device::Cpu;
+        let device = compute_device();
         let vb = weights::var_builder_from_file(st, &device);
-        Self::build(vb, config, dtype, device).with_context(|| format!("loading VGGT weights from {}", path.display()))
+        Self::build(vb, config, dtype, device)
+            .with_context(|| format!("loading VGGT weights from {}", path.display()))
     }
 
     /// The architecture with random weights generated in memory (benchmarks; outputs meaningless).
     pub fn random(config: VggtConfig, dtype: VggtDtype) -> Result<Vggt> {
         config.validate()?;
-        let device = Device::Cpu;
+        let device = compute_device();
         Self::build(weights::var_builder_random(&device), config, dtype, device)
     }
 
-    fn build(vb: candle_nn::VarBuilder<'_>, config: VggtConfig, dtype: VggtDtype, device: Device) -> Result<Vggt> {
-        let w = Weights { vb, heavy: dtype.dtype() };
+    fn build(
+        vb: candle_nn::VarBuilder<'_>,
+        config: VggtConfig,
+        dtype: VggtDtype,
+        device: Device,
+    ) -> Result<Vggt> {
+        let w = Weights {
+            vb,
+            heavy: dtype.dtype(),
+        };
         Ok(Vggt {
             aggregator: aggregator::Aggregator::load(&w.pp("aggregator"), &config)?,
             camera_head: camera_head::CameraHead::load(&w.pp("camera_head"), &config)?,
@@ -216,15 +250,24 @@ impl Vggt {
         self.forward_with_progress(images, &indicatif::ProgressBar::hidden())
     }
 
-    fn forward_with_progress(&self, images: &Tensor, progress: &indicatif::ProgressBar) -> Result<VggtOutput> {
+    fn forward_with_progress(
+        &self,
+        images: &Tensor,
+        progress: &indicatif::ProgressBar,
+    ) -> Result<VggtOutput> {
         let (s, c, h, w) = images.dims4().context("VGGT input must be [S, 3, H, W]")?;
         let p = self.config.patch_size;
         if c != 3 || h % p != 0 || w % p != 0 || s == 0 {
             bail!("VGGT input {s}×{c}×{h}×{w}: need S ≥ 1 RGB images with sides multiples of {p}");
         }
         let images = images.to_device(&self.device)?.to_dtype(DType::F32)?;
-        let agg = self.aggregator.forward(&images, &self.kept_layers(), self.options.frame_chunk, progress)?;
-        let last = agg.layers.get(&(self.config.depth - 1)).context("last layer not kept")?;
+        let agg =
+            self.aggregator
+                .forward(&images, &self.kept_layers(), self.options.frame_chunk, progress)?;
+        let last = agg
+            .layers
+            .get(&(self.config.depth - 1))
+            .context("last layer not kept")?;
         let camera_tokens = last.narrow(1, 0, 1)?.squeeze(1)?;
         let pose_enc_list = self.camera_head.forward(&camera_tokens)?;
         let pose_enc = pose_enc_list.last().context("no camera iterations")?.clone();
@@ -260,16 +303,30 @@ impl Vggt {
         Ok((Tensor::cat(&values, 0)?, Tensor::cat(&confs, 0)?))
     }
 
-    /// Resizes the images as VGGT-X does (size from the first image, applied to all) into a
-    /// `[S, 3, H, W]` tensor, returning it with the resized 8-bit colours.
-    pub fn preprocess(&self, images: &[image::DynamicImage]) -> Result<(Tensor, usize, usize, Vec<Vec<[u8; 3]>>)> {
+    /// Resizes the images as VGGT-X does (size from the first image, applied to all).
+    pub fn preprocess(&self, images: &[image::DynamicImage]) -> Result<Preprocessed> {
         let first = images.first().context("VGGT needs at least one image")?;
-        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
-        let (tensor, colors) = self.preprocess_at(images, w, h)?;
-        Ok((tensor, w, h, colors))
+        let (width, height) = model_size(
+            first.width(),
+            first.height(),
+            self.options.long_side,
+            self.config.patch_size,
+        );
+        let (images, colors) = self.preprocess_at(images, width, height)?;
+        Ok(Preprocessed {
+            images,
+            width,
+            height,
+            colors,
+        })
     }
 
-    fn preprocess_at(&self, images: &[image::DynamicImage], w: usize, h: usize) -> Result<(Tensor, Vec<Vec<[u8; 3]>>)> {
+    fn preprocess_at(
+        &self,
+        images: &[image::DynamicImage],
+        w: usize,
+        h: usize,
+    ) -> Result<(Tensor, Vec<Vec<[u8; 3]>>)> {
         let mut data = Vec::with_capacity(images.len() * 3 * h * w);
         let mut colors = Vec::with_capacity(images.len());
         for image in images {
@@ -282,13 +339,21 @@ impl Vggt {
             );
             data.extend_from_slice(&chw);
         }
-        Ok((Tensor::from_vec(data, (images.len(), 3, h, w), &self.device)?, colors))
+        Ok((
+            Tensor::from_vec(data, (images.len(), 3, h, w), &self.device)?,
+            colors,
+        ))
     }
 
     /// Cameras, depth and points for `images` in one pass (all frames attend to each other).
     pub fn predict(&self, images: &[image::DynamicImage]) -> Result<VggtPrediction> {
         let first = images.first().context("VGGT needs at least one image")?;
-        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        let (w, h) = model_size(
+            first.width(),
+            first.height(),
+            self.options.long_side,
+            self.config.patch_size,
+        );
         self.predict_at(images, w, h)
     }
 
@@ -296,14 +361,27 @@ impl Vggt {
     /// `chunk_size` that share `overlap` images with the previous chunk; each chunk is brought into
     /// the first chunk's frame by the Sim(3) (Umeyama) that best maps the shared cameras' centres
     /// and depth points onto the previous chunk's. `overlap` must be at least 1 and below `chunk_size`.
-    pub fn predict_chunked(&self, images: &[image::DynamicImage], chunk_size: usize, overlap: usize) -> Result<VggtPrediction> {
+    pub fn predict_chunked(
+        &self,
+        images: &[image::DynamicImage],
+        chunk_size: usize,
+        overlap: usize,
+    ) -> Result<VggtPrediction> {
         let first = images.first().context("VGGT needs at least one image")?;
-        let (w, h) = model_size(first.width(), first.height(), self.config.img_size, self.config.patch_size);
+        let (w, h) = model_size(
+            first.width(),
+            first.height(),
+            self.options.long_side,
+            self.config.patch_size,
+        );
         if images.len() <= chunk_size {
             return self.predict_at(images, w, h);
         }
         if overlap == 0 || overlap >= chunk_size {
-            bail!("VGGT chunks of {chunk_size} images need an overlap between 1 and {}, got {overlap}", chunk_size - 1);
+            bail!(
+                "VGGT chunks of {chunk_size} images need an overlap between 1 and {}, got {overlap}",
+                chunk_size - 1
+            );
         }
         let mut merged = self.predict_at(&images[..chunk_size], w, h)?;
         let mut next = chunk_size - overlap;
@@ -311,8 +389,9 @@ impl Vggt {
             let end = (next + chunk_size).min(images.len());
             let mut chunk = self.predict_at(&images[next..end], w, h)?;
             let shared = merged.frames.len() - next;
-            let sim = align_chunk(&merged.frames[next..], &chunk.frames[..shared], w)
-                .with_context(|| format!("cannot align VGGT chunk of images {next}..{end} to the previous one"))?;
+            let sim = align_chunk(&merged.frames[next..], &chunk.frames[..shared], w).with_context(|| {
+                format!("cannot align VGGT chunk of images {next}..{end} to the previous one")
+            })?;
             for frame in chunk.frames.drain(..).skip(shared) {
                 merged.frames.push(apply_similarity(frame, &sim));
             }
@@ -349,7 +428,11 @@ const ALIGN_GRID: usize = 16;
 
 /// The Sim(3) taking `chunk`'s world onto `reference`'s, from the same images' camera centres and
 /// depth points (pixels on a grid whose depth confidence is at least the frame's median in both).
-fn align_chunk(reference: &[VggtFrame], chunk: &[VggtFrame], w: usize) -> Result<crate::geometry::umeyama::Similarity3> {
+fn align_chunk(
+    reference: &[VggtFrame],
+    chunk: &[VggtFrame],
+    w: usize,
+) -> Result<crate::geometry::umeyama::Similarity3> {
     use nalgebra::Vector3;
     let to_na = |v: Vec3| Vector3::new(v.x as f64, v.y as f64, v.z as f64);
     let (mut src, mut dst) = (Vec::new(), Vec::new());
@@ -366,7 +449,9 @@ fn align_chunk(reference: &[VggtFrame], chunk: &[VggtFrame], w: usize) -> Result
         for v in (h / (2 * ALIGN_GRID)..h).step_by((h / ALIGN_GRID).max(1)) {
             for u in (w / (2 * ALIGN_GRID)..w).step_by((w / ALIGN_GRID).max(1)) {
                 let i = v * w + u;
-                let ok = |f: &VggtFrame, m: f32| f.depth_confidence[i] >= m && f.depth[i].is_finite() && f.depth[i] > 0.0;
+                let ok = |f: &VggtFrame, m: f32| {
+                    f.depth_confidence[i] >= m && f.depth[i].is_finite() && f.depth[i] > 0.0
+                };
                 if ok(a, ma) && ok(b, mb) {
                     src.push(to_na(pose::unproject_pixel(&b.model_camera, u, v, b.depth[i])));
                     dst.push(to_na(pose::unproject_pixel(&a.model_camera, u, v, a.depth[i])));
@@ -374,8 +459,13 @@ fn align_chunk(reference: &[VggtFrame], chunk: &[VggtFrame], w: usize) -> Result
             }
         }
     }
-    crate::geometry::umeyama::umeyama(&src, &dst, true)
-        .with_context(|| format!("degenerate correspondences ({} points from {} shared images)", src.len(), chunk.len()))
+    crate::geometry::umeyama::umeyama(&src, &dst, true).with_context(|| {
+        format!(
+            "degenerate correspondences ({} points from {} shared images)",
+            src.len(),
+            chunk.len()
+        )
+    })
 }
 
 /// Moves a frame's camera, depth and points by the world similarity `x ↦ s·R·x + t`.
@@ -392,7 +482,11 @@ fn apply_similarity(mut frame: VggtFrame, sim: &crate::geometry::umeyama::Simila
         r[(1, 2)] as f32,
         r[(2, 2)] as f32,
     ]);
-    let t = Vec3::new(sim.translation.x as f32, sim.translation.y as f32, sim.translation.z as f32);
+    let t = Vec3::new(
+        sim.translation.x as f32,
+        sim.translation.y as f32,
+        sim.translation.z as f32,
+    );
     let s = sim.scale as f32;
     // Camera coordinates scale by s: p_cam' = R_c·Rᵀ·(x' − t) + s·t_c.
     for cam in [&mut frame.camera, &mut frame.model_camera] {
@@ -415,7 +509,11 @@ fn output_to_prediction(
     colors: Vec<Vec<[u8; 3]>>,
 ) -> Result<VggtPrediction> {
     let pose: Vec<Vec<f32>> = out.pose_enc.to_vec2()?;
-    let depth = out.depth.to_dtype(DType::F32)?.flatten_from(1)?.to_vec2::<f32>()?;
+    let depth = out
+        .depth
+        .to_dtype(DType::F32)?
+        .flatten_from(1)?
+        .to_vec2::<f32>()?;
     let depth_conf = out.depth_conf.flatten_from(1)?.to_vec2::<f32>()?;
     let points = out.world_points.flatten_from(1)?.to_vec2::<f32>()?;
     let points_conf = out.world_points_conf.flatten_from(1)?.to_vec2::<f32>()?;
@@ -438,13 +536,21 @@ fn output_to_prediction(
             }
         })
         .collect();
-    Ok(VggtPrediction { model_width: w, model_height: h, frames })
+    Ok(VggtPrediction {
+        model_width: w,
+        model_height: h,
+        frames,
+    })
 }
 
 impl VggtPrediction {
     /// The `q`-quantile (0..1) of the depth confidence over all pixels of all frames.
     pub fn confidence_quantile(&self, q: f64) -> f32 {
-        let mut all: Vec<f32> = self.frames.iter().flat_map(|f| f.depth_confidence.iter().copied()).collect();
+        let mut all: Vec<f32> = self
+            .frames
+            .iter()
+            .flat_map(|f| f.depth_confidence.iter().copied())
+            .collect();
         if all.is_empty() {
             return 0.0;
         }
@@ -474,7 +580,12 @@ impl VggtPrediction {
         for n in 0..count {
             let (f, i) = kept[(n as f64 * step) as usize];
             let frame = &self.frames[f];
-            cloud.positions.push(pose::unproject_pixel(&frame.model_camera, i % w, i / w, frame.depth[i]));
+            cloud.positions.push(pose::unproject_pixel(
+                &frame.model_camera,
+                i % w,
+                i / w,
+                frame.depth[i],
+            ));
             cloud.colors.push(frame.colors[i]);
         }
         cloud
@@ -488,8 +599,12 @@ mod tests {
 
     fn frame(enc: [f32; 9], w: usize, h: usize, seed: f32) -> VggtFrame {
         let model_camera = pose::pose_encoding_to_camera(&enc, h, w);
-        let depth: Vec<f32> = (0..w * h).map(|i| 2.0 + (i as f32 * 0.37 + seed).sin() * 0.5).collect();
-        let world_points = (0..w * h).map(|i| pose::unproject_pixel(&model_camera, i % w, i / w, depth[i]).to_array()).collect();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| 2.0 + (i as f32 * 0.37 + seed).sin() * 0.5)
+            .collect();
+        let world_points = (0..w * h)
+            .map(|i| pose::unproject_pixel(&model_camera, i % w, i / w, depth[i]).to_array())
+            .collect();
         VggtFrame {
             camera: model_camera.scaled(2 * w as u32, 2 * h as u32),
             model_camera,
@@ -510,17 +625,32 @@ mod tests {
             frame([0.5, 0.1, -0.2, -0.2, 0.1, 0.05, 0.95, 1.0, 1.2], w, h, 1.0),
         ];
         let rotation = nalgebra::Rotation3::from_euler_angles(0.3, -0.5, 0.8).into_inner();
-        let sim = Similarity3 { scale: 1.7, rotation, translation: nalgebra::Vector3::new(0.4, -1.0, 2.0) };
-        let moved: Vec<VggtFrame> = reference.iter().cloned().map(|f| apply_similarity(f, &sim)).collect();
+        let sim = Similarity3 {
+            scale: 1.7,
+            rotation,
+            translation: nalgebra::Vector3::new(0.4, -1.0, 2.0),
+        };
+        let moved: Vec<VggtFrame> = reference
+            .iter()
+            .cloned()
+            .map(|f| apply_similarity(f, &sim))
+            .collect();
         // The moved frame is self-consistent: its depth unprojects onto its moved world points.
         let i = 17 * w + 11;
         let p = pose::unproject_pixel(&moved[1].model_camera, 11, 17, moved[1].depth[i]);
         assert!((p - Vec3::from_array(moved[1].world_points[i])).length() < 1e-4);
         let back = align_chunk(&reference, &moved, w).unwrap();
         assert!((back.scale * sim.scale - 1.0).abs() < 1e-4, "{}", back.scale);
-        for (a, b) in reference.iter().zip(moved.into_iter().map(|f| apply_similarity(f, &back))) {
+        for (a, b) in reference
+            .iter()
+            .zip(moved.into_iter().map(|f| apply_similarity(f, &back)))
+        {
             assert!(a.model_camera.rotation.abs_diff_eq(b.model_camera.rotation, 1e-4));
-            assert!(a.model_camera.translation.abs_diff_eq(b.model_camera.translation, 1e-3));
+            assert!(
+                a.model_camera
+                    .translation
+                    .abs_diff_eq(b.model_camera.translation, 1e-3)
+            );
             assert!(a.camera.translation.abs_diff_eq(b.camera.translation, 1e-3));
             assert!(a.depth.iter().zip(&b.depth).all(|(x, y)| (x - y).abs() < 1e-4));
         }

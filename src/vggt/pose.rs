@@ -10,9 +10,21 @@ use crate::camera::Camera;
 pub fn quaternion_xyzw_to_matrix([i, j, k, r]: [f64; 4]) -> [[f64; 3]; 3] {
     let two_s = 2.0 / (i * i + j * j + k * k + r * r);
     [
-        [1.0 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r)],
-        [two_s * (i * j + k * r), 1.0 - two_s * (i * i + k * k), two_s * (j * k - i * r)],
-        [two_s * (i * k - j * r), two_s * (j * k + i * r), 1.0 - two_s * (i * i + j * j)],
+        [
+            1.0 - two_s * (j * j + k * k),
+            two_s * (i * j - k * r),
+            two_s * (i * k + j * r),
+        ],
+        [
+            two_s * (i * j + k * r),
+            1.0 - two_s * (i * i + k * k),
+            two_s * (j * k - i * r),
+        ],
+        [
+            two_s * (i * k - j * r),
+            two_s * (j * k + i * r),
+            1.0 - two_s * (i * i + j * j),
+        ],
     ]
 }
 

@@ -26,7 +26,9 @@ pub fn axis_weights(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f64>)> {
             let centre = (i as f64 + 0.5) * scale;
             let lo = ((centre - support + 0.5).floor().max(0.0)) as usize;
             let hi = ((centre + support + 0.5).floor() as usize).min(n_in);
-            let mut w: Vec<f64> = (lo..hi).map(|j| cubic((j as f64 - centre + 0.5) / stretch)).collect();
+            let mut w: Vec<f64> = (lo..hi)
+                .map(|j| cubic((j as f64 - centre + 0.5) / stretch))
+                .collect();
             let total: f64 = w.iter().sum();
             if total != 0.0 {
                 w.iter_mut().for_each(|x| *x /= total);
@@ -39,7 +41,11 @@ pub fn axis_weights(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f64>)> {
 /// Resizes a `[h, w, c]` row-major array (channels last) to `[out_h, out_w, c]`: rows first, then
 /// columns, as PyTorch's separable antialiased kernel does.
 pub fn resize_hwc(data: &[f64], h: usize, w: usize, c: usize, out_h: usize, out_w: usize) -> Vec<f64> {
-    assert_eq!(data.len(), h * w * c, "resize_hwc: data length does not match {h}×{w}×{c}");
+    assert_eq!(
+        data.len(),
+        h * w * c,
+        "resize_hwc: data length does not match {h}×{w}×{c}"
+    );
     let rows = axis_weights(h, out_h);
     let mut tmp = vec![0.0; out_h * w * c];
     for (oy, (lo, ws)) in rows.iter().enumerate() {
@@ -82,7 +88,11 @@ mod tests {
         }
         // A constant image stays constant; a linear ramp stays linear in the interior on upsampling.
         let data: Vec<f64> = (0..6 * 5).map(|_| 0.25).collect();
-        assert!(resize_hwc(&data, 6, 5, 1, 13, 3).iter().all(|x| (x - 0.25).abs() < 1e-12));
+        assert!(
+            resize_hwc(&data, 6, 5, 1, 13, 3)
+                .iter()
+                .all(|x| (x - 0.25).abs() < 1e-12)
+        );
     }
 
     #[test]

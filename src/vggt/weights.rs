@@ -16,13 +16,19 @@ use super::config::VggtConfig;
 /// and the first missing or mis-shaped tensor.
 pub fn open_checked(path: &Path, config: &VggtConfig) -> Result<MmapedSafetensors> {
     if !path.is_file() {
-        bail!("VGGT weights {} not found (expected the VGGT-1B model.safetensors)", path.display());
+        bail!(
+            "VGGT weights {} not found (expected the VGGT-1B model.safetensors)",
+            path.display()
+        );
     }
     // SAFETY: the file is mapped read-only; as with any mmap, it must not be truncated while in use.
     let st = unsafe { MmapedSafetensors::new(path) }
         .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
-    let stored: HashMap<String, (Vec<usize>, safetensors::Dtype)> =
-        st.tensors().into_iter().map(|(name, view)| (name, (view.shape().to_vec(), view.dtype()))).collect();
+    let stored: HashMap<String, (Vec<usize>, safetensors::Dtype)> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| (name, (view.shape().to_vec(), view.dtype())))
+        .collect();
     for (name, shape) in config.expected_tensors() {
         match stored.get(&name) {
             None => bail!(
@@ -31,12 +37,21 @@ pub fn open_checked(path: &Path, config: &VggtConfig) -> Result<MmapedSafetensor
                 stored.len()
             ),
             Some((got, _)) if *got != shape => {
-                bail!("{}: tensor {name} has shape {got:?}, expected {shape:?}", path.display())
+                bail!(
+                    "{}: tensor {name} has shape {got:?}, expected {shape:?}",
+                    path.display()
+                )
             }
             Some((_, dtype))
-                if !matches!(dtype, safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16) =>
+                if !matches!(
+                    dtype,
+                    safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16
+                ) =>
             {
-                bail!("{}: tensor {name} has dtype {dtype:?}; only F32, F16 and BF16 are supported", path.display())
+                bail!(
+                    "{}: tensor {name} has dtype {dtype:?}; only F32, F16 and BF16 are supported",
+                    path.display()
+                )
             }
             Some(_) => {}
         }
@@ -65,7 +80,11 @@ impl candle_nn::var_builder::SimpleBackend for RandomWeights {
             Tensor::ones(shape, DType::F32, dev)?
         } else if leaf == "gamma" {
             (Tensor::ones(shape, DType::F32, dev)? * 0.1)?
-        } else if dims.len() == 1 || leaf.ends_with("token") || leaf.ends_with("tokens") || leaf == "pos_embed" {
+        } else if dims.len() == 1
+            || leaf.ends_with("token")
+            || leaf.ends_with("tokens")
+            || leaf == "pos_embed"
+        {
             Tensor::rand(-0.02f32, 0.02, shape, dev)?
         } else {
             let fan_in: usize = dims[1..].iter().product::<usize>().max(1);

@@ -1,0 +1,190 @@
+//! Long and large captures: the solvers that reconstruct a sequence in overlapping sessions (as
+//! LiDAR-VGGT does), or in a sliding window of constant memory (as DVGT-2 does), join the pieces by Sim(3),
+//! refine them in a pose graph and bring them to metric scale against a reference cloud.
+//!
+//! - [`split`]: order the images (name or EXIF time) and split them into overlapping sessions.
+//! - [`join`]: join a session to the growing map by a Sim(3) from the shared cameras (Umeyama, or the
+//!   mean relative rotation on near-linear trajectories, with a RANSAC scale).
+//! - [`pose_graph`]: a Sim(3) pose graph over all sessions (relative poses inside sessions, links between
+//!   the copies of the shared cameras), Levenberg–Marquardt with a Huber loss, the first camera fixed.
+//! - [`metric`]: metric scale from a reference trajectory and a reference cloud (coarse Umeyama, then a
+//!   Sim(3) ICP with a bounding-box scale prior).
+//! - [`stream`]: a FIFO window of W frames that a per-window estimator drives; each frame is emitted once
+//!   the window has passed it.
+//!
+//! All in f64. Cameras are [`CameraPose`]s (a world-to-camera rotation and a centre); a
+//! [`Similarity3`] `x ↦ s·R·x + t` maps one session's frame into another's.
+
+pub mod join;
+pub mod metric;
+pub mod pose_graph;
+pub mod split;
+pub mod stream;
+
+use nalgebra::{Matrix3, Vector3};
+
+pub use crate::geometry::umeyama::Similarity3;
+pub use join::{Join, JoinParams, chain_sessions, join_session, linearity, ransac_scale};
+pub use metric::{IcpParams, IcpResult, coarse_from_trajectory, icp_sim3};
+pub use pose_graph::{
+    PoseGraphEdge, PoseGraphParams, PoseGraphReport, Session, SessionGraphParams, optimise_pose_graph,
+    optimise_sessions,
+};
+pub use split::{order_images, split_sessions};
+pub use stream::{EmittedFrame, SlidingWindow, WindowEstimator};
+
+/// A camera's pose: `rotation` is the world-to-camera rotation (OpenCV axes, as [`crate::camera::Camera`]),
+/// `centre` the camera centre in world coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraPose {
+    pub rotation: Matrix3<f64>,
+    pub centre: Vector3<f64>,
+}
+
+impl CameraPose {
+    /// From a world-to-camera rotation and translation (`x_cam = R·x + t`).
+    pub fn from_world_to_camera(rotation: Matrix3<f64>, translation: Vector3<f64>) -> CameraPose {
+        CameraPose {
+            rotation,
+            centre: -(rotation.transpose() * translation),
+        }
+    }
+
+    /// The world-to-camera translation `t = −R·c`.
+    pub fn translation(&self) -> Vector3<f64> {
+        -(self.rotation * self.centre)
+    }
+
+    /// The pose of a [`crate::camera::Camera`].
+    pub fn from_camera(camera: &crate::camera::Camera) -> CameraPose {
+        let r = camera.rotation.to_cols_array();
+        let rotation = Matrix3::from_column_slice(&r.map(|v| v as f64));
+        let t = camera.translation;
+        CameraPose::from_world_to_camera(rotation, Vector3::new(t.x as f64, t.y as f64, t.z as f64))
+    }
+
+    /// `camera` with this pose (intrinsics kept).
+    pub fn to_camera(&self, camera: &crate::camera::Camera) -> crate::camera::Camera {
+        let r = self.rotation.map(|v| v as f32);
+        let t = self.translation().map(|v| v as f32);
+        crate::camera::Camera {
+            rotation: glam::Mat3::from_cols_slice(r.as_slice()),
+            translation: glam::Vec3::new(t.x, t.y, t.z),
+            ..*camera
+        }
+    }
+
+    /// The camera-to-world rotation `Rᵀ`.
+    pub fn camera_to_world_rotation(&self) -> Matrix3<f64> {
+        self.rotation.transpose()
+    }
+
+    /// The same camera seen in the frame that `sim` maps this frame into: centre `s·R·c + t`, world-to-camera
+    /// rotation `R_cam·Rᵀ` (the scale does not change directions).
+    pub fn transformed(&self, sim: &Similarity3) -> CameraPose {
+        CameraPose {
+            rotation: self.rotation * sim.rotation.transpose(),
+            centre: sim.transform_point(&self.centre),
+        }
+    }
+
+    /// The camera-to-world similarity with scale `scale`: it maps camera coordinates (in units of `scale`)
+    /// to world points.
+    pub fn to_similarity(&self, scale: f64) -> Similarity3 {
+        Similarity3 {
+            scale,
+            rotation: self.rotation.transpose(),
+            translation: self.centre,
+        }
+    }
+
+    /// The pose of a camera-to-world similarity (its scale dropped).
+    pub fn from_similarity(sim: &Similarity3) -> CameraPose {
+        CameraPose {
+            rotation: sim.rotation.transpose(),
+            centre: sim.translation,
+        }
+    }
+}
+
+/// `a ∘ b`: first `b`, then `a`.
+pub fn compose(a: &Similarity3, b: &Similarity3) -> Similarity3 {
+    Similarity3 {
+        scale: a.scale * b.scale,
+        rotation: a.rotation * b.rotation,
+        translation: a.scale * (a.rotation * b.translation) + a.translation,
+    }
+}
+
+/// The inverse similarity `x ↦ Rᵀ(x − t)/s`.
+pub fn inverse(sim: &Similarity3) -> Similarity3 {
+    let rotation = sim.rotation.transpose();
+    Similarity3 {
+        scale: 1.0 / sim.scale,
+        rotation,
+        translation: -(rotation * sim.translation) / sim.scale,
+    }
+}
+
+/// Root-mean-square distance between matched centres after the best Sim(3) (Umeyama) of `estimated` onto
+/// `reference`: the absolute trajectory error. `None` when Umeyama is degenerate.
+pub fn aligned_centre_rmse(estimated: &[Vector3<f64>], reference: &[Vector3<f64>]) -> Option<f64> {
+    let sim = crate::geometry::umeyama::umeyama(estimated, reference, true)?;
+    let sum: f64 = estimated
+        .iter()
+        .zip(reference)
+        .map(|(e, r)| (sim.transform_point(e) - r).norm_squared())
+        .sum();
+    Some((sum / estimated.len() as f64).sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::rotation::exp_so3;
+
+    #[test]
+    fn conversions_and_similarity_algebra_are_consistent() {
+        let pose = CameraPose {
+            rotation: exp_so3(&Vector3::new(0.2, -0.4, 0.9)),
+            centre: Vector3::new(1.0, 2.0, -3.0),
+        };
+        let back = CameraPose::from_world_to_camera(pose.rotation, pose.translation());
+        assert!((back.centre - pose.centre).norm() < 1e-12);
+        let camera = crate::camera::Camera {
+            width: 10,
+            height: 8,
+            fx: 5.0,
+            fy: 5.0,
+            cx: 5.0,
+            cy: 4.0,
+            rotation: glam::Mat3::IDENTITY,
+            translation: glam::Vec3::ZERO,
+        };
+        let round = CameraPose::from_camera(&pose.to_camera(&camera));
+        assert!((round.rotation - pose.rotation).norm() < 1e-6 && (round.centre - pose.centre).norm() < 1e-5);
+        assert!(((pose.to_camera(&camera).centre().x as f64) - 1.0).abs() < 1e-5);
+
+        let a = Similarity3 {
+            scale: 2.0,
+            rotation: exp_so3(&Vector3::new(0.0, 0.3, 0.1)),
+            translation: Vector3::new(1.0, 0.0, 2.0),
+        };
+        let b = Similarity3 {
+            scale: 0.5,
+            rotation: exp_so3(&Vector3::new(0.5, 0.0, -0.2)),
+            translation: Vector3::new(0.0, 3.0, 1.0),
+        };
+        let x = Vector3::new(0.3, -0.7, 1.1);
+        assert!(
+            (compose(&a, &b).transform_point(&x) - a.transform_point(&b.transform_point(&x))).norm() < 1e-12
+        );
+        assert!((inverse(&a).transform_point(&a.transform_point(&x)) - x).norm() < 1e-12);
+        // A point in front of the camera stays at the same camera-space direction after transforming both.
+        let p = pose.centre + pose.rotation.transpose() * Vector3::new(0.1, 0.2, 1.0);
+        let moved = pose.transformed(&a);
+        let before = (pose.rotation * (p - pose.centre)).normalize();
+        let after = (moved.rotation * (a.transform_point(&p) - moved.centre)).normalize();
+        assert!((before - after).norm() < 1e-12);
+    }
+}

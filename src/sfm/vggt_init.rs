@@ -1,0 +1,149 @@
+//! Cameras from the VGGT network followed by the VGGT-X global alignment ([`crate::align`]).
+//!
+//! VGGT predicts every image's camera and depth in one pass; pairs whose predicted relative rotation is
+//! under 30° are matched and the alignment refines the cameras and the shared intrinsics on them. The
+//! points are VGGT's depth unprojected through the aligned cameras (pixels with depth confidence at or
+//! above the 0.5 % quantile, as VGGT-X filters them).
+//!
+//! Deviation from VGGT-X: the matches come from our ORB features (brute-force Hamming, mutual and ratio
+//! test, no RANSAC) instead of XFeat*, which needs learned weights of its own.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use super::pipeline::{detect_all, stage_bar};
+use super::{GraphStats, Pose, Reconstruction, SparsePoint};
+use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::features::{MatchParams, OrbParams, match_features};
+use crate::vggt::config::VggtConfig;
+use crate::vggt::{Vggt, VggtDtype};
+
+/// Images per VGGT pass (VGGT-X's `demo_colmap.py` default chunk) and the overlap between chunks.
+const CHUNK_SIZE: usize = 256;
+const CHUNK_OVERLAP: usize = 16;
+/// At most this many points in the cloud.
+const MAX_POINTS: usize = 500_000;
+
+fn pose_of(camera: &crate::camera::Camera) -> Pose {
+    let r = camera.rotation;
+    let rotation = Matrix3::from_fn(|i, j| r.col(j)[i] as f64);
+    let t = camera.translation;
+    Pose { rotation, translation: Vector3::new(t.x as f64, t.y as f64, t.z as f64) }
+}
+
+/// VGGT cameras refined by the global alignment, for the given images (all the same size).
+pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: bool) -> Result<Reconstruction> {
+    let start = Instant::now();
+    if images.len() < 2 {
+        bail!("camera estimation needs at least two images, got {}", images.len());
+    }
+    if !weights.is_file() {
+        bail!("VGGT weights {} not found (pass the VGGT-1B model.safetensors with --weights)", weights.display());
+    }
+    let decoded: Vec<image::DynamicImage> = images
+        .par_iter()
+        .map(|p| image::open(p).with_context(|| format!("cannot read image {}", p.display())))
+        .collect::<Result<_>>()?;
+    let (width, height) = (decoded[0].width(), decoded[0].height());
+    if let Some((p, im)) = images.iter().zip(&decoded).find(|(_, im)| (im.width(), im.height()) != (width, height)) {
+        bail!("all images must have the same size: {} is {}×{}, {} is {}×{}", images[0].display(), width, height, p.display(), im.width(), im.height());
+    }
+    let bar = stage_bar(show_progress, 1, "vggt");
+    let model = Vggt::load(weights, VggtConfig::vggt_1b(), VggtDtype::F32)?;
+    let prediction = model.predict_chunked(&decoded, CHUNK_SIZE, CHUNK_OVERLAP)?;
+    bar.inc(1);
+    bar.finish();
+    let poses: Vec<Pose> = prediction.frames.iter().map(|f| pose_of(&f.camera)).collect();
+    let n = poses.len() as f64;
+    let focal = prediction.frames.iter().map(|f| (f.camera.fx + f.camera.fy) as f64 / 2.0).sum::<f64>() / n;
+    let cx = prediction.frames.iter().map(|f| f.camera.cx as f64).sum::<f64>() / n;
+    let cy = prediction.frames.iter().map(|f| f.camera.cy as f64).sum::<f64>() / n;
+
+    let features = detect_all(images, &OrbParams::default(), show_progress)?;
+    let pairs = pairs_under_rotation(&poses, AlignOptions::default().max_pair_rotation_deg);
+    let match_bar = stage_bar(show_progress, pairs.len() as u64, "matching");
+    let matching = MatchParams::default();
+    let matches: Vec<PairMatches> = pairs
+        .par_iter()
+        .map(|&(i, j)| {
+            let m = match_features(&features[i], &features[j], &matching);
+            match_bar.inc(1);
+            let point = |f: &crate::features::Features, k: u32| {
+                let kp = f.keypoints[k as usize];
+                [kp.x as f64, kp.y as f64]
+            };
+            PairMatches {
+                i,
+                j,
+                points_i: m.iter().map(|&(a, _)| point(&features[i], a)).collect(),
+                points_j: m.iter().map(|&(_, b)| point(&features[j], b)).collect(),
+            }
+        })
+        .collect();
+    match_bar.finish();
+    let intrinsics = SharedIntrinsics { focal, cx, cy, width, height };
+    let aligned = global_alignment(&poses, intrinsics, &matches, &AlignOptions::default());
+    let (poses, intrinsics, note) = match aligned {
+        Some(a) => {
+            let note = format!(
+                "global alignment: {} pairs, {} matches, median epipolar error {:.2} → {:.2} px",
+                a.pairs_used, a.matches_used, a.initial_median_error, a.final_median_error
+            );
+            (a.poses, a.intrinsics, note)
+        }
+        None => (poses, intrinsics, "global alignment skipped: no pair under 30° with usable matches".to_string()),
+    };
+
+    // Depth unprojected through the aligned cameras at the model resolution.
+    let min_confidence = prediction.confidence_quantile(0.005);
+    let (mw, mh) = (prediction.model_width, prediction.model_height);
+    let sx = mw as f64 / width as f64;
+    let sy = mh as f64 / height as f64;
+    let mut points = Vec::new();
+    for (k, frame) in prediction.frames.iter().enumerate() {
+        let pose = poses[k];
+        let (f_x, f_y) = (intrinsics.focal * sx, intrinsics.focal * sy);
+        let (c_x, c_y) = (intrinsics.cx * sx, intrinsics.cy * sy);
+        for (i, (&d, &c)) in frame.depth.iter().zip(&frame.depth_confidence).enumerate() {
+            if c < min_confidence || !d.is_finite() || d <= 0.0 {
+                continue;
+            }
+            let (u, v) = ((i % mw) as f64 + 0.5, (i / mw) as f64 + 0.5);
+            let camera_point = Vector3::new((u - c_x) / f_x * d as f64, (v - c_y) / f_y * d as f64, d as f64);
+            let position = pose.rotation.transpose() * (camera_point - pose.translation);
+            points.push(SparsePoint { position, color: frame.colors[i], error: 0.0, track: Vec::new(), pixels: Vec::new() });
+        }
+    }
+    if points.len() > MAX_POINTS {
+        let step = points.len() as f64 / MAX_POINTS as f64;
+        points = (0..MAX_POINTS).map(|k| points[(k as f64 * step) as usize].clone()).collect();
+    }
+    let names = images
+        .iter()
+        .map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default())
+        .collect();
+    let reconstruction = Reconstruction {
+        names,
+        width,
+        height,
+        intrinsics: [intrinsics.focal, intrinsics.cx, intrinsics.cy],
+        poses: poses.into_iter().map(Some).collect(),
+        points,
+        mean_reprojection_error: f64::NAN,
+        unregistered_reasons: vec![None; images.len()],
+        graph: GraphStats { verified_pairs: matches.len(), ..GraphStats::default() },
+    };
+    if show_progress {
+        eprintln!(
+            "VGGT: {} images, {} points, {note}, {:.1} s",
+            reconstruction.registered(),
+            reconstruction.points.len(),
+            start.elapsed().as_secs_f64()
+        );
+    }
+    Ok(reconstruction)
+}

@@ -1,0 +1,212 @@
+//! Global SfM end to end on synthetic scenes with known cameras, the outputs it writes, and bad input.
+
+use std::path::PathBuf;
+
+use indicatif::ProgressBar;
+use nalgebra::{Matrix3, Vector2, Vector3};
+use nvs::geometry::ransac::RansacParams;
+use nvs::geometry::two_view::estimate_two_view;
+use nvs::metrics::poses::{PoseSample, evaluate_poses};
+use nvs::sfm::{ImageObservations, IncrementalOptions, Pose, SfmOptions, VerifiedPair, estimate_cameras, reconstruct};
+use rand::{RngExt, SeedableRng};
+
+const WIDTH: u32 = 640;
+const HEIGHT: u32 = 480;
+const FOCAL: f64 = 500.0;
+
+struct Synthetic {
+    poses: Vec<Pose>,
+    images: Vec<ImageObservations>,
+    pairs: Vec<VerifiedPair>,
+}
+
+/// `n` cameras on a 120° arc around a cloud of points, keypoints with 0.3 px noise in shuffled order,
+/// 10 % wrong matches per pair, pairs verified by the two-view solver with a focal prior.
+fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let poses: Vec<Pose> = (0..n)
+        .map(|k| {
+            let a = (k as f64 / (n - 1) as f64 - 0.5) * 120f64.to_radians();
+            let centre = Vector3::new(5.0 * a.sin(), 0.5 * (k % 3) as f64 - 0.5, -5.0 * a.cos());
+            let z = (-centre).normalize();
+            let x = Vector3::y().cross(&z).normalize();
+            let y = z.cross(&x);
+            let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
+            Pose { rotation, translation: -(rotation * centre) }
+        })
+        .collect();
+    let points: Vec<Vector3<f64>> = (0..800)
+        .map(|_| Vector3::new(rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)))
+        .collect();
+    let mut images = Vec::new();
+    // keypoint_of[image][point] = index of the point's keypoint in that image.
+    let mut keypoint_of = vec![vec![None; points.len()]; n];
+    for (k, pose) in poses.iter().enumerate() {
+        let mut visible: Vec<(usize, [f64; 2])> = Vec::new();
+        for (p, x) in points.iter().enumerate() {
+            let c = pose.rotation * x + pose.translation;
+            let u = FOCAL * c.x / c.z + WIDTH as f64 / 2.0 + rng.random_range(-0.3..0.3);
+            let v = FOCAL * c.y / c.z + HEIGHT as f64 / 2.0 + rng.random_range(-0.3..0.3);
+            if c.z > 0.0 && (0.0..WIDTH as f64).contains(&u) && (0.0..HEIGHT as f64).contains(&v) {
+                visible.push((p, [u, v]));
+            }
+        }
+        // Shuffle so keypoint indices carry no information.
+        for a in (1..visible.len()).rev() {
+            let b = rng.random_range(0..=a);
+            visible.swap(a, b);
+        }
+        for (kp, &(p, _)) in visible.iter().enumerate() {
+            keypoint_of[k][p] = Some(kp as u32);
+        }
+        images.push(ImageObservations {
+            name: format!("view{k:02}.png"),
+            width: WIDTH,
+            height: HEIGHT,
+            keypoints: visible.iter().map(|v| v.1).collect(),
+            colors: visible.iter().map(|&(p, _)| [(p % 256) as u8, 100, 200]).collect(),
+        });
+    }
+    let intrinsics = [focal_prior, focal_prior, WIDTH as f64 / 2.0, HEIGHT as f64 / 2.0];
+    let mut pairs = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            let mut matches: Vec<(u32, u32)> = (0..points.len())
+                .filter_map(|p| Some((keypoint_of[i][p]?, keypoint_of[j][p]?)))
+                .collect();
+            let wrong = matches.len() / 10;
+            for _ in 0..wrong {
+                let a = rng.random_range(0..images[i].keypoints.len()) as u32;
+                let b = rng.random_range(0..images[j].keypoints.len()) as u32;
+                matches.push((a, b));
+            }
+            let to_points = |im: &ImageObservations, side: &dyn Fn(&(u32, u32)) -> u32| -> Vec<Vector2<f64>> {
+                matches.iter().map(|m| Vector2::from(im.keypoints[side(m) as usize])).collect()
+            };
+            let pa = to_points(&images[i], &|m| m.0);
+            let pb = to_points(&images[j], &|m| m.1);
+            let Some(g) = estimate_two_view(&pa, &pb, intrinsics, intrinsics, &RansacParams::default()) else {
+                continue;
+            };
+            pairs.push(VerifiedPair {
+                i,
+                j,
+                matches: g.inliers.iter().map(|&k| matches[k]).collect(),
+                rotation: g.rotation,
+                translation: g.translation,
+                median_triangulation_angle_deg: g.median_triangulation_angle_deg,
+            });
+        }
+    }
+    Synthetic { poses, images, pairs }
+}
+
+fn sample(pose: &Pose, focal: f64) -> PoseSample {
+    PoseSample { rotation: pose.rotation, translation: pose.translation, focal, width: WIDTH as f64 }
+}
+
+#[test]
+fn recovers_synthetic_cameras_points_and_focal() {
+    let scene = synthetic(10, 1, 450.0);
+    let rec = reconstruct(&scene.images, &scene.pairs, 450.0, &IncrementalOptions::default(), &ProgressBar::hidden())
+        .unwrap();
+    assert_eq!(rec.registered(), 10, "unregistered: {:?}", rec.unregistered_names());
+    let estimated: Vec<Option<PoseSample>> = rec.poses.iter().map(|p| p.map(|p| sample(&p, rec.intrinsics[0]))).collect();
+    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
+    let m = evaluate_poses(&estimated, &reference);
+    assert!(m.auc_30 > 0.97, "{m:?}");
+    assert!(m.rra_5 == 1.0 && m.rta_5 == 1.0, "{m:?}");
+    assert!(m.centre_error_relative.unwrap() < 0.01, "{m:?}");
+    assert!((rec.intrinsics[0] / FOCAL - 1.0).abs() < 0.01, "focal {}", rec.intrinsics[0]);
+    assert!(rec.mean_reprojection_error < 0.5, "{}", rec.mean_reprojection_error);
+    assert!(rec.points.len() > 500);
+    // Points are where they should be, up to the similarity between the frames: their reprojections
+    // into the estimated cameras match the keypoints (checked by the error above) and every point is in
+    // front of the cameras that see it.
+    for point in &rec.points {
+        for &(im, _) in &point.track {
+            let pose = rec.poses[im].unwrap();
+            assert!((pose.rotation * point.position + pose.translation).z > 0.0);
+        }
+    }
+}
+
+#[test]
+fn disconnected_images_are_reported_by_name() {
+    let mut scene = synthetic(8, 2, FOCAL);
+    // Cut image 7 off: drop every pair that involves it.
+    scene.pairs.retain(|p| p.i != 7 && p.j != 7);
+    let rec = reconstruct(&scene.images, &scene.pairs, FOCAL, &IncrementalOptions::default(), &ProgressBar::hidden())
+        .unwrap();
+    assert_eq!(rec.registered(), 7);
+    assert_eq!(rec.unregistered_names(), vec!["view07.png"]);
+    assert!(rec.unregistered_with_reasons()[0].contains("no verified overlap"));
+    assert!(nvs::sfm::pipeline::summary(&rec, 1.0).contains("not registered: view07.png"));
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let scene = synthetic(3, 3, FOCAL);
+    let options = IncrementalOptions::default();
+    let hidden = ProgressBar::hidden();
+    let err = reconstruct(&scene.images[..1], &[], FOCAL, &options, &hidden).unwrap_err();
+    assert!(err.to_string().contains("at least two images"), "{err}");
+    let err = reconstruct(&scene.images, &[], FOCAL, &options, &hidden).unwrap_err();
+    assert!(err.to_string().contains("no two images overlap"), "{err}");
+    let mut resized = scene.images.clone();
+    resized[2].width = 320;
+    let err = reconstruct(&resized, &scene.pairs, FOCAL, &options, &hidden).unwrap_err();
+    assert!(err.to_string().contains("same size") && err.to_string().contains("view02.png"), "{err}");
+
+    let dir = std::env::temp_dir().join(format!("nvs-sfm-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let quiet = SfmOptions { progress: false, ..SfmOptions::default() };
+    let one = vec![dir.join("a.png")];
+    let err = estimate_cameras(&one, &quiet).unwrap_err();
+    assert!(err.to_string().contains("at least two images"), "{err}");
+    // A corrupt file is named in the error.
+    let corrupt = dir.join("corrupt.png");
+    std::fs::write(&corrupt, b"not a png at all").unwrap();
+    let good = dir.join("noise.png");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    let noise = image::RgbImage::from_fn(96, 64, |_, _| image::Rgb([rng.random(), rng.random(), rng.random()]));
+    noise.save(&good).unwrap();
+    let err = estimate_cameras(&[good.clone(), corrupt.clone()], &quiet).unwrap_err();
+    assert!(format!("{err:#}").contains("corrupt.png"), "{err:#}");
+    // Two unrelated noise images do not overlap.
+    let other = dir.join("noise2.png");
+    let noise2 = image::RgbImage::from_fn(96, 64, |_, _| image::Rgb([rng.random(), rng.random(), rng.random()]));
+    noise2.save(&other).unwrap();
+    let err = estimate_cameras(&[good, other], &quiet).unwrap_err();
+    assert!(format!("{err:#}").contains("no two images overlap"), "{err:#}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn writes_poses_json_ply_and_colmap_model() {
+    let scene = synthetic(6, 5, FOCAL);
+    let rec = reconstruct(&scene.images, &scene.pairs, FOCAL, &IncrementalOptions::default(), &ProgressBar::hidden())
+        .unwrap();
+    let dir: PathBuf = std::env::temp_dir().join(format!("nvs-sfm-out-{}", std::process::id()));
+    let files: Vec<String> = rec.names.clone();
+    nvs::sfm::export::write_reconstruction(&rec, &files, &dir).unwrap();
+    let entries = nvs::scene::poses_json::read_poses_json(&dir.join("poses.json")).unwrap();
+    assert_eq!(entries.len(), rec.registered());
+    for (entry, pose) in entries.iter().zip(rec.poses.iter().flatten()) {
+        let c = pose.centre();
+        assert!((entry.camera_to_world[0][3] - c.x).abs() < 1e-9 && (entry.camera_to_world[2][3] - c.z).abs() < 1e-9);
+        assert_eq!(entry.fx, rec.intrinsics[0]);
+    }
+    let cloud = nvs::io::ply::read_point_cloud(&dir.join("points.ply")).unwrap();
+    assert_eq!(cloud.len(), rec.points.len());
+    let model = nvs::scene::colmap::ColmapModel::read_text(&dir.join("colmap")).unwrap();
+    assert_eq!(model.images.len(), rec.registered());
+    assert_eq!(model.points.len(), rec.points.len());
+    // Every track entry points at a 2-D point of its image that refers back to the 3-D point.
+    for point in &model.points {
+        for &(image, index) in &point.track {
+            assert_eq!(model.images[&image].points2d[index as usize].1, point.id as i64);
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
