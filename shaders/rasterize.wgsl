@@ -31,14 +31,14 @@ var<workgroup> all_done: u32;
 fn rasterize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let width = u.image.x;
     let height = u.image.y;
-    let px = wid.x * TILE + lid % TILE;
-    let py_base = wid.y * TILE + (lid / TILE) * 4u * QUADS;
     let tile = wid.y * u.image.z + wid.x;
     let range = tile_ranges[tile];
-    let cx = f32(px) + 0.5;
 //@quads{
-    let pys_@q = vec4<u32>(py_base + 4u * @qu) + vec4<u32>(0u, 1u, 2u, 3u);
-    let inside_@q = vec4<bool>(px < width) & (pys_@q < vec4<u32>(height));
+    // Quad g = q·THREADS + lid of the tile's 64: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.
+    let px_@q = wid.x * TILE + (@qu * THREADS + lid) % TILE;
+    let cx_@q = f32(px_@q) + 0.5;
+    let pys_@q = vec4<u32>(wid.y * TILE + 4u * ((@qu * THREADS + lid) / TILE)) + vec4<u32>(0u, 1u, 2u, 3u);
+    let inside_@q = vec4<bool>(px_@q < width) & (pys_@q < vec4<u32>(height));
     let cys_@q = vec4<f32>(pys_@q) + 0.5;
     var t_@q = vec4<f32>(1.0);
     var r_@q = vec4<f32>(0.0);
@@ -75,14 +75,14 @@ fn rasterize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         for (var j = 0u; j < n && any_left; j++) {
             let xyo = batch_xy_opacity[j];
             let conic = batch_conic[j];
-            let dx = xyo.x - cx;
             let cz = batch_colour_z[j];
-            let quad_x = 0.5 * conic.x * dx * dx;
-            let quad_y = conic.y * dx;
-            // Skip the whole column when no pixel of it can reach α = 1/255.
-            if 0.5 * dx * dx * conic.w <= xyo.w {
 //@quads{
-            {
+            // Skip the whole quad's column when no pixel of it can reach α = 1/255.
+            let dx_@q = xyo.x - cx_@q;
+            if 0.5 * dx_@q * dx_@q * conic.w <= xyo.w {
+                let dx = dx_@q;
+                let quad_x = 0.5 * conic.x * dx * dx;
+                let quad_y = conic.y * dx;
                 let dy = vec4<f32>(xyo.y) - cys_@q;
                 let sigma = quad_x + (0.5 * conic.z * dy + quad_y) * dy;
                 if any(!done_@q & (sigma <= vec4<f32>(xyo.w))) {
@@ -102,7 +102,6 @@ fn rasterize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
                 }
             }
 //@}
-            }
             any_left = false
             || !all(done_@q)
             ;
@@ -115,7 +114,7 @@ fn rasterize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
 //@quads{
     for (var k = 0u; k < 4u; k++) {
         if inside_@q[k] {
-            let pix = pys_@q[k] * width + px;
+            let pix = pys_@q[k] * width + px_@q;
             out_rgba[pix] = vec4<f32>(vec3<f32>(r_@q[k], g_@q[k], b_@q[k]) + t_@q[k] * u.background.xyz, 1.0 - t_@q[k]);
             out_depth[pix] = depth_@q[k];
             out_final_t[pix] = t_@q[k];

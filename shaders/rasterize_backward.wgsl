@@ -85,16 +85,16 @@ fn rasterize_backward(
 ) {
     let width = u.image.x;
     let height = u.image.y;
-    let px = wid.x * TILE + lid % TILE;
-    let py_base = wid.y * TILE + (lid / TILE) * 4u * QUADS;
     let tile = wid.y * u.image.z + wid.x;
     let range = tile_ranges[tile];
-    let cx = f32(px) + 0.5;
     let has_v_depth = params.has_v_depth != 0u;
     var my_end = range.x;
 //@quads{
-    let pys_@q = vec4<u32>(py_base + 4u * @qu) + vec4<u32>(0u, 1u, 2u, 3u);
-    let inside_@q = vec4<bool>(px < width) & (pys_@q < vec4<u32>(height));
+    // Quad g = q·THREADS + lid of the tile's 64: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.
+    let px_@q = wid.x * TILE + (@qu * THREADS + lid) % TILE;
+    let cx_@q = f32(px_@q) + 0.5;
+    let pys_@q = vec4<u32>(wid.y * TILE + 4u * ((@qu * THREADS + lid) / TILE)) + vec4<u32>(0u, 1u, 2u, 3u);
+    let inside_@q = vec4<bool>(px_@q < width) & (pys_@q < vec4<u32>(height));
     let cys_@q = vec4<f32>(pys_@q) + 0.5;
     var v_r_@q = vec4<f32>(0.0);
     var v_g_@q = vec4<f32>(0.0);
@@ -108,7 +108,7 @@ fn rasterize_backward(
     var last_@q = vec4<u32>(0u);
     for (var k = 0u; k < 4u; k++) {
         if inside_@q[k] {
-            let pix = pys_@q[k] * width + px;
+            let pix = pys_@q[k] * width + px_@q;
             let vr = v_rgba[pix];
             let final_t = out_final_t[pix];
             let total = out_rgba[pix];
@@ -169,17 +169,17 @@ fn rasterize_backward(
             let xyo = batch_xy_opacity[j];
             let conic = batch_conic[j];
             let cz = batch_colour_z[j];
-            let dx = xyo.x - cx;
-            let quad_x = 0.5 * conic.x * dx * dx;
-            let quad_y = conic.y * dx;
             var g0 = vec4<f32>(0.0);
             var g1 = vec4<f32>(0.0);
             var g2 = vec2<f32>(0.0);
             var contributes = false;
-            // Skip the whole column when no pixel of it can reach α = 1/255.
-            if 0.5 * dx * dx * conic.w <= xyo.w {
 //@quads{
-            {
+            // Skip the whole quad's column when no pixel of it can reach α = 1/255.
+            let dx_@q = xyo.x - cx_@q;
+            if 0.5 * dx_@q * dx_@q * conic.w <= xyo.w {
+                let dx = dx_@q;
+                let quad_x = 0.5 * conic.x * dx * dx;
+                let quad_y = conic.y * dx;
                 let dy = vec4<f32>(xyo.y) - cys_@q;
                 let sigma = quad_x + (0.5 * conic.z * dy + quad_y) * dy;
                 let live = index < last_@q;
@@ -221,7 +221,6 @@ fn rasterize_backward(
                 }
             }
 //@}
-            }
             accumulate(j, g0, g1, g2, contributes, LANE_ARG);
         }
         workgroupBarrier();

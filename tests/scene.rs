@@ -345,9 +345,20 @@ fn nerfstudio_transforms_with_intrinsics_and_no_split() {
         r#"{{"fl_x": 50.0, "fl_y": 52.0, "cx": 19.5, "cy": 15.25, "w": 40, "h": 30, "k1": 0.01, "camera_model": "OPENCV", "frames": [{}]}}"#,
         frames.join(",")
     );
+    let body = body.replacen('{', r#"{"ply_file_path": "sparse_pc.ply", "#, 1);
+    let cloud = nvs::scene::PointCloud {
+        positions: vec![[0.5, 0.25, 2.0]; 4],
+        colors: vec![[9, 8, 7]; 4],
+    };
+    nvs::io::ply::write_point_cloud(&dir.join("sparse_pc.ply"), &cloud).unwrap();
     write_transforms(&dir, "transforms.json", &body);
     let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
     assert_eq!(scene.views.len(), 10);
+    assert_eq!(scene.points.as_ref(), Some(&cloud));
+    assert!(
+        !scene.ground_truth_poses,
+        "nerfstudio poses usually come from COLMAP"
+    );
     let test: Vec<&str> = scene.test_views().map(|v| v.name.as_str()).collect();
     assert_eq!(test, ["images/frame_00000.png", "images/frame_00008.png"]);
     let v = &scene.views[3];

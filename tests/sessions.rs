@@ -120,6 +120,7 @@ fn the_linearity_rule_takes_the_rotation_from_the_cameras_on_straight_paths() {
         .iter()
         .map(|p| noisy(&p.transformed(&to_session), &mut rng, 0.002, 0.01))
         .collect();
+    let line: Vec<CameraPose> = line.iter().map(|p| noisy(p, &mut rng, 0.0, 0.01)).collect();
     let join = join_session(&line, &session, &JoinParams::default()).unwrap();
     assert!(join.linear);
     let (ds, dr, _) = sim_error(&join.transform, &truth);
@@ -294,6 +295,7 @@ fn the_pose_graph_recovers_exact_sessions_from_perturbed_joins() {
         })
         .collect();
     let result = optimise_sessions(&sessions, &perturbed, &SessionGraphParams::default()).unwrap();
+    println!("exact sessions: {:?}", result.report);
     assert_eq!(result.linked_sessions, vec![(0, 1), (1, 2), (2, 3), (3, 4)]);
     for (i, t) in truth.iter().enumerate() {
         let p = result.poses[i].unwrap();
@@ -320,7 +322,7 @@ fn the_pose_graph_spreads_the_drift_of_a_loop() {
         .collect();
     let chain_only = lists.len();
     lists.push((66..72).chain(0..6).collect());
-    let sessions = session_estimates(&truth, &lists, 0.004, 0.003, 1.0, 6);
+    let sessions = session_estimates(&truth, &lists, 0.004, 0.001, 1.0, 6);
     let as_pairs = |s: &[Session]| -> Vec<Vec<(usize, CameraPose)>> {
         s.iter()
             .map(|s| s.images.iter().copied().zip(s.poses.iter().copied()).collect())

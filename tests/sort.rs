@@ -269,8 +269,8 @@ fn check_prefix_sum(values: &[u32], kind: ScanKind) {
 #[test]
 fn prefix_sums_against_cpu() {
     let mut rng = StdRng::seed_from_u64(3);
-    // 1024² + 1 needs three levels of blocks.
-    for &n in SIZES.iter().chain(&[1024 * 1024 + 1]) {
+    // With 4096-value blocks, 4096² + 5 values need three levels of blocks.
+    for &n in SIZES.iter().chain(&[4096 * 4096 + 5]) {
         let values: Vec<u32> = (0..n).map(|_| rng.random_range(0..1000u32)).collect();
         check_prefix_sum(&values, ScanKind::Exclusive);
         check_prefix_sum(&values, ScanKind::Inclusive);

@@ -333,30 +333,3 @@ fn pose_refinement_recovers_perturbed_cameras() {
     assert!(dist1 < 0.25 * dist0, "centre error {dist0} → {dist1}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
-
-#[test]
-#[ignore]
-fn diag_memory() {
-    let rss = || {
-        let s = std::fs::read_to_string("/proc/self/status").unwrap();
-        s.lines().find(|l| l.starts_with("VmRSS")).unwrap().to_string()
-    };
-    let ctx = GpuContext::new().unwrap();
-    let dir = temp_dir("diag");
-    let scene = synthetic_scene(&ctx, &dir.join("scene"), &object(300, 1), &orbit_cameras(16, 40));
-    for mode in 0..2 {
-    let mut config = small_config(&scene.root, 2000);
-    if mode == 0 { config.max_gaussians = 400; }
-    if mode == 1 { config.mcmc.refine_stop_of_30k = 500; config.mcmc.refine_start_of_30k = 0; }
-    eprintln!("mode {mode} window {:?}", config.refine_window());
-    let mut t = Trainer::new(&ctx, config.clone(), &scene, &random_init(&scene, &config), None).unwrap();
-    let start = std::time::Instant::now();
-    for i in 0..150 {
-        t.step(i % 10 == 0).unwrap();
-        if i % 50 == 0 {
-            eprintln!("{i}: {} {:?} loss {:?} count {}", rss(), start.elapsed(), t.last_loss(), t.params.count);
-        }
-    }
-    eprintln!("end: {} {:?}", rss(), start.elapsed());
-    }
-}

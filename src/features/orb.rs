@@ -55,7 +55,10 @@ impl Features {
 /// Parameters of [`detect_orb`].
 #[derive(Clone, Debug)]
 pub struct OrbParams {
-    /// Target number of keypoints over all levels (fewer are returned on weakly textured images).
+    /// Target number of keypoints over all levels (fewer are returned on weakly textured images). Matching
+    /// costs grow with its square: 2000 (the default) costs ~8 ms per pair on one core, so 100 images
+    /// matched exhaustively take ~40 core-seconds; small sets (≤ ~30 images) can afford 4000, which gives
+    /// more matches per pair.
     pub n_features: usize,
     /// Scale between consecutive pyramid levels.
     pub scale_factor: f32,
@@ -79,7 +82,7 @@ pub struct OrbParams {
 impl Default for OrbParams {
     fn default() -> Self {
         Self {
-            n_features: 4000,
+            n_features: 2000,
             scale_factor: 1.2,
             n_levels: 8,
             fast_threshold: 20,
@@ -840,13 +843,27 @@ pub(crate) mod tests {
         });
         let image = DynamicImage::ImageRgba8(rgba);
         let all = detect_orb(&image, &OrbParams::default());
-        let inner = detect_orb(&image, &OrbParams { reject_silhouette: true, ..Default::default() });
+        let inner = detect_orb(
+            &image,
+            &OrbParams {
+                reject_silhouette: true,
+                ..Default::default()
+            },
+        );
         let radius = |k: &Keypoint| ((k.x - 160.0).powi(2) + (k.y - 120.0).powi(2)).sqrt();
-        assert!(all.keypoints.iter().any(|k| (radius(k) - 90.0).abs() < 2.0), "the rim gives corners");
+        assert!(
+            all.keypoints.iter().any(|k| (radius(k) - 90.0).abs() < 2.0),
+            "the rim gives corners"
+        );
         assert!(inner.len() > 100);
         for k in &inner.keypoints {
             let margin = 4.0 * 1.2f32.powi(k.octave as i32);
-            assert!(radius(k) < 90.0 - margin + 1.5, "keypoint at radius {} (octave {})", radius(k), k.octave);
+            assert!(
+                radius(k) < 90.0 - margin + 1.5,
+                "keypoint at radius {} (octave {})",
+                radius(k),
+                k.octave
+            );
         }
     }
 

@@ -154,6 +154,48 @@ fn add_block(h: &mut DMatrix<f64>, bi: usize, bj: usize, block: &Matrix3<f64>) {
     view += block;
 }
 
+/// Loop-consistency filter on relative rotations: for every triangle of edges `(i, j), (j, k), (i, k)` the
+/// composition `R_ik⁻¹ R_jk R_ij` should be the identity. An edge that lies on triangles but on no
+/// consistent one (loop error under `max_loop_error_deg`) is most likely wrong (a false match between
+/// similar-looking views) and is rejected. Edges on no triangle cannot be checked and are kept. Returns
+/// one flag per edge (true = keep).
+pub fn loop_consistent_edges(n: usize, edges: &[RelativeRotation], max_loop_error_deg: f64) -> Vec<bool> {
+    use std::collections::HashMap;
+    // Oriented lookup: (a, b) → rotation taking a to b.
+    let mut lookup: HashMap<(usize, usize), Matrix3<f64>> = HashMap::new();
+    let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for e in edges {
+        if e.i >= n || e.j >= n || e.i == e.j {
+            continue;
+        }
+        lookup.insert((e.i, e.j), e.rotation);
+        lookup.insert((e.j, e.i), e.rotation.transpose());
+        neighbours[e.i].push(e.j);
+        neighbours[e.j].push(e.i);
+    }
+    let threshold = max_loop_error_deg.to_radians();
+    edges
+        .iter()
+        .map(|e| {
+            if e.i >= n || e.j >= n || e.i == e.j {
+                return false;
+            }
+            let mut triangles = 0;
+            for &k in &neighbours[e.i] {
+                if k == e.j {
+                    continue;
+                }
+                let (Some(jk), Some(ik)) = (lookup.get(&(e.j, k)), lookup.get(&(e.i, k))) else { continue };
+                triangles += 1;
+                if rotation_angle(&(jk * e.rotation), ik) < threshold {
+                    return true;
+                }
+            }
+            triangles == 0
+        })
+        .collect()
+}
+
 /// Rotations chained along the maximum-weight spanning tree from `root` (Kruskal, then a breadth-first walk).
 pub fn spanning_tree_rotations(n: usize, edges: &[RelativeRotation], root: usize) -> Vec<Option<Matrix3<f64>>> {
     let mut order: Vec<usize> = (0..edges.len()).collect();
@@ -253,6 +295,30 @@ mod tests {
             worst = worst.max(rotation_angle(&aligned, &truth[v]));
         }
         assert!(worst.to_degrees() < 1.0, "worst error {}°", worst.to_degrees());
+    }
+
+    #[test]
+    fn loop_filter_rejects_wrong_edges() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(12);
+        let n = 8;
+        let truth: Vec<Matrix3<f64>> = (0..n).map(|_| random_rotation(&mut rng, 3.0)).collect();
+        let mut edges = Vec::new();
+        for i in 0..n {
+            for j in i + 1..n {
+                let exact = truth[j] * truth[i].transpose();
+                edges.push(RelativeRotation { i, j, rotation: random_rotation(&mut rng, 0.5f64.to_radians()) * exact, weight: 1.0 });
+            }
+        }
+        let wrong = [3, 10, 17];
+        for &w in &wrong {
+            edges[w].rotation = exp_so3(&Vector3::new(0.0, 0.7, 0.0)) * edges[w].rotation;
+        }
+        // An isolated edge to a ninth view cannot be checked and is kept.
+        edges.push(RelativeRotation { i: 0, j: 8, rotation: Matrix3::identity(), weight: 1.0 });
+        let keep = loop_consistent_edges(9, &edges, 3.0);
+        for (k, kept) in keep.iter().enumerate() {
+            assert_eq!(*kept, !wrong.contains(&k), "edge {k}");
+        }
     }
 
     #[test]

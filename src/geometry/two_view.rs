@@ -337,11 +337,17 @@ pub fn estimate_two_view(
     let refined_e = essential_from_pose(&refined_r, &refined_t);
     let fundamental = fundamental_from_essential(&refined_e, intrinsics_a, intrinsics_b);
     let threshold_sq = threshold * threshold;
-    let epipolar: Vec<usize> =
-        (0..n).filter(|&i| sampson_error_sq(&fundamental, &points_a[i], &points_b[i]) < threshold_sq).collect();
+    let epipolar: Vec<usize> = (0..n)
+        .filter(|&i| sampson_error_sq(&fundamental, &points_a[i], &points_b[i]) < threshold_sq)
+        .collect();
     let (rotation, translation, mask) = pose_from_essential(&refined_e, &c.norm_a, &c.norm_b, &epipolar)?;
     let essential = essential_from_pose(&rotation, &translation);
-    let inliers: Vec<usize> = epipolar.iter().zip(&mask).filter(|(_, m)| **m).map(|(i, _)| *i).collect();
+    let inliers: Vec<usize> = epipolar
+        .iter()
+        .zip(&mask)
+        .filter(|(_, m)| **m)
+        .map(|(i, _)| *i)
+        .collect();
     if inliers.len() < min_count {
         return None;
     }

@@ -411,15 +411,15 @@ impl Rasterizer {
     /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`, the
     /// pixels per invocation [`default_pixel_quads`]).
     pub fn new(ctx: &GpuContext) -> Result<Rasterizer> {
-        Self::with_pixel_quads(ctx, default_pixel_quads(ctx))
+        Self::with_pixel_quads(ctx, std::env::var("NVS_QUADS").ok().and_then(|q| q.parse().ok()).unwrap_or(default_pixel_quads(ctx)))
     }
 
     /// [`Rasterizer::new`] with `quads` (1, 2 or 4) vec4 quads of pixels per rasterizer invocation: a
     /// tuning knob; every choice renders the same image.
     pub fn with_pixel_quads(ctx: &GpuContext, quads: u32) -> Result<Rasterizer> {
         ensure!(
-            matches!(quads, 1 | 2 | 4),
-            "pixel quads per invocation must be 1, 2 or 4, not {quads}"
+            matches!(quads, 1 | 2 | 4 | 8),
+            "pixel quads per invocation must be 1, 2, 4 or 8, not {quads}"
         );
         let have = ctx.limits.max_storage_buffers_per_shader_stage;
         ensure!(

@@ -135,7 +135,8 @@ pub struct Scene {
     pub points: Option<PointCloud>,
     pub source: SceneSource,
     /// The poses are exact (render cameras or a calibrated benchmark) rather than an SfM estimate.
-    /// True for transforms files; for poses.json and COLMAP it is false unless the folder's README says
+    /// True for NeRF-synthetic `transforms_train.json` scenes (render cameras); otherwise (nerfstudio
+    /// `transforms.json`, COLMAP, poses.json) false unless the first line of the folder's README.md says
     /// "ground truth" / "ground-truth" (as the bundled lego and fountain_p11 do).
     pub ground_truth_poses: bool,
     /// The background of [`LoadOptions`], for [`View::load_rgb`].
@@ -299,6 +300,7 @@ impl Scene {
 
 fn load_transforms(root: &Path) -> Result<Scene> {
     let mut views = Vec::new();
+    let mut points_path = None;
     let train = root.join("transforms_train.json");
     if train.is_file() {
         for (file, split) in [
@@ -309,9 +311,10 @@ fn load_transforms(root: &Path) -> Result<Scene> {
             if !path.is_file() {
                 continue;
             }
-            for f in transforms::read_transforms(&path)? {
+            let t = transforms::read_transforms(&path)?;
+            points_path = points_path.or(t.points);
+            for f in t.frames {
                 let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
-                let camera = camera_for_image(camera, &f.image_path, false)?;
                 views.push(View {
                     name: f.name,
                     image_path: f.image_path,
@@ -322,7 +325,9 @@ fn load_transforms(root: &Path) -> Result<Scene> {
             }
         }
     } else {
-        let mut frames = transforms::read_transforms(&root.join("transforms.json"))?;
+        let t = transforms::read_transforms(&root.join("transforms.json"))?;
+        points_path = t.points;
+        let mut frames = t.frames;
         frames.sort_by(|a, b| a.name.cmp(&b.name));
         for (i, f) in frames.into_iter().enumerate() {
             let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
@@ -336,12 +341,19 @@ fn load_transforms(root: &Path) -> Result<Scene> {
             });
         }
     }
+    let points = match points_path {
+        Some(p) => Some(
+            crate::io::ply::read_point_cloud(&p)
+                .with_context(|| format!("{}: ply_file_path", root.display()))?,
+        ),
+        None => None,
+    };
     Ok(Scene {
         root: root.to_path_buf(),
         views,
-        points: None,
+        points,
         source: SceneSource::Transforms,
-        ground_truth_poses: true,
+        ground_truth_poses: train.is_file() || readme_says_ground_truth(root),
         background: [1.0; 3],
     })
 }

@@ -59,6 +59,14 @@ struct TransformsFile {
     #[serde(flatten)]
     intrinsics: Intrinsics,
     frames: Vec<Frame>,
+    /// nerfstudio: a point cloud for initialisation, relative to the file's folder.
+    ply_file_path: Option<String>,
+}
+
+/// The frames of a transforms file and the path of its point cloud (nerfstudio's `ply_file_path`).
+pub(super) struct Transforms {
+    pub frames: Vec<TransformsFrame>,
+    pub points: Option<PathBuf>,
 }
 
 /// One frame of a transforms file, resolved to a pinhole camera at the stored image size.
@@ -121,7 +129,7 @@ fn parse_matrix(value: &serde_json::Value) -> Result<Mat4> {
 }
 
 /// Reads one transforms file. `path`'s folder is the root the frames' `file_path`s are relative to.
-pub(super) fn read_transforms(path: &Path) -> Result<Vec<TransformsFrame>> {
+pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let file: TransformsFile = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a valid transforms file", path.display()))?;
@@ -191,5 +199,6 @@ pub(super) fn read_transforms(path: &Path) -> Result<Vec<TransformsFrame>> {
             distortion,
         });
     }
-    Ok(frames)
+    let points = file.ply_file_path.map(|p| root.join(p));
+    Ok(Transforms { frames, points })
 }

@@ -5,7 +5,8 @@
 //! `x_map = s·R·x_session + t` is found in four steps:
 //!
 //! 1. **Linearity.** The PCA eigenvalues `λ1 ≥ λ2 ≥ λ3` of the shared centres (session frame) give the
-//!    linearity score `(λ1 − λ2) / λ1` (0 for an isotropic spread, 1 for points on a line). Above
+//!    linearity score `(√λ1 − √λ2) / √λ1` on the standard deviations along the principal axes (0 for an
+//!    isotropic spread, 1 for points on a line; a 60° arc scores about 0.8). Above
 //!    [`JoinParams::linearity_threshold`] the trajectory is near-linear: Umeyama's rotation about the line is
 //!    then fixed only by noise.
 //! 2. **Scale (RANSAC over pairs).** Every pair `(a, b)` of shared cameras gives a scale estimate
@@ -16,8 +17,9 @@
 //!    probability proportional to their baseline, so the long pairs that fix the scale along the line
 //!    dominate; otherwise pairs are drawn uniformly. A hypothesis is one pair's `s_ab`; its inliers are the
 //!    pairs with `|ln s_ab − ln s| <` [`JoinParams::scale_tolerance`]; the best hypothesis (most inliers) is
-//!    refined as the baseline-weighted mean of the inliers' `ln s_ab`. A camera is an inlier when at least
-//!    half of its eligible pairs are.
+//!    refined as the baseline-weighted mean of the inliers' `ln s_ab`. A camera is an inlier when it is in
+//!    at least half as many inlier pairs as the best-supported camera (a bad camera spoils all its pairs,
+//!    while a good one agrees with every other good one).
 //! 3. **Rotation**, over the inlier cameras: Umeyama's (`crate::geometry::umeyama`) when the trajectory is
 //!    not near-linear, else the mean of the relative rotations `R_map_i · R_session_iᵀ` (camera-to-world
 //!    rotations) projected back onto SO(3) by SVD.
@@ -34,7 +36,7 @@ use crate::geometry::umeyama::umeyama;
 /// Settings of [`join_session`].
 #[derive(Clone, Debug)]
 pub struct JoinParams {
-    /// Linearity score `(λ1 − λ2)/λ1` above which the trajectory counts as near-linear.
+    /// Linearity score `(√λ1 − √λ2)/√λ1` above which the trajectory counts as near-linear.
     pub linearity_threshold: f64,
     /// RANSAC hypotheses drawn.
     pub ransac_iterations: usize,
@@ -76,7 +78,8 @@ pub struct Join {
     pub rms_centre_error: f64,
 }
 
-/// The linearity score `(λ1 − λ2)/λ1` of a point set from its PCA eigenvalues, and its principal axis.
+/// The linearity score `(√λ1 − √λ2)/√λ1` of a point set from its PCA eigenvalues (the standard deviations
+/// along the principal axes, as in the eigenvalue features of Demantké et al. 2011), and its principal axis.
 /// `None` for fewer than two points or when they all coincide.
 pub fn linearity(points: &[Vector3<f64>]) -> Option<(f64, Vector3<f64>)> {
     if points.len() < 2 {
@@ -95,7 +98,8 @@ pub fn linearity(points: &[Vector3<f64>]) -> Option<(f64, Vector3<f64>)> {
     if !(l1 > 1e-300) {
         return None;
     }
-    Some(((l1 - l2) / l1, eigen.eigenvectors.column(order[0]).into_owned()))
+    let (s1, s2) = (l1.sqrt(), l2.sqrt());
+    Some(((s1 - s2) / s1, eigen.eigenvectors.column(order[0]).into_owned()))
 }
 
 /// The outcome of [`ransac_scale`].
@@ -104,7 +108,7 @@ pub struct ScaleEstimate {
     pub scale: f64,
     pub inlier_pairs: usize,
     pub pairs: usize,
-    /// Per point, whether at least half of its eligible pairs are inliers.
+    /// Per point, whether it is in at least half as many inlier pairs as the best-supported point.
     pub inlier_points: Vec<bool>,
 }
 
@@ -173,18 +177,17 @@ pub fn ransac_scale(
         weight += p.2;
     }
     let scale = (sum / weight).exp();
-    let (mut good, mut all) = (vec![0usize; n], vec![0usize; n]);
-    for (p, &inlier) in pairs.iter().zip(&inliers) {
-        for c in [p.0, p.1] {
-            all[c] += 1;
-            good[c] += inlier as usize;
-        }
+    let mut good = vec![0usize; n];
+    for (p, _) in pairs.iter().zip(&inliers).filter(|(_, i)| **i) {
+        good[p.0] += 1;
+        good[p.1] += 1;
     }
+    let most = good.iter().copied().max().unwrap_or(0);
     Some(ScaleEstimate {
         scale,
         inlier_pairs: inliers.iter().filter(|&&i| i).count(),
         pairs: pairs.len(),
-        inlier_points: (0..n).map(|c| all[c] > 0 && 2 * good[c] >= all[c]).collect(),
+        inlier_points: (0..n).map(|c| good[c] > 0 && 2 * good[c] >= most).collect(),
     })
 }
 

@@ -11,7 +11,8 @@
 //!
 //! with `N` kept matches, `σ_p²` the variance of the kept `p_i` and `λ` = [`IcpParams::scale_prior_weight`].
 //! The prior `s_box` is the ratio of the bounding-box diagonals of the kept reference points and of the
-//! kept source points (2nd–98th percentiles per axis, robust to stray points): it pulls the scale towards
+//! kept source points (boxes along the principal axes of the kept reference points, 2nd–98th percentiles
+//! per axis so stray points do not count): it pulls the scale towards
 //! the one that makes the matched regions equally large, the counterweight to ICP's tendency to shrink a
 //! cloud onto the nearest reference points. `R` is Umeyama's rotation (it does not depend on `s`),
 //! `t = q̄ − s·R·p̄`, and setting `∂E/∂s = 0` gives the closed form
@@ -22,7 +23,7 @@
 //! nearest-neighbour distance of all source points (and of the kept ones) after the final transform.
 
 use anyhow::{Result, bail, ensure};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 use super::{Similarity3, compose};
 use crate::geometry::umeyama::umeyama;
@@ -62,7 +63,7 @@ pub struct IcpParams {
 impl Default for IcpParams {
     fn default() -> Self {
         IcpParams {
-            max_iterations: 60,
+            max_iterations: 100,
             trim_fraction: 0.9,
             max_distance: None,
             scale_prior_weight: 0.5,
@@ -85,15 +86,24 @@ pub struct IcpResult {
     pub inliers: usize,
 }
 
-fn percentile_diagonal(points: &[Vector3<f64>]) -> f64 {
+/// The diagonal of the 2nd–98th percentile box of `points` along the columns of `axes`.
+fn percentile_diagonal(points: &[Vector3<f64>], axes: &Matrix3<f64>) -> f64 {
     let mut extent = Vector3::zeros();
     for axis in 0..3 {
-        let mut v: Vec<f64> = points.iter().map(|p| p[axis]).collect();
+        let direction = axes.column(axis);
+        let mut v: Vec<f64> = points.iter().map(|p| p.dot(&direction)).collect();
         v.sort_by(f64::total_cmp);
         let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
         extent[axis] = at(0.98) - at(0.02);
     }
     extent.norm()
+}
+
+/// The principal axes of a point set (columns of the eigenvector matrix of its covariance).
+fn principal_axes(points: &[Vector3<f64>]) -> Matrix3<f64> {
+    let mean = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
+    let covariance: Matrix3<f64> = points.iter().map(|p| (p - mean) * (p - mean).transpose()).sum();
+    nalgebra::SymmetricEigen::new(covariance).eigenvectors
 }
 
 /// Matches of `moved` points to the reference, trimmed: `(source index, reference index, distance²)`.
@@ -142,7 +152,7 @@ pub fn icp_sim3(
     );
     let mut transform = *initial;
     let mut iterations = 0;
-    let spread = percentile_diagonal(source).max(1e-300);
+    let spread = percentile_diagonal(source, &principal_axes(source)).max(1e-300);
     let mut kept = 0;
     for _ in 0..params.max_iterations {
         iterations += 1;
@@ -174,7 +184,10 @@ pub fn icp_sim3(
             .map(|(a, b)| (b - mean_q).dot(&(rigid.rotation * (a - mean_p))))
             .sum::<f64>()
             / n;
-        let prior = percentile_diagonal(&q) / percentile_diagonal(&p).max(1e-300);
+        // Both boxes along the reference matches' principal axes, so the ratio does not depend on how far
+        // the current rotation is off.
+        let axes = principal_axes(&q);
+        let prior = percentile_diagonal(&q, &axes) / percentile_diagonal(&p, &axes).max(1e-300);
         let lambda = params.scale_prior_weight;
         let scale = (d / variance + lambda * prior) / (1.0 + lambda);
         ensure!(

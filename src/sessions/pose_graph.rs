@@ -77,7 +77,9 @@ pub struct PoseGraphReport {
 }
 
 fn log_rotation(r: &Matrix3<f64>) -> Vector3<f64> {
-    nalgebra::Rotation3::from_matrix_unchecked(*r).scaled_axis()
+    // Re-orthonormalised first: products of many rotations drift off SO(3) and `acos` of a trace above 3
+    // would give NaN.
+    crate::geometry::rotation::log_so3(r)
 }
 
 fn residual(edge: &PoseGraphEdge, ti: &Similarity3, tj: &Similarity3) -> Vector7 {

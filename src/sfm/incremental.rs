@@ -9,7 +9,9 @@ use super::tracks::{Track, build_tracks};
 use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
-use crate::geometry::rotation::{RelativeRotation, RotationAveragingParams, average_rotations, rotation_angle};
+use crate::geometry::rotation::{
+    RelativeRotation, RotationAveragingParams, average_rotations, loop_consistent_edges, rotation_angle,
+};
 use crate::geometry::triangulate::{Ray, TriangulationChecks, View, intersect_rays, max_triangulation_angle};
 
 /// Thresholds of the reconstruction.
@@ -20,6 +22,8 @@ pub struct IncrementalOptions {
     /// Pairs whose two-view rotation differs from the averaged one by more than this (degrees) are
     /// treated as wrong and their matches are not used for tracks.
     pub max_rotation_residual_deg: f64,
+    /// Largest rotation error (degrees) around a triangle of pairs for the pairs to count as consistent.
+    pub max_loop_error_deg: f64,
     /// Reprojection error (pixels) above which an observation is an outlier.
     pub max_reprojection_error: f64,
     /// Smallest triangulation angle (degrees) of a new point.
@@ -39,6 +43,7 @@ impl Default for IncrementalOptions {
         IncrementalOptions {
             min_pair_inliers: 20,
             max_rotation_residual_deg: 10.0,
+            max_loop_error_deg: 5.0,
             max_reprojection_error: 4.0,
             min_triangulation_angle_deg: 1.5,
             min_registration_inliers: 12,
@@ -123,6 +128,17 @@ pub fn reconstruct(
             images.iter().map(|im| im.name.as_str()).collect::<Vec<_>>().join(", ")
         );
     }
+    // Reject pairs whose rotation contradicts every triangle they lie on.
+    let relative_all: Vec<RelativeRotation> = edges
+        .iter()
+        .map(|p| RelativeRotation { i: p.i, j: p.j, rotation: p.rotation, weight: p.matches.len() as f64 })
+        .collect();
+    let keep = loop_consistent_edges(n, &relative_all, options.max_loop_error_deg);
+    let loop_checked = edges.len();
+    let edges: Vec<&VerifiedPair> = edges.into_iter().zip(keep).filter(|(_, k)| *k).map(|(e, _)| e).collect();
+    if edges.is_empty() {
+        bail!("no image pair has a relative rotation consistent with the others");
+    }
     // Largest connected component of the view graph.
     let label = components(n, &edges.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>());
     let mut sizes = std::collections::HashMap::new();
@@ -134,7 +150,8 @@ pub fn reconstruct(
     let edges: Vec<&VerifiedPair> = edges.into_iter().filter(|p| in_main[p.i]).collect();
     let mut graph = GraphStats {
         verified_pairs: pairs.len(),
-        edges: edges.len(),
+        edges: loop_checked,
+        loop_consistent_edges: edges.len(),
         component_images: in_main.iter().filter(|&&m| m).count(),
         ..GraphStats::default()
     };

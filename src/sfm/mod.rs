@@ -99,6 +99,7 @@ pub struct Reconstruction {
 pub struct GraphStats {
     pub verified_pairs: usize,
     pub edges: usize,
+    pub loop_consistent_edges: usize,
     pub consistent_edges: usize,
     pub component_images: usize,
     pub tracks: usize,

@@ -206,7 +206,8 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
     };
     let mut line = format!(
         "registered {}/{} images, {} points, mean reprojection error {error}, focal {:.1} px, {:.1} s \
-         [view graph: {} verified pairs, {} edges, {} consistent, {} images connected, {} tracks]",
+         [view graph: {} verified pairs, {} edges, {} loop-consistent, {} consistent after averaging, \
+         {} images connected, {} tracks]",
         reconstruction.registered(),
         reconstruction.names.len(),
         reconstruction.points.len(),
@@ -214,6 +215,7 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         seconds,
         g.verified_pairs,
         g.edges,
+        g.loop_consistent_edges,
         g.consistent_edges,
         g.component_images,
         g.tracks

@@ -31,7 +31,9 @@ pub const SSIM_C1: f64 = 0.01 * 0.01;
 pub const SSIM_C2: f64 = 0.03 * 0.03;
 
 const LOSS_WGSL: &str = include_str!("../../shaders/loss.wgsl");
-const WG: u32 = 256;
+/// Invocations per workgroup and pixels per invocation along a row or column (as in the shader).
+const WG: u32 = 64;
+const SEGMENT: u32 = 32;
 
 /// The normalised 1-D SSIM window (taps −5..=5): `exp(−k²/(2σ²)) / Σ`, as graphdeco's `gaussian()`.
 pub fn ssim_window() -> [f64; 2 * SSIM_WINDOW_RADIUS + 1] {
@@ -49,10 +51,19 @@ pub fn ssim_window() -> [f64; 2 * SSIM_WINDOW_RADIUS + 1] {
 struct LossParams {
     width: u32,
     height: u32,
-    num_groups: u32,
+    groups_rows: u32,
+    groups_columns: u32,
     ssim_weight: f32,
     inv_count: f32,
-    _pad: [u32; 3],
+    _pad: [u32; 2],
+}
+
+/// Workgroups of the horizontal passes (one invocation per row segment) and of the vertical ones.
+fn workgroups(width: u32, height: u32) -> (u32, u32) {
+    (
+        (height * width.div_ceil(SEGMENT)).div_ceil(WG),
+        (width * height.div_ceil(SEGMENT)).div_ceil(WG),
+    )
 }
 
 /// What the loss buffer holds after [`TrainingLoss::record`] when it has room for 4 values.
@@ -123,7 +134,7 @@ impl TrainingLoss {
             .collect::<Vec<_>>()
             .join(", ");
         let source = format!("const WINDOW: array<f32, 11> = array<f32, 11>({window});\n{LOSS_WGSL}");
-        let num_groups = (pixels as u32).div_ceil(WG);
+        let (groups_rows, groups_columns) = workgroups(width, height);
         Ok(TrainingLoss {
             width,
             height,
@@ -140,7 +151,7 @@ impl TrainingLoss {
             planes: (0..8)
                 .map(|_| ctx.storage_zeroed("loss_plane", pixels * 16))
                 .collect(),
-            partials: ctx.storage_zeroed("loss_partials", u64::from(num_groups) * 2 * 16),
+            partials: ctx.storage_zeroed("loss_partials", u64::from(groups_rows + groups_columns) * 16),
         })
     }
 
@@ -187,20 +198,22 @@ impl TrainingLoss {
             v_rendered != rendered && v_rendered != target,
             "training loss: the gradient buffer must differ from the images"
         );
-        let num_groups = (pixels as u32).div_ceil(WG);
+        let (groups_rows, groups_columns) = workgroups(self.width, self.height);
         let params = ctx.uniform_from(
             "loss_params",
             &LossParams {
                 width: self.width,
                 height: self.height,
-                num_groups,
+                groups_rows,
+                groups_columns,
                 ssim_weight: self.ssim_weight,
                 inv_count: (1.0 / (3.0 * pixels as f64)) as f32,
-                _pad: [0; 3],
+                _pad: [0; 2],
             },
         );
         let p = &self.planes;
-        let (gx, gy) = dispatch_size(num_groups, 1);
+        let rows = dispatch_size(groups_rows, 1);
+        let columns = dispatch_size(groups_columns, 1);
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("training_loss"),
             timestamp_writes: None,
@@ -214,17 +227,17 @@ impl TrainingLoss {
         run(
             &self.blur_rows_stats,
             &[rendered, target, &p[0], &p[1], &p[2], &p[3], &p[4], &params],
-            (gx, gy),
+            rows,
         );
         run(
             &self.ssim_terms,
             &[&p[0], &p[1], &p[2], &p[3], &p[4], &p[5], &p[6], &p[7], &params],
-            (gx, gy),
+            columns,
         );
         run(
             &self.blur_rows_partials,
             &[&p[5], &p[6], &p[7], &p[0], &p[1], &p[2], &self.partials, &params],
-            (gx, gy),
+            rows,
         );
         run(
             &self.gradient,
@@ -238,7 +251,7 @@ impl TrainingLoss {
                 &self.partials,
                 &params,
             ],
-            (gx, gy),
+            columns,
         );
         run(&self.finish, &[&self.partials, loss_out, &params], (1, 1));
         Ok(())

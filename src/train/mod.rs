@@ -8,4 +8,5 @@ pub mod loss;
 pub mod mcmc;
 pub mod params;
 pub mod pose;
+pub mod test_views;
 pub mod trainer;

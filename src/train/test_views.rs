@@ -1,0 +1,430 @@
+//! Held-out views with estimated cameras: before a test view is scored, its camera (estimated together
+//! with the training cameras, so in their frame) is optimised photometrically with the Gaussians frozen,
+//! as VGGT-X (5000 steps, lr 1e-4 → 1e-5) and InstantSplat (500 steps per view, best-loss pose kept) do.
+//!
+//! Each step renders the current camera, takes the training loss `(1 − λ)·L1 + λ·(1 − SSIM)` against the
+//! test image on the GPU, runs the rasterizer's backward for the 12 camera-gradient floats, and takes one
+//! Adam step of the same 9-D pose residual the training cameras use ([`PoseRefiner`]). The learning rate
+//! decays log-linearly from `lr_init` to `lr_final`. The camera of the lowest loss seen is returned (the
+//! last update is rendered once more so that it can win too).
+
+use anyhow::{Context, Result, ensure};
+
+use super::adam::AdamHyper;
+use super::config::log_lerp;
+use super::loss::{DEFAULT_SSIM_WEIGHT, LossStats, TrainingLoss};
+use super::pose::{PoseRefiner, pose_error};
+use crate::camera::Camera;
+use crate::gpu::GpuContext;
+use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
+use crate::scene::View;
+
+/// How a test camera is optimised.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TestPoseSettings {
+    /// Adam steps per test view (InstantSplat 500, VGGT-X 5000; 0 scores the estimated camera as is).
+    pub steps: usize,
+    /// Learning rate of the pose residual at the first step.
+    pub lr_init: f64,
+    /// Learning rate at the last step (log-linear decay in between).
+    pub lr_final: f64,
+    /// λ of the D-SSIM term.
+    pub ssim_weight: f32,
+    pub adam: AdamHyper,
+}
+
+impl Default for TestPoseSettings {
+    /// InstantSplat's budget (500 steps per view) at its rotation rate (1e-3, decayed to 1e-4).
+    fn default() -> Self {
+        TestPoseSettings {
+            steps: 500,
+            lr_init: 1e-3,
+            lr_final: 1e-4,
+            ssim_weight: DEFAULT_SSIM_WEIGHT,
+            adam: AdamHyper::default(),
+        }
+    }
+}
+
+/// What the optimisation of one test camera did.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TestPoseStats {
+    /// Adam steps taken.
+    pub steps: usize,
+    /// The loss of the camera rendered at each step (before that step's update), then of the final one:
+    /// `steps + 1` values, `losses[0]` being the estimated camera's.
+    pub losses: Vec<f32>,
+    /// Index into `losses` of the camera returned.
+    pub best_index: usize,
+    /// PSNR (dB, unclamped render) of the estimated and of the returned camera.
+    pub initial_psnr: f32,
+    pub best_psnr: f32,
+    /// Rotation (degrees) and centre distance between the estimated and the returned camera.
+    pub rotation_change_deg: f64,
+    pub centre_change: f64,
+}
+
+impl TestPoseStats {
+    pub fn initial_loss(&self) -> f32 {
+        self.losses[0]
+    }
+
+    pub fn best_loss(&self) -> f32 {
+        self.losses[self.best_index]
+    }
+}
+
+/// The loss pipelines and buffers for one image size, reused across test views of that size.
+pub struct TestPoseOptimiser {
+    width: u32,
+    height: u32,
+    loss: TrainingLoss,
+    target: wgpu::Buffer,
+    v_rgba: wgpu::Buffer,
+    loss_out: wgpu::Buffer,
+    grads: Option<GpuGradients>,
+}
+
+impl TestPoseOptimiser {
+    pub fn new(ctx: &GpuContext, width: u32, height: u32, ssim_weight: f32) -> Result<TestPoseOptimiser> {
+        let mut loss = TrainingLoss::new(ctx, width, height)?;
+        loss.ssim_weight = ssim_weight;
+        let pixels = u64::from(width) * u64::from(height);
+        Ok(TestPoseOptimiser {
+            width,
+            height,
+            loss,
+            target: ctx.storage_zeroed("test_pose_target", pixels * 12),
+            v_rgba: ctx.storage_zeroed("test_pose_v_rgba", pixels * 16),
+            loss_out: ctx.storage_zeroed("test_pose_loss", 16),
+            grads: None,
+        })
+    }
+
+    /// Renders `camera`, records the loss against the uploaded target and, when `grads` is given, runs
+    /// the backward into it. Returns the loss statistics (one GPU wait).
+    fn evaluate(
+        &mut self,
+        ctx: &GpuContext,
+        rasterizer: &Rasterizer,
+        gaussians: &GpuGaussians,
+        render: &RenderSettings,
+        camera: &Camera,
+        backward: bool,
+    ) -> Result<LossStats> {
+        let output = rasterizer.forward(ctx, gaussians, camera, render)?;
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        self.loss.record(
+            ctx,
+            &mut encoder,
+            &output.rgba,
+            &self.target,
+            &self.v_rgba,
+            &self.loss_out,
+        )?;
+        ctx.queue.submit([encoder.finish()]);
+        if backward {
+            let grads = match &self.grads {
+                Some(g) if g.count == gaussians.count && g.sh_degree == gaussians.sh_degree => g,
+                _ => self
+                    .grads
+                    .insert(GpuGradients::new(ctx, gaussians.count, gaussians.sh_degree)),
+            };
+            rasterizer.backward(ctx, gaussians, camera, render, &output, &self.v_rgba, None, grads)?;
+        }
+        let values: Vec<f32> = ctx.read_buffer(&self.loss_out, 4);
+        LossStats::from_values(&values).context("the loss buffer holds 4 values")
+    }
+
+    /// Optimises `camera` against `target` (RGB in [0, 1] at the camera's size, composited on the render
+    /// background) with `gaussians` frozen. Returns the camera of the lowest loss and the loss curve.
+    pub fn optimise(
+        &mut self,
+        ctx: &GpuContext,
+        rasterizer: &Rasterizer,
+        gaussians: &GpuGaussians,
+        render: &RenderSettings,
+        camera: &Camera,
+        target: &image::Rgb32FImage,
+        settings: &TestPoseSettings,
+    ) -> Result<(Camera, TestPoseStats)> {
+        ensure!(
+            (camera.width, camera.height) == (self.width, self.height),
+            "test pose optimiser built for {}×{} images got a {}×{} camera",
+            self.width,
+            self.height,
+            camera.width,
+            camera.height
+        );
+        ensure!(
+            target.dimensions() == (camera.width, camera.height),
+            "test image is {}×{} but its camera is {}×{}",
+            target.width(),
+            target.height(),
+            camera.width,
+            camera.height
+        );
+        ensure!(
+            settings.lr_init > 0.0 && settings.lr_final > 0.0,
+            "test pose learning rates must be positive (got {} → {})",
+            settings.lr_init,
+            settings.lr_final
+        );
+        ctx.queue
+            .write_buffer(&self.target, 0, bytemuck::cast_slice(target.as_raw()));
+        let mut refiner = PoseRefiner::new(1);
+        let mut losses = Vec::with_capacity(settings.steps + 1);
+        let mut best = (f32::INFINITY, 0usize, *camera, f32::NAN);
+        let mut initial_psnr = f32::NAN;
+        for step in 0..=settings.steps {
+            let current = refiner.camera(0, camera);
+            let last = step == settings.steps;
+            let stats = self.evaluate(ctx, rasterizer, gaussians, render, &current, !last)?;
+            ensure!(
+                stats.loss.is_finite(),
+                "the test-view loss is not finite at step {step}"
+            );
+            if step == 0 {
+                initial_psnr = stats.psnr();
+            }
+            losses.push(stats.loss);
+            if stats.loss < best.0 {
+                best = (stats.loss, step, current, stats.psnr());
+            }
+            if last {
+                break;
+            }
+            let grads = self.grads.as_ref().context("gradients exist after a backward")?;
+            let g: Vec<f32> = ctx.read_buffer(&grads.camera, 12);
+            let g: [f32; 12] = g
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("the camera gradient holds 12 floats"))?;
+            let t = step as f64 / (settings.steps.max(2) - 1) as f64;
+            refiner.step(
+                0,
+                camera,
+                &g,
+                log_lerp(settings.lr_init, settings.lr_final, t),
+                settings.adam,
+            );
+        }
+        let (_, best_index, best_camera, best_psnr) = best;
+        let (rotation_change_deg, centre_change) = pose_error(camera, &best_camera);
+        Ok((
+            best_camera,
+            TestPoseStats {
+                steps: settings.steps,
+                losses,
+                best_index,
+                initial_psnr,
+                best_psnr,
+                rotation_change_deg,
+                centre_change,
+            },
+        ))
+    }
+}
+
+/// Optimises one test camera (builds the loss pipelines for its size; for many views use
+/// [`optimise_test_views`], which reuses them).
+pub fn optimise_test_camera(
+    ctx: &GpuContext,
+    rasterizer: &Rasterizer,
+    gaussians: &GpuGaussians,
+    render: &RenderSettings,
+    camera: &Camera,
+    target: &image::Rgb32FImage,
+    settings: &TestPoseSettings,
+) -> Result<(Camera, TestPoseStats)> {
+    TestPoseOptimiser::new(ctx, camera.width, camera.height, settings.ssim_weight)?
+        .optimise(ctx, rasterizer, gaussians, render, camera, target, settings)
+}
+
+/// Optimises the camera of every view in `views` (images loaded composited on `render.background`) and
+/// returns the views with their refined cameras, plus each view's statistics. Shows progress and ends
+/// with a summary line on stderr.
+pub fn optimise_test_views(
+    ctx: &GpuContext,
+    rasterizer: &Rasterizer,
+    gaussians: &GpuGaussians,
+    render: &RenderSettings,
+    views: &[View],
+    settings: &TestPoseSettings,
+) -> Result<(Vec<View>, Vec<TestPoseStats>)> {
+    let bar = indicatif::ProgressBar::new(views.len() as u64).with_style(
+        indicatif::ProgressStyle::with_template("test poses {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut optimisers: Vec<TestPoseOptimiser> = Vec::new();
+    let mut refined = Vec::with_capacity(views.len());
+    let mut all_stats = Vec::with_capacity(views.len());
+    for view in views {
+        let target = view.load_rgb(render.background)?;
+        let size = (view.camera.width, view.camera.height);
+        let index = match optimisers.iter().position(|o| (o.width, o.height) == size) {
+            Some(i) => i,
+            None => {
+                optimisers.push(TestPoseOptimiser::new(ctx, size.0, size.1, settings.ssim_weight)?);
+                optimisers.len() - 1
+            }
+        };
+        let (camera, stats) = optimisers[index]
+            .optimise(
+                ctx,
+                rasterizer,
+                gaussians,
+                render,
+                &view.camera,
+                &target,
+                settings,
+            )
+            .with_context(|| format!("optimising the camera of test view {}", view.name))?;
+        bar.set_message(format!(
+            "{}: {:.2} → {:.2} dB",
+            view.name, stats.initial_psnr, stats.best_psnr
+        ));
+        bar.inc(1);
+        refined.push(View {
+            camera,
+            ..view.clone()
+        });
+        all_stats.push(stats);
+    }
+    bar.finish_and_clear();
+    if !all_stats.is_empty() {
+        let n = all_stats.len() as f64;
+        let mean = |f: fn(&TestPoseStats) -> f64| all_stats.iter().map(f).sum::<f64>() / n;
+        eprintln!(
+            "test poses: {} views × {} steps, PSNR {:.2} → {:.2} dB, mean change {:.3}° / {:.4}",
+            all_stats.len(),
+            settings.steps,
+            mean(|s| f64::from(s.initial_psnr)),
+            mean(|s| f64::from(s.best_psnr)),
+            mean(|s| s.rotation_change_deg),
+            mean(|s| s.centre_change)
+        );
+    }
+    Ok((refined, all_stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::reference::{random_scene, test_camera};
+    use crate::train::pose::refined_camera;
+
+    /// A known camera, a scene it sees and its render as the test image; the estimated camera is the
+    /// known one turned by about 1.5° and shifted by a few hundredths of the scene depth.
+    #[test]
+    fn recovers_a_perturbed_test_camera() {
+        let ctx = GpuContext::new().unwrap();
+        let rasterizer = Rasterizer::new(&ctx).unwrap();
+        let truth = test_camera(64, 64, 11);
+        let mut scene = random_scene(120, 0, 5, &truth);
+        // Opaque enough to give texture everywhere; the scene's own opacities reach down to 0.02.
+        scene.raw_opacities.iter_mut().for_each(|o| *o = o.abs() + 1.0);
+        let gaussians = GpuGaussians::upload(&ctx, &scene).unwrap();
+        let render = RenderSettings {
+            background: [0.2, 0.3, 0.4],
+            active_sh_degree: 0,
+        };
+        let rgba = rasterizer
+            .forward(&ctx, &gaussians, &truth, &render)
+            .unwrap()
+            .read_rgba(&ctx);
+        let raw: Vec<f32> = rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).collect();
+        let target = image::Rgb32FImage::from_raw(64, 64, raw).unwrap();
+
+        let turn = 1.5f64.to_radians().tan();
+        let estimated = refined_camera(
+            &truth,
+            &[
+                0.03,
+                -0.02,
+                0.02,
+                0.0,
+                turn * 0.6,
+                -turn * 0.5,
+                turn * 0.5,
+                0.0,
+                0.3 * turn,
+            ],
+        );
+        let (angle0, dist0) = pose_error(&estimated, &truth);
+        assert!(angle0 > 1.0 && angle0 < 2.5, "perturbation of {angle0}°");
+
+        let settings = TestPoseSettings {
+            steps: 150,
+            lr_init: 2e-3,
+            lr_final: 2e-4,
+            ..Default::default()
+        };
+        let (refined, stats) = optimise_test_camera(
+            &ctx,
+            &rasterizer,
+            &gaussians,
+            &render,
+            &estimated,
+            &target,
+            &settings,
+        )
+        .unwrap();
+        let (angle, dist) = pose_error(&refined, &truth);
+        eprintln!(
+            "pose error {angle0:.3}° / {dist0:.4} → {angle:.3}° / {dist:.4}; PSNR {:.2} → {:.2} dB; loss {:.4} → {:.4} (best at {})",
+            stats.initial_psnr,
+            stats.best_psnr,
+            stats.initial_loss(),
+            stats.best_loss(),
+            stats.best_index
+        );
+        assert_eq!(stats.losses.len(), 151);
+        assert!(
+            angle < 0.2 * angle0 && dist < 0.2 * dist0,
+            "pose error {angle}° / {dist}"
+        );
+        assert!(
+            stats.best_psnr > stats.initial_psnr + 10.0,
+            "PSNR {} → {}",
+            stats.initial_psnr,
+            stats.best_psnr
+        );
+        assert!(stats.best_loss() < 0.2 * stats.initial_loss());
+        // The reported change is the distance between the estimated and the returned camera.
+        let (change, _) = pose_error(&estimated, &refined);
+        assert!((stats.rotation_change_deg - change).abs() < 1e-9);
+    }
+
+    #[test]
+    fn zero_steps_keep_the_camera_and_sizes_are_checked() {
+        let ctx = GpuContext::new().unwrap();
+        let rasterizer = Rasterizer::new(&ctx).unwrap();
+        let camera = test_camera(32, 24, 3);
+        let gaussians = GpuGaussians::upload(&ctx, &random_scene(20, 0, 1, &camera)).unwrap();
+        let render = RenderSettings {
+            background: [0.0; 3],
+            active_sh_degree: 0,
+        };
+        let target = image::Rgb32FImage::new(32, 24);
+        let settings = TestPoseSettings {
+            steps: 0,
+            ..Default::default()
+        };
+        let (same, stats) = optimise_test_camera(
+            &ctx,
+            &rasterizer,
+            &gaussians,
+            &render,
+            &camera,
+            &target,
+            &settings,
+        )
+        .unwrap();
+        assert_eq!(same, camera);
+        assert_eq!((stats.losses.len(), stats.best_index), (1, 0));
+        let wrong = image::Rgb32FImage::new(31, 24);
+        let err = optimise_test_camera(&ctx, &rasterizer, &gaussians, &render, &camera, &wrong, &settings)
+            .unwrap_err();
+        assert!(err.to_string().contains("31×24"), "{err}");
+    }
+}
