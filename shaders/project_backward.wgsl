@@ -30,6 +30,13 @@ fn load_vec3(buffer_is_mean: bool, i: u32) -> vec3<f32> {
     return vec3<f32>(log_scales[3u * i], log_scales[3u * i + 1u], log_scales[3u * i + 2u]);
 }
 
+fn store_v_sh(g: u32, k: u32, v: vec3<f32>) {
+    let i = 3u * (u.counts.y * g + k);
+    v_sh[i] = v.x;
+    v_sh[i + 1u] = v.y;
+    v_sh[i + 2u] = v.z;
+}
+
 fn all_finite(m: mat3x3<f32>) -> bool {
     return is_finite3(m[0]) && is_finite3(m[1]) && is_finite3(m[2]);
 }
@@ -93,22 +100,33 @@ fn project_backward(
             let dir = dir_raw / dir_len;
             let k_stored = u.counts.y;
             let k_active = u.counts.z;
-            var colour = vec3<f32>(0.5);
-            for (var k = 0u; k < k_active; k++) {
-                let i = 3u * (k_stored * g + k);
-                colour += sh_basis(k, dir) * vec3<f32>(sh[i], sh[i + 1u], sh[i + 2u]);
-            }
+            let coeffs = load_sh(g);
+            let basis = sh_basis16(dir);
+            let basis_grad = sh_basis_grad16(dir);
+            let colour = sh_colour(basis, coeffs);
             let v_colour = select(vec3<f32>(0.0), v_rgb, colour >= vec3<f32>(0.0));
-            var v_dir = vec3<f32>(0.0);
-            var sh_ok = true;
-            for (var k = 0u; k < k_active; k++) {
-                let i = 3u * (k_stored * g + k);
-                let coeff = vec3<f32>(sh[i], sh[i + 1u], sh[i + 2u]);
-                let v_coeff = sh_basis(k, dir) * v_colour;
-                v_sh[i] = v_coeff.x;
-                v_sh[i + 1u] = v_coeff.y;
-                v_sh[i + 2u] = v_coeff.z;
-                v_dir += dot(coeff, v_colour) * sh_basis_grad(k, dir);
+            let v_dir = sh_direction_grad(coeffs, basis_grad, v_colour);
+            store_v_sh(g, 0u, basis[0] * v_colour);
+            if k_active > 1u {
+                store_v_sh(g, 1u, basis[1] * v_colour);
+                store_v_sh(g, 2u, basis[2] * v_colour);
+                store_v_sh(g, 3u, basis[3] * v_colour);
+            }
+            if k_active > 4u {
+                store_v_sh(g, 4u, basis[4] * v_colour);
+                store_v_sh(g, 5u, basis[5] * v_colour);
+                store_v_sh(g, 6u, basis[6] * v_colour);
+                store_v_sh(g, 7u, basis[7] * v_colour);
+                store_v_sh(g, 8u, basis[8] * v_colour);
+            }
+            if k_active > 9u {
+                store_v_sh(g, 9u, basis[9] * v_colour);
+                store_v_sh(g, 10u, basis[10] * v_colour);
+                store_v_sh(g, 11u, basis[11] * v_colour);
+                store_v_sh(g, 12u, basis[12] * v_colour);
+                store_v_sh(g, 13u, basis[13] * v_colour);
+                store_v_sh(g, 14u, basis[14] * v_colour);
+                store_v_sh(g, 15u, basis[15] * v_colour);
             }
             let v_dir_raw = (v_dir - dir * dot(dir, v_dir)) / dir_len;
             var v_mean = v_dir_raw;

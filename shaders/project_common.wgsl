@@ -197,56 +197,61 @@ const SH_C3_4: f32 = -0.4570457994644658;
 const SH_C3_5: f32 = 1.445305721320277;
 const SH_C3_6: f32 = -0.5900435899266435;
 
-// Real SH basis value k (graphdeco's order) at unit direction d.
-fn sh_basis(k: u32, d: vec3<f32>) -> f32 {
+// The 16 real SH basis values (graphdeco's order) at unit direction d, straight-line: CPU adapters run
+// every case of a `switch` under masks, so a per-coefficient switch would cost 16×.
+fn sh_basis16(d: vec3<f32>) -> array<f32, 16> {
     let x = d.x;
     let y = d.y;
     let z = d.z;
-    switch k {
-        case 0u: { return SH_C0; }
-        case 1u: { return -SH_C1 * y; }
-        case 2u: { return SH_C1 * z; }
-        case 3u: { return -SH_C1 * x; }
-        case 4u: { return SH_C2_0 * x * y; }
-        case 5u: { return SH_C2_1 * y * z; }
-        case 6u: { return SH_C2_2 * (2.0 * z * z - x * x - y * y); }
-        case 7u: { return SH_C2_3 * x * z; }
-        case 8u: { return SH_C2_4 * (x * x - y * y); }
-        case 9u: { return SH_C3_0 * y * (3.0 * x * x - y * y); }
-        case 10u: { return SH_C3_1 * x * y * z; }
-        case 11u: { return SH_C3_2 * y * (4.0 * z * z - x * x - y * y); }
-        case 12u: { return SH_C3_3 * z * (2.0 * z * z - 3.0 * x * x - 3.0 * y * y); }
-        case 13u: { return SH_C3_4 * x * (4.0 * z * z - x * x - y * y); }
-        case 14u: { return SH_C3_5 * z * (x * x - y * y); }
-        default: { return SH_C3_6 * x * (x * x - 3.0 * y * y); }
-    }
+    let xx = x * x;
+    let yy = y * y;
+    let zz = z * z;
+    return array<f32, 16>(
+        SH_C0,
+        -SH_C1 * y,
+        SH_C1 * z,
+        -SH_C1 * x,
+        SH_C2_0 * x * y,
+        SH_C2_1 * y * z,
+        SH_C2_2 * (2.0 * zz - xx - yy),
+        SH_C2_3 * x * z,
+        SH_C2_4 * (xx - yy),
+        SH_C3_0 * y * (3.0 * xx - yy),
+        SH_C3_1 * x * y * z,
+        SH_C3_2 * y * (4.0 * zz - xx - yy),
+        SH_C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy),
+        SH_C3_4 * x * (4.0 * zz - xx - yy),
+        SH_C3_5 * z * (xx - yy),
+        SH_C3_6 * x * (xx - 3.0 * yy),
+    );
 }
 
-// Gradient of basis value k with respect to the (unnormalised-in-use) direction components.
-fn sh_basis_grad(k: u32, d: vec3<f32>) -> vec3<f32> {
+// Gradients of the 16 basis values with respect to the direction's components.
+fn sh_basis_grad16(d: vec3<f32>) -> array<vec3<f32>, 16> {
     let x = d.x;
     let y = d.y;
     let z = d.z;
-    switch k {
-        case 0u: { return vec3<f32>(0.0); }
-        case 1u: { return vec3<f32>(0.0, -SH_C1, 0.0); }
-        case 2u: { return vec3<f32>(0.0, 0.0, SH_C1); }
-        case 3u: { return vec3<f32>(-SH_C1, 0.0, 0.0); }
-        case 4u: { return SH_C2_0 * vec3<f32>(y, x, 0.0); }
-        case 5u: { return SH_C2_1 * vec3<f32>(0.0, z, y); }
-        case 6u: { return SH_C2_2 * vec3<f32>(-2.0 * x, -2.0 * y, 4.0 * z); }
-        case 7u: { return SH_C2_3 * vec3<f32>(z, 0.0, x); }
-        case 8u: { return SH_C2_4 * vec3<f32>(2.0 * x, -2.0 * y, 0.0); }
-        case 9u: { return SH_C3_0 * vec3<f32>(6.0 * x * y, 3.0 * x * x - 3.0 * y * y, 0.0); }
-        case 10u: { return SH_C3_1 * vec3<f32>(y * z, x * z, x * y); }
-        case 11u: { return SH_C3_2 * vec3<f32>(-2.0 * x * y, 4.0 * z * z - x * x - 3.0 * y * y, 8.0 * y * z); }
-        case 12u: {
-            return SH_C3_3 * vec3<f32>(-6.0 * x * z, -6.0 * y * z, 6.0 * z * z - 3.0 * x * x - 3.0 * y * y);
-        }
-        case 13u: { return SH_C3_4 * vec3<f32>(4.0 * z * z - 3.0 * x * x - y * y, -2.0 * x * y, 8.0 * x * z); }
-        case 14u: { return SH_C3_5 * vec3<f32>(2.0 * x * z, -2.0 * y * z, x * x - y * y); }
-        default: { return SH_C3_6 * vec3<f32>(3.0 * x * x - 3.0 * y * y, -6.0 * x * y, 0.0); }
-    }
+    let xx = x * x;
+    let yy = y * y;
+    let zz = z * z;
+    return array<vec3<f32>, 16>(
+        vec3<f32>(0.0),
+        vec3<f32>(0.0, -SH_C1, 0.0),
+        vec3<f32>(0.0, 0.0, SH_C1),
+        vec3<f32>(-SH_C1, 0.0, 0.0),
+        SH_C2_0 * vec3<f32>(y, x, 0.0),
+        SH_C2_1 * vec3<f32>(0.0, z, y),
+        SH_C2_2 * vec3<f32>(-2.0 * x, -2.0 * y, 4.0 * z),
+        SH_C2_3 * vec3<f32>(z, 0.0, x),
+        SH_C2_4 * vec3<f32>(2.0 * x, -2.0 * y, 0.0),
+        SH_C3_0 * vec3<f32>(6.0 * x * y, 3.0 * xx - 3.0 * yy, 0.0),
+        SH_C3_1 * vec3<f32>(y * z, x * z, x * y),
+        SH_C3_2 * vec3<f32>(-2.0 * x * y, 4.0 * zz - xx - 3.0 * yy, 8.0 * y * z),
+        SH_C3_3 * vec3<f32>(-6.0 * x * z, -6.0 * y * z, 6.0 * zz - 3.0 * xx - 3.0 * yy),
+        SH_C3_4 * vec3<f32>(4.0 * zz - 3.0 * xx - yy, -2.0 * x * y, 8.0 * x * z),
+        SH_C3_5 * vec3<f32>(2.0 * x * z, -2.0 * y * z, xx - yy),
+        SH_C3_6 * vec3<f32>(3.0 * xx - 3.0 * yy, -6.0 * x * y, 0.0),
+    );
 }
 
 // Camera centre C = −Rᵀ·t.

@@ -50,12 +50,7 @@ fn project_forward(
         if visible {
             // Colour from SH at the view direction, plus 0.5; non-finite active coefficients or colour cull.
             let dir = normalize(mean - camera_centre(u));
-            let k_stored = u.counts.y;
-            let k_active = u.counts.z;
-            for (var c = 0u; c < k_active; c++) {
-                let base = 3u * (k_stored * g + c);
-                colour += sh_basis(c, dir) * vec3<f32>(sh[base], sh[base + 1u], sh[base + 2u]);
-            }
+            colour = sh_colour(sh_basis16(dir), load_sh(g));
             visible = is_finite3(colour);
             count = (proj.rect.y - proj.rect.x) * (proj.rect.w - proj.rect.z);
         }

@@ -155,7 +155,7 @@ fn check_group(name: &str, gpu: &[f32], cpu: &[f64], abs: f64, rel: f64) -> Wors
 }
 
 /// How the kernels are built: float atomics native or CAS, subgroup sums or none, pixel quads per
-/// invocation (lavapipe's defaults are native, subgroups, 4).
+/// invocation (lavapipe's defaults are native, subgroups, 8).
 #[derive(Clone, Copy, Debug)]
 struct Variant {
     float_atomics: bool,
@@ -163,7 +163,7 @@ struct Variant {
     quads: u32,
 }
 
-const DEFAULT: Variant = Variant { float_atomics: true, subgroups: true, quads: 4 };
+const DEFAULT: Variant = Variant { float_atomics: true, subgroups: true, quads: 8 };
 
 fn variant_context(variant: Variant) -> (GpuContext, Rasterizer) {
     let mut ctx = context(variant.float_atomics);

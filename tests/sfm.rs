@@ -7,7 +7,9 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use nvs::geometry::ransac::RansacParams;
 use nvs::geometry::two_view::estimate_two_view;
 use nvs::metrics::poses::{PoseSample, evaluate_poses};
-use nvs::sfm::{ImageObservations, IncrementalOptions, Pose, SfmOptions, VerifiedPair, estimate_cameras, reconstruct};
+use nvs::sfm::{
+    ImageObservations, IncrementalOptions, Pose, SfmOptions, VerifiedPair, estimate_cameras, reconstruct,
+};
 use rand::{RngExt, SeedableRng};
 
 const WIDTH: u32 = 640;
@@ -32,11 +34,20 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
             let x = Vector3::y().cross(&z).normalize();
             let y = z.cross(&x);
             let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-            Pose { rotation, translation: -(rotation * centre) }
+            Pose {
+                rotation,
+                translation: -(rotation * centre),
+            }
         })
         .collect();
     let points: Vec<Vector3<f64>> = (0..800)
-        .map(|_| Vector3::new(rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)))
+        .map(|_| {
+            Vector3::new(
+                rng.random_range(-1.5..1.5),
+                rng.random_range(-1.5..1.5),
+                rng.random_range(-1.5..1.5),
+            )
+        })
         .collect();
     let mut images = Vec::new();
     // keypoint_of[image][point] = index of the point's keypoint in that image.
@@ -64,7 +75,10 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
             width: WIDTH,
             height: HEIGHT,
             keypoints: visible.iter().map(|v| v.1).collect(),
-            colors: visible.iter().map(|&(p, _)| [(p % 256) as u8, 100, 200]).collect(),
+            colors: visible
+                .iter()
+                .map(|&(p, _)| [(p % 256) as u8, 100, 200])
+                .collect(),
         });
     }
     let intrinsics = [focal_prior, focal_prior, WIDTH as f64 / 2.0, HEIGHT as f64 / 2.0];
@@ -80,12 +94,17 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
                 let b = rng.random_range(0..images[j].keypoints.len()) as u32;
                 matches.push((a, b));
             }
-            let to_points = |im: &ImageObservations, side: &dyn Fn(&(u32, u32)) -> u32| -> Vec<Vector2<f64>> {
-                matches.iter().map(|m| Vector2::from(im.keypoints[side(m) as usize])).collect()
-            };
+            let to_points =
+                |im: &ImageObservations, side: &dyn Fn(&(u32, u32)) -> u32| -> Vec<Vector2<f64>> {
+                    matches
+                        .iter()
+                        .map(|m| Vector2::from(im.keypoints[side(m) as usize]))
+                        .collect()
+                };
             let pa = to_points(&images[i], &|m| m.0);
             let pb = to_points(&images[j], &|m| m.1);
-            let Some(g) = estimate_two_view(&pa, &pb, intrinsics, intrinsics, &RansacParams::default()) else {
+            let Some(g) = estimate_two_view(&pa, &pb, intrinsics, intrinsics, &RansacParams::default())
+            else {
                 continue;
             };
             pairs.push(VerifiedPair {
@@ -102,23 +121,51 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
 }
 
 fn sample(pose: &Pose, focal: f64) -> PoseSample {
-    PoseSample { rotation: pose.rotation, translation: pose.translation, focal, width: WIDTH as f64 }
+    PoseSample {
+        rotation: pose.rotation,
+        translation: pose.translation,
+        focal,
+        width: WIDTH as f64,
+    }
 }
 
 #[test]
 fn recovers_synthetic_cameras_points_and_focal() {
     let scene = synthetic(10, 1, 450.0);
-    let rec = reconstruct(&scene.images, &scene.pairs, 450.0, &IncrementalOptions::default(), &ProgressBar::hidden())
-        .unwrap();
-    assert_eq!(rec.registered(), 10, "unregistered: {:?}", rec.unregistered_names());
-    let estimated: Vec<Option<PoseSample>> = rec.poses.iter().map(|p| p.map(|p| sample(&p, rec.intrinsics[0]))).collect();
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        450.0,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(
+        rec.registered(),
+        10,
+        "unregistered: {:?}",
+        rec.unregistered_names()
+    );
+    let estimated: Vec<Option<PoseSample>> = rec
+        .poses
+        .iter()
+        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
+        .collect();
     let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
     let m = evaluate_poses(&estimated, &reference);
     assert!(m.auc_30 > 0.97, "{m:?}");
     assert!(m.rra_5 == 1.0 && m.rta_5 == 1.0, "{m:?}");
     assert!(m.centre_error_relative.unwrap() < 0.01, "{m:?}");
-    assert!((rec.intrinsics[0] / FOCAL - 1.0).abs() < 0.01, "focal {}", rec.intrinsics[0]);
-    assert!(rec.mean_reprojection_error < 0.5, "{}", rec.mean_reprojection_error);
+    assert!(
+        (rec.intrinsics[0] / FOCAL - 1.0).abs() < 0.01,
+        "focal {}",
+        rec.intrinsics[0]
+    );
+    assert!(
+        rec.mean_reprojection_error < 0.5,
+        "{}",
+        rec.mean_reprojection_error
+    );
     assert!(rec.points.len() > 500);
     // Points are where they should be, up to the similarity between the frames: their reprojections
     // into the estimated cameras match the keypoints (checked by the error above) and every point is in
@@ -136,8 +183,14 @@ fn disconnected_images_are_reported_by_name() {
     let mut scene = synthetic(8, 2, FOCAL);
     // Cut image 7 off: drop every pair that involves it.
     scene.pairs.retain(|p| p.i != 7 && p.j != 7);
-    let rec = reconstruct(&scene.images, &scene.pairs, FOCAL, &IncrementalOptions::default(), &ProgressBar::hidden())
-        .unwrap();
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        FOCAL,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
     assert_eq!(rec.registered(), 7);
     assert_eq!(rec.unregistered_names(), vec!["view07.png"]);
     assert!(rec.unregistered_with_reasons()[0].contains("no verified overlap"));
@@ -156,11 +209,17 @@ fn bad_input_gives_clear_errors() {
     let mut resized = scene.images.clone();
     resized[2].width = 320;
     let err = reconstruct(&resized, &scene.pairs, FOCAL, &options, &hidden).unwrap_err();
-    assert!(err.to_string().contains("same size") && err.to_string().contains("view02.png"), "{err}");
+    assert!(
+        err.to_string().contains("same size") && err.to_string().contains("view02.png"),
+        "{err}"
+    );
 
     let dir = std::env::temp_dir().join(format!("nvs-sfm-bad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let quiet = SfmOptions { progress: false, ..SfmOptions::default() };
+    let quiet = SfmOptions {
+        progress: false,
+        ..SfmOptions::default()
+    };
     let one = vec![dir.join("a.png")];
     let err = estimate_cameras(&one, &quiet).unwrap_err();
     assert!(err.to_string().contains("at least two images"), "{err}");
@@ -169,13 +228,17 @@ fn bad_input_gives_clear_errors() {
     std::fs::write(&corrupt, b"not a png at all").unwrap();
     let good = dir.join("noise.png");
     let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-    let noise = image::RgbImage::from_fn(96, 64, |_, _| image::Rgb([rng.random(), rng.random(), rng.random()]));
+    let noise = image::RgbImage::from_fn(96, 64, |_, _| {
+        image::Rgb([rng.random(), rng.random(), rng.random()])
+    });
     noise.save(&good).unwrap();
     let err = estimate_cameras(&[good.clone(), corrupt.clone()], &quiet).unwrap_err();
     assert!(format!("{err:#}").contains("corrupt.png"), "{err:#}");
     // Two unrelated noise images do not overlap.
     let other = dir.join("noise2.png");
-    let noise2 = image::RgbImage::from_fn(96, 64, |_, _| image::Rgb([rng.random(), rng.random(), rng.random()]));
+    let noise2 = image::RgbImage::from_fn(96, 64, |_, _| {
+        image::Rgb([rng.random(), rng.random(), rng.random()])
+    });
     noise2.save(&other).unwrap();
     let err = estimate_cameras(&[good, other], &quiet).unwrap_err();
     assert!(format!("{err:#}").contains("no two images overlap"), "{err:#}");
@@ -185,8 +248,14 @@ fn bad_input_gives_clear_errors() {
 #[test]
 fn writes_poses_json_ply_and_colmap_model() {
     let scene = synthetic(6, 5, FOCAL);
-    let rec = reconstruct(&scene.images, &scene.pairs, FOCAL, &IncrementalOptions::default(), &ProgressBar::hidden())
-        .unwrap();
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        FOCAL,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
     let dir: PathBuf = std::env::temp_dir().join(format!("nvs-sfm-out-{}", std::process::id()));
     let files: Vec<String> = rec.names.clone();
     nvs::sfm::export::write_reconstruction(&rec, &files, &dir).unwrap();
@@ -194,7 +263,10 @@ fn writes_poses_json_ply_and_colmap_model() {
     assert_eq!(entries.len(), rec.registered());
     for (entry, pose) in entries.iter().zip(rec.poses.iter().flatten()) {
         let c = pose.centre();
-        assert!((entry.camera_to_world[0][3] - c.x).abs() < 1e-9 && (entry.camera_to_world[2][3] - c.z).abs() < 1e-9);
+        assert!(
+            (entry.camera_to_world[0][3] - c.x).abs() < 1e-9
+                && (entry.camera_to_world[2][3] - c.z).abs() < 1e-9
+        );
         assert_eq!(entry.fx, rec.intrinsics[0]);
     }
     let cloud = nvs::io::ply::read_point_cloud(&dir.join("points.ply")).unwrap();

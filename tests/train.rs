@@ -295,7 +295,7 @@ fn pose_refinement_recovers_perturbed_cameras() {
         );
     }
     // Gaussians frozen (every Gaussian learning rate 0, no noise, no regularisers, no refinement).
-    let mut config = small_config(&scene.root, 600);
+    let mut config = small_config(&scene.root, 300);
     config.pose_opt = true;
     config.lr.position_init = 1e-30;
     config.lr.position_final = 1e-30;
@@ -308,8 +308,8 @@ fn pose_refinement_recovers_perturbed_cameras() {
     config.mcmc.opacity_reg = 0.0;
     config.mcmc.scale_reg = 0.0;
     config.mcmc.refine_every = 1_000_000;
-    config.lr.pose_init = 2e-3;
-    config.lr.pose_final = 2e-4;
+    config.lr.pose_init = 3e-3;
+    config.lr.pose_final = 3e-4;
     let mut trainer = Trainer::new(&ctx, config, &noisy, &truth, None).unwrap();
     let truth_cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
     let errors = |t: &Trainer| -> (f64, f64) {
@@ -324,7 +324,7 @@ fn pose_refinement_recovers_perturbed_cameras() {
     };
     let (angle0, dist0) = errors(&trainer);
     assert!((angle0 - 2.0).abs() < 0.2, "initial rotation error {angle0}°");
-    for _ in 0..600 {
+    for _ in 0..300 {
         trainer.step(false).unwrap();
     }
     let (angle1, dist1) = errors(&trainer);

@@ -54,7 +54,12 @@ pub struct AlignOptions {
 
 impl Default for AlignOptions {
     fn default() -> Self {
-        AlignOptions { iterations: 300, max_pair_rotation_deg: 30.0, betas: (0.9, 0.9), scene_scale: 1.0 }
+        AlignOptions {
+            iterations: 300,
+            max_pair_rotation_deg: 30.0,
+            betas: (0.9, 0.9),
+            scene_scale: 1.0,
+        }
     }
 }
 
@@ -148,7 +153,10 @@ pub fn histogram_weights(errors: &[f64], scale: f64) -> Vec<f64> {
         }
     }
     let n = errors.len().max(1) as f64;
-    let raw: Vec<f64> = errors.iter().map(|&e| bin_of(e).map_or(0.0, |b| counts[b] as f64 / n)).collect();
+    let raw: Vec<f64> = errors
+        .iter()
+        .map(|&e| bin_of(e).map_or(0.0, |b| counts[b] as f64 / n))
+        .collect();
     let mean = raw.iter().sum::<f64>() / n;
     if mean <= 0.0 {
         return vec![0.0; errors.len()];
@@ -206,10 +214,50 @@ fn rotation_and_derivatives(q: &Vector4<f64>) -> (Matrix3<f64>, [Matrix3<f64>; 4
         2.0 * (y * z + x * w),
         1.0 - 2.0 * (x * x + y * y),
     );
-    let dx = Matrix3::new(0.0, 2.0 * y, 2.0 * z, 2.0 * y, -4.0 * x, -2.0 * w, 2.0 * z, 2.0 * w, -4.0 * x);
-    let dy = Matrix3::new(-4.0 * y, 2.0 * x, 2.0 * w, 2.0 * x, 0.0, 2.0 * z, -2.0 * w, 2.0 * z, -4.0 * y);
-    let dz = Matrix3::new(-4.0 * z, -2.0 * w, 2.0 * x, 2.0 * w, -4.0 * z, 2.0 * y, 2.0 * x, 2.0 * y, 0.0);
-    let dw = Matrix3::new(0.0, -2.0 * z, 2.0 * y, 2.0 * z, 0.0, -2.0 * x, -2.0 * y, 2.0 * x, 0.0);
+    let dx = Matrix3::new(
+        0.0,
+        2.0 * y,
+        2.0 * z,
+        2.0 * y,
+        -4.0 * x,
+        -2.0 * w,
+        2.0 * z,
+        2.0 * w,
+        -4.0 * x,
+    );
+    let dy = Matrix3::new(
+        -4.0 * y,
+        2.0 * x,
+        2.0 * w,
+        2.0 * x,
+        0.0,
+        2.0 * z,
+        -2.0 * w,
+        2.0 * z,
+        -4.0 * y,
+    );
+    let dz = Matrix3::new(
+        -4.0 * z,
+        -2.0 * w,
+        2.0 * x,
+        2.0 * w,
+        -4.0 * z,
+        2.0 * y,
+        2.0 * x,
+        2.0 * y,
+        0.0,
+    );
+    let dw = Matrix3::new(
+        0.0,
+        -2.0 * z,
+        2.0 * y,
+        2.0 * z,
+        0.0,
+        -2.0 * x,
+        -2.0 * y,
+        2.0 * x,
+        0.0,
+    );
     (r, [dx, dy, dz, dw])
 }
 
@@ -256,7 +304,14 @@ impl Problem<'_> {
         let rotations: Vec<(Matrix3<f64>, [Matrix3<f64>; 4])> =
             params.quaternions.iter().map(rotation_and_derivatives).collect();
         // Per pair: loss contribution, dL/dR_i, dL/dR_j, dL/dt_i, dL/dt_j, dL/dB.
-        type PairGrad = (f64, Matrix3<f64>, Matrix3<f64>, Vector3<f64>, Vector3<f64>, Matrix3<f64>);
+        type PairGrad = (
+            f64,
+            Matrix3<f64>,
+            Matrix3<f64>,
+            Vector3<f64>,
+            Vector3<f64>,
+            Matrix3<f64>,
+        );
         let per_pair: Vec<PairGrad> = self
             .pairs
             .par_iter()
@@ -286,7 +341,11 @@ impl Problem<'_> {
                 let g_b = e.transpose() * b * g_f + e * b * g_f.transpose();
                 // E = [t]× R.
                 let s = g_e * r.transpose();
-                let g_t = Vector3::new(s[(2, 1)] - s[(1, 2)], s[(0, 2)] - s[(2, 0)], s[(1, 0)] - s[(0, 1)]);
+                let g_t = Vector3::new(
+                    s[(2, 1)] - s[(1, 2)],
+                    s[(0, 2)] - s[(2, 0)],
+                    s[(1, 0)] - s[(0, 1)],
+                );
                 let mut g_r = skew(&t).transpose() * g_e;
                 // t = t_j − R t_i.
                 g_r -= g_t * ti.transpose();
@@ -324,7 +383,9 @@ impl Problem<'_> {
             grad.quaternions[k] = (g_unit - u * u.dot(&g_unit)) / norm;
         }
         // B = K⁻¹(f, cx, cy).
-        let df = -g_b[(0, 0)] / (f * f) - g_b[(1, 1)] / (f * f) + g_b[(0, 2)] * cx / (f * f) + g_b[(1, 2)] * cy / (f * f);
+        let df = -g_b[(0, 0)] / (f * f) - g_b[(1, 1)] / (f * f)
+            + g_b[(0, 2)] * cx / (f * f)
+            + g_b[(1, 2)] * cy / (f * f);
         grad.log_focal = if focal_free { df * f } else { 0.0 };
         grad.principal = [-g_b[(0, 2)] / f * self.width, -g_b[(1, 2)] / f * self.height];
         (loss, grad)
@@ -337,7 +398,11 @@ fn all_errors(pairs: &[&PairMatches], poses: &[Pose], f: f64, cx: f64, cy: f64) 
         .par_iter()
         .map(|p| {
             let fm = fundamental(&poses[p.i], &poses[p.j], f, cx, cy);
-            p.points_i.iter().zip(&p.points_j).map(|(a, b)| symmetric_epipolar_distance(&fm, a, b).0).collect()
+            p.points_i
+                .iter()
+                .zip(&p.points_j)
+                .map(|(a, b)| symmetric_epipolar_distance(&fm, a, b).0)
+                .collect()
         })
         .collect()
 }
@@ -387,8 +452,12 @@ fn flatten(p: &Params) -> Vec<f64> {
 
 fn unflatten(v: &[f64], n: usize) -> Params {
     Params {
-        quaternions: (0..n).map(|k| Vector4::from_column_slice(&v[4 * k..4 * k + 4])).collect(),
-        translations: (0..n).map(|k| Vector3::from_column_slice(&v[4 * n + 3 * k..4 * n + 3 * k + 3])).collect(),
+        quaternions: (0..n)
+            .map(|k| Vector4::from_column_slice(&v[4 * k..4 * k + 4]))
+            .collect(),
+        translations: (0..n)
+            .map(|k| Vector3::from_column_slice(&v[4 * n + 3 * k..4 * n + 3 * k + 3]))
+            .collect(),
         log_focal: v[7 * n],
         principal: [v[7 * n + 1], v[7 * n + 2]],
     }
@@ -413,7 +482,9 @@ pub fn global_alignment(
 ) -> Option<AlignResult> {
     let n = poses.len();
     let allowed: std::collections::HashSet<(usize, usize)> =
-        pairs_under_rotation(poses, options.max_pair_rotation_deg).into_iter().collect();
+        pairs_under_rotation(poses, options.max_pair_rotation_deg)
+            .into_iter()
+            .collect();
     let pairs: Vec<&PairMatches> = matches
         .iter()
         .filter(|p| {
@@ -426,9 +497,18 @@ pub fn global_alignment(
     }
     let (w, h) = (intrinsics.width as f64, intrinsics.height as f64);
     let scale = w.max(h) / REFERENCE_LONG_SIDE;
-    let scene_scale = if options.scene_scale > 0.0 { options.scene_scale } else { 1.0 };
-    let scaled: Vec<Pose> =
-        poses.iter().map(|p| Pose { rotation: p.rotation, translation: p.translation / scene_scale }).collect();
+    let scene_scale = if options.scene_scale > 0.0 {
+        options.scene_scale
+    } else {
+        1.0
+    };
+    let scaled: Vec<Pose> = poses
+        .iter()
+        .map(|p| Pose {
+            rotation: p.rotation,
+            translation: p.translation / scene_scale,
+        })
+        .collect();
     let errors = all_errors(&pairs, &scaled, intrinsics.focal, intrinsics.cx, intrinsics.cy);
     let flat_errors: Vec<f64> = errors.iter().flatten().copied().collect();
     let flat_weights = histogram_weights(&flat_errors, scale);
@@ -444,7 +524,14 @@ pub fn global_alignment(
     }
     let initial_median_error = median(flat_errors.clone());
     let base = base_learning_rate(initial_median_error, scale);
-    let problem = Problem { pairs: pairs.clone(), weights, weight_sum, width: w, height: h, diagonal: w.hypot(h) };
+    let problem = Problem {
+        pairs: pairs.clone(),
+        weights,
+        weight_sum,
+        width: w,
+        height: h,
+        diagonal: w.hypot(h),
+    };
     let params = Params {
         quaternions: scaled.iter().map(|p| quaternion_of(&p.rotation)).collect(),
         translations: scaled.iter().map(|p| p.translation).collect(),
@@ -452,12 +539,21 @@ pub fn global_alignment(
         principal: [intrinsics.cx / w, intrinsics.cy / h],
     };
     let mut flat = flatten(&params);
-    let mut adam = Adam { m: vec![0.0; flat.len()], v: vec![0.0; flat.len()], betas: options.betas, step: 0 };
+    let mut adam = Adam {
+        m: vec![0.0; flat.len()],
+        v: vec![0.0; flat.len()],
+        betas: options.betas,
+        step: 0,
+    };
     let mut losses = Vec::with_capacity(options.iterations);
     for it in 0..options.iterations {
         let (loss, grad) = problem.loss_and_gradient(&unflatten(&flat, n));
         losses.push(loss);
-        adam.update(&mut flat, &flatten_gradient(&grad), cosine_learning_rate(base, it, options.iterations));
+        adam.update(
+            &mut flat,
+            &flatten_gradient(&grad),
+            cosine_learning_rate(base, it, options.iterations),
+        );
     }
     let result = unflatten(&flat, n);
     let (f, _) = problem.focal(&result);
@@ -467,7 +563,10 @@ pub fn global_alignment(
         .zip(&result.translations)
         .map(|(q, t)| {
             let u = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-            Pose { rotation: *u.to_rotation_matrix().matrix(), translation: t * scene_scale }
+            Pose {
+                rotation: *u.to_rotation_matrix().matrix(),
+                translation: t * scene_scale,
+            }
         })
         .collect();
     let out_intrinsics = SharedIntrinsics {

@@ -4,7 +4,13 @@ use rand::{RngExt, SeedableRng};
 
 /// Cameras on an arc looking at a cloud of points, with exact matches between all pairs.
 fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics, Vec<PairMatches>) {
-    let intrinsics = SharedIntrinsics { focal: 300.0, cx: 160.0, cy: 120.0, width: 320, height: 240 };
+    let intrinsics = SharedIntrinsics {
+        focal: 300.0,
+        cx: 160.0,
+        cy: 120.0,
+        width: 320,
+        height: 240,
+    };
     let poses: Vec<Pose> = (0..cameras)
         .map(|k| {
             let a = 0.15 * k as f64;
@@ -13,15 +19,27 @@ fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics,
             let x = Vector3::y().cross(&z).normalize();
             let y = z.cross(&x);
             let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-            Pose { rotation, translation: -(rotation * centre) }
+            Pose {
+                rotation,
+                translation: -(rotation * centre),
+            }
         })
         .collect();
     let points: Vec<Vector3<f64>> = (0..120)
-        .map(|_| Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+        .map(|_| {
+            Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            )
+        })
         .collect();
     let project = |p: &Pose, x: &Vector3<f64>| {
         let c = p.rotation * x + p.translation;
-        [intrinsics.focal * c.x / c.z + intrinsics.cx, intrinsics.focal * c.y / c.z + intrinsics.cy]
+        [
+            intrinsics.focal * c.x / c.z + intrinsics.cx,
+            intrinsics.focal * c.y / c.z + intrinsics.cy,
+        ]
     };
     let mut matches = Vec::new();
     for i in 0..cameras {
@@ -39,8 +57,14 @@ fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics,
 
 #[test]
 fn epipolar_distance_gradient_matches_finite_differences() {
-    let pi = Pose { rotation: exp_so3(&Vector3::new(0.1, 0.2, -0.1)), translation: Vector3::new(0.3, -0.2, 1.0) };
-    let pj = Pose { rotation: exp_so3(&Vector3::new(-0.2, 0.1, 0.3)), translation: Vector3::new(-0.5, 0.4, 0.8) };
+    let pi = Pose {
+        rotation: exp_so3(&Vector3::new(0.1, 0.2, -0.1)),
+        translation: Vector3::new(0.3, -0.2, 1.0),
+    };
+    let pj = Pose {
+        rotation: exp_so3(&Vector3::new(-0.2, 0.1, 0.3)),
+        translation: Vector3::new(-0.5, 0.4, 0.8),
+    };
     let fm = fundamental(&pi, &pj, 300.0, 160.0, 120.0);
     let (xi, xj) = ([100.0, 80.0], [140.0, 130.0]);
     let (d, g) = symmetric_epipolar_distance(&fm, &xi, &xj);
@@ -52,9 +76,15 @@ fn epipolar_distance_gradient_matches_finite_differences() {
             plus[(r, c)] += h;
             let mut minus = fm;
             minus[(r, c)] -= h;
-            let numeric = (symmetric_epipolar_distance(&plus, &xi, &xj).0 - symmetric_epipolar_distance(&minus, &xi, &xj).0) / (2.0 * h);
+            let numeric = (symmetric_epipolar_distance(&plus, &xi, &xj).0
+                - symmetric_epipolar_distance(&minus, &xi, &xj).0)
+                / (2.0 * h);
             let tol = 1e-5 * numeric.abs().max(g[(r, c)].abs()).max(1.0);
-            assert!((numeric - g[(r, c)]).abs() < tol, "F[{r},{c}]: analytic {} numeric {numeric}", g[(r, c)]);
+            assert!(
+                (numeric - g[(r, c)]).abs() < tol,
+                "F[{r},{c}]: analytic {} numeric {numeric}",
+                g[(r, c)]
+            );
         }
     }
 }
@@ -64,14 +94,32 @@ fn loss_gradient_matches_finite_differences() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let (mut poses, _, matches) = scene(&mut rng, 4);
     for p in poses.iter_mut().skip(1) {
-        let omega = Vector3::new(rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03));
+        let omega = Vector3::new(
+            rng.random_range(-0.03..0.03),
+            rng.random_range(-0.03..0.03),
+            rng.random_range(-0.03..0.03),
+        );
         p.rotation = exp_so3(&omega) * p.rotation;
         p.translation += Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), 0.05);
     }
     let refs: Vec<&PairMatches> = matches.iter().collect();
-    let weights: Vec<Vec<f64>> = matches.iter().map(|m| (0..m.points_i.len()).map(|k| 0.5 + (k % 3) as f64 * 0.25).collect()).collect();
+    let weights: Vec<Vec<f64>> = matches
+        .iter()
+        .map(|m| {
+            (0..m.points_i.len())
+                .map(|k| 0.5 + (k % 3) as f64 * 0.25)
+                .collect()
+        })
+        .collect();
     let weight_sum = weights.iter().flatten().sum();
-    let problem = Problem { pairs: refs, weights, weight_sum, width: 320.0, height: 240.0, diagonal: 400.0 };
+    let problem = Problem {
+        pairs: refs,
+        weights,
+        weight_sum,
+        width: 320.0,
+        height: 240.0,
+        diagonal: 400.0,
+    };
     let params = Params {
         quaternions: poses.iter().map(|p| quaternion_of(&p.rotation) * 1.3).collect(),
         translations: poses.iter().map(|p| p.translation).collect(),
@@ -89,9 +137,15 @@ fn loss_gradient_matches_finite_differences() {
         plus[k] += h;
         let mut minus = base.clone();
         minus[k] -= h;
-        let numeric = (problem.loss_and_gradient(&unflatten(&plus, n)).0 - problem.loss_and_gradient(&unflatten(&minus, n)).0) / (2.0 * h);
+        let numeric = (problem.loss_and_gradient(&unflatten(&plus, n)).0
+            - problem.loss_and_gradient(&unflatten(&minus, n)).0)
+            / (2.0 * h);
         let tol = 1e-4 * numeric.abs().max(analytic[k].abs()).max(1e-3);
-        assert!((numeric - analytic[k]).abs() < tol, "parameter {k}: analytic {} numeric {numeric}", analytic[k]);
+        assert!(
+            (numeric - analytic[k]).abs() < tol,
+            "parameter {k}: analytic {} numeric {numeric}",
+            analytic[k]
+        );
         checked += 1;
     }
     assert_eq!(checked, 7 * n + 3);
@@ -134,22 +188,59 @@ fn alignment_reduces_epipolar_error_of_perturbed_cameras() {
     let (truth, intrinsics, matches) = scene(&mut rng, 6);
     let mut poses = truth.clone();
     for p in poses.iter_mut().skip(1) {
-        let omega = Vector3::new(rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01), rng.random_range(-0.01..0.01));
+        let omega = Vector3::new(
+            rng.random_range(-0.01..0.01),
+            rng.random_range(-0.01..0.01),
+            rng.random_range(-0.01..0.01),
+        );
         p.rotation = exp_so3(&omega) * p.rotation;
         p.translation += Vector3::new(rng.random_range(-0.05..0.05), rng.random_range(-0.05..0.05), 0.0);
     }
-    let start = SharedIntrinsics { focal: 290.0, ..intrinsics };
-    let result = global_alignment(&poses, start, &matches, &AlignOptions { scene_scale: 4.0, ..Default::default() }).unwrap();
+    let start = SharedIntrinsics {
+        focal: 290.0,
+        ..intrinsics
+    };
+    let result = global_alignment(
+        &poses,
+        start,
+        &matches,
+        &AlignOptions {
+            scene_scale: 4.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     assert_eq!(result.pairs_used, 12);
-    assert!(result.final_median_error < 0.5 * result.initial_median_error, "{} → {}", result.initial_median_error, result.final_median_error);
+    assert!(
+        result.final_median_error < 0.5 * result.initial_median_error,
+        "{} → {}",
+        result.initial_median_error,
+        result.final_median_error
+    );
     assert!(result.losses.last().unwrap() < &(0.5 * result.losses[0]));
     // Relative rotations get closer to the truth.
     let rel_error = |p: &[Pose]| -> f64 {
         (1..p.len())
-            .map(|k| rotation_angle(&(p[k].rotation * p[0].rotation.transpose()), &(truth[k].rotation * truth[0].rotation.transpose())))
+            .map(|k| {
+                rotation_angle(
+                    &(p[k].rotation * p[0].rotation.transpose()),
+                    &(truth[k].rotation * truth[0].rotation.transpose()),
+                )
+            })
             .sum::<f64>()
     };
     assert!(rel_error(&result.poses) < rel_error(&poses));
     // No pair under the rotation limit: nothing to do.
-    assert!(global_alignment(&poses, start, &matches, &AlignOptions { max_pair_rotation_deg: 0.0, ..Default::default() }).is_none());
+    assert!(
+        global_alignment(
+            &poses,
+            start,
+            &matches,
+            &AlignOptions {
+                max_pair_rotation_deg: 0.0,
+                ..Default::default()
+            }
+        )
+        .is_none()
+    );
 }

@@ -26,6 +26,8 @@ pub struct BenchArgs {
 pub enum BenchCommand {
     /// Forward and forward+backward time of the wgpu rasterizer on random scenes.
     Render(RenderBenchArgs),
+    /// Training steps per second and peak memory (3DGS-MCMC on a scene, from random Gaussians).
+    Train(crate::train::bench::TrainBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -50,6 +52,7 @@ pub struct RenderBenchArgs {
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.command {
         BenchCommand::Render(args) => bench_render(args),
+        BenchCommand::Train(args) => crate::train::bench::run(args),
     }
 }
 

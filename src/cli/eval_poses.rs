@@ -21,14 +21,24 @@ pub struct EvalPosesArgs {
 
 fn sample(entry: &PoseEntry) -> PoseSample {
     let m = entry.camera_to_world;
-    let r_c2w = Matrix3::new(m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]);
+    let r_c2w = Matrix3::new(
+        m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+    );
     let centre = Vector3::new(m[0][3], m[1][3], m[2][3]);
     let rotation = r_c2w.transpose();
-    PoseSample { rotation, translation: -(rotation * centre), focal: (entry.fx + entry.fy) / 2.0, width: entry.width as f64 }
+    PoseSample {
+        rotation,
+        translation: -(rotation * centre),
+        focal: (entry.fx + entry.fy) / 2.0,
+        width: entry.width as f64,
+    }
 }
 
 fn file_name(file: &str) -> &str {
-    Path::new(file).file_name().and_then(|n| n.to_str()).unwrap_or(file)
+    Path::new(file)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or(file)
 }
 
 /// For each reference entry, the estimated entry of the same image: same `file`, else the same file name
@@ -53,7 +63,11 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
     let estimated = read_poses_json(&args.estimated)?;
     let reference = read_poses_json(&args.reference)?;
     if reference.len() < 2 {
-        bail!("{} holds {} pose(s); at least two are needed to score pairs", args.reference.display(), reference.len());
+        bail!(
+            "{} holds {} pose(s); at least two are needed to score pairs",
+            args.reference.display(),
+            reference.len()
+        );
     }
     let matched = pair_entries(&estimated, &reference);
     if matched.iter().all(|m| m.is_none()) {
@@ -67,8 +81,12 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
     let refs: Vec<PoseSample> = reference.iter().map(sample).collect();
     let metrics = evaluate_poses(&est, &refs);
     println!("{}", format_table(&metrics));
-    let missing: Vec<&str> =
-        reference.iter().zip(&matched).filter(|(_, m)| m.is_none()).map(|(r, _)| r.file.as_str()).collect();
+    let missing: Vec<&str> = reference
+        .iter()
+        .zip(&matched)
+        .filter(|(_, m)| m.is_none())
+        .map(|(r, _)| r.file.as_str())
+        .collect();
     if !missing.is_empty() {
         println!("not registered: {}", missing.join(", "));
     }

@@ -8,7 +8,6 @@ use anyhow::{Context, Result, bail};
 use crate::sfm::export::write_reconstruction;
 use crate::sfm::{SfmOptions, estimate_cameras};
 
-
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PoseInit {
     /// ORB features and global SfM (no model weights).
@@ -39,21 +38,37 @@ pub fn run(args: PosesArgs) -> Result<()> {
     let start = Instant::now();
     let images = crate::scene::list_images(&args.folder)?;
     if images.len() < 2 {
-        bail!("{} holds {} image(s); at least two are needed", args.folder.display(), images.len());
+        bail!(
+            "{} holds {} image(s); at least two are needed",
+            args.folder.display(),
+            images.len()
+        );
     }
     let reconstruction = match args.init {
         PoseInit::Features => {
-            let options = SfmOptions { focal: args.focal, ..SfmOptions::default() };
-            estimate_cameras(&images, &options).with_context(|| format!("estimating cameras for {}", args.folder.display()))?
+            let options = SfmOptions {
+                focal: args.focal,
+                ..SfmOptions::default()
+            };
+            estimate_cameras(&images, &options)
+                .with_context(|| format!("estimating cameras for {}", args.folder.display()))?
         }
         PoseInit::Vggt => {
-            let weights = args.weights.as_deref().context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?;
+            let weights = args
+                .weights
+                .as_deref()
+                .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?;
             crate::sfm::estimate_cameras_vggt(&images, weights, true)?
         }
     };
     let files: Vec<String> = images
         .iter()
-        .map(|p| p.strip_prefix(&args.folder).unwrap_or(p).to_string_lossy().into_owned())
+        .map(|p| {
+            p.strip_prefix(&args.folder)
+                .unwrap_or(p)
+                .to_string_lossy()
+                .into_owned()
+        })
         .collect();
     write_reconstruction(&reconstruction, &files, &args.out)?;
     eprintln!(

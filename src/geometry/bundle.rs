@@ -84,7 +84,11 @@ pub fn project(
 }
 
 fn huber(s: f64, delta: f64) -> f64 {
-    if s <= delta { 0.5 * s * s } else { delta * (s - 0.5 * delta) }
+    if s <= delta {
+        0.5 * s * s
+    } else {
+        delta * (s - 0.5 * delta)
+    }
 }
 
 /// Cost of an observation behind its camera: as if it were far off, so steps that push points behind
@@ -97,7 +101,9 @@ impl BundleProblem {
         self.observations
             .par_iter()
             .map(|o| {
-                let s = self.residual(o).map_or(BEHIND_CAMERA_RESIDUAL * delta, |r| r.norm());
+                let s = self
+                    .residual(o)
+                    .map_or(BEHIND_CAMERA_RESIDUAL * delta, |r| r.norm());
                 huber(s, delta)
             })
             .sum()
@@ -105,7 +111,12 @@ impl BundleProblem {
 
     /// Reprojection residual (projected − observed) of one observation.
     pub fn residual(&self, o: &Observation) -> Option<Vector2<f64>> {
-        let [u, v] = project(&self.rotations[o.camera], &self.translations[o.camera], self.intrinsics, &self.points[o.point])?;
+        let [u, v] = project(
+            &self.rotations[o.camera],
+            &self.translations[o.camera],
+            self.intrinsics,
+            &self.points[o.point],
+        )?;
         Some(Vector2::new(u - o.pixel[0], v - o.pixel[1]))
     }
 
@@ -150,7 +161,12 @@ fn linearize(problem: &BundleProblem, o: &Observation, delta: f64) -> Option<Lin
     camera_side[(1, 8)] = 1.0;
     let s = residual.norm();
     let weight = if s <= delta { 1.0 } else { delta / s };
-    Some(Linearized { residual, camera_side, point: d_proj * rotation, weight })
+    Some(Linearized {
+        residual,
+        camera_side,
+        point: d_proj * rotation,
+        weight,
+    })
 }
 
 /// Column layout of the reduced camera system.
@@ -184,9 +200,16 @@ impl Layout {
                 size - 1
             })
         };
-        let intrinsics =
-            [next(options.refine_focal), next(options.refine_principal_point), next(options.refine_principal_point)];
-        Layout { camera, intrinsics, size }
+        let intrinsics = [
+            next(options.refine_focal),
+            next(options.refine_principal_point),
+            next(options.refine_principal_point),
+        ];
+        Layout {
+            camera,
+            intrinsics,
+            size,
+        }
     }
 
     /// The reduced-system index of each of the 9 camera-side Jacobian columns of an observation.
@@ -201,6 +224,9 @@ impl Layout {
         cols
     }
 }
+
+/// A point's index, damped inverse block and right-hand side, for back-substitution.
+type PointSolve = (usize, Matrix3<f64>, Vector3<f64>);
 
 /// The damped reduced system for one LM step, accumulated over a set of points.
 struct Reduced {
@@ -224,11 +250,15 @@ pub fn bundle_adjust(problem: &mut BundleProblem, options: &BundleOptions) -> Bu
     let mut iterations = 0;
     while iterations < options.max_iterations && (layout.size > 0 || options.refine_points) {
         iterations += 1;
-        let lin: Vec<Option<Linearized>> =
-            problem.observations.par_iter().map(|o| linearize(problem, o, delta)).collect();
+        let lin: Vec<Option<Linearized>> = problem
+            .observations
+            .par_iter()
+            .map(|o| linearize(problem, o, delta))
+            .collect();
         let mut accepted = false;
         for _attempt in 0..8 {
-            let Some((step_cameras, step_points)) = solve_step(problem, options, &layout, &lin, &by_point, lambda)
+            let Some((step_cameras, step_points)) =
+                solve_step(problem, options, &layout, &lin, &by_point, lambda)
             else {
                 lambda *= 10.0;
                 continue;
@@ -243,7 +273,12 @@ pub fn bundle_adjust(problem: &mut BundleProblem, options: &BundleOptions) -> Bu
                 lambda = (lambda / 3.0).max(1e-9);
                 accepted = true;
                 if relative < options.function_tolerance {
-                    return BundleReport { initial_cost, final_cost: cost, iterations, rms_error: problem.rms_error() };
+                    return BundleReport {
+                        initial_cost,
+                        final_cost: cost,
+                        iterations,
+                        rms_error: problem.rms_error(),
+                    };
                 }
                 break;
             }
@@ -253,7 +288,12 @@ pub fn bundle_adjust(problem: &mut BundleProblem, options: &BundleOptions) -> Bu
             break;
         }
     }
-    BundleReport { initial_cost, final_cost: cost, iterations, rms_error: problem.rms_error() }
+    BundleReport {
+        initial_cost,
+        final_cost: cost,
+        iterations,
+        rms_error: problem.rms_error(),
+    }
 }
 
 fn solve_step(
@@ -265,11 +305,15 @@ fn solve_step(
     lambda: f64,
 ) -> Option<(DVector<f64>, Vec<Vector3<f64>>)> {
     let size = layout.size;
-    let chunk = by_point.len().div_ceil(rayon::current_num_threads().max(1) * 2).max(1);
+    let chunk = by_point
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1) * 2)
+        .max(1);
     let point_ids: Vec<usize> = (0..by_point.len()).collect();
     // Per point: the damped inverse of its 3×3 block and its right-hand side, for back-substitution.
-    let mut point_solves: Vec<(Matrix3<f64>, Vector3<f64>)> = vec![(Matrix3::zeros(), Vector3::zeros()); by_point.len()];
-    let parts: Vec<(Reduced, Vec<(usize, Matrix3<f64>, Vector3<f64>)>)> = point_ids
+    let mut point_solves: Vec<(Matrix3<f64>, Vector3<f64>)> =
+        vec![(Matrix3::zeros(), Vector3::zeros()); by_point.len()];
+    let parts: Vec<(Reduced, Vec<PointSolve>)> = point_ids
         .par_chunks(chunk)
         .map(|ids| {
             let mut reduced = Reduced {
@@ -279,8 +323,10 @@ fn solve_step(
             };
             let mut solves = Vec::new();
             for &p in ids {
-                let obs: Vec<(usize, &Linearized)> =
-                    by_point[p].iter().filter_map(|&k| lin[k].as_ref().map(|l| (k, l))).collect();
+                let obs: Vec<(usize, &Linearized)> = by_point[p]
+                    .iter()
+                    .filter_map(|&k| lin[k].as_ref().map(|l| (k, l)))
+                    .collect();
                 // Camera-side normal equations of every observation.
                 for (k, l) in &obs {
                     let cols = layout.columns(problem.observations[*k].camera);
@@ -314,7 +360,10 @@ fn solve_step(
                 let ws: Vec<(SMatrix<f64, 9, 3>, [Option<usize>; 9])> = obs
                     .iter()
                     .map(|(k, l)| {
-                        (l.camera_side.transpose() * l.point * l.weight, layout.columns(problem.observations[*k].camera))
+                        (
+                            l.camera_side.transpose() * l.point * l.weight,
+                            layout.columns(problem.observations[*k].camera),
+                        )
                     })
                     .collect();
                 let v_inv_g = v_inv * gp;
@@ -359,7 +408,11 @@ fn solve_step(
     for d in 0..size {
         matrix[(d, d)] += lambda * diagonal[d] + 1e-12;
     }
-    let step_cameras = if size > 0 { matrix.cholesky()?.solve(&rhs) } else { DVector::zeros(0) };
+    let step_cameras = if size > 0 {
+        matrix.cholesky()?.solve(&rhs)
+    } else {
+        DVector::zeros(0)
+    };
     if step_cameras.iter().any(|v| !v.is_finite()) {
         return None;
     }
@@ -375,9 +428,9 @@ fn solve_step(
                 let Some(l) = lin[k].as_ref() else { continue };
                 let cols = layout.columns(problem.observations[k].camera);
                 let w = l.camera_side.transpose() * l.point * l.weight;
-                for a in 0..9 {
-                    if let Some(ia) = cols[a] {
-                        r -= w.row(a).transpose() * step_cameras[ia];
+                for (a, col) in cols.iter().enumerate() {
+                    if let Some(ia) = col {
+                        r -= w.row(a).transpose() * step_cameras[*ia];
                     }
                 }
             }
@@ -387,12 +440,18 @@ fn solve_step(
     Some((step_cameras, step_points))
 }
 
-fn apply_step(problem: &mut BundleProblem, layout: &Layout, step_cameras: &DVector<f64>, step_points: &[Vector3<f64>]) {
+fn apply_step(
+    problem: &mut BundleProblem,
+    layout: &Layout,
+    step_cameras: &DVector<f64>,
+    step_points: &[Vector3<f64>],
+) {
     for (c, offset) in layout.camera.iter().enumerate() {
         if let Some(o) = offset {
             let omega = Vector3::new(step_cameras[*o], step_cameras[o + 1], step_cameras[o + 2]);
             problem.rotations[c] = exp_so3(&omega) * problem.rotations[c];
-            problem.translations[c] += Vector3::new(step_cameras[o + 3], step_cameras[o + 4], step_cameras[o + 5]);
+            problem.translations[c] +=
+                Vector3::new(step_cameras[o + 3], step_cameras[o + 4], step_cameras[o + 5]);
         }
     }
     let [f, cx, cy] = layout.intrinsics;
@@ -431,16 +490,32 @@ mod tests {
         }
         let intrinsics = [500.0, 320.0, 240.0];
         let pts: Vec<Vector3<f64>> = (0..points)
-            .map(|_| Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+            .map(|_| {
+                Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                )
+            })
             .collect();
         let mut observations = Vec::new();
         for (p, x) in pts.iter().enumerate() {
             for c in 0..cameras {
                 let [u, v] = project(&rotations[c], &translations[c], intrinsics, x).unwrap();
-                observations.push(Observation { camera: c, point: p, pixel: [u, v] });
+                observations.push(Observation {
+                    camera: c,
+                    point: p,
+                    pixel: [u, v],
+                });
             }
         }
-        BundleProblem { rotations, translations, intrinsics, points: pts, observations }
+        BundleProblem {
+            rotations,
+            translations,
+            intrinsics,
+            points: pts,
+            observations,
+        }
     }
 
     #[test]
@@ -471,16 +546,33 @@ mod tests {
         constant[5] = true;
         problem.rotations[5] = truth.rotations[5];
         problem.translations[5] = truth.translations[5];
-        let options = BundleOptions { constant_cameras: constant, max_iterations: 50, ..Default::default() };
+        let options = BundleOptions {
+            constant_cameras: constant,
+            max_iterations: 50,
+            ..Default::default()
+        };
         let report = bundle_adjust(&mut problem, &options);
         assert!(report.final_cost < report.initial_cost * 0.3, "{report:?}");
-        assert!((problem.intrinsics[0] - 500.0).abs() < 2.0, "focal {}", problem.intrinsics[0]);
+        assert!(
+            (problem.intrinsics[0] - 500.0).abs() < 2.0,
+            "focal {}",
+            problem.intrinsics[0]
+        );
         for c in 0..6 {
             let angle = super::super::rotation::rotation_angle(&problem.rotations[c], &truth.rotations[c]);
-            assert!(angle.to_degrees() < 0.25, "camera {c} rotation error {}°", angle.to_degrees());
+            assert!(
+                angle.to_degrees() < 0.25,
+                "camera {c} rotation error {}°",
+                angle.to_degrees()
+            );
             assert!((problem.translations[c] - truth.translations[c]).norm() < 0.02);
         }
-        let worst = problem.points.iter().zip(&truth.points).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+        let worst = problem
+            .points
+            .iter()
+            .zip(&truth.points)
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f64::max);
         assert!(worst < 0.05, "worst point error {worst}");
     }
 

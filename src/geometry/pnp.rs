@@ -27,7 +27,13 @@ pub struct KnownRotationPose {
     pub inliers: Vec<usize>,
 }
 
-fn pixel_error(rotation: &Matrix3<f64>, centre: &Vector3<f64>, point: &Vector3<f64>, obs: &[f64; 2], f: f64) -> Option<f64> {
+fn pixel_error(
+    rotation: &Matrix3<f64>,
+    centre: &Vector3<f64>,
+    point: &Vector3<f64>,
+    obs: &[f64; 2],
+    f: f64,
+) -> Option<f64> {
     let p = rotation * (point - centre);
     (p.z > 1e-9).then(|| f * (p.x / p.z - obs[0]).hypot(p.y / p.z - obs[1]))
 }
@@ -63,7 +69,8 @@ pub fn centre_from_known_rotation(
     let rays: Vec<Ray> = (0..n)
         .map(|k| Ray {
             centre: points[k],
-            direction: (rotation.transpose() * Vector3::new(observations[k][0], observations[k][1], 1.0)).normalize(),
+            direction: (rotation.transpose() * Vector3::new(observations[k][0], observations[k][1], 1.0))
+                .normalize(),
         })
         .collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(params.seed);
@@ -74,7 +81,9 @@ pub fn centre_from_known_rotation(
         if a == b {
             continue;
         }
-        let Some(centre) = intersect_rays(&[rays[a], rays[b]]) else { continue };
+        let Some(centre) = intersect_rays(&[rays[a], rays[b]]) else {
+            continue;
+        };
         let inliers = inliers_of(rotation, &centre, points, observations, params);
         if inliers.len() >= 2 && best.as_ref().is_none_or(|b| inliers.len() > b.inliers.len()) {
             best = Some(KnownRotationPose { centre, inliers });
@@ -84,7 +93,9 @@ pub fn centre_from_known_rotation(
     // Refit on the inliers until the inlier set stops growing.
     for _ in 0..3 {
         let subset: Vec<Ray> = best.inliers.iter().map(|&k| rays[k]).collect();
-        let Some(centre) = intersect_rays(&subset) else { break };
+        let Some(centre) = intersect_rays(&subset) else {
+            break;
+        };
         let inliers = inliers_of(rotation, &centre, points, observations, params);
         if inliers.len() < best.inliers.len() {
             break;
@@ -111,18 +122,34 @@ mod tests {
         let mut points = Vec::new();
         let mut observations = Vec::new();
         for k in 0..100 {
-            let x = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let x = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             let p = rotation * (x - centre);
-            let mut o = [p.x / p.z + rng.random_range(-0.5..0.5) / 500.0, p.y / p.z + rng.random_range(-0.5..0.5) / 500.0];
+            let mut o = [
+                p.x / p.z + rng.random_range(-0.5..0.5) / 500.0,
+                p.y / p.z + rng.random_range(-0.5..0.5) / 500.0,
+            ];
             if k % 3 == 0 {
                 o[0] += rng.random_range(0.05..0.2);
             }
             points.push(x);
             observations.push(o);
         }
-        let params = KnownRotationParams { max_error_px: 3.0, focal: 500.0, iterations: 100, seed: 1 };
+        let params = KnownRotationParams {
+            max_error_px: 3.0,
+            focal: 500.0,
+            iterations: 100,
+            seed: 1,
+        };
         let pose = centre_from_known_rotation(&rotation, &points, &observations, &params).unwrap();
-        assert!((pose.centre - centre).norm() < 0.05, "centre error {}", (pose.centre - centre).norm());
+        assert!(
+            (pose.centre - centre).norm() < 0.05,
+            "centre error {}",
+            (pose.centre - centre).norm()
+        );
         assert!(pose.inliers.iter().all(|k| k % 3 != 0));
         assert!(pose.inliers.len() >= 60);
         assert!(centre_from_known_rotation(&rotation, &points[..1], &observations[..1], &params).is_none());

@@ -64,7 +64,11 @@ pub struct RotationAveragingParams {
 
 impl Default for RotationAveragingParams {
     fn default() -> Self {
-        RotationAveragingParams { l1_iterations: 10, irls_iterations: 20, sigma: 5f64.to_radians() }
+        RotationAveragingParams {
+            l1_iterations: 10,
+            irls_iterations: 20,
+            sigma: 5f64.to_radians(),
+        }
     }
 }
 
@@ -133,7 +137,9 @@ pub fn average_rotations(
         for d in 0..3 * count {
             h[(d, d)] += 1e-9;
         }
-        let Some(step) = h.cholesky().map(|c| c.solve(&g)) else { break };
+        let Some(step) = h.cholesky().map(|c| c.solve(&g)) else {
+            break;
+        };
         for v in 0..n {
             if index[v] != usize::MAX {
                 let omega = Vector3::new(step[3 * index[v]], step[3 * index[v] + 1], step[3 * index[v] + 2]);
@@ -185,7 +191,9 @@ pub fn loop_consistent_edges(n: usize, edges: &[RelativeRotation], max_loop_erro
                 if k == e.j {
                     continue;
                 }
-                let (Some(jk), Some(ik)) = (lookup.get(&(e.j, k)), lookup.get(&(e.i, k))) else { continue };
+                let (Some(jk), Some(ik)) = (lookup.get(&(e.j, k)), lookup.get(&(e.i, k))) else {
+                    continue;
+                };
                 triangles += 1;
                 if rotation_angle(&(jk * e.rotation), ik) < threshold {
                     return true;
@@ -197,7 +205,11 @@ pub fn loop_consistent_edges(n: usize, edges: &[RelativeRotation], max_loop_erro
 }
 
 /// Rotations chained along the maximum-weight spanning tree from `root` (Kruskal, then a breadth-first walk).
-pub fn spanning_tree_rotations(n: usize, edges: &[RelativeRotation], root: usize) -> Vec<Option<Matrix3<f64>>> {
+pub fn spanning_tree_rotations(
+    n: usize,
+    edges: &[RelativeRotation],
+    root: usize,
+) -> Vec<Option<Matrix3<f64>>> {
     let mut order: Vec<usize> = (0..edges.len()).collect();
     order.sort_by(|&a, &b| edges[b].weight.total_cmp(&edges[a].weight));
     let mut parent: Vec<usize> = (0..n).collect();
@@ -283,7 +295,12 @@ mod tests {
                 } else {
                     random_rotation(&mut rng, 1f64.to_radians()) * exact
                 };
-                edges.push(RelativeRotation { i, j, rotation, weight: 1.0 });
+                edges.push(RelativeRotation {
+                    i,
+                    j,
+                    rotation,
+                    weight: 1.0,
+                });
             }
         }
         assert!(outliers > 20);
@@ -306,7 +323,12 @@ mod tests {
         for i in 0..n {
             for j in i + 1..n {
                 let exact = truth[j] * truth[i].transpose();
-                edges.push(RelativeRotation { i, j, rotation: random_rotation(&mut rng, 0.5f64.to_radians()) * exact, weight: 1.0 });
+                edges.push(RelativeRotation {
+                    i,
+                    j,
+                    rotation: random_rotation(&mut rng, 0.5f64.to_radians()) * exact,
+                    weight: 1.0,
+                });
             }
         }
         let wrong = [3, 10, 17];
@@ -314,7 +336,12 @@ mod tests {
             edges[w].rotation = exp_so3(&Vector3::new(0.0, 0.7, 0.0)) * edges[w].rotation;
         }
         // An isolated edge to a ninth view cannot be checked and is kept.
-        edges.push(RelativeRotation { i: 0, j: 8, rotation: Matrix3::identity(), weight: 1.0 });
+        edges.push(RelativeRotation {
+            i: 0,
+            j: 8,
+            rotation: Matrix3::identity(),
+            weight: 1.0,
+        });
         let keep = loop_consistent_edges(9, &edges, 3.0);
         for (k, kept) in keep.iter().enumerate() {
             assert_eq!(*kept, !wrong.contains(&k), "edge {k}");
@@ -323,7 +350,12 @@ mod tests {
 
     #[test]
     fn disconnected_views_get_no_rotation() {
-        let edges = vec![RelativeRotation { i: 0, j: 1, rotation: exp_so3(&Vector3::new(0.1, 0.0, 0.0)), weight: 1.0 }];
+        let edges = vec![RelativeRotation {
+            i: 0,
+            j: 1,
+            rotation: exp_so3(&Vector3::new(0.1, 0.0, 0.0)),
+            weight: 1.0,
+        }];
         let estimate = average_rotations(3, &edges, 0, &RotationAveragingParams::default());
         assert!(estimate[0].is_some() && estimate[1].is_some() && estimate[2].is_none());
         assert!((log_so3(&estimate[1].unwrap()) - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-9);

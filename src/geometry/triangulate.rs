@@ -38,7 +38,10 @@ pub fn intersect_rays(rays: &[Ray]) -> Option<Vector3<f64>> {
 
 /// The largest angle in radians between the rays from the centres to `point`.
 pub fn max_triangulation_angle(point: &Vector3<f64>, centres: &[Vector3<f64>]) -> f64 {
-    let dirs: Vec<Vector3<f64>> = centres.iter().filter_map(|c| (point - c).try_normalize(1e-300)).collect();
+    let dirs: Vec<Vector3<f64>> = centres
+        .iter()
+        .filter_map(|c| (point - c).try_normalize(1e-300))
+        .collect();
     let mut best: f64 = 0.0;
     for a in 0..dirs.len() {
         for b in a + 1..dirs.len() {
@@ -73,7 +76,10 @@ pub struct TriangulationChecks {
 
 impl Default for TriangulationChecks {
     fn default() -> Self {
-        TriangulationChecks { min_angle: 1.5f64.to_radians(), max_reprojection_error: 4.0 }
+        TriangulationChecks {
+            min_angle: 1.5f64.to_radians(),
+            max_reprojection_error: 4.0,
+        }
     }
 }
 
@@ -126,7 +132,10 @@ mod tests {
             .map(|k| {
                 let rotation = exp_so3(&Vector3::new(0.0, 0.15 * k as f64, 0.02 * k as f64));
                 let centre = Vector3::new(0.5 * k as f64, 0.1 * k as f64, -5.0);
-                View { rotation, translation: -(rotation * centre) }
+                View {
+                    rotation,
+                    translation: -(rotation * centre),
+                }
             })
             .collect()
     }
@@ -147,7 +156,12 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let noisy: Vec<[f64; 2]> = obs
             .iter()
-            .map(|o| [o[0] + rng.random_range(-1.0..1.0) / 500.0, o[1] + rng.random_range(-1.0..1.0) / 500.0])
+            .map(|o| {
+                [
+                    o[0] + rng.random_range(-1.0..1.0) / 500.0,
+                    o[1] + rng.random_range(-1.0..1.0) / 500.0,
+                ]
+            })
             .collect();
         let x = triangulate_checked(&views, &noisy, 500.0, &TriangulationChecks::default()).unwrap();
         assert!((x - truth).norm() < 0.05, "error {}", (x - truth).norm());
@@ -170,7 +184,10 @@ mod tests {
         let obs: Vec<[f64; 2]> = views[..2].iter().map(|v| project(v, &far)).collect();
         assert!(triangulate_checked(&views[..2], &obs, 500.0, &TriangulationChecks::default()).is_none());
         // Parallel rays and single rays give nothing.
-        let ray = Ray { centre: Vector3::zeros(), direction: Vector3::z() };
+        let ray = Ray {
+            centre: Vector3::zeros(),
+            direction: Vector3::z(),
+        };
         assert!(intersect_rays(&[ray, ray]).is_none());
         assert!(intersect_rays(&[ray]).is_none());
     }

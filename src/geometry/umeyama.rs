@@ -13,7 +13,11 @@ pub struct Similarity3 {
 
 impl Similarity3 {
     pub fn identity() -> Similarity3 {
-        Similarity3 { scale: 1.0, rotation: Matrix3::identity(), translation: Vector3::zeros() }
+        Similarity3 {
+            scale: 1.0,
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
     }
 
     /// Applies the transform to a point.
@@ -42,7 +46,7 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
     }
     covariance /= n;
     var_src /= n;
-    if !(var_src > 1e-300) {
+    if var_src.is_nan() || var_src <= 1e-300 {
         return None;
     }
     let svd = covariance.svd(true, true);
@@ -63,12 +67,20 @@ pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> 
         sign[2] = -1.0;
     }
     let rotation = u * Matrix3::from_diagonal(&sign) * v_t;
-    let scale = if with_scale { singular.dot(&sign) / var_src } else { 1.0 };
+    let scale = if with_scale {
+        singular.dot(&sign) / var_src
+    } else {
+        1.0
+    };
     if !scale.is_finite() || scale <= 0.0 {
         return None;
     }
     let translation = mean_dst - scale * rotation * mean_src;
-    Some(Similarity3 { scale, rotation, translation })
+    Some(Similarity3 {
+        scale,
+        rotation,
+        translation,
+    })
 }
 
 #[cfg(test)]
@@ -115,7 +127,10 @@ mod tests {
         assert!((est.rotation - truth.rotation).norm() < 0.01);
 
         // Without scale the rotation is still right and the scale is reported as 1.
-        let rigid_dst: Vec<_> = src.iter().map(|p| truth.rotation * p + truth.translation).collect();
+        let rigid_dst: Vec<_> = src
+            .iter()
+            .map(|p| truth.rotation * p + truth.translation)
+            .collect();
         let est = umeyama(&src, &rigid_dst, false).unwrap();
         assert_eq!(est.scale, 1.0);
         assert!((est.rotation - truth.rotation).norm() < 1e-10);

@@ -54,7 +54,12 @@ pub struct PoseMetrics {
 }
 
 /// Relative rotation and translation error (degrees) of one pair.
-pub fn pair_errors(est_i: &PoseSample, est_j: &PoseSample, ref_i: &PoseSample, ref_j: &PoseSample) -> (f64, f64) {
+pub fn pair_errors(
+    est_i: &PoseSample,
+    est_j: &PoseSample,
+    ref_i: &PoseSample,
+    ref_j: &PoseSample,
+) -> (f64, f64) {
     let rel = |a: &PoseSample, b: &PoseSample| {
         let r = b.rotation * a.rotation.transpose();
         (r, b.translation - r * a.translation)
@@ -114,18 +119,34 @@ pub fn evaluate_poses(estimated: &[Option<PoseSample>], reference: &[PoseSample]
     }
     let pairs = rre.len();
     let frac = |v: &[f64], tau: f64| {
-        if v.is_empty() { 0.0 } else { v.iter().filter(|&&e| e < tau).count() as f64 / v.len() as f64 }
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().filter(|&&e| e < tau).count() as f64 / v.len() as f64
+        }
     };
-    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
     let max_errors: Vec<f64> = rre.iter().zip(&rte).map(|(a, b)| a.max(*b)).collect();
 
     let registered: Vec<usize> = (0..n).filter(|&k| estimated[k].is_some()).collect();
-    let est_centres: Vec<Vector3<f64>> = registered.iter().map(|&k| estimated[k].unwrap().centre()).collect();
+    let est_centres: Vec<Vector3<f64>> = registered
+        .iter()
+        .map(|&k| estimated[k].unwrap().centre())
+        .collect();
     let ref_centres: Vec<Vector3<f64>> = registered.iter().map(|&k| reference[k].centre()).collect();
     let (mut centre_error_mean, mut centre_error_median, mut centre_error_relative) = (None, None, None);
     if let Some(sim) = umeyama(&est_centres, &ref_centres, true) {
-        let mut errors: Vec<f64> =
-            est_centres.iter().zip(&ref_centres).map(|(e, r)| (sim.transform_point(e) - r).norm()).collect();
+        let mut errors: Vec<f64> = est_centres
+            .iter()
+            .zip(&ref_centres)
+            .map(|(e, r)| (sim.transform_point(e) - r).norm())
+            .collect();
         errors.sort_by(f64::total_cmp);
         let m = mean(&errors);
         centre_error_mean = Some(m);
@@ -170,18 +191,35 @@ pub fn evaluate_poses(estimated: &[Option<PoseSample>], reference: &[PoseSample]
 pub fn format_table(m: &PoseMetrics) -> String {
     let opt = |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
     [
-        format!("{:<28}{}/{}", "registered images", m.registered_images, m.reference_images),
+        format!(
+            "{:<28}{}/{}",
+            "registered images", m.registered_images, m.reference_images
+        ),
         format!("{:<28}{}", "pairs", m.pairs),
         format!("{:<28}{:.4}", "RRA@5", m.rra_5),
         format!("{:<28}{:.4}", "RRA@15", m.rra_15),
         format!("{:<28}{:.4}", "RTA@5", m.rta_5),
         format!("{:<28}{:.4}", "RTA@15", m.rta_15),
         format!("{:<28}{:.4}", "AUC@30", m.auc_30),
-        format!("{:<28}{:.3}", "mean rotation error (deg)", m.mean_rotation_error_deg),
-        format!("{:<28}{:.3}", "mean translation error (deg)", m.mean_translation_error_deg),
-        format!("{:<28}{}", "centre error mean (Sim3)", opt(m.centre_error_mean, 5)),
+        format!(
+            "{:<28}{:.3}",
+            "mean rotation error (deg)", m.mean_rotation_error_deg
+        ),
+        format!(
+            "{:<28}{:.3}",
+            "mean translation error (deg)", m.mean_translation_error_deg
+        ),
+        format!(
+            "{:<28}{}",
+            "centre error mean (Sim3)",
+            opt(m.centre_error_mean, 5)
+        ),
         format!("{:<28}{}", "centre error median", opt(m.centre_error_median, 5)),
-        format!("{:<28}{}", "centre error / extent", opt(m.centre_error_relative, 5)),
+        format!(
+            "{:<28}{}",
+            "centre error / extent",
+            opt(m.centre_error_relative, 5)
+        ),
         format!("{:<28}{}", "focal ratio (est/ref)", opt(m.focal_ratio, 4)),
     ]
     .join("\n")
@@ -198,7 +236,12 @@ mod tests {
                 let a = k as f64 * 0.4;
                 let rotation = exp_so3(&Vector3::new(0.0, a, 0.1));
                 let centre = Vector3::new(3.0 * a.sin(), 0.2, -3.0 * a.cos());
-                PoseSample { rotation, translation: -(rotation * centre), focal: 500.0, width: 400.0 }
+                PoseSample {
+                    rotation,
+                    translation: -(rotation * centre),
+                    focal: 500.0,
+                    width: 400.0,
+                }
             })
             .collect()
     }
@@ -214,7 +257,12 @@ mod tests {
             .map(|p| {
                 let rotation = p.rotation * q.transpose();
                 let centre = 2.0 * q * p.centre() + d;
-                Some(PoseSample { rotation, translation: -(rotation * centre), focal: 1000.0, width: 800.0 })
+                Some(PoseSample {
+                    rotation,
+                    translation: -(rotation * centre),
+                    focal: 1000.0,
+                    width: 800.0,
+                })
             })
             .collect();
         let m = evaluate_poses(&estimated, &reference);

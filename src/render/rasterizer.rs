@@ -28,6 +28,7 @@ use crate::render::sort::RadixSort;
 use crate::render::{Gaussians, sh_coeffs};
 
 const COMMON_WGSL: &str = include_str!("../../shaders/project_common.wgsl");
+const SH_WGSL: &str = include_str!("../../shaders/sh.wgsl");
 const PROJECT_FORWARD_WGSL: &str = include_str!("../../shaders/project_forward.wgsl");
 const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/map_intersections.wgsl");
 const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
@@ -432,7 +433,7 @@ impl Rasterizer {
         Ok(Rasterizer {
             project_forward: ctx.compute_pipeline(
                 "project_forward",
-                &with_common(PROJECT_FORWARD_WGSL),
+                &format!("{COMMON_WGSL}\n{SH_WGSL}\n{PROJECT_FORWARD_WGSL}"),
                 "project_forward",
             ),
             gather_counts: ctx.compute_pipeline("gather_counts", &map, "gather_counts"),
@@ -451,7 +452,7 @@ impl Rasterizer {
             project_backward: ctx.compute_pipeline(
                 "project_backward",
                 &format!(
-                    "{COMMON_WGSL}\n{}\n{PROJECT_BACKWARD_WGSL}",
+                    "{COMMON_WGSL}\n{SH_WGSL}\n{}\n{PROJECT_BACKWARD_WGSL}",
                     float_atomic_wgsl(ctx.float_atomics, &["v_camera"])
                 ),
                 "project_backward",

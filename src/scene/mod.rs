@@ -135,9 +135,9 @@ pub struct Scene {
     pub points: Option<PointCloud>,
     pub source: SceneSource,
     /// The poses are exact (render cameras or a calibrated benchmark) rather than an SfM estimate.
-    /// True for NeRF-synthetic `transforms_train.json` scenes (render cameras); otherwise (nerfstudio
-    /// `transforms.json`, COLMAP, poses.json) false unless the first line of the folder's README.md says
-    /// "ground truth" / "ground-truth" (as the bundled lego and fountain_p11 do).
+    /// True for NeRF-synthetic `transforms_train.json` scenes (render cameras); false for nerfstudio
+    /// `transforms.json`, COLMAP and poses.json, whose poses are usually estimates (`--pose-opt off`
+    /// tells the trainer otherwise).
     pub ground_truth_poses: bool,
     /// The background of [`LoadOptions`], for [`View::load_rgb`].
     pub background: [f32; 3],
@@ -188,15 +188,6 @@ pub fn target_size(width: u32, height: u32, options: &LoadOptions) -> (u32, u32)
         h = ((h as f64 * s).round() as u32).max(1);
     }
     (w, h)
-}
-
-fn readme_says_ground_truth(root: &Path) -> bool {
-    std::fs::read_to_string(root.join("README.md"))
-        .map(|s| {
-            let first = s.lines().next().unwrap_or("").to_lowercase();
-            first.contains("ground truth") || first.contains("ground-truth")
-        })
-        .unwrap_or(false)
 }
 
 /// A camera file's intrinsics are for `(cam_w, cam_h)`; the image on disk may be a resized copy
@@ -353,7 +344,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
         views,
         points,
         source: SceneSource::Transforms,
-        ground_truth_poses: train.is_file() || readme_says_ground_truth(root),
+        ground_truth_poses: train.is_file(),
         background: [1.0; 3],
     })
 }
@@ -445,7 +436,7 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
         views,
         points,
         source: SceneSource::Colmap,
-        ground_truth_poses: readme_says_ground_truth(root),
+        ground_truth_poses: false,
         background: [1.0; 3],
     })
 }
@@ -502,7 +493,7 @@ fn load_poses_json(root: &Path) -> Result<Scene> {
         views,
         points,
         source: SceneSource::PosesJson,
-        ground_truth_poses: readme_says_ground_truth(root),
+        ground_truth_poses: false,
         background: [1.0; 3],
     })
 }

@@ -2,25 +2,30 @@
 //! centres), then a regularised Sim(3) ICP of our sparse points onto a reference cloud (LiDAR-VGGT's fine
 //! alignment with a bounding-box scale prior).
 //!
-//! **ICP objective.** Each iteration matches every source point `p_i` (already moved by the current
-//! estimate) to its nearest reference point `q_i` (k-d tree), keeps the [`IcpParams::trim_fraction`]
-//! closest matches (and only those within [`IcpParams::max_distance`] when set), and solves for the
-//! increment `(s, R, t)` minimising
+//! **Bounding-box scale prior** ([`bounding_box_scale_prior`]). When our points and the reference cloud
+//! cover the same part of the scene, the ratio of their extents is a coarse, correspondence-free estimate of
+//! the scale: `s_box = diag(box(reference)) / diag(box(source))`, each box taken along the cloud's own
+//! principal axes (so it does not depend on either frame's orientation) and between the 2nd and 98th
+//! percentiles per axis (so stray points do not count). The caller decides whether the clouds are
+//! comparable and passes the prior (or none) to the ICP.
 //!
-//! `E = Σ |s·R·p_i + t − q_i|² + λ·N·σ_p²·(s − s_box)²`
+//! **ICP objective.** Each iteration matches every source point (moved by the current estimate
+//! `T = (s_T, R_T, t_T)`) to its nearest reference point `q_i` (k-d tree), keeps the
+//! [`IcpParams::trim_fraction`] closest matches (and only those within [`IcpParams::max_distance`] when set),
+//! and solves for the increment `(s, R, t)` minimising
 //!
-//! with `N` kept matches, `σ_p²` the variance of the kept `p_i` and `λ` = [`IcpParams::scale_prior_weight`].
-//! The prior `s_box` is the ratio of the bounding-box diagonals of the kept reference points and of the
-//! kept source points (boxes along the principal axes of the kept reference points, 2nd–98th percentiles
-//! per axis so stray points do not count): it pulls the scale towards
-//! the one that makes the matched regions equally large, the counterweight to ICP's tendency to shrink a
-//! cloud onto the nearest reference points. `R` is Umeyama's rotation (it does not depend on `s`),
-//! `t = q̄ − s·R·p̄`, and setting `∂E/∂s = 0` gives the closed form
+//! `E = Σ |s·R·p_i + t − q_i|² + λ·N·σ_p²·(s − s_box / s_T)²`
 //!
-//! `s = (D/σ_p² + λ·s_box) / (1 + λ)`, with `D = (1/N)·Σ (q_i − q̄)·R(p_i − p̄)`,
+//! with `p_i` the moved source points, `N` kept matches, `σ_p²` their variance and `λ` =
+//! [`IcpParams::scale_prior_weight`]: the prior pulls the total scale `s·s_T` towards `s_box`, the
+//! counterweight to ICP's tendency to shrink or swell a cloud that slides along a smooth surface. `R` is
+//! Umeyama's rotation (it does not depend on `s`), `t = q̄ − s·R·p̄`, and `∂E/∂s = 0` gives the closed form
 //!
-//! the blend of the unregularised Umeyama scale `D/σ_p²` and the prior. The residual reported is the RMS
-//! nearest-neighbour distance of all source points (and of the kept ones) after the final transform.
+//! `s = (D/σ_p² + λ·s_box/s_T) / (1 + λ)`, with `D = (1/N)·Σ (q_i − q̄)·R(p_i − p̄)`,
+//!
+//! the blend of the unregularised Umeyama scale `D/σ_p²` and the prior. A prior off by a factor `(1 + ε)`
+//! biases the result by about `λ/(1 + λ)·ε`, hence the small default weight. The residual reported is the
+//! RMS nearest-neighbour distance of all source points (and of the kept ones) after the final transform.
 
 use anyhow::{Result, bail, ensure};
 use nalgebra::{Matrix3, Vector3};
@@ -54,7 +59,7 @@ pub struct IcpParams {
     pub trim_fraction: f64,
     /// Matches farther than this are dropped (reference units); `None` keeps all (trimming still applies).
     pub max_distance: Option<f64>,
-    /// Weight λ of the bounding-box scale prior (0 = plain Sim(3) ICP).
+    /// Weight λ of the scale prior (used when one is given).
     pub scale_prior_weight: f64,
     /// Stop when an iteration moves the points by less than this fraction of their spread.
     pub tolerance: f64,
@@ -66,7 +71,7 @@ impl Default for IcpParams {
             max_iterations: 100,
             trim_fraction: 0.9,
             max_distance: None,
-            scale_prior_weight: 0.5,
+            scale_prior_weight: 0.2,
             tolerance: 1e-9,
         }
     }
@@ -106,6 +111,21 @@ fn principal_axes(points: &[Vector3<f64>]) -> Matrix3<f64> {
     nalgebra::SymmetricEigen::new(covariance).eigenvectors
 }
 
+/// The bounding-box scale prior `diag(box(reference)) / diag(box(source))` (see the module documentation).
+pub fn bounding_box_scale_prior(source: &[Vector3<f64>], reference: &[Vector3<f64>]) -> Result<f64> {
+    ensure!(
+        source.len() >= 3 && reference.len() >= 3,
+        "a bounding-box scale prior needs at least 3 points per cloud"
+    );
+    let diagonal = |points: &[Vector3<f64>]| percentile_diagonal(points, &principal_axes(points));
+    let (ours, theirs) = (diagonal(source), diagonal(reference));
+    ensure!(
+        ours > 0.0 && theirs > 0.0 && ours.is_finite() && theirs.is_finite(),
+        "a bounding-box scale prior needs clouds with an extent (got diagonals {ours} and {theirs})"
+    );
+    Ok(theirs / ours)
+}
+
 /// Matches of `moved` points to the reference, trimmed: `(source index, reference index, distance²)`.
 fn matches(moved: &[Vector3<f64>], tree: &KdTree, params: &IcpParams) -> Vec<(usize, usize, f64)> {
     use rayon::prelude::*;
@@ -128,14 +148,21 @@ fn matches(moved: &[Vector3<f64>], tree: &KdTree, params: &IcpParams) -> Vec<(us
     m
 }
 
-/// Sim(3) ICP of `source` onto the points of `reference` from `initial`, with the bounding-box scale prior
-/// (see the module documentation).
+/// Sim(3) ICP of `source` onto the points of `reference` from `initial`, regularised towards the total scale
+/// `scale_prior` when given (see the module documentation).
 pub fn icp_sim3(
     source: &[Vector3<f64>],
     reference: &KdTree,
     initial: &Similarity3,
+    scale_prior: Option<f64>,
     params: &IcpParams,
 ) -> Result<IcpResult> {
+    if let Some(prior) = scale_prior {
+        ensure!(
+            prior.is_finite() && prior > 0.0,
+            "ICP: the scale prior {prior} is not positive"
+        );
+    }
     ensure!(
         source.len() >= 3,
         "ICP needs at least 3 source points, got {}",
@@ -184,12 +211,13 @@ pub fn icp_sim3(
             .map(|(a, b)| (b - mean_q).dot(&(rigid.rotation * (a - mean_p))))
             .sum::<f64>()
             / n;
-        // Both boxes along the reference matches' principal axes, so the ratio does not depend on how far
-        // the current rotation is off.
-        let axes = principal_axes(&q);
-        let prior = percentile_diagonal(&q, &axes) / percentile_diagonal(&p, &axes).max(1e-300);
-        let lambda = params.scale_prior_weight;
-        let scale = (d / variance + lambda * prior) / (1.0 + lambda);
+        let scale = match scale_prior {
+            Some(prior) => {
+                let lambda = params.scale_prior_weight;
+                (d / variance + lambda * prior / transform.scale) / (1.0 + lambda)
+            }
+            None => d / variance,
+        };
         ensure!(
             scale.is_finite() && scale > 0.0,
             "ICP: the scale update is not positive ({scale})"

@@ -25,10 +25,10 @@ use nalgebra::{Matrix3, Vector3};
 
 pub use crate::geometry::umeyama::Similarity3;
 pub use join::{Join, JoinParams, chain_sessions, join_session, linearity, ransac_scale};
-pub use metric::{IcpParams, IcpResult, coarse_from_trajectory, icp_sim3};
+pub use metric::{IcpParams, IcpResult, bounding_box_scale_prior, coarse_from_trajectory, icp_sim3};
 pub use pose_graph::{
-    PoseGraphEdge, PoseGraphParams, PoseGraphReport, Session, SessionGraphParams, optimise_pose_graph,
-    optimise_sessions,
+    PoseGraphEdge, PoseGraphParams, PoseGraphReport, Session, SessionGraphParams, SessionGraphResult,
+    optimise_pose_graph, optimise_sessions,
 };
 pub use split::{order_images, split_sessions};
 pub use stream::{EmittedFrame, SlidingWindow, WindowEstimator};

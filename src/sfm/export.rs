@@ -83,14 +83,22 @@ pub fn colmap_model(reconstruction: &Reconstruction, files: &[String]) -> Colmap
             },
         );
     }
-    ColmapModel { cameras, images, points }
+    ColmapModel {
+        cameras,
+        images,
+        points,
+    }
 }
 
 /// Writes `dir/poses.json`, `dir/points.ply` and `dir/colmap/{cameras,images,points3D}.txt`.
 pub fn write_reconstruction(reconstruction: &Reconstruction, files: &[String], dir: &Path) -> Result<()> {
     write_poses_json(&dir.join("poses.json"), &pose_entries(reconstruction, files))?;
     let cloud = PointCloud {
-        positions: reconstruction.points.iter().map(|p| p.position.cast::<f32>().into()).collect(),
+        positions: reconstruction
+            .points
+            .iter()
+            .map(|p| p.position.cast::<f32>().into())
+            .collect(),
         colors: reconstruction.points.iter().map(|p| p.color).collect(),
     };
     crate::io::ply::write_point_cloud(&dir.join("points.ply"), &cloud)?;

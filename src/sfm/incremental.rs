@@ -5,7 +5,7 @@ use anyhow::{Result, bail};
 use indicatif::ProgressBar;
 use nalgebra::{Matrix3, Vector3};
 
-use super::tracks::{Track, build_tracks};
+use super::tracks::{PairMatches, Track, build_tracks};
 use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
@@ -43,7 +43,7 @@ impl Default for IncrementalOptions {
         IncrementalOptions {
             min_pair_inliers: 20,
             max_rotation_residual_deg: 10.0,
-            max_loop_error_deg: 5.0,
+            max_loop_error_deg: 10.0,
             max_reprojection_error: 4.0,
             min_triangulation_angle_deg: 1.5,
             min_registration_inliers: 12,
@@ -125,17 +125,31 @@ pub fn reconstruct(
         bail!(
             "no two images overlap: no pair has {} or more verified matches (images: {})",
             options.min_pair_inliers,
-            images.iter().map(|im| im.name.as_str()).collect::<Vec<_>>().join(", ")
+            images
+                .iter()
+                .map(|im| im.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     // Reject pairs whose rotation contradicts every triangle they lie on.
     let relative_all: Vec<RelativeRotation> = edges
         .iter()
-        .map(|p| RelativeRotation { i: p.i, j: p.j, rotation: p.rotation, weight: p.matches.len() as f64 })
+        .map(|p| RelativeRotation {
+            i: p.i,
+            j: p.j,
+            rotation: p.rotation,
+            weight: p.matches.len() as f64,
+        })
         .collect();
     let keep = loop_consistent_edges(n, &relative_all, options.max_loop_error_deg);
     let loop_checked = edges.len();
-    let edges: Vec<&VerifiedPair> = edges.into_iter().zip(keep).filter(|(_, k)| *k).map(|(e, _)| e).collect();
+    let edges: Vec<&VerifiedPair> = edges
+        .into_iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(e, _)| e)
+        .collect();
     if edges.is_empty() {
         bail!("no image pair has a relative rotation consistent with the others");
     }
@@ -145,7 +159,11 @@ pub fn reconstruct(
     for &l in &label {
         *sizes.entry(l).or_insert(0usize) += 1;
     }
-    let main = *sizes.iter().max_by_key(|(l, s)| (**s, std::cmp::Reverse(**l))).unwrap().0;
+    let main = *sizes
+        .iter()
+        .max_by_key(|(l, s)| (**s, std::cmp::Reverse(**l)))
+        .unwrap()
+        .0;
     let in_main: Vec<bool> = label.iter().map(|&l| l == main).collect();
     let edges: Vec<&VerifiedPair> = edges.into_iter().filter(|p| in_main[p.i]).collect();
     let mut graph = GraphStats {
@@ -165,7 +183,12 @@ pub fn reconstruct(
     let root = (0..n).max_by(|&a, &b| weight[a].total_cmp(&weight[b])).unwrap();
     let relative: Vec<RelativeRotation> = edges
         .iter()
-        .map(|p| RelativeRotation { i: p.i, j: p.j, rotation: p.rotation, weight: (p.matches.len() as f64).sqrt() })
+        .map(|p| RelativeRotation {
+            i: p.i,
+            j: p.j,
+            rotation: p.rotation,
+            weight: (p.matches.len() as f64).sqrt(),
+        })
         .collect();
     progress.set_message("rotation averaging");
     let averaged = average_rotations(n, &relative, root, &RotationAveragingParams::default());
@@ -174,7 +197,8 @@ pub fn reconstruct(
         .copied()
         .filter(|p| match (averaged[p.i], averaged[p.j]) {
             (Some(ri), Some(rj)) => {
-                rotation_angle(&(rj * ri.transpose()), &p.rotation).to_degrees() <= options.max_rotation_residual_deg
+                rotation_angle(&(rj * ri.transpose()), &p.rotation).to_degrees()
+                    <= options.max_rotation_residual_deg
             }
             _ => false,
         })
@@ -182,8 +206,7 @@ pub fn reconstruct(
 
     graph.consistent_edges = consistent.len();
     let keypoint_counts: Vec<usize> = images.iter().map(|im| im.keypoints.len()).collect();
-    let track_pairs: Vec<(usize, usize, Vec<(u32, u32)>)> =
-        consistent.iter().map(|p| (p.i, p.j, p.matches.clone())).collect();
+    let track_pairs: Vec<PairMatches> = consistent.iter().map(|p| (p.i, p.j, p.matches.clone())).collect();
     let tracks = build_tracks(&keypoint_counts, &track_pairs);
     let mut track_of: Vec<Vec<Option<u32>>> = keypoint_counts.iter().map(|&c| vec![None; c]).collect();
     for (t, track) in tracks.iter().enumerate() {
@@ -229,7 +252,9 @@ pub fn reconstruct(
     loop {
         let registered = mapper.registered();
         let mut candidates: Vec<(usize, usize)> = (0..n)
-            .filter(|&i| mapper.poses[i].is_none() && mapper.averaged[i].is_some() && failed_at[i] != registered)
+            .filter(|&i| {
+                mapper.poses[i].is_none() && mapper.averaged[i].is_some() && failed_at[i] != registered
+            })
             .map(|i| (mapper.visible_points(i), i))
             .filter(|&(count, _)| count >= options.min_registration_inliers)
             .collect();
@@ -315,7 +340,10 @@ impl Mapper<'_> {
     }
 
     fn view(&self, image: usize) -> Option<View> {
-        self.poses[image].map(|p| View { rotation: p.rotation, translation: p.translation })
+        self.poses[image].map(|p| View {
+            rotation: p.rotation,
+            translation: p.translation,
+        })
     }
 
     fn checks(&self) -> TriangulationChecks {
@@ -339,7 +367,10 @@ impl Mapper<'_> {
 
     /// Number of keypoints of `image` whose track has a triangulated point.
     fn visible_points(&self, image: usize) -> usize {
-        self.track_of[image].iter().filter(|t| t.is_some_and(|t| self.points[t as usize].is_some())).count()
+        self.track_of[image]
+            .iter()
+            .filter(|t| t.is_some_and(|t| self.points[t as usize].is_some()))
+            .count()
     }
 
     /// Places the two images of `seed` with their averaged rotations, the first at the origin and the
@@ -347,7 +378,9 @@ impl Mapper<'_> {
     /// bundle-adjusts them. `false` when too few points triangulate.
     fn initialize(&mut self, seed: &VerifiedPair) -> bool {
         let (a, b) = (seed.i, seed.j);
-        let (Some(ra), Some(rb)) = (self.averaged[a], self.averaged[b]) else { return false };
+        let (Some(ra), Some(rb)) = (self.averaged[a], self.averaged[b]) else {
+            return false;
+        };
         // (c_b − c_a) · (u × w) = 0 for world-frame bearings u, w of every inlier.
         let mut m = Matrix3::zeros();
         for &(ka, kb) in &seed.matches {
@@ -366,15 +399,26 @@ impl Mapper<'_> {
         let mut best: Option<(usize, Vector3<f64>)> = None;
         for sign in [1.0, -1.0] {
             let cb = direction * sign;
-            self.poses[a] = Some(Pose { rotation: ra, translation: Vector3::zeros() });
-            self.poses[b] = Some(Pose { rotation: rb, translation: -(rb * cb) });
-            let count = (0..self.tracks.len()).filter(|&t| self.triangulate_track(t).is_some()).count();
+            self.poses[a] = Some(Pose {
+                rotation: ra,
+                translation: Vector3::zeros(),
+            });
+            self.poses[b] = Some(Pose {
+                rotation: rb,
+                translation: -(rb * cb),
+            });
+            let count = (0..self.tracks.len())
+                .filter(|&t| self.triangulate_track(t).is_some())
+                .count();
             if best.is_none_or(|(c, _)| count > c) {
                 best = Some((count, cb));
             }
         }
         let (_, cb) = best.unwrap();
-        self.poses[b] = Some(Pose { rotation: rb, translation: -(rb * cb) });
+        self.poses[b] = Some(Pose {
+            rotation: rb,
+            translation: -(rb * cb),
+        });
         self.anchor = a;
         for t in 0..self.tracks.len() {
             self.points[t] = self.triangulate_track(t);
@@ -389,8 +433,12 @@ impl Mapper<'_> {
     /// Triangulates a track from its registered observations (all of them, else the best pair that
     /// passes the checks, extended by the observations that agree with it).
     fn triangulate_track(&self, t: usize) -> Option<Vector3<f64>> {
-        let obs: Vec<(usize, usize)> =
-            self.tracks[t].observations.iter().copied().filter(|&(im, _)| self.poses[im].is_some()).collect();
+        let obs: Vec<(usize, usize)> = self.tracks[t]
+            .observations
+            .iter()
+            .copied()
+            .filter(|&(im, _)| self.poses[im].is_some())
+            .collect();
         if obs.len() < 2 {
             return None;
         }
@@ -401,7 +449,10 @@ impl Mapper<'_> {
                 .map(|&(im, kp)| {
                     let v = self.view(im).unwrap();
                     let [x, y] = self.normalized(im, kp);
-                    Ray { centre: v.centre(), direction: (v.rotation.transpose() * Vector3::new(x, y, 1.0)).normalize() }
+                    Ray {
+                        centre: v.centre(),
+                        direction: (v.rotation.transpose() * Vector3::new(x, y, 1.0)).normalize(),
+                    }
                 })
                 .collect();
             let point = intersect_rays(&rays)?;
@@ -410,7 +461,10 @@ impl Mapper<'_> {
                     return None;
                 }
             }
-            let centres: Vec<Vector3<f64>> = subset.iter().map(|&(im, _)| self.view(im).unwrap().centre()).collect();
+            let centres: Vec<Vector3<f64>> = subset
+                .iter()
+                .map(|&(im, _)| self.view(im).unwrap().centre())
+                .collect();
             (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
         };
         if let Some(p) = solve(&obs) {
@@ -425,11 +479,16 @@ impl Mapper<'_> {
         let limit = obs.len().min(6);
         for x in 0..limit {
             for y in x + 1..limit {
-                let Some(p) = solve(&[obs[x], obs[y]]) else { continue };
+                let Some(p) = solve(&[obs[x], obs[y]]) else {
+                    continue;
+                };
                 let agree: Vec<(usize, usize)> = obs
                     .iter()
                     .copied()
-                    .filter(|&(im, kp)| self.observation_error(im, kp, &p).is_some_and(|e| e <= checks.max_reprojection_error))
+                    .filter(|&(im, kp)| {
+                        self.observation_error(im, kp, &p)
+                            .is_some_and(|e| e <= checks.max_reprojection_error)
+                    })
                     .collect();
                 if best.as_ref().is_none_or(|(c, _)| agree.len() > *c) {
                     best = Some((agree.len(), agree));
@@ -443,7 +502,9 @@ impl Mapper<'_> {
     /// Registers `image` with its averaged rotation: 2-point RANSAC for the centre, then a refinement of
     /// the full pose with the points held fixed, then new points from the tracks it completes.
     fn register(&mut self, image: usize) -> bool {
-        let Some(rotation) = self.averaged[image] else { return false };
+        let Some(rotation) = self.averaged[image] else {
+            return false;
+        };
         let mut points = Vec::new();
         let mut observations = Vec::new();
         let mut keypoints = Vec::new();
@@ -477,7 +538,11 @@ impl Mapper<'_> {
                 .inliers
                 .iter()
                 .enumerate()
-                .map(|(p, &k)| Observation { camera: 0, point: p, pixel: self.images[image].keypoints[keypoints[k]] })
+                .map(|(p, &k)| Observation {
+                    camera: 0,
+                    point: p,
+                    pixel: self.images[image].keypoints[keypoints[k]],
+                })
                 .collect(),
         };
         let options = BundleOptions {
@@ -490,7 +555,10 @@ impl Mapper<'_> {
             function_tolerance: 1e-6,
         };
         bundle_adjust(&mut problem, &options);
-        let pose = Pose { rotation: problem.rotations[0], translation: problem.translations[0] };
+        let pose = Pose {
+            rotation: problem.rotations[0],
+            translation: problem.translations[0],
+        };
         self.poses[image] = Some(pose);
         let inliers = (0..points.len())
             .filter(|&k| {
@@ -523,13 +591,16 @@ impl Mapper<'_> {
 
     /// The observations of point `t` that currently reproject within the threshold.
     fn good_observations(&self, t: usize) -> Vec<(usize, usize)> {
-        let Some(p) = self.points[t] else { return Vec::new() };
+        let Some(p) = self.points[t] else {
+            return Vec::new();
+        };
         self.tracks[t]
             .observations
             .iter()
             .copied()
             .filter(|&(im, kp)| {
-                self.observation_error(im, kp, &p).is_some_and(|e| e <= self.options.max_reprojection_error)
+                self.observation_error(im, kp, &p)
+                    .is_some_and(|e| e <= self.options.max_reprojection_error)
             })
             .collect()
     }
@@ -545,7 +616,9 @@ impl Mapper<'_> {
     /// Global bundle adjustment over the registered images and the points with two or more good
     /// observations; afterwards points that lost support (outliers, too small an angle) are removed.
     fn bundle_inner(&mut self, iterations: usize, refine_focal: bool, refine_principal_point: bool) {
-        let registered: Vec<usize> = (0..self.poses.len()).filter(|&i| self.poses[i].is_some()).collect();
+        let registered: Vec<usize> = (0..self.poses.len())
+            .filter(|&i| self.poses[i].is_some())
+            .collect();
         let mut camera_index = vec![usize::MAX; self.poses.len()];
         for (k, &i) in registered.iter().enumerate() {
             camera_index[i] = k;
@@ -563,12 +636,22 @@ impl Mapper<'_> {
             points.push(self.points[t].unwrap());
             point_tracks.push(t);
             for (im, kp) in good {
-                observations.push(Observation { camera: camera_index[im], point: p, pixel: self.images[im].keypoints[kp] });
+                observations.push(Observation {
+                    camera: camera_index[im],
+                    point: p,
+                    pixel: self.images[im].keypoints[kp],
+                });
             }
         }
         let mut problem = BundleProblem {
-            rotations: registered.iter().map(|&i| self.poses[i].unwrap().rotation).collect(),
-            translations: registered.iter().map(|&i| self.poses[i].unwrap().translation).collect(),
+            rotations: registered
+                .iter()
+                .map(|&i| self.poses[i].unwrap().rotation)
+                .collect(),
+            translations: registered
+                .iter()
+                .map(|&i| self.poses[i].unwrap().translation)
+                .collect(),
             intrinsics: self.intrinsics,
             points,
             observations,
@@ -589,13 +672,19 @@ impl Mapper<'_> {
             self.intrinsics = problem.intrinsics;
         }
         for (k, &i) in registered.iter().enumerate() {
-            self.poses[i] = Some(Pose { rotation: problem.rotations[k], translation: problem.translations[k] });
+            self.poses[i] = Some(Pose {
+                rotation: problem.rotations[k],
+                translation: problem.translations[k],
+            });
         }
         let min_angle = self.options.min_triangulation_angle_deg.to_radians();
         for (p, &t) in point_tracks.iter().enumerate() {
             self.points[t] = Some(problem.points[p]);
             let good = self.good_observations(t);
-            let centres: Vec<Vector3<f64>> = good.iter().map(|&(im, _)| self.poses[im].unwrap().centre()).collect();
+            let centres: Vec<Vector3<f64>> = good
+                .iter()
+                .map(|&(im, _)| self.poses[im].unwrap().centre())
+                .collect();
             if good.len() < 2 || max_triangulation_angle(&problem.points[p], &centres) < min_angle {
                 self.points[t] = None;
             }
@@ -612,8 +701,10 @@ impl Mapper<'_> {
             if good.len() < 2 {
                 continue;
             }
-            let errors: Vec<f64> =
-                good.iter().filter_map(|&(im, kp)| self.observation_error(im, kp, &position)).collect();
+            let errors: Vec<f64> = good
+                .iter()
+                .filter_map(|&(im, kp)| self.observation_error(im, kp, &position))
+                .collect();
             error_sum += errors.iter().sum::<f64>();
             error_count += errors.len();
             let mut color = [0u32; 3];
@@ -628,7 +719,10 @@ impl Mapper<'_> {
                 position,
                 color: color.map(|c| (c / count) as u8),
                 error: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
-                pixels: good.iter().map(|&(im, kp)| self.images[im].keypoints[kp]).collect(),
+                pixels: good
+                    .iter()
+                    .map(|&(im, kp)| self.images[im].keypoints[kp])
+                    .collect(),
                 track: good,
             });
         }
@@ -639,7 +733,11 @@ impl Mapper<'_> {
             intrinsics: self.intrinsics,
             poses: self.poses,
             points,
-            mean_reprojection_error: if error_count == 0 { 0.0 } else { error_sum / error_count as f64 },
+            mean_reprojection_error: if error_count == 0 {
+                0.0
+            } else {
+                error_sum / error_count as f64
+            },
             unregistered_reasons: vec![None; self.images.len()],
             graph: GraphStats::default(),
         }

@@ -150,6 +150,11 @@ impl Reconstruction {
 
     /// Names of the images without a pose.
     pub fn unregistered_names(&self) -> Vec<&str> {
-        self.names.iter().zip(&self.poses).filter(|(_, p)| p.is_none()).map(|(n, _)| n.as_str()).collect()
+        self.names
+            .iter()
+            .zip(&self.poses)
+            .filter(|(_, p)| p.is_none())
+            .map(|(n, _)| n.as_str())
+            .collect()
     }
 }

@@ -103,11 +103,15 @@ pub fn verify_pairs(
             }
             let pa: Vec<Vector2<f64>> = matches
                 .iter()
-                .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
+                .map(|&(k, _)| {
+                    Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64)
+                })
                 .collect();
             let pb: Vec<Vector2<f64>> = matches
                 .iter()
-                .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
+                .map(|&(_, k)| {
+                    Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64)
+                })
                 .collect();
             let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
             let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
@@ -132,7 +136,9 @@ pub fn verify_pairs(
 
 /// The image's name for reports: its file name.
 fn display_name(path: &Path) -> String {
-    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| path.display().to_string())
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
 }
 
 /// Cameras and a sparse point cloud for the given image files, without learned weights. All images must
@@ -141,7 +147,10 @@ fn display_name(path: &Path) -> String {
 pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reconstruction> {
     let start = Instant::now();
     if images.len() < 2 {
-        bail!("structure from motion needs at least two images, got {}", images.len());
+        bail!(
+            "structure from motion needs at least two images, got {}",
+            images.len()
+        );
     }
     let features = detect_all(images, &options.orb, options.progress)?;
     let features_seconds = start.elapsed().as_secs_f64();
@@ -164,7 +173,14 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
         .unwrap_or_else(|| default_focal_prior(width, height));
     let pairs = select_pairs(&features, options.pairs);
-    let verified = verify_pairs(&features, &pairs, focal, &options.matching, &options.ransac, options.progress);
+    let verified = verify_pairs(
+        &features,
+        &pairs,
+        focal,
+        &options.matching,
+        &options.ransac,
+        options.progress,
+    );
     let matching_seconds = start.elapsed().as_secs_f64() - features_seconds;
     let observations: Vec<ImageObservations> = images
         .iter()

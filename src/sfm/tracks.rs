@@ -14,7 +14,10 @@ struct UnionFind {
 
 impl UnionFind {
     fn new(n: usize) -> UnionFind {
-        UnionFind { parent: (0..n).collect(), rank: vec![0; n] }
+        UnionFind {
+            parent: (0..n).collect(),
+            rank: vec![0; n],
+        }
     }
 
     fn find(&mut self, mut x: usize) -> usize {
@@ -41,11 +44,14 @@ impl UnionFind {
     }
 }
 
+/// Matches `(keypoint in i, keypoint in j)` of the image pair `(i, j)`.
+pub type PairMatches = (usize, usize, Vec<(u32, u32)>);
+
 /// Builds tracks from pairwise matches. `keypoint_counts[i]` is the number of keypoints of image `i`;
 /// `pairs` holds `(i, j, matches)` with matches `(keypoint in i, keypoint in j)`. A track that reaches two
 /// different keypoints of one image is inconsistent there: all its observations in that image are dropped.
 /// Tracks left with fewer than two images are discarded. Out-of-range indices are ignored.
-pub fn build_tracks(keypoint_counts: &[usize], pairs: &[(usize, usize, Vec<(u32, u32)>)]) -> Vec<Track> {
+pub fn build_tracks(keypoint_counts: &[usize], pairs: &[PairMatches]) -> Vec<Track> {
     let mut offsets = Vec::with_capacity(keypoint_counts.len() + 1);
     let mut total = 0;
     for &c in keypoint_counts {
@@ -72,12 +78,15 @@ pub fn build_tracks(keypoint_counts: &[usize], pairs: &[(usize, usize, Vec<(u32,
     }
     let mut groups: std::collections::HashMap<usize, Vec<(usize, usize)>> = std::collections::HashMap::new();
     let mut image = 0;
-    for node in 0..total {
+    for (node, &is_used) in used.iter().enumerate() {
         while node >= offsets[image + 1] {
             image += 1;
         }
-        if used[node] {
-            groups.entry(uf.find(node)).or_default().push((image, node - offsets[image]));
+        if is_used {
+            groups
+                .entry(uf.find(node))
+                .or_default()
+                .push((image, node - offsets[image]));
         }
     }
     let mut tracks: Vec<Track> = groups
@@ -120,7 +129,11 @@ mod tests {
         ];
         let tracks = build_tracks(&[4, 3, 2], &pairs);
         assert_eq!(tracks.len(), 2);
-        assert!(tracks.contains(&Track { observations: vec![(0, 0), (1, 2), (2, 1)] }));
-        assert!(tracks.contains(&Track { observations: vec![(1, 0), (2, 0)] }));
+        assert!(tracks.contains(&Track {
+            observations: vec![(0, 0), (1, 2), (2, 1)]
+        }));
+        assert!(tracks.contains(&Track {
+            observations: vec![(1, 0), (2, 0)]
+        }));
     }
 }

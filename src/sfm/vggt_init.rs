@@ -32,25 +32,50 @@ fn pose_of(camera: &crate::camera::Camera) -> Pose {
     let r = camera.rotation;
     let rotation = Matrix3::from_fn(|i, j| r.col(j)[i] as f64);
     let t = camera.translation;
-    Pose { rotation, translation: Vector3::new(t.x as f64, t.y as f64, t.z as f64) }
+    Pose {
+        rotation,
+        translation: Vector3::new(t.x as f64, t.y as f64, t.z as f64),
+    }
 }
 
 /// VGGT cameras refined by the global alignment, for the given images (all the same size).
-pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: bool) -> Result<Reconstruction> {
+pub fn estimate_cameras_vggt(
+    images: &[PathBuf],
+    weights: &Path,
+    show_progress: bool,
+) -> Result<Reconstruction> {
     let start = Instant::now();
     if images.len() < 2 {
-        bail!("camera estimation needs at least two images, got {}", images.len());
+        bail!(
+            "camera estimation needs at least two images, got {}",
+            images.len()
+        );
     }
     if !weights.is_file() {
-        bail!("VGGT weights {} not found (pass the VGGT-1B model.safetensors with --weights)", weights.display());
+        bail!(
+            "VGGT weights {} not found (pass the VGGT-1B model.safetensors with --weights)",
+            weights.display()
+        );
     }
     let decoded: Vec<image::DynamicImage> = images
         .par_iter()
         .map(|p| image::open(p).with_context(|| format!("cannot read image {}", p.display())))
         .collect::<Result<_>>()?;
     let (width, height) = (decoded[0].width(), decoded[0].height());
-    if let Some((p, im)) = images.iter().zip(&decoded).find(|(_, im)| (im.width(), im.height()) != (width, height)) {
-        bail!("all images must have the same size: {} is {}×{}, {} is {}×{}", images[0].display(), width, height, p.display(), im.width(), im.height());
+    if let Some((p, im)) = images
+        .iter()
+        .zip(&decoded)
+        .find(|(_, im)| (im.width(), im.height()) != (width, height))
+    {
+        bail!(
+            "all images must have the same size: {} is {}×{}, {} is {}×{}",
+            images[0].display(),
+            width,
+            height,
+            p.display(),
+            im.width(),
+            im.height()
+        );
     }
     let bar = stage_bar(show_progress, 1, "vggt");
     let model = Vggt::load(weights, VggtConfig::vggt_1b(), VggtDtype::F32)?;
@@ -59,7 +84,12 @@ pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: 
     bar.finish();
     let poses: Vec<Pose> = prediction.frames.iter().map(|f| pose_of(&f.camera)).collect();
     let n = poses.len() as f64;
-    let focal = prediction.frames.iter().map(|f| (f.camera.fx + f.camera.fy) as f64 / 2.0).sum::<f64>() / n;
+    let focal = prediction
+        .frames
+        .iter()
+        .map(|f| (f.camera.fx + f.camera.fy) as f64 / 2.0)
+        .sum::<f64>()
+        / n;
     let cx = prediction.frames.iter().map(|f| f.camera.cx as f64).sum::<f64>() / n;
     let cy = prediction.frames.iter().map(|f| f.camera.cy as f64).sum::<f64>() / n;
 
@@ -85,7 +115,13 @@ pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: 
         })
         .collect();
     match_bar.finish();
-    let intrinsics = SharedIntrinsics { focal, cx, cy, width, height };
+    let intrinsics = SharedIntrinsics {
+        focal,
+        cx,
+        cy,
+        width,
+        height,
+    };
     let aligned = global_alignment(&poses, intrinsics, &matches, &AlignOptions::default());
     let (poses, intrinsics, note) = match aligned {
         Some(a) => {
@@ -95,7 +131,11 @@ pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: 
             );
             (a.poses, a.intrinsics, note)
         }
-        None => (poses, intrinsics, "global alignment skipped: no pair under 30° with usable matches".to_string()),
+        None => (
+            poses,
+            intrinsics,
+            "global alignment skipped: no pair under 30° with usable matches".to_string(),
+        ),
     };
 
     // Depth unprojected through the aligned cameras at the model resolution.
@@ -115,16 +155,28 @@ pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: 
             let (u, v) = ((i % mw) as f64 + 0.5, (i / mw) as f64 + 0.5);
             let camera_point = Vector3::new((u - c_x) / f_x * d as f64, (v - c_y) / f_y * d as f64, d as f64);
             let position = pose.rotation.transpose() * (camera_point - pose.translation);
-            points.push(SparsePoint { position, color: frame.colors[i], error: 0.0, track: Vec::new(), pixels: Vec::new() });
+            points.push(SparsePoint {
+                position,
+                color: frame.colors[i],
+                error: 0.0,
+                track: Vec::new(),
+                pixels: Vec::new(),
+            });
         }
     }
     if points.len() > MAX_POINTS {
         let step = points.len() as f64 / MAX_POINTS as f64;
-        points = (0..MAX_POINTS).map(|k| points[(k as f64 * step) as usize].clone()).collect();
+        points = (0..MAX_POINTS)
+            .map(|k| points[(k as f64 * step) as usize].clone())
+            .collect();
     }
     let names = images
         .iter()
-        .map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default())
+        .map(|p| {
+            p.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        })
         .collect();
     let reconstruction = Reconstruction {
         names,
@@ -135,7 +187,10 @@ pub fn estimate_cameras_vggt(images: &[PathBuf], weights: &Path, show_progress: 
         points,
         mean_reprojection_error: f64::NAN,
         unregistered_reasons: vec![None; images.len()],
-        graph: GraphStats { verified_pairs: matches.len(), ..GraphStats::default() },
+        graph: GraphStats {
+            verified_pairs: matches.len(),
+            ..GraphStats::default()
+        },
     };
     if show_progress {
         eprintln!(

@@ -223,7 +223,7 @@ impl TrainingLoss {
             pass.set_bind_group(0, &ctx.bind_group(pipeline, buffers), &[]);
             pass.dispatch_workgroups(groups.0, groups.1, 1);
         };
-        // Planes 0..5: blurred x, y, x², y², xy; 5..8: the SSIM partials; then 0..3: their row blurs.
+        // Planes 0..5: blurred x, y, x², y², (x − y)²; 5..8: the partials A, E, C; then 0..3: their row blurs.
         run(
             &self.blur_rows_stats,
             &[rendered, target, &p[0], &p[1], &p[2], &p[3], &p[4], &params],

@@ -1,6 +1,7 @@
 //! train: 3DGS-MCMC on the wgpu rasterizer with per-camera pose refinement.
 
 pub mod adam;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod init;

@@ -500,6 +500,7 @@ pub fn train_run(
     let end = stop_after.unwrap_or(config.steps).min(config.steps);
     let bar = progress_bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
     bar.set_position(start_step);
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let started = Instant::now();
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
@@ -512,12 +513,17 @@ pub fn train_run(
         }
         if step % 10 == 0 || step == end {
             let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            bar.set_message(format!(
+            let message = format!(
                 "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s",
                 trainer.last_loss().unwrap_or(f32::NAN),
                 psnr.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
                 trainer.params.count
-            ));
+            );
+            // Without a terminal the bar is hidden: a line every 100 steps instead.
+            if !terminal && step % 100 == 0 {
+                eprintln!("step {step}/{}: {message}", config.steps);
+            }
+            bar.set_message(message);
         }
         if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
             trainer.save_state(run, scene)?;

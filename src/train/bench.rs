@@ -1,0 +1,80 @@
+//! `nvs bench train`: training steps per second and peak memory (VmHWM) on a scene, printed with the
+//! adapter. The default setting is the peer measurement's: lego at 400×400 from 10 000 random Gaussians
+//! (SH degree 3), the schedules of a 30 000-step run, 500 steps.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use rand::SeedableRng;
+
+use super::config::TrainConfig;
+use super::trainer::{Trainer, peak_rss_mib};
+use crate::camera::Camera;
+use crate::gpu::GpuContext;
+use crate::scene::{LoadOptions, Scene};
+
+#[derive(clap::Args, Debug)]
+pub struct TrainBenchArgs {
+    /// Scene folder (transforms*.json, COLMAP or poses.json).
+    #[arg(long, default_value = "scenes/lego")]
+    pub scene: PathBuf,
+    /// Steps timed (after one warm-up step that compiles the kernels).
+    #[arg(long, default_value_t = 500)]
+    pub steps: u64,
+    /// The run length the schedules (learning rates, refine window) are laid out for.
+    #[arg(long, default_value_t = 30_000)]
+    pub schedule_steps: u64,
+    /// Random initial Gaussians.
+    #[arg(long, default_value_t = 10_000)]
+    pub init_count: u32,
+    #[arg(long, default_value_t = 1_000_000)]
+    pub max_gaussians: u32,
+    /// Longer image side in pixels.
+    #[arg(long, default_value_t = 400)]
+    pub max_size: u32,
+}
+
+pub fn run(args: TrainBenchArgs) -> Result<()> {
+    let ctx = GpuContext::new()?;
+    println!("adapter: {}", ctx.describe());
+    let options = LoadOptions { downscale: None, max_size: Some(args.max_size), background: [1.0; 3] };
+    let scene = Scene::load(&args.scene, &options)?;
+    let config = TrainConfig {
+        scene: args.scene.clone(),
+        steps: args.schedule_steps,
+        max_size: Some(args.max_size),
+        max_gaussians: args.max_gaussians,
+        random_init_count: args.init_count,
+        eval_every: 0,
+        checkpoint_every: 0,
+        ..TrainConfig::default()
+    };
+    let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
+    let initial = super::init::random_in_camera_bounds(&cams, args.init_count.min(args.max_gaussians) as usize, &mut rng);
+    let mut trainer = Trainer::new(&ctx, config, &scene, &initial, None)?;
+    drop(initial);
+    trainer.step(true)?;
+    let bar = indicatif::ProgressBar::new(args.steps);
+    let start = Instant::now();
+    for i in 0..args.steps {
+        trainer.step(i + 1 == args.steps)?;
+        bar.inc(1);
+    }
+    ctx.wait();
+    let seconds = start.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let (w, h) = (cams[0].width, cams[0].height);
+    println!(
+        "train {w}x{h}, {} → {} Gaussians, {} steps: {:.2} steps/s ({:.1} ms/step), loss {:.4}, peak RSS {} MiB",
+        args.init_count,
+        trainer.params.count,
+        args.steps,
+        args.steps as f64 / seconds,
+        1e3 * seconds / args.steps as f64,
+        trainer.last_loss().unwrap_or(f32::NAN),
+        peak_rss_mib().map(|m| format!("{m:.0}")).unwrap_or_else(|| "n/a".into())
+    );
+    Ok(())
+}
