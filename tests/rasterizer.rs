@@ -163,7 +163,11 @@ struct Variant {
     quads: u32,
 }
 
-const DEFAULT: Variant = Variant { float_atomics: true, subgroups: true, quads: 8 };
+const DEFAULT: Variant = Variant {
+    float_atomics: true,
+    subgroups: true,
+    quads: 8,
+};
 
 fn variant_context(variant: Variant) -> (GpuContext, Rasterizer) {
     let mut ctx = context(variant.float_atomics);
@@ -300,6 +304,11 @@ fn other_kernel_variants_match_reference() {
             float_atomics: true,
             subgroups: true,
             quads: 1,
+        },
+        Variant {
+            float_atomics: false,
+            subgroups: true,
+            quads: 4,
         },
     ]
     .into_iter()

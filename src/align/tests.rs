@@ -103,11 +103,21 @@ fn loss_gradient_matches_finite_differences() {
         p.translation += Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), 0.05);
     }
     let refs: Vec<&PairMatches> = matches.iter().collect();
+    // d = |a|·c is not differentiable where a match lies exactly on its epipolar line (ε smooths a
+    // ~1e-4 px band), so matches within 0.05 px of it get weight 0 and finite differences stay valid.
     let weights: Vec<Vec<f64>> = matches
         .iter()
         .map(|m| {
+            let fm = fundamental(&poses[m.i], &poses[m.j], 290.0, 0.52 * 320.0, 0.48 * 240.0);
             (0..m.points_i.len())
-                .map(|k| 0.5 + (k % 3) as f64 * 0.25)
+                .map(|k| {
+                    let d = symmetric_epipolar_distance(&fm, &m.points_i[k], &m.points_j[k]).0;
+                    if d < 0.05 {
+                        0.0
+                    } else {
+                        0.5 + (k % 3) as f64 * 0.25
+                    }
+                })
                 .collect()
         })
         .collect();

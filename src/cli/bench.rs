@@ -97,11 +97,14 @@ fn bench_render(args: RenderBenchArgs) -> Result<()> {
                 Some(e) if e > args.max_seconds => Err(format!(
                     "skipped: about {e:.0} s per forward+backward (> --max-seconds)"
                 )),
-                _ => {
-                    let measured = time_case(&ctx, &rasterizer, &settings, count, size, &args)?;
-                    seconds_per_gaussian = Some(measured.3 / 1000.0 / count as f64);
-                    Ok(measured)
-                }
+                // A case the adapter cannot hold (e.g. a buffer above its binding limit) is reported, not fatal.
+                _ => match time_case(&ctx, &rasterizer, &settings, count, size, &args) {
+                    Ok(measured) => {
+                        seconds_per_gaussian = Some(measured.3 / 1000.0 / count as f64);
+                        Ok(measured)
+                    }
+                    Err(e) => Err(format!("not run: {e:#}")),
+                },
             };
             rows.push(Row { count, size, result });
             progress.inc(1);

@@ -11,7 +11,9 @@ use crate::metrics::eval::{LpipsModels, LpipsOptions, evaluate_dirs};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
 use crate::scene::{LoadOptions, Scene};
 use crate::train::config::TrainConfig;
-use crate::train::trainer::{RunMetrics, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir};
+use crate::train::trainer::{
+    RunMetrics, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir,
+};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -57,24 +59,51 @@ pub fn run(args: EvalArgs) -> Result<()> {
         eprintln!("{} → {}", report.summary(), json.display());
         return Ok(());
     }
-    let Some(run) = &args.run else { bail!("give a run folder, or --renders DIR --gt DIR") };
+    let Some(run) = &args.run else {
+        bail!("give a run folder, or --renders DIR --gt DIR")
+    };
     let path = config_path(run);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run folder: cannot read {}", run.display(), path.display()))?;
-    let config: TrainConfig = serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
-    let options = LoadOptions { downscale: config.downscale, max_size: config.max_size, background: config.background };
-    let scene = Scene::load(&config.scene, &options).with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{} is not a run folder: cannot read {}",
+            run.display(),
+            path.display()
+        )
+    })?;
+    let config: TrainConfig =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
+    let options = LoadOptions {
+        downscale: config.downscale,
+        max_size: config.max_size,
+        background: config.background,
+    };
+    let scene = Scene::load(&config.scene, &options)
+        .with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
     let test: Vec<_> = scene.test_views().cloned().collect();
     ensure!(!test.is_empty(), "{} has no test views", config.scene.display());
     let ply = point_cloud_path(run);
-    let gaussians = crate::io::ply::read_gaussians(&ply).with_context(|| format!("reading {}", ply.display()))?;
+    let gaussians =
+        crate::io::ply::read_gaussians(&ply).with_context(|| format!("reading {}", ply.display()))?;
     let ctx = GpuContext::new()?;
     let rasterizer = Rasterizer::new(&ctx)?;
     let gpu = GpuGaussians::upload(&ctx, &gaussians)?;
-    let settings = RenderSettings { background: config.background, active_sh_degree: config.active_sh_degree(config.steps) };
-    let report = evaluate_views(&ctx, &rasterizer, &gpu, &test, &settings, Some(&test_renders_dir(run)), &lpips)?;
+    let settings = RenderSettings {
+        background: config.background,
+        active_sh_degree: config.active_sh_degree(config.steps),
+    };
+    let report = evaluate_views(
+        &ctx,
+        &rasterizer,
+        &gpu,
+        &test,
+        &settings,
+        Some(&test_renders_dir(run)),
+        &lpips,
+    )?;
     // Keep the run's own figures from an earlier metrics.json (train_seconds is null without one).
-    let previous: Option<RunMetrics> =
-        std::fs::read_to_string(metrics_path(run)).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let previous: Option<RunMetrics> = std::fs::read_to_string(metrics_path(run))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
     let metrics = RunMetrics {
         report: report.clone(),
         steps: previous.as_ref().map(|m| m.steps).unwrap_or(config.steps),
@@ -85,7 +114,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.table {
         print!("{}", report.table());
     } else {
-        println!("{:>8}  {:>7}  {:>10}  {:>9}  {:>5}", "PSNR", "SSIM", "LPIPS-alex", "LPIPS-vgg", "views");
+        println!(
+            "{:>8}  {:>7}  {:>10}  {:>9}  {:>5}",
+            "PSNR", "SSIM", "LPIPS-alex", "LPIPS-vgg", "views"
+        );
         let opt = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into());
         println!(
             "{:>8.3}  {:>7.4}  {:>10}  {:>9}  {:>5}",
@@ -95,7 +127,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
             opt(report.lpips_vgg),
             report.views
         );
-        for (net, why) in [("alex", &report.lpips_alex_unavailable), ("vgg", &report.lpips_vgg_unavailable)] {
+        for (net, why) in [
+            ("alex", &report.lpips_alex_unavailable),
+            ("vgg", &report.lpips_vgg_unavailable),
+        ] {
             if let Some(why) = why {
                 println!("LPIPS-{net} unavailable: {why}");
             }

@@ -46,7 +46,12 @@ pub fn look_at(centre: Vec3, target: Vec3, up: Vec3, template: &Camera) -> Camer
     let x = x.normalize();
     let y = z.cross(x);
     let c2w = Mat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), centre.extend(1.0));
-    Camera::from_camera_to_world(template.width, template.height, [template.fx, template.fy, template.cx, template.cy], c2w)
+    Camera::from_camera_to_world(
+        template.width,
+        template.height,
+        [template.fx, template.fy, template.cx, template.cy],
+        c2w,
+    )
 }
 
 /// `frames` cameras around the scene the `reference` cameras look at: for cameras spread around an
@@ -56,10 +61,18 @@ pub fn look_at(centre: Vec3, target: Vec3, up: Vec3, template: &Camera) -> Camer
 pub fn orbit(reference: &[Camera], frames: usize) -> Vec<Camera> {
     let n = reference.len() as f32;
     let centres: Vec<Vec3> = reference.iter().map(Camera::centre).collect();
-    let forwards: Vec<Vec3> = reference.iter().map(|c| c.rotation.transpose() * Vec3::Z).collect();
+    let forwards: Vec<Vec3> = reference
+        .iter()
+        .map(|c| c.rotation.transpose() * Vec3::Z)
+        .collect();
     let mean_centre = centres.iter().copied().sum::<Vec3>() / n;
     let mean_forward = forwards.iter().copied().sum::<Vec3>() / n;
-    let up = -(reference.iter().map(|c| c.rotation.transpose() * Vec3::Y).sum::<Vec3>() / n).normalize_or(Vec3::Z);
+    let up = -(reference
+        .iter()
+        .map(|c| c.rotation.transpose() * Vec3::Y)
+        .sum::<Vec3>()
+        / n)
+        .normalize_or(Vec3::Z);
     // Least-squares point nearest to every optical axis: Σ(I − ddᵀ)·p = Σ(I − ddᵀ)·c.
     let mut a = Mat3::ZERO;
     let mut b = Vec3::ZERO;
@@ -68,7 +81,12 @@ pub fn orbit(reference: &[Camera], frames: usize) -> Vec<Camera> {
         a += m;
         b += m * *c;
     }
-    let spread = (centres.iter().map(|c| (*c - mean_centre).length_squared()).sum::<f32>() / n).sqrt();
+    let spread = (centres
+        .iter()
+        .map(|c| (*c - mean_centre).length_squared())
+        .sum::<f32>()
+        / n)
+        .sqrt();
     let forward_facing = mean_forward.length() > 0.9;
     let template = reference[0];
     if !forward_facing && a.determinant().abs() > 1e-6 {
@@ -87,8 +105,16 @@ pub fn orbit(reference: &[Camera], frames: usize) -> Vec<Camera> {
             .collect()
     } else {
         let forward = mean_forward.normalize_or(Vec3::Z);
-        let depth = if a.determinant().abs() > 1e-6 { (a.inverse() * b - mean_centre).dot(forward).abs() } else { 0.0 };
-        let depth = if depth.is_finite() && depth > 1e-3 { depth } else { 4.0 * spread.max(1e-3) };
+        let depth = if a.determinant().abs() > 1e-6 {
+            (a.inverse() * b - mean_centre).dot(forward).abs()
+        } else {
+            0.0
+        };
+        let depth = if depth.is_finite() && depth > 1e-3 {
+            depth
+        } else {
+            4.0 * spread.max(1e-3)
+        };
         let target = mean_centre + forward * depth;
         let e1 = up.cross(forward).normalize_or(forward.any_orthonormal_vector());
         let e2 = forward.cross(e1);
@@ -96,7 +122,12 @@ pub fn orbit(reference: &[Camera], frames: usize) -> Vec<Camera> {
         (0..frames)
             .map(|i| {
                 let t = i as f32 / frames as f32 * std::f32::consts::TAU;
-                look_at(mean_centre + (e1 * t.cos() + e2 * t.sin()) * r, target, up, &template)
+                look_at(
+                    mean_centre + (e1 * t.cos() + e2 * t.sin()) * r,
+                    target,
+                    up,
+                    &template,
+                )
             })
             .collect()
     }
@@ -106,7 +137,13 @@ pub fn orbit(reference: &[Camera], frames: usize) -> Vec<Camera> {
 fn orbit_around_points(means: &[[f32; 3]], size: u32, frames: usize) -> Vec<Camera> {
     let n = means.len().max(1) as f32;
     let centre = means.iter().map(|m| Vec3::from_array(*m)).sum::<Vec3>() / n;
-    let spread = (means.iter().map(|m| (Vec3::from_array(*m) - centre).length_squared()).sum::<f32>() / n).sqrt().max(1e-3);
+    let spread = (means
+        .iter()
+        .map(|m| (Vec3::from_array(*m) - centre).length_squared())
+        .sum::<f32>()
+        / n)
+        .sqrt()
+        .max(1e-3);
     let template = Camera {
         width: size,
         height: size,
@@ -127,44 +164,77 @@ fn orbit_around_points(means: &[[f32; 3]], size: u32, frames: usize) -> Vec<Came
 }
 
 fn entries_cameras(entries: &[PoseEntry]) -> Vec<(String, Camera)> {
-    entries.iter().map(|e| (render_file_name(&e.file), e.camera())).collect()
+    entries
+        .iter()
+        .map(|e| (render_file_name(&e.file), e.camera()))
+        .collect()
 }
 
 pub fn run(args: RenderArgs) -> Result<()> {
-    let is_ply = args.run.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply"));
+    let is_ply = args
+        .run
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("ply"));
     let (ply, run_cameras, config): (PathBuf, Option<Vec<PoseEntry>>, Option<TrainConfig>) = if is_ply {
         (args.run.clone(), None, None)
     } else {
-        ensure!(args.run.is_dir(), "{} is neither a run folder nor a .ply file", args.run.display());
+        ensure!(
+            args.run.is_dir(),
+            "{} is neither a run folder nor a .ply file",
+            args.run.display()
+        );
         let config = std::fs::read_to_string(config_path(&args.run))
             .ok()
             .map(|t| serde_json::from_str::<TrainConfig>(&t))
             .transpose()
             .with_context(|| format!("{} is not a valid config", config_path(&args.run).display()))?;
         let cams = cameras_path(&args.run);
-        let cameras = if cams.is_file() { Some(read_poses_json(&cams)?) } else { None };
+        let cameras = if cams.is_file() {
+            Some(read_poses_json(&cams)?)
+        } else {
+            None
+        };
         (point_cloud_path(&args.run), cameras, config)
     };
-    let gaussians = crate::io::ply::read_gaussians(&ply).with_context(|| format!("reading {}", ply.display()))?;
+    let gaussians =
+        crate::io::ply::read_gaussians(&ply).with_context(|| format!("reading {}", ply.display()))?;
     ensure!(!gaussians.is_empty(), "{} holds no Gaussians", ply.display());
     let cameras: Vec<(String, Camera)> = match args.cameras.as_str() {
         "test" => {
             let Some(entries) = &run_cameras else {
-                bail!("--cameras test needs a run folder with cameras.json; for a PLY give --cameras FILE.json or orbit")
+                bail!(
+                    "--cameras test needs a run folder with cameras.json; for a PLY give --cameras FILE.json or orbit"
+                )
             };
-            let test: Vec<PoseEntry> = entries.iter().filter(|e| e.split == Some(Split::Test)).cloned().collect();
-            ensure!(!test.is_empty(), "{} lists no test cameras", cameras_path(&args.run).display());
+            let test: Vec<PoseEntry> = entries
+                .iter()
+                .filter(|e| e.split == Some(Split::Test))
+                .cloned()
+                .collect();
+            ensure!(
+                !test.is_empty(),
+                "{} lists no test cameras",
+                cameras_path(&args.run).display()
+            );
             entries_cameras(&test)
         }
         "orbit" => {
-            ensure!(args.frames >= 60, "an orbit has at least 60 frames (got --frames {})", args.frames);
+            ensure!(
+                args.frames >= 60,
+                "an orbit has at least 60 frames (got --frames {})",
+                args.frames
+            );
             let path = match &run_cameras {
-                Some(entries) if !entries.is_empty() => {
-                    orbit(&entries.iter().map(PoseEntry::camera).collect::<Vec<_>>(), args.frames)
-                }
+                Some(entries) if !entries.is_empty() => orbit(
+                    &entries.iter().map(PoseEntry::camera).collect::<Vec<_>>(),
+                    args.frames,
+                ),
                 _ => orbit_around_points(&gaussians.means, args.size, args.frames),
             };
-            path.into_iter().enumerate().map(|(i, c)| (format!("orbit_{i:04}.png"), c)).collect()
+            path.into_iter()
+                .enumerate()
+                .map(|(i, c)| (format!("orbit_{i:04}.png"), c))
+                .collect()
         }
         file => {
             let entries = read_poses_json(Path::new(file))?;
@@ -177,8 +247,14 @@ pub fn run(args: RenderArgs) -> Result<()> {
         (None, Some(c)) => c.background,
         (None, None) => [0.0; 3],
     };
-    let active_sh_degree = config.as_ref().map(|c| c.active_sh_degree(c.steps)).unwrap_or(gaussians.sh_degree);
-    let settings = RenderSettings { background, active_sh_degree };
+    let active_sh_degree = config
+        .as_ref()
+        .map(|c| c.active_sh_degree(c.steps))
+        .unwrap_or(gaussians.sh_degree);
+    let settings = RenderSettings {
+        background,
+        active_sh_degree,
+    };
     let ctx = GpuContext::new()?;
     let rasterizer = Rasterizer::new(&ctx)?;
     let gpu = GpuGaussians::upload(&ctx, &gaussians)?;
@@ -188,7 +264,8 @@ pub fn run(args: RenderArgs) -> Result<()> {
     );
     let start = std::time::Instant::now();
     for (name, camera) in &cameras {
-        let img = render_rgb8(&ctx, &rasterizer, &gpu, camera, &settings).with_context(|| format!("rendering {name}"))?;
+        let img = render_rgb8(&ctx, &rasterizer, &gpu, camera, &settings)
+            .with_context(|| format!("rendering {name}"))?;
         crate::io::atomic::save_image(&args.out.join(name), &image::DynamicImage::ImageRgb8(img))?;
         bar.inc(1);
     }
@@ -223,7 +300,12 @@ mod tests {
         let refs: Vec<Camera> = (0..12)
             .map(|i| {
                 let t = i as f32 * 0.5;
-                look_at(target + Vec3::new(3.0 * t.cos(), 1.0, 3.0 * t.sin()), target, Vec3::Y, &template)
+                look_at(
+                    target + Vec3::new(3.0 * t.cos(), 1.0, 3.0 * t.sin()),
+                    target,
+                    Vec3::Y,
+                    &template,
+                )
             })
             .collect();
         let path = orbit(&refs, 60);

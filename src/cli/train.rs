@@ -97,24 +97,36 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
         if images.is_empty() && folder.join("images").is_dir() {
             images = crate::scene::list_images(&folder.join("images"))?;
         }
-        eprintln!("estimating cameras for {} images of {} (COLMAP-free, features)", images.len(), folder.display());
+        eprintln!(
+            "estimating cameras for {} images of {} (COLMAP-free, features)",
+            images.len(),
+            folder.display()
+        );
         let reconstruction = crate::sfm::estimate_cameras(&images, &crate::sfm::SfmOptions::default())
             .with_context(|| format!("estimating cameras for {}", folder.display()))?;
         // poses.json with absolute image paths, so the scene loads from the run folder.
         let files: Vec<String> = images
             .iter()
-            .map(|p| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone()).to_string_lossy().into_owned())
+            .map(|p| {
+                std::fs::canonicalize(p)
+                    .unwrap_or_else(|_| p.clone())
+                    .to_string_lossy()
+                    .into_owned()
+            })
             .collect();
         let dir = args.out.join("sfm");
         crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
-        Scene::load(&dir, options).with_context(|| format!("loading the estimated cameras in {}", dir.display()))
+        Scene::load(&dir, options)
+            .with_context(|| format!("loading the estimated cameras in {}", dir.display()))
     };
     if args.init == InitKind::Features || args.init == InitKind::Vggt {
         return estimate(&args.scene);
     }
     match Scene::load(&args.scene, options) {
         Ok(scene) => Ok(scene),
-        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => estimate(&args.scene),
+        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
+            estimate(&args.scene)
+        }
         Err(e) => Err(e),
     }
 }
@@ -123,7 +135,8 @@ fn background_of(args: &TrainArgs) -> [f32; 3] {
     match args.background {
         Some(b) => b.rgb(),
         None => {
-            let blender = args.scene.join("transforms_train.json").is_file() || args.scene.join("transforms.json").is_file();
+            let blender = args.scene.join("transforms_train.json").is_file()
+                || args.scene.join("transforms.json").is_file();
             if blender { [1.0; 3] } else { [0.0; 3] }
         }
     }
@@ -132,9 +145,15 @@ fn background_of(args: &TrainArgs) -> [f32; 3] {
 pub fn run(args: TrainArgs) -> Result<()> {
     let config = if args.resume {
         let path = config_path(&args.out);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("--resume: cannot read {}", path.display()))?;
-        let config: TrainConfig = serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
-        eprintln!("resuming {} with the settings of {}", args.out.display(), path.display());
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("--resume: cannot read {}", path.display()))?;
+        let config: TrainConfig = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a valid config", path.display()))?;
+        eprintln!(
+            "resuming {} with the settings of {}",
+            args.out.display(),
+            path.display()
+        );
         config
     } else {
         TrainConfig {
@@ -156,8 +175,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     anyhow::ensure!(config.steps > 0, "--steps must be at least 1");
     anyhow::ensure!(config.max_gaussians > 0, "--max-gaussians must be at least 1");
-    let options = LoadOptions { downscale: config.downscale, max_size: config.max_size, background: config.background };
-    let scene_args = TrainArgs { scene: config.scene.clone(), init: config.init, ..args };
+    let options = LoadOptions {
+        downscale: config.downscale,
+        max_size: config.max_size,
+        background: config.background,
+    };
+    let scene_args = TrainArgs {
+        scene: config.scene.clone(),
+        init: config.init,
+        ..args
+    };
     let scene = load_scene(&scene_args, &options)?;
     let mut config = config;
     if !scene_args.resume {
@@ -176,7 +203,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         test_count,
         scene.views[0].camera.width,
         scene.views[0].camera.height,
-        if scene.ground_truth_poses { "ground-truth" } else { "estimated" },
+        if scene.ground_truth_poses {
+            "ground-truth"
+        } else {
+            "estimated"
+        },
         match scene.source {
             SceneSource::Transforms => "transforms.json",
             SceneSource::Colmap => "COLMAP",
@@ -213,16 +244,37 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Ok(g)
     };
     let lpips = LpipsModels::load(&LpipsOptions::default());
-    let outcome = train_run(&ctx, &config, &scene, &scene_args.out, scene_args.resume, initial, &interrupt, None, &lpips)?;
-    let memory = peak_rss_mib().map(|m| format!(", peak memory {m:.0} MiB")).unwrap_or_default();
+    let outcome = train_run(
+        &ctx,
+        &config,
+        &scene,
+        &scene_args.out,
+        scene_args.resume,
+        initial,
+        &interrupt,
+        None,
+        &lpips,
+    )?;
+    let memory = peak_rss_mib()
+        .map(|m| format!(", peak memory {m:.0} MiB"))
+        .unwrap_or_default();
     let quality = outcome
         .report
         .as_ref()
-        .map(|r| format!("; test PSNR {:.2} dB, SSIM {:.4} over {} views", r.psnr, r.ssim, r.views))
+        .map(|r| {
+            format!(
+                "; test PSNR {:.2} dB, SSIM {:.4} over {} views",
+                r.psnr, r.ssim, r.views
+            )
+        })
         .unwrap_or_default();
     eprintln!(
         "{} {} of {} steps in {:.1} s ({:.2} steps/s), {} Gaussians{memory}{quality} → {}",
-        if outcome.interrupted { "stopped after" } else { "trained" },
+        if outcome.interrupted {
+            "stopped after"
+        } else {
+            "trained"
+        },
         outcome.steps,
         config.steps,
         outcome.train_seconds,
@@ -231,7 +283,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         scene_args.out.display()
     );
     if outcome.interrupted {
-        eprintln!("continue with: nvs train {} --out {} --resume", config.scene.display(), scene_args.out.display());
+        eprintln!(
+            "continue with: nvs train {} --out {} --resume",
+            config.scene.display(),
+            scene_args.out.display()
+        );
     }
     Ok(())
 }

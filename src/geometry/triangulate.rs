@@ -51,8 +51,7 @@ pub fn max_triangulation_angle(point: &Vector3<f64>, centres: &[Vector3<f64>]) -
     best
 }
 
-/// A pinhole view of a triangulation problem: world-to-camera `rotation`, `translation` and one focal
-/// length (pixels) used to turn angles into pixel errors.
+/// A calibrated view of a triangulation problem: its world-to-camera `rotation` and `translation`.
 #[derive(Clone, Copy, Debug)]
 pub struct View {
     pub rotation: Matrix3<f64>,

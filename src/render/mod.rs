@@ -47,6 +47,7 @@
 
 pub mod gaussians;
 pub mod prefix_sum;
+pub mod preview;
 pub mod rasterizer;
 pub mod reference;
 pub mod sort;

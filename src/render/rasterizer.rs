@@ -35,14 +35,6 @@ const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
 const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
 
-fn cpu_ms() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
-    let ticks: f64 = fields.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
-        + fields.get(12).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    ticks * 10.0
-}
-
 /// Side of the square screen tiles, in pixels.
 pub const TILE_SIZE: u32 = 16;
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
@@ -150,8 +142,7 @@ fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool, quads: u32) -> 
     }
 }"
     };
-    let src = std::env::var("NVS_RB_WGSL").map(|p| std::fs::read_to_string(p).unwrap()).unwrap_or(RASTERIZE_BACKWARD_WGSL.to_string());
-    let body = expand_quads(&src, quads)
+    let body = expand_quads(RASTERIZE_BACKWARD_WGSL, quads)
         .replace("//ACCUMULATE", accumulate)
         .replace(
             "//LANE_BUILTIN",
@@ -412,7 +403,7 @@ impl Rasterizer {
     /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`, the
     /// pixels per invocation [`default_pixel_quads`]).
     pub fn new(ctx: &GpuContext) -> Result<Rasterizer> {
-        Self::with_pixel_quads(ctx, std::env::var("NVS_QUADS").ok().and_then(|q| q.parse().ok()).unwrap_or(default_pixel_quads(ctx)))
+        Self::with_pixel_quads(ctx, default_pixel_quads(ctx))
     }
 
     /// [`Rasterizer::new`] with `quads` (1, 2 or 4) vec4 quads of pixels per rasterizer invocation: a
@@ -441,7 +432,7 @@ impl Rasterizer {
             tile_ranges: ctx.compute_pipeline("tile_ranges", &map, "tile_ranges_from_sorted"),
             rasterize: ctx.compute_pipeline(
                 "rasterize",
-                &with_common(&expand_quads(&std::env::var("NVS_R_WGSL").map(|p| std::fs::read_to_string(p).unwrap()).unwrap_or(RASTERIZE_WGSL.to_string()), quads)),
+                &with_common(&expand_quads(RASTERIZE_WGSL, quads)),
                 "rasterize",
             ),
             rasterize_backward: ctx.compute_pipeline(
@@ -577,31 +568,9 @@ impl Rasterizer {
         let final_t = zeroed(ctx, "final_transmittance", pixels * 4);
         let last = zeroed(ctx, "last_contributor", pixels * 4);
 
-        let profile = std::env::var_os("NVS_PROFILE").is_some();
-        let mut prof = std::time::Instant::now();
-        let mut prof_cpu = cpu_ms();
-        macro_rules! checkpoint {
-            ($encoder:ident, $stage:expr) => {
-                if profile {
-                    let done = std::mem::replace(
-                        &mut $encoder,
-                        ctx.device.create_command_encoder(&Default::default()),
-                    );
-                    ctx.queue.submit([done.finish()]);
-                    ctx.wait();
-                    eprintln!(
-                        "  {:>8.2} ms  {}",
-                        prof.elapsed().as_secs_f64() * 1e3,
-                        $stage
-                    );
-                    prof = std::time::Instant::now();
-                }
-            };
-        }
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         self.sort
             .sort(ctx, &mut encoder, &depth_keys, &depth_order, num_visible, 32)?;
-        checkpoint!(encoder, "depth sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.gather_counts);
@@ -613,10 +582,8 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
-        checkpoint!(encoder, "gather");
         self.prefix_sum
             .exclusive(ctx, &mut encoder, &gathered_counts, &offsets, num_visible)?;
-        checkpoint!(encoder, "scan");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.emit_intersections);
@@ -636,7 +603,6 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
-        checkpoint!(encoder, "emit");
         // Tile ids 0..num_tiles, the sentinel num_tiles included.
         let tile_bits = 32 - num_tiles.leading_zeros();
         self.sort.sort(
@@ -647,7 +613,6 @@ impl Rasterizer {
             num_intersections,
             tile_bits,
         )?;
-        checkpoint!(encoder, "tile sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.tile_ranges);
@@ -655,9 +620,7 @@ impl Rasterizer {
             pass.set_bind_group(0, &bind, &[]);
             let (gx, gy) = dispatch_size(num_intersections, 256);
             pass.dispatch_workgroups(gx, gy, 1);
-            drop(pass);
-            checkpoint!(encoder, "ranges");
-            let mut pass = encoder.begin_compute_pass(&Default::default());
+
             pass.set_pipeline(&self.rasterize);
             let bind = ctx.bind_group(
                 &self.rasterize,
@@ -675,7 +638,6 @@ impl Rasterizer {
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(tiles.0, tiles.1, 1);
         }
-        checkpoint!(encoder, "rasterize");
         ctx.queue.submit([encoder.finish()]);
 
         Ok(RenderOutput {
@@ -790,15 +752,6 @@ impl Rasterizer {
             );
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(output.tiles.0, output.tiles.1, 1);
-            if std::env::var_os("NVS_PROFILE").is_some() {
-                drop(pass);
-                let t0 = std::time::Instant::now();
-                let c0 = cpu_ms();
-                ctx.queue.submit([std::mem::replace(&mut encoder, ctx.device.create_command_encoder(&Default::default())).finish()]);
-                ctx.wait();
-                eprintln!("  {:>8.2} ms  (cpu {:.0} ms) rasterize backward", t0.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
-                pass = encoder.begin_compute_pass(&Default::default());
-            }
 
             pass.set_pipeline(&self.project_backward);
             let bind = ctx.bind_group(
@@ -825,13 +778,7 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(output.num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
-        let t0 = std::time::Instant::now();
-        let c0 = cpu_ms();
         ctx.queue.submit([encoder.finish()]);
-        if std::env::var_os("NVS_PROFILE").is_some() {
-            ctx.wait();
-            eprintln!("  {:>8.2} ms  (cpu {:.0} ms) project backward", t0.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
-        }
         Ok(())
     }
 }

@@ -4,10 +4,12 @@
 //!
 //! **Bounding-box scale prior** ([`bounding_box_scale_prior`]). When our points and the reference cloud
 //! cover the same part of the scene, the ratio of their extents is a coarse, correspondence-free estimate of
-//! the scale: `s_box = diag(box(reference)) / diag(box(source))`, each box taken along the cloud's own
-//! principal axes (so it does not depend on either frame's orientation) and between the 2nd and 98th
-//! percentiles per axis (so stray points do not count). The caller decides whether the clouds are
-//! comparable and passes the prior (or none) to the ICP.
+//! the scale: `s_box = diag(box(reference)) / diag(box(source))`. The box diagonal is taken from second
+//! moments, `diag = √(12·tr Σ)` (exact for a uniformly filled box, whose side `a` has variance `a²/12`), so
+//! it does not depend on either cloud's orientation (an axis-aligned box of a square rotated by 4° is 7 %
+//! larger; principal axes are arbitrary for isotropic clouds); the points farther from the centroid than
+//! the 98th percentile are left out, so stray points do not count. The caller decides whether the clouds
+//! cover the same region and passes the prior (or none) to the ICP.
 //!
 //! **ICP objective.** Each iteration matches every source point (moved by the current estimate
 //! `T = (s_T, R_T, t_T)`) to its nearest reference point `q_i` (k-d tree), keeps the
@@ -28,7 +30,7 @@
 //! RMS nearest-neighbour distance of all source points (and of the kept ones) after the final transform.
 
 use anyhow::{Result, bail, ensure};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 
 use super::{Similarity3, compose};
 use crate::geometry::umeyama::umeyama;
@@ -91,24 +93,20 @@ pub struct IcpResult {
     pub inliers: usize,
 }
 
-/// The diagonal of the 2nd–98th percentile box of `points` along the columns of `axes`.
-fn percentile_diagonal(points: &[Vector3<f64>], axes: &Matrix3<f64>) -> f64 {
-    let mut extent = Vector3::zeros();
-    for axis in 0..3 {
-        let direction = axes.column(axis);
-        let mut v: Vec<f64> = points.iter().map(|p| p.dot(&direction)).collect();
-        v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        extent[axis] = at(0.98) - at(0.02);
-    }
-    extent.norm()
-}
-
-/// The principal axes of a point set (columns of the eigenvector matrix of its covariance).
-fn principal_axes(points: &[Vector3<f64>]) -> Matrix3<f64> {
+/// The bounding-box diagonal from second moments, `√(12·tr Σ)`, of the points within the 98th percentile
+/// of the distance to the centroid.
+fn box_diagonal(points: &[Vector3<f64>]) -> f64 {
     let mean = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
-    let covariance: Matrix3<f64> = points.iter().map(|p| (p - mean) * (p - mean).transpose()).sum();
-    nalgebra::SymmetricEigen::new(covariance).eigenvectors
+    let mut d2: Vec<f64> = points.iter().map(|p| (p - mean).norm_squared()).collect();
+    let k = ((d2.len() - 1) as f64 * 0.98).round() as usize;
+    let limit = *d2.select_nth_unstable_by(k, f64::total_cmp).1;
+    let kept: Vec<&Vector3<f64>> = points
+        .iter()
+        .filter(|p| (*p - mean).norm_squared() <= limit)
+        .collect();
+    let centre = kept.iter().copied().sum::<Vector3<f64>>() / kept.len() as f64;
+    let trace = kept.iter().map(|p| (*p - centre).norm_squared()).sum::<f64>() / kept.len() as f64;
+    (12.0 * trace).sqrt()
 }
 
 /// The bounding-box scale prior `diag(box(reference)) / diag(box(source))` (see the module documentation).
@@ -117,8 +115,7 @@ pub fn bounding_box_scale_prior(source: &[Vector3<f64>], reference: &[Vector3<f6
         source.len() >= 3 && reference.len() >= 3,
         "a bounding-box scale prior needs at least 3 points per cloud"
     );
-    let diagonal = |points: &[Vector3<f64>]| percentile_diagonal(points, &principal_axes(points));
-    let (ours, theirs) = (diagonal(source), diagonal(reference));
+    let (ours, theirs) = (box_diagonal(source), box_diagonal(reference));
     ensure!(
         ours > 0.0 && theirs > 0.0 && ours.is_finite() && theirs.is_finite(),
         "a bounding-box scale prior needs clouds with an extent (got diagonals {ours} and {theirs})"
@@ -179,7 +176,7 @@ pub fn icp_sim3(
     );
     let mut transform = *initial;
     let mut iterations = 0;
-    let spread = percentile_diagonal(source, &principal_axes(source)).max(1e-300);
+    let spread = box_diagonal(source).max(1e-300);
     let mut kept = 0;
     for _ in 0..params.max_iterations {
         iterations += 1;

@@ -64,6 +64,7 @@ struct Mapper<'a> {
     poses: Vec<Option<Pose>>,
     points: Vec<Option<Vector3<f64>>>,
     intrinsics: [f64; 3],
+    initial_intrinsics: [f64; 3],
     /// The first registered image, held constant in bundle adjustment (the gauge).
     anchor: usize,
 }
@@ -224,6 +225,7 @@ pub fn reconstruct(
         averaged,
         poses: vec![None; n],
         intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
+        initial_intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
         anchor: 0,
     };
 
@@ -326,11 +328,11 @@ impl Mapper<'_> {
         self.poses.iter().filter(|p| p.is_some()).count()
     }
 
+    /// Forgets a failed initial pair (poses, points and any focal change its bundle adjustment made).
     fn reset(&mut self) {
         self.poses.iter_mut().for_each(|p| *p = None);
         self.points.iter_mut().for_each(|p| *p = None);
-        let [_, cx, cy] = self.intrinsics;
-        self.intrinsics = [self.intrinsics[0], cx, cy];
+        self.intrinsics = self.initial_intrinsics;
     }
 
     fn normalized(&self, image: usize, keypoint: usize) -> [f64; 2] {

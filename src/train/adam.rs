@@ -18,7 +18,11 @@ pub struct AdamHyper {
 
 impl Default for AdamHyper {
     fn default() -> Self {
-        AdamHyper { beta1: 0.9, beta2: 0.999, eps: 1e-15 }
+        AdamHyper {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-15,
+        }
     }
 }
 
@@ -35,11 +39,20 @@ pub struct GroupRates {
 impl GroupRates {
     /// One learning rate for every element.
     pub fn uniform(stride: u32, lr: f32) -> GroupRates {
-        GroupRates { stride, head: stride, lr_head: lr, lr_tail: lr }
+        GroupRates {
+            stride,
+            head: stride,
+            lr_head: lr,
+            lr_tail: lr,
+        }
     }
 
     pub fn lr_of(&self, element: usize) -> f32 {
-        if (element % self.stride as usize) < self.head as usize { self.lr_head } else { self.lr_tail }
+        if (element % self.stride as usize) < self.head as usize {
+            self.lr_head
+        } else {
+            self.lr_tail
+        }
     }
 }
 
@@ -75,7 +88,9 @@ pub struct AdamSlot {
 
 impl AdamSlot {
     pub fn new(ctx: &GpuContext) -> AdamSlot {
-        AdamSlot { uniforms: ctx.uniform_from("adam uniforms", &AdamUniforms::zeroed_value()) }
+        AdamSlot {
+            uniforms: ctx.uniform_from("adam uniforms", &AdamUniforms::zeroed_value()),
+        }
     }
 }
 
@@ -95,7 +110,9 @@ pub struct AdamBuffers<'a> {
 
 impl AdamKernel {
     pub fn new(ctx: &GpuContext) -> AdamKernel {
-        AdamKernel { pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/adam.wgsl"), "main") }
+        AdamKernel {
+            pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/adam.wgsl"), "main"),
+        }
     }
 
     /// Records one Adam step over the first `elements` values of a group, at global step `step ≥ 1`.
@@ -131,13 +148,23 @@ impl AdamKernel {
             bias_correction2_sqrt: (1.0 - f64::from(hyper.beta2).powf(t)).sqrt() as f32,
             _pad1: 0.0,
         };
-        ctx.queue.write_buffer(&slot.uniforms, 0, bytemuck::bytes_of(&uniforms));
+        ctx.queue
+            .write_buffer(&slot.uniforms, 0, bytemuck::bytes_of(&uniforms));
         let bind_group = ctx.bind_group(
             &self.pipeline,
-            &[&slot.uniforms, buffers.param, buffers.grad, buffers.exp_avg, buffers.exp_avg_sq],
+            &[
+                &slot.uniforms,
+                buffers.param,
+                buffers.grad,
+                buffers.exp_avg,
+                buffers.exp_avg_sq,
+            ],
         );
         let (x, y) = dispatch_size(elements, WG_SIZE);
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("adam"), timestamp_writes: None });
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("adam"),
+            timestamp_writes: None,
+        });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         pass.dispatch_workgroups(x, y, 1);
@@ -154,12 +181,26 @@ pub struct CpuAdam {
 
 impl CpuAdam {
     pub fn new(len: usize) -> CpuAdam {
-        CpuAdam { exp_avg: vec![0.0; len], exp_avg_sq: vec![0.0; len] }
+        CpuAdam {
+            exp_avg: vec![0.0; len],
+            exp_avg_sq: vec![0.0; len],
+        }
     }
 
     /// One Adam step at global step `step ≥ 1`, `lr(i)` the learning rate of element `i`.
-    pub fn step(&mut self, param: &mut [f64], grad: &[f64], lr: impl Fn(usize) -> f64, hyper: AdamHyper, step: u64) {
-        let (b1, b2, eps) = (f64::from(hyper.beta1), f64::from(hyper.beta2), f64::from(hyper.eps));
+    pub fn step(
+        &mut self,
+        param: &mut [f64],
+        grad: &[f64],
+        lr: impl Fn(usize) -> f64,
+        hyper: AdamHyper,
+        step: u64,
+    ) {
+        let (b1, b2, eps) = (
+            f64::from(hyper.beta1),
+            f64::from(hyper.beta2),
+            f64::from(hyper.eps),
+        );
         let bc1 = 1.0 - b1.powf(step as f64);
         let bc2_sqrt = (1.0 - b2.powf(step as f64)).sqrt();
         for i in 0..param.len() {
@@ -183,7 +224,12 @@ mod tests {
         let kernel = AdamKernel::new(&ctx);
         let slot = AdamSlot::new(&ctx);
         let n = 48 * 37;
-        let rates = GroupRates { stride: 48, head: 3, lr_head: 2.5e-3, lr_tail: 2.5e-3 / 20.0 };
+        let rates = GroupRates {
+            stride: 48,
+            head: 3,
+            lr_head: 2.5e-3,
+            lr_tail: 2.5e-3 / 20.0,
+        };
         let hyper = AdamHyper::default();
         let mut p: Vec<f64> = (0..n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
         let param = ctx.storage_from("p", &p.iter().map(|&x| x as f32).collect::<Vec<f32>>());
@@ -193,7 +239,13 @@ mod tests {
         for step in 1..=5u64 {
             // Gradients of mixed sign and magnitude, some exactly zero (inactive SH bands).
             let g: Vec<f32> = (0..n)
-                .map(|i| if i % 7 == 0 { 0.0 } else { ((i as f32 * 0.37 + step as f32).sin()) * 10f32.powi((i % 5) as i32 - 3) })
+                .map(|i| {
+                    if i % 7 == 0 {
+                        0.0
+                    } else {
+                        ((i as f32 * 0.37 + step as f32).sin()) * 10f32.powi((i % 5) as i32 - 3)
+                    }
+                })
                 .collect();
             let grad = ctx.storage_from("g", &g);
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
@@ -202,7 +254,12 @@ mod tests {
                     &ctx,
                     &mut encoder,
                     &slot,
-                    AdamBuffers { param: &param, grad: &grad, exp_avg: &exp_avg, exp_avg_sq: &exp_avg_sq },
+                    AdamBuffers {
+                        param: &param,
+                        grad: &grad,
+                        exp_avg: &exp_avg,
+                        exp_avg_sq: &exp_avg_sq,
+                    },
                     n as u32,
                     rates,
                     hyper,
@@ -217,7 +274,12 @@ mod tests {
         let gpu_m: Vec<f32> = ctx.read_buffer(&exp_avg, n);
         let gpu_v: Vec<f32> = ctx.read_buffer(&exp_avg_sq, n);
         for i in 0..n {
-            assert!((f64::from(gpu_p[i]) - p[i]).abs() < 1e-6, "param {i}: {} vs {}", gpu_p[i], p[i]);
+            assert!(
+                (f64::from(gpu_p[i]) - p[i]).abs() < 1e-6,
+                "param {i}: {} vs {}",
+                gpu_p[i],
+                p[i]
+            );
             let m_tol = 1e-5 * cpu.exp_avg[i].abs() + 1e-12;
             assert!((f64::from(gpu_m[i]) - cpu.exp_avg[i]).abs() <= m_tol, "m {i}");
             let v_tol = 1e-5 * cpu.exp_avg_sq[i].abs() + 1e-20;
@@ -225,6 +287,9 @@ mod tests {
         }
         // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).
         let moved_dc = (f64::from(gpu_p[1]) - (((37 % 101) as f64 / 50.0) - 1.0)).abs();
-        assert!(moved_dc > 1e-3 && moved_dc < 5.0 * 2.5e-3 + 1e-6, "DC moved {moved_dc}");
+        assert!(
+            moved_dc > 1e-3 && moved_dc < 5.0 * 2.5e-3 + 1e-6,
+            "DC moved {moved_dc}"
+        );
     }
 }

@@ -38,7 +38,11 @@ pub struct TrainBenchArgs {
 pub fn run(args: TrainBenchArgs) -> Result<()> {
     let ctx = GpuContext::new()?;
     println!("adapter: {}", ctx.describe());
-    let options = LoadOptions { downscale: None, max_size: Some(args.max_size), background: [1.0; 3] };
+    let options = LoadOptions {
+        downscale: None,
+        max_size: Some(args.max_size),
+        background: [1.0; 3],
+    };
     let scene = Scene::load(&args.scene, &options)?;
     let config = TrainConfig {
         scene: args.scene.clone(),
@@ -52,7 +56,11 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     };
     let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
-    let initial = super::init::random_in_camera_bounds(&cams, args.init_count.min(args.max_gaussians) as usize, &mut rng);
+    let initial = super::init::random_in_camera_bounds(
+        &cams,
+        args.init_count.min(args.max_gaussians) as usize,
+        &mut rng,
+    );
     let mut trainer = Trainer::new(&ctx, config, &scene, &initial, None)?;
     drop(initial);
     trainer.step(true)?;
@@ -74,7 +82,9 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         args.steps as f64 / seconds,
         1e3 * seconds / args.steps as f64,
         trainer.last_loss().unwrap_or(f32::NAN),
-        peak_rss_mib().map(|m| format!("{m:.0}")).unwrap_or_else(|| "n/a".into())
+        peak_rss_mib()
+            .map(|m| format!("{m:.0}"))
+            .unwrap_or_else(|| "n/a".into())
     );
     Ok(())
 }

@@ -49,14 +49,26 @@ impl Checkpoint {
 
     /// Uploads the parameters into buffers of `capacity` rows.
     pub fn restore(&self, ctx: &GpuContext, capacity: u32) -> Result<TrainParams> {
-        TrainParams::from_host(ctx, self.sh_degree, self.count, capacity, &self.params, &self.exp_avg, &self.exp_avg_sq)
+        TrainParams::from_host(
+            ctx,
+            self.sh_degree,
+            self.count,
+            capacity,
+            &self.params,
+            &self.exp_avg,
+            &self.exp_avg_sq,
+        )
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut views = Vec::new();
         for (gi, &g) in GROUPS.iter().enumerate() {
             let stride = group_stride(g, self.sh_degree) as usize;
-            for (prefix, set) in [("param", &self.params), ("exp_avg", &self.exp_avg), ("exp_avg_sq", &self.exp_avg_sq)] {
+            for (prefix, set) in [
+                ("param", &self.params),
+                ("exp_avg", &self.exp_avg),
+                ("exp_avg_sq", &self.exp_avg_sq),
+            ] {
                 let view = TensorView::new(
                     Dtype::F32,
                     vec![self.count as usize, stride],
@@ -66,17 +78,33 @@ impl Checkpoint {
             }
         }
         let cams = self.poses.residuals.len();
-        let flat = |rows: Vec<&[f64]>| -> Vec<u8> { rows.concat().iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let flat =
+            |rows: Vec<&[f64]>| -> Vec<u8> { rows.concat().iter().flat_map(|v| v.to_le_bytes()).collect() };
         let pose_bytes = [
-            ("pose.residuals", flat(self.poses.residuals.iter().map(|r| &r[..]).collect())),
-            ("pose.exp_avg", flat(self.poses.adam.iter().map(|a| &a.exp_avg[..]).collect())),
-            ("pose.exp_avg_sq", flat(self.poses.adam.iter().map(|a| &a.exp_avg_sq[..]).collect())),
+            (
+                "pose.residuals",
+                flat(self.poses.residuals.iter().map(|r| &r[..]).collect()),
+            ),
+            (
+                "pose.exp_avg",
+                flat(self.poses.adam.iter().map(|a| &a.exp_avg[..]).collect()),
+            ),
+            (
+                "pose.exp_avg_sq",
+                flat(self.poses.adam.iter().map(|a| &a.exp_avg_sq[..]).collect()),
+            ),
         ];
         for (name, bytes) in &pose_bytes {
-            views.push((name.to_string(), TensorView::new(Dtype::F64, vec![cams, 9], bytes)?));
+            views.push((
+                name.to_string(),
+                TensorView::new(Dtype::F64, vec![cams, 9], bytes)?,
+            ));
         }
         let steps: Vec<u8> = self.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
-        views.push(("pose.steps".to_string(), TensorView::new(Dtype::U64, vec![cams], &steps)?));
+        views.push((
+            "pose.steps".to_string(),
+            TensorView::new(Dtype::U64, vec![cams], &steps)?,
+        ));
         let metadata = HashMap::from([
             ("format".to_string(), FORMAT.to_string()),
             ("step".to_string(), self.step.to_string()),
@@ -88,7 +116,8 @@ impl Checkpoint {
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
         Self::parse(&bytes).with_context(|| format!("{} is not a valid nvs checkpoint", path.display()))
     }
 
@@ -105,15 +134,30 @@ impl Checkpoint {
         ensure!(sh_degree <= 3, "SH degree {sh_degree} is above 3");
         let tensors = safetensors::SafeTensors::deserialize(bytes)?;
         let pose_tensor = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
-            let t = tensors.tensor(name).with_context(|| format!("missing tensor `{name}`"))?;
-            ensure!(t.dtype() == dtype, "tensor `{name}` is {:?}, expected {dtype:?}", t.dtype());
-            Ok(t.data().chunks_exact(8).map(|c| c.try_into().expect("8 bytes")).collect())
+            let t = tensors
+                .tensor(name)
+                .with_context(|| format!("missing tensor `{name}`"))?;
+            ensure!(
+                t.dtype() == dtype,
+                "tensor `{name}` is {:?}, expected {dtype:?}",
+                t.dtype()
+            );
+            Ok(t.data()
+                .chunks_exact(8)
+                .map(|c| c.try_into().expect("8 bytes"))
+                .collect())
         };
         let rows = |name: &str| -> Result<Vec<Vec<f64>>> {
-            let values: Vec<f64> = pose_tensor(name, Dtype::F64)?.into_iter().map(f64::from_le_bytes).collect();
+            let values: Vec<f64> = pose_tensor(name, Dtype::F64)?
+                .into_iter()
+                .map(f64::from_le_bytes)
+                .collect();
             Ok(values.chunks_exact(9).map(|c| c.to_vec()).collect())
         };
-        let steps: Vec<u64> = pose_tensor("pose.steps", Dtype::U64)?.into_iter().map(u64::from_le_bytes).collect();
+        let steps: Vec<u64> = pose_tensor("pose.steps", Dtype::U64)?
+            .into_iter()
+            .map(u64::from_le_bytes)
+            .collect();
         let residuals = rows("pose.residuals")?;
         let (m, v) = (rows("pose.exp_avg")?, rows("pose.exp_avg_sq")?);
         ensure!(
@@ -121,8 +165,15 @@ impl Checkpoint {
             "the pose tensors disagree in camera count"
         );
         let poses = PoseRefiner {
-            residuals: residuals.iter().map(|r| r.as_slice().try_into().expect("9 values")).collect(),
-            adam: m.into_iter().zip(v).map(|(exp_avg, exp_avg_sq)| super::adam::CpuAdam { exp_avg, exp_avg_sq }).collect(),
+            residuals: residuals
+                .iter()
+                .map(|r| r.as_slice().try_into().expect("9 values"))
+                .collect(),
+            adam: m
+                .into_iter()
+                .zip(v)
+                .map(|(exp_avg, exp_avg_sq)| super::adam::CpuAdam { exp_avg, exp_avg_sq })
+                .collect(),
             steps,
         };
         let mut sets: [HostGroups; 3] = std::array::from_fn(|_| std::array::from_fn(|_| Vec::new()));
@@ -130,18 +181,32 @@ impl Checkpoint {
             let stride = group_stride(g, sh_degree) as usize;
             for (si, prefix) in ["param", "exp_avg", "exp_avg_sq"].iter().enumerate() {
                 let name = format!("{prefix}.{}", g.name());
-                let t = tensors.tensor(&name).with_context(|| format!("missing tensor `{name}`"))?;
+                let t = tensors
+                    .tensor(&name)
+                    .with_context(|| format!("missing tensor `{name}`"))?;
                 ensure!(
                     t.dtype() == Dtype::F32 && t.shape() == [count as usize, stride],
                     "tensor `{name}` is {:?} {:?}, expected F32 [{count}, {stride}]",
                     t.dtype(),
                     t.shape()
                 );
-                sets[si][gi] = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+                sets[si][gi] = t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
             }
         }
         let [params, exp_avg, exp_avg_sq] = sets;
-        Ok(Checkpoint { step, count, sh_degree, params, exp_avg, exp_avg_sq, poses })
+        Ok(Checkpoint {
+            step,
+            count,
+            sh_degree,
+            params,
+            exp_avg,
+            exp_avg_sq,
+            poses,
+        })
     }
 }
 
@@ -154,7 +219,9 @@ mod tests {
         let count = 3;
         let make = |scale: f32| -> HostGroups {
             std::array::from_fn(|gi| {
-                (0..count * group_stride(GROUPS[gi], 3) as usize).map(|j| scale * (j as f32 + gi as f32 * 0.5)).collect()
+                (0..count * group_stride(GROUPS[gi], 3) as usize)
+                    .map(|j| scale * (j as f32 + gi as f32 * 0.5))
+                    .collect()
             })
         };
         let mut poses = PoseRefiner::new(2);

@@ -136,11 +136,19 @@ pub fn log_lerp(a: f64, b: f64, t: f64) -> f64 {
 impl TrainConfig {
     /// Position learning rate at `step` (1-based), before the scene-extent factor.
     pub fn position_lr(&self, step: u64) -> f64 {
-        log_lerp(self.lr.position_init, self.lr.position_final, step as f64 / self.steps.max(1) as f64)
+        log_lerp(
+            self.lr.position_init,
+            self.lr.position_final,
+            step as f64 / self.steps.max(1) as f64,
+        )
     }
 
     pub fn pose_lr(&self, step: u64) -> f64 {
-        log_lerp(self.lr.pose_init, self.lr.pose_final, step as f64 / self.steps.max(1) as f64)
+        log_lerp(
+            self.lr.pose_init,
+            self.lr.pose_final,
+            step as f64 / self.steps.max(1) as f64,
+        )
     }
 
     /// Active SH degree at `step` (1-based): one more every `sh_degree_interval` steps (3DGS raises it at
@@ -152,7 +160,10 @@ impl TrainConfig {
     /// The refine window `(start, stop)`, scaled from 500..25 000 of 30 000 steps.
     pub fn refine_window(&self) -> (u64, u64) {
         let scale = |s: u64| (s as f64 * self.steps as f64 / 30_000.0).round() as u64;
-        (scale(self.mcmc.refine_start_of_30k), scale(self.mcmc.refine_stop_of_30k))
+        (
+            scale(self.mcmc.refine_start_of_30k),
+            scale(self.mcmc.refine_stop_of_30k),
+        )
     }
 
     /// Whether step (1-based, after its optimiser step) relocates and grows.
@@ -169,15 +180,29 @@ mod tests {
 
     #[test]
     fn schedules_follow_3dgs() {
-        let c = TrainConfig { steps: 30_000, ..Default::default() };
+        let c = TrainConfig {
+            steps: 30_000,
+            ..Default::default()
+        };
         assert!((c.position_lr(0) - 1.6e-4).abs() < 1e-12);
         assert!((c.position_lr(30_000) - 1.6e-6).abs() < 1e-14);
         assert!((c.position_lr(15_000) - 1.6e-5).abs() < 1e-12);
         assert!((c.pose_lr(30_000) - 1e-5).abs() < 1e-15);
-        assert_eq!([999, 1000, 2500, 3000, 9000].map(|s| c.active_sh_degree(s)), [0, 1, 2, 3, 3]);
+        assert_eq!(
+            [999, 1000, 2500, 3000, 9000].map(|s| c.active_sh_degree(s)),
+            [0, 1, 2, 3, 3]
+        );
         assert_eq!(c.refine_window(), (500, 25_000));
-        assert!(c.is_refine_step(600) && !c.is_refine_step(500) && !c.is_refine_step(25_000) && !c.is_refine_step(650));
-        let short = TrainConfig { steps: 3000, ..Default::default() };
+        assert!(
+            c.is_refine_step(600)
+                && !c.is_refine_step(500)
+                && !c.is_refine_step(25_000)
+                && !c.is_refine_step(650)
+        );
+        let short = TrainConfig {
+            steps: 3000,
+            ..Default::default()
+        };
         assert_eq!(short.refine_window(), (50, 2500));
         assert!(short.is_refine_step(100) && short.is_refine_step(2400) && !short.is_refine_step(2500));
     }

@@ -21,7 +21,10 @@ pub fn camera_extent(cameras: &[Camera]) -> ([f32; 3], f32) {
     }
     let centres: Vec<glam::Vec3> = cameras.iter().map(Camera::centre).collect();
     let mean = centres.iter().copied().sum::<glam::Vec3>() / centres.len() as f32;
-    let far = centres.iter().map(|c| (*c - mean).length()).fold(0.0f32, f32::max);
+    let far = centres
+        .iter()
+        .map(|c| (*c - mean).length())
+        .fold(0.0f32, f32::max);
     let radius = if far > 0.0 { 1.1 * far } else { 1.0 };
     (mean.to_array(), radius)
 }
@@ -46,7 +49,9 @@ impl<'a> KdTree<'a> {
         }
         let axis = depth % 3;
         let mid = idx.len() / 2;
-        idx.select_nth_unstable_by(mid, |&a, &b| points[a as usize][axis].total_cmp(&points[b as usize][axis]));
+        idx.select_nth_unstable_by(mid, |&a, &b| {
+            points[a as usize][axis].total_cmp(&points[b as usize][axis])
+        });
         let (left, right) = idx.split_at_mut(mid);
         Self::build(points, left, depth + 1);
         Self::build(points, &mut right[1..], depth + 1);
@@ -79,7 +84,11 @@ impl<'a> KdTree<'a> {
         }
         let axis = depth % 3;
         let diff = q[axis] - p[axis];
-        let (near, far) = if diff < 0.0 { (&idx[..mid], &idx[mid + 1..]) } else { (&idx[mid + 1..], &idx[..mid]) };
+        let (near, far) = if diff < 0.0 {
+            (&idx[..mid], &idx[mid + 1..])
+        } else {
+            (&idx[mid + 1..], &idx[..mid])
+        };
         self.search(near, depth + 1, q, skip, best);
         if diff * diff < best[K - 1] {
             self.search(far, depth + 1, q, skip, best);
@@ -96,7 +105,11 @@ pub fn knn3_mean_squared_distance(points: &[[f32; 3]]) -> Vec<f32> {
         .map(|i| {
             let best: [f32; 3] = tree.nearest(points[i as usize], i);
             let found: Vec<f32> = best.into_iter().filter(|d| d.is_finite()).collect();
-            if found.is_empty() { 0.0 } else { found.iter().sum::<f32>() / found.len() as f32 }
+            if found.is_empty() {
+                0.0
+            } else {
+                found.iter().sum::<f32>() / found.len() as f32
+            }
         })
         .collect()
 }
@@ -125,8 +138,11 @@ pub fn gaussians_at(positions: &[[f32; 3]], colors: &[[f32; 3]]) -> Gaussians {
 
 /// Gaussians from a point cloud (8-bit colours).
 pub fn from_points(points: &PointCloud) -> Gaussians {
-    let colors: Vec<[f32; 3]> =
-        points.colors.iter().map(|c| [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0]).collect();
+    let colors: Vec<[f32; 3]> = points
+        .colors
+        .iter()
+        .map(|c| [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0])
+        .collect();
     gaussians_at(&points.positions, &colors)
 }
 
@@ -152,9 +168,12 @@ pub fn random_in_camera_bounds(cameras: &[Camera], count: usize, rng: &mut impl 
             (lo[a], hi[a]) = (mid - 0.5 * side, mid + 0.5 * side);
         }
     }
-    let positions: Vec<[f32; 3]> =
-        (0..count).map(|_| std::array::from_fn(|a| lo[a] + (hi[a] - lo[a]) * rng.random::<f32>())).collect();
-    let colors: Vec<[f32; 3]> = (0..count).map(|_| std::array::from_fn(|_| rng.random::<f32>())).collect();
+    let positions: Vec<[f32; 3]> = (0..count)
+        .map(|_| std::array::from_fn(|a| lo[a] + (hi[a] - lo[a]) * rng.random::<f32>()))
+        .collect();
+    let colors: Vec<[f32; 3]> = (0..count)
+        .map(|_| std::array::from_fn(|_| rng.random::<f32>()))
+        .collect();
     gaussians_at(&positions, &colors)
 }
 
@@ -166,7 +185,9 @@ mod tests {
     #[test]
     fn knn_matches_brute_force() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let pts: Vec<[f32; 3]> = (0..700).map(|_| std::array::from_fn(|_| rng.random::<f32>() * 4.0 - 2.0)).collect();
+        let pts: Vec<[f32; 3]> = (0..700)
+            .map(|_| std::array::from_fn(|_| rng.random::<f32>() * 4.0 - 2.0))
+            .collect();
         let fast = knn3_mean_squared_distance(&pts);
         for (i, p) in pts.iter().enumerate() {
             let mut d: Vec<f32> = pts
@@ -177,7 +198,11 @@ mod tests {
                 .collect();
             d.sort_by(f32::total_cmp);
             let want = (d[0] + d[1] + d[2]) / 3.0;
-            assert!((fast[i] - want).abs() <= 1e-6 * want.max(1e-6), "point {i}: {} vs {want}", fast[i]);
+            assert!(
+                (fast[i] - want).abs() <= 1e-6 * want.max(1e-6),
+                "point {i}: {} vs {want}",
+                fast[i]
+            );
         }
         // Duplicates and tiny inputs.
         assert_eq!(knn3_mean_squared_distance(&[[1.0, 2.0, 3.0]]), vec![0.0]);
@@ -208,7 +233,9 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
         let r = random_in_camera_bounds(&cams, 500, &mut rng);
         assert_eq!(r.len(), 500);
-        assert!(r.means.iter().all(|m| (0.0..=3.0).contains(&m[0]) && (0.0..=9.0).contains(&m[1]) && (-1.0..=2.0).contains(&m[2])));
+        assert!(r.means.iter().all(|m| (0.0..=3.0).contains(&m[0])
+            && (0.0..=9.0).contains(&m[1])
+            && (-1.0..=2.0).contains(&m[2])));
         let (centre, radius) = camera_extent(&cams);
         assert!((centre[0] - 1.5).abs() < 1e-6 && radius > 0.0);
     }

@@ -120,7 +120,11 @@ fn plan_from_samples(
         .map(|(&index, &times)| {
             let (new_o, factor) = relocated_opacity_and_scale(opacities[index as usize], times + 1, binomial);
             opacities[index as usize] = new_o;
-            SourceUpdate { index, raw_opacity: logit(new_o) as f32, log_scale_delta: factor.ln() as f32 }
+            SourceUpdate {
+                index,
+                raw_opacity: logit(new_o) as f32,
+                log_scale_delta: factor.ln() as f32,
+            }
         })
         .collect();
     let copies: Vec<(u32, u32)> = destinations.zip(sampled.iter().copied()).collect();
@@ -129,7 +133,11 @@ fn plan_from_samples(
             opacities[dst as usize] = opacities[src as usize];
         }
     }
-    RelocationPlan { sources, copies, appended }
+    RelocationPlan {
+        sources,
+        copies,
+        appended,
+    }
 }
 
 /// Relocates the dead Gaussians onto live ones sampled ∝ opacity. `opacities` (σ of the raw values) is
@@ -146,7 +154,13 @@ pub fn plan_relocation(opacities: &mut [f64], rng: &mut impl rand::Rng) -> Optio
         return None;
     }
     let sampled = multinomial(&alive, dead.len(), rng);
-    Some(plan_from_samples(&sampled, dead.into_iter(), opacities, &binomial_table(), false))
+    Some(plan_from_samples(
+        &sampled,
+        dead.into_iter(),
+        opacities,
+        &binomial_table(),
+        false,
+    ))
 }
 
 /// Grows by 5 % (up to `cap`): new rows copy sources sampled ∝ opacity among all Gaussians. Returns the
@@ -157,14 +171,23 @@ pub fn plan_growth(opacities: &mut Vec<f64>, cap: usize, rng: &mut impl rand::Rn
     if target <= n {
         return None;
     }
-    let weights: Vec<(u32, f64)> =
-        opacities.iter().enumerate().map(|(i, &o)| (i as u32, if o.is_finite() { o } else { 0.0 })).collect();
+    let weights: Vec<(u32, f64)> = opacities
+        .iter()
+        .enumerate()
+        .map(|(i, &o)| (i as u32, if o.is_finite() { o } else { 0.0 }))
+        .collect();
     if weights.iter().all(|&(_, w)| w <= 0.0) {
         return None;
     }
     let sampled = multinomial(&weights, target - n, rng);
     opacities.resize(target, 0.0);
-    Some(plan_from_samples(&sampled, n as u32..target as u32, opacities, &binomial_table(), true))
+    Some(plan_from_samples(
+        &sampled,
+        n as u32..target as u32,
+        opacities,
+        &binomial_table(),
+        true,
+    ))
 }
 
 /// σ of raw opacities, in f64.
@@ -203,14 +226,32 @@ pub fn noise_seed(seed: u64, step: u64) -> u32 {
 }
 
 /// CPU evaluation of the noise displacement `Σ·ε·σ(−k(o − t))·scale` of one Gaussian, in f64.
-pub fn noise_displacement(log_scale: [f32; 3], quat: [f32; 4], raw_opacity: f32, eps: [f32; 3], scale: f64) -> [f64; 3] {
+pub fn noise_displacement(
+    log_scale: [f32; 3],
+    quat: [f32; 4],
+    raw_opacity: f32,
+    eps: [f32; 3],
+    scale: f64,
+) -> [f64; 3] {
     let q: Vec<f64> = quat.iter().map(|&v| f64::from(v)).collect();
     let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     let (w, x, y, z) = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm);
     let r = [
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
     ];
     let s2: Vec<f64> = log_scale.iter().map(|&l| (2.0 * f64::from(l)).exp()).collect();
     let o = sigmoid(f64::from(raw_opacity));
@@ -265,9 +306,18 @@ pub struct McmcKernels {
     regularise_uniforms: wgpu::Buffer,
 }
 
-fn dispatch(encoder: &mut wgpu::CommandEncoder, label: &str, pipeline: &wgpu::ComputePipeline, bind: &wgpu::BindGroup, n: u32) {
+fn dispatch(
+    encoder: &mut wgpu::CommandEncoder,
+    label: &str,
+    pipeline: &wgpu::ComputePipeline,
+    bind: &wgpu::BindGroup,
+    n: u32,
+) {
     let (x, y) = dispatch_size(n, WG_SIZE);
-    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(label), timestamp_writes: None });
+    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+        label: Some(label),
+        timestamp_writes: None,
+    });
     pass.set_pipeline(pipeline);
     pass.set_bind_group(0, bind, &[]);
     pass.dispatch_workgroups(x, y, 1);
@@ -276,16 +326,25 @@ fn dispatch(encoder: &mut wgpu::CommandEncoder, label: &str, pipeline: &wgpu::Co
 impl McmcKernels {
     pub fn new(ctx: &GpuContext) -> McmcKernels {
         McmcKernels {
-            noise: ctx.compute_pipeline("mcmc noise", include_str!("../../shaders/mcmc_noise.wgsl"), "main"),
+            noise: ctx.compute_pipeline(
+                "mcmc noise",
+                include_str!("../../shaders/mcmc_noise.wgsl"),
+                "main",
+            ),
             regularise: ctx.compute_pipeline(
                 "mcmc regularise",
                 include_str!("../../shaders/mcmc_regularise.wgsl"),
                 "main",
             ),
             rows: ctx.compute_pipeline("mcmc rows", include_str!("../../shaders/mcmc_rows.wgsl"), "main"),
-            noise_uniforms: ctx.uniform_from("mcmc noise uniforms", &<NoiseUniforms as bytemuck::Zeroable>::zeroed()),
-            regularise_uniforms: ctx
-                .uniform_from("mcmc regularise uniforms", &<RegulariseUniforms as bytemuck::Zeroable>::zeroed()),
+            noise_uniforms: ctx.uniform_from(
+                "mcmc noise uniforms",
+                &<NoiseUniforms as bytemuck::Zeroable>::zeroed(),
+            ),
+            regularise_uniforms: ctx.uniform_from(
+                "mcmc regularise uniforms",
+                &<RegulariseUniforms as bytemuck::Zeroable>::zeroed(),
+            ),
         }
     }
 
@@ -310,7 +369,8 @@ impl McmcKernels {
             gate_t: NOISE_GATE_T,
             _pad1: 0.0,
         };
-        ctx.queue.write_buffer(&self.noise_uniforms, 0, bytemuck::bytes_of(&u));
+        ctx.queue
+            .write_buffer(&self.noise_uniforms, 0, bytemuck::bytes_of(&u));
         let p = &params.params;
         let bind = ctx.bind_group(
             &self.noise,
@@ -349,7 +409,8 @@ impl McmcKernels {
             scale_coeff: scale_weight / (3 * n) as f32,
             _pad1: [0.0; 2],
         };
-        ctx.queue.write_buffer(&self.regularise_uniforms, 0, bytemuck::bytes_of(&u));
+        ctx.queue
+            .write_buffer(&self.regularise_uniforms, 0, bytemuck::bytes_of(&u));
         let p = &params.params;
         let bind = ctx.bind_group(
             &self.regularise,
@@ -375,7 +436,11 @@ impl McmcKernels {
         if ops.is_empty() {
             return;
         }
-        let u = RowUniforms { ops: ops.len() as u32, stride, _pad: [0; 2] };
+        let u = RowUniforms {
+            ops: ops.len() as u32,
+            stride,
+            _pad: [0; 2],
+        };
         let uniforms = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("mcmc rows uniforms"),
             contents: bytemuck::bytes_of(&u),
@@ -390,19 +455,33 @@ impl McmcKernels {
     /// copies (and zero moments for appended rows). `params.count` must already cover the destinations.
     pub fn apply(&self, ctx: &GpuContext, params: &TrainParams, plan: &RelocationPlan) -> Result<()> {
         if let Some(&(dst, _)) = plan.copies.iter().max_by_key(|c| c.0) {
-            anyhow::ensure!(dst < params.count, "relocation writes row {dst} beyond the {} live rows", params.count);
+            anyhow::ensure!(
+                dst < params.count,
+                "relocation writes row {dst} beyond the {} live rows",
+                params.count
+            );
         }
         let set = |i: u32, v: f32| [i, 0, 1, v.to_bits()];
         let add = |i: u32, v: f32| [i, 0, 2, v.to_bits()];
         let opacity_ops: Vec<[u32; 4]> = plan.sources.iter().map(|s| set(s.index, s.raw_opacity)).collect();
-        let scale_ops: Vec<[u32; 4]> = plan.sources.iter().map(|s| add(s.index, s.log_scale_delta)).collect();
+        let scale_ops: Vec<[u32; 4]> = plan
+            .sources
+            .iter()
+            .map(|s| add(s.index, s.log_scale_delta))
+            .collect();
         let zero_sources: Vec<[u32; 4]> = plan.sources.iter().map(|s| set(s.index, 0.0)).collect();
         let copy_ops: Vec<[u32; 4]> = plan.copies.iter().map(|&(dst, src)| [dst, src, 0, 0]).collect();
         let zero_new: Vec<[u32; 4]> = plan.copies.iter().map(|&(dst, _)| set(dst, 0.0)).collect();
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         let p = &params.params;
-        self.record_rows(ctx, &mut encoder, &p[Group::RawOpacities as usize], 1, &opacity_ops);
+        self.record_rows(
+            ctx,
+            &mut encoder,
+            &p[Group::RawOpacities as usize],
+            1,
+            &opacity_ops,
+        );
         self.record_rows(ctx, &mut encoder, &p[Group::LogScales as usize], 3, &scale_ops);
         for (gi, &g) in GROUPS.iter().enumerate() {
             let stride = params.stride(g);
@@ -461,9 +540,15 @@ mod tests {
         assert_eq!(table[50][25], 126_410_606_437_752.0);
         // The example of the notes: o = 0.9, N = 2.
         let (o, s) = relocated_opacity_and_scale(0.9, 2, &table);
-        assert!((o - (1.0 - 0.1f64.sqrt())).abs() < 1e-12 && (o - 0.684).abs() < 5e-4, "o' = {o}");
+        assert!(
+            (o - (1.0 - 0.1f64.sqrt())).abs() < 1e-12 && (o - 0.684).abs() < 5e-4,
+            "o' = {o}"
+        );
         let direct = 0.9 / (o + (o - o * o / 2f64.sqrt()));
-        assert!((s - direct).abs() < 1e-12 && (s - 0.868).abs() < 5e-4, "scale factor {s}");
+        assert!(
+            (s - direct).abs() < 1e-12 && (s - 0.868).abs() < 5e-4,
+            "scale factor {s}"
+        );
         // N = 1 leaves the Gaussian unchanged.
         let (o1, s1) = relocated_opacity_and_scale(0.37, 1, &table);
         assert!((o1 - 0.37).abs() < 1e-12 && (s1 - 1.0).abs() < 1e-12);
@@ -476,7 +561,10 @@ mod tests {
         let (oc, _) = relocated_opacity_and_scale(0.006, 40, &table);
         assert_eq!(oc, f64::from(MIN_OPACITY));
         // Counts above 51 are clamped to 51.
-        assert_eq!(relocated_opacity_and_scale(0.8, 80, &table), relocated_opacity_and_scale(0.8, 51, &table));
+        assert_eq!(
+            relocated_opacity_and_scale(0.8, 80, &table),
+            relocated_opacity_and_scale(0.8, 51, &table)
+        );
     }
 
     #[test]
@@ -514,8 +602,12 @@ mod tests {
         let k = 16;
         Gaussians {
             sh_degree: 3,
-            means: (0..n).map(|i| [i as f32 * 0.1, -(i as f32) * 0.05, 1.0 + i as f32 * 0.01]).collect(),
-            log_scales: (0..n).map(|i| [-1.0 - 0.1 * i as f32, -0.5, -2.0 + 0.05 * i as f32]).collect(),
+            means: (0..n)
+                .map(|i| [i as f32 * 0.1, -(i as f32) * 0.05, 1.0 + i as f32 * 0.01])
+                .collect(),
+            log_scales: (0..n)
+                .map(|i| [-1.0 - 0.1 * i as f32, -0.5, -2.0 + 0.05 * i as f32])
+                .collect(),
             quats: (0..n).map(|i| [1.0, 0.1 * i as f32, -0.2, 0.3]).collect(),
             raw_opacities: (0..n).map(|i| -6.0 + 0.8 * i as f32).collect(),
             sh: (0..n * k * 3).map(|j| (j % 13) as f32 * 0.01).collect(),
@@ -537,10 +629,20 @@ mod tests {
         let mut moved = 0;
         for i in 0..g.len() {
             let eps = standard_normals(seed, i as u32);
-            let d = noise_displacement(g.log_scales[i], g.quats[i], g.raw_opacities[i], eps, f64::from(scale));
+            let d = noise_displacement(
+                g.log_scales[i],
+                g.quats[i],
+                g.raw_opacities[i],
+                eps,
+                f64::from(scale),
+            );
             for c in 0..3 {
                 let got = f64::from(after.means[i][c]) - f64::from(g.means[i][c]);
-                assert!((got - d[c]).abs() < 1e-6 + 1e-4 * d[c].abs(), "Gaussian {i} axis {c}: {got} vs {}", d[c]);
+                assert!(
+                    (got - d[c]).abs() < 1e-6 + 1e-4 * d[c].abs(),
+                    "Gaussian {i} axis {c}: {got} vs {}",
+                    d[c]
+                );
                 if d[c].abs() > 1e-5 {
                     moved += 1;
                 }
@@ -555,10 +657,16 @@ mod tests {
     #[test]
     fn hashed_normals_are_standard() {
         let n = 30_000;
-        let v: Vec<f64> = (0..n).flat_map(|i| standard_normals(99, i)).map(f64::from).collect();
+        let v: Vec<f64> = (0..n)
+            .flat_map(|i| standard_normals(99, i))
+            .map(f64::from)
+            .collect();
         let mean = v.iter().sum::<f64>() / v.len() as f64;
         let var = v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / v.len() as f64;
-        assert!(mean.abs() < 0.02 && (var - 1.0).abs() < 0.03, "mean {mean} var {var}");
+        assert!(
+            mean.abs() < 0.02 && (var - 1.0).abs() < 0.03,
+            "mean {mean} var {var}"
+        );
         assert_ne!(noise_seed(1, 5), noise_seed(1, 6));
     }
 
@@ -588,14 +696,20 @@ mod tests {
             a[i] += h;
             b[i] -= h;
             let fd = (reg(&a, &g.log_scales) - reg(&b, &g.log_scales)) / (2.0 * f64::from(h));
-            assert!((f64::from(op[i] - base_op[i]) - fd).abs() < 1e-7 + 1e-3 * fd.abs(), "opacity {i}");
+            assert!(
+                (f64::from(op[i] - base_op[i]) - fd).abs() < 1e-7 + 1e-3 * fd.abs(),
+                "opacity {i}"
+            );
             for c in 0..3 {
                 let (mut a, mut b) = (g.log_scales.clone(), g.log_scales.clone());
                 a[i][c] += h;
                 b[i][c] -= h;
                 let fd = (reg(&g.raw_opacities, &a) - reg(&g.raw_opacities, &b)) / (2.0 * f64::from(h));
                 let got = f64::from(sc[3 * i + c] - base_sc[3 * i + c]);
-                assert!((got - fd).abs() < 1e-8 + 1e-3 * fd.abs(), "scale {i},{c}: {got} vs {fd}");
+                assert!(
+                    (got - fd).abs() < 1e-8 + 1e-3 * fd.abs(),
+                    "scale {i},{c}: {got} vs {fd}"
+                );
             }
         }
     }
@@ -613,8 +727,10 @@ mod tests {
         // Non-zero moments everywhere, to see which are reset.
         for gi in 0..5 {
             let n = 40 * params.stride(GROUPS[gi]) as usize;
-            ctx.queue.write_buffer(&params.exp_avg[gi], 0, bytemuck::cast_slice(&vec![1.0f32; n]));
-            ctx.queue.write_buffer(&params.exp_avg_sq[gi], 0, bytemuck::cast_slice(&vec![2.0f32; n]));
+            ctx.queue
+                .write_buffer(&params.exp_avg[gi], 0, bytemuck::cast_slice(&vec![1.0f32; n]));
+            ctx.queue
+                .write_buffer(&params.exp_avg_sq[gi], 0, bytemuck::cast_slice(&vec![2.0f32; n]));
         }
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);
         let mut expected_rng = rand::rngs::StdRng::seed_from_u64(11);
@@ -653,14 +769,23 @@ mod tests {
             }
         }
         let (m, v) = params.download_moments(&ctx);
-        let zeroed: std::collections::BTreeSet<u32> =
-            reloc.sources.iter().chain(&growth.sources).map(|s| s.index).chain(40..42).collect();
+        let zeroed: std::collections::BTreeSet<u32> = reloc
+            .sources
+            .iter()
+            .chain(&growth.sources)
+            .map(|s| s.index)
+            .chain(40..42)
+            .collect();
         for i in 0..42u32 {
             let want_m = if zeroed.contains(&i) { 0.0 } else { 1.0 };
             assert_eq!(m[3][i as usize], want_m, "exp_avg of opacity {i}");
             assert_eq!(v[4][i as usize * 48 + 7], 2.0 * want_m, "exp_avg_sq of SH {i}");
         }
         // Every relocated Gaussian is alive now.
-        assert!(opacities_of(&gpu[3]).iter().all(|&o| o >= f64::from(MIN_OPACITY) - 1e-6));
+        assert!(
+            opacities_of(&gpu[3])
+                .iter()
+                .all(|&o| o >= f64::from(MIN_OPACITY) - 1e-6)
+        );
     }
 }

@@ -18,7 +18,13 @@ pub enum Group {
     Sh = 4,
 }
 
-pub const GROUPS: [Group; 5] = [Group::Means, Group::LogScales, Group::Quats, Group::RawOpacities, Group::Sh];
+pub const GROUPS: [Group; 5] = [
+    Group::Means,
+    Group::LogScales,
+    Group::Quats,
+    Group::RawOpacities,
+    Group::Sh,
+];
 
 impl Group {
     pub fn name(self) -> &'static str {
@@ -69,13 +75,22 @@ pub fn groups_to_gaussians(sh_degree: u32, groups: &HostGroups) -> Gaussians {
         sh_degree,
         means: groups[0].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
         log_scales: groups[1].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        quats: groups[2].chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        quats: groups[2]
+            .chunks_exact(4)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect(),
         raw_opacities: groups[3].clone(),
         sh: groups[4].clone(),
     }
 }
 
-fn group_buffer(ctx: &GpuContext, label: &str, capacity: u32, stride: u32, rows: &[f32]) -> Result<wgpu::Buffer> {
+fn group_buffer(
+    ctx: &GpuContext,
+    label: &str,
+    capacity: u32,
+    stride: u32,
+    rows: &[f32],
+) -> Result<wgpu::Buffer> {
     let bytes = u64::from(capacity) * u64::from(stride) * 4;
     ctx.check_storage_size(bytes, label)?;
     let buffer = ctx.storage_zeroed(label, bytes);
@@ -91,7 +106,15 @@ impl TrainParams {
         gaussians.validate()?;
         let n = gaussians.len();
         let zeros: HostGroups = std::array::from_fn(|_| Vec::new());
-        Self::from_host(ctx, gaussians.sh_degree, n as u32, capacity, &gaussians_to_groups(gaussians), &zeros, &zeros)
+        Self::from_host(
+            ctx,
+            gaussians.sh_degree,
+            n as u32,
+            capacity,
+            &gaussians_to_groups(gaussians),
+            &zeros,
+            &zeros,
+        )
     }
 
     /// Uploads parameters and moments (`exp_avg`/`exp_avg_sq` may be empty vectors for zeros).
@@ -107,7 +130,12 @@ impl TrainParams {
         let capacity = capacity.max(count).max(1);
         for (gi, &group) in GROUPS.iter().enumerate() {
             let want = count as usize * group_stride(group, sh_degree) as usize;
-            ensure!(params[gi].len() == want, "{} holds {} values, expected {want}", group.name(), params[gi].len());
+            ensure!(
+                params[gi].len() == want,
+                "{} holds {} values, expected {want}",
+                group.name(),
+                params[gi].len()
+            );
             for (what, moments) in [("exp_avg", exp_avg), ("exp_avg_sq", exp_avg_sq)] {
                 ensure!(
                     moments[gi].is_empty() || moments[gi].len() == want,
@@ -122,7 +150,13 @@ impl TrainParams {
                 .iter()
                 .enumerate()
                 .map(|(gi, &g)| {
-                    group_buffer(ctx, &format!("{what} {}", g.name()), capacity, group_stride(g, sh_degree), &set[gi])
+                    group_buffer(
+                        ctx,
+                        &format!("{what} {}", g.name()),
+                        capacity,
+                        group_stride(g, sh_degree),
+                        &set[gi],
+                    )
                 })
                 .collect::<Result<_>>()?;
             Ok(buffers.try_into().expect("five groups"))
@@ -156,7 +190,8 @@ impl TrainParams {
                 .enumerate()
                 .map(|(gi, &g)| {
                     let stride = u64::from(group_stride(g, self.sh_degree));
-                    let new = group_buffer(ctx, &format!("{what} {}", g.name()), capacity, stride as u32, &[])?;
+                    let new =
+                        group_buffer(ctx, &format!("{what} {}", g.name()), capacity, stride as u32, &[])?;
                     let live = u64::from(self.count) * stride * 4;
                     if live > 0 {
                         encoder.copy_buffer_to_buffer(&old[gi], 0, &new, 0, live);

@@ -18,7 +18,11 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
@@ -115,7 +119,9 @@ pub fn residual_gradient(base: &Camera, residual: &Residual, grad_r: &Mat, grad_
     // ∂L/∂Δt = −Rδ·G_t.
     let g_dt: [f64; 3] = std::array::from_fn(|i| -(0..3).map(|k| rd[i][k] * grad_t[k]).sum::<f64>());
     let (ga1, ga2) = rotation_6d_backward(a1, a2, &g_rd);
-    [g_dt[0], g_dt[1], g_dt[2], ga1[0], ga1[1], ga1[2], ga2[0], ga2[1], ga2[2]]
+    [
+        g_dt[0], g_dt[1], g_dt[2], ga1[0], ga1[1], ga1[2], ga2[0], ga2[1], ga2[2],
+    ]
 }
 
 /// The residuals of every training camera with their Adam state.
@@ -129,7 +135,11 @@ pub struct PoseRefiner {
 
 impl PoseRefiner {
     pub fn new(cameras: usize) -> PoseRefiner {
-        PoseRefiner { residuals: vec![[0.0; 9]; cameras], adam: vec![CpuAdam::new(9); cameras], steps: vec![0; cameras] }
+        PoseRefiner {
+            residuals: vec![[0.0; 9]; cameras],
+            adam: vec![CpuAdam::new(9); cameras],
+            steps: vec![0; cameras],
+        }
     }
 
     /// One Adam step of camera `index` from the world-to-camera gradient (12 floats: ∂L/∂R row-major,
@@ -155,7 +165,9 @@ impl PoseRefiner {
 pub fn pose_error(a: &Camera, b: &Camera) -> (f64, f64) {
     let ra = mat_of(a.rotation);
     let rb = mat_of(b.rotation);
-    let trace: f64 = (0..3).map(|i| (0..3).map(|k| ra[i][k] * rb[i][k]).sum::<f64>()).sum();
+    let trace: f64 = (0..3)
+        .map(|i| (0..3).map(|k| ra[i][k] * rb[i][k]).sum::<f64>())
+        .sum();
     let angle = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
     (angle, f64::from((a.centre() - b.centre()).length()))
 }
@@ -176,7 +188,10 @@ mod tests {
     fn zero_residual_is_identity_and_matches_c2w_product() {
         let cam = base();
         let same = refined_camera(&cam, &[0.0; 9]);
-        assert!(same.rotation.abs_diff_eq(cam.rotation, 1e-6) && same.translation.abs_diff_eq(cam.translation, 1e-6));
+        assert!(
+            same.rotation.abs_diff_eq(cam.rotation, 1e-6)
+                && same.translation.abs_diff_eq(cam.translation, 1e-6)
+        );
         let res = [0.1, -0.2, 0.05, 0.02, -0.03, 0.01, 0.04, 0.02, -0.05];
         let (a1, a2) = six_d(&res);
         let rd = rotation_6d_to_matrix(a1, a2);
@@ -218,7 +233,11 @@ mod tests {
             a[k] += h;
             b[k] -= h;
             let fd = (loss(&a) - loss(&b)) / (2.0 * h);
-            assert!((g[k] - fd).abs() < 1e-6 * (1.0 + fd.abs()), "component {k}: {} vs {fd}", g[k]);
+            assert!(
+                (g[k] - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                "component {k}: {} vs {fd}",
+                g[k]
+            );
         }
     }
 

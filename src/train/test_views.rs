@@ -354,9 +354,9 @@ mod tests {
         assert!(angle0 > 1.0 && angle0 < 2.5, "perturbation of {angle0}°");
 
         let settings = TestPoseSettings {
-            steps: 150,
-            lr_init: 2e-3,
-            lr_final: 2e-4,
+            steps: 60,
+            lr_init: 3e-3,
+            lr_final: 3e-4,
             ..Default::default()
         };
         let (refined, stats) = optimise_test_camera(
@@ -378,7 +378,11 @@ mod tests {
             stats.best_loss(),
             stats.best_index
         );
-        assert_eq!(stats.losses.len(), 151);
+        assert_eq!(stats.losses.len(), 61);
+        eprintln!(
+            "losses every 10 steps: {:?}",
+            stats.losses.iter().step_by(10).collect::<Vec<_>>()
+        );
         assert!(
             angle < 0.2 * angle0 && dist < 0.2 * dist0,
             "pose error {angle}° / {dist}"

@@ -100,7 +100,11 @@ impl TargetImage {
         TargetImage {
             width: img.width(),
             height: img.height(),
-            rgb: img.as_raw().iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
+            rgb: img
+                .as_raw()
+                .iter()
+                .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+                .collect(),
         }
     }
 
@@ -134,8 +138,11 @@ pub fn render_rgb8(
 ) -> Result<image::RgbImage> {
     let out = rasterizer.forward(ctx, gaussians, camera, settings)?;
     let rgba = out.read_rgba(ctx);
-    let raw: Vec<u8> =
-        rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let raw: Vec<u8> = rgba
+        .iter()
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
     image::RgbImage::from_raw(out.width, out.height, raw).context("render has the wrong size")
 }
 
@@ -162,13 +169,19 @@ pub fn evaluate_views(
     lpips: &LpipsModels,
 ) -> Result<EvalReport> {
     ensure!(!views.is_empty(), "the scene has no test views to evaluate");
-    let bar = progress_bar(views.len() as u64, "render {bar:30} {pos}/{len} [{elapsed}<{eta}]");
+    let bar = progress_bar(
+        views.len() as u64,
+        "render {bar:30} {pos}/{len} [{elapsed}<{eta}]",
+    );
     let mut renders = Vec::with_capacity(views.len());
     for view in views {
         let img = render_rgb8(ctx, rasterizer, gaussians, &view.camera, settings)
             .with_context(|| format!("rendering test view {}", view.name))?;
         if let Some(dir) = renders_dir {
-            crate::io::atomic::save_image(&dir.join(render_file_name(&view.name)), &image::DynamicImage::ImageRgb8(img.clone()))?;
+            crate::io::atomic::save_image(
+                &dir.join(render_file_name(&view.name)),
+                &image::DynamicImage::ImageRgb8(img.clone()),
+            )?;
         }
         renders.push(img);
         bar.inc(1);
@@ -184,7 +197,8 @@ pub fn evaluate_views(
 
 fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(len).with_style(
-        indicatif::ProgressStyle::with_template(template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     )
 }
 
@@ -226,10 +240,17 @@ impl<'a> Trainer<'a> {
     ) -> Result<Trainer<'a>> {
         let train_views: Vec<View> = scene.train_views().cloned().collect();
         let test_views: Vec<View> = scene.test_views().cloned().collect();
-        ensure!(!train_views.is_empty(), "{}: the scene has no training views", scene.root.display());
+        ensure!(
+            !train_views.is_empty(),
+            "{}: the scene has no training views",
+            scene.root.display()
+        );
         let cameras: Vec<Camera> = train_views.iter().map(|v| v.camera).collect();
         let (_, extent) = super::init::camera_extent(&cameras);
-        let bar = progress_bar(train_views.len() as u64, "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]");
+        let bar = progress_bar(
+            train_views.len() as u64,
+            "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]",
+        );
         let targets = train_views
             .iter()
             .map(|v| {
@@ -249,7 +270,11 @@ impl<'a> Trainer<'a> {
                 (ck.restore(ctx, ck.count)?, ck.poses.clone(), ck.step)
             }
             None => {
-                ensure!(initial.sh_degree == config.max_sh_degree, "initial Gaussians must store SH degree {}", config.max_sh_degree);
+                ensure!(
+                    initial.sh_degree == config.max_sh_degree,
+                    "initial Gaussians must store SH degree {}",
+                    config.max_sh_degree
+                );
                 let n = (initial.len() as u32).min(config.max_gaussians);
                 let mut g = initial.clone();
                 if g.len() > n as usize {
@@ -260,7 +285,11 @@ impl<'a> Trainer<'a> {
                     g.raw_opacities.truncate(n as usize);
                     g.sh.truncate(n as usize * k);
                 }
-                (TrainParams::new(ctx, &g, n)?, PoseRefiner::new(train_views.len()), 0)
+                (
+                    TrainParams::new(ctx, &g, n)?,
+                    PoseRefiner::new(train_views.len()),
+                    0,
+                )
             }
         };
         let grads = grads_for(ctx, &params);
@@ -295,7 +324,11 @@ impl<'a> Trainer<'a> {
 
     /// The camera training view `index` is rendered with (refined when pose optimisation is on).
     pub fn train_camera(&self, index: usize) -> Camera {
-        if self.config.pose_opt { self.poses.camera(index, &self.train_views[index].camera) } else { self.train_views[index].camera }
+        if self.config.pose_opt {
+            self.poses.camera(index, &self.train_views[index].camera)
+        } else {
+            self.train_views[index].camera
+        }
     }
 
     pub fn train_views(&self) -> &[View] {
@@ -307,7 +340,10 @@ impl<'a> Trainer<'a> {
     }
 
     pub fn settings(&self, step: u64) -> RenderSettings {
-        RenderSettings { background: self.config.background, active_sh_degree: self.config.active_sh_degree(step) }
+        RenderSettings {
+            background: self.config.background,
+            active_sh_degree: self.config.active_sh_degree(step),
+        }
     }
 
     fn loss_for(&mut self, width: u32, height: u32) -> Result<usize> {
@@ -321,7 +357,8 @@ impl<'a> Trainer<'a> {
         let target = ctx.storage_zeroed("target", pixels * 12);
         let v_rgba = ctx.storage_zeroed("v_rgba", pixels * 16);
         let loss_out = ctx.storage_zeroed("loss", 16);
-        self.losses.push(((width, height), loss, target, v_rgba, loss_out));
+        self.losses
+            .push(((width, height), loss, target, v_rgba, loss_out));
         Ok(self.losses.len() - 1)
     }
 
@@ -349,11 +386,21 @@ impl<'a> Trainer<'a> {
         );
         {
             let (_, loss, target_buf, v_rgba, loss_out) = &self.losses[li];
-            ctx.queue.write_buffer(target_buf, 0, bytemuck::cast_slice(&target.rgb_f32()));
+            ctx.queue
+                .write_buffer(target_buf, 0, bytemuck::cast_slice(&target.rgb_f32()));
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             loss.record(ctx, &mut encoder, &output.rgba, target_buf, v_rgba, loss_out)?;
             ctx.queue.submit([encoder.finish()]);
-            self.rasterizer.backward(ctx, &gaussians, &camera, &settings, &output, v_rgba, None, &self.grads)?;
+            self.rasterizer.backward(
+                ctx,
+                &gaussians,
+                &camera,
+                &settings,
+                &output,
+                v_rgba,
+                None,
+                &self.grads,
+            )?;
         }
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
@@ -369,7 +416,13 @@ impl<'a> Trainer<'a> {
         );
         let lr = self.config.lr;
         let position_lr = (self.config.position_lr(step) * f64::from(self.extent)) as f32;
-        let grad_buffers = [&self.grads.means, &self.grads.log_scales, &self.grads.quats, &self.grads.raw_opacities, &self.grads.sh];
+        let grad_buffers = [
+            &self.grads.means,
+            &self.grads.log_scales,
+            &self.grads.quats,
+            &self.grads.raw_opacities,
+            &self.grads.sh,
+        ];
         for (gi, &group) in GROUPS.iter().enumerate() {
             let stride = self.params.stride(group);
             let rates = match group {
@@ -377,7 +430,12 @@ impl<'a> Trainer<'a> {
                 Group::LogScales => GroupRates::uniform(stride, lr.scale),
                 Group::Quats => GroupRates::uniform(stride, lr.rotation),
                 Group::RawOpacities => GroupRates::uniform(stride, lr.opacity),
-                Group::Sh => GroupRates { stride, head: 3, lr_head: lr.sh_dc, lr_tail: lr.sh_rest },
+                Group::Sh => GroupRates {
+                    stride,
+                    head: 3,
+                    lr_head: lr.sh_dc,
+                    lr_tail: lr.sh_rest,
+                },
             };
             self.adam.record(
                 ctx,
@@ -395,14 +453,21 @@ impl<'a> Trainer<'a> {
                 step,
             )?;
         }
-        self.mcmc.record_noise(ctx, &mut encoder, &self.params, noise_seed(self.config.seed, step), mcmc.noise_lr * position_lr);
+        self.mcmc.record_noise(
+            ctx,
+            &mut encoder,
+            &self.params,
+            noise_seed(self.config.seed, step),
+            mcmc.noise_lr * position_lr,
+        );
         ctx.queue.submit([encoder.finish()]);
 
         if self.config.pose_opt {
             let g: Vec<f32> = ctx.read_buffer(&self.grads.camera, 12);
             let g: [f32; 12] = g.try_into().expect("12 camera gradients");
             let base = self.train_views[index].camera;
-            self.poses.step(index, &base, &g, self.config.pose_lr(step), self.config.adam);
+            self.poses
+                .step(index, &base, &g, self.config.pose_lr(step), self.config.adam);
         }
         if read_loss {
             let l: Vec<f32> = ctx.read_buffer(&self.losses[li].4, 1);
@@ -411,7 +476,13 @@ impl<'a> Trainer<'a> {
         if self.config.is_refine_step(step) {
             let mut rng = step_rng(self.config.seed, 2, step);
             let before = self.params.capacity;
-            super::mcmc::refine(ctx, &self.mcmc, &mut self.params, self.config.max_gaussians, &mut rng)?;
+            super::mcmc::refine(
+                ctx,
+                &self.mcmc,
+                &mut self.params,
+                self.config.max_gaussians,
+                &mut rng,
+            )?;
             if self.params.capacity != before {
                 self.grads = grads_for(ctx, &self.params);
             }
@@ -487,12 +558,24 @@ pub fn train_run(
     std::fs::create_dir_all(run).with_context(|| format!("cannot create run folder {}", run.display()))?;
     let checkpoint = if resume {
         let path = checkpoint_path(run);
-        ensure!(path.is_file(), "--resume: {} has no checkpoint ({} is missing)", run.display(), path.display());
+        ensure!(
+            path.is_file(),
+            "--resume: {} has no checkpoint ({} is missing)",
+            run.display(),
+            path.display()
+        );
         Some(Checkpoint::load(&path)?)
     } else {
         None
     };
-    let initial = if checkpoint.is_some() { Gaussians { sh_degree: config.max_sh_degree, ..Default::default() } } else { initial()? };
+    let initial = if checkpoint.is_some() {
+        Gaussians {
+            sh_degree: config.max_sh_degree,
+            ..Default::default()
+        }
+    } else {
+        initial()?
+    };
     crate::io::atomic::write_json(&config_path(run), config)?;
     let mut trainer = Trainer::new(ctx, config.clone(), scene, &initial, checkpoint)?;
     drop(initial);
@@ -558,8 +641,7 @@ pub fn train_run(
             Some(&test_renders_dir(run)),
             lpips,
         )?;
-        let metrics =
-            RunMetrics {
+        let metrics = RunMetrics {
             report: report.clone(),
             steps: trainer.step,
             gaussians: trainer.params.count,
