@@ -1,7 +1,7 @@
 // Forward rasterization, one workgroup per 16×16 tile (driver: src/render/rasterizer.rs;
 // `project_common.wgsl` is prepended). Each invocation owns a column of `4·QUADS` pixels held as
 // `QUADS` vec4 quads: lines marked `@q` and `//@quads{ … //@}` blocks are repeated per quad by the
-// driver, with `QUADS` 4 (16 invocations) on CPU adapters and 1 (64 invocations) elsewhere. On lavapipe
+// driver, with `QUADS` 8 (8 invocations) on CPU adapters and 1 (64 invocations) elsewhere. On lavapipe
 // every workgroup-memory load costs about as much as a whole vec4 of arithmetic, so owning many pixels
 // per invocation divides the loads per splat. The tile's splats, already in depth order, are staged
 // through workgroup memory 64 at a time, composited front to back, and the tile stops as soon as every

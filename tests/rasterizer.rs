@@ -375,6 +375,9 @@ fn assert_all_finite(ctx: &GpuContext, scene: &Gaussians, camera: &Camera, what:
     );
 }
 
+/// Writes one extreme value into Gaussian `i` of the scene.
+type Corruption<'a> = dyn Fn(&mut Gaussians, usize) + 'a;
+
 #[test]
 fn fuzzed_inputs_stay_finite() {
     for float_atomics in [true, false] {
@@ -396,7 +399,7 @@ fn fuzzed_inputs_stay_finite() {
         let forward = camera.rotation.transpose() * glam::Vec3::Z;
         let behind = centre - forward * 2.0;
         let on_plane = centre + camera.rotation.transpose() * glam::Vec3::X * 0.5;
-        let specials: [(usize, &dyn Fn(&mut Gaussians, usize)); 20] = [
+        let specials: [(usize, &Corruption); 20] = [
             (0, &|s, i| s.means[i][0] = f32::NAN),
             (1, &|s, i| s.means[i][1] = f32::INFINITY),
             (2, &|s, i| s.log_scales[i][2] = f32::NAN),
@@ -516,7 +519,7 @@ fn hidden_gaussian_gets_zero_gradient() {
 fn too_large_scene_is_a_clear_error() {
     let ctx = context(true);
     let rasterizer = Rasterizer::new(&ctx).unwrap();
-    let limit = u64::from(ctx.limits.max_storage_buffer_binding_size);
+    let limit = ctx.limits.max_storage_buffer_binding_size;
     // An image whose RGBA buffer exceeds one storage binding.
     let side = ((limit / 16) as f64).sqrt() as u32 + 16;
     let camera = Camera {

@@ -242,6 +242,14 @@ fn bad_input_gives_clear_errors() {
     noise2.save(&other).unwrap();
     let err = estimate_cameras(&[good, other], &quiet).unwrap_err();
     assert!(format!("{err:#}").contains("no two images overlap"), "{err:#}");
+    // The VGGT initializer names a missing weights file.
+    let err = nvs::sfm::estimate_cameras_vggt(
+        &[dir.join("x.png"), dir.join("y.png")],
+        &dir.join("none.safetensors"),
+        false,
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("none.safetensors"), "{err:#}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

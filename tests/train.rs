@@ -9,7 +9,7 @@ use glam::{Mat4, Vec3};
 use nvs::camera::Camera;
 use nvs::gpu::GpuContext;
 use nvs::metrics::eval::LpipsModels;
-use nvs::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
+use nvs::render::rasterizer::{GpuGaussians, RenderSettings};
 use nvs::render::{Gaussians, gaussians::rgb_to_sh_dc};
 use nvs::scene::poses_json::{PoseEntry, write_poses_json};
 use nvs::scene::{LoadOptions, Scene, Split};
@@ -74,7 +74,7 @@ fn orbit_cameras(count: usize, size: u32) -> Vec<Camera> {
 /// Renders `truth` from `cameras` into `dir` (PNGs + poses.json, every 4th view a test view) and loads it.
 fn synthetic_scene(ctx: &GpuContext, dir: &Path, truth: &Gaussians, cameras: &[Camera]) -> Scene {
     std::fs::create_dir_all(dir).unwrap();
-    let raster = Rasterizer::new(ctx).unwrap();
+    let raster = nvs::train::trainer::shared_rasterizer(ctx).unwrap();
     let gpu = GpuGaussians::upload(ctx, truth).unwrap();
     let settings = RenderSettings {
         background: [1.0; 3],

@@ -32,7 +32,7 @@ impl KdTree {
     pub fn new(points: Vec<Vector3<f64>>) -> KdTree {
         let mut order: Vec<usize> = (0..points.len()).collect();
         let mut axes = vec![0u8; points.len()];
-        build(&points, &mut order, &mut axes, 0);
+        build(&points, &mut order, &mut axes);
         KdTree { points, order, axes }
     }
 
@@ -84,7 +84,7 @@ impl KdTree {
     }
 }
 
-fn build(points: &[Vector3<f64>], order: &mut [usize], axes: &mut [u8], depth: usize) {
+fn build(points: &[Vector3<f64>], order: &mut [usize], axes: &mut [u8]) {
     if order.len() <= 1 {
         return;
     }
@@ -100,8 +100,8 @@ fn build(points: &[Vector3<f64>], order: &mut [usize], axes: &mut [u8], depth: u
     axes[mid] = axis as u8;
     let (left, right) = order.split_at_mut(mid);
     let (left_axes, right_axes) = axes.split_at_mut(mid);
-    build(points, left, left_axes, depth + 1);
-    build(points, &mut right[1..], &mut right_axes[1..], depth + 1);
+    build(points, left, left_axes);
+    build(points, &mut right[1..], &mut right_axes[1..]);
 }
 
 /// Point-cloud metrics of a prediction against a reference (distances in the clouds' units).

@@ -6,14 +6,16 @@
 //! sort of the visible splats by depth → gather of their tile counts in depth order and an exclusive
 //! prefix sum → `emit_intersections` (one (tile, splat) pair per touched tile, from the rectangle the
 //! count pass stored, so both agree exactly) → stable radix sort by tile id → `tile_ranges_from_sorted`
-//! → `rasterize` (one 256-invocation workgroup per 16×16 tile, splats staged in workgroup memory,
-//! front to back, early stop).
+//! → `rasterize` (one workgroup per 16×16 tile, splats staged in workgroup memory 64 at a time, front to
+//! back, early stop; each invocation owns [`default_pixel_quads`] vec4 quads of pixels, 8 on CPU adapters
+//! where a workgroup-memory load costs as much as a vec4 of arithmetic, so 32 pixels share each load).
 //!
-//! Backward: `rasterize_backward` replays each tile front to back per pixel and reduces the per-splat
-//! gradients of (2D mean, conic, colour, opacity, depth) over the tile in workgroup memory (subgroup sums
-//! first where the adapter has subgroups), then adds them with one global atomic per component per
-//! splat and tile; `project_backward` (one invocation per visible splat) chains them to the Gaussian
-//! parameters and reduces the camera gradient per workgroup before 12 global atomics.
+//! Backward: `rasterize_backward` replays each tile front to back per pixel; each invocation sums its own
+//! pixels' gradients of (2D mean, conic, colour, opacity, depth) per splat in registers, the tile sums
+//! them in workgroup memory (subgroup sums first where the adapter has subgroups) and adds them with one
+//! global atomic per component per splat and tile batch; `project_backward` (one invocation per visible
+//! splat) chains them to the Gaussian parameters (dense writes) and reduces the camera gradient per
+//! workgroup before 12 global atomics.
 //!
 //! Float atomics are native `atomic<f32>` where the adapter has SHADER_FLOAT32_ATOMIC and
 //! [`GpuContext::float_atomics`] is set, else a compare-exchange loop on `atomic<u32>`; both variants are

@@ -95,7 +95,7 @@ pub fn linearity(points: &[Vector3<f64>]) -> Option<(f64, Vector3<f64>)> {
     let mut order = [0usize, 1, 2];
     order.sort_by(|&a, &b| eigen.eigenvalues[b].total_cmp(&eigen.eigenvalues[a]));
     let (l1, l2) = (eigen.eigenvalues[order[0]], eigen.eigenvalues[order[1]].max(0.0));
-    if !(l1 > 1e-300) {
+    if l1.is_nan() || l1 <= 1e-300 {
         return None;
     }
     let (s1, s2) = (l1.sqrt(), l2.sqrt());

@@ -492,7 +492,9 @@ pub fn optimise_sessions(
         .flat_map(|s| s.images.iter().copied())
         .max()
         .map_or(0, |m| m + 1);
-    let mut sums: Vec<Option<(Matrix3<f64>, Vector3<f64>, f64)>> = vec![None; images];
+    // Per image: the sum of its copies' camera-to-world rotations and centres, and their count.
+    type CopySum = (Matrix3<f64>, Vector3<f64>, f64);
+    let mut sums: Vec<Option<CopySum>> = vec![None; images];
     for map in &node_of {
         for (&image, &node) in map {
             let pose = CameraPose::from_similarity(&nodes[node]);

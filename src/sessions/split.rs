@@ -78,7 +78,7 @@ pub fn split_sessions(n: usize, size: usize, overlap: usize) -> Result<Vec<Range
     );
     ensure!(n > 0, "no images to split into sessions");
     if n <= size {
-        return Ok(vec![0..n]);
+        return Ok(std::iter::once(0..n).collect());
     }
     let step = size - overlap;
     let mut sessions = Vec::new();
@@ -164,7 +164,7 @@ mod tests {
         jpeg_with_time(&files[1], Some("2024:05:01 10:00:01"), Some("50"));
         jpeg_with_time(&files[2], Some("2024:05:01 10:00:01"), Some("20"));
         assert_eq!(exif_capture_time(&files[0]), Some((20240501100002, 0.0)));
-        let (order, by_time) = order_images(&files.to_vec());
+        let (order, by_time) = order_images(&files);
         assert!(by_time);
         assert_eq!(order, vec![files[2].clone(), files[1].clone(), files[0].clone()]);
         // One image without a time: name order.

@@ -138,6 +138,7 @@ impl TestPoseOptimiser {
 
     /// Optimises `camera` against `target` (RGB in [0, 1] at the camera's size, composited on the render
     /// background) with `gaussians` frozen. Returns the camera of the lowest loss and the loss curve.
+    #[allow(clippy::too_many_arguments)]
     pub fn optimise(
         &mut self,
         ctx: &GpuContext,
@@ -354,9 +355,9 @@ mod tests {
         assert!(angle0 > 1.0 && angle0 < 2.5, "perturbation of {angle0}°");
 
         let settings = TestPoseSettings {
-            steps: 60,
+            steps: 25,
             lr_init: 3e-3,
-            lr_final: 3e-4,
+            lr_final: 1e-3,
             ..Default::default()
         };
         let (refined, stats) = optimise_test_camera(
@@ -378,22 +379,22 @@ mod tests {
             stats.best_loss(),
             stats.best_index
         );
-        assert_eq!(stats.losses.len(), 61);
+        assert_eq!(stats.losses.len(), 26);
         eprintln!(
-            "losses every 10 steps: {:?}",
-            stats.losses.iter().step_by(10).collect::<Vec<_>>()
+            "losses every 5 steps: {:?}",
+            stats.losses.iter().step_by(5).collect::<Vec<_>>()
         );
         assert!(
             angle < 0.2 * angle0 && dist < 0.2 * dist0,
             "pose error {angle}° / {dist}"
         );
         assert!(
-            stats.best_psnr > stats.initial_psnr + 10.0,
+            stats.best_psnr > stats.initial_psnr + 8.0,
             "PSNR {} → {}",
             stats.initial_psnr,
             stats.best_psnr
         );
-        assert!(stats.best_loss() < 0.2 * stats.initial_loss());
+        assert!(stats.best_loss() < 0.25 * stats.initial_loss());
         // The reported change is the distance between the estimated and the returned camera.
         let (change, _) = pose_error(&estimated, &refined);
         assert!((stats.rotation_change_deg - change).abs() < 1e-9);

@@ -8,6 +8,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
@@ -86,6 +87,19 @@ fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
         z ^ (z >> 31)
     };
     rand::rngs::StdRng::seed_from_u64(mix(seed ^ mix(stream ^ mix(index))))
+}
+
+/// The rasterizer of `ctx`'s device, compiled once per device and process (compiling its kernels takes
+/// seconds on a software adapter).
+pub fn shared_rasterizer(ctx: &GpuContext) -> Result<Arc<Rasterizer>> {
+    static CACHE: Mutex<Vec<(wgpu::Device, Arc<Rasterizer>)>> = Mutex::new(Vec::new());
+    let mut cache = CACHE.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, r)) = cache.iter().find(|(d, _)| *d == ctx.device) {
+        return Ok(r.clone());
+    }
+    let rasterizer = Arc::new(Rasterizer::new(ctx)?);
+    cache.push((ctx.device.clone(), rasterizer.clone()));
+    Ok(rasterizer)
 }
 
 /// A training image on the host, 8-bit RGB (the PNG's own precision, a quarter of f32's memory).
@@ -206,7 +220,7 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 pub struct Trainer<'a> {
     pub config: TrainConfig,
     pub ctx: &'a GpuContext,
-    pub rasterizer: Rasterizer,
+    pub rasterizer: Arc<Rasterizer>,
     pub params: TrainParams,
     pub poses: PoseRefiner,
     /// Steps completed.
@@ -294,7 +308,7 @@ impl<'a> Trainer<'a> {
         };
         let grads = grads_for(ctx, &params);
         Ok(Trainer {
-            rasterizer: Rasterizer::new(ctx)?,
+            rasterizer: shared_rasterizer(ctx)?,
             adam: AdamKernel::new(ctx),
             adam_slots: (0..GROUPS.len()).map(|_| AdamSlot::new(ctx)).collect(),
             mcmc: McmcKernels::new(ctx),

@@ -1,0 +1,122 @@
+//! End to end as a user runs it: `nvs train FOLDER` on a folder that holds only photos (the COLMAP-free
+//! path: cameras from features, every 8th image held out, training with pose refinement, test-pose
+//! optimisation, evaluation) leaves a complete run folder. A tiny case: the 11 fountain_p11 photos at
+//! 48 px and a few steps, so it checks the joins between the stages, not the quality.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("nvs-e2e-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
+}
+
+#[test]
+fn colmap_free_train_leaves_a_complete_run_folder() {
+    let dir = temp_dir("fountain");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11/images");
+    let mut names: Vec<String> = std::fs::read_dir(&source)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".jpg"))
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 11);
+    for name in &names {
+        std::fs::copy(source.join(name), photos.join(name)).unwrap();
+    }
+    let run = dir.join("run");
+    let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .args(["train", photos.to_str().unwrap(), "--out", run.to_str().unwrap()])
+        .args([
+            "--steps",
+            "20",
+            "--max-size",
+            "48",
+            "--eval-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--test-pose-steps",
+            "10",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "nvs train failed:\n{stderr}");
+
+    // The estimated test cameras were optimised with the Gaussians frozen before scoring.
+    assert!(
+        stderr.contains("test poses: 2 views × 10 steps"),
+        "no test-pose optimisation in:\n{stderr}"
+    );
+    for file in ["config.json", "cameras.json", "point_cloud.ply", "metrics.json"] {
+        assert!(
+            run.join(file).is_file(),
+            "{file} is missing from the run folder; stderr:\n{stderr}"
+        );
+    }
+    let config = json(&run.join("config.json"));
+    assert_eq!(config["steps"], 20);
+    assert_eq!(config["pose_opt"], true, "estimated poses are refined");
+    // Every photo has a camera; i % 8 == 0 in sorted order (0000.jpg, 0008.jpg) are the test views.
+    let cameras = json(&run.join("cameras.json"));
+    let text = cameras.to_string();
+    assert!(
+        names.iter().all(|n| text.contains(n.as_str())),
+        "cameras.json lacks a photo: {text}"
+    );
+    let ply = std::fs::read(run.join("point_cloud.ply")).unwrap();
+    assert!(ply.starts_with(b"ply") && ply.len() > 1000);
+
+    let metrics = json(&run.join("metrics.json"));
+    for key in ["psnr", "ssim", "lpips_alex", "lpips_vgg"] {
+        assert!(metrics.get(key).is_some(), "metrics.json lacks {key}: {metrics}");
+    }
+    let psnr = metrics["psnr"].as_f64().unwrap();
+    let ssim = metrics["ssim"].as_f64().unwrap();
+    assert!(
+        psnr.is_finite() && psnr > 5.0 && ssim > 0.0 && ssim <= 1.0,
+        "PSNR {psnr}, SSIM {ssim}"
+    );
+    // LPIPS is a number or null (weights absent), never anything else.
+    for key in ["lpips_alex", "lpips_vgg"] {
+        assert!(
+            metrics[key].is_null() || metrics[key].as_f64().is_some_and(|v| v >= 0.0),
+            "{key}: {}",
+            metrics[key]
+        );
+    }
+
+    let renders: Vec<String> = std::fs::read_dir(run.join("renders/test"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(renders.len(), 2, "test renders: {renders:?}");
+    for name in ["0000.png", "0008.png"] {
+        assert!(
+            renders.iter().any(|r| r.ends_with(name)),
+            "no render of {name}: {renders:?}"
+        );
+    }
+    let render = image::open(run.join("renders/test").join(&renders[0])).unwrap();
+    assert_eq!(render.width().max(render.height()), 48);
+    // The preview a person looks at: test renders beside their ground truth.
+    let preview_path = run.join("preview.png");
+    assert!(
+        preview_path.is_file(),
+        "preview.png is missing from the run folder; stderr:\n{stderr}"
+    );
+    let preview = image::open(&preview_path).unwrap();
+    assert!(preview.width() > 2 * render.width() && preview.height() > 2 * render.height());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
