@@ -101,7 +101,7 @@ impl GpuContext {
 
     /// Fails with a clear message when a buffer of `bytes` cannot be bound as storage on this adapter.
     pub fn check_storage_size(&self, bytes: u64, what: &str) -> Result<()> {
-        let max_binding = u64::from(self.limits.max_storage_buffer_binding_size);
+        let max_binding = self.limits.max_storage_buffer_binding_size;
         let max_buffer = self.limits.max_buffer_size;
         if bytes > max_binding || bytes > max_buffer {
             bail!(

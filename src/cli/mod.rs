@@ -43,7 +43,6 @@ pub enum Command {
 
 /// Parses the command line, runs the subcommand and returns the process exit code. Errors are printed
 /// as one message with their causes, never as a panic or a backtrace.
-#[allow(unreachable_code, unused_variables)] // until the first subcommand lands
 pub fn main() -> i32 {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {

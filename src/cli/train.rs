@@ -246,6 +246,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let lpips = LpipsModels::load(&LpipsOptions::default());
     let outcome = train_run(
         &ctx,
+        None,
         &config,
         &scene,
         &scene_args.out,

@@ -52,5 +52,8 @@ pub mod rasterizer;
 pub mod reference;
 pub mod sort;
 
+/// Side of the square screen tiles, in pixels (the WGSL kernels use the same 16).
+pub const TILE_SIZE: u32 = 16;
+
 pub use gaussians::{Gaussians, sh_coeffs};
 pub use rasterizer::{GpuGaussians, GpuGradients, HostGradients, Rasterizer, RenderOutput, RenderSettings};

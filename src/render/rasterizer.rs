@@ -27,7 +27,7 @@ use crate::camera::Camera;
 use crate::gpu::{GpuContext, dispatch_size};
 use crate::render::prefix_sum::PrefixSum;
 use crate::render::sort::RadixSort;
-use crate::render::{Gaussians, sh_coeffs};
+use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
 
 const COMMON_WGSL: &str = include_str!("../../shaders/project_common.wgsl");
 const SH_WGSL: &str = include_str!("../../shaders/sh.wgsl");
@@ -37,8 +37,6 @@ const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
 const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
 
-/// Side of the square screen tiles, in pixels.
-pub const TILE_SIZE: u32 = 16;
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
 const SPLAT_FLOATS: u64 = 10;
 /// Smallest buffer bound anywhere: one element of the largest element type (`Splat`, 40 bytes), so

@@ -38,10 +38,8 @@ use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3, Vector4};
 use rayon::prelude::*;
 
 use crate::camera::Camera;
-use crate::render::{Gaussians, sh_coeffs};
+use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
 
-/// Side of the square screen tiles, in pixels.
-pub const TILE_SIZE: u32 = 16;
 const NEAR_PLANE: f64 = 0.01;
 const QUAT_NORM2_MIN: f64 = 1e-12;
 const COV_BLUR: f64 = 0.3;

@@ -61,7 +61,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         args.init_count.min(args.max_gaussians) as usize,
         &mut rng,
     );
-    let mut trainer = Trainer::new(&ctx, config, &scene, &initial, None)?;
+    let mut trainer = Trainer::new(&ctx, None, config, &scene, &initial, None)?;
     drop(initial);
     trainer.step(true)?;
     let bar = indicatif::ProgressBar::new(args.steps);

@@ -7,8 +7,8 @@
 //! Random numbers are functions of (seed, step), so a resumed run draws what the straight run draws.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
@@ -87,19 +87,6 @@ fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
         z ^ (z >> 31)
     };
     rand::rngs::StdRng::seed_from_u64(mix(seed ^ mix(stream ^ mix(index))))
-}
-
-/// The rasterizer of `ctx`'s device, compiled once per device and process (compiling its kernels takes
-/// seconds on a software adapter).
-pub fn shared_rasterizer(ctx: &GpuContext) -> Result<Arc<Rasterizer>> {
-    static CACHE: Mutex<Vec<(wgpu::Device, Arc<Rasterizer>)>> = Mutex::new(Vec::new());
-    let mut cache = CACHE.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some((_, r)) = cache.iter().find(|(d, _)| *d == ctx.device) {
-        return Ok(r.clone());
-    }
-    let rasterizer = Arc::new(Rasterizer::new(ctx)?);
-    cache.push((ctx.device.clone(), rasterizer.clone()));
-    Ok(rasterizer)
 }
 
 /// A training image on the host, 8-bit RGB (the PNG's own precision, a quarter of f32's memory).
@@ -244,9 +231,11 @@ fn grads_for(ctx: &GpuContext, params: &TrainParams) -> GpuGradients {
 }
 
 impl<'a> Trainer<'a> {
-    /// Sets up training of `scene` from `initial` Gaussians, or from `checkpoint` when resuming.
+    /// Sets up training of `scene` from `initial` Gaussians, or from `checkpoint` when resuming, with
+    /// `rasterizer` (shared, since compiling its kernels takes seconds on a software adapter) or a new one.
     pub fn new(
         ctx: &'a GpuContext,
+        rasterizer: Option<Arc<Rasterizer>>,
         config: TrainConfig,
         scene: &Scene,
         initial: &Gaussians,
@@ -308,7 +297,10 @@ impl<'a> Trainer<'a> {
         };
         let grads = grads_for(ctx, &params);
         Ok(Trainer {
-            rasterizer: shared_rasterizer(ctx)?,
+            rasterizer: match rasterizer {
+                Some(r) => r,
+                None => Arc::new(Rasterizer::new(ctx)?),
+            },
             adam: AdamKernel::new(ctx),
             adam_slots: (0..GROUPS.len()).map(|_| AdamSlot::new(ctx)).collect(),
             mcmc: McmcKernels::new(ctx),
@@ -560,6 +552,7 @@ impl<'a> Trainer<'a> {
 /// unless interrupted.
 pub fn train_run(
     ctx: &GpuContext,
+    rasterizer: Option<Arc<Rasterizer>>,
     config: &TrainConfig,
     scene: &Scene,
     run: &Path,
@@ -591,7 +584,7 @@ pub fn train_run(
         initial()?
     };
     crate::io::atomic::write_json(&config_path(run), config)?;
-    let mut trainer = Trainer::new(ctx, config.clone(), scene, &initial, checkpoint)?;
+    let mut trainer = Trainer::new(ctx, rasterizer, config.clone(), scene, &initial, checkpoint)?;
     drop(initial);
     let start_step = trainer.step;
     let end = stop_after.unwrap_or(config.steps).min(config.steps);
