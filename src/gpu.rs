@@ -95,7 +95,11 @@ impl GpuContext {
             i.device_type,
             i.driver,
             i.driver_info,
-            if self.float_atomics { ", native f32 atomics" } else { ", CAS float atomics" }
+            if self.float_atomics {
+                ", native f32 atomics"
+            } else {
+                ", CAS float atomics"
+            }
         )
     }
 
@@ -165,11 +169,15 @@ impl GpuContext {
         encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.next_multiple_of(4));
         self.queue.submit([encoder.finish()]);
         let slice = staging.slice(..);
-        slice.map_async(wgpu::MapMode::Read, |r| r.expect("mapping a readback buffer failed"));
+        slice.map_async(wgpu::MapMode::Read, |r| {
+            r.expect("mapping a readback buffer failed")
+        });
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .expect("the GPU device was lost while waiting for a readback");
-        let data = slice.get_mapped_range().expect("a mapped readback buffer has a readable range");
+        let data = slice
+            .get_mapped_range()
+            .expect("a mapped readback buffer has a readable range");
         let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
         drop(data);
         staging.unmap();
@@ -189,14 +197,15 @@ impl GpuContext {
             label: Some(label),
             source: wgpu::ShaderSource::Wgsl(source.into()),
         });
-        self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(label),
-            layout: None,
-            module: &module,
-            entry_point: Some(entry),
-            compilation_options: Default::default(),
-            cache: None,
-        })
+        self.device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(label),
+                layout: None,
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            })
     }
 
     /// A bind group binding `buffers` to group 0 at bindings 0, 1, 2, … of `pipeline`.
@@ -204,7 +213,10 @@ impl GpuContext {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: b.as_entire_binding(),
+            })
             .collect();
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,

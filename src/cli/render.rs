@@ -299,7 +299,7 @@ mod tests {
         let target = Vec3::new(1.0, 2.0, 0.5);
         let refs: Vec<Camera> = (0..12)
             .map(|i| {
-                let t = i as f32 * 0.5;
+                let t = i as f32 * std::f32::consts::TAU / 12.0;
                 look_at(
                     target + Vec3::new(3.0 * t.cos(), 1.0, 3.0 * t.sin()),
                     target,

@@ -66,6 +66,9 @@ pub struct TrainArgs {
     /// VGGT weights for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Photometric optimisation steps per test camera before scoring, when poses are estimated (0: off).
+    #[arg(long, default_value_t = 500)]
+    pub test_pose_steps: usize,
     /// Continue the run in --out from its checkpoint, with the settings of its config.json.
     #[arg(long)]
     pub resume: bool,
@@ -170,6 +173,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             seed: args.seed,
             eval_every: args.eval_every,
             checkpoint_every: args.checkpoint_every,
+            test_pose: test_pose_settings(args.test_pose_steps),
             ..TrainConfig::default()
         }
     };
@@ -291,4 +295,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+fn test_pose_settings(steps: usize) -> crate::train::test_views::TestPoseSettings {
+    crate::train::test_views::TestPoseSettings {
+        steps,
+        ..Default::default()
+    }
 }

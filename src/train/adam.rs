@@ -280,9 +280,11 @@ mod tests {
                 gpu_p[i],
                 p[i]
             );
-            let m_tol = 1e-5 * cpu.exp_avg[i].abs() + 1e-12;
+            // Relative to the gradient's scale: a moment can cancel to near zero.
+            let scale = 10f64.powi((i % 5) as i32 - 3);
+            let m_tol = 1e-6 * scale;
             assert!((f64::from(gpu_m[i]) - cpu.exp_avg[i]).abs() <= m_tol, "m {i}");
-            let v_tol = 1e-5 * cpu.exp_avg_sq[i].abs() + 1e-20;
+            let v_tol = 1e-6 * scale * scale;
             assert!((f64::from(gpu_v[i]) - cpu.exp_avg_sq[i]).abs() <= v_tol, "v {i}");
         }
         // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).

@@ -98,6 +98,9 @@ pub struct TrainConfig {
     pub lr: LearningRates,
     pub adam: AdamHyper,
     pub mcmc: McmcSettings,
+    /// Photometric optimisation of each held-out camera (Gaussians frozen) before scoring.
+    #[serde(default)]
+    pub test_pose: crate::train::test_views::TestPoseSettings,
 }
 
 impl Default for TrainConfig {
@@ -123,6 +126,7 @@ impl Default for TrainConfig {
             lr: LearningRates::default(),
             adam: AdamHyper::default(),
             mcmc: McmcSettings::default(),
+            test_pose: Default::default(),
         }
     }
 }

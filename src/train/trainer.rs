@@ -639,14 +639,39 @@ pub fn train_run(
     };
     if !outcome.interrupted && !trainer.test_views().is_empty() {
         let gaussians = gpu_view(&trainer.params);
+        let settings = trainer.settings(config.steps);
+        // Estimated test cameras are refined against their photos first (Gaussians frozen), as
+        // VGGT-X and InstantSplat evaluate.
+        let test_views = if config.pose_opt && config.test_pose.steps > 0 {
+            super::test_views::optimise_test_views(
+                ctx,
+                &trainer.rasterizer,
+                &gaussians,
+                &settings,
+                trainer.test_views(),
+                &config.test_pose,
+            )?
+            .0
+        } else {
+            trainer.test_views().to_vec()
+        };
         let report = evaluate_views(
             ctx,
             &trainer.rasterizer,
             &gaussians,
-            trainer.test_views(),
-            &trainer.settings(config.steps),
+            &test_views,
+            &settings,
             Some(&test_renders_dir(run)),
             lpips,
+        )?;
+        crate::render::preview::write_test_sheet(
+            &run.join("preview.png"),
+            &test_views,
+            &test_renders_dir(run),
+            |v| render_file_name(&v.name),
+            config.background,
+            8,
+            320,
         )?;
         let metrics = RunMetrics {
             report: report.clone(),
