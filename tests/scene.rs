@@ -156,7 +156,10 @@ fn poses_json_scenes() {
     assert!((fern.views[0].camera.fx - 407.5658).abs() < 1e-3);
 
     let fountain = Scene::load(&scenes().join("fountain_p11"), &LoadOptions::default()).unwrap();
-    assert!(!fountain.ground_truth_poses, "poses.json carries no claim of exactness");
+    assert!(
+        !fountain.ground_truth_poses,
+        "poses.json carries no claim of exactness"
+    );
     assert_eq!(fountain.views.len(), 11);
     assert_eq!(fountain.test_views().count(), 2);
     assert!(fountain.views.iter().all(|v| v.distortion.is_none()));

@@ -45,8 +45,8 @@ fn object(n: usize, seed: u64) -> Gaussians {
         g.quats.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
         g.raw_opacities.push(rng.random_range(1.0..4.0));
         let mut sh = vec![0.0; 48];
-        for c in 0..3 {
-            sh[c] = rgb_to_sh_dc(rng.random_range(0.0..1.0));
+        for dc in &mut sh[..3] {
+            *dc = rgb_to_sh_dc(rng.random_range(0.0..1.0));
         }
         g.sh.extend(sh);
     }

@@ -15,7 +15,8 @@ fn temporary_name(path: &Path) -> PathBuf {
 /// Writes the bytes that `write` produces to `path` atomically, creating parent folders.
 pub fn write_with(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("cannot create folder {}", parent.display()))?;
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create folder {}", parent.display()))?;
     }
     let tmp = temporary_name(path);
     let result = (|| {
@@ -24,7 +25,8 @@ pub fn write_with(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>)
         write(&mut out)?;
         let file = out.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
-        std::fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
+        std::fs::rename(&tmp, path)
+            .with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
@@ -47,7 +49,8 @@ pub fn write_json<T: serde::Serialize + ?Sized>(path: &Path, value: &T) -> Resul
 
 /// Saves an image (format from the extension) to `path` atomically.
 pub fn save_image(path: &Path, image: &image::DynamicImage) -> Result<()> {
-    let format = image::ImageFormat::from_path(path).with_context(|| format!("unknown image format for {}", path.display()))?;
+    let format = image::ImageFormat::from_path(path)
+        .with_context(|| format!("unknown image format for {}", path.display()))?;
     write_with(path, |w| {
         let mut buf = std::io::Cursor::new(Vec::new());
         image.write_to(&mut buf, format)?;
@@ -67,7 +70,13 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&path).unwrap().trim(), "{\n  \"a\": 1\n}");
         let leftovers: Vec<_> = std::fs::read_dir(path.parent().unwrap())
             .unwrap()
-            .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".tmp"))
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .file_name()
+                    .to_string_lossy()
+                    .ends_with(".tmp")
+            })
             .collect();
         assert!(leftovers.is_empty());
         // A failing writer leaves neither the file nor a temporary behind.

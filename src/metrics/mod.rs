@@ -9,6 +9,6 @@ pub mod image;
 pub mod lpips;
 pub mod poses;
 
-pub use eval::{EvalReport, ImageScores, LpipsModels, LpipsOptions, evaluate_dirs, evaluate_pairs};
 pub use self::image::{psnr, ssim};
+pub use eval::{EvalReport, ImageScores, LpipsModels, LpipsOptions, evaluate_dirs, evaluate_pairs};
 pub use lpips::{Lpips, LpipsNet};

@@ -288,7 +288,7 @@ mod tests {
             assert!((f64::from(gpu_v[i]) - cpu.exp_avg_sq[i]).abs() <= v_tol, "v {i}");
         }
         // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).
-        let moved_dc = (f64::from(gpu_p[1]) - (((37 % 101) as f64 / 50.0) - 1.0)).abs();
+        let moved_dc = (f64::from(gpu_p[1]) - (37.0 / 50.0 - 1.0)).abs();
         assert!(
             moved_dc > 1e-3 && moved_dc < 5.0 * 2.5e-3 + 1e-6,
             "DC moved {moved_dc}"

@@ -174,7 +174,7 @@ impl TrainConfig {
     pub fn is_refine_step(&self, step: u64) -> bool {
         let (start, stop) = self.refine_window();
         let every = self.mcmc.refine_every.max(1);
-        step > start && step < stop && step % every == 0
+        step > start && step < stop && step.is_multiple_of(every)
     }
 }
 

@@ -51,9 +51,9 @@ pub fn relocated_opacity_and_scale(o: f64, n: usize, binomial: &[Vec<f64>]) -> (
     let new_o = (1.0 - (1.0 - o).powf(1.0 / n as f64)).clamp(f64::from(MIN_OPACITY), 1.0 - eps);
     let mut denom = 0.0;
     for i in 1..=n {
-        for k in 0..i {
+        for (k, &choose) in binomial[i - 1].iter().enumerate().take(i) {
             let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
-            denom += binomial[i - 1][k] * sign * new_o.powi(k as i32 + 1) / ((k + 1) as f64).sqrt();
+            denom += choose * sign * new_o.powi(k as i32 + 1) / ((k + 1) as f64).sqrt();
         }
     }
     (new_o, o / denom)
@@ -144,7 +144,11 @@ fn plan_from_samples(
 /// updated to the result. `None` when nothing is dead or nothing is alive.
 pub fn plan_relocation(opacities: &mut [f64], rng: &mut impl rand::Rng) -> Option<RelocationPlan> {
     let dead: Vec<u32> = (0..opacities.len() as u32)
-        .filter(|&i| !(opacities[i as usize] > f64::from(MIN_OPACITY)))
+        .filter(|&i| {
+            // NaN opacities count as dead.
+            let o = opacities[i as usize];
+            o.is_nan() || o <= f64::from(MIN_OPACITY)
+        })
         .collect();
     let alive: Vec<(u32, f64)> = (0..opacities.len() as u32)
         .filter(|&i| opacities[i as usize] > f64::from(MIN_OPACITY))
@@ -615,6 +619,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // parallel arrays indexed together
     fn gpu_noise_matches_cpu_evaluation() {
         let ctx = GpuContext::new().unwrap();
         let kernels = McmcKernels::new(&ctx);
@@ -715,6 +720,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // parallel arrays indexed together
     fn gpu_refine_relocates_and_grows() {
         let ctx = GpuContext::new().unwrap();
         let kernels = McmcKernels::new(&ctx);

@@ -203,6 +203,9 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     )
 }
 
+/// The loss of one image size: its kernels, the target image, ∂L/∂RGBA and the loss values.
+type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer, wgpu::Buffer);
+
 /// The training state of a run.
 pub struct Trainer<'a> {
     pub config: TrainConfig,
@@ -220,7 +223,7 @@ pub struct Trainer<'a> {
     adam: AdamKernel,
     adam_slots: Vec<AdamSlot>,
     mcmc: McmcKernels,
-    losses: Vec<((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer, wgpu::Buffer)>,
+    losses: Vec<LossSlot>,
     last_loss: Option<f32>,
 }
 
@@ -550,6 +553,7 @@ impl<'a> Trainer<'a> {
 /// steps, at the end, and when `interrupt` is raised (then it stops cleanly after the step). `stop_after`
 /// ends the run early after that step (as an interruption would). Evaluates the test views at the end
 /// unless interrupted.
+#[allow(clippy::too_many_arguments)] // the run's context, inputs and test hooks, each used once
 pub fn train_run(
     ctx: &GpuContext,
     rasterizer: Option<Arc<Rasterizer>>,
