@@ -258,3 +258,20 @@ fn sh_basis_grad16(d: vec3<f32>) -> array<vec3<f32>, 16> {
 fn camera_centre(u: Uniforms) -> vec3<f32> {
     return -(transpose(camera_rotation(u)) * u.trans.xyz);
 }
+
+// The pixels of quad `g` (0..64) of tile `tile_xy`: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.
+// The forward and backward rasterizers both take their pixels from here, so they walk the same ones.
+struct TileQuad {
+    px: u32,
+    cx: f32,
+    pys: vec4<u32>,
+    cys: vec4<f32>,
+    inside: vec4<bool>,
+}
+
+fn tile_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> TileQuad {
+    let px = tile_xy.x * TILE + g % TILE;
+    let pys = vec4<u32>(tile_xy.y * TILE + 4u * (g / TILE)) + vec4<u32>(0u, 1u, 2u, 3u);
+    let inside = vec4<bool>(px < width) & (pys < vec4<u32>(height));
+    return TileQuad(px, f32(px) + 0.5, pys, vec4<f32>(pys) + 0.5, inside);
+}

@@ -90,12 +90,12 @@ fn rasterize_backward(
     let has_v_depth = params.has_v_depth != 0u;
     var my_end = range.x;
 //@quads{
-    // Quad g = q·THREADS + lid of the tile's 64: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.
-    let px_@q = wid.x * TILE + (@qu * THREADS + lid) % TILE;
-    let cx_@q = f32(px_@q) + 0.5;
-    let pys_@q = vec4<u32>(wid.y * TILE + 4u * ((@qu * THREADS + lid) / TILE)) + vec4<u32>(0u, 1u, 2u, 3u);
-    let inside_@q = vec4<bool>(px_@q < width) & (pys_@q < vec4<u32>(height));
-    let cys_@q = vec4<f32>(pys_@q) + 0.5;
+    let quad_@q = tile_quad(wid.xy, @qu * THREADS + lid, width, height);
+    let px_@q = quad_@q.px;
+    let cx_@q = quad_@q.cx;
+    let pys_@q = quad_@q.pys;
+    let inside_@q = quad_@q.inside;
+    let cys_@q = quad_@q.cys;
     var v_r_@q = vec4<f32>(0.0);
     var v_g_@q = vec4<f32>(0.0);
     var v_b_@q = vec4<f32>(0.0);
