@@ -1,12 +1,15 @@
-// Adam (PyTorch's formulation, bias-corrected) over one flat f32 parameter group.
-// Element i of a row of `stride` values uses lr_head when (i mod stride) < head, else lr_tail: this is how
-// the SH group gives the DC coefficients (the first 3 values of a row) their own learning rate.
+// Adam (PyTorch's formulation, bias-corrected) over one f32 parameter group, four values per invocation.
+// The group is `rows` rows of `row_vec4s` vec4s; only the first `active_vec4s` of each row are updated
+// (SH coefficients above the active degree have zero gradient and zero moments, so Adam would leave them
+// as they are). Value j of a row (0-based, j = 4·column + lane) uses lr_head when j < head, else lr_tail:
+// this is how the SH group gives the DC coefficients their own learning rate. A flat group is one row.
+// Buffers are bound as vec4 arrays because a software adapter pays per load, not per byte.
 
 struct AdamUniforms {
-    count: u32,
-    stride: u32,
+    rows: u32,
+    row_vec4s: u32,
+    active_vec4s: u32,
     head: u32,
-    _pad0: u32,
     lr_head: f32,
     lr_tail: f32,
     beta1: f32,
@@ -18,29 +21,29 @@ struct AdamUniforms {
 }
 
 @group(0) @binding(0) var<uniform> u: AdamUniforms;
-@group(0) @binding(1) var<storage, read_write> param: array<f32>;
-@group(0) @binding(2) var<storage, read> grad: array<f32>;
-@group(0) @binding(3) var<storage, read_write> exp_avg: array<f32>;
-@group(0) @binding(4) var<storage, read_write> exp_avg_sq: array<f32>;
+@group(0) @binding(1) var<storage, read_write> param: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> grad: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> exp_avg: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> exp_avg_sq: array<vec4<f32>>;
 
 const WG_SIZE: u32 = 256u;
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * (nwg.x * WG_SIZE);
-    if i >= u.count {
+    let e = gid.x + gid.y * (nwg.x * WG_SIZE);
+    if e >= u.rows * u.active_vec4s {
         return;
     }
+    let row = e / u.active_vec4s;
+    let column = e - row * u.active_vec4s;
+    let i = row * u.row_vec4s + column;
     let g = grad[i];
     let m = u.beta1 * exp_avg[i] + (1.0 - u.beta1) * g;
     let v = u.beta2 * exp_avg_sq[i] + (1.0 - u.beta2) * g * g;
     exp_avg[i] = m;
     exp_avg_sq[i] = v;
-    var lr = u.lr_tail;
-    if i % u.stride < u.head {
-        lr = u.lr_head;
-    }
-    let step_size = lr / u.bias_correction1;
+    let j = vec4<u32>(4u * column) + vec4<u32>(0u, 1u, 2u, 3u);
+    let lr = select(vec4<f32>(u.lr_tail), vec4<f32>(u.lr_head), j < vec4<u32>(u.head));
     let denom = sqrt(v) / u.bias_correction2_sqrt + u.eps;
-    param[i] = param[i] - step_size * m / denom;
+    param[i] = param[i] - (lr / u.bias_correction1) * m / denom;
 }

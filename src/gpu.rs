@@ -3,7 +3,7 @@
 //! Adapter selection honours `WGPU_BACKEND` / `WGPU_ADAPTER_NAME`. On a machine without a GPU, Mesa's
 //! software Vulkan driver (lavapipe) is the adapter; without any adapter the error says how to get one.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
 use wgpu::util::DeviceExt;
@@ -35,7 +35,17 @@ pub struct GpuContext {
     pub subgroups: bool,
     /// Timestamp queries are enabled on the device.
     pub timestamps: bool,
+    /// Where the time goes, when profiling is on (`nvs bench train --profile`).
+    profile: Arc<Mutex<Option<Profile>>>,
     _instance: Arc<wgpu::Instance>,
+}
+
+/// Wall time per named phase, summed over the profiled work. While profiling, every phase boundary
+/// waits for the GPU, so phases no longer overlap.
+#[derive(Clone, Debug, Default)]
+pub struct Profile {
+    pub phases: Vec<(&'static str, f64)>,
+    mark: Option<std::time::Instant>,
 }
 
 pub const NO_ADAPTER_HELP: &str = "no GPU adapter found: install a Vulkan driver (on Debian/Ubuntu without a GPU: \
@@ -81,8 +91,53 @@ impl GpuContext {
             limits,
             device,
             queue,
+            profile: Arc::new(Mutex::new(None)),
             _instance: Arc::new(instance),
         })
+    }
+
+    /// Turns profiling on (an empty profile) or off, returning what was gathered so far.
+    pub fn set_profiling(&self, on: bool) -> Option<Profile> {
+        let mut p = self.profile.lock().unwrap_or_else(|e| e.into_inner());
+        std::mem::replace(&mut *p, on.then(Profile::default))
+    }
+
+    fn with_profile(&self, f: impl FnOnce(&mut Profile)) {
+        let mut p = self.profile.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(p) = p.as_mut() {
+            f(p);
+        }
+    }
+
+    /// When profiling: waits for the GPU and starts timing the next phase.
+    pub fn profile_start(&self) {
+        self.with_profile(|p| {
+            self.wait();
+            p.mark = Some(std::time::Instant::now());
+        });
+    }
+
+    /// When profiling: waits for the GPU and books the time since the last mark to `phase`.
+    pub fn profile_lap(&self, phase: &'static str) {
+        self.with_profile(|p| {
+            self.wait();
+            let now = std::time::Instant::now();
+            let seconds = p.mark.map_or(0.0, |m| (now - m).as_secs_f64());
+            p.mark = Some(now);
+            match p.phases.iter_mut().find(|e| e.0 == phase) {
+                Some(e) => e.1 += seconds,
+                None => p.phases.push((phase, seconds)),
+            }
+        });
+    }
+
+    /// When profiling: submits `encoder`'s work, books it to `phase` and leaves a fresh encoder.
+    pub fn profile_flush(&self, encoder: &mut wgpu::CommandEncoder, phase: &'static str) {
+        if self.profile.lock().map(|p| p.is_some()).unwrap_or(false) {
+            let done = std::mem::replace(encoder, self.device.create_command_encoder(&Default::default()));
+            self.queue.submit([done.finish()]);
+            self.profile_lap(phase);
+        }
     }
 
     /// One line naming the adapter, for benches and logs.
@@ -117,15 +172,22 @@ impl GpuContext {
         Ok(())
     }
 
-    /// A storage buffer holding `data` (at least 4 bytes, so empty inputs still bind).
+    /// A storage buffer holding `data`, zero-padded to a whole number of vec4s (at least one, so empty
+    /// inputs still bind and every buffer can be read as `array<vec4<f32>>`).
     pub fn storage_from<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
         let bytes: &[u8] = bytemuck::cast_slice(data);
-        let padded;
-        let contents = if bytes.len() < 4 {
-            padded = [0u8; 4];
-            &padded[..]
-        } else {
+        let padded_len = bytes.len().max(16).next_multiple_of(16);
+        let padded: Vec<u8>;
+        let contents = if bytes.len() == padded_len {
             bytes
+        } else {
+            padded = bytes
+                .iter()
+                .copied()
+                .chain(std::iter::repeat(0))
+                .take(padded_len)
+                .collect();
+            &padded[..]
         };
         self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
@@ -134,11 +196,11 @@ impl GpuContext {
         })
     }
 
-    /// A zero-filled storage buffer of `bytes` (rounded up to at least 4).
+    /// A zero-filled storage buffer of `bytes`, rounded up to a whole number of vec4s (at least one).
     pub fn storage_zeroed(&self, label: &str, bytes: u64) -> wgpu::Buffer {
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
-            size: bytes.max(4).next_multiple_of(4),
+            size: bytes.max(16).next_multiple_of(16),
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })
@@ -223,6 +285,53 @@ impl GpuContext {
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries,
         })
+    }
+}
+
+/// Storage buffers kept from one use to the next, so that work repeated every training step (a render's
+/// scratch and outputs) does not allocate and free tens of megabytes each time. A request gets the
+/// smallest free buffer that fits; when none fits, the largest free one that is too small (most likely the
+/// same role's buffer, outgrown) is dropped and a new one made with headroom. Reused buffers keep their
+/// old contents: callers clear what they need zeroed.
+#[derive(Default)]
+pub struct BufferPool {
+    free: Mutex<Vec<wgpu::Buffer>>,
+}
+
+impl BufferPool {
+    /// A storage buffer (STORAGE | COPY_SRC | COPY_DST) of at least `bytes` bytes, not zeroed.
+    pub fn take(&self, ctx: &GpuContext, bytes: u64) -> wgpu::Buffer {
+        let bytes = bytes.max(16).next_multiple_of(16);
+        let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
+        let fit = (0..free.len())
+            .filter(|&i| free[i].size() >= bytes)
+            .min_by_key(|&i| free[i].size());
+        if let Some(i) = fit {
+            return free.swap_remove(i);
+        }
+        if let Some(i) = (0..free.len()).max_by_key(|&i| free[i].size()) {
+            free.swap_remove(i);
+        }
+        drop(free);
+        // A quarter more than asked, so a count that creeps up does not reallocate every time.
+        let size = (bytes + bytes / 4)
+            .next_multiple_of(256)
+            .min(ctx.limits.max_buffer_size.max(bytes));
+        ctx.storage_zeroed("pooled", size)
+    }
+
+    /// Returns buffers for later requests. Work already queued on them still runs first (queue order).
+    pub fn give_back(&self, buffers: impl IntoIterator<Item = wgpu::Buffer>) {
+        self.free
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .extend(buffers);
+    }
+
+    /// Bytes held by free buffers.
+    pub fn free_bytes(&self) -> u64 {
+        let free = self.free.lock().unwrap_or_else(|e| e.into_inner());
+        free.iter().map(|b| b.size()).sum()
     }
 }
 

@@ -1,12 +1,19 @@
-//! `nvs poses FOLDER --out DIR [--init features|vggt] [--weights FILE]`: cameras without COLMAP.
+//! `nvs poses FOLDER --out DIR [--init features|vggt] [--weights FILE] [--session-size N --session-overlap K]
+//! [--stream [--window W]] [--reference-cloud PLY [--reference-poses POSES.json]]`: cameras without COLMAP,
+//! in one run, in overlapping sessions, or streamed through a sliding window; optionally brought to a
+//! reference's metric frame ([`crate::sessions::capture`], [`crate::sessions::reference`]).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 
+use crate::sessions::capture::{
+    Initializer, SessionOptions, memory_budget, reconstruct_in_sessions, reconstruct_streaming, session_layout,
+};
+use crate::sessions::reference::{align_to_reference, check_reference_files};
+use crate::sfm::Reconstruction;
 use crate::sfm::export::write_reconstruction;
-use crate::sfm::{SfmOptions, estimate_cameras};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PoseInit {
@@ -16,11 +23,14 @@ pub enum PoseInit {
     Vggt,
 }
 
+/// Frames per streaming window when --window is not given.
+const DEFAULT_WINDOW: usize = 8;
+
 #[derive(clap::Args, Debug)]
 pub struct PosesArgs {
     /// Folder of images (PNG or JPEG, all the same size).
     pub folder: PathBuf,
-    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt.
+    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt (and metric.json).
     #[arg(long)]
     pub out: PathBuf,
     /// How the cameras are initialised.
@@ -32,10 +42,41 @@ pub struct PosesArgs {
     /// Shared focal length in pixels (default: EXIF, else 1.2 × the larger side); refined either way.
     #[arg(long)]
     pub focal: Option<f64>,
+    /// Reconstruct in overlapping sessions of N images (ordered by EXIF time, else name), joined by
+    /// Sim(3) and refined in a pose graph. Alone, the overlap is N/3.
+    #[arg(long)]
+    pub session_size: Option<usize>,
+    /// Images shared by consecutive sessions (at least 3). Alone, the session size follows from the
+    /// memory available.
+    #[arg(long)]
+    pub session_overlap: Option<usize>,
+    /// Stream the frames (name order) through a sliding window; memory independent of the sequence
+    /// length; writes cameras only.
+    #[arg(long, conflicts_with_all = ["session_size", "session_overlap"])]
+    pub stream: bool,
+    /// Frames in the streaming window (default 8).
+    #[arg(long, requires = "stream")]
+    pub window: Option<usize>,
+    /// Bring cameras and points to the metric frame of this point cloud (PLY) by Sim(3) ICP.
+    #[arg(long, conflicts_with = "stream")]
+    pub reference_cloud: Option<PathBuf>,
+    /// Reference cameras (poses.json) for the coarse alignment, matched to ours by file name.
+    #[arg(long, requires = "reference_cloud")]
+    pub reference_poses: Option<PathBuf>,
+}
+
+fn relative_files(images: &[PathBuf], folder: &Path) -> Vec<String> {
+    images
+        .iter()
+        .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
+        .collect()
 }
 
 pub fn run(args: PosesArgs) -> Result<()> {
     let start = Instant::now();
+    if let Some(cloud) = &args.reference_cloud {
+        check_reference_files(cloud, args.reference_poses.as_deref())?;
+    }
     let images = crate::scene::list_images(&args.folder)?;
     if images.len() < 2 {
         bail!(
@@ -44,37 +85,117 @@ pub fn run(args: PosesArgs) -> Result<()> {
             images.len()
         );
     }
-    let reconstruction = match args.init {
-        PoseInit::Features => {
-            let options = SfmOptions {
-                focal: args.focal,
-                ..SfmOptions::default()
-            };
-            estimate_cameras(&images, &options)
-                .with_context(|| format!("estimating cameras for {}", args.folder.display()))?
-        }
-        PoseInit::Vggt => {
-            let weights = args
+    let init = match args.init {
+        PoseInit::Features => Initializer::Features { focal: args.focal },
+        PoseInit::Vggt => Initializer::Vggt {
+            weights: args
                 .weights
-                .as_deref()
-                .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?;
-            crate::sfm::estimate_cameras_vggt(&images, weights, true)?
-        }
+                .clone()
+                .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
+        },
     };
-    let files: Vec<String> = images
-        .iter()
-        .map(|p| {
-            p.strip_prefix(&args.folder)
-                .unwrap_or(p)
-                .to_string_lossy()
-                .into_owned()
-        })
-        .collect();
-    write_reconstruction(&reconstruction, &files, &args.out)?;
+    let (mut reconstruction, ordered, sessions): (Reconstruction, Vec<PathBuf>, usize) = if args.stream {
+        let window = args.window.unwrap_or(DEFAULT_WINDOW);
+        let run = reconstruct_streaming(&images, &init, window, true)
+            .with_context(|| format!("streaming {}", args.folder.display()))?;
+        eprintln!(
+            "stream: window {} frames, stride {}, {} window estimates, at most {} frames held; drift \
+             against a batch run is not measured here",
+            run.window, run.stride, run.estimates, run.peak_frames
+        );
+        (run.reconstruction, run.images, 0)
+    } else if args.session_size.is_some() || args.session_overlap.is_some() {
+        let (width, height) = image::image_dimensions(&images[0])
+            .with_context(|| format!("cannot read the size of {}", images[0].display()))?;
+        let bytes = init.bytes_per_image(width, height);
+        let budget = memory_budget();
+        let (size, overlap) = session_layout(args.session_size, args.session_overlap, bytes, budget)?;
+        if size as u64 * bytes > budget {
+            eprintln!(
+                "warning: a session of {size} images needs about {} MiB, more than the {} MiB budget \
+                 (half the available memory)",
+                (size as u64 * bytes) >> 20,
+                budget >> 20
+            );
+        }
+        let options = SessionOptions {
+            size,
+            overlap,
+            global_alignment: true,
+            progress: true,
+        };
+        let run = reconstruct_in_sessions(&images, &init, &options)
+            .with_context(|| format!("reconstructing {} in sessions", args.folder.display()))?;
+        let joins: Vec<String> = run.join_rms.iter().map(|e| format!("{e:.3}")).collect();
+        eprintln!(
+            "sessions: {} of {size} images with overlap {overlap}, ordered by {}; join RMS centre error [{}]",
+            run.sessions.len(),
+            if run.ordered_by_time { "EXIF time" } else { "file name" },
+            joins.join(", ")
+        );
+        if let Some(g) = &run.pose_graph {
+            eprintln!(
+                "pose graph: cost {:.4} → {:.4} in {} iterations",
+                g.initial_cost, g.final_cost, g.iterations
+            );
+        }
+        match &run.alignment {
+            Some(a) => eprintln!(
+                "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px{}",
+                a.pairs,
+                a.matches,
+                a.initial_median_error,
+                a.final_median_error,
+                if a.accepted { "" } else { " (worse: discarded)" }
+            ),
+            None => eprintln!("global alignment skipped: the merged points have no tracks to match on"),
+        }
+        if run.dropped_points > 0 {
+            eprintln!(
+                "{} merged points failed re-triangulation from the final cameras and were dropped",
+                run.dropped_points
+            );
+        }
+        let sessions = run.sessions.len();
+        (run.reconstruction, run.images, sessions)
+    } else {
+        let reconstruction = init
+            .estimate(&images, true)
+            .with_context(|| format!("estimating cameras for {}", args.folder.display()))?;
+        (reconstruction, images, 1)
+    };
+    let unregistered = reconstruction.unregistered_with_reasons();
+    if !unregistered.is_empty() {
+        eprintln!("not registered: {}", unregistered.join(", "));
+    }
+    if let Some(cloud) = &args.reference_cloud {
+        let bar = crate::sfm::pipeline::stage_bar(true, 1, "metric ICP");
+        let report = align_to_reference(&mut reconstruction, cloud, args.reference_poses.as_deref())?;
+        bar.inc(1);
+        bar.finish();
+        crate::io::atomic::write_json(&args.out.join("metric.json"), &report)?;
+        eprintln!(
+            "metric: scale {:.6} (box prior {:.6}{}), ICP residual RMS {:.4} (inliers {:.4}, {} of {} points){}",
+            report.transform.scale,
+            report.box_scale_prior,
+            if report.prior_used { "" } else { ", not used" },
+            report.rms_residual,
+            report.rms_inlier_residual,
+            report.inliers,
+            report.source_points,
+            report
+                .final_rms_centre_error
+                .map(|e| format!(", centre RMS {e:.4} over {} matched cameras", report.matched_images))
+                .unwrap_or_default()
+        );
+    }
+    write_reconstruction(&reconstruction, &relative_files(&ordered, &args.folder), &args.out)?;
     eprintln!(
-        "wrote {} ({} cameras, {} points) in {:.1} s",
+        "wrote {}: {}/{} images registered, {} sessions, {} points in {:.1} s",
         args.out.display(),
         reconstruction.registered(),
+        reconstruction.names.len(),
+        sessions,
         reconstruction.points.len(),
         start.elapsed().as_secs_f64()
     );

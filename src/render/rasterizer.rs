@@ -24,7 +24,9 @@
 use anyhow::{Context, Result, bail, ensure};
 
 use crate::camera::Camera;
-use crate::gpu::{GpuContext, dispatch_size};
+use std::sync::Arc;
+
+use crate::gpu::{BufferPool, GpuContext, dispatch_size};
 use crate::render::prefix_sum::PrefixSum;
 use crate::render::sort::RadixSort;
 use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
@@ -281,6 +283,22 @@ pub struct RenderOutput {
     pub(crate) gaussian_count: u32,
     pub(crate) camera: Camera,
     pub(crate) settings: RenderSettings,
+    pool: Arc<BufferPool>,
+}
+
+impl Drop for RenderOutput {
+    fn drop(&mut self) {
+        self.pool.give_back([
+            self.rgba.clone(),
+            self.depth.clone(),
+            self.compact_to_global.clone(),
+            self.splats.clone(),
+            self.isect_splats.clone(),
+            self.tile_ranges.clone(),
+            self.final_t.clone(),
+            self.last.clone(),
+        ]);
+    }
 }
 
 impl RenderOutput {
@@ -394,6 +412,8 @@ pub struct Rasterizer {
     project_backward: wgpu::ComputePipeline,
     sort: RadixSort,
     prefix_sum: PrefixSum,
+    /// Scratch and output buffers reused across renders (returned when a [`RenderOutput`] drops).
+    pool: Arc<BufferPool>,
 }
 
 /// Storage buffers the widest kernel binds (`project_backward`).
@@ -450,6 +470,7 @@ impl Rasterizer {
             ),
             sort: RadixSort::new(ctx),
             prefix_sum: PrefixSum::new(ctx),
+            pool: Arc::new(BufferPool::default()),
         })
     }
 
@@ -505,15 +526,18 @@ impl Rasterizer {
         let uniform_buffer = ctx.uniform_from("render_uniforms", &uniforms);
 
         let n64 = u64::from(n);
-        let counters = zeroed(ctx, "render_counters", 12);
-        let compact_to_global = zeroed(ctx, "compact_to_global", n64 * 4);
-        let depth_keys = zeroed(ctx, "depth_keys", n64 * 4);
-        let depth_order = zeroed(ctx, "depth_order", n64 * 4);
-        let tile_counts = zeroed(ctx, "tile_counts", n64 * 4);
-        let rects = zeroed(ctx, "tile_rects", n64 * 8);
-        let splats = zeroed(ctx, "splats", n64 * SPLAT_FLOATS * 4);
+        // Every buffer is fully written before it is read, except the counters and tile ranges (cleared).
+        let take = |bytes: u64| self.pool.take(ctx, bytes.max(MIN_BINDING_BYTES));
+        let counters = take(16);
+        let compact_to_global = take(n64 * 4);
+        let depth_keys = take(n64 * 4);
+        let depth_order = take(n64 * 4);
+        let tile_counts = take(n64 * 4);
+        let rects = take(n64 * 8);
+        let splats = take(n64 * SPLAT_FLOATS * 4);
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        encoder.clear_buffer(&counters, 0, Some(16));
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.project_forward);
@@ -541,6 +565,7 @@ impl Rasterizer {
         }
         ctx.queue.submit([encoder.finish()]);
         let counts: Vec<u32> = ctx.read_buffer(&counters, 3);
+        ctx.profile_lap("forward: project");
         let (num_visible, num_intersections) = (counts[0], counts[1]);
         if counts[2] != 0 {
             bail!(
@@ -558,19 +583,22 @@ impl Rasterizer {
         ctx.queue
             .write_buffer(&uniform_buffer, 0, bytemuck::bytes_of(&uniforms));
 
-        let gathered_counts = zeroed(ctx, "gathered_tile_counts", u64::from(num_visible) * 4);
-        let offsets = zeroed(ctx, "intersection_offsets", u64::from(num_visible) * 4);
-        let isect_tiles = zeroed(ctx, "isect_tiles", ni64 * 4);
-        let isect_splats = zeroed(ctx, "isect_splats", ni64 * 4);
-        let tile_ranges = zeroed(ctx, "tile_ranges", u64::from(num_tiles + 1) * 8);
-        let rgba = zeroed(ctx, "rgba", pixels * 16);
-        let depth = zeroed(ctx, "depth", pixels * 4);
-        let final_t = zeroed(ctx, "final_transmittance", pixels * 4);
-        let last = zeroed(ctx, "last_contributor", pixels * 4);
+        let gathered_counts = take(u64::from(num_visible) * 4);
+        let offsets = take(u64::from(num_visible) * 4);
+        let isect_tiles = take(ni64 * 4);
+        let isect_splats = take(ni64 * 4);
+        let tile_ranges_bytes = (u64::from(num_tiles + 1) * 8).next_multiple_of(16);
+        let tile_ranges = take(tile_ranges_bytes);
+        let rgba = take(pixels * 16);
+        let depth = take(pixels * 4);
+        let final_t = take(pixels * 4);
+        let last = take(pixels * 4);
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        encoder.clear_buffer(&tile_ranges, 0, Some(tile_ranges_bytes));
         self.sort
             .sort(ctx, &mut encoder, &depth_keys, &depth_order, num_visible, 32)?;
+        ctx.profile_flush(&mut encoder, "forward: depth sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.gather_counts);
@@ -603,6 +631,7 @@ impl Rasterizer {
             let (gx, gy) = dispatch_size(num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
         }
+        ctx.profile_flush(&mut encoder, "forward: emit intersections");
         // Tile ids 0..num_tiles, the sentinel num_tiles included.
         let tile_bits = 32 - num_tiles.leading_zeros();
         self.sort.sort(
@@ -613,6 +642,7 @@ impl Rasterizer {
             num_intersections,
             tile_bits,
         )?;
+        ctx.profile_flush(&mut encoder, "forward: tile sort");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.tile_ranges);
@@ -639,6 +669,17 @@ impl Rasterizer {
             pass.dispatch_workgroups(tiles.0, tiles.1, 1);
         }
         ctx.queue.submit([encoder.finish()]);
+        ctx.profile_lap("forward: rasterize");
+        self.pool.give_back([
+            counters,
+            depth_keys,
+            depth_order,
+            tile_counts,
+            rects,
+            gathered_counts,
+            offsets,
+            isect_tiles,
+        ]);
 
         Ok(RenderOutput {
             width,
@@ -658,6 +699,7 @@ impl Rasterizer {
             gaussian_count: n,
             camera: *camera,
             settings: *settings,
+            pool: self.pool.clone(),
         })
     }
 
@@ -715,7 +757,8 @@ impl Rasterizer {
         }
         let nv = u64::from(output.num_visible);
         ctx.check_storage_size(nv * SPLAT_GRADS * 4, "the per-splat gradients of this render")?;
-        let splat_grads = zeroed(ctx, "splat_grads", nv * SPLAT_GRADS * 4);
+        let splat_grads_bytes = (nv * SPLAT_GRADS * 4).max(MIN_BINDING_BYTES);
+        let splat_grads = self.pool.take(ctx, splat_grads_bytes);
         let params = ctx.uniform_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
         let no_depth;
         let v_depth = match v_depth {
@@ -730,6 +773,8 @@ impl Rasterizer {
         for buffer in grads.buffers() {
             encoder.clear_buffer(buffer, 0, None);
         }
+        encoder.clear_buffer(&splat_grads, 0, Some(splat_grads_bytes));
+        ctx.profile_flush(&mut encoder, "backward: clear");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.rasterize_backward);
@@ -752,7 +797,10 @@ impl Rasterizer {
             );
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(output.tiles.0, output.tiles.1, 1);
-
+        }
+        ctx.profile_flush(&mut encoder, "backward: rasterize");
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.project_backward);
             let bind = ctx.bind_group(
                 &self.project_backward,
@@ -779,6 +827,8 @@ impl Rasterizer {
             pass.dispatch_workgroups(gx, gy, 1);
         }
         ctx.queue.submit([encoder.finish()]);
+        ctx.profile_lap("backward: project");
+        self.pool.give_back([splat_grads]);
         Ok(())
     }
 }

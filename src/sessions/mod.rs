@@ -15,9 +15,11 @@
 //! All in f64. Cameras are [`CameraPose`]s (a world-to-camera rotation and a centre); a
 //! [`Similarity3`] `x ↦ s·R·x + t` maps one session's frame into another's.
 
+pub mod capture;
 pub mod join;
 pub mod metric;
 pub mod pose_graph;
+pub mod reference;
 pub mod split;
 pub mod stream;
 

@@ -27,13 +27,16 @@ impl Default for AdamHyper {
 }
 
 /// Learning rates of one group for one step: within each row of `stride` values, the first `head` use
-/// `lr_head` and the rest `lr_tail`.
+/// `lr_head` and the rest `lr_tail`; only the first `active` values of a row are updated.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GroupRates {
     pub stride: u32,
     pub head: u32,
     pub lr_head: f32,
     pub lr_tail: f32,
+    /// Values of each row Adam updates; the rest have had zero gradient and zero moments since the start
+    /// (SH bands above the active degree), where a full update would leave them as they are.
+    pub active: u32,
 }
 
 impl GroupRates {
@@ -44,6 +47,7 @@ impl GroupRates {
             head: stride,
             lr_head: lr,
             lr_tail: lr,
+            active: stride,
         }
     }
 
@@ -54,15 +58,20 @@ impl GroupRates {
             self.lr_tail
         }
     }
+
+    /// Whether `element` is updated.
+    pub fn is_active(&self, element: usize) -> bool {
+        element % (self.stride as usize) < self.active as usize
+    }
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct AdamUniforms {
-    count: u32,
-    stride: u32,
+    rows: u32,
+    row_vec4s: u32,
+    active_vec4s: u32,
     head: u32,
-    _pad0: u32,
     lr_head: f32,
     lr_tail: f32,
     beta1: f32,
@@ -116,7 +125,9 @@ impl AdamKernel {
     }
 
     /// Records one Adam step over the first `elements` values of a group, at global step `step ≥ 1`.
-    /// The slot's uniforms are written now and take effect at the next submission.
+    /// The slot's uniforms are written now and take effect at the next submission. The buffers are read
+    /// as vec4s: their sizes must be multiples of 16 bytes (as [`GpuContext`]'s buffers are), and values
+    /// past `elements` in the last vec4 must have zero gradient and zero moments (then they stay as they are).
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -133,12 +144,43 @@ impl AdamKernel {
         if elements == 0 {
             return Ok(());
         }
+        let stride = rates.stride.max(1);
+        // Rows of whole vec4s keep their structure (SH: 48 values); other groups are one flat row.
+        let (rows, row_vec4s, active_vec4s, head) =
+            if stride.is_multiple_of(4) && elements.is_multiple_of(stride) {
+                (
+                    elements / stride,
+                    stride / 4,
+                    rates.active.min(stride).div_ceil(4),
+                    rates.head,
+                )
+            } else {
+                anyhow::ensure!(
+                    rates.active >= stride && rates.lr_head == rates.lr_tail,
+                    "Adam: rows of {stride} values need a single learning rate and every value active"
+                );
+                let vec4s = elements.div_ceil(4);
+                (1, vec4s, vec4s, 0)
+            };
+        for (b, what) in [
+            (buffers.param, "param"),
+            (buffers.grad, "grad"),
+            (buffers.exp_avg, "exp_avg"),
+            (buffers.exp_avg_sq, "exp_avg_sq"),
+        ] {
+            anyhow::ensure!(
+                b.size().is_multiple_of(16) && b.size() >= u64::from(elements.div_ceil(4)) * 16,
+                "Adam: the {what} buffer holds {} bytes, {elements} values need {} in whole vec4s",
+                b.size(),
+                u64::from(elements.div_ceil(4)) * 16
+            );
+        }
         let t = step as f64;
         let uniforms = AdamUniforms {
-            count: elements,
-            stride: rates.stride.max(1),
-            head: rates.head,
-            _pad0: 0,
+            rows,
+            row_vec4s,
+            active_vec4s,
+            head,
             lr_head: rates.lr_head,
             lr_tail: rates.lr_tail,
             beta1: hyper.beta1,
@@ -160,7 +202,7 @@ impl AdamKernel {
                 buffers.exp_avg_sq,
             ],
         );
-        let (x, y) = dispatch_size(elements, WG_SIZE);
+        let (x, y) = dispatch_size(rows * active_vec4s, WG_SIZE);
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("adam"),
             timestamp_writes: None,
@@ -217,30 +259,26 @@ impl CpuAdam {
 mod tests {
     use super::*;
 
-    /// Several GPU steps with changing gradients and a split learning rate against the f64 reference.
-    #[test]
-    fn gpu_adam_matches_cpu_reference() {
+    /// Several GPU steps of a group of `n` values with changing gradients against the f64 reference.
+    /// Inactive values (past `rates.active` in a row) get gradients too, except those sharing a vec4 with
+    /// active ones (zero there, as the rasterizer's inactive SH bands are), and must not move.
+    fn check_against_cpu(n: usize, rates: GroupRates) -> Vec<f32> {
         let ctx = GpuContext::new().unwrap();
         let kernel = AdamKernel::new(&ctx);
         let slot = AdamSlot::new(&ctx);
-        let n = 48 * 37;
-        let rates = GroupRates {
-            stride: 48,
-            head: 3,
-            lr_head: 2.5e-3,
-            lr_tail: 2.5e-3 / 20.0,
-        };
         let hyper = AdamHyper::default();
         let mut p: Vec<f64> = (0..n).map(|i| ((i * 37 % 101) as f64 / 50.0) - 1.0).collect();
+        let initial = p.clone();
         let param = ctx.storage_from("p", &p.iter().map(|&x| x as f32).collect::<Vec<f32>>());
         let exp_avg = ctx.storage_zeroed("m", (n * 4) as u64);
         let exp_avg_sq = ctx.storage_zeroed("v", (n * 4) as u64);
         let mut cpu = CpuAdam::new(n);
         for step in 1..=5u64 {
             // Gradients of mixed sign and magnitude, some exactly zero (inactive SH bands).
+            let shares_vec4 = |i: usize| rates.is_active(i - i % 4);
             let g: Vec<f32> = (0..n)
                 .map(|i| {
-                    if i % 7 == 0 {
+                    if i % 7 == 0 || (!rates.is_active(i) && shares_vec4(i)) {
                         0.0
                     } else {
                         ((i as f32 * 0.37 + step as f32).sin()) * 10f32.powi((i % 5) as i32 - 3)
@@ -267,7 +305,9 @@ mod tests {
                 )
                 .unwrap();
             ctx.queue.submit([encoder.finish()]);
-            let g64: Vec<f64> = g.iter().map(|&x| f64::from(x)).collect();
+            let g64: Vec<f64> = (0..n)
+                .map(|i| if rates.is_active(i) { f64::from(g[i]) } else { 0.0 })
+                .collect();
             cpu.step(&mut p, &g64, |i| f64::from(rates.lr_of(i)), hyper, step);
         }
         let gpu_p: Vec<f32> = ctx.read_buffer(&param, n);
@@ -287,11 +327,39 @@ mod tests {
             let v_tol = 1e-6 * scale * scale;
             assert!((f64::from(gpu_v[i]) - cpu.exp_avg_sq[i]).abs() <= v_tol, "v {i}");
         }
+        for i in (0..n).filter(|&i| !rates.is_active(i)) {
+            assert_eq!(
+                f64::from(gpu_p[i]),
+                f64::from(initial[i] as f32),
+                "inactive value {i} moved"
+            );
+        }
+        gpu_p
+    }
+
+    #[test]
+    fn gpu_adam_matches_cpu_reference() {
+        // SH rows of 48 values, DC (3 values) at its own rate, every band active.
+        let rates = GroupRates {
+            stride: 48,
+            head: 3,
+            lr_head: 2.5e-3,
+            lr_tail: 2.5e-3 / 20.0,
+            active: 48,
+        };
+        let p = check_against_cpu(48 * 37, rates);
         // A DC element moved by about lr_head per step, a higher band by lr_tail (Adam's sign-like steps).
-        let moved_dc = (f64::from(gpu_p[1]) - (37.0 / 50.0 - 1.0)).abs();
+        let moved_dc = (f64::from(p[1]) - (37.0 / 50.0 - 1.0)).abs();
         assert!(
             moved_dc > 1e-3 && moved_dc < 5.0 * 2.5e-3 + 1e-6,
             "DC moved {moved_dc}"
         );
+        // Degree 1 active (12 values) and degree 0 (3 values: a partial vec4).
+        for active in [12, 3] {
+            check_against_cpu(48 * 37, GroupRates { active, ..rates });
+        }
+        // Flat groups whose size is not a whole number of vec4s (means of 1001 Gaussians, opacities).
+        check_against_cpu(3 * 1001, GroupRates::uniform(3, 1e-3));
+        check_against_cpu(1001, GroupRates::uniform(1, 0.05));
     }
 }

@@ -33,6 +33,10 @@ pub struct TrainBenchArgs {
     /// Longer image side in pixels.
     #[arg(long, default_value_t = 400)]
     pub max_size: u32,
+    /// Wait for the GPU after each phase of a step and print where the time goes (slows the steps a
+    /// little: the phases no longer overlap).
+    #[arg(long)]
+    pub profile: bool,
 }
 
 pub fn run(args: TrainBenchArgs) -> Result<()> {
@@ -64,6 +68,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let mut trainer = Trainer::new(&ctx, None, config, &scene, &initial, None)?;
     drop(initial);
     trainer.step(true)?;
+    ctx.set_profiling(args.profile);
     let bar = indicatif::ProgressBar::new(args.steps);
     let start = Instant::now();
     for i in 0..args.steps {
@@ -86,5 +91,10 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
             .map(|m| format!("{m:.0}"))
             .unwrap_or_else(|| "n/a".into())
     );
+    if let Some(profile) = ctx.set_profiling(false) {
+        for (phase, total) in &profile.phases {
+            println!("  {phase:<28} {:8.1} ms/step", 1e3 * total / args.steps as f64);
+        }
+    }
     Ok(())
 }

@@ -36,6 +36,17 @@ impl Group {
             Group::Sh => "sh",
         }
     }
+
+    /// The profile phase of this group's Adam step.
+    pub fn adam_phase(self) -> &'static str {
+        match self {
+            Group::Means => "adam means",
+            Group::LogScales => "adam log_scales",
+            Group::Quats => "adam quats",
+            Group::RawOpacities => "adam raw_opacities",
+            Group::Sh => "adam sh",
+        }
+    }
 }
 
 /// f32 values per Gaussian of a group.

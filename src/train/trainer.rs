@@ -380,8 +380,10 @@ impl<'a> Trainer<'a> {
         let settings = self.settings(step);
         let gaussians = gpu_view(&self.params);
         self.grads.count = self.params.count;
+        ctx.profile_start();
 
         let output = self.rasterizer.forward(ctx, &gaussians, &camera, &settings)?;
+        ctx.profile_lap("forward");
         let li = self.loss_for(camera.width, camera.height)?;
         let target = &self.targets[index];
         ensure!(
@@ -400,6 +402,7 @@ impl<'a> Trainer<'a> {
             let mut encoder = ctx.device.create_command_encoder(&Default::default());
             loss.record(ctx, &mut encoder, &output.rgba, target_buf, v_rgba, loss_out)?;
             ctx.queue.submit([encoder.finish()]);
+            ctx.profile_lap("loss");
             self.rasterizer.backward(
                 ctx,
                 &gaussians,
@@ -411,6 +414,7 @@ impl<'a> Trainer<'a> {
                 &self.grads,
             )?;
         }
+        ctx.profile_lap("backward");
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         let mcmc = self.config.mcmc;
@@ -423,6 +427,7 @@ impl<'a> Trainer<'a> {
             mcmc.opacity_reg,
             mcmc.scale_reg,
         );
+        ctx.profile_flush(&mut encoder, "regularisers");
         let lr = self.config.lr;
         let position_lr = (self.config.position_lr(step) * f64::from(self.extent)) as f32;
         let grad_buffers = [
@@ -444,6 +449,7 @@ impl<'a> Trainer<'a> {
                     head: 3,
                     lr_head: lr.sh_dc,
                     lr_tail: lr.sh_rest,
+                    active: 3 * crate::render::sh_coeffs(settings.active_sh_degree) as u32,
                 },
             };
             self.adam.record(
@@ -461,6 +467,7 @@ impl<'a> Trainer<'a> {
                 self.config.adam,
                 step,
             )?;
+            ctx.profile_flush(&mut encoder, group.adam_phase());
         }
         self.mcmc.record_noise(
             ctx,
@@ -470,6 +477,7 @@ impl<'a> Trainer<'a> {
             mcmc.noise_lr * position_lr,
         );
         ctx.queue.submit([encoder.finish()]);
+        ctx.profile_lap("noise");
 
         if self.config.pose_opt {
             let g: Vec<f32> = ctx.read_buffer(&self.grads.camera, 12);
@@ -482,6 +490,7 @@ impl<'a> Trainer<'a> {
             let l: Vec<f32> = ctx.read_buffer(&self.losses[li].4, 1);
             self.last_loss = Some(l[0]);
         }
+        ctx.profile_lap("pose and loss readback");
         if self.config.is_refine_step(step) {
             let mut rng = step_rng(self.config.seed, 2, step);
             let before = self.params.capacity;
@@ -495,6 +504,7 @@ impl<'a> Trainer<'a> {
             if self.params.capacity != before {
                 self.grads = grads_for(ctx, &self.params);
             }
+            ctx.profile_lap("refine");
         }
         self.step = step;
         Ok(())

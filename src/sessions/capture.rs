@@ -1,0 +1,839 @@
+//! The `nvs poses` pipelines for long and large captures, built on the solvers of this module:
+//!
+//! - [`reconstruct_in_sessions`]: order the images ([`super::order_images`]), split them into overlapping
+//!   sessions ([`super::split_sessions`]), estimate each session's cameras with the chosen [`Initializer`]
+//!   (the code the single run uses), join each session to the growing map by Sim(3)
+//!   ([`super::chain_sessions`]), optimise the pose graph over all sessions ([`super::optimise_sessions`],
+//!   first camera fixed), merge the sessions' points and run the global alignment ([`crate::align`]) over
+//!   the whole set on matches taken from the merged point tracks. A session keeps only its cameras and
+//!   points once it is done; its images and features are dropped with the session's reconstruction.
+//! - [`reconstruct_streaming`]: frames in name order through a [`super::SlidingWindow`] of `W` frames, each
+//!   window estimated by the initializer; only the cameras leave the window (no points).
+//!
+//! Merging points: the same image gets the same ORB keypoints in every session (detection is
+//! deterministic), so two session points that share an `(image, keypoint)` observation are the same scene
+//! point; they are fused into one track. Every merged track is then re-triangulated from the final cameras
+//! (and dropped when it fails the reprojection and angle checks of the single run's triangulation). Points
+//! without tracks (VGGT's unprojected depth) are moved by their session's Sim(3) into the common frame.
+
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail, ensure};
+use nalgebra::Vector3;
+
+use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
+use super::{
+    CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, chain_sessions, join_session,
+    order_images, split_sessions,
+};
+use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment};
+use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
+use crate::geometry::triangulate::{TriangulationChecks, View, reprojection_error, triangulate_checked};
+use crate::sfm::pipeline::stage_bar;
+use crate::sfm::{GraphStats, Pose, Reconstruction, SfmOptions, SparsePoint};
+
+/// How each piece of the capture gets its cameras: the same code as the single run.
+#[derive(Clone, Debug)]
+pub enum Initializer {
+    /// ORB features and global SfM ([`crate::sfm::estimate_cameras`]), with an optional focal prior.
+    Features { focal: Option<f64> },
+    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
+    Vggt { weights: PathBuf },
+}
+
+/// Working memory per VGGT image (activations of the 1B model at 518 px, f32); an estimate.
+const VGGT_BYTES_PER_IMAGE: u64 = 64 << 20;
+/// Working memory per feature-pipeline image: the decoded image, its grey pyramid (f32) and keypoints.
+const FEATURE_BYTES_PER_PIXEL: u64 = 16;
+
+impl Initializer {
+    /// Cameras and points of `images` (all the same size); progress bars and the summary line when
+    /// `progress`.
+    pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
+        match self {
+            Initializer::Features { focal } => {
+                let options = SfmOptions {
+                    focal: *focal,
+                    progress,
+                    ..SfmOptions::default()
+                };
+                crate::sfm::estimate_cameras(images, &options)
+            }
+            Initializer::Vggt { weights } => crate::sfm::estimate_cameras_vggt(images, weights, progress),
+        }
+    }
+
+    /// Estimated working memory of one image of `width × height` pixels.
+    pub fn bytes_per_image(&self, width: u32, height: u32) -> u64 {
+        match self {
+            Initializer::Features { .. } => FEATURE_BYTES_PER_PIXEL * width as u64 * height as u64,
+            Initializer::Vggt { .. } => VGGT_BYTES_PER_IMAGE,
+        }
+    }
+}
+
+/// Half of the memory the system reports available (`MemAvailable` in /proc/meminfo), else 4 GiB.
+pub fn memory_budget() -> u64 {
+    let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
+        s.lines()
+            .find(|l| l.starts_with("MemAvailable:"))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|kb| kb.parse::<u64>().ok())
+            .map(|kb| kb * 1024)
+    });
+    available.unwrap_or(8 << 30) / 2
+}
+
+/// Session size and overlap from the flags: both given are checked; with only the size, the overlap is a
+/// third of it (at least 3); with only the overlap, the size is as many images as `budget_bytes` holds at
+/// `bytes_per_image` each, but at least three times the overlap.
+pub fn session_layout(
+    size: Option<usize>,
+    overlap: Option<usize>,
+    bytes_per_image: u64,
+    budget_bytes: u64,
+) -> Result<(usize, usize)> {
+    let (size, overlap) = match (size, overlap) {
+        (Some(size), Some(overlap)) => (size, overlap),
+        (Some(size), None) => (size, (size / 3).max(3)),
+        (None, Some(overlap)) => {
+            let fits = (budget_bytes / bytes_per_image.max(1)) as usize;
+            (fits.max(3 * overlap).max(overlap + 1), overlap)
+        }
+        (None, None) => bail!("sessions need --session-size N or --session-overlap K"),
+    };
+    ensure!(
+        size >= 4,
+        "--session-size {size} is too small: a session needs at least 4 images (3 shared with the \
+         previous session and 1 new)"
+    );
+    ensure!(
+        overlap >= 3,
+        "--session-overlap {overlap} is too small: joining sessions needs at least 3 shared images"
+    );
+    ensure!(
+        overlap < size,
+        "--session-overlap {overlap} must be smaller than --session-size {size}"
+    );
+    Ok((size, overlap))
+}
+
+/// Settings of [`reconstruct_in_sessions`].
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    pub size: usize,
+    pub overlap: usize,
+    /// Bundle-adjust the merged tracks over the whole set after the pose graph (skipped above
+    /// [`MAX_BUNDLE_CAMERAS`] registered images: its reduced camera system is dense).
+    pub bundle_adjustment: bool,
+    /// Run the global alignment ([`crate::align`]) over the whole set at the end.
+    pub global_alignment: bool,
+    pub progress: bool,
+}
+
+/// What the global alignment over the whole set did.
+#[derive(Clone, Debug)]
+pub struct GlobalAlignmentSummary {
+    pub pairs: usize,
+    pub matches: usize,
+    pub initial_median_error: f64,
+    pub final_median_error: f64,
+    /// Mean reprojection error (px) of the re-triangulated tracks before and after the alignment.
+    pub reprojection_error: (f64, f64),
+    /// Whether its cameras were kept: only when they do not raise the tracks' reprojection error.
+    pub accepted: bool,
+}
+
+/// What the bundle adjustment over the whole set did.
+#[derive(Clone, Debug)]
+pub struct BundleSummary {
+    pub cameras: usize,
+    pub points: usize,
+    pub observations: usize,
+    pub iterations: usize,
+    /// RMS reprojection error (px) before and after.
+    pub initial_rms: f64,
+    pub final_rms: f64,
+}
+
+/// The bundle adjustment over the whole set is skipped above this many registered images.
+pub const MAX_BUNDLE_CAMERAS: usize = 400;
+
+/// The merged result of a session run.
+#[derive(Clone, Debug)]
+pub struct SessionRun {
+    /// All images in capture order (names, poses, points' tracks index this order).
+    pub reconstruction: Reconstruction,
+    /// The image files in the same order.
+    pub images: Vec<PathBuf>,
+    /// Whether the order came from EXIF capture times (else file names).
+    pub ordered_by_time: bool,
+    /// Each session's images, as a range of `images`.
+    pub sessions: Vec<Range<usize>>,
+    /// Per session after the first: RMS distance (map units) of the shared centres after its join.
+    pub join_rms: Vec<f64>,
+    /// The pose-graph optimisation (`None` with a single session).
+    pub pose_graph: Option<PoseGraphReport>,
+    /// The bundle adjustment over the whole set (`None` when off, skipped or without tracks).
+    pub bundle: Option<BundleSummary>,
+    /// The global alignment (`None` when it was off or had no usable pairs).
+    pub alignment: Option<GlobalAlignmentSummary>,
+    /// Merged points dropped by the re-triangulations from the refined cameras.
+    pub dropped_points: usize,
+}
+
+/// One finished session: only what the merge needs (global image indices).
+struct SessionPiece {
+    registered: Vec<usize>,
+    poses: Vec<CameraPose>,
+    points: Vec<SparsePoint>,
+    intrinsics: [f64; 3],
+    unregistered: Vec<(usize, String)>,
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
+}
+
+fn camera_pose(pose: &Pose) -> CameraPose {
+    CameraPose::from_world_to_camera(pose.rotation, pose.translation)
+}
+
+fn sfm_pose(pose: &CameraPose) -> Pose {
+    Pose {
+        rotation: pose.rotation,
+        translation: pose.translation(),
+    }
+}
+
+/// Cameras and points of `images` reconstructed in overlapping sessions and merged (see the module
+/// documentation). Images that no session registers are listed, with the reason, in the result's
+/// `unregistered_reasons`.
+pub fn reconstruct_in_sessions(
+    images: &[PathBuf],
+    init: &Initializer,
+    options: &SessionOptions,
+) -> Result<SessionRun> {
+    let (ordered, ordered_by_time) = order_images(images);
+    let ranges = split_sessions(ordered.len(), options.size, options.overlap)?;
+    let bar = stage_bar(options.progress, ranges.len() as u64, "sessions");
+    let mut pieces = Vec::with_capacity(ranges.len());
+    let mut size: Option<(u32, u32)> = None;
+    for (k, range) in ranges.iter().enumerate() {
+        let files = &ordered[range.clone()];
+        bar.set_message(format!(
+            "{} … {}",
+            file_name(&files[0]),
+            file_name(&files[files.len() - 1])
+        ));
+        let r = init.estimate(files, false).with_context(|| {
+            format!(
+                "session {k} (images {} … {})",
+                file_name(&files[0]),
+                file_name(&files[files.len() - 1])
+            )
+        })?;
+        match size {
+            None => size = Some((r.width, r.height)),
+            Some((w, h)) => ensure!(
+                (w, h) == (r.width, r.height),
+                "all images must have the same size: session 0 has {w}×{h}, session {k} ({}) has {}×{}",
+                file_name(&files[0]),
+                r.width,
+                r.height
+            ),
+        }
+        let piece = session_piece(r, range.start);
+        let unregistered: Vec<String> = piece
+            .unregistered
+            .iter()
+            .map(|(i, why)| format!("{} ({why})", file_name(&ordered[*i])))
+            .collect();
+        if options.progress {
+            // `println` of a bar is silent when stderr is not a terminal; the session lines are wanted.
+            bar.suspend(|| {
+                eprintln!(
+                    "session {k}: {}/{} images registered, {} points{}",
+                    piece.registered.len(),
+                    range.len(),
+                    piece.points.len(),
+                    if unregistered.is_empty() {
+                        String::new()
+                    } else {
+                        format!("; not registered: {}", unregistered.join(", "))
+                    }
+                )
+            });
+        }
+        pieces.push(piece);
+        bar.inc(1);
+    }
+    bar.finish();
+    let (width, height) = size.context("no sessions")?;
+
+    let graph_bar = stage_bar(options.progress, 2, "pose graph");
+    let chain_input: Vec<Vec<(usize, CameraPose)>> = pieces
+        .iter()
+        .map(|p| p.registered.iter().copied().zip(p.poses.iter().copied()).collect())
+        .collect();
+    let chained = chain_sessions(&chain_input, &JoinParams::default()).context("joining the sessions by Sim(3)")?;
+    graph_bar.inc(1);
+    let join_rms: Vec<f64> = chained
+        .iter()
+        .filter_map(|(_, j)| j.as_ref().map(|j| j.rms_centre_error))
+        .collect();
+    let n = ordered.len();
+    let (world, pose_graph): (Vec<Option<CameraPose>>, Option<PoseGraphReport>) = if pieces.len() == 1 {
+        let mut world = vec![None; n];
+        for (&i, p) in pieces[0].registered.iter().zip(&pieces[0].poses) {
+            world[i] = Some(*p);
+        }
+        (world, None)
+    } else {
+        let sessions: Vec<Session> = pieces
+            .iter()
+            .map(|p| Session {
+                images: p.registered.clone(),
+                poses: p.poses.clone(),
+            })
+            .collect();
+        let transforms: Vec<Similarity3> = chained.iter().map(|c| c.0).collect();
+        let result = optimise_sessions(&sessions, &transforms, &SessionGraphParams::default())
+            .context("pose-graph optimisation over the sessions")?;
+        let mut world = result.poses;
+        world.resize(n, None);
+        (world, Some(result.report))
+    };
+    graph_bar.inc(1);
+    graph_bar.finish();
+
+    // Each session's points into the common frame by the Sim(3) of its cameras onto their final poses.
+    let mut merger = PointMerger::default();
+    for (k, piece) in pieces.iter().enumerate() {
+        let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = piece
+            .registered
+            .iter()
+            .zip(&piece.poses)
+            .filter_map(|(&i, p)| world[i].map(|w| (w, *p)))
+            .unzip();
+        let transform = join_session(&map, &local, &JoinParams::default())
+            .map(|j| j.transform)
+            .unwrap_or(chained[k].0);
+        for point in &piece.points {
+            merger.add(point, &transform);
+        }
+    }
+    let total_registered: usize = pieces.iter().map(|p| p.registered.len()).sum::<usize>().max(1);
+    let mut intrinsics = [0.0; 3];
+    for piece in &pieces {
+        let weight = piece.registered.len() as f64 / total_registered as f64;
+        for (a, b) in intrinsics.iter_mut().zip(piece.intrinsics) {
+            *a += weight * b;
+        }
+    }
+    let mut unregistered_reasons: Vec<Option<String>> = vec![None; n];
+    for (k, piece) in pieces.iter().enumerate() {
+        for (i, why) in &piece.unregistered {
+            if world[*i].is_none() {
+                unregistered_reasons[*i] = Some(format!("session {k}: {why}"));
+            }
+        }
+    }
+    let mut reconstruction = Reconstruction {
+        names: ordered.iter().map(|p| file_name(p)).collect(),
+        width,
+        height,
+        intrinsics,
+        poses: world.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
+        points: merger.finish(),
+        mean_reprojection_error: f64::NAN,
+        unregistered_reasons,
+        graph: GraphStats::default(),
+    };
+    drop(pieces);
+
+    let merged_points = reconstruction.points.len();
+    retriangulate(&mut reconstruction);
+    let bundle = if options.bundle_adjustment {
+        let bar = stage_bar(options.progress, 1, "bundle");
+        let report = bundle_whole_set(&mut reconstruction);
+        if report.is_some() {
+            retriangulate(&mut reconstruction);
+        }
+        bar.inc(1);
+        bar.finish();
+        report
+    } else {
+        None
+    };
+    let alignment = if options.global_alignment {
+        let bar = stage_bar(options.progress, 1, "alignment");
+        let mut aligned = reconstruction.clone();
+        let summary = align_whole_set(&mut aligned).map(|mut summary| {
+            retriangulate(&mut aligned);
+            summary.reprojection_error = (
+                reconstruction.mean_reprojection_error,
+                aligned.mean_reprojection_error,
+            );
+            // The epipolar loss ignores the 3-D consistency of the tracks; keep its cameras only when the
+            // tracks agree with them at least as well.
+            summary.accepted = aligned.mean_reprojection_error <= reconstruction.mean_reprojection_error;
+            if summary.accepted {
+                reconstruction = aligned;
+            }
+            summary
+        });
+        bar.inc(1);
+        bar.finish();
+        summary
+    } else {
+        None
+    };
+    let dropped_points = merged_points - reconstruction.points.len();
+    Ok(SessionRun {
+        reconstruction,
+        images: ordered,
+        ordered_by_time,
+        sessions: ranges,
+        join_rms,
+        pose_graph,
+        bundle,
+        alignment,
+        dropped_points,
+    })
+}
+
+/// The session's registered cameras and points with image indices shifted by `offset`.
+fn session_piece(r: Reconstruction, offset: usize) -> SessionPiece {
+    let mut registered = Vec::new();
+    let mut poses = Vec::new();
+    let mut unregistered = Vec::new();
+    for (i, pose) in r.poses.iter().enumerate() {
+        match pose {
+            Some(p) => {
+                registered.push(offset + i);
+                poses.push(camera_pose(p));
+            }
+            None => unregistered.push((
+                offset + i,
+                r.unregistered_reasons[i]
+                    .clone()
+                    .unwrap_or_else(|| "not registered".into()),
+            )),
+        }
+    }
+    let points = r
+        .points
+        .into_iter()
+        .map(|mut p| {
+            for o in &mut p.track {
+                o.0 += offset;
+            }
+            p
+        })
+        .collect();
+    SessionPiece {
+        registered,
+        poses,
+        points,
+        intrinsics: r.intrinsics,
+        unregistered,
+    }
+}
+
+/// Fuses points of several sessions that share an `(image, keypoint)` observation.
+#[derive(Default)]
+struct PointMerger {
+    points: Vec<SparsePoint>,
+    /// Sum of the positions fused into each point and their number.
+    sums: Vec<(Vector3<f64>, usize)>,
+    owner: HashMap<(usize, usize), usize>,
+}
+
+impl PointMerger {
+    fn add(&mut self, point: &SparsePoint, transform: &Similarity3) {
+        let position = transform.transform_point(&point.position);
+        let existing = point.track.iter().find_map(|o| self.owner.get(o).copied());
+        let id = match existing {
+            Some(id) => {
+                self.sums[id].0 += position;
+                self.sums[id].1 += 1;
+                id
+            }
+            None => {
+                self.points.push(SparsePoint {
+                    position,
+                    color: point.color,
+                    error: point.error,
+                    track: Vec::with_capacity(point.track.len()),
+                    pixels: Vec::with_capacity(point.pixels.len()),
+                });
+                self.sums.push((position, 1));
+                self.points.len() - 1
+            }
+        };
+        let merged = &mut self.points[id];
+        for (&(image, keypoint), &pixel) in point.track.iter().zip(&point.pixels) {
+            // One observation per image and track; a keypoint belongs to one point.
+            if merged.track.iter().any(|o| o.0 == image) || self.owner.contains_key(&(image, keypoint)) {
+                continue;
+            }
+            merged.track.push((image, keypoint));
+            merged.pixels.push(pixel);
+            self.owner.insert((image, keypoint), id);
+        }
+    }
+
+    fn finish(mut self) -> Vec<SparsePoint> {
+        for (p, (sum, count)) in self.points.iter_mut().zip(&self.sums) {
+            p.position = sum / *count as f64;
+        }
+        self.points
+    }
+}
+
+fn normalised(pixel: &[f64; 2], intrinsics: &[f64; 3]) -> [f64; 2] {
+    let [f, cx, cy] = *intrinsics;
+    [(pixel[0] - cx) / f, (pixel[1] - cy) / f]
+}
+
+fn view(pose: &Pose) -> View {
+    View {
+        rotation: pose.rotation,
+        translation: pose.translation,
+    }
+}
+
+/// Re-triangulates every track of two or more registered observations from the current cameras, drops
+/// the points that fail the checks, and recomputes the mean reprojection error.
+fn retriangulate(reconstruction: &mut Reconstruction) {
+    let checks = TriangulationChecks::default();
+    let intrinsics = reconstruction.intrinsics;
+    let poses = &reconstruction.poses;
+    let mut error_sum = 0.0;
+    let mut observations = 0usize;
+    reconstruction.points.retain_mut(|point| {
+        if point.track.is_empty() {
+            return true;
+        }
+        let mut track = Vec::with_capacity(point.track.len());
+        let mut pixels = Vec::with_capacity(point.track.len());
+        for (&o, &px) in point.track.iter().zip(&point.pixels) {
+            if poses[o.0].is_some() {
+                track.push(o);
+                pixels.push(px);
+            }
+        }
+        if track.len() < 2 {
+            return false;
+        }
+        let views: Vec<View> = track.iter().map(|o| view(poses[o.0].as_ref().unwrap())).collect();
+        let normalised: Vec<[f64; 2]> = pixels.iter().map(|p| normalised(p, &intrinsics)).collect();
+        let Some(position) = triangulate_checked(&views, &normalised, intrinsics[0], &checks) else {
+            return false;
+        };
+        let errors: Vec<f64> = views
+            .iter()
+            .zip(&normalised)
+            .filter_map(|(v, o)| reprojection_error(v, &position, o, intrinsics[0]))
+            .collect();
+        error_sum += errors.iter().sum::<f64>();
+        observations += errors.len();
+        point.position = position;
+        point.error = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+        point.track = track;
+        point.pixels = pixels;
+        true
+    });
+    reconstruction.mean_reprojection_error = if observations > 0 {
+        error_sum / observations as f64
+    } else {
+        f64::NAN
+    };
+}
+
+/// The global alignment ([`crate::align::global_alignment`]) over all registered cameras, on the matches
+/// that the merged tracks imply (every pair of observations of a point). It
+/// moves the cameras and the intrinsics (the points are left for the caller to re-triangulate). `None` when
+/// no pair qualifies.
+fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
+    let registered: Vec<usize> = (0..reconstruction.poses.len())
+        .filter(|&i| reconstruction.poses[i].is_some())
+        .collect();
+    let mut local = vec![usize::MAX; reconstruction.poses.len()];
+    for (k, &i) in registered.iter().enumerate() {
+        local[i] = k;
+    }
+    let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
+    let mut depths = Vec::new();
+    for point in &reconstruction.points {
+        for a in 0..point.track.len() {
+            let ia = point.track[a].0;
+            if let Some(pose) = reconstruction.poses[ia] {
+                depths.push((pose.rotation * point.position + pose.translation).z);
+            }
+            for b in a + 1..point.track.len() {
+                let (ib, (pa, pb)) = (point.track[b].0, (point.pixels[a], point.pixels[b]));
+                if local[ia] == usize::MAX || local[ib] == usize::MAX {
+                    continue;
+                }
+                let (i, j, pi, pj) = if local[ia] < local[ib] {
+                    (local[ia], local[ib], pa, pb)
+                } else {
+                    (local[ib], local[ia], pb, pa)
+                };
+                let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
+                    i,
+                    j,
+                    points_i: Vec::new(),
+                    points_j: Vec::new(),
+                });
+                entry.points_i.push(pi);
+                entry.points_j.push(pj);
+            }
+        }
+    }
+    if pairs.is_empty() {
+        return None;
+    }
+    depths.retain(|d| d.is_finite() && *d > 0.0);
+    depths.sort_by(f64::total_cmp);
+    let scene_scale = depths.get(depths.len() / 2).copied().unwrap_or(1.0);
+    let mut matches: Vec<PairMatches> = pairs.into_values().collect();
+    matches.sort_by_key(|m| (m.i, m.j));
+    let poses: Vec<Pose> = registered
+        .iter()
+        .map(|&i| reconstruction.poses[i].unwrap())
+        .collect();
+    let [focal, cx, cy] = reconstruction.intrinsics;
+    let intrinsics = SharedIntrinsics {
+        focal,
+        cx,
+        cy,
+        width: reconstruction.width,
+        height: reconstruction.height,
+    };
+    let options = AlignOptions {
+        scene_scale,
+        ..AlignOptions::default()
+    };
+    let result = global_alignment(&poses, intrinsics, &matches, &options)?;
+    for (&i, pose) in registered.iter().zip(&result.poses) {
+        reconstruction.poses[i] = Some(*pose);
+    }
+    reconstruction.intrinsics = [result.intrinsics.focal, result.intrinsics.cx, result.intrinsics.cy];
+    Some(GlobalAlignmentSummary {
+        pairs: result.pairs_used,
+        matches: result.matches_used,
+        initial_median_error: result.initial_median_error,
+        final_median_error: result.final_median_error,
+        reprojection_error: (f64::NAN, f64::NAN),
+        accepted: true,
+    })
+}
+
+/// Bundle adjustment ([`crate::geometry::bundle`]) of all registered cameras, the shared focal length and
+/// the merged tracks, the first registered camera held constant. `None` without tracks or above
+/// [`MAX_BUNDLE_CAMERAS`] cameras.
+fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary> {
+    let registered: Vec<usize> = (0..reconstruction.poses.len())
+        .filter(|&i| reconstruction.poses[i].is_some())
+        .collect();
+    if registered.len() > MAX_BUNDLE_CAMERAS || registered.len() < 2 {
+        return None;
+    }
+    let mut camera = vec![usize::MAX; reconstruction.poses.len()];
+    for (k, &i) in registered.iter().enumerate() {
+        camera[i] = k;
+    }
+    let mut points = Vec::new();
+    let mut owners = Vec::new();
+    let mut observations = Vec::new();
+    for (id, point) in reconstruction.points.iter().enumerate() {
+        if point.track.len() < 2 {
+            continue;
+        }
+        for (&(image, _), &pixel) in point.track.iter().zip(&point.pixels) {
+            observations.push(Observation {
+                camera: camera[image],
+                point: points.len(),
+                pixel,
+            });
+        }
+        points.push(point.position);
+        owners.push(id);
+    }
+    if points.is_empty() {
+        return None;
+    }
+    let mut problem = BundleProblem {
+        rotations: registered
+            .iter()
+            .map(|&i| reconstruction.poses[i].unwrap().rotation)
+            .collect(),
+        translations: registered
+            .iter()
+            .map(|&i| reconstruction.poses[i].unwrap().translation)
+            .collect(),
+        intrinsics: reconstruction.intrinsics,
+        points,
+        observations,
+    };
+    let initial_rms = problem.rms_error();
+    let options = BundleOptions {
+        constant_cameras: (0..registered.len()).map(|k| k == 0).collect(),
+        ..BundleOptions::default()
+    };
+    let report = bundle_adjust(&mut problem, &options);
+    // A degenerate configuration may pull the focal length away; keep the cameras physical.
+    if !(problem.intrinsics[0] > 0.0 && problem.intrinsics[0].is_finite()) {
+        return None;
+    }
+    reconstruction.intrinsics = problem.intrinsics;
+    for (k, &i) in registered.iter().enumerate() {
+        reconstruction.poses[i] = Some(Pose {
+            rotation: problem.rotations[k],
+            translation: problem.translations[k],
+        });
+    }
+    for (p, &id) in problem.points.iter().zip(&owners) {
+        reconstruction.points[id].position = *p;
+    }
+    Some(BundleSummary {
+        cameras: registered.len(),
+        points: owners.len(),
+        observations: problem.observations.len(),
+        iterations: report.iterations,
+        initial_rms,
+        final_rms: report.rms_error,
+    })
+}
+
+/// The stride of a streaming window of `window` frames: half the window, so that every estimate shares
+/// at least 3 placed frames with the world.
+pub fn stream_stride(window: usize) -> usize {
+    (window / 2).min(window.saturating_sub(3)).max(1)
+}
+
+/// The result of [`reconstruct_streaming`]: cameras only (no points).
+#[derive(Clone, Debug)]
+pub struct StreamRun {
+    /// Frames in name order; intrinsics are the mean over the windows.
+    pub reconstruction: Reconstruction,
+    pub images: Vec<PathBuf>,
+    pub window: usize,
+    pub stride: usize,
+    /// Window estimates made.
+    pub estimates: usize,
+    /// The most frames held at once (never more than `window`).
+    pub peak_frames: usize,
+}
+
+/// Running mean of the windows' intrinsics.
+#[derive(Default)]
+struct WindowStats {
+    intrinsics_sum: [f64; 3],
+    estimates: usize,
+    size: Option<(u32, u32)>,
+}
+
+/// Estimates a window of frames (indices into `images`) with the initializer.
+struct WindowReconstructor<'a> {
+    init: &'a Initializer,
+    images: &'a [PathBuf],
+    stats: &'a mut WindowStats,
+}
+
+impl WindowEstimator<usize> for WindowReconstructor<'_> {
+    fn estimate(&mut self, frames: &[&usize]) -> Result<Vec<CameraPose>> {
+        let paths: Vec<PathBuf> = frames.iter().map(|&&k| self.images[k].clone()).collect();
+        let r = self.init.estimate(&paths, false)?;
+        let missing = r.unregistered_with_reasons();
+        ensure!(
+            missing.is_empty(),
+            "the window could not register {} (a streaming window needs every frame; try a larger --window)",
+            missing.join(", ")
+        );
+        match self.stats.size {
+            None => self.stats.size = Some((r.width, r.height)),
+            Some(size) => ensure!(
+                size == (r.width, r.height),
+                "all images must have the same size: {}×{} then {}×{} ({})",
+                size.0,
+                size.1,
+                r.width,
+                r.height,
+                file_name(&paths[0])
+            ),
+        }
+        for (a, b) in self.stats.intrinsics_sum.iter_mut().zip(r.intrinsics) {
+            *a += b;
+        }
+        self.stats.estimates += 1;
+        Ok(r.poses.iter().map(|p| camera_pose(p.as_ref().unwrap())).collect())
+    }
+}
+
+/// Cameras of `images` (taken in file-name order) from a sliding window of `window` frames: each frame's
+/// camera is emitted when the window passes it, so at most `window` frames are held at once.
+pub fn reconstruct_streaming(
+    images: &[PathBuf],
+    init: &Initializer,
+    window: usize,
+    progress: bool,
+) -> Result<StreamRun> {
+    let mut ordered = images.to_vec();
+    ordered.sort_by_key(|p| (p.file_name().map(|n| n.to_os_string()), p.clone()));
+    let stride = stream_stride(window);
+    let mut stats = WindowStats::default();
+    let bar = stage_bar(progress, ordered.len() as u64, "stream");
+    let mut poses: Vec<Option<CameraPose>> = vec![None; ordered.len()];
+    let peak_frames = {
+        let estimator = WindowReconstructor {
+            init,
+            images: &ordered,
+            stats: &mut stats,
+        };
+        let mut sliding = SlidingWindow::new(window, stride, estimator, JoinParams::default())
+            .with_context(|| format!("--window {window}"))?;
+        for (k, path) in ordered.iter().enumerate() {
+            bar.set_message(file_name(path));
+            if let Some(e) = sliding.push(k)? {
+                poses[e.frame] = Some(e.pose);
+                bar.inc(1);
+            }
+        }
+        let peak = sliding.peak_len();
+        for e in sliding.finish()? {
+            poses[e.frame] = Some(e.pose);
+            bar.inc(1);
+        }
+        peak
+    };
+    bar.finish();
+    let (width, height) = stats.size.context("streaming: no window was estimated")?;
+    let count = stats.estimates.max(1) as f64;
+    let reconstruction = Reconstruction {
+        names: ordered.iter().map(|p| file_name(p)).collect(),
+        width,
+        height,
+        intrinsics: stats.intrinsics_sum.map(|v| v / count),
+        poses: poses.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
+        points: Vec::new(),
+        mean_reprojection_error: f64::NAN,
+        unregistered_reasons: vec![None; ordered.len()],
+        graph: GraphStats::default(),
+    };
+    Ok(StreamRun {
+        reconstruction,
+        images: ordered,
+        window,
+        stride,
+        estimates: stats.estimates,
+        peak_frames,
+    })
+}
