@@ -2,7 +2,9 @@
 // `project_common.wgsl` and the float-atomic helpers are prepended). Chains the splat gradients of
 // `rasterize_backward` through colour (SH and view direction), opacity, the conic, the EWA covariance,
 // the Jacobian and the projection into the Gaussian's parameters (dense writes at its global index,
-// every Gaussian appears once) and the camera's R and t (summed per workgroup, then 12 atomics).
+// every Gaussian appears once) and the camera's R and t (12 values per splat, summed by
+// `reduce_camera_grads.wgsl`). No workgroup barrier here: on lavapipe a barrier turns the kernel into
+// coroutines whose frames, with this kernel's SH arrays, held about 1.6 MB per dispatch until exit.
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
@@ -17,11 +19,10 @@
 @group(0) @binding(10) var<storage, read_write> v_quats: array<vec4<f32>>;
 @group(0) @binding(11) var<storage, read_write> v_raw_opacities: array<f32>;
 @group(0) @binding(12) var<storage, read_write> v_sh: array<f32>;
-@group(0) @binding(13) var<storage, read_write> v_camera: array<GradAtomic>;
+@group(0) @binding(13) var<storage, read_write> camera_partials: array<f32>;
 @group(0) @binding(14) var<storage, read_write> visible: array<u32>;
 
 const CAMERA_GRADS: u32 = 12u;
-var<workgroup> camera_partials: array<f32, 3072>;
 
 fn load_vec3(buffer_is_mean: bool, i: u32) -> vec3<f32> {
     if buffer_is_mean {
@@ -69,7 +70,6 @@ fn quat_to_rotation_vjp(q: vec4<f32>, v: mat3x3<f32>) -> vec4<f32> {
 fn project_backward(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
 ) {
     let c = gid.x + gid.y * nwg.x * 256u;
     var v_rot = mat3x3<f32>(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
@@ -227,22 +227,13 @@ fn project_backward(
             }
         }
     }
-    // Camera gradient: this workgroup's sum, then one atomic per component.
-    let slot = lid * CAMERA_GRADS;
-    for (var r = 0u; r < 3u; r++) {
-        for (var col = 0u; col < 3u; col++) {
-            camera_partials[slot + 3u * r + col] = v_rot[col][r];
-        }
-        camera_partials[slot + 9u + r] = v_trans[r];
-    }
-    workgroupBarrier();
-    if lid < CAMERA_GRADS {
-        var sum = 0.0;
-        for (var i = 0u; i < 256u; i++) {
-            sum += camera_partials[i * CAMERA_GRADS + lid];
-        }
-        if sum != 0.0 {
-            grad_add_v_camera(lid, sum);
+    if c < u.counts.w {
+        let slot = c * CAMERA_GRADS;
+        for (var r = 0u; r < 3u; r++) {
+            for (var col = 0u; col < 3u; col++) {
+                camera_partials[slot + 3u * r + col] = v_rot[col][r];
+            }
+            camera_partials[slot + 9u + r] = v_trans[r];
         }
     }
 }

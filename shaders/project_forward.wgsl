@@ -1,7 +1,8 @@
 // Project pass, one invocation per Gaussian (driver: src/render/rasterizer.rs; `project_common.wgsl` is
 // prepended). Culls, computes the splat and its tile rectangle, and appends each visible Gaussian to the
-// compact arrays with one global atomic per workgroup. The intersection total is a 64-bit counter
-// (low word, high word) so that the host can refuse an overflowing scene instead of wrapping.
+// compact arrays with a global atomic. The intersection total is a 64-bit counter (low word, high word)
+// so that the host can refuse an overflowing scene instead of wrapping. No workgroup barrier: on lavapipe
+// a barrier turns the kernel into coroutines whose frames, with the SH arrays, were held until exit.
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
@@ -20,10 +21,6 @@
 @group(0) @binding(11) var<storage, read_write> rects: array<vec2<u32>>;
 @group(0) @binding(12) var<storage, read_write> splats: array<Splat>;
 
-var<workgroup> wg_visible: atomic<u32>;
-var<workgroup> wg_intersections: atomic<u32>;
-var<workgroup> wg_base: u32;
-
 fn load3(buf_index: u32, which: u32) -> vec3<f32> {
     if which == 0u {
         return vec3<f32>(means[3u * buf_index], means[3u * buf_index + 1u], means[3u * buf_index + 2u]);
@@ -35,7 +32,6 @@ fn load3(buf_index: u32, which: u32) -> vec3<f32> {
 fn project_forward(
     @builtin(global_invocation_id) gid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
 ) {
     let g = gid.x + gid.y * nwg.x * 256u;
     let n = u.counts.x;
@@ -55,26 +51,14 @@ fn project_forward(
             count = (proj.rect.y - proj.rect.x) * (proj.rect.w - proj.rect.z);
         }
     }
-    var local_slot = 0u;
-    if visible {
-        local_slot = atomicAdd(&wg_visible, 1u);
-        atomicAdd(&wg_intersections, count);
-    }
-    workgroupBarrier();
-    if lid == 0u {
-        let nv = atomicLoad(&wg_visible);
-        let ni = atomicLoad(&wg_intersections);
-        wg_base = atomicAdd(&counters[0], nv);
-        let low = atomicAdd(&counters[1], ni);
-        if low + ni < low {
-            atomicAdd(&counters[2], 1u);
-        }
-    }
-    workgroupBarrier();
     if !visible {
         return;
     }
-    let k = wg_base + local_slot;
+    let k = atomicAdd(&counters[0], 1u);
+    let low = atomicAdd(&counters[1], count);
+    if low + count < low {
+        atomicAdd(&counters[2], 1u);
+    }
     compact_to_global[k] = g;
     depth_keys[k] = bitcast<u32>(proj.p.z);
     depth_order[k] = k;

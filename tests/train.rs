@@ -121,7 +121,12 @@ fn small_config(scene: &Path, steps: u64) -> TrainConfig {
 fn random_init(scene: &Scene, config: &TrainConfig) -> Gaussians {
     let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
-    nvs::train::init::random_in_camera_bounds(&cams, config.random_init_count as usize, &mut rng)
+    nvs::train::init::random_in_camera_bounds(
+        &cams,
+        config.random_init_count as usize,
+        config.init_scale,
+        &mut rng,
+    )
 }
 
 #[test]

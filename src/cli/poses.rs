@@ -9,7 +9,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 
 use crate::sessions::capture::{
-    Initializer, SessionOptions, memory_budget, reconstruct_in_sessions, reconstruct_streaming, session_layout,
+    Initializer, MAX_BUNDLE_CAMERAS, SessionOptions, memory_budget, reconstruct_in_sessions,
+    reconstruct_streaming, session_layout,
 };
 use crate::sessions::reference::{align_to_reference, check_reference_files};
 use crate::sfm::Reconstruction;
@@ -94,7 +95,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
                 .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
         },
     };
-    let (mut reconstruction, ordered, sessions): (Reconstruction, Vec<PathBuf>, usize) = if args.stream {
+    let (mut reconstruction, ordered, pieces): (Reconstruction, Vec<PathBuf>, String) = if args.stream {
         let window = args.window.unwrap_or(DEFAULT_WINDOW);
         let run = reconstruct_streaming(&images, &init, window, true)
             .with_context(|| format!("streaming {}", args.folder.display()))?;
@@ -103,7 +104,8 @@ pub fn run(args: PosesArgs) -> Result<()> {
              against a batch run is not measured here",
             run.window, run.stride, run.estimates, run.peak_frames
         );
-        (run.reconstruction, run.images, 0)
+        let pieces = format!("{} windows", run.estimates);
+        (run.reconstruction, run.images, pieces)
     } else if args.session_size.is_some() || args.session_overlap.is_some() {
         let (width, height) = image::image_dimensions(&images[0])
             .with_context(|| format!("cannot read the size of {}", images[0].display()))?;
@@ -121,6 +123,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         let options = SessionOptions {
             size,
             overlap,
+            bundle_adjustment: true,
             global_alignment: true,
             progress: true,
         };
@@ -128,9 +131,15 @@ pub fn run(args: PosesArgs) -> Result<()> {
             .with_context(|| format!("reconstructing {} in sessions", args.folder.display()))?;
         let joins: Vec<String> = run.join_rms.iter().map(|e| format!("{e:.3}")).collect();
         eprintln!(
-            "sessions: {} of {size} images with overlap {overlap}, ordered by {}; join RMS centre error [{}]",
+            "sessions: {} of {size} images with overlap {overlap} ({} left out), ordered by {}; join RMS \
+             centre error [{}]",
             run.sessions.len(),
-            if run.ordered_by_time { "EXIF time" } else { "file name" },
+            run.skipped_sessions.len(),
+            if run.ordered_by_time {
+                "EXIF time"
+            } else {
+                "file name"
+            },
             joins.join(", ")
         );
         if let Some(g) = &run.pose_graph {
@@ -139,14 +148,32 @@ pub fn run(args: PosesArgs) -> Result<()> {
                 g.initial_cost, g.final_cost, g.iterations
             );
         }
+        match &run.bundle {
+            Some(b) => eprintln!(
+                "bundle adjustment over the whole set: {} cameras, {} points, {} observations, RMS {:.3} → \
+                 {:.3} px in {} iterations",
+                b.cameras, b.points, b.observations, b.initial_rms, b.final_rms, b.iterations
+            ),
+            None => eprintln!(
+                "bundle adjustment over the whole set skipped (no tracks, or more than {MAX_BUNDLE_CAMERAS} \
+                 cameras)"
+            ),
+        }
         match &run.alignment {
             Some(a) => eprintln!(
-                "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px{}",
+                "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px, track \
+                 reprojection error {:.3} → {:.3} px: {}",
                 a.pairs,
                 a.matches,
                 a.initial_median_error,
                 a.final_median_error,
-                if a.accepted { "" } else { " (worse: discarded)" }
+                a.reprojection_error.0,
+                a.reprojection_error.1,
+                if a.accepted {
+                    "kept"
+                } else {
+                    "discarded (the tracks fit worse)"
+                }
             ),
             None => eprintln!("global alignment skipped: the merged points have no tracks to match on"),
         }
@@ -156,13 +183,13 @@ pub fn run(args: PosesArgs) -> Result<()> {
                 run.dropped_points
             );
         }
-        let sessions = run.sessions.len();
-        (run.reconstruction, run.images, sessions)
+        let pieces = format!("{} sessions", run.sessions.len() - run.skipped_sessions.len());
+        (run.reconstruction, run.images, pieces)
     } else {
         let reconstruction = init
             .estimate(&images, true)
             .with_context(|| format!("estimating cameras for {}", args.folder.display()))?;
-        (reconstruction, images, 1)
+        (reconstruction, images, "1 session".to_string())
     };
     let unregistered = reconstruction.unregistered_with_reasons();
     if !unregistered.is_empty() {
@@ -185,17 +212,24 @@ pub fn run(args: PosesArgs) -> Result<()> {
             report.source_points,
             report
                 .final_rms_centre_error
-                .map(|e| format!(", centre RMS {e:.4} over {} matched cameras", report.matched_images))
+                .map(|e| format!(
+                    ", centre RMS {e:.4} over {} matched cameras",
+                    report.matched_images
+                ))
                 .unwrap_or_default()
         );
     }
-    write_reconstruction(&reconstruction, &relative_files(&ordered, &args.folder), &args.out)?;
+    write_reconstruction(
+        &reconstruction,
+        &relative_files(&ordered, &args.folder),
+        &args.out,
+    )?;
     eprintln!(
-        "wrote {}: {}/{} images registered, {} sessions, {} points in {:.1} s",
+        "wrote {}: {}/{} images registered, {}, {} points in {:.1} s",
         args.out.display(),
         reconstruction.registered(),
         reconstruction.names.len(),
-        sessions,
+        pieces,
         reconstruction.points.len(),
         start.elapsed().as_secs_f64()
     );

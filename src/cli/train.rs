@@ -235,14 +235,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
         let g = match &scene.points {
             Some(points) if !points.is_empty() => {
                 eprintln!("initialising from {} scene points", points.len());
-                crate::train::init::from_points(points)
+                crate::train::init::from_points(points, config.init_scale)
             }
             _ => {
                 let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
                 let n = config.random_init_count.min(config.max_gaussians) as usize;
                 eprintln!("initialising {n} random Gaussians inside the camera bounds");
                 let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
-                crate::train::init::random_in_camera_bounds(&cams, n, &mut rng)
+                crate::train::init::random_in_camera_bounds(&cams, n, config.init_scale, &mut rng)
             }
         };
         Ok(g)

@@ -38,6 +38,7 @@ const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/map_intersectio
 const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
 const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
+const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../shaders/reduce_camera_grads.wgsl");
 
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
 const SPLAT_FLOATS: u64 = 10;
@@ -410,6 +411,7 @@ pub struct Rasterizer {
     rasterize: wgpu::ComputePipeline,
     rasterize_backward: wgpu::ComputePipeline,
     project_backward: wgpu::ComputePipeline,
+    reduce_camera_grads: wgpu::ComputePipeline,
     sort: RadixSort,
     prefix_sum: PrefixSum,
     /// Scratch and output buffers reused across renders (returned when a [`RenderOutput`] drops).
@@ -462,11 +464,16 @@ impl Rasterizer {
             ),
             project_backward: ctx.compute_pipeline(
                 "project_backward",
+                &format!("{COMMON_WGSL}\n{SH_WGSL}\n{PROJECT_BACKWARD_WGSL}"),
+                "project_backward",
+            ),
+            reduce_camera_grads: ctx.compute_pipeline(
+                "reduce_camera_grads",
                 &format!(
-                    "{COMMON_WGSL}\n{SH_WGSL}\n{}\n{PROJECT_BACKWARD_WGSL}",
+                    "{COMMON_WGSL}\n{}\n{REDUCE_CAMERA_GRADS_WGSL}",
                     float_atomic_wgsl(ctx.float_atomics, &["v_camera"])
                 ),
-                "project_backward",
+                "reduce_camera_grads",
             ),
             sort: RadixSort::new(ctx),
             prefix_sum: PrefixSum::new(ctx),
@@ -759,6 +766,9 @@ impl Rasterizer {
         ctx.check_storage_size(nv * SPLAT_GRADS * 4, "the per-splat gradients of this render")?;
         let splat_grads_bytes = (nv * SPLAT_GRADS * 4).max(MIN_BINDING_BYTES);
         let splat_grads = self.pool.take(ctx, splat_grads_bytes);
+        let camera_partials = self
+            .pool
+            .take(ctx, (nv * CAMERA_GRADS as u64 * 4).max(MIN_BINDING_BYTES));
         let params = ctx.uniform_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
         let no_depth;
         let v_depth = match v_depth {
@@ -818,17 +828,25 @@ impl Rasterizer {
                     &grads.quats,
                     &grads.raw_opacities,
                     &grads.sh,
-                    &grads.camera,
+                    &camera_partials,
                     &grads.visible,
                 ],
             );
             pass.set_bind_group(0, &bind, &[]);
             let (gx, gy) = dispatch_size(output.num_visible, 256);
             pass.dispatch_workgroups(gx, gy, 1);
+
+            pass.set_pipeline(&self.reduce_camera_grads);
+            let bind = ctx.bind_group(
+                &self.reduce_camera_grads,
+                &[&output.uniforms, &camera_partials, &grads.camera],
+            );
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
         }
         ctx.queue.submit([encoder.finish()]);
         ctx.profile_lap("backward: project");
-        self.pool.give_back([splat_grads]);
+        self.pool.give_back([splat_grads, camera_partials]);
         Ok(())
     }
 }

@@ -2,11 +2,18 @@
 //!
 //! - [`reconstruct_in_sessions`]: order the images ([`super::order_images`]), split them into overlapping
 //!   sessions ([`super::split_sessions`]), estimate each session's cameras with the chosen [`Initializer`]
-//!   (the code the single run uses), join each session to the growing map by Sim(3)
-//!   ([`super::chain_sessions`]), optimise the pose graph over all sessions ([`super::optimise_sessions`],
-//!   first camera fixed), merge the sessions' points and run the global alignment ([`crate::align`]) over
-//!   the whole set on matches taken from the merged point tracks. A session keeps only its cameras and
-//!   points once it is done; its images and features are dropped with the session's reconstruction.
+//!   (the code the single run uses), join each session to the growing map by Sim(3) on the shared cameras
+//!   ([`super::join_session`]; a session that cannot be joined is left out and reported), optimise the
+//!   pose graph over all sessions ([`super::optimise_sessions`], first camera fixed), merge the sessions'
+//!   points, bundle-adjust the merged tracks over the whole set ([`crate::geometry::bundle`], up to
+//!   [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment ([`crate::align`]) over the whole set on
+//!   the matches the merged tracks imply. A session keeps only its cameras and points once it is done; its
+//!   images and features are dropped with the session's reconstruction.
+//!
+//! The global alignment minimises epipolar distances only; after the bundle adjustment it can move the
+//! cameras away from what the tracks say (on fountain_p11 it raised the tracks' reprojection error from
+//! 0.49 to 0.56 px), so its cameras are kept only when the re-triangulated tracks fit them at least as
+//! well as before.
 //! - [`reconstruct_streaming`]: frames in name order through a [`super::SlidingWindow`] of `W` frames, each
 //!   window estimated by the initializer; only the cameras leave the window (no points).
 //!
@@ -25,8 +32,8 @@ use nalgebra::Vector3;
 
 use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
 use super::{
-    CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, chain_sessions, join_session,
-    order_images, split_sessions,
+    CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, join_session, order_images,
+    split_sessions,
 };
 use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
@@ -172,7 +179,10 @@ pub struct SessionRun {
     pub ordered_by_time: bool,
     /// Each session's images, as a range of `images`.
     pub sessions: Vec<Range<usize>>,
-    /// Per session after the first: RMS distance (map units) of the shared centres after its join.
+    /// Sessions that could not be joined to the map (or registered nothing), with the reason; their
+    /// cameras and points are left out.
+    pub skipped_sessions: Vec<(usize, String)>,
+    /// Per joined session after the first: RMS distance (map units) of the shared centres after its join.
     pub join_rms: Vec<f64>,
     /// The pose-graph optimisation (`None` with a single session).
     pub pose_graph: Option<PoseGraphReport>,
@@ -247,7 +257,7 @@ pub fn reconstruct_in_sessions(
                 r.height
             ),
         }
-        let piece = session_piece(r, range.start);
+        let piece = session_piece(r, range.start, MAX_UNTRACKED_POINTS / ranges.len());
         let unregistered: Vec<String> = piece
             .unregistered
             .iter()
@@ -276,32 +286,61 @@ pub fn reconstruct_in_sessions(
     let (width, height) = size.context("no sessions")?;
 
     let graph_bar = stage_bar(options.progress, 2, "pose graph");
-    let chain_input: Vec<Vec<(usize, CameraPose)>> = pieces
-        .iter()
-        .map(|p| p.registered.iter().copied().zip(p.poses.iter().copied()).collect())
-        .collect();
-    let chained = chain_sessions(&chain_input, &JoinParams::default()).context("joining the sessions by Sim(3)")?;
-    graph_bar.inc(1);
-    let join_rms: Vec<f64> = chained
-        .iter()
-        .filter_map(|(_, j)| j.as_ref().map(|j| j.rms_centre_error))
-        .collect();
+    // Join each session to the growing map on the registered cameras it shares with it (as
+    // `chain_sessions`, but a session that cannot be joined is left out and reported, not fatal).
     let n = ordered.len();
-    let (world, pose_graph): (Vec<Option<CameraPose>>, Option<PoseGraphReport>) = if pieces.len() == 1 {
-        let mut world = vec![None; n];
-        for (&i, p) in pieces[0].registered.iter().zip(&pieces[0].poses) {
-            world[i] = Some(*p);
+    let mut placed: Vec<Option<CameraPose>> = vec![None; n];
+    let mut joined: Vec<(usize, Similarity3)> = Vec::new();
+    let mut join_rms = Vec::new();
+    let mut skipped_sessions = Vec::new();
+    for (k, piece) in pieces.iter().enumerate() {
+        let transform = if joined.is_empty() {
+            if piece.registered.is_empty() {
+                skipped_sessions.push((k, "no image registered".to_string()));
+                continue;
+            }
+            Similarity3::identity()
+        } else {
+            let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = piece
+                .registered
+                .iter()
+                .zip(&piece.poses)
+                .filter_map(|(&i, p)| placed[i].map(|m| (m, *p)))
+                .unzip();
+            match join_session(&map, &local, &JoinParams::default()) {
+                Ok(join) => {
+                    join_rms.push(join.rms_centre_error);
+                    join.transform
+                }
+                Err(e) => {
+                    skipped_sessions.push((k, format!("{e:#}")));
+                    continue;
+                }
+            }
+        };
+        for (&i, p) in piece.registered.iter().zip(&piece.poses) {
+            placed[i].get_or_insert_with(|| p.transformed(&transform));
         }
-        (world, None)
+        joined.push((k, transform));
+    }
+    ensure!(!joined.is_empty(), "no session registered any image");
+    if options.progress {
+        for (k, why) in &skipped_sessions {
+            graph_bar.suspend(|| eprintln!("session {k} left out: {why}"));
+        }
+    }
+    graph_bar.inc(1);
+    let (world, pose_graph): (Vec<Option<CameraPose>>, Option<PoseGraphReport>) = if joined.len() == 1 {
+        (placed, None)
     } else {
-        let sessions: Vec<Session> = pieces
+        let sessions: Vec<Session> = joined
             .iter()
-            .map(|p| Session {
-                images: p.registered.clone(),
-                poses: p.poses.clone(),
+            .map(|&(k, _)| Session {
+                images: pieces[k].registered.clone(),
+                poses: pieces[k].poses.clone(),
             })
             .collect();
-        let transforms: Vec<Similarity3> = chained.iter().map(|c| c.0).collect();
+        let transforms: Vec<Similarity3> = joined.iter().map(|j| j.1).collect();
         let result = optimise_sessions(&sessions, &transforms, &SessionGraphParams::default())
             .context("pose-graph optimisation over the sessions")?;
         let mut world = result.poses;
@@ -313,7 +352,10 @@ pub fn reconstruct_in_sessions(
 
     // Each session's points into the common frame by the Sim(3) of its cameras onto their final poses.
     let mut merger = PointMerger::default();
-    for (k, piece) in pieces.iter().enumerate() {
+    let mut intrinsics = [0.0; 3];
+    let total_registered: usize = joined.iter().map(|&(k, _)| pieces[k].registered.len()).sum();
+    for &(k, chained) in &joined {
+        let piece = &pieces[k];
         let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = piece
             .registered
             .iter()
@@ -322,14 +364,10 @@ pub fn reconstruct_in_sessions(
             .unzip();
         let transform = join_session(&map, &local, &JoinParams::default())
             .map(|j| j.transform)
-            .unwrap_or(chained[k].0);
+            .unwrap_or(chained);
         for point in &piece.points {
             merger.add(point, &transform);
         }
-    }
-    let total_registered: usize = pieces.iter().map(|p| p.registered.len()).sum::<usize>().max(1);
-    let mut intrinsics = [0.0; 3];
-    for piece in &pieces {
         let weight = piece.registered.len() as f64 / total_registered as f64;
         for (a, b) in intrinsics.iter_mut().zip(piece.intrinsics) {
             *a += weight * b;
@@ -340,6 +378,13 @@ pub fn reconstruct_in_sessions(
         for (i, why) in &piece.unregistered {
             if world[*i].is_none() {
                 unregistered_reasons[*i] = Some(format!("session {k}: {why}"));
+            }
+        }
+    }
+    for (k, why) in &skipped_sessions {
+        for &i in &pieces[*k].registered {
+            if world[i].is_none() {
+                unregistered_reasons[i] = Some(format!("session {k} was left out: {why}"));
             }
         }
     }
@@ -399,6 +444,7 @@ pub fn reconstruct_in_sessions(
         images: ordered,
         ordered_by_time,
         sessions: ranges,
+        skipped_sessions,
         join_rms,
         pose_graph,
         bundle,
@@ -407,8 +453,12 @@ pub fn reconstruct_in_sessions(
     })
 }
 
-/// The session's registered cameras and points with image indices shifted by `offset`.
-fn session_piece(r: Reconstruction, offset: usize) -> SessionPiece {
+/// At most this many points without tracks (VGGT's depth) over all sessions, as the single VGGT run keeps.
+const MAX_UNTRACKED_POINTS: usize = 500_000;
+
+/// The session's registered cameras and points with image indices shifted by `offset`; points without
+/// tracks are subsampled evenly to at most `max_untracked`.
+fn session_piece(r: Reconstruction, offset: usize, max_untracked: usize) -> SessionPiece {
     let mut registered = Vec::new();
     let mut poses = Vec::new();
     let mut unregistered = Vec::new();
@@ -426,9 +476,25 @@ fn session_piece(r: Reconstruction, offset: usize) -> SessionPiece {
             )),
         }
     }
+    let untracked = r.points.iter().filter(|p| p.track.is_empty()).count();
+    let step = (untracked as f64 / max_untracked.max(1) as f64).max(1.0);
+    let mut seen = 0usize;
+    let mut next = 0.0f64;
     let points = r
         .points
         .into_iter()
+        .filter(|p| {
+            if !p.track.is_empty() {
+                return true;
+            }
+            seen += 1;
+            if (seen - 1) as f64 >= next {
+                next += step;
+                true
+            } else {
+                false
+            }
+        })
         .map(|mut p| {
             for o in &mut p.track {
                 o.0 += offset;
@@ -625,7 +691,11 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
     for (&i, pose) in registered.iter().zip(&result.poses) {
         reconstruction.poses[i] = Some(*pose);
     }
-    reconstruction.intrinsics = [result.intrinsics.focal, result.intrinsics.cx, result.intrinsics.cy];
+    reconstruction.intrinsics = [
+        result.intrinsics.focal,
+        result.intrinsics.cx,
+        result.intrinsics.cy,
+    ];
     Some(GlobalAlignmentSummary {
         pairs: result.pairs_used,
         matches: result.matches_used,
@@ -836,4 +906,84 @@ pub fn reconstruct_streaming(
         estimates: stats.estimates,
         peak_frames,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(x: f64, track: &[(usize, usize)]) -> SparsePoint {
+        SparsePoint {
+            position: Vector3::new(x, 0.0, 0.0),
+            color: [1, 2, 3],
+            error: 0.0,
+            track: track.to_vec(),
+            pixels: track.iter().map(|&(i, k)| [i as f64, k as f64]).collect(),
+        }
+    }
+
+    #[test]
+    fn points_sharing_an_observation_are_fused() {
+        let mut merger = PointMerger::default();
+        let shift = Similarity3 {
+            translation: Vector3::new(1.0, 0.0, 0.0),
+            ..Similarity3::identity()
+        };
+        merger.add(&point(1.0, &[(0, 5), (1, 7)]), &Similarity3::identity());
+        // Same scene point seen again by a later session (shares (1, 7)), plus a new observation and a
+        // conflicting keypoint in image 0, which must not enter the track.
+        merger.add(&point(2.0, &[(1, 7), (2, 9), (0, 6)]), &shift);
+        merger.add(&point(10.0, &[(3, 1), (4, 1)]), &Similarity3::identity());
+        let points = merger.finish();
+        assert_eq!(points.len(), 2);
+        assert_eq!(points[0].track, vec![(0, 5), (1, 7), (2, 9)]);
+        assert_eq!(points[0].pixels, vec![[0.0, 5.0], [1.0, 7.0], [2.0, 9.0]]);
+        assert!(
+            (points[0].position.x - 2.0).abs() < 1e-12,
+            "{}",
+            points[0].position
+        );
+        assert_eq!(points[1].track.len(), 2);
+    }
+
+    #[test]
+    fn session_pieces_shift_indices_and_thin_untracked_points() {
+        let mut points: Vec<SparsePoint> = (0..100).map(|k| point(k as f64, &[])).collect();
+        points.push(point(-1.0, &[(0, 1), (1, 2)]));
+        let pose = Pose {
+            rotation: nalgebra::Matrix3::identity(),
+            translation: Vector3::zeros(),
+        };
+        let r = Reconstruction {
+            names: vec!["a".into(), "b".into(), "c".into()],
+            width: 4,
+            height: 4,
+            intrinsics: [4.0, 2.0, 2.0],
+            poses: vec![Some(pose), None, Some(pose)],
+            points,
+            mean_reprojection_error: 0.5,
+            unregistered_reasons: vec![None, Some("why".into()), None],
+            graph: GraphStats::default(),
+        };
+        let piece = session_piece(r, 10, 25);
+        assert_eq!(piece.registered, vec![10, 12]);
+        assert_eq!(piece.unregistered, vec![(11, "why".to_string())]);
+        let untracked = piece.points.iter().filter(|p| p.track.is_empty()).count();
+        assert_eq!(untracked, 25);
+        let tracked: Vec<_> = piece.points.iter().filter(|p| !p.track.is_empty()).collect();
+        assert_eq!(tracked.len(), 1);
+        assert_eq!(tracked[0].track, vec![(10, 1), (11, 2)]);
+    }
+
+    #[test]
+    fn stream_stride_leaves_three_shared_frames() {
+        for window in 4..40 {
+            let stride = stream_stride(window);
+            assert!(
+                stride >= 1 && stride + 3 <= window,
+                "window {window}: stride {stride}"
+            );
+        }
+        assert_eq!(stream_stride(8), 4);
+    }
 }

@@ -63,6 +63,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let initial = super::init::random_in_camera_bounds(
         &cams,
         args.init_count.min(args.max_gaussians) as usize,
+        config.init_scale,
         &mut rng,
     );
     let mut trainer = Trainer::new(&ctx, None, config, &scene, &initial, None)?;

@@ -86,6 +86,10 @@ pub struct TrainConfig {
     pub weights: Option<PathBuf>,
     /// Gaussians of a random initialisation (when the scene has no points).
     pub random_init_count: u32,
+    /// Initial scales are this × the mean distance to the 3 nearest neighbours (gsplat's MCMC preset:
+    /// 0.1; small splats start cheap to render and grow where the images need them).
+    #[serde(default = "default_init_scale")]
+    pub init_scale: f32,
     pub seed: u64,
     /// Evaluate on (up to `eval_views` of) the test views every this many steps; 0 turns it off.
     pub eval_every: u64,
@@ -116,6 +120,7 @@ impl Default for TrainConfig {
             init: InitKind::Known,
             weights: None,
             random_init_count: 100_000,
+            init_scale: default_init_scale(),
             seed: 0,
             eval_every: 1000,
             eval_views: 8,
@@ -129,6 +134,10 @@ impl Default for TrainConfig {
             test_pose: Default::default(),
         }
     }
+}
+
+fn default_init_scale() -> f32 {
+    0.1
 }
 
 /// `exp(lerp(ln a, ln b, t))`, 3DGS's `get_expon_lr_func` without delay.

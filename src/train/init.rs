@@ -1,7 +1,8 @@
 //! Initial Gaussians: from the scene's points (COLMAP points3D, a PLY) when it has them, else uniformly
 //! random inside the bounding box of the camera centres (3DGS-MCMC's random initialisation). As in
-//! 3DGS-MCMC: scales from the 3 nearest neighbours (`√(mean squared distance)`, graphdeco's `distCUDA2`),
-//! identity rotations, opacity 0.5, SH DC from the point colours and zero higher bands.
+//! 3DGS-MCMC: scales from the 3 nearest neighbours (`√(mean squared distance)`, graphdeco's `distCUDA2`)
+//! times `init_scale` (0.1 in gsplat's MCMC preset, 1 in graphdeco's and ubc-vision's code), identity
+//! rotations, opacity 0.5, SH DC from the point colours and zero higher bands.
 
 use rand::RngExt;
 use rayon::prelude::*;
@@ -114,8 +115,9 @@ pub fn knn3_mean_squared_distance(points: &[[f32; 3]]) -> Vec<f32> {
         .collect()
 }
 
-/// Gaussians at `positions` with `colors` (RGB in [0, 1]), in the 3DGS-MCMC initial state.
-pub fn gaussians_at(positions: &[[f32; 3]], colors: &[[f32; 3]]) -> Gaussians {
+/// Gaussians at `positions` with `colors` (RGB in [0, 1]), in the 3DGS-MCMC initial state, their scales
+/// `init_scale` × the neighbour distance.
+pub fn gaussians_at(positions: &[[f32; 3]], colors: &[[f32; 3]], init_scale: f32) -> Gaussians {
     let n = positions.len();
     let k = sh_coeffs(TRAIN_SH_DEGREE);
     let dist2 = knn3_mean_squared_distance(positions);
@@ -129,7 +131,10 @@ pub fn gaussians_at(positions: &[[f32; 3]], colors: &[[f32; 3]]) -> Gaussians {
         sh_degree: TRAIN_SH_DEGREE,
         means: positions.to_vec(),
         // graphdeco clamps the squared distance at 1e-7 before the square root.
-        log_scales: dist2.iter().map(|&d| [0.5 * d.max(1e-7).ln(); 3]).collect(),
+        log_scales: dist2
+            .iter()
+            .map(|&d| [0.5 * d.max(1e-7).ln() + init_scale.ln(); 3])
+            .collect(),
         quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
         raw_opacities: vec![0.0; n],
         sh,
@@ -137,18 +142,23 @@ pub fn gaussians_at(positions: &[[f32; 3]], colors: &[[f32; 3]]) -> Gaussians {
 }
 
 /// Gaussians from a point cloud (8-bit colours).
-pub fn from_points(points: &PointCloud) -> Gaussians {
+pub fn from_points(points: &PointCloud, init_scale: f32) -> Gaussians {
     let colors: Vec<[f32; 3]> = points
         .colors
         .iter()
         .map(|c| [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0])
         .collect();
-    gaussians_at(&points.positions, &colors)
+    gaussians_at(&points.positions, &colors, init_scale)
 }
 
 /// `count` Gaussians uniformly inside the bounding box of the camera centres, with random colours. A box
 /// that is flat along an axis (cameras on a plane) is given the largest side's extent there.
-pub fn random_in_camera_bounds(cameras: &[Camera], count: usize, rng: &mut impl rand::Rng) -> Gaussians {
+pub fn random_in_camera_bounds(
+    cameras: &[Camera],
+    count: usize,
+    init_scale: f32,
+    rng: &mut impl rand::Rng,
+) -> Gaussians {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     for c in cameras {
@@ -174,7 +184,7 @@ pub fn random_in_camera_bounds(cameras: &[Camera], count: usize, rng: &mut impl 
     let colors: Vec<[f32; 3]> = (0..count)
         .map(|_| std::array::from_fn(|_| rng.random::<f32>()))
         .collect();
-    gaussians_at(&positions, &colors)
+    gaussians_at(&positions, &colors, init_scale)
 }
 
 #[cfg(test)]
@@ -215,11 +225,13 @@ mod tests {
             positions: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             colors: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [128, 128, 128]],
         };
-        let g = from_points(&cloud);
+        let g = from_points(&cloud, 1.0);
         g.validate().unwrap();
         assert_eq!(g.sh_degree, 3);
-        // Point 0's neighbours are all at distance 1: scale 1.
+        // Point 0's neighbours are all at distance 1: scale 1, or 0.1 with gsplat's factor.
         assert!(g.log_scales[0].iter().all(|s| s.abs() < 1e-6));
+        let small = from_points(&cloud, 0.1);
+        assert!(small.log_scales[0].iter().all(|s| (s - 0.1f32.ln()).abs() < 1e-6));
         assert!(g.raw_opacities.iter().all(|&o| o == 0.0));
         let dc_red = g.sh[0] * 0.282_094_8 + 0.5;
         assert!((dc_red - 1.0).abs() < 1e-5 && g.sh[3..48].iter().all(|&v| v == 0.0));
@@ -231,7 +243,7 @@ mod tests {
             })
             .collect();
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-        let r = random_in_camera_bounds(&cams, 500, &mut rng);
+        let r = random_in_camera_bounds(&cams, 500, 1.0, &mut rng);
         assert_eq!(r.len(), 500);
         assert!(r.means.iter().all(|m| (0.0..=3.0).contains(&m[0])
             && (0.0..=9.0).contains(&m[1])
