@@ -78,8 +78,9 @@ pub struct TrainArgs {
     /// Write a checkpoint every N steps (0: only at the end and on Ctrl-C).
     #[arg(long, default_value_t = 5000)]
     pub checkpoint_every: u64,
-    /// Random initial Gaussians when the scene has no points (capped by --max-gaussians).
-    #[arg(long, default_value_t = 100_000)]
+    /// Random initial Gaussians when the scene has no points (capped by --max-gaussians); MCMC grows
+    /// them by 5 % every 100 steps of the refine window (brush's default start: 10 000).
+    #[arg(long, default_value_t = 10_000)]
     pub init_count: u32,
     /// Seed of every random choice (initialisation, view order, MCMC sampling and noise).
     #[arg(long, default_value_t = 0)]
@@ -240,7 +241,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
             _ => {
                 let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
                 let n = config.random_init_count.min(config.max_gaussians) as usize;
-                eprintln!("initialising {n} random Gaussians inside the camera bounds");
+                match crate::train::init::looked_at_cube(&cams) {
+                    Some((c, half)) => eprintln!(
+                        "initialising {n} random Gaussians in the cube the cameras look at \
+                         (centre {:.2} {:.2} {:.2}, half-width {half:.2})",
+                        c[0], c[1], c[2]
+                    ),
+                    None => eprintln!("initialising {n} random Gaussians inside the camera bounds"),
+                }
                 let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
                 crate::train::init::random_in_camera_bounds(&cams, n, config.init_scale, &mut rng)
             }

@@ -119,7 +119,7 @@ impl Default for TrainConfig {
             pose_opt: false,
             init: InitKind::Known,
             weights: None,
-            random_init_count: 100_000,
+            random_init_count: 10_000,
             init_scale: default_init_scale(),
             seed: 0,
             eval_every: 1000,

@@ -151,8 +151,62 @@ pub fn from_points(points: &PointCloud, init_scale: f32) -> Gaussians {
     gaussians_at(&points.positions, &colors, init_scale)
 }
 
-/// `count` Gaussians uniformly inside the bounding box of the camera centres, with random colours. A box
-/// that is flat along an axis (cameras on a plane) is given the largest side's extent there.
+/// The cube the cameras look at, for cameras that face a common point (object-centric captures): the
+/// least-squares meeting point of the optical axes, and as half-width the median distance to it times
+/// the tangent of half the narrower field of view (what a camera at that distance sees). `None` when the
+/// axes do not meet in front of the cameras (forward-facing captures, a single camera). For the
+/// NeRF-synthetic scenes this is the cube of about ±1.4 that graphdeco fills with random points.
+pub fn looked_at_cube(cameras: &[Camera]) -> Option<([f32; 3], f32)> {
+    if cameras.len() < 2 {
+        return None;
+    }
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    let axes: Vec<(nalgebra::Vector3<f64>, nalgebra::Vector3<f64>)> = cameras
+        .iter()
+        .map(|c| {
+            let centre = c.centre().as_dvec3();
+            let forward = (c.rotation.transpose() * glam::Vec3::Z).as_dvec3().normalize();
+            (
+                nalgebra::Vector3::new(centre.x, centre.y, centre.z),
+                nalgebra::Vector3::new(forward.x, forward.y, forward.z),
+            )
+        })
+        .collect();
+    for (c, d) in &axes {
+        let m = nalgebra::Matrix3::identity() - d * d.transpose();
+        a += m;
+        b += m * c;
+    }
+    // Near-parallel axes leave one direction unconstrained: no meeting point.
+    let eigen = a.symmetric_eigen();
+    if eigen.eigenvalues.min() < 0.05 * cameras.len() as f64 {
+        return None;
+    }
+    let p = a.try_inverse()? * b;
+    let mut distances = Vec::with_capacity(axes.len());
+    for (c, d) in &axes {
+        let along = (p - c).dot(d);
+        if along <= 0.0 {
+            return None;
+        }
+        distances.push((p - c).norm());
+    }
+    distances.sort_by(f64::total_cmp);
+    let median = distances[distances.len() / 2];
+    let half_fov_tan = cameras
+        .iter()
+        .map(|c| {
+            (f64::from(c.width) / (2.0 * f64::from(c.fx))).min(f64::from(c.height) / (2.0 * f64::from(c.fy)))
+        })
+        .fold(f64::INFINITY, f64::min);
+    let half = median * half_fov_tan;
+    (half.is_finite() && half > 0.0).then(|| ([p.x as f32, p.y as f32, p.z as f32], half as f32))
+}
+
+/// `count` Gaussians uniformly inside the cube the cameras look at ([`looked_at_cube`]), else inside the
+/// bounding box of the camera centres, with random colours. A box that is flat along an axis (cameras on
+/// a plane) is given the largest side's extent there.
 pub fn random_in_camera_bounds(
     cameras: &[Camera],
     count: usize,
@@ -170,6 +224,10 @@ pub fn random_in_camera_bounds(
     }
     if cameras.is_empty() {
         (lo, hi) = ([-1.0; 3], [1.0; 3]);
+    }
+    if let Some((centre, half)) = looked_at_cube(cameras) {
+        lo = centre.map(|v| v - half);
+        hi = centre.map(|v| v + half);
     }
     let side = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max).max(1e-3);
     for a in 0..3 {
@@ -250,5 +308,46 @@ mod tests {
             && (-1.0..=2.0).contains(&m[2])));
         let (centre, radius) = camera_extent(&cams);
         assert!((centre[0] - 1.5).abs() < 1e-6 && radius > 0.0);
+    }
+
+    #[test]
+    fn looked_at_cube_is_where_inward_cameras_meet() {
+        // Eight cameras on a circle of radius 4 around (1, 2, 3), looking at it, 90° field of view.
+        let target = glam::Vec3::new(1.0, 2.0, 3.0);
+        let cams: Vec<Camera> = (0..8)
+            .map(|i| {
+                let a = i as f32 * std::f32::consts::TAU / 8.0;
+                let centre = target + 4.0 * glam::Vec3::new(a.cos(), 0.3, a.sin()).normalize();
+                let forward = (target - centre).normalize();
+                let right = forward.cross(glam::Vec3::Y).normalize();
+                let down = forward.cross(right);
+                let c2w = glam::Mat4::from_cols(
+                    right.extend(0.0),
+                    down.extend(0.0),
+                    forward.extend(0.0),
+                    centre.extend(1.0),
+                );
+                Camera::from_camera_to_world(100, 80, [50.0, 50.0, 50.0, 40.0], c2w)
+            })
+            .collect();
+        let (centre, half) = looked_at_cube(&cams).unwrap();
+        assert!((glam::Vec3::from(centre) - target).length() < 1e-3, "{centre:?}");
+        // tan of half the narrower field of view: 40/50.
+        assert!((half - 4.0 * 0.8).abs() < 1e-3, "{half}");
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let g = random_in_camera_bounds(&cams, 300, 1.0, &mut rng);
+        assert!(
+            g.means
+                .iter()
+                .all(|m| (0..3).all(|a| (m[a] - centre[a]).abs() <= half + 1e-4))
+        );
+        // Cameras side by side looking the same way (forward-facing): no meeting point.
+        let parallel: Vec<Camera> = (0..4)
+            .map(|i| {
+                let c2w = glam::Mat4::from_translation(glam::Vec3::new(i as f32 * 0.1, 0.0, 0.0));
+                Camera::from_camera_to_world(100, 80, [50.0, 50.0, 50.0, 40.0], c2w)
+            })
+            .collect();
+        assert!(looked_at_cube(&parallel).is_none());
     }
 }
