@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use indicatif::ProgressBar;
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 use nvs::geometry::ransac::RansacParams;
 use nvs::geometry::two_view::estimate_two_view;
 use nvs::metrics::poses::{PoseSample, evaluate_poses};
@@ -29,15 +29,11 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
     let poses: Vec<Pose> = (0..n)
         .map(|k| {
             let a = (k as f64 / (n - 1) as f64 - 0.5) * 120f64.to_radians();
-            let centre = Vector3::new(5.0 * a.sin(), 0.5 * (k % 3) as f64 - 0.5, -5.0 * a.cos());
-            let z = (-centre).normalize();
-            let x = Vector3::y().cross(&z).normalize();
-            let y = z.cross(&x);
-            let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-            Pose {
-                rotation,
-                translation: -(rotation * centre),
-            }
+            Pose::looking_at_origin(Vector3::new(
+                5.0 * a.sin(),
+                0.5 * (k % 3) as f64 - 0.5,
+                -5.0 * a.cos(),
+            ))
         })
         .collect();
     let points: Vec<Vector3<f64>> = (0..800)

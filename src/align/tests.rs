@@ -14,15 +14,11 @@ fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics,
     let poses: Vec<Pose> = (0..cameras)
         .map(|k| {
             let a = 0.15 * k as f64;
-            let centre = Vector3::new(4.0 * a.sin(), 0.8 * (k % 3) as f64 - 0.8, -4.0 * a.cos());
-            let z = (-centre).normalize();
-            let x = Vector3::y().cross(&z).normalize();
-            let y = z.cross(&x);
-            let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-            Pose {
-                rotation,
-                translation: -(rotation * centre),
-            }
+            Pose::looking_at_origin(Vector3::new(
+                4.0 * a.sin(),
+                0.8 * (k % 3) as f64 - 0.8,
+                -4.0 * a.cos(),
+            ))
         })
         .collect();
     let points: Vec<Vector3<f64>> = (0..120)

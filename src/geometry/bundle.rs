@@ -480,13 +480,13 @@ mod tests {
         let mut translations = Vec::new();
         for k in 0..cameras {
             let a = k as f64 / cameras as f64 * 1.5;
-            let centre = Vector3::new(4.0 * a.sin(), 0.3 * (k % 2) as f64, -4.0 * a.cos());
-            let z = (-centre).normalize();
-            let x = Vector3::y().cross(&z).normalize();
-            let y = z.cross(&x);
-            let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-            translations.push(-(r * centre));
-            rotations.push(r);
+            let pose = crate::sfm::Pose::looking_at_origin(Vector3::new(
+                4.0 * a.sin(),
+                0.3 * (k % 2) as f64,
+                -4.0 * a.cos(),
+            ));
+            translations.push(pose.translation);
+            rotations.push(pose.rotation);
         }
         let intrinsics = [500.0, 320.0, 240.0];
         let pts: Vec<Vector3<f64>> = (0..points)

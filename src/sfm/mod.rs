@@ -62,6 +62,19 @@ impl Pose {
     pub fn centre(&self) -> Vector3<f64> {
         -(self.rotation.transpose() * self.translation)
     }
+
+    /// A camera at `centre` looking at the origin, image x along `y × forward` (world y down in the
+    /// image): how the synthetic scenes of the tests place their cameras.
+    pub fn looking_at_origin(centre: Vector3<f64>) -> Pose {
+        let z = (-centre).normalize();
+        let x = Vector3::y().cross(&z).normalize();
+        let y = z.cross(&x);
+        let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
+        Pose {
+            rotation,
+            translation: -(rotation * centre),
+        }
+    }
 }
 
 /// A sparse scene point with its colour, mean reprojection error (pixels) and `(image, keypoint)` track.
