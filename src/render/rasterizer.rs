@@ -81,7 +81,7 @@ fn float_atomic_wgsl(native: bool, names: &[&str]) -> String {
 /// workgroup-memory load costs as much as a vec4 of arithmetic; one elsewhere.
 pub fn default_pixel_quads(ctx: &GpuContext) -> u32 {
     if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu {
-        4
+        8
     } else {
         1
     }
