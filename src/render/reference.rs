@@ -201,7 +201,7 @@ fn sigmoid(x: f64) -> f64 {
 }
 
 /// The rotation matrix of the unit quaternion `(w, x, y, z)` (contract step 3).
-fn quat_to_rotation(q: &Vector4<f64>) -> Matrix3<f64> {
+pub(crate) fn quat_to_rotation(q: &Vector4<f64>) -> Matrix3<f64> {
     let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
     Matrix3::new(
         1.0 - 2.0 * (y * y + z * z),

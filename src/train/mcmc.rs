@@ -237,26 +237,8 @@ pub fn noise_displacement(
     eps: [f32; 3],
     scale: f64,
 ) -> [f64; 3] {
-    let q: Vec<f64> = quat.iter().map(|&v| f64::from(v)).collect();
-    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    let (w, x, y, z) = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm);
-    let r = [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - w * z),
-            2.0 * (x * z + w * y),
-        ],
-        [
-            2.0 * (x * y + w * z),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - w * x),
-        ],
-        [
-            2.0 * (x * z - w * y),
-            2.0 * (y * z + w * x),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ];
+    let q = nalgebra::Vector4::from(quat.map(f64::from));
+    let r = crate::render::reference::quat_to_rotation(&q.normalize());
     let s2: Vec<f64> = log_scale.iter().map(|&l| (2.0 * f64::from(l)).exp()).collect();
     let o = sigmoid(f64::from(raw_opacity));
     let gate = 1.0 / (1.0 + (f64::from(NOISE_GATE_K) * (o - f64::from(NOISE_GATE_T))).exp());
@@ -264,7 +246,7 @@ pub fn noise_displacement(
     let mut out = [0.0; 3];
     for (a, out_a) in out.iter_mut().enumerate() {
         for b in 0..3 {
-            let sigma_ab: f64 = (0..3).map(|k| r[a][k] * s2[k] * r[b][k]).sum();
+            let sigma_ab: f64 = (0..3).map(|k| r[(a, k)] * s2[k] * r[(b, k)]).sum();
             *out_a += sigma_ab * e[b];
         }
     }
