@@ -275,3 +275,25 @@ fn tile_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> TileQuad {
     let inside = vec4<bool>(px < width) & (pys < vec4<u32>(height));
     return TileQuad(px, f32(px) + 0.5, pys, vec4<f32>(pys) + 0.5, inside);
 }
+
+// A splat as both rasterizers read it: (x, y, opacity, gate) where gate is the σ below which α can
+// reach 1/255 (with slack: only a gate, the exact test follows); (conic a, b, c, A − B²/C), so that
+// ½·dx²·(A − B²/C) is the least σ over a pixel column at offset dx; (r, g, b, depth).
+struct StagedSplat {
+    xyo: vec4<f32>,
+    conic: vec4<f32>,
+    cz: vec4<f32>,
+}
+
+fn stage_splat(s: Splat) -> StagedSplat {
+    return StagedSplat(
+        vec4<f32>(s.x, s.y, s.opacity, log(255.0 * s.opacity) + 1e-3),
+        vec4<f32>(s.conic_a, s.conic_b, s.conic_c, s.conic_a - s.conic_b * s.conic_b / s.conic_c),
+        vec4<f32>(s.r, s.g, s.b, s.z),
+    );
+}
+
+// A staged splat no pixel can see (its gate is below every σ).
+fn no_splat() -> StagedSplat {
+    return StagedSplat(vec4<f32>(0.0, 0.0, 0.0, -1.0), vec4<f32>(1.0, 0.0, 1.0, 1.0), vec4<f32>(0.0));
+}

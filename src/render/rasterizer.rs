@@ -6,16 +6,25 @@
 //! sort of the visible splats by depth → gather of their tile counts in depth order and an exclusive
 //! prefix sum → `emit_intersections` (one (tile, splat) pair per touched tile, from the rectangle the
 //! count pass stored, so both agree exactly) → stable radix sort by tile id → `tile_ranges_from_sorted`
-//! → `rasterize` (one workgroup per 16×16 tile, splats staged in workgroup memory 64 at a time, front to
-//! back, early stop; each invocation owns [`default_pixel_quads`] vec4 quads of pixels, 8 on CPU adapters
-//! where a workgroup-memory load costs as much as a vec4 of arithmetic, so 32 pixels share each load).
+//! → `rasterize` (one workgroup per 16×16 tile, front to back, early stop; each invocation owns
+//! [`default_pixel_quads`] vec4 quads of pixels, 8 on CPU adapters, so one read of a splat serves 32
+//! pixels).
 //!
 //! Backward: `rasterize_backward` replays each tile front to back per pixel; each invocation sums its own
 //! pixels' gradients of (2D mean, conic, colour, opacity, depth) per splat in registers, the tile sums
-//! them in workgroup memory (subgroup sums first where the adapter has subgroups) and adds them with one
-//! global atomic per component per splat and tile batch; `project_backward` (one invocation per visible
-//! splat) chains them to the Gaussian parameters (dense writes) and reduces the camera gradient per
-//! workgroup before 12 global atomics.
+//! them and adds them with one global atomic per component per splat and batch; `project_backward` (one
+//! invocation per visible splat) chains them to the Gaussian parameters (dense writes) and
+//! `reduce_camera_grads` sums the camera gradient.
+//!
+//! How the two rasterization kernels read a tile's splats (`TileStaging`): where the workgroup is
+//! exactly one subgroup (lavapipe: 8 lanes of 8 quads), each lane reads one splat into registers and the
+//! subgroup takes them in turn by broadcast from a constant lane, with subgroup sums for the gradients
+//! (`*_lanes.wgsl`); elsewhere splats are staged 64 at a time through workgroup memory and gradients
+//! summed there (`rasterize.wgsl`, `rasterize_backward.wgsl`). On lavapipe a workgroup-memory read is a
+//! loop over the lanes and a constant-lane broadcast one register move: at 200×200 with 32k trained
+//! Gaussians the lanes kernels take forward 121 → 51 ms and backward 200 → 110 ms. The per-quad maths is
+//! written once (`rasterize_common.wgsl`, `rasterize_backward_common.wgsl`) and every variant is tested
+//! against the CPU reference.
 //!
 //! Float atomics are native `atomic<f32>` where the adapter has SHADER_FLOAT32_ATOMIC and
 //! [`GpuContext::float_atomics`] is set, else a compare-exchange loop on `atomic<u32>`; both variants are
@@ -35,8 +44,12 @@ const COMMON_WGSL: &str = include_str!("../../shaders/project_common.wgsl");
 const SH_WGSL: &str = include_str!("../../shaders/sh.wgsl");
 const PROJECT_FORWARD_WGSL: &str = include_str!("../../shaders/project_forward.wgsl");
 const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/map_intersections.wgsl");
+const RASTERIZE_COMMON_WGSL: &str = include_str!("../../shaders/rasterize_common.wgsl");
 const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
+const RASTERIZE_LANES_WGSL: &str = include_str!("../../shaders/rasterize_lanes.wgsl");
+const RASTERIZE_BACKWARD_COMMON_WGSL: &str = include_str!("../../shaders/rasterize_backward_common.wgsl");
 const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
+const RASTERIZE_BACKWARD_LANES_WGSL: &str = include_str!("../../shaders/rasterize_backward_lanes.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
 const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../shaders/reduce_camera_grads.wgsl");
 
@@ -87,6 +100,42 @@ pub fn default_pixel_quads(ctx: &GpuContext) -> u32 {
     }
 }
 
+/// Repeats each block between `//@lanes{` and its `//@}` (which may hold `//@quads{` blocks) once per
+/// subgroup lane, with `@k` replaced by the lane number.
+fn expand_lanes(source: &str, lanes: u32) -> String {
+    let mut out = String::new();
+    let mut block: Option<(Vec<&str>, u32)> = None;
+    for line in source.lines() {
+        let t = line.trim();
+        match block.as_mut() {
+            None if t == "//@lanes{" => block = Some((Vec::new(), 0)),
+            None => {
+                out.push_str(line);
+                out.push('\n');
+            }
+            Some((lines, depth)) => {
+                if t == "//@}" && *depth == 0 {
+                    for k in 0..lanes {
+                        for l in lines.iter() {
+                            out.push_str(&l.replace("@k", &k.to_string()));
+                            out.push('\n');
+                        }
+                    }
+                    block = None;
+                } else {
+                    if t == "//@quads{" {
+                        *depth += 1;
+                    } else if t == "//@}" {
+                        *depth -= 1;
+                    }
+                    lines.push(line);
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Repeats the per-quad parts of a rasterizer kernel for `quads` quads: each line containing `@q` and
 /// each block between `//@quads{` and `//@}` once per quad with `@q` replaced by its number; `@QUADS`
 /// and `@THREADS` become the quad count and the invocations per tile (`64 / quads`).
@@ -124,41 +173,77 @@ fn expand_quads(source: &str, quads: u32) -> String {
     out
 }
 
-/// The per-splat reduction of `rasterize_backward`: a subgroup sum and one lane's workgroup atomics
-/// where subgroups exist, else every contributing invocation's own workgroup atomics.
-fn rasterize_backward_wgsl(float_atomics: bool, subgroups: bool, quads: u32) -> String {
-    let accumulate = if subgroups {
-        "fn accumulate(j: u32, g0: vec4<f32>, g1: vec4<f32>, g2: vec2<f32>, contributes: bool, lane: u32) {
-    if subgroupAny(contributes) {
-        let s0 = subgroupAdd(g0);
-        let s1 = subgroupAdd(g1);
-        let s2 = subgroupAdd(g2);
-        if lane == 0u {
-            shared_add_all(j, s0, s1, s2);
+/// How the rasterization kernels read a tile's splats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum TileStaging {
+    /// The workgroup is exactly one subgroup: each lane reads one splat, the subgroup takes them in turn
+    /// by broadcast and sums gradients with subgroup sums (`*_lanes.wgsl`).
+    Lanes,
+    /// Through workgroup memory, summing gradients over each subgroup first.
+    SharedWithSubgroups,
+    /// Through workgroup memory only.
+    Shared,
+}
+
+impl TileStaging {
+    fn for_context(ctx: &GpuContext, threads: u32) -> TileStaging {
+        let info = &ctx.adapter_info;
+        if !ctx.subgroups {
+            TileStaging::Shared
+        } else if info.subgroup_min_size == threads && info.subgroup_max_size == threads {
+            TileStaging::Lanes
+        } else {
+            TileStaging::SharedWithSubgroups
         }
     }
-}"
-    } else {
-        "fn accumulate(j: u32, g0: vec4<f32>, g1: vec4<f32>, g2: vec2<f32>, contributes: bool, lane: u32) {
-    if contributes {
-        shared_add_all(j, g0, g1, g2);
-    }
-}"
+}
+
+fn rasterize_wgsl(staging: TileStaging, quads: u32) -> String {
+    let kernel = match staging {
+        TileStaging::Lanes => expand_lanes(RASTERIZE_LANES_WGSL, 64 / quads),
+        _ => RASTERIZE_WGSL.to_string(),
     };
-    let body = expand_quads(RASTERIZE_BACKWARD_WGSL, quads)
-        .replace("//ACCUMULATE", accumulate)
-        .replace(
-            "//LANE_BUILTIN",
-            if subgroups {
-                "@builtin(subgroup_invocation_id) lane: u32,"
-            } else {
-                ""
-            },
-        )
-        .replace("LANE_ARG", if subgroups { "lane" } else { "0u" });
-    format!(
-        "{COMMON_WGSL}\n{}\n{body}",
-        float_atomic_wgsl(float_atomics, &["v_splats"])
+    expand_quads(
+        &format!("{COMMON_WGSL}\n{RASTERIZE_COMMON_WGSL}\n{kernel}"),
+        quads,
+    )
+}
+
+fn rasterize_backward_wgsl(float_atomics: bool, staging: TileStaging, quads: u32) -> String {
+    let kernel = match staging {
+        TileStaging::Lanes => expand_lanes(RASTERIZE_BACKWARD_LANES_WGSL, 64 / quads),
+        TileStaging::SharedWithSubgroups => RASTERIZE_BACKWARD_WGSL
+            .replace(
+                "//ACCUMULATE",
+                "fn accumulate(j: u32, g: SplatGrads, lane: u32) {
+    if subgroupAny(g.contributes) {
+        let sum = SplatGrads(subgroupAdd(g.g0), subgroupAdd(g.g1), subgroupAdd(g.g2), true);
+        if lane == 0u {
+            shared_add_all(j, sum);
+        }
+    }
+}",
+            )
+            .replace("//LANE_BUILTIN", "@builtin(subgroup_invocation_id) lane: u32,")
+            .replace("LANE_ARG", "lane"),
+        TileStaging::Shared => RASTERIZE_BACKWARD_WGSL
+            .replace(
+                "//ACCUMULATE",
+                "fn accumulate(j: u32, g: SplatGrads, lane: u32) {
+    if g.contributes {
+        shared_add_all(j, g);
+    }
+}",
+            )
+            .replace("//LANE_BUILTIN", "")
+            .replace("LANE_ARG", "0u"),
+    };
+    expand_quads(
+        &format!(
+            "{COMMON_WGSL}\n{}\n{RASTERIZE_BACKWARD_COMMON_WGSL}\n{kernel}",
+            float_atomic_wgsl(float_atomics, &["v_splats"])
+        ),
+        quads,
     )
 }
 
@@ -442,6 +527,7 @@ impl Rasterizer {
              limit (max_storage_buffers_per_shader_stage = {have})"
         );
         let with_common = |source: &str| format!("{COMMON_WGSL}\n{source}");
+        let staging = TileStaging::for_context(ctx, 64 / quads);
         let map = with_common(MAP_INTERSECTIONS_WGSL);
         Ok(Rasterizer {
             project_forward: ctx.compute_pipeline(
@@ -452,14 +538,10 @@ impl Rasterizer {
             gather_counts: ctx.compute_pipeline("gather_counts", &map, "gather_counts"),
             emit_intersections: ctx.compute_pipeline("emit_intersections", &map, "emit_intersections"),
             tile_ranges: ctx.compute_pipeline("tile_ranges", &map, "tile_ranges_from_sorted"),
-            rasterize: ctx.compute_pipeline(
-                "rasterize",
-                &with_common(&expand_quads(RASTERIZE_WGSL, quads)),
-                "rasterize",
-            ),
+            rasterize: ctx.compute_pipeline("rasterize", &rasterize_wgsl(staging, quads), "rasterize"),
             rasterize_backward: ctx.compute_pipeline(
                 "rasterize_backward",
-                &rasterize_backward_wgsl(ctx.float_atomics, ctx.subgroups, quads),
+                &rasterize_backward_wgsl(ctx.float_atomics, staging, quads),
                 "rasterize_backward",
             ),
             project_backward: ctx.compute_pipeline(

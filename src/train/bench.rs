@@ -33,6 +33,10 @@ pub struct TrainBenchArgs {
     /// Longer image side in pixels.
     #[arg(long, default_value_t = 400)]
     pub max_size: u32,
+    /// Start from this training checkpoint (`RUN/checkpoint.safetensors` of a run on the same scene)
+    /// instead of random Gaussians, to time the steps of a trained scene.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Wait for the GPU after each phase of a step and print where the time goes (slows the steps a
     /// little: the phases no longer overlap).
     #[arg(long)]
@@ -66,7 +70,13 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         config.init_scale,
         &mut rng,
     );
-    let mut trainer = Trainer::new(&ctx, None, config, &scene, &initial, None)?;
+    let checkpoint = args
+        .checkpoint
+        .as_deref()
+        .map(super::checkpoint::Checkpoint::load)
+        .transpose()?;
+    let start_count = checkpoint.as_ref().map_or(initial.len() as u32, |c| c.count);
+    let mut trainer = Trainer::new(&ctx, None, config, &scene, &initial, checkpoint)?;
     drop(initial);
     trainer.step(true)?;
     ctx.set_profiling(args.profile);
@@ -82,7 +92,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let (w, h) = (cams[0].width, cams[0].height);
     println!(
         "train {w}x{h}, {} → {} Gaussians, {} steps: {:.2} steps/s ({:.1} ms/step), loss {:.4}, peak RSS {} MiB",
-        args.init_count,
+        start_count,
         trainer.params.count,
         args.steps,
         args.steps as f64 / seconds,
