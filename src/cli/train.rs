@@ -79,8 +79,9 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 5000)]
     pub checkpoint_every: u64,
     /// Random initial Gaussians when the scene has no points (capped by --max-gaussians); MCMC grows
-    /// them by 5 % every 100 steps of the refine window (brush's default start: 10 000).
-    #[arg(long, default_value_t = 10_000)]
+    /// them by 5 % every 100 steps of the refine window (×3.2 over a 3000-step run; brush starts
+    /// from 10 000, gsplat from 100 000).
+    #[arg(long, default_value_t = crate::train::config::DEFAULT_RANDOM_INIT_COUNT)]
     pub init_count: u32,
     /// Seed of every random choice (initialisation, view order, MCMC sampling and noise).
     #[arg(long, default_value_t = 0)]
