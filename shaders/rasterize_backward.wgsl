@@ -29,17 +29,10 @@ fn shared_add(i: u32, v: f32) {
 }
 
 fn shared_add_all(j: u32, g: SplatGrads) {
-    let base = j * GRADS;
-    shared_add(base, g.g0.x);
-    shared_add(base + 1u, g.g0.y);
-    shared_add(base + 2u, g.g0.z);
-    shared_add(base + 3u, g.g0.w);
-    shared_add(base + 4u, g.g1.x);
-    shared_add(base + 5u, g.g1.y);
-    shared_add(base + 6u, g.g1.z);
-    shared_add(base + 7u, g.g1.w);
-    shared_add(base + 8u, g.g2.x);
-    shared_add(base + 9u, g.g2.y);
+    var values = grad_values(g);
+    for (var k = 0u; k < GRADS; k++) {
+        shared_add(j * GRADS + k, values[k]);
+    }
 }
 
 //ACCUMULATE

@@ -159,17 +159,15 @@ fn global_add(i: u32, v: f32) {
     }
 }
 
+// A splat's gradient as the 10 values of its `v_splats` row, in order.
+fn grad_values(g: SplatGrads) -> array<f32, 10> {
+    return array<f32, 10>(g.g0.x, g.g0.y, g.g0.z, g.g0.w, g.g1.x, g.g1.y, g.g1.z, g.g1.w, g.g2.x, g.g2.y);
+}
+
 // Adds a splat's tile sums to its global gradient.
 fn add_splat_grads(compact: u32, g: SplatGrads) {
-    let base = compact * GRADS;
-    global_add(base, g.g0.x);
-    global_add(base + 1u, g.g0.y);
-    global_add(base + 2u, g.g0.z);
-    global_add(base + 3u, g.g0.w);
-    global_add(base + 4u, g.g1.x);
-    global_add(base + 5u, g.g1.y);
-    global_add(base + 6u, g.g1.z);
-    global_add(base + 7u, g.g1.w);
-    global_add(base + 8u, g.g2.x);
-    global_add(base + 9u, g.g2.y);
+    var values = grad_values(g);
+    for (var k = 0u; k < GRADS; k++) {
+        global_add(compact * GRADS + k, values[k]);
+    }
 }
