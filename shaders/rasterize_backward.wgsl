@@ -48,7 +48,7 @@ fn rasterize_backward(
     let range = tile_ranges[wid.y * u.image.z + wid.x];
     var quad_@q = backward_quad(wid.xy, @qu * THREADS + lid, width, height);
     var my_end = range.x;
-    my_end = max(my_end, max(max(quad_@q.last.x, quad_@q.last.y), max(quad_@q.last.z, quad_@q.last.w)));
+    my_end = max(my_end, quad_end(quad_@q));
     if lid == 0u {
         atomicStore(&tile_end, range.x);
     }

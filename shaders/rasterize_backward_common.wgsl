@@ -80,6 +80,11 @@ fn backward_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> Backwar
     return q;
 }
 
+// One past the last intersection any pixel of the quad replays.
+fn quad_end(q: BackwardQuad) -> u32 {
+    return max(max(q.last.x, q.last.y), max(q.last.z, q.last.w));
+}
+
 fn sum4(v: vec4<f32>) -> f32 {
     return (v.x + v.y) + (v.z + v.w);
 }

@@ -136,9 +136,14 @@ fn expand_lanes(source: &str, lanes: u32) -> String {
     out
 }
 
+/// Invocations per 16×16 tile (64 pixel quads) when each owns `quads` quads.
+fn threads_per_tile(quads: u32) -> u32 {
+    64 / quads
+}
+
 /// Repeats the per-quad parts of a rasterizer kernel for `quads` quads: each line containing `@q` and
 /// each block between `//@quads{` and `//@}` once per quad with `@q` replaced by its number; `@QUADS`
-/// and `@THREADS` become the quad count and the invocations per tile (`64 / quads`).
+/// and `@THREADS` become the quad count and the invocations per tile ([`threads_per_tile`]).
 fn expand_quads(source: &str, quads: u32) -> String {
     let mut out = String::new();
     let mut block: Option<Vec<&str>> = None;
@@ -164,7 +169,7 @@ fn expand_quads(source: &str, quads: u32) -> String {
                 out.push_str(
                     &line
                         .replace("@QUADS", &quads.to_string())
-                        .replace("@THREADS", &(64 / quads).to_string()),
+                        .replace("@THREADS", &threads_per_tile(quads).to_string()),
                 );
                 out.push('\n');
             }
@@ -200,7 +205,7 @@ impl TileStaging {
 
 fn rasterize_wgsl(staging: TileStaging, quads: u32) -> String {
     let kernel = match staging {
-        TileStaging::Lanes => expand_lanes(RASTERIZE_LANES_WGSL, 64 / quads),
+        TileStaging::Lanes => expand_lanes(RASTERIZE_LANES_WGSL, threads_per_tile(quads)),
         _ => RASTERIZE_WGSL.to_string(),
     };
     expand_quads(
@@ -211,7 +216,7 @@ fn rasterize_wgsl(staging: TileStaging, quads: u32) -> String {
 
 fn rasterize_backward_wgsl(float_atomics: bool, staging: TileStaging, quads: u32) -> String {
     let kernel = match staging {
-        TileStaging::Lanes => expand_lanes(RASTERIZE_BACKWARD_LANES_WGSL, 64 / quads),
+        TileStaging::Lanes => expand_lanes(RASTERIZE_BACKWARD_LANES_WGSL, threads_per_tile(quads)),
         TileStaging::SharedWithSubgroups => RASTERIZE_BACKWARD_WGSL
             .replace(
                 "//ACCUMULATE",
@@ -527,7 +532,7 @@ impl Rasterizer {
              limit (max_storage_buffers_per_shader_stage = {have})"
         );
         let with_common = |source: &str| format!("{COMMON_WGSL}\n{source}");
-        let staging = TileStaging::for_context(ctx, 64 / quads);
+        let staging = TileStaging::for_context(ctx, threads_per_tile(quads));
         let map = with_common(MAP_INTERSECTIONS_WGSL);
         Ok(Rasterizer {
             project_forward: ctx.compute_pipeline(

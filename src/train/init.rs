@@ -1,5 +1,6 @@
 //! Initial Gaussians: from the scene's points (COLMAP points3D, a PLY) when it has them, else uniformly
-//! random inside the bounding box of the camera centres (3DGS-MCMC's random initialisation). As in
+//! random inside the cube the cameras look at, or the bounding box of the camera centres when they do
+//! not face a common point (3DGS-MCMC's random initialisation). As in
 //! 3DGS-MCMC: scales from the 3 nearest neighbours (`√(mean squared distance)`, graphdeco's `distCUDA2`)
 //! times `init_scale` (0.1 in gsplat's MCMC preset, 1 in graphdeco's and ubc-vision's code), identity
 //! rotations, opacity 0.5, SH DC from the point colours and zero higher bands.
@@ -213,22 +214,22 @@ pub fn random_in_camera_bounds(
     init_scale: f32,
     rng: &mut impl rand::Rng,
 ) -> Gaussians {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for c in cameras {
-        let p = c.centre();
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
+    let (mut lo, mut hi) = match looked_at_cube(cameras) {
+        Some((centre, half)) => (centre.map(|v| v - half), centre.map(|v| v + half)),
+        None if cameras.is_empty() => ([-1.0; 3], [1.0; 3]),
+        None => {
+            let mut lo = [f32::INFINITY; 3];
+            let mut hi = [f32::NEG_INFINITY; 3];
+            for c in cameras {
+                let p = c.centre();
+                for a in 0..3 {
+                    lo[a] = lo[a].min(p[a]);
+                    hi[a] = hi[a].max(p[a]);
+                }
+            }
+            (lo, hi)
         }
-    }
-    if cameras.is_empty() {
-        (lo, hi) = ([-1.0; 3], [1.0; 3]);
-    }
-    if let Some((centre, half)) = looked_at_cube(cameras) {
-        lo = centre.map(|v| v - half);
-        hi = centre.map(|v| v + half);
-    }
+    };
     let side = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max).max(1e-3);
     for a in 0..3 {
         if hi[a] - lo[a] < 0.1 * side {
