@@ -4,6 +4,7 @@
 use candle_core::{DType, Result, Tensor};
 
 use super::config::VggtConfig;
+use super::cpu_kernels::{conv2d_same, upsample_bilinear_align_corners};
 use super::layers::{LayerNorm, Weights};
 
 /// A 2D convolution (PyTorch layout `[out, in, k, k]`) with optional bias.
@@ -40,15 +41,18 @@ impl Conv {
             rows.matmul(&self.weight.reshape((cout, cin))?.t()?)?
                 .reshape((n, h, w, cout))?
                 .permute((0, 3, 1, 2))?
-        } else if self.weight.dtype() == DType::F32 {
-            x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         } else {
-            // candle's CPU conv2d has no bf16 kernel: convolve in f32 from the bf16 weights and
-            // keep the activation between layers in bf16.
+            // Convolve in f32 (candle's CPU conv2d has no bf16 kernel; bf16 weights are widened
+            // and the activation between layers stays bf16); stride-1 same convolutions take the
+            // shifted-product kernel, which needs no im2col copy.
             let w32 = self.weight.to_dtype(DType::F32)?;
-            x.to_dtype(DType::F32)?
-                .conv2d(&w32, self.padding, self.stride, 1, 1)?
-                .to_dtype(x.dtype())?
+            let x32 = x.to_dtype(DType::F32)?;
+            let y = if self.stride == 1 && self.padding == k / 2 {
+                conv2d_same(&x32, &w32)?
+            } else {
+                x32.conv2d(&w32, self.padding, self.stride, 1, 1)?
+            };
+            y.to_dtype(x.dtype())?
         };
         match &self.bias {
             Some(b) => y.broadcast_add(b),
@@ -145,9 +149,7 @@ impl FusionBlock {
 /// Bilinear resize with `align_corners=True`, computed in f32.
 fn bilinear_align_corners(x: &Tensor, (h, w): (usize, usize)) -> Result<Tensor> {
     let dtype = x.dtype();
-    x.to_dtype(DType::F32)?
-        .upsample_bilinear2d(h, w, true)?
-        .to_dtype(dtype)
+    upsample_bilinear_align_corners(&x.to_dtype(DType::F32)?, h, w)?.to_dtype(dtype)
 }
 
 /// `0.1 ·` the UV sin-cos position embedding `[C, h, w]` of a feature map, for an image of aspect
@@ -172,18 +174,18 @@ pub(crate) fn uv_position_embedding(channels: usize, h: usize, w: usize, aspect:
     let omega: Vec<f64> = (0..quarter)
         .map(|k| 1.0 / 100f64.powf(k as f64 / quarter as f64))
         .collect();
+    // Channels [0, 2q) depend on x only and [2q, 4q) on y only: each x row is made once.
     let mut out = vec![0f32; channels * h * w];
     let plane = h * w;
-    for (y, vy) in v.iter().enumerate() {
-        for (x, ux) in u.iter().enumerate() {
-            let px = y * w + x;
-            for (k, om) in omega.iter().enumerate() {
-                let (ax, ay) = (ux * om, vy * om);
-                out[k * plane + px] = 0.1 * ax.sin() as f32;
-                out[(quarter + k) * plane + px] = 0.1 * ax.cos() as f32;
-                out[(2 * quarter + k) * plane + px] = 0.1 * ay.sin() as f32;
-                out[(3 * quarter + k) * plane + px] = 0.1 * ay.cos() as f32;
-            }
+    for (k, om) in omega.iter().enumerate() {
+        let sin_x: Vec<f32> = u.iter().map(|ux| 0.1 * (ux * om).sin() as f32).collect();
+        let cos_x: Vec<f32> = u.iter().map(|ux| 0.1 * (ux * om).cos() as f32).collect();
+        for (y, vy) in v.iter().enumerate() {
+            let row = |channel: usize| channel * plane + y * w..channel * plane + (y + 1) * w;
+            out[row(k)].copy_from_slice(&sin_x);
+            out[row(quarter + k)].copy_from_slice(&cos_x);
+            out[row(2 * quarter + k)].fill(0.1 * (vy * om).sin() as f32);
+            out[row(3 * quarter + k)].fill(0.1 * (vy * om).cos() as f32);
         }
     }
     out

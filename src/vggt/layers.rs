@@ -7,9 +7,12 @@
 use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::cpu_kernels::{gelu_erf, softmax_last_dim};
+
 /// Upper bound on the bytes of one block of attention scores (f32), so no `N×N` matrix over all
-/// frames is ever held: queries are processed in blocks that fit.
-pub(crate) const SCORE_BLOCK_BYTES: usize = 96 << 20;
+/// frames is ever held: heads, or one head's queries, are processed in blocks that fit. Small
+/// enough that the softmax pass over a block stays in the last-level cache.
+pub(crate) const SCORE_BLOCK_BYTES: usize = 4 << 20;
 /// Token-wise parts (LayerNorm, qkv, MLP) run on at most this many tokens at a time.
 pub(crate) const TOKEN_CHUNK: usize = 8192;
 
@@ -183,26 +186,46 @@ pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
 fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usize) -> Result<Tensor> {
     let (b, h, n_q, d) = q.dims4()?;
     let n_k = k.dim(2)?;
-    let scale = 1.0 / (d as f64).sqrt();
-    let per_query = b * h * n_k * 4;
-    let block = (max_block_bytes / per_query.max(1)).clamp(1, n_q);
-    let kt = k.t()?;
-    let mut outs = Vec::with_capacity(n_q.div_ceil(block));
-    let mut start = 0;
-    while start < n_q {
-        let len = block.min(n_q - start);
-        let qb = (q.narrow(2, start, len)? * scale)?;
-        let scores = qb.matmul(&kt)?.to_dtype(DType::F32)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
-        drop(scores);
-        outs.push(probs.matmul(v)?);
-        start += len;
-    }
-    if outs.len() == 1 {
-        Ok(outs.pop().expect("one block"))
+    let scale = 1.0 / (d as f32).sqrt();
+    let heads = b * h;
+    let (q, k, v) = (
+        q.reshape((heads, n_q, d))?,
+        k.reshape((heads, n_k, d))?,
+        v.reshape((heads, n_k, d))?,
+    );
+    // Whole heads per block while they fit, else blocks of one head's queries: each matrix
+    // product then has many rows and reuses its packed keys.
+    let per_head = n_q * n_k * 4;
+    let heads_per_block = (max_block_bytes / per_head.max(1)).clamp(1, heads);
+    let queries_per_block = if per_head <= max_block_bytes {
+        n_q
     } else {
-        Tensor::cat(&outs, 2)
+        (max_block_bytes / (n_k * 4).max(1)).clamp(1, n_q)
+    };
+    let mut outs = Vec::with_capacity(heads.div_ceil(heads_per_block));
+    for head in (0..heads).step_by(heads_per_block) {
+        let g = heads_per_block.min(heads - head);
+        let (qg, vg) = (q.narrow(0, head, g)?, v.narrow(0, head, g)?);
+        let kt = k.narrow(0, head, g)?.t()?;
+        let mut parts = Vec::with_capacity(n_q.div_ceil(queries_per_block));
+        for start in (0..n_q).step_by(queries_per_block) {
+            let len = queries_per_block.min(n_q - start);
+            let scores = qg.narrow(1, start, len)?.matmul(&kt)?.to_dtype(DType::F32)?;
+            let probs = softmax_last_dim(scores, scale)?.to_dtype(v.dtype())?;
+            parts.push(probs.matmul(&vg)?);
+        }
+        outs.push(if parts.len() == 1 {
+            parts.pop().expect("one block")
+        } else {
+            Tensor::cat(&parts, 1)?
+        });
     }
+    let out = if outs.len() == 1 {
+        outs.pop().expect("one block")
+    } else {
+        Tensor::cat(&outs, 0)?
+    };
+    out.reshape((b, h, n_q, d))
 }
 
 /// Multi-head self-attention with a fused qkv projection, optional per-head qk LayerNorm and RoPE.
@@ -295,7 +318,7 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&gelu_erf(self.fc1.forward(x)?)?)
     }
 }
 
@@ -367,16 +390,19 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(diff < 1e-5, "{diff}");
-        // A budget of 7 query rows per block: 8 blocks, the last one short.
-        let blocked = attention_in_blocks(&q, &k, &v, 7 * 2 * 3 * 70 * 4).unwrap();
-        let diff = (blocked - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(diff < 1e-5, "{diff}");
+        // Budgets of 4 whole heads per block (of 6: the last block short), and of 7 query rows of
+        // one head (8 blocks per head, the last one short).
+        for budget in [4 * 50 * 70 * 4, 7 * 70 * 4] {
+            let blocked = attention_in_blocks(&q, &k, &v, budget).unwrap();
+            let diff = (blocked - &reference)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-5, "budget {budget}: {diff}");
+        }
     }
 }

@@ -22,6 +22,7 @@
 mod aggregator;
 mod camera_head;
 pub mod config;
+pub(crate) mod cpu_kernels;
 mod dpt;
 mod layers;
 pub mod pose;

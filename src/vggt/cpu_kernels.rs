@@ -1,0 +1,494 @@
+//! CPU kernels where candle's are slow: softmax over the last dim (with a scale folded in), GELU with
+//! erf, stride-1 "same" convolutions and bilinear upsampling.
+//!
+//! candle computes `exp` and `erf` with one scalar libm call per element (measured about 8 and 18 ns
+//! per element on this project's 2-core machine); in VGGT-1B they cost more than the matrix products
+//! of the attention they sit between. The exp and erf kernels use polynomial (exp, Cephes) and rational (erf,
+//! the one of Eigen and XLA) approximations as straight-line arithmetic that the compiler vectorises,
+//! compiled for AVX2 when the CPU has it. exp is within 3e-7 relative and erf within 5e-7 absolute
+//! of the exact values (tests below); the softmax then matches candle's to 1e-7. Other devices and
+//! dtypes take candle's own ops.
+//!
+//! candle convolves by im2col: a `k²·C_in × H·W` copy of the input (936 MB for the DPT heads' last
+//! 3×3 convolution at 518×392) before one matrix product. [`conv2d_same`] instead runs one matrix
+//! product per kernel tap straight on shifted views of the padded input, accumulating into the
+//! output, so the input is never copied k² times.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, InplaceOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// `softmax(scale · x)` over the last dimension, in f32. On the CPU the result is computed in
+/// the storage of `x` when `x` is a contiguous f32 tensor: pass a tensor nothing else reads (a
+/// fresh matrix product).
+pub(crate) fn softmax_last_dim(x: Tensor, scale: f32) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous() {
+        x.inplace_op1(&Softmax { scale })?;
+        Ok(x)
+    } else {
+        candle_nn::ops::softmax_last_dim(&(x.to_dtype(DType::F32)? * scale as f64)?)
+    }
+}
+
+/// `x · Φ(x) = x/2 · (1 + erf(x/√2))`, the exact (erf) GELU. Like [`softmax_last_dim`], computed
+/// in the storage of a contiguous f32 CPU tensor.
+pub(crate) fn gelu_erf(x: Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous() {
+        x.inplace_op1(&Gelu)?;
+        Ok(x)
+    } else {
+        x.gelu_erf()
+    }
+}
+
+/// `conv2d(x, w)` with stride 1 and padding `k/2` (odd square kernels), `x: [N, C_in, H, W]`,
+/// `w: [C_out, C_in, k, k]`, f32 on the CPU (other cases go to candle's `conv2d`).
+pub(crate) fn conv2d_same(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let (_, _, k, kw) = w.dims4()?;
+    if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) || k != kw || k % 2 == 0 {
+        return x.conv2d(w, k / 2, 1, 1, 1);
+    }
+    let p = k / 2;
+    let width = x.dim(3)?;
+    let padded = x.pad_with_zeros(2, p, p)?.pad_with_zeros(3, p, p)?;
+    // The op writes rows of the padded width; the last 2p columns of each row are discarded.
+    padded
+        .apply_op2_no_bwd(&w.contiguous()?, &ShiftedConv)?
+        .narrow(3, 0, width)
+}
+
+/// Output `[N, C_out, H, W + 2p]` of a same-padded convolution from the padded input
+/// `[N, C_in, H + 2p, W + 2p]`: with both flattened per channel, output pixel `(y, x)` sits at
+/// `y·(W+2p) + x` and tap `(dy, dx)` reads the input at that index plus `dy·(W+2p) + dx`, so each
+/// tap is one matrix product `W_tap [C_out × C_in] · X[:, offset ..]` over a strided view.
+struct ShiftedConv;
+
+impl CustomOp2 for ShiftedConv {
+    fn name(&self) -> &'static str {
+        "nvs-conv2d-same"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
+            candle_core::bail!("conv kernel takes f32");
+        };
+        let (Some((x0, _)), Some((w0, _))) = (xl.contiguous_offsets(), wl.contiguous_offsets()) else {
+            candle_core::bail!("conv kernel inputs must be contiguous");
+        };
+        let (n, cin, hp, wp) = xl.shape().dims4()?;
+        let (cout, wcin, k, _) = wl.shape().dims4()?;
+        if wcin != cin || hp < k - 1 || wp < k - 1 {
+            candle_core::bail!("conv input {:?} does not fit weights {:?}", xl.dims(), wl.dims());
+        }
+        let p = k / 2;
+        let h = hp - 2 * p;
+        let plane_in = hp * wp;
+        let plane_out = h * wp;
+        // Output indices [0, len) are the ones whose every tap stays inside the padded input.
+        let len = plane_out.saturating_sub(2 * p);
+        let mut out = vec![0f32; n * cout * plane_out];
+        let parallelism = match rayon::current_num_threads() {
+            0 | 1 => gemm::Parallelism::None,
+            t => gemm::Parallelism::Rayon(t),
+        };
+        for b in 0..n {
+            let xb = &x[x0 + b * cin * plane_in..x0 + (b + 1) * cin * plane_in];
+            let ob = &mut out[b * cout * plane_out..(b + 1) * cout * plane_out];
+            for tap in 0..k * k {
+                let (dy, dx) = (tap / k, tap % k);
+                let offset = dy * wp + dx;
+                if len == 0 {
+                    break;
+                }
+                // SAFETY: dst is `cout × len` with row stride `plane_out` inside `ob`; lhs reads
+                // `w[co, ci, dy, dx]` (strides `cin·k²`, `k²`) inside `w`; rhs reads
+                // `xb[ci·plane_in + offset + q]` for `q < len`, and `offset + len ≤ plane_in`
+                // because `offset ≤ 2p·wp + 2p`.
+                unsafe {
+                    gemm::gemm(
+                        cout,
+                        len,
+                        cin,
+                        ob.as_mut_ptr(),
+                        1,
+                        plane_out as isize,
+                        tap > 0,
+                        w[w0 + tap..].as_ptr(),
+                        (k * k) as isize,
+                        (cin * k * k) as isize,
+                        xb[offset..].as_ptr(),
+                        1,
+                        plane_in as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        parallelism,
+                    );
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, h, wp))))
+    }
+}
+
+/// Bilinear resize of `[N, C, H, W]` to `[N, C, h, w]` with `align_corners = true`, in f32 (the DPT
+/// heads' upsampling; candle's CPU kernel recomputes the source indices for every value).
+pub(crate) fn upsample_bilinear_align_corners(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 {
+        x.contiguous()?.apply_op1_no_bwd(&Bilinear { h, w })
+    } else {
+        x.upsample_bilinear2d(h, w, true)
+    }
+}
+
+struct Bilinear {
+    h: usize,
+    w: usize,
+}
+
+/// For each output coordinate: the two source indices and the weight of the second one, as
+/// PyTorch's `align_corners` rule (`src = dst · (in − 1)/(out − 1)`).
+fn bilinear_taps(input: usize, output: usize) -> Vec<(usize, usize, f32)> {
+    let scale = if output > 1 {
+        (input as f32 - 1.0) / (output as f32 - 1.0)
+    } else {
+        0.0
+    };
+    (0..output)
+        .map(|o| {
+            let src = scale * o as f32;
+            let i0 = (src as usize).min(input - 1);
+            let i1 = (i0 + 1).min(input - 1);
+            (i0, i1, src - i0 as f32)
+        })
+        .collect()
+}
+
+impl CustomOp1 for Bilinear {
+    fn name(&self) -> &'static str {
+        "nvs-upsample-bilinear"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(x) = storage else {
+            candle_core::bail!("bilinear kernel takes f32");
+        };
+        let Some((x0, _)) = layout.contiguous_offsets() else {
+            candle_core::bail!("bilinear kernel input must be contiguous");
+        };
+        let (n, c, hi, wi) = layout.shape().dims4()?;
+        let (ho, wo) = (self.h, self.w);
+        if hi == 0 || wi == 0 {
+            candle_core::bail!("cannot resize an empty image");
+        }
+        let rows = bilinear_taps(hi, ho);
+        let cols = bilinear_taps(wi, wo);
+        let mut out = vec![0f32; n * c * ho * wo];
+        out.par_chunks_mut(ho * wo)
+            .zip(x[x0..x0 + n * c * hi * wi].par_chunks(hi * wi))
+            .for_each(|(dst, src)| {
+                for (dst_row, &(r0, r1, fy)) in dst.chunks_exact_mut(wo).zip(&rows) {
+                    let (a, b) = (&src[r0 * wi..(r0 + 1) * wi], &src[r1 * wi..(r1 + 1) * wi]);
+                    for (d, &(c0, c1, fx)) in dst_row.iter_mut().zip(&cols) {
+                        let top = (1.0 - fx) * a[c0] + fx * a[c1];
+                        let bottom = (1.0 - fx) * b[c0] + fx * b[c1];
+                        *d = (1.0 - fy) * top + fy * bottom;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, ho, wo))))
+    }
+}
+
+/// Values handed to one rayon task at a time (whole rows for the softmax).
+const TASK_VALUES: usize = 1 << 16;
+
+/// The contiguous f32 values of an in-place op's tensor.
+fn values_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout) -> Result<&'a mut [f32]> {
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("kernel input must be contiguous".into()))?;
+    match storage {
+        CpuStorage::F32(values) => Ok(&mut values[start..end]),
+        _ => candle_core::bail!("kernel takes f32"),
+    }
+}
+
+struct Softmax {
+    scale: f32,
+}
+
+impl InplaceOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "nvs-softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        let row = layout.dims().last().copied().unwrap_or(1).max(1);
+        let rows_per_task = (TASK_VALUES / row).max(1);
+        values_mut(storage, layout)?
+            .par_chunks_mut(rows_per_task * row)
+            .for_each(|rows| softmax_rows(rows, row, self.scale));
+        Ok(())
+    }
+}
+
+struct Gelu;
+
+impl InplaceOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "nvs-gelu-erf"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        values_mut(storage, layout)?
+            .par_chunks_mut(TASK_VALUES)
+            .for_each(gelu_in_place);
+        Ok(())
+    }
+}
+
+/// Runs `body` compiled for AVX2 + FMA when the CPU has them, else for the baseline target.
+macro_rules! dispatch {
+    ($generic:ident, $avx2:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $generic($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports the features `$avx2` is compiled with.
+                return unsafe { $avx2($($arg),*) };
+            }
+            body::$generic($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2($($arg: $ty),*) {
+            body::$generic($($arg),*)
+        }
+    };
+}
+
+dispatch!(softmax_rows, softmax_rows_avx2, (values: &mut [f32], row: usize, scale: f32));
+dispatch!(gelu_in_place, gelu_in_place_avx2, (values: &mut [f32]));
+
+/// The kernels, inlined into each dispatch target so they are compiled for its features.
+mod body {
+    /// Lanes of the manual reductions: independent accumulators the compiler keeps in one register.
+    const LANES: usize = 8;
+
+    #[inline(always)]
+    pub fn softmax_rows(values: &mut [f32], row: usize, scale: f32) {
+        for r in values.chunks_exact_mut(row) {
+            let mut maxes = [f32::NEG_INFINITY; LANES];
+            let mut chunks = r.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (m, &v) in maxes.iter_mut().zip(c) {
+                    *m = if v > *m { v } else { *m };
+                }
+            }
+            let mut max = chunks
+                .remainder()
+                .iter()
+                .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+            for m in maxes {
+                max = if m > max { m } else { max };
+            }
+            if !max.is_finite() {
+                // A row of −∞ (or with NaN/+∞) has no defined softmax; candle gives NaN too.
+                r.fill(f32::NAN);
+                continue;
+            }
+            let shift = max * scale;
+            let mut sums = [0f32; LANES];
+            let mut chunks = r.chunks_exact_mut(LANES);
+            for c in &mut chunks {
+                for (s, v) in sums.iter_mut().zip(c.iter_mut()) {
+                    *v = exp(*v * scale - shift);
+                    *s += *v;
+                }
+            }
+            let mut sum: f32 = sums.iter().sum();
+            for v in chunks.into_remainder() {
+                *v = exp(*v * scale - shift);
+                sum += *v;
+            }
+            let inv = 1.0 / sum;
+            for v in r.iter_mut() {
+                *v *= inv;
+            }
+        }
+    }
+
+    #[inline(always)]
+    pub fn gelu_in_place(values: &mut [f32]) {
+        for v in values.iter_mut() {
+            *v = 0.5 * *v * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
+        }
+    }
+
+    /// `e^x`: `2^n · e^r` with `n = round(x·log₂e)` and the Cephes polynomial for `e^r`, `|r| ≤ ln2/2`.
+    #[inline(always)]
+    pub fn exp(x: f32) -> f32 {
+        // Below −87.3 the result would be subnormal: clamp (softmax terms that small are 0 anyway).
+        let x = x.clamp(-87.3, 88.0);
+        // Adding 1.5·2²³ rounds x·log₂e to an integer n held in the low mantissa bits (this keeps
+        // the float→int step in vector registers).
+        const ROUND: f32 = 12_582_912.0;
+        let shifted = x * std::f32::consts::LOG2_E + ROUND;
+        let n = shifted - ROUND;
+        // ln 2 split in two so `n·ln2` is exact in the first part.
+        let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+        let mut p = 1.987_569_1e-4;
+        p = p * r + 1.398_199_9e-3;
+        p = p * r + 8.333_452e-3;
+        p = p * r + 4.166_579_6e-2;
+        p = p * r + 1.666_666_5e-1;
+        p = p * r + 0.5;
+        let e_r = p * r * r + r + 1.0;
+        let two_n = (shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127)) << 23;
+        e_r * f32::from_bits(two_n)
+    }
+
+    /// `erf(x)`: odd degree-13 over even degree-8 rational approximation on [−4, 4] (Eigen's
+    /// `generic_fast_erf_float`); beyond ±4, erf is ±1 in f32.
+    #[inline(always)]
+    pub fn erf(x: f32) -> f32 {
+        let x = x.clamp(-4.0, 4.0);
+        let x2 = x * x;
+        let mut p = -2.726_142_3e-10;
+        p = p * x2 + 2.770_681_4e-8;
+        p = p * x2 - 2.101_024e-6;
+        p = p * x2 - 5.692_506_4e-5;
+        p = p * x2 - 7.349_906_3e-4;
+        p = p * x2 - 2.954_6e-3;
+        p = p * x2 - 1.609_603_3e-2;
+        let mut q = -1.456_607_2e-5;
+        q = q * x2 - 2.133_740_6e-4;
+        q = q * x2 - 1.682_827e-3;
+        q = q * x2 - 7.373_329_2e-3;
+        q = q * x2 - 1.426_474e-2;
+        x * p / q
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn exp_and_erf_match_libm() {
+        let mut worst_exp = 0f64;
+        let mut worst_erf = 0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 4.3e-4; // [−86, 86]
+            let want = (x as f64).exp();
+            let got = body::exp(x) as f64;
+            worst_exp = worst_exp.max(((got - want) / want).abs());
+            let x = i as f32 * 5e-5; // [−10, 10]
+            let want = libm_erf(x as f64);
+            worst_erf = worst_erf.max((body::erf(x) as f64 - want).abs());
+        }
+        assert!(worst_exp < 3e-7, "exp relative error {worst_exp:e}");
+        assert!(worst_erf < 5e-7, "erf absolute error {worst_erf:e}");
+    }
+
+    /// erf in f64 by its Taylor series (|x| < 3) and the continued fraction of erfc beyond.
+    fn libm_erf(x: f64) -> f64 {
+        let a = x.abs();
+        let v = if a < 3.0 {
+            let mut term = a;
+            let mut sum = a;
+            for n in 1..200 {
+                term *= -a * a / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            // erfc(a) = exp(−a²)/√π · 1/(a + 1/2/(a + 1/(a + 3/2/(a + …))))
+            let mut f = a;
+            for k in (1..60).rev() {
+                f = a + (k as f64 / 2.0) / f;
+            }
+            1.0 - (-a * a).exp() / std::f64::consts::PI.sqrt() / f
+        };
+        v.copysign(x)
+    }
+
+    #[test]
+    fn softmax_and_gelu_match_candle() {
+        let dev = Device::Cpu;
+        // Rows longer and shorter than the 8 lanes, and a non-contiguous input.
+        for &(rows, len) in &[(37, 1041), (5, 3), (300, 64)] {
+            let x = (Tensor::randn(0f32, 4.0, (rows, len), &dev).unwrap() - 2.0).unwrap();
+            let scale = 0.125f32;
+            let ours = softmax_last_dim(x.copy().unwrap(), scale).unwrap();
+            let want = candle_nn::ops::softmax_last_dim(&(&x * scale as f64).unwrap()).unwrap();
+            let diff = max_abs(&ours, &want);
+            assert!(diff < 1e-7, "softmax {rows}×{len}: {diff:e}");
+            let sums = ours.sum(1).unwrap().to_vec1::<f32>().unwrap();
+            assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
+            let g = gelu_erf(x.t().unwrap().contiguous().unwrap()).unwrap();
+            let diff = max_abs(&g, &x.t().unwrap().gelu_erf().unwrap());
+            assert!(diff < 2e-6, "gelu {rows}×{len}: {diff:e}");
+        }
+        let bad = Tensor::new(&[[f32::NEG_INFINITY, f32::NEG_INFINITY], [0.0, 1.0]], &dev).unwrap();
+        let s = softmax_last_dim(bad, 1.0).unwrap().to_vec2::<f32>().unwrap();
+        assert!(s[0].iter().all(|v| v.is_nan()));
+        assert!((s[1][1] - 1.0 / (1.0 + (-1f32).exp())).abs() < 1e-6);
+    }
+
+    #[test]
+    fn shifted_convolution_matches_candle() {
+        let dev = Device::Cpu;
+        for &(n, cin, cout, h, w, k) in &[
+            (2, 5, 7, 9, 13, 3),
+            (1, 3, 4, 1, 1, 3),
+            (1, 8, 3, 6, 5, 5),
+            (1, 2, 2, 4, 4, 1),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1.0, (cout, cin, k, k), &dev).unwrap();
+            let ours = conv2d_same(&x, &wt).unwrap();
+            let want = x.conv2d(&wt, k / 2, 1, 1, 1).unwrap();
+            assert_eq!(ours.dims(), want.dims());
+            // Sums of cin·k² unit-variance products, in a different order than candle's.
+            let diff = max_abs(&ours, &want);
+            let tolerance = 1e-6 * (cin * k * k) as f32;
+            assert!(diff < tolerance, "{n}×{cin}→{cout} {h}×{w} k{k}: {diff:e}");
+        }
+    }
+
+    #[test]
+    fn bilinear_upsampling_matches_candle() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 7, 5), &dev).unwrap();
+        for &(h, w) in &[(14, 10), (29, 37), (7, 5), (3, 2), (1, 1)] {
+            let ours = upsample_bilinear_align_corners(&x, h, w).unwrap();
+            let want = x.upsample_bilinear2d(h, w, true).unwrap();
+            let diff = max_abs(&ours, &want);
+            // Values of a few units: a few ulps apart from candle's order of operations.
+            assert!(diff < 5e-6, "{h}×{w}: {diff:e}");
+        }
+    }
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+}
