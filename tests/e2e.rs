@@ -118,5 +118,32 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     );
     let preview = image::open(&preview_path).unwrap();
     assert!(preview.width() > 2 * render.width() && preview.height() > 2 * render.height());
+
+    // `nvs render` along an orbit: the frames and the poses.json of the cameras they show, a posed
+    // sequence (how the long-capture runs are generated).
+    let orbit = dir.join("orbit");
+    let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .args([
+            "render",
+            run.to_str().unwrap(),
+            "--cameras",
+            "orbit",
+            "--frames",
+            "60",
+        ])
+        .args(["--out", orbit.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "nvs render failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let entries = nvs::scene::poses_json::read_poses_json(&orbit.join("poses.json")).unwrap();
+    assert_eq!(entries.len(), 60);
+    for e in &entries {
+        let frame = image::open(orbit.join(&e.file)).unwrap();
+        assert_eq!((frame.width(), frame.height()), (e.width, e.height));
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 
 use nalgebra::{Matrix3, Vector3};
 use nvs::geometry::rotation::exp_so3;
+use nvs::geometry::triangulate::{Ray, intersect_rays};
 use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
 use nvs::scene::PointCloud;
 use nvs::scene::poses_json::{PoseEntry, read_poses_json};
@@ -289,6 +290,98 @@ fn metric_scale_is_recovered_from_a_reference_cloud() {
         let got = aligned.poses[i].unwrap().centre();
         assert!((expected - got).norm() < 0.05, "camera {i}: {expected} vs {got}");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 7's metric check: the reference trajectory is fountain_p11's ground-truth camera centres and the
+/// reference cloud is our tracks triangulated with the ground-truth cameras, so the cameras end in metres and
+/// their error is measured against the survey.
+#[test]
+fn metric_cameras_land_within_one_percent_of_the_extent_on_fountain() {
+    let run = session_run();
+    let ours = &run.reconstruction;
+    let gt = ground_truth();
+    let by_name: std::collections::HashMap<&str, &PoseEntry> =
+        gt.iter().map(|e| (name_of(&e.file), e)).collect();
+    let camera = |image: usize| {
+        let e = by_name[name_of(&ours.names[image])];
+        let m = e.camera_to_world;
+        let c2w = Matrix3::from_fn(|r, c| m[r][c]);
+        (e, c2w, Vector3::new(m[0][3], m[1][3], m[2][3]))
+    };
+    let mut positions = Vec::new();
+    for point in &ours.points {
+        let rays: Vec<Ray> = point
+            .track
+            .iter()
+            .zip(&point.pixels)
+            .map(|(&(image, _), px)| {
+                let (e, c2w, centre) = camera(image);
+                let bearing = Vector3::new((px[0] - e.cx) / e.fx, (px[1] - e.cy) / e.fy, 1.0);
+                Ray {
+                    centre,
+                    direction: (c2w * bearing).normalize(),
+                }
+            })
+            .collect();
+        let Some(x) = intersect_rays(&rays) else { continue };
+        let fits = point.track.iter().zip(&point.pixels).all(|(&(image, _), px)| {
+            let (e, c2w, centre) = camera(image);
+            let p = c2w.transpose() * (x - centre);
+            p.z > 0.0 && (e.fx * p.x / p.z + e.cx - px[0]).hypot(e.fy * p.y / p.z + e.cy - px[1]) < 3.0
+        });
+        if fits {
+            positions.push(x.cast::<f32>().into());
+        }
+    }
+    assert!(
+        positions.len() > ours.points.len() / 2,
+        "{} of {} tracks",
+        positions.len(),
+        ours.points.len()
+    );
+    // The scene extent: the diagonal of the reference cloud's box between the 1st and 99th percentiles.
+    let extent = (0..3)
+        .map(|axis| {
+            let mut v: Vec<f32> = positions.iter().map(|p: &[f32; 3]| p[axis]).collect();
+            v.sort_by(f32::total_cmp);
+            let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64;
+            (at(0.99) - at(0.01)).powi(2)
+        })
+        .sum::<f64>()
+        .sqrt();
+    let cloud = PointCloud {
+        colors: vec![[128; 3]; positions.len()],
+        positions,
+    };
+    let dir = temp_dir("metric-gt");
+    let cloud_path = dir.join("reference.ply");
+    nvs::io::ply::write_point_cloud(&cloud_path, &cloud).unwrap();
+    let mut aligned = ours.clone();
+    let report = align_to_reference(&mut aligned, &cloud_path, Some(&scene().join("poses.json"))).unwrap();
+    let errors: Vec<f64> = (0..aligned.names.len())
+        .filter_map(|i| Some((aligned.poses[i]?.centre() - camera(i).2).norm()))
+        .collect();
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    let max = errors.iter().cloned().fold(0.0, f64::max);
+    let centres: Vec<Vector3<f64>> = (0..aligned.names.len()).map(|i| camera(i).2).collect();
+    let trajectory = centres
+        .iter()
+        .flat_map(|a| centres.iter().map(move |b| (a - b).norm()))
+        .fold(0.0, f64::max);
+    eprintln!(
+        "metric on fountain_p11: {} reference points, extent {extent:.3} m; camera centres RMS {rms:.4} m \
+         ({:.3} % of the extent), max {max:.4} m; camera path span {trajectory:.3} m; coarse RMS {:.4} m; \
+         scale {:.5}; cloud residual RMS {:.4} m",
+        cloud.len(),
+        100.0 * rms / extent,
+        report.coarse_rms_centre_error.unwrap(),
+        report.transform.scale,
+        report.rms_residual
+    );
+    assert_eq!(errors.len(), 11);
+    assert!((report.final_rms_centre_error.unwrap() - rms).abs() < 1e-6);
+    assert!(rms < 0.01 * extent, "centre RMS {rms} m of extent {extent} m");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -22,7 +22,7 @@ pub struct RenderArgs {
     /// `test` (the run's test cameras), `orbit` (a path around the scene) or a poses.json file.
     #[arg(long, default_value = "test")]
     pub cameras: String,
-    /// Output folder for the PNGs.
+    /// Output folder for the PNGs and a poses.json of the cameras they were rendered from.
     #[arg(long)]
     pub out: PathBuf,
     /// Frames of the orbit (at least 60).
@@ -270,6 +270,12 @@ pub fn run(args: RenderArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // The rendered cameras beside the images, so a render is a posed dataset (orbits included).
+    let entries: Vec<PoseEntry> = cameras
+        .iter()
+        .map(|(name, camera)| PoseEntry::from_camera(name.clone(), camera))
+        .collect();
+    crate::scene::poses_json::write_poses_json(&args.out.join("poses.json"), &entries)?;
     eprintln!(
         "rendered {} images of {} Gaussians in {:.1} s → {}",
         cameras.len(),
