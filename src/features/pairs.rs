@@ -14,13 +14,19 @@ pub enum PairStrategy {
     Sequential { window: usize },
     /// Each image with its `neighbors` most similar images by bag-of-binary-words (tf-idf, cosine).
     Similarity { neighbors: usize },
-    /// [`PairStrategy::Exhaustive`] up to [`AUTO_EXHAUSTIVE_MAX_IMAGES`] images, else
-    /// `Similarity { neighbors: 30 }` united with `Sequential { window: 3 }`.
+    /// Each image with its `neighbors` partners of most [`quick_match_count`] matches (every pair is
+    /// scored, at about an eighth of the cost of matching it).
+    QuickMatches { neighbors: usize },
+    /// [`PairStrategy::Exhaustive`] up to [`AUTO_EXHAUSTIVE_MAX_IMAGES`] images; up to
+    /// [`AUTO_QUICK_MAX_IMAGES`], `QuickMatches { neighbors: 20 }` united with `Sequential { window: 3 }`;
+    /// beyond, `Similarity { neighbors: 30 }` united with `Sequential { window: 3 }`.
     Auto,
 }
 
 /// Largest image count for which [`PairStrategy::Auto`] matches exhaustively.
-pub const AUTO_EXHAUSTIVE_MAX_IMAGES: usize = 120;
+pub const AUTO_EXHAUSTIVE_MAX_IMAGES: usize = 40;
+/// Largest image count for which [`PairStrategy::Auto`] scores every pair by quick matches.
+pub const AUTO_QUICK_MAX_IMAGES: usize = 200;
 
 /// Chooses the image pairs to match. Returns sorted, unique `(i, j)` with `i < j`.
 pub fn select_pairs(features: &[Features], strategy: PairStrategy) -> Vec<(usize, usize)> {
@@ -31,11 +37,16 @@ pub fn select_pairs(features: &[Features], strategy: PairStrategy) -> Vec<(usize
             .flat_map(|i| (i + 1..n.min(i + 1 + window)).map(move |j| (i, j)))
             .collect(),
         PairStrategy::Similarity { neighbors } => similar_pairs(features, neighbors),
+        PairStrategy::QuickMatches { neighbors } => quick_match_pairs(features, neighbors),
         PairStrategy::Auto => {
             if n <= AUTO_EXHAUSTIVE_MAX_IMAGES {
                 return select_pairs(features, PairStrategy::Exhaustive);
             }
-            let mut p = similar_pairs(features, 30);
+            let mut p = if n <= AUTO_QUICK_MAX_IMAGES {
+                quick_match_pairs(features, 20)
+            } else {
+                similar_pairs(features, 30)
+            };
             p.extend(select_pairs(features, PairStrategy::Sequential { window: 3 }));
             p
         }
@@ -81,6 +92,32 @@ pub fn filter_pairs_by_quick_matches(
         .filter(|&&(i, j)| quick_match_count(&features[i], &features[j], params) >= min_quick_matches)
         .copied()
         .collect()
+}
+
+/// Each image with its `neighbors` partners of highest [`quick_match_count`] (ties to the lower index), as
+/// sorted `(i, j)` with `i < j` (unsorted, possibly repeated; [`select_pairs`] sorts and dedups).
+fn quick_match_pairs(features: &[Features], neighbors: usize) -> Vec<(usize, usize)> {
+    let n = features.len();
+    if n < 2 || neighbors == 0 {
+        return Vec::new();
+    }
+    let params = MatchParams::default();
+    let all: Vec<(usize, usize)> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
+    let counts: Vec<usize> = all
+        .par_iter()
+        .map(|&(i, j)| quick_match_count(&features[i], &features[j], &params))
+        .collect();
+    let mut scores: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+    for (&(i, j), &c) in all.iter().zip(&counts) {
+        scores[i].push((c, j));
+        scores[j].push((c, i));
+    }
+    let mut pairs = Vec::new();
+    for (i, mut s) in scores.into_iter().enumerate() {
+        s.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        pairs.extend(s.into_iter().take(neighbors).map(|(_, j)| (i.min(j), i.max(j))));
+    }
+    pairs
 }
 
 /// Number of visual words in the vocabulary of [`global_descriptors`].
@@ -212,7 +249,7 @@ mod tests {
     use crate::features::orb::{Keypoint, tests::Lcg};
 
     /// Images whose descriptors are noisy copies of one of two groups' descriptor pools.
-    fn grouped_features(n: usize) -> Vec<Features> {
+    pub(super) fn grouped_features(n: usize) -> Vec<Features> {
         let mut rng = Lcg(17);
         let mut word =
             || (rng.next() * u32::MAX as f64) as u64 | (((rng.next() * u32::MAX as f64) as u64) << 32);
@@ -298,6 +335,29 @@ mod quick_tests {
     use crate::features::orb::tests::{similarity, synthetic_scene, warp};
     use crate::features::{OrbParams, detect_orb};
     use image::DynamicImage;
+
+    #[test]
+    fn quick_match_pairs_keep_each_images_best_partners() {
+        let features = super::tests::grouped_features(12);
+        let pairs = select_pairs(&features, PairStrategy::QuickMatches { neighbors: 3 });
+        assert!(pairs.windows(2).all(|w| w[0] < w[1]) && pairs.iter().all(|&(i, j)| i < j && j < 12));
+        // Every image keeps its 3 best partners, all from its own group (even/odd).
+        for i in 0..12 {
+            let partners: Vec<usize> = pairs
+                .iter()
+                .filter_map(|&(a, b)| (a == i).then_some(b).or((b == i).then_some(a)))
+                .collect();
+            assert!(partners.len() >= 3, "image {i}: {partners:?}");
+        }
+        let same_group = pairs.iter().filter(|&&(a, b)| a % 2 == b % 2).count();
+        assert!(
+            same_group * 10 >= pairs.len() * 9,
+            "{same_group} of {} in-group",
+            pairs.len()
+        );
+        assert!(select_pairs(&features[..1], PairStrategy::QuickMatches { neighbors: 3 }).is_empty());
+        assert!(select_pairs(&features, PairStrategy::QuickMatches { neighbors: 0 }).is_empty());
+    }
 
     #[test]
     fn quick_matches_separate_overlapping_from_unrelated_images() {
