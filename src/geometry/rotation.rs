@@ -80,7 +80,21 @@ pub fn average_rotations(
     root: usize,
     params: &RotationAveragingParams,
 ) -> Vec<Option<Matrix3<f64>>> {
-    let mut rotations = spanning_tree_rotations(n, edges, root);
+    let initial = spanning_tree_rotations(n, edges, root);
+    refine_rotations(n, edges, initial, root, params)
+}
+
+/// The IRLS of [`average_rotations`] from given initial rotations (views with `None` stay unknown, edges
+/// touching them are ignored); `root` is held fixed.
+pub fn refine_rotations(
+    n: usize,
+    edges: &[RelativeRotation],
+    initial: Vec<Option<Matrix3<f64>>>,
+    root: usize,
+    params: &RotationAveragingParams,
+) -> Vec<Option<Matrix3<f64>>> {
+    let mut rotations = initial;
+    rotations.resize(n, None);
     // Unknowns: the connected views other than the root, 3 each.
     let mut index = vec![usize::MAX; n];
     let mut count = 0;
@@ -158,6 +172,146 @@ pub fn average_rotations(
 fn add_block(h: &mut DMatrix<f64>, bi: usize, bj: usize, block: &Matrix3<f64>) {
     let mut view = h.fixed_view_mut::<3, 3>(3 * bi, 3 * bj);
     view += block;
+}
+
+/// Settings of [`grow_rotations`].
+#[derive(Clone, Debug)]
+pub struct GrowParams {
+    /// Two relative rotations agree on a view's rotation when the rotations they give differ by less than
+    /// this, degrees.
+    pub max_disagreement_deg: f64,
+    /// Add a view that only one edge (or only mutually disagreeing edges) links to the placed views, once
+    /// no view with two agreeing edges is left. Such a view's rotation is unverified; later stages
+    /// (registration against 3-D points) must check it.
+    pub allow_single_edges: bool,
+}
+
+impl Default for GrowParams {
+    fn default() -> Self {
+        GrowParams {
+            max_disagreement_deg: 5.0,
+            allow_single_edges: true,
+        }
+    }
+}
+
+/// Greedy, outlier-resistant initial rotations when many relative rotations are wrong.
+///
+/// Starts from the edge that closes the most consistent triangles (loop error under
+/// `max_disagreement_deg`), then repeatedly places the view whose edges to already placed views agree
+/// best: every such edge proposes a rotation for the view, proposals within `max_disagreement_deg` of each
+/// other form a cluster, and a view whose largest cluster holds two or more edges (an independent check,
+/// like a consistent triangle) goes first, heaviest cluster first; its rotation is the chordal mean of
+/// the cluster. With `allow_single_edges`, views reachable only through unconfirmed edges are placed
+/// afterwards by their heaviest edge. A spanning tree, by contrast, takes the heaviest edges whether they
+/// agree or not, and one wrong edge then corrupts a whole subtree. Returns per view its rotation (the
+/// seed edge's first view is the identity) and per edge whether it agrees with the result within
+/// `max_disagreement_deg`; views not reached get `None`.
+pub fn grow_rotations(
+    n: usize,
+    edges: &[RelativeRotation],
+    params: &GrowParams,
+) -> (Vec<Option<Matrix3<f64>>>, Vec<bool>) {
+    let threshold = params.max_disagreement_deg.to_radians();
+    let valid = |e: &RelativeRotation| {
+        e.i < n && e.j < n && e.i != e.j && e.weight.is_finite() && e.rotation.iter().all(|v| v.is_finite())
+    };
+    let mut adjacency: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (k, e) in edges.iter().enumerate() {
+        if valid(e) {
+            adjacency[e.i].push(k);
+            adjacency[e.j].push(k);
+        }
+    }
+    let mut rotations: Vec<Option<Matrix3<f64>>> = vec![None; n];
+    // Seed: the edge on the most consistent triangles, then the heaviest.
+    let consistent_triangles = {
+        use std::collections::HashMap;
+        let mut lookup: HashMap<(usize, usize), Matrix3<f64>> = HashMap::new();
+        for e in edges.iter().filter(|e| valid(e)) {
+            lookup.insert((e.i, e.j), e.rotation);
+            lookup.insert((e.j, e.i), e.rotation.transpose());
+        }
+        edges
+            .iter()
+            .map(|e| {
+                if !valid(e) {
+                    return 0usize;
+                }
+                adjacency[e.i]
+                    .iter()
+                    .map(|&k| if edges[k].i == e.i { edges[k].j } else { edges[k].i })
+                    .filter(|&c| c != e.j)
+                    .filter(|&c| match (lookup.get(&(e.j, c)), lookup.get(&(e.i, c))) {
+                        (Some(jc), Some(ic)) => rotation_angle(&(jc * e.rotation), ic) < threshold,
+                        _ => false,
+                    })
+                    .count()
+            })
+            .collect::<Vec<_>>()
+    };
+    let Some(seed) = (0..edges.len()).filter(|&k| valid(&edges[k])).max_by(|&a, &b| {
+        (consistent_triangles[a], edges[a].weight)
+            .partial_cmp(&(consistent_triangles[b], edges[b].weight))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    }) else {
+        return (rotations, vec![false; edges.len()]);
+    };
+    rotations[edges[seed].i] = Some(Matrix3::identity());
+    rotations[edges[seed].j] = Some(edges[seed].rotation);
+    // The rotation edge `k` proposes for its end `v` from its other end's placed rotation.
+    let proposal = |k: usize, v: usize, rotations: &[Option<Matrix3<f64>>]| -> Option<Matrix3<f64>> {
+        let e = &edges[k];
+        if e.j == v {
+            rotations[e.i].map(|ri| e.rotation * ri)
+        } else {
+            rotations[e.j].map(|rj| e.rotation.transpose() * rj)
+        }
+    };
+    loop {
+        // Per unplaced view: (edges in the best cluster, cluster weight, chordal mean).
+        let mut best: Option<(usize, f64, usize, Matrix3<f64>)> = None;
+        for v in 0..n {
+            if rotations[v].is_some() {
+                continue;
+            }
+            let proposals: Vec<(Matrix3<f64>, f64)> = adjacency[v]
+                .iter()
+                .filter_map(|&k| proposal(k, v, &rotations).map(|r| (r, edges[k].weight)))
+                .collect();
+            for (r, _) in &proposals {
+                let members: Vec<&(Matrix3<f64>, f64)> = proposals
+                    .iter()
+                    .filter(|(q, _)| rotation_angle(q, r) < threshold)
+                    .collect();
+                let count = members.len();
+                let weight: f64 = members.iter().map(|(_, w)| w).sum();
+                if count < 2 && !params.allow_single_edges {
+                    continue;
+                }
+                let better = best
+                    .as_ref()
+                    .is_none_or(|(c, w, ..)| (count.min(2), weight) > ((*c).min(2), *w));
+                if better {
+                    let sum: Matrix3<f64> = members.iter().map(|(q, w)| q * *w).sum();
+                    best = Some((count, weight, v, orthonormalize(&sum)));
+                }
+            }
+        }
+        let Some((_, _, v, r)) = best else { break };
+        rotations[v] = Some(r);
+    }
+    let agrees = edges
+        .iter()
+        .map(|e| {
+            valid(e)
+                && match (rotations[e.i], rotations[e.j]) {
+                    (Some(ri), Some(rj)) => rotation_angle(&(rj * ri.transpose()), &e.rotation) < threshold,
+                    _ => false,
+                }
+        })
+        .collect();
+    (rotations, agrees)
 }
 
 /// Loop-consistency filter on relative rotations: for every triangle of edges `(i, j), (j, k), (i, k)` the
@@ -312,6 +466,98 @@ mod tests {
             worst = worst.max(rotation_angle(&aligned, &truth[v]));
         }
         assert!(worst.to_degrees() < 1.0, "worst error {}°", worst.to_degrees());
+    }
+
+    #[test]
+    fn growth_survives_a_majority_of_wrong_edges() {
+        // 20 views on a circle, each linked to its 5 nearest on either side, and 60 % of all edges replaced by wrong rotations that partly agree with each other (a fixed wrong
+        // rotation, as a repeated structure or a degenerate pair gives). A spanning tree through such a
+        // graph is corrupt; growth by agreeing edges is not.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+        let n = 20;
+        let truth: Vec<Matrix3<f64>> = (0..n)
+            .map(|k| {
+                exp_so3(&Vector3::new(
+                    0.0,
+                    k as f64 * std::f64::consts::TAU / n as f64,
+                    0.1,
+                ))
+            })
+            .collect();
+        let wrong_fixed = exp_so3(&Vector3::new(0.0, 0.0, 0.4));
+        let mut edges = Vec::new();
+        let mut wrong = 0;
+        for i in 0..n {
+            for d in 1..=5 {
+                let j = (i + d) % n;
+                let exact = truth[j] * truth[i].transpose();
+                let bad = rng.random_range(0.0..1.0) < 0.6;
+                wrong += bad as usize;
+                let rotation = if bad {
+                    if rng.random_range(0.0..1.0) < 0.5 {
+                        wrong_fixed
+                    } else {
+                        random_rotation(&mut rng, 3.1)
+                    }
+                } else {
+                    random_rotation(&mut rng, 0.5f64.to_radians()) * exact
+                };
+                // Wrong edges are often as heavy as good ones.
+                let weight = if bad {
+                    rng.random_range(50.0..150.0)
+                } else {
+                    rng.random_range(40.0..120.0)
+                };
+                edges.push(RelativeRotation {
+                    i,
+                    j,
+                    rotation,
+                    weight,
+                });
+            }
+        }
+        assert!(wrong * 2 > edges.len(), "{wrong} wrong of {}", edges.len());
+        let (grown, agrees) = grow_rotations(
+            n,
+            &edges,
+            &GrowParams {
+                allow_single_edges: false,
+                ..Default::default()
+            },
+        );
+        let placed: Vec<usize> = (0..n).filter(|&v| grown[v].is_some()).collect();
+        assert!(placed.len() >= 15, "{} views placed", placed.len());
+        let a = placed[0];
+        let gauge = truth[a].transpose() * grown[a].unwrap();
+        for &v in &placed {
+            let err = rotation_angle(&(grown[v].unwrap() * gauge.transpose()), &truth[v]).to_degrees();
+            assert!(err < 2.0, "view {v}: {err}°");
+        }
+        // The edges flagged as agreeing are the right ones.
+        for (e, &ok) in edges.iter().zip(&agrees) {
+            if ok {
+                let exact = truth[e.j] * truth[e.i].transpose();
+                assert!(rotation_angle(&exact, &e.rotation).to_degrees() < 10.0);
+            }
+        }
+        // Bad input: no panic, nothing placed.
+        let (none, flags) = grow_rotations(
+            3,
+            &[RelativeRotation {
+                i: 0,
+                j: 5,
+                rotation: Matrix3::identity(),
+                weight: 1.0,
+            }],
+            &GrowParams::default(),
+        );
+        assert!(none.iter().all(|r| r.is_none()) && flags == vec![false]);
+        assert!(
+            grow_rotations(4, &[], &GrowParams::default())
+                .0
+                .iter()
+                .all(|r| r.is_none())
+        );
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! scenes and pure rotations.
 
 use super::essential::{
-    eight_point, essential_from_pose, five_point, fundamental_from_essential, pose_from_essential,
+    eight_point, essential_from_pose, five_point, fundamental_from_essential, in_front, pose_from_essential,
     sampson_error_sq, triangulate_depths,
 };
 use super::ransac::{Estimator, RansacParams, lo_msac};
@@ -375,6 +375,152 @@ pub fn estimate_two_view(
     })
 }
 
+/// Translation of a view pair whose relative rotation is already known (from rotation averaging), with its
+/// support.
+#[derive(Clone, Debug)]
+pub struct KnownRotationTwoView {
+    /// Unit translation, `x_b = R x_a + t`.
+    pub translation: Vector3<f64>,
+    /// Indices of the correspondences within the Sampson threshold that triangulate in front of both
+    /// cameras, ascending.
+    pub inliers: Vec<usize>,
+    /// Median parallax of the inliers, degrees.
+    pub median_triangulation_angle_deg: f64,
+}
+
+/// Direction of `t` from correspondences when `R` is known: `x_bᵀ [t]ₓ R x_a = 0` says `t ⟂ (R x_a × x_b)`,
+/// so two correspondences give `t` (up to sign) and many give it as the least-squares null vector.
+fn epipolar_normal(rotation: &Matrix3<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> Vector3<f64> {
+    (rotation * Vector3::new(a.x, a.y, 1.0)).cross(&Vector3::new(b.x, b.y, 1.0))
+}
+
+/// The translation of a calibrated pair given its relative rotation: two-point RANSAC on the Sampson
+/// distance in pixels (threshold `params.max_error_px`, `params.max_iterations` samples, seeded), a
+/// least-squares refit on the inliers, and the sign of `t` chosen by cheirality.
+///
+/// With the rotation fixed the model has two degrees of freedom, so it verifies wide-baseline pairs whose
+/// inlier ratio is too low for the five-point search, and random matches rarely agree with it. Returns
+/// `None` for mismatched or too short input, invalid intrinsics, or fewer than `params.min_inliers` inliers
+/// or an inlier ratio under `params.min_inlier_ratio`.
+pub fn translation_from_known_rotation(
+    points_a: &[Vector2<f64>],
+    points_b: &[Vector2<f64>],
+    intrinsics_a: [f64; 4],
+    intrinsics_b: [f64; 4],
+    rotation: &Matrix3<f64>,
+    params: &RansacParams,
+) -> Option<KnownRotationTwoView> {
+    let n = points_a.len();
+    let valid_k = |k: [f64; 4]| k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0;
+    if n != points_b.len() || n < 2 || !valid_k(intrinsics_a) || !valid_k(intrinsics_b) {
+        return None;
+    }
+    if !rotation.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let norm_a: Vec<Vector2<f64>> = points_a.iter().map(|p| normalise(p, intrinsics_a)).collect();
+    let norm_b: Vec<Vector2<f64>> = points_b.iter().map(|p| normalise(p, intrinsics_b)).collect();
+    let normals: Vec<Vector3<f64>> = norm_a
+        .iter()
+        .zip(&norm_b)
+        .map(|(a, b)| epipolar_normal(rotation, a, b))
+        .collect();
+    let threshold_sq = params.max_error_px * params.max_error_px;
+    let inliers_of = |t: &Vector3<f64>| -> (Vec<usize>, f64) {
+        let f = fundamental_from_essential(&essential_from_pose(rotation, t), intrinsics_a, intrinsics_b);
+        let mut cost = 0.0;
+        let mut inliers = Vec::new();
+        for i in 0..n {
+            let e = sampson_error_sq(&f, &points_a[i], &points_b[i]);
+            if e < threshold_sq {
+                inliers.push(i);
+                cost += e;
+            } else {
+                cost += threshold_sq;
+            }
+        }
+        (inliers, cost)
+    };
+    let refit = |indices: &[usize]| -> Option<Vector3<f64>> {
+        let mut m = Matrix3::zeros();
+        for &i in indices {
+            if let Some(u) = normals[i].try_normalize(1e-12) {
+                m += u * u.transpose();
+            }
+        }
+        let eig = m.symmetric_eigen();
+        let t: Vector3<f64> = eig.eigenvectors.column(eig.eigenvalues.imin()).into_owned();
+        t.try_normalize(1e-12)
+    };
+    let mut state = params.seed ^ 0x7472_616e_736c_6174; // "translat"
+    let mut next = move |bound: usize| {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 33) as usize) % bound
+    };
+    let mut best: Option<(f64, Vector3<f64>, Vec<usize>)> = None;
+    let mut needed = params.max_iterations;
+    let mut iteration = 0;
+    while iteration < needed.max(params.min_iterations).min(params.max_iterations) {
+        iteration += 1;
+        let (u, v) = (next(n), next(n));
+        if u == v {
+            continue;
+        }
+        let Some(t) = normals[u].cross(&normals[v]).try_normalize(1e-12) else {
+            continue;
+        };
+        let (inliers, cost) = inliers_of(&t);
+        if best.as_ref().is_some_and(|(c, ..)| cost >= *c) {
+            continue;
+        }
+        let (mut t, mut inliers, mut cost) = (t, inliers, cost);
+        // Local optimisation: least-squares refits on the inliers while they lower the cost.
+        for _ in 0..3 {
+            let Some(t2) = refit(&inliers) else { break };
+            let (i2, c2) = inliers_of(&t2);
+            if c2 >= cost {
+                break;
+            }
+            (t, inliers, cost) = (t2, i2, c2);
+        }
+        needed = super::ransac::required_iterations(inliers.len() as f64 / n as f64, 2, params.confidence);
+        best = Some((cost, t, inliers));
+    }
+    let (_, t, inliers) = best?;
+    // The sign of t: most inliers in front of both cameras.
+    let count_front = |t: &Vector3<f64>| {
+        inliers
+            .iter()
+            .filter(|&&i| in_front(rotation, t, &norm_a[i], &norm_b[i]))
+            .count()
+    };
+    let t = if count_front(&-t) > count_front(&t) { -t } else { t };
+    let inliers: Vec<usize> = inliers
+        .into_iter()
+        .filter(|&i| in_front(rotation, &t, &norm_a[i], &norm_b[i]))
+        .collect();
+    let min_count = params
+        .min_inliers
+        .max((params.min_inlier_ratio * n as f64).ceil() as usize)
+        .max(2);
+    if inliers.len() < min_count {
+        return None;
+    }
+    let mut angles: Vec<f64> = inliers
+        .iter()
+        .filter_map(|&i| triangulate_depths(rotation, &t, &norm_a[i], &norm_b[i]))
+        .map(|(_, _, angle)| angle.to_degrees())
+        .collect();
+    angles.sort_by(f64::total_cmp);
+    Some(KnownRotationTwoView {
+        translation: t,
+        inliers,
+        median_triangulation_angle_deg: angles.get(angles.len() / 2).copied().unwrap_or(0.0),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -565,6 +711,56 @@ mod tests {
         // Identical points everywhere: degenerate, no panic.
         let same = vec![Vector2::new(100.0, 100.0); 50];
         assert!(estimate_two_view(&same, &same, K_A, K_B, &params).is_none());
+    }
+
+    #[test]
+    fn known_rotation_gives_the_translation_despite_many_outliers() {
+        // 70 % outliers: hard for the five-point search, easy with the rotation known.
+        let (a, b, r, t, truth) = scene(90, 210, 0.7, Vector3::new(0.8, -0.2, 0.3), 11);
+        let params = RansacParams {
+            max_error_px: 2.0,
+            min_inlier_ratio: 0.1,
+            ..Default::default()
+        };
+        let g = translation_from_known_rotation(&a, &b, K_A, K_B, &r, &params).expect("translation");
+        let t_err = g.translation.dot(&t).clamp(-1.0, 1.0).acos().to_degrees();
+        let found_true = g.inliers.iter().filter(|&&i| truth[i]).count();
+        let found_false = g.inliers.len() - found_true;
+        assert!(t_err < 2.0, "translation error {t_err}°");
+        assert!(found_true >= 80, "{found_true} true inliers");
+        assert!(found_false <= 15, "{found_false} outliers accepted");
+        assert!(g.median_triangulation_angle_deg > 1.0);
+        // Cheirality fixes the sign: the same data with camera b behind gives −t.
+        let (a, b, r, t, _) = scene(150, 0, 0.3, Vector3::new(0.1, 0.0, -1.0), 12);
+        let g = translation_from_known_rotation(&a, &b, K_A, K_B, &r, &params).unwrap();
+        assert!(g.translation.dot(&t) > 0.99, "t = {} vs {}", g.translation, t);
+    }
+
+    #[test]
+    fn known_rotation_rejects_a_wrong_rotation_and_bad_input() {
+        let (a, b, r, _, _) = scene(200, 0, 0.5, Vector3::new(0.8, -0.2, 0.3), 13);
+        let params = RansacParams {
+            max_error_px: 2.0,
+            min_inliers: 20,
+            ..Default::default()
+        };
+        let wrong = *Rotation3::from_euler_angles(0.0, 0.3, 0.0).matrix() * r;
+        let good = translation_from_known_rotation(&a, &b, K_A, K_B, &r, &params).unwrap();
+        assert!(good.inliers.len() >= 190);
+        let bad = translation_from_known_rotation(&a, &b, K_A, K_B, &wrong, &params);
+        assert!(
+            bad.as_ref()
+                .is_none_or(|g| g.inliers.len() < good.inliers.len() / 3),
+            "{:?} inliers under a rotation 17° off",
+            bad.map(|g| g.inliers.len())
+        );
+        assert!(translation_from_known_rotation(&a[..1], &b[..1], K_A, K_B, &r, &params).is_none());
+        assert!(translation_from_known_rotation(&a, &b[..5], K_A, K_B, &r, &params).is_none());
+        assert!(translation_from_known_rotation(&a, &b, [0.0, 1.0, 0.0, 0.0], K_B, &r, &params).is_none());
+        let nan = Matrix3::from_element(f64::NAN);
+        assert!(translation_from_known_rotation(&a, &b, K_A, K_B, &nan, &params).is_none());
+        let same = vec![Vector2::new(100.0, 100.0); 50];
+        assert!(translation_from_known_rotation(&same, &same, K_A, K_B, &r, &params).is_none());
     }
 
     #[test]

@@ -3,16 +3,19 @@
 
 use anyhow::{Result, bail};
 use indicatif::ProgressBar;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
+use rayon::prelude::*;
 
 use super::tracks::{PairMatches, Track, build_tracks};
 use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
+use crate::geometry::ransac::RansacParams;
 use crate::geometry::rotation::{
-    RelativeRotation, RotationAveragingParams, average_rotations, loop_consistent_edges, rotation_angle,
+    GrowParams, RelativeRotation, RotationAveragingParams, grow_rotations, refine_rotations, rotation_angle,
 };
 use crate::geometry::triangulate::{Ray, TriangulationChecks, View, intersect_rays, max_triangulation_angle};
+use crate::geometry::two_view::translation_from_known_rotation;
 
 /// Thresholds of the reconstruction.
 #[derive(Clone, Debug)]
@@ -36,20 +39,28 @@ pub struct IncrementalOptions {
     pub refine_focal: bool,
     /// Refine the shared principal point in the final bundle adjustment.
     pub refine_principal_point: bool,
+    /// Sampson threshold (pixels) when candidate pairs are re-verified with the averaged rotations.
+    pub reverify_max_error_px: f64,
+    /// Fewest inliers and smallest inlier ratio of a re-verified pair.
+    pub min_reverified_inliers: usize,
+    pub min_reverified_ratio: f64,
 }
 
 impl Default for IncrementalOptions {
     fn default() -> Self {
         IncrementalOptions {
             min_pair_inliers: 20,
-            max_rotation_residual_deg: 10.0,
-            max_loop_error_deg: 10.0,
+            max_rotation_residual_deg: 5.0,
+            max_loop_error_deg: 5.0,
             max_reprojection_error: 4.0,
             min_triangulation_angle_deg: 1.5,
             min_registration_inliers: 12,
             huber_threshold: 2.0,
             refine_focal: true,
             refine_principal_point: false,
+            reverify_max_error_px: 2.0,
+            min_reverified_inliers: 20,
+            min_reverified_ratio: 0.2,
         }
     }
 }
@@ -69,25 +80,6 @@ struct Mapper<'a> {
     anchor: usize,
 }
 
-/// Union-find components of the view graph; returns a component label per image.
-fn components(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
-    let mut label: Vec<usize> = (0..n).collect();
-    fn find(label: &mut [usize], mut x: usize) -> usize {
-        while label[x] != x {
-            label[x] = label[label[x]];
-            x = label[x];
-        }
-        x
-    }
-    for &(i, j) in edges {
-        let (a, b) = (find(&mut label, i), find(&mut label, j));
-        if a != b {
-            label[a] = b;
-        }
-    }
-    (0..n).map(|x| find(&mut label, x)).collect()
-}
-
 /// Reconstructs cameras and points from verified pairs. `focal_prior` is the initial shared focal length
 /// in pixels; the principal point starts at the image centre. Errors when fewer than two images are given,
 /// their sizes differ, or no pair of images overlaps. Images that cannot be registered keep `None` poses
@@ -95,6 +87,22 @@ fn components(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
 pub fn reconstruct(
     images: &[ImageObservations],
     pairs: &[VerifiedPair],
+    focal_prior: f64,
+    options: &IncrementalOptions,
+    progress: &ProgressBar,
+) -> Result<Reconstruction> {
+    reconstruct_with_candidates(images, pairs, &[], focal_prior, options, progress)
+}
+
+/// [`reconstruct`] with the putative matches of candidate pairs (`(i, j, matches)`, keypoint indices of
+/// `images[i]` and `images[j]`): once rotation averaging has given both images a rotation, a candidate that
+/// is not already a consistent edge is re-verified with that relative rotation held fixed
+/// ([`translation_from_known_rotation`]), which recovers wide-baseline pairs whose five-point geometry was
+/// missing or wrong, and its inliers join the tracks.
+pub fn reconstruct_with_candidates(
+    images: &[ImageObservations],
+    pairs: &[VerifiedPair],
+    candidates: &[PairMatches],
     focal_prior: f64,
     options: &IncrementalOptions,
     progress: &ProgressBar,
@@ -122,6 +130,7 @@ pub fn reconstruct(
         .iter()
         .filter(|p| p.i < n && p.j < n && p.i != p.j && p.matches.len() >= options.min_pair_inliers)
         .collect();
+    let all_edges = edges.clone();
     if edges.is_empty() {
         bail!(
             "no two images overlap: no pair has {} or more verified matches (images: {})",
@@ -133,7 +142,8 @@ pub fn reconstruct(
                 .join(", ")
         );
     }
-    // Reject pairs whose rotation contradicts every triangle they lie on.
+    // Initial rotations by growth along agreeing edges (most two-view geometries of a wide-baseline set
+    // can be wrong, and often mutually consistent), then robust averaging over the edges that agree.
     let relative_all: Vec<RelativeRotation> = edges
         .iter()
         .map(|p| RelativeRotation {
@@ -143,39 +153,29 @@ pub fn reconstruct(
             weight: p.matches.len() as f64,
         })
         .collect();
-    let keep = loop_consistent_edges(n, &relative_all, options.max_loop_error_deg);
-    let loop_checked = edges.len();
+    progress.set_message("rotation averaging");
+    let grow = GrowParams {
+        max_disagreement_deg: options.max_loop_error_deg,
+        allow_single_edges: true,
+    };
+    let (grown, agree) = grow_rotations(n, &relative_all, &grow);
+    let in_main: Vec<bool> = grown.iter().map(|r| r.is_some()).collect();
     let edges: Vec<&VerifiedPair> = edges
         .into_iter()
-        .zip(keep)
-        .filter(|(_, k)| *k)
+        .zip(&agree)
+        .filter(|(_, k)| **k)
         .map(|(e, _)| e)
         .collect();
     if edges.is_empty() {
         bail!("no image pair has a relative rotation consistent with the others");
     }
-    // Largest connected component of the view graph.
-    let label = components(n, &edges.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>());
-    let mut sizes = std::collections::HashMap::new();
-    for &l in &label {
-        *sizes.entry(l).or_insert(0usize) += 1;
-    }
-    let main = *sizes
-        .iter()
-        .max_by_key(|(l, s)| (**s, std::cmp::Reverse(**l)))
-        .unwrap()
-        .0;
-    let in_main: Vec<bool> = label.iter().map(|&l| l == main).collect();
-    let edges: Vec<&VerifiedPair> = edges.into_iter().filter(|p| in_main[p.i]).collect();
     let mut graph = GraphStats {
         verified_pairs: pairs.len(),
-        edges: loop_checked,
+        edges: all_edges.len(),
         loop_consistent_edges: edges.len(),
         component_images: in_main.iter().filter(|&&m| m).count(),
         ..GraphStats::default()
     };
-
-    // Rotation averaging, rooted at the image with the most inlier matches.
     let mut weight = vec![0.0; n];
     for p in &edges {
         weight[p.i] += p.matches.len() as f64;
@@ -191,21 +191,50 @@ pub fn reconstruct(
             weight: (p.matches.len() as f64).sqrt(),
         })
         .collect();
-    progress.set_message("rotation averaging");
-    let averaged = average_rotations(n, &relative, root, &RotationAveragingParams::default());
-    let consistent: Vec<&VerifiedPair> = edges
+    let averaged = refine_rotations(n, &relative, grown, root, &RotationAveragingParams::default());
+    // Every edge that agrees with the averaged rotations, including those the loop filter could not
+    // confirm, then the candidates re-verified with the averaged rotations.
+    let agrees = |p: &VerifiedPair| match (averaged[p.i], averaged[p.j]) {
+        (Some(ri), Some(rj)) => {
+            rotation_angle(&(rj * ri.transpose()), &p.rotation).to_degrees()
+                <= options.max_rotation_residual_deg
+        }
+        _ => false,
+    };
+    let mut consistent: Vec<VerifiedPair> = all_edges
         .iter()
-        .copied()
-        .filter(|p| match (averaged[p.i], averaged[p.j]) {
-            (Some(ri), Some(rj)) => {
-                rotation_angle(&(rj * ri.transpose()), &p.rotation).to_degrees()
-                    <= options.max_rotation_residual_deg
-            }
-            _ => false,
+        .filter(|p| agrees(p))
+        .map(|p| (*p).clone())
+        .collect();
+    let known: std::collections::HashSet<(usize, usize)> =
+        consistent.iter().map(|p| (p.i.min(p.j), p.i.max(p.j))).collect();
+    progress.set_message("re-verifying pairs");
+    let reverified: Vec<VerifiedPair> = candidates
+        .par_iter()
+        .filter(|(i, j, m)| {
+            *i < n
+                && *j < n
+                && i != j
+                && m.len() >= options.min_reverified_inliers
+                && !known.contains(&((*i).min(*j), (*i).max(*j)))
+        })
+        .filter_map(|(i, j, m)| {
+            let (ri, rj) = (averaged[*i]?, averaged[*j]?);
+            reverify(
+                &images[*i],
+                &images[*j],
+                *i,
+                *j,
+                m,
+                &(rj * ri.transpose()),
+                focal_prior,
+                options,
+            )
         })
         .collect();
-
     graph.consistent_edges = consistent.len();
+    graph.reverified_edges = reverified.len();
+    consistent.extend(reverified);
     let keypoint_counts: Vec<usize> = images.iter().map(|im| im.keypoints.len()).collect();
     let track_pairs: Vec<PairMatches> = consistent.iter().map(|p| (p.i, p.j, p.matches.clone())).collect();
     let tracks = build_tracks(&keypoint_counts, &track_pairs);
@@ -230,7 +259,7 @@ pub fn reconstruct(
     };
 
     progress.set_message("initial pair");
-    let mut seeds: Vec<&VerifiedPair> = consistent.clone();
+    let mut seeds: Vec<&VerifiedPair> = consistent.iter().collect();
     seeds.sort_by(|a, b| seed_score(b).total_cmp(&seed_score(a)));
     let mut seeded = false;
     for seed in seeds.iter().take(10) {
@@ -314,6 +343,52 @@ pub fn reconstruct(
         .collect();
     reconstruction.graph = graph;
     Ok(reconstruction)
+}
+
+/// Re-verifies the putative matches `m` of images `i` and `j` with their relative rotation fixed; the
+/// pair with its inliers, or `None` when too few support a translation.
+#[allow(clippy::too_many_arguments)]
+fn reverify(
+    a: &ImageObservations,
+    b: &ImageObservations,
+    i: usize,
+    j: usize,
+    m: &[(u32, u32)],
+    rotation: &Matrix3<f64>,
+    focal: f64,
+    options: &IncrementalOptions,
+) -> Option<VerifiedPair> {
+    let pixel =
+        |im: &ImageObservations, k: u32| im.keypoints.get(k as usize).map(|p| Vector2::new(p[0], p[1]));
+    let mut pa = Vec::with_capacity(m.len());
+    let mut pb = Vec::with_capacity(m.len());
+    let mut kept = Vec::with_capacity(m.len());
+    for &(ka, kb) in m {
+        if let (Some(x), Some(y)) = (pixel(a, ka), pixel(b, kb)) {
+            pa.push(x);
+            pb.push(y);
+            kept.push((ka, kb));
+        }
+    }
+    let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
+    let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
+    let params = RansacParams {
+        max_error_px: options.reverify_max_error_px,
+        min_inliers: options.min_reverified_inliers,
+        min_inlier_ratio: options.min_reverified_ratio,
+        max_iterations: 300,
+        seed: (i * 7919 + j) as u64,
+        ..RansacParams::default()
+    };
+    let g = translation_from_known_rotation(&pa, &pb, ka, kb, rotation, &params)?;
+    Some(VerifiedPair {
+        i,
+        j,
+        matches: g.inliers.iter().map(|&k| kept[k]).collect(),
+        rotation: *rotation,
+        translation: g.translation,
+        median_triangulation_angle_deg: g.median_triangulation_angle_deg,
+    })
 }
 
 /// Prefers pairs with many inliers and a parallax of a few degrees (a stable initial triangulation).

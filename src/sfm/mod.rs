@@ -22,7 +22,7 @@ pub mod vggt_init;
 
 use nalgebra::{Matrix3, Vector3};
 
-pub use incremental::{IncrementalOptions, reconstruct};
+pub use incremental::{IncrementalOptions, reconstruct, reconstruct_with_candidates};
 pub use pipeline::{SfmOptions, estimate_cameras};
 pub use vggt_init::estimate_cameras_vggt;
 
@@ -114,6 +114,8 @@ pub struct GraphStats {
     pub edges: usize,
     pub loop_consistent_edges: usize,
     pub consistent_edges: usize,
+    /// Candidate pairs verified afresh with the averaged rotations held fixed.
+    pub reverified_edges: usize,
     pub component_images: usize,
     pub tracks: usize,
 }

@@ -9,7 +9,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector2;
 use rayon::prelude::*;
 
-use super::incremental::{IncrementalOptions, reconstruct};
+use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
+use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
 use crate::features::{
     Features, MatchParams, OrbParams, PairStrategy, default_focal_prior, detect_orb, focal_from_exif,
@@ -39,7 +40,15 @@ impl Default for SfmOptions {
             orb: OrbParams::default(),
             matching: MatchParams::default(),
             pairs: PairStrategy::Auto,
-            ransac: RansacParams::default(),
+            // At least 200 samples: on a pair with a high inlier ratio the adaptive count stops after
+            // ~40, often at a degenerate near-identity rotation that explains the flow of an orbiting
+            // camera about as well (the rotation–translation ambiguity of a narrow field of view); more
+            // samples find the better true pose (NeRF-synthetic lego: 18 of 20 pairs under 20° right
+            // instead of 17).
+            ransac: RansacParams {
+                min_iterations: 200,
+                ..RansacParams::default()
+            },
             mapper: IncrementalOptions::default(),
             focal: None,
             progress: true,
@@ -91,47 +100,77 @@ pub fn verify_pairs(
     ransac: &RansacParams,
     show: bool,
 ) -> Vec<VerifiedPair> {
+    verify_pairs_keeping_matches(features, pairs, focal, matching, ransac, usize::MAX, show).0
+}
+
+/// [`verify_pairs`], also returning the putative matches of every pair with at least `keep_min_matches`
+/// of them (verified or not), for re-verification once the rotations are known.
+pub fn verify_pairs_keeping_matches(
+    features: &[Features],
+    pairs: &[(usize, usize)],
+    focal: f64,
+    matching: &MatchParams,
+    ransac: &RansacParams,
+    keep_min_matches: usize,
+    show: bool,
+) -> (Vec<VerifiedPair>, Vec<PairMatches>) {
     let bar = stage_bar(show, pairs.len() as u64, "matching");
-    let verified: Vec<VerifiedPair> = pairs
+    let results: Vec<(Option<VerifiedPair>, Option<PairMatches>)> = pairs
         .par_iter()
-        .filter_map(|&(i, j)| {
+        .map(|&(i, j)| {
             let (a, b) = (&features[i], &features[j]);
             let matches = match_features(a, b, matching);
             bar.inc(1);
-            if matches.len() < ransac.min_inliers.max(8) {
-                return None;
-            }
-            let pa: Vec<Vector2<f64>> = matches
-                .iter()
-                .map(|&(k, _)| {
-                    Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64)
-                })
-                .collect();
-            let pb: Vec<Vector2<f64>> = matches
-                .iter()
-                .map(|&(_, k)| {
-                    Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64)
-                })
-                .collect();
-            let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
-            let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
-            let geometry = estimate_two_view(&pa, &pb, ka, kb, ransac)?;
-            Some(VerifiedPair {
-                i,
-                j,
-                matches: geometry.inliers.iter().map(|&k| matches[k]).collect(),
-                rotation: geometry.rotation,
-                translation: geometry.translation,
-                median_triangulation_angle_deg: if geometry.translation_is_reliable() {
-                    geometry.median_triangulation_angle_deg
-                } else {
-                    0.0
-                },
-            })
+            let kept = (matches.len() >= keep_min_matches).then(|| (i, j, matches.clone()));
+            (verify_one(features, i, j, &matches, focal, ransac), kept)
         })
         .collect();
     bar.finish();
-    verified
+    let mut verified = Vec::new();
+    let mut candidates = Vec::new();
+    for (v, c) in results {
+        verified.extend(v);
+        candidates.extend(c);
+    }
+    (verified, candidates)
+}
+
+/// The five-point geometry of one matched pair.
+fn verify_one(
+    features: &[Features],
+    i: usize,
+    j: usize,
+    matches: &[(u32, u32)],
+    focal: f64,
+    ransac: &RansacParams,
+) -> Option<VerifiedPair> {
+    let (a, b) = (&features[i], &features[j]);
+    if matches.len() < ransac.min_inliers.max(8) {
+        return None;
+    }
+    let pa: Vec<Vector2<f64>> = matches
+        .iter()
+        .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
+        .collect();
+    let pb: Vec<Vector2<f64>> = matches
+        .iter()
+        .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
+        .collect();
+    let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
+    let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
+    let geometry = estimate_two_view(&pa, &pb, ka, kb, ransac)?;
+    Some(VerifiedPair {
+        i,
+        j,
+        matches: geometry.inliers.iter().map(|&k| matches[k]).collect(),
+        rotation: geometry.rotation,
+        translation: geometry.translation,
+        median_triangulation_angle_deg: if geometry.translation_is_reliable() {
+            geometry.median_triangulation_angle_deg
+        } else {
+            0.0
+        },
+    })
 }
 
 /// The image's name for reports: its file name.
@@ -173,12 +212,13 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
         .unwrap_or_else(|| default_focal_prior(width, height));
     let pairs = select_pairs(&features, options.pairs);
-    let verified = verify_pairs(
+    let (verified, candidates) = verify_pairs_keeping_matches(
         &features,
         &pairs,
         focal,
         &options.matching,
         &options.ransac,
+        options.mapper.min_reverified_inliers,
         options.progress,
     );
     let matching_seconds = start.elapsed().as_secs_f64() - features_seconds;
@@ -194,7 +234,14 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         })
         .collect();
     let bar = stage_bar(options.progress, images.len() as u64, "mapping");
-    let reconstruction = reconstruct(&observations, &verified, focal, &options.mapper, &bar)?;
+    let reconstruction = reconstruct_with_candidates(
+        &observations,
+        &verified,
+        &candidates,
+        focal,
+        &options.mapper,
+        &bar,
+    )?;
     bar.finish();
     if options.progress {
         let total = start.elapsed().as_secs_f64();
@@ -222,7 +269,7 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
     };
     let mut line = format!(
         "registered {}/{} images, {} points, mean reprojection error {error}, focal {:.1} px, {:.1} s \
-         [view graph: {} verified pairs, {} edges, {} loop-consistent, {} consistent after averaging, \
+         [view graph: {} verified pairs, {} edges, {} loop-consistent, {} consistent after averaging, {} re-verified, \
          {} images connected, {} tracks]",
         reconstruction.registered(),
         reconstruction.names.len(),
@@ -233,6 +280,7 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         g.edges,
         g.loop_consistent_edges,
         g.consistent_edges,
+        g.reverified_edges,
         g.component_images,
         g.tracks
     );
