@@ -1,12 +1,13 @@
 //! CPU kernels where candle's are slow: softmax over the last dim (with a scale folded in), GELU with
 //! erf, stride-1 "same" convolutions and bilinear upsampling.
 //!
-//! candle computes `exp` and `erf` with one scalar libm call per element (measured about 8 and 18 ns
-//! per element on this project's 2-core machine); in VGGT-1B they cost more than the matrix products
-//! of the attention they sit between. The exp and erf kernels use polynomial (exp, Cephes) and rational (erf,
-//! the one of Eigen and XLA) approximations as straight-line arithmetic that the compiler vectorises,
-//! compiled for AVX2 when the CPU has it. exp is within 3e-7 relative and erf within 5e-7 absolute
-//! of the exact values (tests below); the softmax then matches candle's to 1e-7. Other devices and
+//! candle computes `exp` and `erf` with one scalar libm call per element (softmax about 4 ns and
+//! GELU about 7 ns per element on this project's 2-core machine, five to seven times these kernels);
+//! in VGGT-1B's attention the softmax took as long as the two matrix products around it. The exp and
+//! erf kernels use polynomial (exp, Cephes) and rational (erf, the one of Eigen and XLA)
+//! approximations as straight-line arithmetic that the compiler vectorises, compiled for AVX2 when
+//! the CPU has it. exp is within 3e-7 relative and erf within 5e-7 absolute of the exact values
+//! (tests below); the softmax then matches candle's to 1e-7. Other devices and
 //! dtypes take candle's own ops.
 //!
 //! candle convolves by im2col: a `k²·C_in × H·W` copy of the input (936 MB for the DPT heads' last
