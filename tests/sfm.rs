@@ -175,6 +175,49 @@ fn recovers_synthetic_cameras_points_and_focal() {
 }
 
 #[test]
+fn an_image_whose_pairs_agree_on_a_wrong_rotation_gets_its_true_pose() {
+    // Every relative rotation of image 9 is off by the same 30° (as when wrong near-identity pairs agree
+    // with each other): rotation averaging gives it a wrong rotation that all its pairs confirm, and
+    // registration must find the true pose from the 3-D points instead.
+    let mut scene = synthetic(10, 6, FOCAL);
+    let q =
+        *nalgebra::Rotation3::from_scaled_axis(Vector3::new(0.3, 1.0, 0.2).normalize() * 30f64.to_radians())
+            .matrix();
+    for p in scene.pairs.iter_mut() {
+        if p.j == 9 {
+            p.rotation = q * p.rotation;
+        } else if p.i == 9 {
+            p.rotation *= q.transpose();
+        } else {
+            continue;
+        }
+        p.median_triangulation_angle_deg = 0.0;
+    }
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        FOCAL,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(
+        rec.registered(),
+        10,
+        "unregistered: {:?}",
+        rec.unregistered_with_reasons()
+    );
+    let estimated: Vec<Option<PoseSample>> = rec
+        .poses
+        .iter()
+        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
+        .collect();
+    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
+    let m = evaluate_poses(&estimated, &reference);
+    assert!(m.rra_5 == 1.0 && m.auc_30 > 0.9, "{m:?}");
+}
+
+#[test]
 fn disconnected_images_are_reported_by_name() {
     let mut scene = synthetic(8, 2, FOCAL);
     // Cut image 7 off: drop every pair that involves it.

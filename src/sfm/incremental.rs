@@ -9,7 +9,8 @@ use rayon::prelude::*;
 use super::tracks::{PairMatches, Track, build_tracks};
 use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
-use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
+use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
+use crate::geometry::pnp::{KnownRotationParams, PnpParams, centre_from_known_rotation, pose_from_points};
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::rotation::{
     GrowParams, RelativeRotation, RotationAveragingParams, grow_rotations, refine_rotations, rotation_angle,
@@ -78,6 +79,9 @@ struct Mapper<'a> {
     initial_intrinsics: [f64; 3],
     /// The first registered image, held constant in bundle adjustment (the gauge).
     anchor: usize,
+    /// Per image: its putative matches with other images, `(other image, (own keypoint, other keypoint))`,
+    /// for 2-D–3-D correspondences beyond the tracks and for new tracks once both images have poses.
+    partners: Vec<Vec<Partner>>,
 }
 
 /// Reconstructs cameras and points from verified pairs. `focal_prior` is the initial shared focal length
@@ -256,6 +260,7 @@ pub fn reconstruct_with_candidates(
         intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
         initial_intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
         anchor: 0,
+        partners: partner_matches(n, &all_edges, candidates),
     };
 
     progress.set_message("initial pair");
@@ -265,6 +270,8 @@ pub fn reconstruct_with_candidates(
     for seed in seeds.iter().take(10) {
         if mapper.initialize(seed) {
             seeded = true;
+            mapper.link_partners(seed.j);
+            mapper.retriangulate();
             break;
         }
         mapper.reset();
@@ -280,19 +287,28 @@ pub fn reconstruct_with_candidates(
     // retriangulation then get one more chance to make images registrable.
     let mut stuck_at: Option<usize> = None;
     let mut failed_at: Vec<usize> = vec![usize::MAX; n];
+    // Registration first asks for a well supported pose (a weakly supported one is often wrong while
+    // few points exist); only when no image passes that are weaker poses accepted, one at a time.
+    let strict_support = options.min_registration_inliers * STRICT_SUPPORT_FACTOR;
+    let mut relaxed = false;
     loop {
         let registered = mapper.registered();
-        let mut candidates: Vec<(usize, usize)> = (0..n)
-            .filter(|&i| {
-                mapper.poses[i].is_none() && mapper.averaged[i].is_some() && failed_at[i] != registered
-            })
-            .map(|i| (mapper.visible_points(i), i))
-            .filter(|&(count, _)| count >= options.min_registration_inliers)
+        // Images with the most correspondences through verified tracks first, then through putative
+        // matches.
+        let mut candidates: Vec<((usize, usize), usize)> = (0..n)
+            .filter(|&i| mapper.poses[i].is_none() && failed_at[i] != registered)
+            .map(|i| ((mapper.visible_points(i), mapper.correspondence_count(i)), i))
+            .filter(|&((_, count), _)| count >= options.min_registration_inliers)
             .collect();
         candidates.sort_by(|a, b| b.cmp(a));
         let mut added = false;
+        let min_support = if relaxed {
+            options.min_registration_inliers
+        } else {
+            strict_support
+        };
         for &(_, image) in candidates.iter().take(5) {
-            if mapper.register(image) {
+            if mapper.register(image, min_support) {
                 added = true;
                 progress.inc(1);
                 break;
@@ -300,6 +316,7 @@ pub fn reconstruct_with_candidates(
             failed_at[image] = registered;
         }
         if added {
+            relaxed = false;
             let registered = mapper.registered();
             if registered as f64 >= last_bundle as f64 * 1.3 {
                 mapper.bundle(10, registered >= 4);
@@ -308,7 +325,12 @@ pub fn reconstruct_with_candidates(
             continue;
         }
         if stuck_at == Some(registered) {
-            break;
+            if relaxed {
+                break;
+            }
+            relaxed = true;
+            failed_at.iter_mut().for_each(|f| *f = usize::MAX);
+            continue;
         }
         stuck_at = Some(registered);
         mapper.bundle(30, true);
@@ -318,6 +340,11 @@ pub fn reconstruct_with_candidates(
     progress.set_message("final bundle adjustment");
     mapper.bundle(40, true);
     mapper.retriangulate();
+    progress.set_message("re-registering images");
+    if mapper.reregister_all() > 0 {
+        mapper.bundle(30, true);
+        mapper.retriangulate();
+    }
     mapper.bundle(20, true);
     if options.refine_principal_point {
         mapper.bundle_with_principal_point(20);
@@ -391,6 +418,32 @@ fn reverify(
     })
 }
 
+/// Another image and the putative matches with it, `(own keypoint, other keypoint)`.
+type Partner = (usize, Vec<(u32, u32)>);
+
+/// While some image can be registered with this many times `min_registration_inliers` supporting
+/// keypoints, weaker poses wait.
+const STRICT_SUPPORT_FACTOR: usize = 4;
+
+/// Per image, the putative matches with each other image: the candidate pairs' matches, else the verified
+/// pairs' inliers, oriented `(own keypoint, other keypoint)`.
+fn partner_matches(n: usize, verified: &[&VerifiedPair], candidates: &[PairMatches]) -> Vec<Vec<Partner>> {
+    let mut partners: Vec<Vec<Partner>> = vec![Vec::new(); n];
+    let mut seen = std::collections::HashSet::new();
+    let all = candidates
+        .iter()
+        .map(|(i, j, m)| (*i, *j, m))
+        .chain(verified.iter().map(|p| (p.i, p.j, &p.matches)));
+    for (i, j, m) in all {
+        if i >= n || j >= n || i == j || !seen.insert((i.min(j), i.max(j))) {
+            continue;
+        }
+        partners[i].push((j, m.clone()));
+        partners[j].push((i, m.iter().map(|&(a, b)| (b, a)).collect()));
+    }
+    partners
+}
+
 /// Prefers pairs with many inliers and a parallax of a few degrees (a stable initial triangulation).
 fn seed_score(p: &VerifiedPair) -> f64 {
     let angle = p.median_triangulation_angle_deg;
@@ -432,7 +485,11 @@ impl Mapper<'_> {
 
     /// Pixel reprojection error of a track observation against a point, or `None` behind the camera.
     fn observation_error(&self, image: usize, keypoint: usize, point: &Vector3<f64>) -> Option<f64> {
-        let pose = self.poses[image]?;
+        self.pose_error(self.poses[image].as_ref()?, image, keypoint, point)
+    }
+
+    /// Pixel reprojection error of keypoint `keypoint` of `image` under `pose`, `None` behind the camera.
+    fn pose_error(&self, pose: &Pose, image: usize, keypoint: usize, point: &Vector3<f64>) -> Option<f64> {
         let p = pose.rotation * point + pose.translation;
         if p.z <= 1e-9 {
             return None;
@@ -576,43 +633,93 @@ impl Mapper<'_> {
         solve(&agree)
     }
 
-    /// Registers `image` with its averaged rotation: 2-point RANSAC for the centre, then a refinement of
-    /// the full pose with the points held fixed, then new points from the tracks it completes.
-    fn register(&mut self, image: usize) -> bool {
-        let Some(rotation) = self.averaged[image] else {
-            return false;
-        };
-        let mut points = Vec::new();
-        let mut observations = Vec::new();
-        let mut keypoints = Vec::new();
+    /// The 2-D–3-D correspondences of `image`: its keypoints whose track has a point (`from_track`), then
+    /// keypoints without a track whose putative match in a registered partner image has a point. Each is
+    /// `(point, keypoint, track, from_track)`. Only points that two other registered images see count,
+    /// so that an image being registered again is not judged by points its own pose placed.
+    fn correspondences(&self, image: usize) -> Vec<(Vector3<f64>, usize, u32, bool)> {
+        let mut out = Vec::new();
         for (kp, track) in self.track_of[image].iter().enumerate() {
-            if let Some(p) = track.and_then(|t| self.points[t as usize]) {
-                points.push(p);
-                observations.push(self.normalized(image, kp));
-                keypoints.push(kp);
+            if let Some(t) = *track
+                && let Some(p) = self.points[t as usize]
+                && self.registered_views(t as usize, image) >= 2
+            {
+                out.push((p, kp, t, true));
             }
         }
-        let focal = self.intrinsics[0];
-        let params = KnownRotationParams {
-            max_error_px: 2.0 * self.options.max_reprojection_error,
-            focal,
-            iterations: 200,
-            seed: image as u64,
-        };
-        let Some(found) = centre_from_known_rotation(&rotation, &points, &observations, &params) else {
-            return false;
-        };
-        if found.inliers.len() < self.options.min_registration_inliers {
-            return false;
+        let mut seen = std::collections::HashSet::new();
+        for (other, matches) in &self.partners[image] {
+            if self.poses[*other].is_none() {
+                continue;
+            }
+            for &(own, theirs) in matches {
+                let (own, theirs) = (own as usize, theirs as usize);
+                if own >= self.track_of[image].len() || self.track_of[image][own].is_some() {
+                    continue;
+                }
+                let Some(Some(t)) = self.track_of[*other].get(theirs) else {
+                    continue;
+                };
+                if self.tracks[*t as usize].observations.iter().any(|o| o.0 == image) {
+                    continue;
+                }
+                if let Some(p) = self.points[*t as usize]
+                    && self.registered_views(*t as usize, image) >= 2
+                    && seen.insert((own, *t))
+                {
+                    out.push((p, own, *t, false));
+                }
+            }
         }
-        // Full-pose refinement on the inliers (the averaged rotation may be off by a degree or two).
+        out
+    }
+
+    /// Registered images other than `image` that observe track `t`.
+    fn registered_views(&self, t: usize, image: usize) -> usize {
+        self.tracks[t]
+            .observations
+            .iter()
+            .filter(|&&(im, _)| im != image && self.poses[im].is_some())
+            .count()
+    }
+
+    /// How many 2-D–3-D correspondences [`Self::correspondences`] would give (without de-duplication).
+    fn correspondence_count(&self, image: usize) -> usize {
+        let mut count = self.visible_points(image);
+        for (other, matches) in &self.partners[image] {
+            if self.poses[*other].is_none() {
+                continue;
+            }
+            count += matches
+                .iter()
+                .filter(|&&(own, theirs)| {
+                    self.track_of[image]
+                        .get(own as usize)
+                        .is_some_and(|t| t.is_none())
+                        && self.track_of[*other]
+                            .get(theirs as usize)
+                            .is_some_and(|t| t.is_some_and(|t| self.points[t as usize].is_some()))
+                })
+                .count();
+        }
+        count
+    }
+
+    /// Full-pose refinement of `image` on the correspondences `inliers` with the points held fixed.
+    fn refine_pose(
+        &self,
+        image: usize,
+        pose: Pose,
+        points: &[Vector3<f64>],
+        keypoints: &[usize],
+        inliers: &[usize],
+    ) -> Pose {
         let mut problem = BundleProblem {
-            rotations: vec![rotation],
-            translations: vec![-(rotation * found.centre)],
+            rotations: vec![pose.rotation],
+            translations: vec![pose.translation],
             intrinsics: self.intrinsics,
-            points: found.inliers.iter().map(|&k| points[k]).collect(),
-            observations: found
-                .inliers
+            points: inliers.iter().map(|&k| points[k]).collect(),
+            observations: inliers
                 .iter()
                 .enumerate()
                 .map(|(p, &k)| Observation {
@@ -632,21 +739,119 @@ impl Mapper<'_> {
             function_tolerance: 1e-6,
         };
         bundle_adjust(&mut problem, &options);
-        let pose = Pose {
+        Pose {
             rotation: problem.rotations[0],
             translation: problem.translations[0],
-        };
-        self.poses[image] = Some(pose);
-        let inliers = (0..points.len())
+        }
+    }
+
+    /// Distinct keypoints of `image` whose correspondence reprojects within the threshold under `pose`.
+    fn supported_keypoints(
+        &self,
+        image: usize,
+        pose: &Pose,
+        points: &[Vector3<f64>],
+        keypoints: &[usize],
+    ) -> usize {
+        let mut good: Vec<usize> = (0..points.len())
             .filter(|&k| {
-                self.observation_error(image, keypoints[k], &points[k])
+                self.pose_error(pose, image, keypoints[k], &points[k])
                     .is_some_and(|e| e <= self.options.max_reprojection_error)
             })
-            .count();
-        if inliers < self.options.min_registration_inliers {
-            self.poses[image] = None;
+            .map(|k| keypoints[k])
+            .collect();
+        good.sort_unstable();
+        good.dedup();
+        good.len()
+    }
+
+    /// Registers `image`. Two hypotheses: the averaged rotation with the centre from 2-point RANSAC, and a
+    /// full pose from three-point RANSAC ([`pose_from_points`]), which does not trust the averaged rotation
+    /// (a block of images can be rotated together when wrong pairs agreed during rotation growth). Each
+    /// is refined with the points held fixed; the full pose wins when it explains clearly more keypoints.
+    /// The pose needs `min_support` keypoints that reproject within the threshold. Then the correspondences found through partner images join their tracks, the partners' putative
+    /// matches consistent with both poses extend or start tracks, and new points are triangulated.
+    fn register(&mut self, image: usize, min_support: usize) -> bool {
+        let correspondences = self.correspondences(image);
+        let min_inliers = self.options.min_registration_inliers;
+        if correspondences.len() < min_inliers {
             return false;
         }
+        let points: Vec<Vector3<f64>> = correspondences.iter().map(|c| c.0).collect();
+        let keypoints: Vec<usize> = correspondences.iter().map(|c| c.1).collect();
+        let observations: Vec<[f64; 2]> = keypoints.iter().map(|&kp| self.normalized(image, kp)).collect();
+        let focal = self.intrinsics[0];
+        let mut best: Option<(Pose, usize)> = None;
+        if let Some(rotation) = self.averaged[image] {
+            let params = KnownRotationParams {
+                max_error_px: 2.0 * self.options.max_reprojection_error,
+                focal,
+                iterations: 200,
+                seed: image as u64,
+            };
+            if let Some(found) = centre_from_known_rotation(&rotation, &points, &observations, &params)
+                && found.inliers.len() >= min_inliers
+            {
+                let start = Pose {
+                    rotation,
+                    translation: -(rotation * found.centre),
+                };
+                let pose = self.refine_pose(image, start, &points, &keypoints, &found.inliers);
+                let support = self.supported_keypoints(image, &pose, &points, &keypoints);
+                if support >= min_support.max(min_inliers) {
+                    best = Some((pose, support));
+                }
+            }
+        }
+        let params = PnpParams {
+            max_error_px: self.options.max_reprojection_error,
+            focal,
+            min_iterations: 100,
+            max_iterations: 2000,
+            confidence: 0.999,
+            seed: image as u64 ^ 0x0070_6e70,
+        };
+        if let Some(found) = pose_from_points(&points, &observations, &params)
+            && found.inliers.len() >= 2 * min_inliers
+        {
+            let start = Pose {
+                rotation: found.rotation,
+                translation: found.translation,
+            };
+            let pose = self.refine_pose(image, start, &points, &keypoints, &found.inliers);
+            let support = self.supported_keypoints(image, &pose, &points, &keypoints);
+            let wins = match best {
+                None => support >= min_support.max(2 * min_inliers),
+                Some((_, known)) => support > known + (known / 10).max(5),
+            };
+            if wins {
+                best = Some((pose, support));
+                self.averaged[image] = Some(pose.rotation);
+            }
+        }
+        let Some((pose, _)) = best else {
+            return false;
+        };
+        self.poses[image] = Some(pose);
+        // Correspondences through partners join their tracks: per keypoint the best-fitting track, per
+        // track one keypoint.
+        let mut attach: Vec<(f64, usize, u32)> = correspondences
+            .iter()
+            .filter(|c| !c.3)
+            .filter_map(|&(p, kp, t, _)| {
+                self.observation_error(image, kp, &p)
+                    .filter(|&e| e <= self.options.max_reprojection_error)
+                    .map(|e| (e, kp, t))
+            })
+            .collect();
+        attach.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut used_tracks = std::collections::HashSet::new();
+        for (_, kp, t) in attach {
+            if self.track_of[image][kp].is_none() && used_tracks.insert(t) {
+                self.add_observation(t, image, kp);
+            }
+        }
+        self.link_partners(image);
         for kp in 0..self.track_of[image].len() {
             if let Some(t) = self.track_of[image][kp]
                 && self.points[t as usize].is_none()
@@ -655,6 +860,108 @@ impl Mapper<'_> {
             }
         }
         true
+    }
+
+    /// Registers every image again against the finished structure, its current pose competing as the
+    /// known-rotation hypothesis with a fresh full-pose RANSAC: an image registered early with a wrong
+    /// pose (while its nearest neighbours were missing) is moved to the pose its neighbours' points
+    /// support. Returns how many images turned by more than `max_rotation_residual_deg`.
+    fn reregister_all(&mut self) -> usize {
+        let mut changed = 0;
+        for image in 0..self.poses.len() {
+            let Some(old) = self.poses[image] else { continue };
+            if image == self.anchor {
+                continue;
+            }
+            let averaged = self.averaged[image];
+            self.averaged[image] = Some(old.rotation);
+            self.poses[image] = None;
+            if !self.register(image, self.options.min_registration_inliers) {
+                self.poses[image] = Some(old);
+                self.averaged[image] = averaged;
+                continue;
+            }
+            let new = self.poses[image].unwrap_or(old);
+            if rotation_angle(&new.rotation, &old.rotation).to_degrees()
+                > self.options.max_rotation_residual_deg
+            {
+                changed += 1;
+            }
+        }
+        changed
+    }
+
+    /// Adds keypoint `kp` of `image` to track `t`.
+    fn add_observation(&mut self, t: u32, image: usize, kp: usize) {
+        let track = &mut self.tracks[t as usize].observations;
+        let at = track.partition_point(|o| *o < (image, kp));
+        track.insert(at, (image, kp));
+        self.track_of[image][kp] = Some(t);
+    }
+
+    /// The putative matches of the newly registered `image` with registered partners that agree with both
+    /// poses (Sampson distance under `reverify_max_error_px`): a match between two keypoints without
+    /// tracks starts a track, a match of a keypoint without a track to a track without that image joins
+    /// it (when the track's point, if any, reprojects within the threshold).
+    fn link_partners(&mut self, image: usize) {
+        let Some(pv) = self.poses[image] else { return };
+        let [f, cx, cy] = self.intrinsics;
+        let k = [f, f, cx, cy];
+        let threshold_sq = self.options.reverify_max_error_px.powi(2);
+        let partners = std::mem::take(&mut self.partners[image]);
+        for (other, matches) in &partners {
+            let Some(pu) = self.poses[*other] else { continue };
+            // x_image = R x_other + t.
+            let rotation = pv.rotation * pu.rotation.transpose();
+            let Some(translation) = (pv.translation - rotation * pu.translation).try_normalize(1e-12) else {
+                continue;
+            };
+            let fundamental = fundamental_from_essential(&essential_from_pose(&rotation, &translation), k, k);
+            for &(own, theirs) in matches {
+                let (own, theirs) = (own as usize, theirs as usize);
+                let (Some(&a), Some(&b)) = (
+                    self.images[*other].keypoints.get(theirs),
+                    self.images[image].keypoints.get(own),
+                ) else {
+                    continue;
+                };
+                let (a, b) = (Vector2::new(a[0], a[1]), Vector2::new(b[0], b[1]));
+                if sampson_error_sq(&fundamental, &a, &b) >= threshold_sq {
+                    continue;
+                }
+                match (self.track_of[*other][theirs], self.track_of[image][own]) {
+                    (None, None) => {
+                        let t = self.tracks.len() as u32;
+                        let mut observations = vec![(*other, theirs), (image, own)];
+                        observations.sort_unstable();
+                        self.tracks.push(Track { observations });
+                        self.points.push(None);
+                        self.track_of[*other][theirs] = Some(t);
+                        self.track_of[image][own] = Some(t);
+                    }
+                    (Some(t), None) => self.try_join(t, image, own),
+                    (None, Some(t)) => self.try_join(t, *other, theirs),
+                    _ => {}
+                }
+            }
+        }
+        self.partners[image] = partners;
+    }
+
+    /// Adds keypoint `kp` of `image` to track `t` when the track has no observation in that image and its
+    /// point, if triangulated, reprojects there within the threshold.
+    fn try_join(&mut self, t: u32, image: usize, kp: usize) {
+        if self.tracks[t as usize].observations.iter().any(|o| o.0 == image) {
+            return;
+        }
+        if let Some(p) = self.points[t as usize]
+            && self
+                .observation_error(image, kp, &p)
+                .is_none_or(|e| e > self.options.max_reprojection_error)
+        {
+            return;
+        }
+        self.add_observation(t, image, kp);
     }
 
     /// Triangulates every track that has no point yet.

@@ -11,6 +11,12 @@
 //!    averaging because pairwise translation directions are unreliable on short baselines and collinear
 //!    camera paths (forward-facing captures such as fern), while track-based registration uses every
 //!    point; the global rotations remove the drift and the weak-pose failures of plain incremental SfM.
+//!    Each image is also registered by a full-pose three-point RANSAC ([`crate::geometry::pnp::p3p`]) on
+//!    the same correspondences plus those its putative matches with registered images give; the full
+//!    pose wins where it explains clearly more keypoints, since wrong pairs that agree with each other
+//!    can rotate whole blocks of images in the averaging, and images the averaging could not reach are
+//!    registered that way too. Once both images of a candidate pair have poses, its putative matches that
+//!    agree with them extend the tracks.
 //! 4. Bundle adjustment ([`crate::geometry::bundle`]): Levenberg–Marquardt with a Huber loss and one
 //!    shared focal length, run on a geometric schedule while cameras are added and at the end.
 
