@@ -40,7 +40,11 @@ fn pixel_error(
     f: f64,
 ) -> Option<f64> {
     let p = rotation * (point - centre);
-    (p.z > 1e-9).then(|| f * (p.x / p.z - obs[0]).hypot(p.y / p.z - obs[1]))
+    (p.z > 1e-9).then(|| {
+        let (dx, dy) = (p.x / p.z - obs[0], p.y / p.z - obs[1]);
+        // Not `hypot`: it is several times slower and this is the inner loop of the RANSACs.
+        f * (dx * dx + dy * dy).sqrt()
+    })
 }
 
 fn inliers_of(
@@ -307,14 +311,28 @@ pub fn pose_from_points(
         .iter()
         .map(|o| Vector3::new(o[0], o[1], 1.0).normalize())
         .collect();
+    let threshold_sq = (params.max_error_px / params.focal).powi(2);
+    let is_inlier = |rotation: &Matrix3<f64>, translation: &Vector3<f64>, k: usize| -> bool {
+        let p = rotation * points[k] + translation;
+        if p.z <= 1e-9 {
+            return false;
+        }
+        let (dx, dy) = (p.x / p.z - observations[k][0], p.y / p.z - observations[k][1]);
+        dx * dx + dy * dy <= threshold_sq
+    };
     let inliers_of = |rotation: &Matrix3<f64>, translation: &Vector3<f64>| -> Vec<usize> {
-        let centre = -(rotation.transpose() * translation);
-        (0..n)
-            .filter(|&k| {
-                pixel_error(rotation, &centre, &points[k], &observations[k], params.focal)
-                    .is_some_and(|e| e <= params.max_error_px)
-            })
-            .collect()
+        (0..n).filter(|&k| is_inlier(rotation, translation, k)).collect()
+    };
+    // Inliers when more than `beat`, else `None` (stops as soon as the rest cannot make up the gap).
+    let count_beating = |rotation: &Matrix3<f64>, translation: &Vector3<f64>, beat: usize| -> Option<usize> {
+        let mut count = 0;
+        for k in 0..n {
+            if count + (n - k) <= beat {
+                return None;
+            }
+            count += is_inlier(rotation, translation, k) as usize;
+        }
+        (count > beat).then_some(count)
     };
     let mut rng = rand::rngs::StdRng::seed_from_u64(params.seed);
     let mut best: Option<PnpPose> = None;
@@ -332,8 +350,9 @@ pub fn pose_from_points(
             &[points[a], points[b], points[c]],
             &[bearings[a], bearings[b], bearings[c]],
         ) {
-            let inliers = inliers_of(&rotation, &translation);
-            if inliers.len() >= 4 && best.as_ref().is_none_or(|b| inliers.len() > b.inliers.len()) {
+            let beat = best.as_ref().map_or(3, |b| b.inliers.len());
+            if count_beating(&rotation, &translation, beat).is_some() {
+                let inliers = inliers_of(&rotation, &translation);
                 needed = required_iterations(inliers.len() as f64 / n as f64, 3, params.confidence);
                 best = Some(PnpPose {
                     rotation,

@@ -91,7 +91,7 @@ pub fn reprojection_error(view: &View, point: &Vector3<f64>, observed: &[f64; 2]
     }
     let dx = p.x / p.z - observed[0];
     let dy = p.y / p.z - observed[1];
-    Some(focal * dx.hypot(dy))
+    Some(focal * (dx * dx + dy * dy).sqrt())
 }
 
 /// Triangulates one point from observations in normalised image coordinates and checks it: in front of

@@ -496,7 +496,8 @@ impl Mapper<'_> {
         }
         let [f, cx, cy] = self.intrinsics;
         let [u, v] = self.images[image].keypoints[keypoint];
-        Some((f * p.x / p.z + cx - u).hypot(f * p.y / p.z + cy - v))
+        let (du, dv) = (f * p.x / p.z + cx - u, f * p.y / p.z + cy - v);
+        Some((du * du + dv * dv).sqrt())
     }
 
     /// Number of keypoints of `image` whose track has a triangulated point.
