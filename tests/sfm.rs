@@ -176,12 +176,12 @@ fn recovers_synthetic_cameras_points_and_focal() {
 
 #[test]
 fn an_image_whose_pairs_agree_on_a_wrong_rotation_gets_its_true_pose() {
-    // Every relative rotation of image 9 is off by the same 30° (as when wrong near-identity pairs agree
+    // Every relative rotation of image 9 is off by the same 60° (as when wrong near-identity pairs agree
     // with each other): rotation averaging gives it a wrong rotation that all its pairs confirm, and
     // registration must find the true pose from the 3-D points instead.
     let mut scene = synthetic(10, 6, FOCAL);
     let q =
-        *nalgebra::Rotation3::from_scaled_axis(Vector3::new(0.3, 1.0, 0.2).normalize() * 30f64.to_radians())
+        *nalgebra::Rotation3::from_scaled_axis(Vector3::new(0.3, 1.0, 0.2).normalize() * 60f64.to_radians())
             .matrix();
     for p in scene.pairs.iter_mut() {
         if p.j == 9 {
