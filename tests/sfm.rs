@@ -25,6 +25,12 @@ struct Synthetic {
 /// `n` cameras on a 120° arc around a cloud of points, keypoints with 0.3 px noise in shuffled order,
 /// 10 % wrong matches per pair, pairs verified by the two-view solver with a focal prior.
 fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
+    synthetic_distorted(n, seed, focal_prior, 0.0)
+}
+
+/// [`synthetic`] with keypoints distorted by SIMPLE_RADIAL `k1` (the two-view solver still assumes a
+/// pinhole).
+fn synthetic_distorted(n: usize, seed: u64, focal_prior: f64, k1: f64) -> Synthetic {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let poses: Vec<Pose> = (0..n)
         .map(|k| {
@@ -52,8 +58,10 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
         let mut visible: Vec<(usize, [f64; 2])> = Vec::new();
         for (p, x) in points.iter().enumerate() {
             let c = pose.rotation * x + pose.translation;
-            let u = FOCAL * c.x / c.z + WIDTH as f64 / 2.0 + rng.random_range(-0.3..0.3);
-            let v = FOCAL * c.y / c.z + HEIGHT as f64 / 2.0 + rng.random_range(-0.3..0.3);
+            let (x, y) = (c.x / c.z, c.y / c.z);
+            let d = 1.0 + k1 * (x * x + y * y);
+            let u = FOCAL * x * d + WIDTH as f64 / 2.0 + rng.random_range(-0.3..0.3);
+            let v = FOCAL * y * d + HEIGHT as f64 / 2.0 + rng.random_range(-0.3..0.3);
             if c.z > 0.0 && (0.0..WIDTH as f64).contains(&u) && (0.0..HEIGHT as f64).contains(&v) {
                 visible.push((p, [u, v]));
             }
@@ -163,6 +171,7 @@ fn recovers_synthetic_cameras_points_and_focal() {
         rec.mean_reprojection_error
     );
     assert!(rec.points.len() > 500);
+    assert!(rec.k1.abs() < 0.005, "k1 {} on pinhole data", rec.k1);
     // Points are where they should be, up to the similarity between the frames: their reprojections
     // into the estimated cameras match the keypoints (checked by the error above) and every point is in
     // front of the cameras that see it.
@@ -172,6 +181,65 @@ fn recovers_synthetic_cameras_points_and_focal() {
             assert!((pose.rotation * point.position + pose.translation).z > 0.0);
         }
     }
+}
+
+#[test]
+fn recovers_radial_distortion_of_synthetic_cameras() {
+    let k1 = 0.03;
+    let scene = synthetic_distorted(10, 4, 450.0, k1);
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        450.0,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(
+        rec.registered(),
+        10,
+        "unregistered: {:?}",
+        rec.unregistered_names()
+    );
+    assert!((rec.k1 - k1).abs() < 0.005, "k1 {}", rec.k1);
+    assert!(
+        (rec.intrinsics[0] / FOCAL - 1.0).abs() < 0.01,
+        "focal {}",
+        rec.intrinsics[0]
+    );
+    assert!(
+        rec.mean_reprojection_error < 0.5,
+        "{}",
+        rec.mean_reprojection_error
+    );
+    let estimated: Vec<Option<PoseSample>> = rec
+        .poses
+        .iter()
+        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
+        .collect();
+    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
+    let m = evaluate_poses(&estimated, &reference);
+    assert!(m.auc_30 > 0.97 && m.rra_5 == 1.0, "{m:?}");
+    // Without k1 the same keypoints fit worse.
+    let pinhole = IncrementalOptions {
+        refine_k1_from_images: None,
+        ..IncrementalOptions::default()
+    };
+    let plain = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        450.0,
+        &pinhole,
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(plain.k1, 0.0);
+    assert!(
+        plain.mean_reprojection_error > rec.mean_reprojection_error,
+        "{} vs {}",
+        plain.mean_reprojection_error,
+        rec.mean_reprojection_error
+    );
 }
 
 #[test]

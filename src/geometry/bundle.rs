@@ -1,8 +1,13 @@
-//! Bundle adjustment: Levenberg–Marquardt on reprojection errors with a Huber loss, one shared pinhole
-//! (focal `f`, principal point `cx, cy`) for all images.
+//! Bundle adjustment: Levenberg–Marquardt on reprojection errors with a Huber loss, one shared camera
+//! (focal `f`, principal point `cx, cy`, radial distortion `k1` as COLMAP's SIMPLE_RADIAL, see
+//! [`super::distortion`]) for all images.
+//!
+//! `k1` is refined only when asked, with a Gaussian prior toward 0 (`k1 / σ` enters the cost as one more
+//! residual in pixel units) so that scenes with little radial information keep it near 0.
 //!
 //! Each step eliminates the points (3×3 blocks) with the Schur complement and solves the reduced camera
-//! system densely with Cholesky; that system has `6·cameras + 3` unknowns, small for a few hundred images.
+//! system densely with Cholesky; that system has up to `6·cameras + 4` unknowns, small for a few hundred
+//! images.
 //! Rotations are updated on the left, `R ← exp([ω]×) R`, translations additively. The Huber loss enters
 //! through iteratively reweighted least squares (weight `min(1, δ/|r|)` per observation). The gauge is
 //! left to the damping and to any cameras held constant.
@@ -10,6 +15,7 @@
 use nalgebra::{DMatrix, DVector, Matrix2x3, Matrix3, SMatrix, Vector2, Vector3};
 use rayon::prelude::*;
 
+use super::distortion::project_distorted;
 use super::rotation::{exp_so3, skew};
 
 /// One image measurement of a point, in pixels (centre of pixel (0,0) at (0.5, 0.5)).
@@ -29,6 +35,8 @@ pub struct BundleProblem {
     pub translations: Vec<Vector3<f64>>,
     /// Shared `[f, cx, cy]` in pixels.
     pub intrinsics: [f64; 3],
+    /// Shared radial distortion (SIMPLE_RADIAL `k1`, normalised coordinates); 0 for a pinhole.
+    pub k1: f64,
     pub points: Vec<Vector3<f64>>,
     pub observations: Vec<Observation>,
 }
@@ -41,11 +49,32 @@ pub struct BundleOptions {
     pub huber_threshold: f64,
     pub refine_focal: bool,
     pub refine_principal_point: bool,
+    /// Refine the shared radial distortion `k1`.
+    pub refine_k1: bool,
+    /// Standard deviation σ of the prior `k1 ~ N(0, σ²)` when `k1` is refined (its cost `½ (k1/σ)²` is
+    /// in the units of squared pixels of the reprojection terms); infinite or non-positive for none.
+    pub k1_prior_sigma: f64,
     pub refine_points: bool,
     /// Cameras held constant (e.g. one to fix the gauge); empty means none.
     pub constant_cameras: Vec<bool>,
     /// Stop when the relative decrease of the cost is below this.
     pub function_tolerance: f64,
+}
+
+/// Default σ of the prior on `k1`: weak (one k1 step of 0.01 costs as much as a 0.5 px residual), enough to
+/// keep `k1` defined when the data say nothing about it.
+pub const DEFAULT_K1_PRIOR_SIGMA: f64 = 0.02;
+
+impl BundleOptions {
+    /// The weight `1/σ²` of the prior on `k1` (0 when `k1` is not refined or there is no prior).
+    fn k1_prior_weight(&self) -> f64 {
+        let s = self.k1_prior_sigma;
+        if self.refine_k1 && s.is_finite() && s > 0.0 {
+            1.0 / (s * s)
+        } else {
+            0.0
+        }
+    }
 }
 
 impl Default for BundleOptions {
@@ -55,6 +84,8 @@ impl Default for BundleOptions {
             huber_threshold: 2.0,
             refine_focal: true,
             refine_principal_point: false,
+            refine_k1: false,
+            k1_prior_sigma: DEFAULT_K1_PRIOR_SIGMA,
             refine_points: true,
             constant_cameras: Vec::new(),
             function_tolerance: 1e-6,
@@ -72,7 +103,7 @@ pub struct BundleReport {
     pub rms_error: f64,
 }
 
-/// Pixel projection of `point` by a camera; `None` when it is not in front of the camera.
+/// Pixel projection of `point` by a pinhole camera; `None` when it is not in front of the camera.
 pub fn project(
     rotation: &Matrix3<f64>,
     translation: &Vector3<f64>,
@@ -96,7 +127,7 @@ fn huber(s: f64, delta: f64) -> f64 {
 const BEHIND_CAMERA_RESIDUAL: f64 = 1e3;
 
 impl BundleProblem {
-    /// Total Huber cost.
+    /// Total Huber cost (reprojection terms only).
     pub fn cost(&self, delta: f64) -> f64 {
         self.observations
             .par_iter()
@@ -109,12 +140,18 @@ impl BundleProblem {
             .sum()
     }
 
+    /// The cost that [`bundle_adjust`] minimises: [`Self::cost`] plus the prior on `k1`.
+    fn objective(&self, options: &BundleOptions) -> f64 {
+        self.cost(options.huber_threshold) + 0.5 * options.k1_prior_weight() * self.k1 * self.k1
+    }
+
     /// Reprojection residual (projected − observed) of one observation.
     pub fn residual(&self, o: &Observation) -> Option<Vector2<f64>> {
-        let [u, v] = project(
+        let [u, v] = project_distorted(
             &self.rotations[o.camera],
             &self.translations[o.camera],
             self.intrinsics,
+            self.k1,
             &self.points[o.point],
         )?;
         Some(Vector2::new(u - o.pixel[0], v - o.pixel[1]))
@@ -131,11 +168,14 @@ impl BundleProblem {
     }
 }
 
+/// Camera-side Jacobian columns of one observation: ω (3), t (3), f, cx, cy, k1.
+const CAMERA_SIDE: usize = 10;
+
 /// Linearisation of one observation.
 struct Linearized {
     residual: Vector2<f64>,
-    /// Columns: ω (3), t (3), f, cx, cy.
-    camera_side: SMatrix<f64, 2, 9>,
+    /// Columns: ω (3), t (3), f, cx, cy, k1.
+    camera_side: SMatrix<f64, 2, CAMERA_SIDE>,
     point: Matrix2x3<f64>,
     weight: f64,
 }
@@ -148,17 +188,35 @@ fn linearize(problem: &BundleProblem, o: &Observation, delta: f64) -> Option<Lin
         return None;
     }
     let [f, cx, cy] = problem.intrinsics;
+    let k1 = problem.k1;
     let (x, y, iz) = (p.x / p.z, p.y / p.z, 1.0 / p.z);
-    let residual = Vector2::new(f * x + cx - o.pixel[0], f * y + cy - o.pixel[1]);
-    let d_proj = Matrix2x3::new(f * iz, 0.0, -f * x * iz, 0.0, f * iz, -f * y * iz);
+    let r2 = x * x + y * y;
+    let d = 1.0 + k1 * r2;
+    let residual = Vector2::new(f * x * d + cx - o.pixel[0], f * y * d + cy - o.pixel[1]);
+    // ∂pixel/∂(x, y) = f [[d + 2 k1 x², 2 k1 x y], [2 k1 x y, d + 2 k1 y²]]; ∂(x, y)/∂p as for a pinhole.
+    let (a, b, c) = (
+        f * (d + 2.0 * k1 * x * x),
+        f * 2.0 * k1 * x * y,
+        f * (d + 2.0 * k1 * y * y),
+    );
+    let d_proj = Matrix2x3::new(
+        a * iz,
+        b * iz,
+        -(a * x + b * y) * iz,
+        b * iz,
+        c * iz,
+        -(b * x + c * y) * iz,
+    );
     let d_omega = d_proj * (-skew(&rx));
-    let mut camera_side = SMatrix::<f64, 2, 9>::zeros();
+    let mut camera_side = SMatrix::<f64, 2, CAMERA_SIDE>::zeros();
     camera_side.fixed_view_mut::<2, 3>(0, 0).copy_from(&d_omega);
     camera_side.fixed_view_mut::<2, 3>(0, 3).copy_from(&d_proj);
-    camera_side[(0, 6)] = x;
-    camera_side[(1, 6)] = y;
+    camera_side[(0, 6)] = x * d;
+    camera_side[(1, 6)] = y * d;
     camera_side[(0, 7)] = 1.0;
     camera_side[(1, 8)] = 1.0;
+    camera_side[(0, 9)] = f * x * r2;
+    camera_side[(1, 9)] = f * y * r2;
     let s = residual.norm();
     let weight = if s <= delta { 1.0 } else { delta / s };
     Some(Linearized {
@@ -173,8 +231,8 @@ fn linearize(problem: &BundleProblem, o: &Observation, delta: f64) -> Option<Lin
 struct Layout {
     /// Offset of each camera's 6 unknowns, or `None` when it is constant or unobserved.
     camera: Vec<Option<usize>>,
-    /// Offsets of f, cx, cy when refined.
-    intrinsics: [Option<usize>; 3],
+    /// Offsets of f, cx, cy, k1 when refined.
+    intrinsics: [Option<usize>; 4],
     size: usize,
 }
 
@@ -204,6 +262,7 @@ impl Layout {
             next(options.refine_focal),
             next(options.refine_principal_point),
             next(options.refine_principal_point),
+            next(options.refine_k1),
         ];
         Layout {
             camera,
@@ -212,15 +271,15 @@ impl Layout {
         }
     }
 
-    /// The reduced-system index of each of the 9 camera-side Jacobian columns of an observation.
-    fn columns(&self, camera: usize) -> [Option<usize>; 9] {
-        let mut cols = [None; 9];
+    /// The reduced-system index of each camera-side Jacobian column of an observation.
+    fn columns(&self, camera: usize) -> [Option<usize>; CAMERA_SIDE] {
+        let mut cols = [None; CAMERA_SIDE];
         if let Some(offset) = self.camera[camera] {
             for (k, col) in cols.iter_mut().take(6).enumerate() {
                 *col = Some(offset + k);
             }
         }
-        cols[6..9].copy_from_slice(&self.intrinsics);
+        cols[6..CAMERA_SIDE].copy_from_slice(&self.intrinsics);
         cols
     }
 }
@@ -239,7 +298,7 @@ struct Reduced {
 /// Runs Levenberg–Marquardt until convergence or `max_iterations`, updating `problem` in place.
 pub fn bundle_adjust(problem: &mut BundleProblem, options: &BundleOptions) -> BundleReport {
     let delta = options.huber_threshold;
-    let initial_cost = problem.cost(delta);
+    let initial_cost = problem.objective(options);
     let layout = Layout::new(problem, options);
     let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); problem.points.len()];
     for (k, o) in problem.observations.iter().enumerate() {
@@ -265,7 +324,7 @@ pub fn bundle_adjust(problem: &mut BundleProblem, options: &BundleOptions) -> Bu
             };
             let mut candidate = problem.clone();
             apply_step(&mut candidate, &layout, &step_cameras, &step_points);
-            let new_cost = candidate.cost(delta);
+            let new_cost = candidate.objective(options);
             if new_cost < cost {
                 let relative = (cost - new_cost) / cost.max(1e-300);
                 *problem = candidate;
@@ -332,11 +391,11 @@ fn solve_step(
                     let cols = layout.columns(problem.observations[*k].camera);
                     let jtj = l.camera_side.transpose() * l.camera_side * l.weight;
                     let jtr = l.camera_side.transpose() * l.residual * l.weight;
-                    for a in 0..9 {
+                    for a in 0..CAMERA_SIDE {
                         let Some(ia) = cols[a] else { continue };
                         reduced.rhs[ia] -= jtr[a];
                         reduced.diagonal[ia] += jtj[(a, a)];
-                        for b in 0..9 {
+                        for b in 0..CAMERA_SIDE {
                             if let Some(ib) = cols[b] {
                                 reduced.matrix[(ia, ib)] += jtj[(a, b)];
                             }
@@ -357,7 +416,7 @@ fn solve_step(
                 }
                 let Some(v_inv) = v.try_inverse() else { continue };
                 // W_a = J_cᵀ w J_p; subtract W_a V⁻¹ W_bᵀ and W_a V⁻¹ g_p.
-                let ws: Vec<(SMatrix<f64, 9, 3>, [Option<usize>; 9])> = obs
+                let ws: Vec<(SMatrix<f64, CAMERA_SIDE, 3>, [Option<usize>; CAMERA_SIDE])> = obs
                     .iter()
                     .map(|(k, l)| {
                         (
@@ -370,16 +429,16 @@ fn solve_step(
                 for (wa, cols_a) in &ws {
                     let ta = wa * v_inv;
                     let ra = wa * v_inv_g;
-                    for a in 0..9 {
+                    for a in 0..CAMERA_SIDE {
                         if let Some(ia) = cols_a[a] {
                             reduced.rhs[ia] -= ra[a];
                         }
                     }
                     for (wb, cols_b) in &ws {
                         let block = ta * wb.transpose();
-                        for a in 0..9 {
+                        for a in 0..CAMERA_SIDE {
                             let Some(ia) = cols_a[a] else { continue };
-                            for b in 0..9 {
+                            for b in 0..CAMERA_SIDE {
                                 if let Some(ib) = cols_b[b] {
                                     reduced.matrix[(ia, ib)] -= block[(a, b)];
                                 }
@@ -402,6 +461,13 @@ fn solve_step(
         for (p, v_inv, gp) in solves {
             point_solves[p] = (v_inv, gp);
         }
+    }
+    // The prior on k1: ½ w k1² adds w to its diagonal and −w k1 to the right-hand side.
+    if let Some(i) = layout.intrinsics[3] {
+        let w = options.k1_prior_weight();
+        matrix[(i, i)] += w;
+        diagonal[i] += w;
+        rhs[i] -= w * problem.k1;
     }
     // Marquardt damping of the camera side. The Schur complement was formed from the undamped camera
     // blocks, so damping its diagonal equals damping U before elimination.
@@ -454,7 +520,7 @@ fn apply_step(
                 Vector3::new(step_cameras[o + 3], step_cameras[o + 4], step_cameras[o + 5]);
         }
     }
-    let [f, cx, cy] = layout.intrinsics;
+    let [f, cx, cy, k1] = layout.intrinsics;
     if let Some(i) = f {
         problem.intrinsics[0] += step_cameras[i];
     }
@@ -463,6 +529,9 @@ fn apply_step(
     }
     if let Some(i) = cy {
         problem.intrinsics[2] += step_cameras[i];
+    }
+    if let Some(i) = k1 {
+        problem.k1 += step_cameras[i];
     }
     for (p, step) in problem.points.iter_mut().zip(step_points) {
         *p += step;
@@ -476,6 +545,17 @@ mod tests {
 
     /// Cameras on a circle looking at the origin, points in a cube around it.
     fn synthetic(rng: &mut impl RngExt, cameras: usize, points: usize) -> BundleProblem {
+        synthetic_with(rng, cameras, points, 1.0, 0.0)
+    }
+
+    /// [`synthetic`] with points in a cube of half-size `spread` and observations distorted by `k1`.
+    fn synthetic_with(
+        rng: &mut impl RngExt,
+        cameras: usize,
+        points: usize,
+        spread: f64,
+        k1: f64,
+    ) -> BundleProblem {
         let mut rotations = Vec::new();
         let mut translations = Vec::new();
         for k in 0..cameras {
@@ -492,16 +572,16 @@ mod tests {
         let pts: Vec<Vector3<f64>> = (0..points)
             .map(|_| {
                 Vector3::new(
-                    rng.random_range(-1.0..1.0),
-                    rng.random_range(-1.0..1.0),
-                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-spread..spread),
+                    rng.random_range(-spread..spread),
+                    rng.random_range(-spread..spread),
                 )
             })
             .collect();
         let mut observations = Vec::new();
         for (p, x) in pts.iter().enumerate() {
             for c in 0..cameras {
-                let [u, v] = project(&rotations[c], &translations[c], intrinsics, x).unwrap();
+                let [u, v] = project_distorted(&rotations[c], &translations[c], intrinsics, k1, x).unwrap();
                 observations.push(Observation {
                     camera: c,
                     point: p,
@@ -513,6 +593,7 @@ mod tests {
             rotations,
             translations,
             intrinsics,
+            k1,
             points: pts,
             observations,
         }
@@ -593,5 +674,159 @@ mod tests {
         assert!((problem.translations[1] - truth.translations[1]).norm() < 1e-6);
         assert_eq!(problem.points, truth.points);
         assert!(problem.rms_error() < 1e-6);
+    }
+
+    #[test]
+    fn analytic_jacobians_match_finite_differences() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut problem = synthetic_with(&mut rng, 4, 20, 1.5, 0.03);
+        problem.intrinsics = [480.0, 322.0, 236.0];
+        for o in problem.observations.iter_mut() {
+            o.pixel[0] += 3.0;
+        }
+        let eps = 1e-6;
+        let residual = |p: &BundleProblem, o: &Observation| p.residual(o).unwrap();
+        for o in problem.observations.iter().step_by(7) {
+            let lin = linearize(&problem, o, 1e9).unwrap();
+            assert!((lin.residual - residual(&problem, o)).norm() < 1e-9);
+            // Camera-side columns: ω (left update), t, f, cx, cy, k1.
+            for col in 0..CAMERA_SIDE {
+                let shifted = |h: f64| {
+                    let mut p = problem.clone();
+                    let c = o.camera;
+                    match col {
+                        0..3 => {
+                            let mut w = Vector3::zeros();
+                            w[col] = h;
+                            p.rotations[c] = exp_so3(&w) * p.rotations[c];
+                        }
+                        3..6 => p.translations[c][col - 3] += h,
+                        6..9 => p.intrinsics[col - 6] += h,
+                        _ => p.k1 += h,
+                    }
+                    residual(&p, o)
+                };
+                let numeric = (shifted(eps) - shifted(-eps)) / (2.0 * eps);
+                let analytic = lin.camera_side.column(col);
+                let scale = 1.0 + numeric.norm();
+                assert!(
+                    (numeric - analytic).norm() < 1e-5 * scale,
+                    "column {col}: numeric {numeric:?} analytic {analytic:?}"
+                );
+            }
+            for d in 0..3 {
+                let shifted = |h: f64| {
+                    let mut p = problem.clone();
+                    p.points[o.point][d] += h;
+                    residual(&p, o)
+                };
+                let numeric = (shifted(eps) - shifted(-eps)) / (2.0 * eps);
+                let analytic = lin.point.column(d);
+                assert!(
+                    (numeric - analytic).norm() < 1e-5 * (1.0 + numeric.norm()),
+                    "point column {d}: numeric {numeric:?} analytic {analytic:?}"
+                );
+            }
+        }
+    }
+
+    /// Perturbs cameras 1..n−1, the points and the focal, adds noise and 5% outliers; cameras 0 and n−1
+    /// stay at the truth and fix the gauge.
+    fn perturbed(truth: &BundleProblem, rng: &mut impl RngExt) -> BundleProblem {
+        let mut problem = truth.clone();
+        let n = problem.rotations.len();
+        for o in problem.observations.iter_mut() {
+            o.pixel[0] += rng.random_range(-0.5..0.5);
+            o.pixel[1] += rng.random_range(-0.5..0.5);
+        }
+        for k in (0..problem.observations.len()).step_by(20) {
+            problem.observations[k].pixel[1] -= rng.random_range(30.0..80.0);
+        }
+        for c in 1..n - 1 {
+            let omega = Vector3::new(
+                rng.random_range(-0.01..0.01),
+                0.005,
+                rng.random_range(-0.01..0.01),
+            );
+            problem.rotations[c] = exp_so3(&omega) * problem.rotations[c];
+            problem.translations[c] += Vector3::new(0.03, -0.02, 0.02);
+        }
+        for p in problem.points.iter_mut() {
+            *p += Vector3::new(rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03), 0.01);
+        }
+        problem.intrinsics[0] = 480.0;
+        problem.k1 = 0.0;
+        problem
+    }
+
+    fn k1_options(cameras: usize) -> BundleOptions {
+        BundleOptions {
+            constant_cameras: (0..cameras).map(|c| c == 0 || c == cameras - 1).collect(),
+            max_iterations: 60,
+            refine_k1: true,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn recovers_radial_distortion_with_noise_and_outliers() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let truth = synthetic_with(&mut rng, 8, 300, 1.8, 0.03);
+        let mut problem = perturbed(&truth, &mut rand::rngs::StdRng::seed_from_u64(40));
+        let report = bundle_adjust(&mut problem, &k1_options(8));
+        assert!(
+            (problem.k1 - 0.03).abs() < 0.003,
+            "k1 {} ({report:?})",
+            problem.k1
+        );
+        assert!(
+            (problem.intrinsics[0] - 500.0).abs() < 3.0,
+            "focal {}",
+            problem.intrinsics[0]
+        );
+        // Without k1 the same data fit worse.
+        let mut pinhole = perturbed(&truth, &mut rand::rngs::StdRng::seed_from_u64(40));
+        let fixed = BundleOptions {
+            refine_k1: false,
+            ..k1_options(8)
+        };
+        let pinhole_report = bundle_adjust(&mut pinhole, &fixed);
+        assert!(
+            pinhole_report.final_cost > report.final_cost,
+            "{pinhole_report:?} vs {report:?}"
+        );
+    }
+
+    #[test]
+    fn pinhole_data_keep_k1_near_zero() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+        let truth = synthetic_with(&mut rng, 8, 300, 1.8, 0.0);
+        let mut problem = perturbed(&truth, &mut rng);
+        bundle_adjust(&mut problem, &k1_options(8));
+        assert!(problem.k1.abs() < 0.003, "k1 {}", problem.k1);
+        assert!(
+            (problem.intrinsics[0] - 500.0).abs() < 3.0,
+            "focal {}",
+            problem.intrinsics[0]
+        );
+    }
+
+    #[test]
+    fn k1_prior_pulls_toward_zero_without_data() {
+        // Pose-only refinement with all cameras constant: only the prior and the data speak for k1, and
+        // a strong prior keeps it at 0 even though the data were made with k1 = 0.03.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let mut problem = synthetic_with(&mut rng, 3, 40, 1.5, 0.03);
+        problem.k1 = 0.0;
+        let options = BundleOptions {
+            refine_k1: true,
+            k1_prior_sigma: 1e-6,
+            refine_focal: false,
+            refine_points: false,
+            constant_cameras: vec![true; 3],
+            ..Default::default()
+        };
+        bundle_adjust(&mut problem, &options);
+        assert!(problem.k1.abs() < 1e-4, "k1 {}", problem.k1);
     }
 }

@@ -7,6 +7,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use super::distortion::{pixel_to_normalized, project_distorted};
+
 /// A ray through `centre` along the unit vector `direction`.
 #[derive(Clone, Copy, Debug)]
 pub struct Ray {
@@ -120,6 +122,46 @@ pub fn triangulate_checked(
     (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
 }
 
+/// Reprojection error in pixels of `point` observed at `pixel` by `view` under the shared camera
+/// `[f, cx, cy]` with radial distortion `k1` (see [`super::distortion`]); `None` behind the camera.
+pub fn pixel_reprojection_error(
+    view: &View,
+    point: &Vector3<f64>,
+    pixel: &[f64; 2],
+    intrinsics: [f64; 3],
+    k1: f64,
+) -> Option<f64> {
+    let [u, v] = project_distorted(&view.rotation, &view.translation, intrinsics, k1, point)?;
+    Some((u - pixel[0]).hypot(v - pixel[1]))
+}
+
+/// [`triangulate_checked`] from pixel observations under the shared camera `[f, cx, cy]` with radial
+/// distortion `k1`: the rays come from the undistorted keypoints, the reprojection check is on the
+/// (distorted) pixels.
+pub fn triangulate_checked_pixels(
+    views: &[View],
+    pixels: &[[f64; 2]],
+    intrinsics: [f64; 3],
+    k1: f64,
+    checks: &TriangulationChecks,
+) -> Option<Vector3<f64>> {
+    let normalised: Vec<[f64; 2]> = pixels
+        .iter()
+        .map(|p| pixel_to_normalized(intrinsics, k1, *p))
+        .collect();
+    let unchecked = TriangulationChecks {
+        max_reprojection_error: f64::INFINITY,
+        ..checks.clone()
+    };
+    let point = triangulate_checked(views, &normalised, intrinsics[0], &unchecked)?;
+    for (v, p) in views.iter().zip(pixels) {
+        if pixel_reprojection_error(v, &point, p, intrinsics, k1)? > checks.max_reprojection_error {
+            return None;
+        }
+    }
+    Some(point)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,5 +231,30 @@ mod tests {
         };
         assert!(intersect_rays(&[ray, ray]).is_none());
         assert!(intersect_rays(&[ray]).is_none());
+    }
+
+    #[test]
+    fn triangulates_distorted_pixels() {
+        let views = look_views();
+        let (k, k1) = ([500.0, 320.0, 240.0], 0.05);
+        let truth = Vector3::new(2.5, -2.0, 1.0);
+        let pixels: Vec<[f64; 2]> = views
+            .iter()
+            .map(|v| crate::geometry::distortion::normalized_to_pixel(k, k1, project(v, &truth)))
+            .collect();
+        let checks = TriangulationChecks::default();
+        let x = triangulate_checked_pixels(&views, &pixels, k, k1, &checks).unwrap();
+        assert!((x - truth).norm() < 1e-9, "{x:?}");
+        for (v, p) in views.iter().zip(&pixels) {
+            assert!(pixel_reprojection_error(v, &x, p, k, k1).unwrap() < 1e-6);
+        }
+        // The same pixels read as a pinhole miss by more than the threshold somewhere, or triangulate
+        // elsewhere.
+        let pinhole = triangulate_checked_pixels(&views, &pixels, k, 0.0, &checks);
+        assert!(pinhole.is_none_or(|p| (p - truth).norm() > 1e-3));
+        // An outlier pixel fails the check.
+        let mut bad = pixels.clone();
+        bad[1][1] += 20.0;
+        assert!(triangulate_checked_pixels(&views, &bad, k, k1, &checks).is_none());
     }
 }

@@ -37,7 +37,10 @@ use super::{
 };
 use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
-use crate::geometry::triangulate::{TriangulationChecks, View, reprojection_error, triangulate_checked};
+use crate::geometry::distortion::undistort_pixel;
+use crate::geometry::triangulate::{
+    TriangulationChecks, View, pixel_reprojection_error, triangulate_checked_pixels,
+};
 use crate::sfm::pipeline::stage_bar;
 use crate::sfm::{GraphStats, Pose, Reconstruction, SfmOptions, SparsePoint};
 
@@ -200,6 +203,7 @@ struct SessionPiece {
     poses: Vec<CameraPose>,
     points: Vec<SparsePoint>,
     intrinsics: [f64; 3],
+    k1: f64,
     unregistered: Vec<(usize, String)>,
 }
 
@@ -353,6 +357,7 @@ pub fn reconstruct_in_sessions(
     // Each session's points into the common frame by the Sim(3) of its cameras onto their final poses.
     let mut merger = PointMerger::default();
     let mut intrinsics = [0.0; 3];
+    let mut k1 = 0.0;
     let total_registered: usize = joined.iter().map(|&(k, _)| pieces[k].registered.len()).sum();
     for &(k, chained) in &joined {
         let piece = &pieces[k];
@@ -372,6 +377,7 @@ pub fn reconstruct_in_sessions(
         for (a, b) in intrinsics.iter_mut().zip(piece.intrinsics) {
             *a += weight * b;
         }
+        k1 += weight * piece.k1;
     }
     let mut unregistered_reasons: Vec<Option<String>> = vec![None; n];
     for (k, piece) in pieces.iter().enumerate() {
@@ -393,6 +399,7 @@ pub fn reconstruct_in_sessions(
         width,
         height,
         intrinsics,
+        k1,
         poses: world.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
         points: merger.finish(),
         mean_reprojection_error: f64::NAN,
@@ -507,6 +514,7 @@ fn session_piece(r: Reconstruction, offset: usize, max_untracked: usize) -> Sess
         poses,
         points,
         intrinsics: r.intrinsics,
+        k1: r.k1,
         unregistered,
     }
 }
@@ -562,11 +570,6 @@ impl PointMerger {
     }
 }
 
-fn normalised(pixel: &[f64; 2], intrinsics: &[f64; 3]) -> [f64; 2] {
-    let [f, cx, cy] = *intrinsics;
-    [(pixel[0] - cx) / f, (pixel[1] - cy) / f]
-}
-
 fn view(pose: &Pose) -> View {
     View {
         rotation: pose.rotation,
@@ -579,6 +582,7 @@ fn view(pose: &Pose) -> View {
 fn retriangulate(reconstruction: &mut Reconstruction) {
     let checks = TriangulationChecks::default();
     let intrinsics = reconstruction.intrinsics;
+    let k1 = reconstruction.k1;
     let poses = &reconstruction.poses;
     let mut error_sum = 0.0;
     let mut observations = 0usize;
@@ -598,14 +602,13 @@ fn retriangulate(reconstruction: &mut Reconstruction) {
             return false;
         }
         let views: Vec<View> = track.iter().map(|o| view(poses[o.0].as_ref().unwrap())).collect();
-        let normalised: Vec<[f64; 2]> = pixels.iter().map(|p| normalised(p, &intrinsics)).collect();
-        let Some(position) = triangulate_checked(&views, &normalised, intrinsics[0], &checks) else {
+        let Some(position) = triangulate_checked_pixels(&views, &pixels, intrinsics, k1, &checks) else {
             return false;
         };
         let errors: Vec<f64> = views
             .iter()
-            .zip(&normalised)
-            .filter_map(|(v, o)| reprojection_error(v, &position, o, intrinsics[0]))
+            .zip(&pixels)
+            .filter_map(|(v, p)| pixel_reprojection_error(v, &position, p, intrinsics, k1))
             .collect();
         error_sum += errors.iter().sum::<f64>();
         observations += errors.len();
@@ -636,6 +639,9 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
     }
     let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
     let mut depths = Vec::new();
+    // The alignment's camera is a pinhole: it gets the keypoints undistorted with the shared k1 (which it
+    // leaves as it is).
+    let (pinhole, k1) = (reconstruction.intrinsics, reconstruction.k1);
     for point in &reconstruction.points {
         for a in 0..point.track.len() {
             let ia = point.track[a].0;
@@ -643,7 +649,13 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
                 depths.push((pose.rotation * point.position + pose.translation).z);
             }
             for b in a + 1..point.track.len() {
-                let (ib, (pa, pb)) = (point.track[b].0, (point.pixels[a], point.pixels[b]));
+                let (ib, (pa, pb)) = (
+                    point.track[b].0,
+                    (
+                        undistort_pixel(pinhole, k1, point.pixels[a]),
+                        undistort_pixel(pinhole, k1, point.pixels[b]),
+                    ),
+                );
                 if local[ia] == usize::MAX || local[ib] == usize::MAX {
                     continue;
                 }
@@ -750,12 +762,15 @@ fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary
             .map(|&i| reconstruction.poses[i].unwrap().translation)
             .collect(),
         intrinsics: reconstruction.intrinsics,
+        k1: reconstruction.k1,
         points,
         observations,
     };
     let initial_rms = problem.rms_error();
     let options = BundleOptions {
         constant_cameras: (0..registered.len()).map(|k| k == 0).collect(),
+        // Sessions whose cameras have radial distortion (the feature pipeline) keep refining it.
+        refine_k1: reconstruction.k1 != 0.0,
         ..BundleOptions::default()
     };
     let report = bundle_adjust(&mut problem, &options);
@@ -764,6 +779,9 @@ fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary
         return None;
     }
     reconstruction.intrinsics = problem.intrinsics;
+    if problem.k1.is_finite() {
+        reconstruction.k1 = problem.k1;
+    }
     for (k, &i) in registered.iter().enumerate() {
         reconstruction.poses[i] = Some(Pose {
             rotation: problem.rotations[k],
@@ -807,6 +825,7 @@ pub struct StreamRun {
 #[derive(Default)]
 struct WindowStats {
     intrinsics_sum: [f64; 3],
+    k1_sum: f64,
     estimates: usize,
     size: Option<(u32, u32)>,
 }
@@ -843,6 +862,7 @@ impl WindowEstimator<usize> for WindowReconstructor<'_> {
         for (a, b) in self.stats.intrinsics_sum.iter_mut().zip(r.intrinsics) {
             *a += b;
         }
+        self.stats.k1_sum += r.k1;
         self.stats.estimates += 1;
         Ok(r.poses.iter().map(|p| camera_pose(p.as_ref().unwrap())).collect())
     }
@@ -892,6 +912,7 @@ pub fn reconstruct_streaming(
         width,
         height,
         intrinsics: stats.intrinsics_sum.map(|v| v / count),
+        k1: stats.k1_sum / count,
         poses: poses.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
         points: Vec::new(),
         mean_reprojection_error: f64::NAN,
@@ -959,6 +980,7 @@ mod tests {
             width: 4,
             height: 4,
             intrinsics: [4.0, 2.0, 2.0],
+            k1: 0.0,
             poses: vec![Some(pose), None, Some(pose)],
             points,
             mean_reprojection_error: 0.5,

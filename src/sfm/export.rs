@@ -11,7 +11,8 @@ use crate::scene::PointCloud;
 use crate::scene::colmap::{ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
 use crate::scene::poses_json::{PoseEntry, write_poses_json};
 
-/// poses.json entries of the registered images, with `files[i]` as each image's `file`.
+/// poses.json entries of the registered images, with `files[i]` as each image's `file`; the shared radial
+/// distortion, when not zero, as `"distortion": {"model": "SIMPLE_RADIAL", "k1": …}`.
 pub fn pose_entries(reconstruction: &Reconstruction, files: &[String]) -> Vec<PoseEntry> {
     (0..reconstruction.poses.len())
         .filter_map(|i| {
@@ -20,6 +21,7 @@ pub fn pose_entries(reconstruction: &Reconstruction, files: &[String]) -> Vec<Po
             // Full f64 precision rather than the f32 of `Camera`.
             let [f, cx, cy] = reconstruction.intrinsics;
             (entry.fx, entry.fy, entry.cx, entry.cy) = (f, f, cx, cy);
+            entry.distortion = reconstruction.distortion();
             let rt = pose.rotation.transpose();
             let c = pose.centre();
             for r in 0..3 {
@@ -34,19 +36,24 @@ pub fn pose_entries(reconstruction: &Reconstruction, files: &[String]) -> Vec<Po
         .collect()
 }
 
-/// The COLMAP model: one PINHOLE camera shared by all images, registered images with their keypoints
-/// that belong to points, and the points with their tracks.
+/// The COLMAP model: one camera shared by all images (SIMPLE_RADIAL `f, cx, cy, k1` when the
+/// reconstruction has radial distortion, else PINHOLE), registered images with their keypoints that
+/// belong to points (as observed, distorted), and the points with their tracks.
 pub fn colmap_model(reconstruction: &Reconstruction, files: &[String]) -> ColmapModel {
     let [f, cx, cy] = reconstruction.intrinsics;
+    let (model, params) = match reconstruction.distortion() {
+        Some(_) => ("SIMPLE_RADIAL", vec![f, cx, cy, reconstruction.k1]),
+        None => ("PINHOLE", vec![f, f, cx, cy]),
+    };
     let mut cameras = BTreeMap::new();
     cameras.insert(
         1,
         ColmapCamera {
             id: 1,
-            model: "PINHOLE".into(),
+            model: model.into(),
             width: reconstruction.width as u64,
             height: reconstruction.height as u64,
-            params: vec![f, f, cx, cy],
+            params,
         },
     );
     // Per image: its 2-D points (the observed keypoints) and their 3-D point ids.
@@ -103,4 +110,56 @@ pub fn write_reconstruction(reconstruction: &Reconstruction, files: &[String], d
     };
     crate::io::ply::write_point_cloud(&dir.join("points.ply"), &cloud)?;
     colmap_model(reconstruction, files).write_text(&dir.join("colmap"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::Distortion;
+    use crate::sfm::{GraphStats, Pose};
+
+    fn reconstruction(k1: f64) -> Reconstruction {
+        let pose = Pose::looking_at_origin(nalgebra::Vector3::new(0.0, 0.0, -4.0));
+        Reconstruction {
+            names: vec!["a.png".into(), "b.png".into()],
+            width: 64,
+            height: 48,
+            intrinsics: [50.0, 32.0, 24.0],
+            k1,
+            poses: vec![Some(pose), None],
+            points: Vec::new(),
+            mean_reprojection_error: 0.0,
+            unregistered_reasons: vec![None, Some("why".into())],
+            graph: GraphStats::default(),
+        }
+    }
+
+    #[test]
+    fn radial_distortion_is_exported_as_simple_radial() {
+        let files = vec!["a.png".to_string(), "b.png".to_string()];
+        let r = reconstruction(0.0198);
+        let entries = pose_entries(&r, &files);
+        assert_eq!(entries.len(), 1);
+        assert_eq!(
+            entries[0].distortion,
+            Some(Distortion::SimpleRadial { k1: 0.0198 })
+        );
+        let json = serde_json::to_string(&entries).unwrap();
+        assert!(
+            json.contains(r#""distortion":{"model":"SIMPLE_RADIAL","k1":0.0198}"#),
+            "{json}"
+        );
+        let model = colmap_model(&r, &files);
+        let camera = &model.cameras[&1];
+        assert_eq!(camera.model, "SIMPLE_RADIAL");
+        assert_eq!(camera.params, vec![50.0, 32.0, 24.0, 0.0198]);
+        let (k, d) = crate::scene::colmap_intrinsics(camera).unwrap();
+        assert_eq!(k, [50.0, 50.0, 32.0, 24.0]);
+        assert_eq!(d, Some(Distortion::SimpleRadial { k1: 0.0198 }));
+
+        // A pinhole stays PINHOLE without a distortion entry.
+        let r = reconstruction(0.0);
+        assert_eq!(pose_entries(&r, &files)[0].distortion, None);
+        assert_eq!(colmap_model(&r, &files).cameras[&1].model, "PINHOLE");
+    }
 }

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use super::tracks::{PairMatches, Track, build_tracks};
 use super::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
+use crate::geometry::distortion::{pixel_to_normalized, project_distorted};
 use crate::geometry::pnp::{KnownRotationParams, centre_from_known_rotation};
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::rotation::{
@@ -39,12 +40,21 @@ pub struct IncrementalOptions {
     pub refine_focal: bool,
     /// Refine the shared principal point in the final bundle adjustment.
     pub refine_principal_point: bool,
+    /// Refine one shared radial distortion coefficient (SIMPLE_RADIAL `k1`) in the bundle adjustments
+    /// that refine the focal length once this many images are registered; `None` keeps a pinhole.
+    pub refine_k1_from_images: Option<usize>,
     /// Sampson threshold (pixels) when candidate pairs are re-verified with the averaged rotations.
     pub reverify_max_error_px: f64,
     /// Fewest inliers and smallest inlier ratio of a re-verified pair.
     pub min_reverified_inliers: usize,
     pub min_reverified_ratio: f64,
 }
+
+/// Largest |k1| accepted from bundle adjustment (beyond it a degenerate fit is assumed and k1 kept).
+const MAX_K1: f64 = 0.5;
+
+/// Registered images from which bundle adjustment refines `k1` by default.
+const K1_FROM_IMAGES: usize = 6;
 
 impl Default for IncrementalOptions {
     fn default() -> Self {
@@ -58,6 +68,7 @@ impl Default for IncrementalOptions {
             huber_threshold: 2.0,
             refine_focal: true,
             refine_principal_point: false,
+            refine_k1_from_images: Some(K1_FROM_IMAGES),
             reverify_max_error_px: 2.0,
             min_reverified_inliers: 20,
             min_reverified_ratio: 0.2,
@@ -76,6 +87,8 @@ struct Mapper<'a> {
     points: Vec<Option<Vector3<f64>>>,
     intrinsics: [f64; 3],
     initial_intrinsics: [f64; 3],
+    /// Shared radial distortion (SIMPLE_RADIAL `k1`), 0 until bundle adjustment refines it.
+    k1: f64,
     /// The first registered image, held constant in bundle adjustment (the gauge).
     anchor: usize,
 }
@@ -255,6 +268,7 @@ pub fn reconstruct_with_candidates(
         poses: vec![None; n],
         intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
         initial_intrinsics: [focal_prior, width as f64 / 2.0, height as f64 / 2.0],
+        k1: 0.0,
         anchor: 0,
     };
 
@@ -408,12 +422,12 @@ impl Mapper<'_> {
         self.poses.iter_mut().for_each(|p| *p = None);
         self.points.iter_mut().for_each(|p| *p = None);
         self.intrinsics = self.initial_intrinsics;
+        self.k1 = 0.0;
     }
 
+    /// Normalised coordinates of a keypoint, undistorted with the current `k1`.
     fn normalized(&self, image: usize, keypoint: usize) -> [f64; 2] {
-        let [f, cx, cy] = self.intrinsics;
-        let [u, v] = self.images[image].keypoints[keypoint];
-        [(u - cx) / f, (v - cy) / f]
+        pixel_to_normalized(self.intrinsics, self.k1, self.images[image].keypoints[keypoint])
     }
 
     fn view(&self, image: usize) -> Option<View> {
@@ -433,13 +447,9 @@ impl Mapper<'_> {
     /// Pixel reprojection error of a track observation against a point, or `None` behind the camera.
     fn observation_error(&self, image: usize, keypoint: usize, point: &Vector3<f64>) -> Option<f64> {
         let pose = self.poses[image]?;
-        let p = pose.rotation * point + pose.translation;
-        if p.z <= 1e-9 {
-            return None;
-        }
-        let [f, cx, cy] = self.intrinsics;
+        let [pu, pv] = project_distorted(&pose.rotation, &pose.translation, self.intrinsics, self.k1, point)?;
         let [u, v] = self.images[image].keypoints[keypoint];
-        Some((f * p.x / p.z + cx - u).hypot(f * p.y / p.z + cy - v))
+        Some((pu - u).hypot(pv - v))
     }
 
     /// Number of keypoints of `image` whose track has a triangulated point.
@@ -610,6 +620,7 @@ impl Mapper<'_> {
             rotations: vec![rotation],
             translations: vec![-(rotation * found.centre)],
             intrinsics: self.intrinsics,
+            k1: self.k1,
             points: found.inliers.iter().map(|&k| points[k]).collect(),
             observations: found
                 .inliers
@@ -627,6 +638,8 @@ impl Mapper<'_> {
             huber_threshold: self.options.huber_threshold,
             refine_focal: false,
             refine_principal_point: false,
+            refine_k1: false,
+            k1_prior_sigma: f64::INFINITY,
             refine_points: false,
             constant_cameras: Vec::new(),
             function_tolerance: 1e-6,
@@ -730,15 +743,23 @@ impl Mapper<'_> {
                 .map(|&i| self.poses[i].unwrap().translation)
                 .collect(),
             intrinsics: self.intrinsics,
+            k1: self.k1,
             points,
             observations,
         };
+        let refine_k1 = refine_focal
+            && self
+                .options
+                .refine_k1_from_images
+                .is_some_and(|from| registered.len() >= from);
         let constant: Vec<bool> = registered.iter().map(|&i| i == self.anchor).collect();
         let options = BundleOptions {
             max_iterations: iterations,
             huber_threshold: self.options.huber_threshold,
             refine_focal,
             refine_principal_point,
+            refine_k1,
+            k1_prior_sigma: crate::geometry::bundle::DEFAULT_K1_PRIOR_SIGMA,
             refine_points: true,
             constant_cameras: constant,
             function_tolerance: 1e-5,
@@ -747,6 +768,9 @@ impl Mapper<'_> {
         // Keep the focal length physical even if a degenerate configuration pulls it away.
         if problem.intrinsics[0] > 0.0 && problem.intrinsics[0].is_finite() {
             self.intrinsics = problem.intrinsics;
+        }
+        if problem.k1.is_finite() && problem.k1.abs() <= MAX_K1 {
+            self.k1 = problem.k1;
         }
         for (k, &i) in registered.iter().enumerate() {
             self.poses[i] = Some(Pose {
@@ -808,6 +832,7 @@ impl Mapper<'_> {
             width,
             height,
             intrinsics: self.intrinsics,
+            k1: self.k1,
             poses: self.poses,
             points,
             mean_reprojection_error: if error_count == 0 {

@@ -12,7 +12,10 @@
 //!    camera paths (forward-facing captures such as fern), while track-based registration uses every
 //!    point; the global rotations remove the drift and the weak-pose failures of plain incremental SfM.
 //! 4. Bundle adjustment ([`crate::geometry::bundle`]): Levenberg–Marquardt with a Huber loss and one
-//!    shared focal length, run on a geometric schedule while cameras are added and at the end.
+//!    shared focal length, run on a geometric schedule while cameras are added and at the end; from a few
+//!    registered images on it also refines one shared radial distortion coefficient (COLMAP's
+//!    SIMPLE_RADIAL `k1`, weak prior toward 0), and keypoints are undistorted with it for registration
+//!    and triangulation.
 
 pub mod export;
 pub mod incremental;
@@ -96,6 +99,9 @@ pub struct Reconstruction {
     pub height: u32,
     /// Shared `[f, cx, cy]` in pixels of the input images.
     pub intrinsics: [f64; 3],
+    /// Shared radial distortion of the input images, COLMAP's SIMPLE_RADIAL `k1` on normalised
+    /// coordinates (see [`crate::geometry::distortion`]); 0 for an ideal pinhole.
+    pub k1: f64,
     pub poses: Vec<Option<Pose>>,
     pub points: Vec<SparsePoint>,
     /// Mean reprojection error in pixels over all observations of the points.
@@ -121,7 +127,8 @@ pub struct GraphStats {
 }
 
 impl Reconstruction {
-    /// The shared camera model and the pose of image `i`, when it was registered.
+    /// The shared camera model and the pose of image `i`, when it was registered. [`crate::camera::Camera`]
+    /// is a pinhole: it leaves out [`Self::k1`], which [`Self::distortion`] gives.
     pub fn camera(&self, i: usize) -> Option<crate::camera::Camera> {
         let pose = self.poses.get(i)?.as_ref()?;
         let r = pose.rotation.cast::<f32>();
@@ -147,6 +154,11 @@ impl Reconstruction {
             ]),
             translation: glam::Vec3::new(t.x, t.y, t.z),
         })
+    }
+
+    /// The shared lens distortion in the poses.json / scene form; `None` for an ideal pinhole (`k1 = 0`).
+    pub fn distortion(&self) -> Option<crate::scene::Distortion> {
+        (self.k1 != 0.0).then_some(crate::scene::Distortion::SimpleRadial { k1: self.k1 })
     }
 
     /// Number of registered images.

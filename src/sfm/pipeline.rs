@@ -268,13 +268,14 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         "n/a".to_string()
     };
     let mut line = format!(
-        "registered {}/{} images, {} points, mean reprojection error {error}, focal {:.1} px, {:.1} s \
-         [view graph: {} verified pairs, {} edges, {} loop-consistent, {} consistent after averaging, {} re-verified, \
-         {} images connected, {} tracks]",
+        "registered {}/{} images, {} points, mean reprojection error {error}, focal {:.1} px, k1 {:.4}, \
+         {:.1} s [view graph: {} verified pairs, {} edges, {} loop-consistent, {} consistent after averaging, \
+         {} re-verified, {} images connected, {} tracks]",
         reconstruction.registered(),
         reconstruction.names.len(),
         reconstruction.points.len(),
         reconstruction.intrinsics[0],
+        reconstruction.k1,
         seconds,
         g.verified_pairs,
         g.edges,

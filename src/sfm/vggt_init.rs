@@ -183,6 +183,7 @@ pub fn estimate_cameras_vggt(
         width,
         height,
         intrinsics: [intrinsics.focal, intrinsics.cx, intrinsics.cy],
+        k1: 0.0,
         poses: poses.into_iter().map(Some).collect(),
         points,
         mean_reprojection_error: f64::NAN,
