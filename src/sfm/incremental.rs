@@ -36,6 +36,12 @@ pub struct IncrementalOptions {
     pub min_registration_inliers: usize,
     /// Huber threshold of bundle adjustment, pixels.
     pub huber_threshold: f64,
+    /// Huber threshold (pixels) and outlier threshold (pixels) of the final bundle adjustments and of
+    /// the points kept at the end, once every image that can be is registered (the smaller of these and
+    /// the thresholds above). Registration and the bundle adjustments while images are added keep the
+    /// looser thresholds.
+    pub final_huber_threshold: f64,
+    pub final_max_reprojection_error: f64,
     /// Refine the shared focal length in bundle adjustment.
     pub refine_focal: bool,
     /// Refine the shared principal point in the final bundle adjustment.
@@ -66,6 +72,8 @@ impl Default for IncrementalOptions {
             min_triangulation_angle_deg: 1.5,
             min_registration_inliers: 12,
             huber_threshold: 2.0,
+            final_huber_threshold: 1.0,
+            final_max_reprojection_error: 2.5,
             refine_focal: true,
             refine_principal_point: false,
             refine_k1_from_images: Some(K1_FROM_IMAGES),
@@ -124,6 +132,14 @@ pub fn reconstruct_with_candidates(
     if n < 2 {
         bail!("structure from motion needs at least two images, got {n}");
     }
+    // The final bundle adjustments and the points they keep use the tighter robust thresholds.
+    let final_options = IncrementalOptions {
+        huber_threshold: options.huber_threshold.min(options.final_huber_threshold),
+        max_reprojection_error: options
+            .max_reprojection_error
+            .min(options.final_max_reprojection_error),
+        ..options.clone()
+    };
     let (width, height) = (images[0].width, images[0].height);
     if let Some(other) = images.iter().find(|im| (im.width, im.height) != (width, height)) {
         bail!(
@@ -330,6 +346,7 @@ pub fn reconstruct_with_candidates(
         failed_at.iter_mut().for_each(|f| *f = usize::MAX);
     }
     progress.set_message("final bundle adjustment");
+    mapper.options = &final_options;
     mapper.bundle(40, true);
     mapper.retriangulate();
     mapper.bundle(20, true);

@@ -15,7 +15,8 @@
 //!    shared focal length, run on a geometric schedule while cameras are added and at the end; from a few
 //!    registered images on it also refines one shared radial distortion coefficient (COLMAP's
 //!    SIMPLE_RADIAL `k1`, weak prior toward 0), and keypoints are undistorted with it for registration
-//!    and triangulation.
+//!    and triangulation. The final rounds use tighter robust thresholds (Huber 1 px, outliers above
+//!    2.5 px) than those while images are added (2 px, 4 px).
 
 pub mod export;
 pub mod incremental;
