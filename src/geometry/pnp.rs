@@ -160,15 +160,32 @@ fn real_roots(coefficients: &[f64]) -> Vec<f64> {
         if flo.signum() == fhi.signum() {
             continue;
         }
-        for _ in 0..100 {
-            let mid = 0.5 * (lo + hi);
-            if eval(mid).signum() == flo.signum() {
-                lo = mid;
+        // The polynomial is monotone on the bracket: Newton steps, replaced by bisection whenever they
+        // would leave the shrinking bracket.
+        let slope = |x: f64| derivative.iter().rev().fold(0.0, |acc, &k| acc * x + k);
+        let mut x = 0.5 * (lo + hi);
+        for _ in 0..60 {
+            let fx = eval(x);
+            if fx == 0.0 {
+                break;
+            }
+            if fx.signum() == flo.signum() {
+                lo = x;
             } else {
-                hi = mid;
+                hi = x;
+            }
+            let d = slope(x);
+            let mut next = if d != 0.0 { x - fx / d } else { 0.5 * (lo + hi) };
+            if !(next > lo && next < hi) {
+                next = 0.5 * (lo + hi);
+            }
+            let step = (next - x).abs();
+            x = next;
+            if step <= 1e-15 * (1.0 + x.abs()) {
+                break;
             }
         }
-        roots.push(0.5 * (lo + hi));
+        roots.push(x);
     }
     if eval(bound) == 0.0 {
         roots.push(bound);
