@@ -381,27 +381,22 @@ mod tests {
         let s = (q.matmul(&k.t().unwrap()).unwrap() / (8f64).sqrt()).unwrap();
         let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
         let reference = p.matmul(&v).unwrap();
-        let diff = (full - &reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(diff < 1e-5, "{diff}");
-        // Budgets of 4 whole heads per block (of 6: the last block short), and of 7 query rows of
-        // one head (8 blocks per head, the last one short).
-        for budget in [4 * 50 * 70 * 4, 7 * 70 * 4] {
-            let blocked = attention_in_blocks(&q, &k, &v, budget).unwrap();
-            let diff = (blocked - &reference)
+        let max_diff = |t: Tensor| -> f32 {
+            (t - &reference)
                 .unwrap()
                 .abs()
                 .unwrap()
                 .max_all()
                 .unwrap()
                 .to_scalar::<f32>()
-                .unwrap();
+                .unwrap()
+        };
+        let diff = max_diff(full);
+        assert!(diff < 1e-5, "{diff}");
+        // Budgets of 4 whole heads per block (of 6: the last block short), and of 7 query rows of
+        // one head (8 blocks per head, the last one short).
+        for budget in [4 * 50 * 70 * 4, 7 * 70 * 4] {
+            let diff = max_diff(attention_in_blocks(&q, &k, &v, budget).unwrap());
             assert!(diff < 1e-5, "budget {budget}: {diff}");
         }
     }
