@@ -6,9 +6,10 @@ use indicatif::ProgressBar;
 use nalgebra::{Vector2, Vector3};
 use nvs::geometry::ransac::RansacParams;
 use nvs::geometry::two_view::estimate_two_view;
-use nvs::metrics::poses::{PoseSample, evaluate_poses};
+use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
 use nvs::sfm::{
-    ImageObservations, IncrementalOptions, Pose, SfmOptions, VerifiedPair, estimate_cameras, reconstruct,
+    ImageObservations, IncrementalOptions, Pose, Reconstruction, SfmOptions, VerifiedPair, estimate_cameras,
+    reconstruct,
 };
 use rand::{RngExt, SeedableRng};
 
@@ -133,6 +134,17 @@ fn sample(pose: &Pose, focal: f64) -> PoseSample {
     }
 }
 
+/// Pose metrics of a reconstruction of `scene` against its true cameras.
+fn pose_metrics(rec: &Reconstruction, scene: &Synthetic) -> PoseMetrics {
+    let estimated: Vec<Option<PoseSample>> = rec
+        .poses
+        .iter()
+        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
+        .collect();
+    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
+    evaluate_poses(&estimated, &reference)
+}
+
 #[test]
 fn recovers_synthetic_cameras_points_and_focal() {
     let scene = synthetic(10, 1, 450.0);
@@ -150,13 +162,7 @@ fn recovers_synthetic_cameras_points_and_focal() {
         "unregistered: {:?}",
         rec.unregistered_names()
     );
-    let estimated: Vec<Option<PoseSample>> = rec
-        .poses
-        .iter()
-        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
-        .collect();
-    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
-    let m = evaluate_poses(&estimated, &reference);
+    let m = pose_metrics(&rec, &scene);
     assert!(m.auc_30 > 0.97, "{m:?}");
     assert!(m.rra_5 == 1.0 && m.rta_5 == 1.0, "{m:?}");
     assert!(m.centre_error_relative.unwrap() < 0.01, "{m:?}");
@@ -216,13 +222,7 @@ fn an_image_whose_pairs_agree_on_a_wrong_rotation_gets_its_true_pose() {
         "unregistered: {:?}",
         rec.unregistered_with_reasons()
     );
-    let estimated: Vec<Option<PoseSample>> = rec
-        .poses
-        .iter()
-        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
-        .collect();
-    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
-    let m = evaluate_poses(&estimated, &reference);
+    let m = pose_metrics(&rec, &scene);
     assert!(m.rra_5 == 1.0 && m.auc_30 > 0.9, "{m:?}");
 }
 
@@ -255,13 +255,7 @@ fn recovers_radial_distortion_of_synthetic_cameras() {
         "{}",
         rec.mean_reprojection_error
     );
-    let estimated: Vec<Option<PoseSample>> = rec
-        .poses
-        .iter()
-        .map(|p| p.map(|p| sample(&p, rec.intrinsics[0])))
-        .collect();
-    let reference: Vec<PoseSample> = scene.poses.iter().map(|p| sample(p, FOCAL)).collect();
-    let m = evaluate_poses(&estimated, &reference);
+    let m = pose_metrics(&rec, &scene);
     assert!(m.auc_30 > 0.97 && m.rra_5 == 1.0, "{m:?}");
     // Without k1 the same keypoints fit worse.
     let pinhole = IncrementalOptions {

@@ -432,29 +432,39 @@ mod tests {
     use super::*;
     use crate::geometry::rotation::{exp_so3, rotation_angle};
 
+    /// `n` random points in the unit cube and their normalised image coordinates in the camera
+    /// `(rotation, centre)`, with half a pixel of noise at a focal of 500.
+    fn observed_points(
+        rng: &mut rand::rngs::StdRng,
+        rotation: &Matrix3<f64>,
+        centre: &Vector3<f64>,
+        n: usize,
+    ) -> (Vec<Vector3<f64>>, Vec<[f64; 2]>) {
+        (0..n)
+            .map(|_| {
+                let x = Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                );
+                let p = rotation * (x - centre);
+                let o = [
+                    p.x / p.z + rng.random_range(-0.5..0.5) / 500.0,
+                    p.y / p.z + rng.random_range(-0.5..0.5) / 500.0,
+                ];
+                (x, o)
+            })
+            .unzip()
+    }
+
     #[test]
     fn finds_the_centre_among_outliers() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(4);
         let rotation = exp_so3(&Vector3::new(0.1, -0.3, 0.05));
         let centre = Vector3::new(1.0, -0.5, -6.0);
-        let mut points = Vec::new();
-        let mut observations = Vec::new();
-        for k in 0..100 {
-            let x = Vector3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
-            let p = rotation * (x - centre);
-            let mut o = [
-                p.x / p.z + rng.random_range(-0.5..0.5) / 500.0,
-                p.y / p.z + rng.random_range(-0.5..0.5) / 500.0,
-            ];
-            if k % 3 == 0 {
-                o[0] += rng.random_range(0.05..0.2);
-            }
-            points.push(x);
-            observations.push(o);
+        let (points, mut observations) = observed_points(&mut rng, &rotation, &centre, 100);
+        for o in observations.iter_mut().step_by(3) {
+            o[0] += rng.random_range(0.05..0.2);
         }
         let params = KnownRotationParams {
             max_error_px: 3.0,
@@ -560,25 +570,12 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(9);
         let (rotation, translation) = random_pose(&mut rng);
         let centre = -(rotation.transpose() * translation);
-        let mut points = Vec::new();
-        let mut observations = Vec::new();
-        for k in 0..200 {
-            let x = Vector3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
-            let p = rotation * (x - centre);
-            let mut o = [
-                p.x / p.z + rng.random_range(-0.5..0.5) / 500.0,
-                p.y / p.z + rng.random_range(-0.5..0.5) / 500.0,
-            ];
-            // 60 % outliers.
+        let (points, mut observations) = observed_points(&mut rng, &rotation, &centre, 200);
+        // 60 % outliers.
+        for (k, o) in observations.iter_mut().enumerate() {
             if k % 5 < 3 {
-                o = [rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5)];
+                *o = [rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5)];
             }
-            points.push(x);
-            observations.push(o);
         }
         let params = PnpParams {
             max_error_px: 2.0,
