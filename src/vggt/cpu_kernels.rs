@@ -97,15 +97,12 @@ impl CustomOp2 for ShiftedConv {
             0 | 1 => gemm::Parallelism::None,
             t => gemm::Parallelism::Rayon(t),
         };
-        for b in 0..n {
+        for b in (0..n).filter(|_| len > 0) {
             let xb = &x[x0 + b * cin * plane_in..x0 + (b + 1) * cin * plane_in];
             let ob = &mut out[b * cout * plane_out..(b + 1) * cout * plane_out];
             for tap in 0..k * k {
                 let (dy, dx) = (tap / k, tap % k);
                 let offset = dy * wp + dx;
-                if len == 0 {
-                    break;
-                }
                 // SAFETY: dst is `cout × len` with row stride `plane_out` inside `ob`; lhs reads
                 // `w[co, ci, dy, dx]` (strides `cin·k²`, `k²`) inside `w`; rhs reads
                 // `xb[ci·plane_in + offset + q]` for `q < len`, and `offset + len ≤ plane_in`
