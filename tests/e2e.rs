@@ -147,3 +147,41 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn colmap_free_train_with_vggt_names_the_missing_weights() {
+    let dir = temp_dir("vggt-weights");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11/images");
+    for name in ["0000.jpg", "0001.jpg"] {
+        std::fs::copy(source.join(name), photos.join(name)).unwrap();
+    }
+    let run = dir.join("run");
+    let train = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_nvs"))
+            .args(["train", photos.to_str().unwrap(), "--out", run.to_str().unwrap()])
+            .args(["--init", "vggt"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let output = train(&[]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "succeeded without weights:\n{stderr}");
+    assert!(stderr.contains("--weights"), "no hint at --weights in:\n{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let missing = dir.join("no_such_model.safetensors");
+    let output = train(&["--weights", missing.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success(),
+        "succeeded with a missing weights file:\n{stderr}"
+    );
+    assert!(
+        stderr.contains("no_such_model.safetensors"),
+        "the missing file is not named in:\n{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -11,6 +11,7 @@ use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{LpipsModels, LpipsOptions};
 use crate::scene::{LoadOptions, Scene, SceneError, SceneSource};
+use crate::sessions::capture::Initializer;
 use crate::train::config::{InitKind, TrainConfig};
 use crate::train::trainer::{config_path, peak_rss_mib, train_run};
 
@@ -91,23 +92,38 @@ pub struct TrainArgs {
 /// Loads the scene with its cameras; a folder of images only goes through the COLMAP-free path.
 fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
     let estimate = |folder: &Path| -> Result<Scene> {
-        match args.init {
-            InitKind::Vggt => bail!(
-                "--init vggt is not available yet: the VGGT port (nvs::vggt) has no camera-prediction API in \
-                 this build; use --init features"
-            ),
-            InitKind::Known | InitKind::Features => {}
-        }
+        let init = match args.init {
+            InitKind::Vggt => Initializer::Vggt {
+                weights: args
+                    .weights
+                    .clone()
+                    .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
+            },
+            InitKind::Known | InitKind::Features => Initializer::Features { focal: None },
+        };
         let mut images = crate::scene::list_images(folder)?;
         if images.is_empty() && folder.join("images").is_dir() {
             images = crate::scene::list_images(&folder.join("images"))?;
         }
+        if images.len() < 2 {
+            bail!(
+                "{} holds {} image(s); at least two are needed",
+                folder.display(),
+                images.len()
+            );
+        }
         eprintln!(
-            "estimating cameras for {} images of {} (COLMAP-free, features)",
+            "estimating cameras for {} images of {} (COLMAP-free, {})",
             images.len(),
-            folder.display()
+            folder.display(),
+            if args.init == InitKind::Vggt {
+                "VGGT"
+            } else {
+                "features"
+            }
         );
-        let reconstruction = crate::sfm::estimate_cameras(&images, &crate::sfm::SfmOptions::default())
+        let reconstruction = init
+            .estimate(&images, true)
             .with_context(|| format!("estimating cameras for {}", folder.display()))?;
         // poses.json with absolute image paths, so the scene loads from the run folder.
         let files: Vec<String> = images

@@ -35,7 +35,7 @@ use super::{
     CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, join_session, order_images,
     split_sessions,
 };
-use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment};
+use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::distortion::undistort_pixel;
 use crate::geometry::triangulate::{
@@ -625,8 +625,39 @@ fn retriangulate(reconstruction: &mut Reconstruction) {
     };
 }
 
+/// At most this many matches feed the global alignment over the whole set (about 32 bytes each, and as
+/// much again inside the alignment), so its memory does not grow with the length of the capture: the
+/// observation pairs of long tracks grow with its square (150 orbit frames already gave 1.66 M).
+pub const MAX_WHOLE_SET_MATCHES: usize = 400_000;
+
+/// Whether the `m`-th of `total` candidates is kept when `cap` of them are kept evenly spaced.
+fn kept_evenly(m: usize, total: usize, cap: usize) -> bool {
+    total <= cap || (m + 1) * cap / total > m * cap / total
+}
+
+/// Every observation pair of `point` between allowed cameras, as `(i, j, a, b)`: local camera indices
+/// `i < j` (`local` maps images to them, `usize::MAX` when unregistered) and the observations' indices.
+fn observation_pairs<'a>(
+    point: &'a SparsePoint,
+    local: &'a [usize],
+    allowed: &'a std::collections::HashSet<(usize, usize)>,
+) -> impl Iterator<Item = (usize, usize, usize, usize)> + 'a {
+    let track = &point.track;
+    (0..track.len()).flat_map(move |a| {
+        (a + 1..track.len()).filter_map(move |b| {
+            let (la, lb) = (local[track[a].0], local[track[b].0]);
+            if la == usize::MAX || lb == usize::MAX {
+                return None;
+            }
+            let (i, j, a, b) = if la < lb { (la, lb, a, b) } else { (lb, la, b, a) };
+            allowed.contains(&(i, j)).then_some((i, j, a, b))
+        })
+    })
+}
+
 /// The global alignment ([`crate::align::global_alignment`]) over all registered cameras, on the matches
-/// that the merged tracks imply (every pair of observations of a point). It
+/// that the merged tracks imply (pairs of observations of a point, between cameras whose relative
+/// rotation the alignment accepts), thinned evenly to at most [`MAX_WHOLE_SET_MATCHES`]. It
 /// moves the cameras and the intrinsics (the points are left for the caller to re-triangulate). `None` when
 /// no pair qualifies.
 fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
@@ -637,42 +668,46 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
     for (k, &i) in registered.iter().enumerate() {
         local[i] = k;
     }
+    let poses: Vec<Pose> = registered
+        .iter()
+        .map(|&i| reconstruction.poses[i].unwrap())
+        .collect();
+    let options = AlignOptions::default();
+    let allowed: std::collections::HashSet<(usize, usize)> =
+        pairs_under_rotation(&poses, options.max_pair_rotation_deg)
+            .into_iter()
+            .collect();
+    // Count first, then allocate only what is kept.
+    let total: usize = reconstruction
+        .points
+        .iter()
+        .map(|p| observation_pairs(p, &local, &allowed).count())
+        .sum();
     let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
     let mut depths = Vec::new();
     // The alignment's camera is a pinhole: it gets the keypoints undistorted with the shared k1 (which it
     // leaves as it is).
     let (pinhole, k1) = (reconstruction.intrinsics, reconstruction.k1);
+    let mut m = 0;
     for point in &reconstruction.points {
-        for a in 0..point.track.len() {
-            let ia = point.track[a].0;
-            if let Some(pose) = reconstruction.poses[ia] {
+        for &(image, _) in &point.track {
+            if let Some(pose) = reconstruction.poses[image] {
                 depths.push((pose.rotation * point.position + pose.translation).z);
             }
-            for b in a + 1..point.track.len() {
-                let (ib, (pa, pb)) = (
-                    point.track[b].0,
-                    (
-                        undistort_pixel(pinhole, k1, point.pixels[a]),
-                        undistort_pixel(pinhole, k1, point.pixels[b]),
-                    ),
-                );
-                if local[ia] == usize::MAX || local[ib] == usize::MAX {
-                    continue;
-                }
-                let (i, j, pi, pj) = if local[ia] < local[ib] {
-                    (local[ia], local[ib], pa, pb)
-                } else {
-                    (local[ib], local[ia], pb, pa)
-                };
-                let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
-                    i,
-                    j,
-                    points_i: Vec::new(),
-                    points_j: Vec::new(),
-                });
-                entry.points_i.push(pi);
-                entry.points_j.push(pj);
+        }
+        for (i, j, a, b) in observation_pairs(point, &local, &allowed) {
+            m += 1;
+            if !kept_evenly(m - 1, total, MAX_WHOLE_SET_MATCHES) {
+                continue;
             }
+            let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
+                i,
+                j,
+                points_i: Vec::new(),
+                points_j: Vec::new(),
+            });
+            entry.points_i.push(undistort_pixel(pinhole, k1, point.pixels[a]));
+            entry.points_j.push(undistort_pixel(pinhole, k1, point.pixels[b]));
         }
     }
     if pairs.is_empty() {
@@ -683,10 +718,6 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
     let scene_scale = depths.get(depths.len() / 2).copied().unwrap_or(1.0);
     let mut matches: Vec<PairMatches> = pairs.into_values().collect();
     matches.sort_by_key(|m| (m.i, m.j));
-    let poses: Vec<Pose> = registered
-        .iter()
-        .map(|&i| reconstruction.poses[i].unwrap())
-        .collect();
     let [focal, cx, cy] = reconstruction.intrinsics;
     let intrinsics = SharedIntrinsics {
         focal,
@@ -697,7 +728,7 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
     };
     let options = AlignOptions {
         scene_scale,
-        ..AlignOptions::default()
+        ..options
     };
     let result = global_alignment(&poses, intrinsics, &matches, &options)?;
     for (&i, pose) in registered.iter().zip(&result.poses) {
@@ -940,6 +971,21 @@ mod tests {
             error: 0.0,
             track: track.to_vec(),
             pixels: track.iter().map(|&(i, k)| [i as f64, k as f64]).collect(),
+        }
+    }
+
+    #[test]
+    fn kept_evenly_keeps_the_cap_spread_over_the_candidates() {
+        for (total, cap) in [(10, 20), (10, 10), (1000, 7), (1001, 400), (65_537, 1000)] {
+            let kept: Vec<usize> = (0..total).filter(|&m| kept_evenly(m, total, cap)).collect();
+            assert_eq!(kept.len(), cap.min(total), "total {total}, cap {cap}");
+            // Evenly spread: no gap between kept candidates is longer than the stride rounded up.
+            let stride = total.div_ceil(cap);
+            assert!(
+                kept.windows(2).all(|w| w[1] - w[0] <= stride),
+                "total {total}, cap {cap}"
+            );
+            assert!(kept[0] < stride && total - 1 - kept[kept.len() - 1] < stride);
         }
     }
 

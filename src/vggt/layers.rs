@@ -84,6 +84,9 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.weight.dtype() != DType::F32 && x.device().is_cpu() {
+            return self.forward_f32(x)?.to_dtype(self.weight.dtype());
+        }
         let x = x.to_dtype(self.weight.dtype())?;
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("linear input has at least one dim");
@@ -91,6 +94,27 @@ impl Linear {
         let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out_dims = dims;
+        *out_dims.last_mut().expect("non-empty") = self.weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+
+    /// The product in f32 whatever the weight dtype: the input is rounded to the weight dtype (as
+    /// autocast does), then it and the weight are widened and multiplied by the f32 kernel. The CPU has
+    /// no bf16 kernel, and candle's bf16 product widens the whole storage behind each operand on every
+    /// call (all heads and tokens behind a narrowed view); widening here touches only the view.
+    pub fn forward_f32(&self, x: &Tensor) -> Result<Tensor> {
+        let dtype = self.weight.dtype();
+        let x = x.to_dtype(dtype)?.to_dtype(DType::F32)?;
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("linear input has at least one dim");
+        let rows = x.elem_count() / in_dim;
+        let weight = self.weight.to_dtype(DType::F32)?;
+        let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
             None => y,
         };
         let mut out_dims = dims;
@@ -178,7 +202,8 @@ impl Rope2d {
 }
 
 /// Softmax attention `softmax(q·kᵀ/√d)·v` for `[B, H, N, d]` inputs, in blocks of queries so the
-/// score matrix held at once stays under [`SCORE_BLOCK_BYTES`]. Scores and softmax are f32.
+/// score matrix held at once stays under [`SCORE_BLOCK_BYTES`]. Computed in f32 whatever the input
+/// dtype; the output has the input dtype.
 pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     attention_in_blocks(q, k, v, SCORE_BLOCK_BYTES)
 }
@@ -187,6 +212,11 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
     let (b, h, n_q, d) = q.dims4()?;
     let n_k = k.dim(2)?;
     let scale = 1.0 / (d as f32).sqrt();
+    // Lower-precision inputs are widened once here: each block's product would otherwise widen the
+    // whole of q, k and v again (see `Linear::forward_f32`).
+    let dtype = q.dtype();
+    let widen = |t: &Tensor| t.to_dtype(DType::F32);
+    let (q, k, v) = (&widen(q)?, &widen(k)?, &widen(v)?);
     let heads = b * h;
     let (q, k, v) = (
         q.reshape((heads, n_q, d))?,
@@ -210,8 +240,8 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
         let mut parts = Vec::with_capacity(n_q.div_ceil(queries_per_block));
         for start in (0..n_q).step_by(queries_per_block) {
             let len = queries_per_block.min(n_q - start);
-            let scores = qg.narrow(1, start, len)?.matmul(&kt)?.to_dtype(DType::F32)?;
-            let probs = softmax_last_dim(scores, scale)?.to_dtype(v.dtype())?;
+            let scores = qg.narrow(1, start, len)?.matmul(&kt)?;
+            let probs = softmax_last_dim(scores, scale)?;
             parts.push(probs.matmul(&vg)?);
         }
         outs.push(if parts.len() == 1 {
@@ -225,7 +255,7 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
     } else {
         Tensor::cat(&outs, 0)?
     };
-    out.reshape((b, h, n_q, d))
+    out.reshape((b, h, n_q, d))?.to_dtype(dtype)
 }
 
 /// Multi-head self-attention with a fused qkv projection, optional per-head qk LayerNorm and RoPE.
@@ -318,7 +348,13 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&gelu_erf(self.fc1.forward(x)?)?)
+        if !x.device().is_cpu() {
+            return self.fc2.forward(&gelu_erf(self.fc1.forward(x)?)?);
+        }
+        // On the CPU the GELU runs on the f32 product; the hidden activations are rounded to the
+        // weight dtype once, after it.
+        let hidden = gelu_erf(self.fc1.forward_f32(x)?)?.to_dtype(self.fc1.dtype())?;
+        self.fc2.forward(&hidden)
     }
 }
 
