@@ -1,4 +1,5 @@
-//! Global SfM end to end on synthetic scenes with known cameras, the outputs it writes, and bad input.
+//! Global SfM end to end on synthetic scenes with known cameras, the outputs it writes, bad input, and
+//! the triangulation of a scene whose cameras are known.
 
 use std::path::PathBuf;
 
@@ -390,4 +391,62 @@ fn writes_poses_json_ply_and_colmap_model() {
         }
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Points triangulated with fountain_p11's surveyed cameras lie in front of them at the facade's
+/// distance; with every camera turned by 5° the same images give under a fifth as many (the matches are kept only
+/// where they fit the cameras' epipolar geometry).
+#[test]
+fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
+    use nvs::sfm::known_cameras::{KnownCameraOptions, triangulate_known_cameras};
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11");
+    let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
+    let files: Vec<PathBuf> = scene.views.iter().map(|v| v.image_path.clone()).collect();
+    let cameras: Vec<nvs::camera::Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let options = KnownCameraOptions::default();
+    let points = triangulate_known_cameras(&files, &cameras, &options, false).unwrap();
+    assert!(points.len() > 1000, "only {} points", points.len());
+    // The facade is 5–25 m from the cameras (the survey is in metres).
+    let depth_ok = points
+        .positions
+        .iter()
+        .filter(|p| {
+            let c = &cameras[0];
+            let z = (c.rotation * glam::Vec3::from_array(**p) + c.translation).z;
+            (2.0..40.0).contains(&z)
+        })
+        .count();
+    assert!(
+        depth_ok * 100 >= points.len() * 95,
+        "{depth_ok} of {} at facade depth",
+        points.len()
+    );
+
+    // Each camera turned by 5° about a random axis through its centre: up to 60 px of epipolar
+    // error at f ≈ 690 px, except for the part of the turn that moves points along the epipolar lines.
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let turned: Vec<nvs::camera::Camera> = cameras
+        .iter()
+        .map(|c| {
+            let axis = glam::Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+            )
+            .normalize();
+            let turn = glam::Mat3::from_axis_angle(axis, 5f32.to_radians());
+            nvs::camera::Camera {
+                rotation: turn * c.rotation,
+                translation: turn * c.translation,
+                ..*c
+            }
+        })
+        .collect();
+    let wrong = triangulate_known_cameras(&files, &turned, &options, false).unwrap();
+    assert!(
+        wrong.len() * 5 < points.len(),
+        "{} points with wrong cameras, {} with the right ones",
+        wrong.len(),
+        points.len()
+    );
 }

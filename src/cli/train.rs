@@ -89,6 +89,10 @@ pub struct TrainArgs {
     pub seed: u64,
 }
 
+/// A posed scene without points starts from points triangulated with its cameras when at least this
+/// many pass the checks (else from random Gaussians).
+const MIN_TRIANGULATED_POINTS: usize = 100;
+
 /// Loads the scene with its cameras; a folder of images only goes through the COLMAP-free path.
 fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
     let estimate = |folder: &Path| -> Result<Scene> {
@@ -257,6 +261,28 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
             _ => {
                 let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+                let files: Vec<PathBuf> = scene.train_views().map(|v| v.image_path.clone()).collect();
+                if cams.len() >= 2 {
+                    let start = std::time::Instant::now();
+                    let options = crate::sfm::known_cameras::KnownCameraOptions::default();
+                    let points =
+                        crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &options, true)?;
+                    if points.len() >= MIN_TRIANGULATED_POINTS {
+                        eprintln!(
+                            "initialising from {} points triangulated with the known cameras of the {} \
+                             training images ({:.1} s)",
+                            points.len(),
+                            cams.len(),
+                            start.elapsed().as_secs_f64()
+                        );
+                        return Ok(crate::train::init::from_points(&points, config.init_scale));
+                    }
+                    eprintln!(
+                        "only {} points triangulated with the known cameras (fewer than \
+                         {MIN_TRIANGULATED_POINTS}): random initialisation instead",
+                        points.len()
+                    );
+                }
                 let n = config.random_init_count.min(config.max_gaussians) as usize;
                 match crate::train::init::looked_at_cube(&cams) {
                     Some((c, half)) => eprintln!(

@@ -26,6 +26,7 @@
 
 pub mod export;
 pub mod incremental;
+pub mod known_cameras;
 pub mod pipeline;
 pub mod tracks;
 pub mod vggt_init;

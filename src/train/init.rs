@@ -1,6 +1,7 @@
-//! Initial Gaussians: from the scene's points (COLMAP points3D, a PLY) when it has them, else uniformly
-//! random inside the cube the cameras look at, or the bounding box of the camera centres when they do
-//! not face a common point (3DGS-MCMC's random initialisation). As in
+//! Initial Gaussians: from the scene's points (COLMAP points3D, a PLY, or those `nvs train` triangulates
+//! with a posed scene's cameras, [`crate::sfm::known_cameras`]) when it has them, else uniformly random
+//! inside the cube the cameras look at, or the bounding box of the camera centres when they do not face a
+//! common point (3DGS-MCMC's random initialisation). As in
 //! 3DGS-MCMC: scales from the 3 nearest neighbours (`√(mean squared distance)`, graphdeco's `distCUDA2`)
 //! times `init_scale` (0.1 in gsplat's MCMC preset, 1 in graphdeco's and ubc-vision's code), identity
 //! rotations, opacity 0.5, SH DC from the point colours and zero higher bands.

@@ -1,0 +1,214 @@
+//! Sparse points for a scene whose cameras are already known (what COLMAP's `point_triangulator` does):
+//! ORB features of the images, the pairs [`crate::features::select_pairs`] picks, matches kept where they
+//! fit the pair's epipolar geometry from the known cameras, tracks across images, and each track
+//! triangulated from the known cameras with the reconstruction's angle, cheirality and reprojection
+//! checks. The trainer starts from these points when a posed scene has none of its own (an LLFF or
+//! ground-truth poses.json): random Gaussians cost several dB there (VGGT-X's ablation), and the
+//! COLMAP-free run starts from its own triangulated points, so both runs start alike.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, ensure};
+use nalgebra::{Matrix3, Vector2, Vector3};
+use rayon::prelude::*;
+
+use super::pipeline::{SfmOptions, detect_all, stage_bar};
+use super::tracks::{PairMatches, build_tracks};
+use crate::camera::Camera;
+use crate::features::{Features, match_features, select_pairs};
+use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
+use crate::geometry::triangulate::{TriangulationChecks, View, intersect_rays, max_triangulation_angle};
+use crate::scene::PointCloud;
+
+/// Thresholds of [`triangulate_known_cameras`].
+#[derive(Clone, Debug)]
+pub struct KnownCameraOptions {
+    /// Largest Sampson distance (pixels of the cameras' image size) of a kept match.
+    pub max_epipolar_error: f64,
+    /// Fewest epipolar inliers for a pair's matches to be used.
+    pub min_pair_inliers: usize,
+    /// Largest reprojection error (pixels) of every observation of a kept point.
+    pub max_reprojection_error: f64,
+    /// Smallest angle (degrees) between the rays of a kept point.
+    pub min_triangulation_angle_deg: f64,
+}
+
+impl Default for KnownCameraOptions {
+    fn default() -> Self {
+        KnownCameraOptions {
+            max_epipolar_error: 2.0,
+            min_pair_inliers: 15,
+            max_reprojection_error: 2.0,
+            min_triangulation_angle_deg: TriangulationChecks::default().min_angle.to_degrees(),
+        }
+    }
+}
+
+fn view_of(camera: &Camera) -> View {
+    let r = camera.rotation;
+    let t = camera.translation;
+    View {
+        rotation: Matrix3::from_fn(|i, j| f64::from(r.col(j)[i])),
+        translation: Vector3::new(f64::from(t.x), f64::from(t.y), f64::from(t.z)),
+    }
+}
+
+fn intrinsics_of(camera: &Camera) -> [f64; 4] {
+    [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from)
+}
+
+/// A keypoint in the pixels of `camera` (the image file may be larger or smaller than the camera's size:
+/// both use the convention where scaling is exact).
+fn camera_pixel(features: &Features, camera: &Camera, keypoint: usize) -> Vector2<f64> {
+    let k = &features.keypoints[keypoint];
+    let sx = f64::from(camera.width) / f64::from(features.width);
+    let sy = f64::from(camera.height) / f64::from(features.height);
+    Vector2::new(f64::from(k.x) * sx, f64::from(k.y) * sy)
+}
+
+/// The fundamental matrix of cameras `a` → `b` (`x_bᵀ F x_a = 0` in pixels).
+fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
+    let (va, vb) = (view_of(a), view_of(b));
+    let rotation = vb.rotation * va.rotation.transpose();
+    let translation = vb.translation - rotation * va.translation;
+    fundamental_from_essential(
+        &essential_from_pose(&rotation, &translation),
+        intrinsics_of(a),
+        intrinsics_of(b),
+    )
+}
+
+/// `point` projected by `camera`, `None` behind it.
+fn project(camera: &Camera, view: &View, point: &Vector3<f64>) -> Option<Vector2<f64>> {
+    let p = view.rotation * point + view.translation;
+    if p.z <= 1e-9 {
+        return None;
+    }
+    let [fx, fy, cx, cy] = intrinsics_of(camera);
+    Some(Vector2::new(fx * p.x / p.z + cx, fy * p.y / p.z + cy))
+}
+
+/// Triangulated points (with the colours of their keypoints) of `images` seen by `cameras` (one camera
+/// per image, world-to-camera). Errors name an unreadable image.
+pub fn triangulate_known_cameras(
+    images: &[PathBuf],
+    cameras: &[Camera],
+    options: &KnownCameraOptions,
+    progress: bool,
+) -> Result<PointCloud> {
+    ensure!(
+        images.len() == cameras.len(),
+        "{} images but {} cameras",
+        images.len(),
+        cameras.len()
+    );
+    let sfm = SfmOptions::default();
+    let features = detect_all(images, &sfm.orb, progress)?;
+    let pairs = select_pairs(&features, sfm.pairs);
+    let bar = stage_bar(progress, pairs.len() as u64, "matching");
+    let max_sq = options.max_epipolar_error * options.max_epipolar_error;
+    let matches: Vec<PairMatches> = pairs
+        .par_iter()
+        .filter_map(|&(i, j)| {
+            let f = fundamental(&cameras[i], &cameras[j]);
+            let inliers: Vec<(u32, u32)> = match_features(&features[i], &features[j], &sfm.matching)
+                .into_iter()
+                .filter(|&(a, b)| {
+                    let pa = camera_pixel(&features[i], &cameras[i], a as usize);
+                    let pb = camera_pixel(&features[j], &cameras[j], b as usize);
+                    sampson_error_sq(&f, &pa, &pb) <= max_sq
+                })
+                .collect();
+            bar.inc(1);
+            (inliers.len() >= options.min_pair_inliers).then_some((i, j, inliers))
+        })
+        .collect();
+    bar.finish();
+    let counts: Vec<usize> = features.iter().map(Features::len).collect();
+    let tracks = build_tracks(&counts, &matches);
+    let views: Vec<View> = cameras.iter().map(view_of).collect();
+    let min_angle = options.min_triangulation_angle_deg.to_radians();
+    let points: Vec<([f32; 3], [u8; 3])> = tracks
+        .par_iter()
+        .filter_map(|track| {
+            let obs = &track.observations;
+            let rays: Vec<crate::geometry::triangulate::Ray> = obs
+                .iter()
+                .map(|&(im, kp)| {
+                    let [fx, fy, cx, cy] = intrinsics_of(&cameras[im]);
+                    let p = camera_pixel(&features[im], &cameras[im], kp);
+                    let v = &views[im];
+                    let direction =
+                        v.rotation.transpose() * Vector3::new((p.x - cx) / fx, (p.y - cy) / fy, 1.0);
+                    crate::geometry::triangulate::Ray {
+                        centre: v.centre(),
+                        direction: direction.normalize(),
+                    }
+                })
+                .collect();
+            let point = intersect_rays(&rays)?;
+            for &(im, kp) in obs {
+                let projected = project(&cameras[im], &views[im], &point)?;
+                let observed = camera_pixel(&features[im], &cameras[im], kp);
+                if (projected - observed).norm() > options.max_reprojection_error {
+                    return None;
+                }
+            }
+            let centres: Vec<Vector3<f64>> = obs.iter().map(|&(im, _)| views[im].centre()).collect();
+            if max_triangulation_angle(&point, &centres) < min_angle {
+                return None;
+            }
+            let (im, kp) = obs[0];
+            Some((
+                [point.x as f32, point.y as f32, point.z as f32],
+                features[im].colors[kp],
+            ))
+        })
+        .collect();
+    Ok(PointCloud {
+        positions: points.iter().map(|p| p.0).collect(),
+        colors: points.iter().map(|p| p.1).collect(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{Mat3, Vec3};
+
+    fn camera(rotation: Mat3, centre: Vec3) -> Camera {
+        Camera {
+            width: 640,
+            height: 480,
+            fx: 500.0,
+            fy: 510.0,
+            cx: 320.0,
+            cy: 240.0,
+            rotation,
+            translation: -(rotation * centre),
+        }
+    }
+
+    #[test]
+    fn the_fundamental_matrix_of_known_cameras_holds_for_projected_points() {
+        let a = camera(Mat3::IDENTITY, Vec3::ZERO);
+        let b = camera(
+            Mat3::from_rotation_y(0.2) * Mat3::from_rotation_x(-0.05),
+            Vec3::new(1.0, 0.1, 0.2),
+        );
+        let f = fundamental(&a, &b);
+        let (va, vb) = (view_of(&a), view_of(&b));
+        for p in [
+            Vector3::new(0.3, -0.2, 5.0),
+            Vector3::new(-1.0, 0.5, 8.0),
+            Vector3::new(0.0, 0.0, 3.0),
+        ] {
+            let (pa, pb) = (project(&a, &va, &p).unwrap(), project(&b, &vb, &p).unwrap());
+            assert!(sampson_error_sq(&f, &pa, &pb) < 1e-16, "{p}");
+            // A point moved off the epipolar line by 3 px is about 3 px away (Sampson ≈ geometric).
+            let moved = pb + Vector2::new(0.0, 3.0);
+            let e = sampson_error_sq(&f, &pa, &moved).sqrt();
+            assert!(e > 0.5 && e < 3.5, "{e}");
+        }
+    }
+}
