@@ -48,7 +48,9 @@ pub struct PoseGraphParams {
     pub huber: f64,
     /// The node held fixed.
     pub fixed: usize,
-    /// Largest number of unknowns solved densely; above it, conjugate gradients.
+    /// Largest number of unknowns solved densely; above it, conjugate gradients. The dense system
+    /// takes 8·n² bytes and its factor as much again, so the default keeps both under 16 MB each (200
+    /// nodes): 3500 unknowns cost 196 MB, most of the peak memory of a 250-frame session run.
     pub dense_limit: usize,
     /// Stop when an accepted step lowers the cost by less than this fraction.
     pub tolerance: f64,
@@ -60,7 +62,7 @@ impl Default for PoseGraphParams {
             max_iterations: 50,
             huber: 3.0,
             fixed: 0,
-            dense_limit: 3500,
+            dense_limit: 1400,
             tolerance: 1e-10,
         }
     }
