@@ -50,7 +50,7 @@ pub struct PoseGraphParams {
     pub fixed: usize,
     /// Largest number of unknowns solved densely; above it, conjugate gradients. The dense system
     /// takes 8·n² bytes and its factor as much again, so the default keeps both under 16 MB each (200
-    /// nodes): 3500 unknowns cost 196 MB, most of the peak memory of a 250-frame session run.
+    /// nodes; 3500 unknowns would take 196 MB).
     pub dense_limit: usize,
     /// Stop when an accepted step lowers the cost by less than this fraction.
     pub tolerance: f64,
