@@ -57,13 +57,9 @@ fn intrinsics_of(camera: &Camera) -> [f64; 4] {
     [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from)
 }
 
-/// A keypoint in the pixels of `camera` (the image file may be larger or smaller than the camera's size:
-/// both use the convention where scaling is exact).
-fn camera_pixel(features: &Features, camera: &Camera, keypoint: usize) -> Vector2<f64> {
+fn keypoint_pixel(features: &Features, keypoint: usize) -> Vector2<f64> {
     let k = &features.keypoints[keypoint];
-    let sx = f64::from(camera.width) / f64::from(features.width);
-    let sy = f64::from(camera.height) / f64::from(features.height);
-    Vector2::new(f64::from(k.x) * sx, f64::from(k.y) * sy)
+    Vector2::new(f64::from(k.x), f64::from(k.y))
 }
 
 /// The fundamental matrix of cameras `a` → `b` (`x_bᵀ F x_a = 0` in pixels).
@@ -78,18 +74,9 @@ fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
     )
 }
 
-/// `point` projected by `camera`, `None` behind it.
-fn project(camera: &Camera, view: &View, point: &Vector3<f64>) -> Option<Vector2<f64>> {
-    let p = view.rotation * point + view.translation;
-    if p.z <= 1e-9 {
-        return None;
-    }
-    let [fx, fy, cx, cy] = intrinsics_of(camera);
-    Some(Vector2::new(fx * p.x / p.z + cx, fy * p.y / p.z + cy))
-}
-
 /// Triangulated points (with the colours of their keypoints) of `images` seen by `cameras` (one camera
-/// per image, world-to-camera). Errors name an unreadable image.
+/// per image, world-to-camera; an image file of another size than its camera is matched at its own size
+/// with the camera scaled to it, and the thresholds are in its pixels). Errors name an unreadable image.
 pub fn triangulate_known_cameras(
     images: &[PathBuf],
     cameras: &[Camera],
@@ -104,6 +91,11 @@ pub fn triangulate_known_cameras(
     );
     let sfm = SfmOptions::default();
     let features = detect_all(images, &sfm.orb, progress)?;
+    let cameras: Vec<Camera> = cameras
+        .iter()
+        .zip(&features)
+        .map(|(c, f)| c.scaled(f.width, f.height))
+        .collect();
     let pairs = select_pairs(&features, sfm.pairs);
     let bar = stage_bar(progress, pairs.len() as u64, "matching");
     let max_sq = options.max_epipolar_error * options.max_epipolar_error;
@@ -114,8 +106,8 @@ pub fn triangulate_known_cameras(
             let inliers: Vec<(u32, u32)> = match_features(&features[i], &features[j], &sfm.matching)
                 .into_iter()
                 .filter(|&(a, b)| {
-                    let pa = camera_pixel(&features[i], &cameras[i], a as usize);
-                    let pb = camera_pixel(&features[j], &cameras[j], b as usize);
+                    let pa = keypoint_pixel(&features[i], a as usize);
+                    let pb = keypoint_pixel(&features[j], b as usize);
                     sampson_error_sq(&f, &pa, &pb) <= max_sq
                 })
                 .collect();
@@ -136,7 +128,7 @@ pub fn triangulate_known_cameras(
                 .iter()
                 .map(|&(im, kp)| {
                     let [fx, fy, cx, cy] = intrinsics_of(&cameras[im]);
-                    let p = camera_pixel(&features[im], &cameras[im], kp);
+                    let p = keypoint_pixel(&features[im], kp);
                     let v = &views[im];
                     let direction =
                         v.rotation.transpose() * Vector3::new((p.x - cx) / fx, (p.y - cy) / fy, 1.0);
@@ -147,10 +139,11 @@ pub fn triangulate_known_cameras(
                 })
                 .collect();
             let point = intersect_rays(&rays)?;
+            let world = glam::Vec3::new(point.x as f32, point.y as f32, point.z as f32);
             for &(im, kp) in obs {
-                let projected = project(&cameras[im], &views[im], &point)?;
-                let observed = camera_pixel(&features[im], &cameras[im], kp);
-                if (projected - observed).norm() > options.max_reprojection_error {
+                let projected = cameras[im].project(world)?;
+                let k = &features[im].keypoints[kp];
+                if projected.distance(glam::Vec2::new(k.x, k.y)) > options.max_reprojection_error as f32 {
                     return None;
                 }
             }
@@ -159,10 +152,7 @@ pub fn triangulate_known_cameras(
                 return None;
             }
             let (im, kp) = obs[0];
-            Some((
-                [point.x as f32, point.y as f32, point.z as f32],
-                features[im].colors[kp],
-            ))
+            Some((world.to_array(), features[im].colors[kp]))
         })
         .collect();
     Ok(PointCloud {
@@ -197,14 +187,17 @@ mod tests {
             Vec3::new(1.0, 0.1, 0.2),
         );
         let f = fundamental(&a, &b);
-        let (va, vb) = (view_of(&a), view_of(&b));
+        let pixel = |c: &Camera, p: Vec3| {
+            let q = c.project(p).unwrap();
+            Vector2::new(f64::from(q.x), f64::from(q.y))
+        };
         for p in [
-            Vector3::new(0.3, -0.2, 5.0),
-            Vector3::new(-1.0, 0.5, 8.0),
-            Vector3::new(0.0, 0.0, 3.0),
+            Vec3::new(0.3, -0.2, 5.0),
+            Vec3::new(-1.0, 0.5, 8.0),
+            Vec3::new(0.0, 0.0, 3.0),
         ] {
-            let (pa, pb) = (project(&a, &va, &p).unwrap(), project(&b, &vb, &p).unwrap());
-            assert!(sampson_error_sq(&f, &pa, &pb) < 1e-16, "{p}");
+            let (pa, pb) = (pixel(&a, p), pixel(&b, p));
+            assert!(sampson_error_sq(&f, &pa, &pb) < 1e-6, "{p}");
             // A point moved off the epipolar line by 3 px is about 3 px away (Sampson ≈ geometric).
             let moved = pb + Vector2::new(0.0, 3.0);
             let e = sampson_error_sq(&f, &pa, &moved).sqrt();
