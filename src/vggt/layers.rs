@@ -87,18 +87,11 @@ impl Linear {
         if self.weight.dtype() != DType::F32 && x.device().is_cpu() {
             return self.forward_f32(x)?.to_dtype(self.weight.dtype());
         }
-        let x = x.to_dtype(self.weight.dtype())?;
-        let dims = x.dims().to_vec();
-        let in_dim = *dims.last().expect("linear input has at least one dim");
-        let rows = x.elem_count() / in_dim;
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        let mut out_dims = dims;
-        *out_dims.last_mut().expect("non-empty") = self.weight.dim(0)?;
-        y.reshape(out_dims)
+        product(
+            &x.to_dtype(self.weight.dtype())?,
+            &self.weight,
+            self.bias.as_ref(),
+        )
     }
 
     /// The product in f32 whatever the weight dtype: the input is rounded to the weight dtype (as
@@ -106,21 +99,25 @@ impl Linear {
     /// no bf16 kernel, and candle's bf16 product widens the whole storage behind each operand on every
     /// call (all heads and tokens behind a narrowed view); widening here touches only the view.
     pub fn forward_f32(&self, x: &Tensor) -> Result<Tensor> {
-        let dtype = self.weight.dtype();
-        let x = x.to_dtype(dtype)?.to_dtype(DType::F32)?;
-        let dims = x.dims().to_vec();
-        let in_dim = *dims.last().expect("linear input has at least one dim");
-        let rows = x.elem_count() / in_dim;
-        let weight = self.weight.to_dtype(DType::F32)?;
-        let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
-            None => y,
-        };
-        let mut out_dims = dims;
-        *out_dims.last_mut().expect("non-empty") = self.weight.dim(0)?;
-        y.reshape(out_dims)
+        let x = x.to_dtype(self.weight.dtype())?.to_dtype(DType::F32)?;
+        let bias = self.bias.as_ref().map(|b| b.to_dtype(DType::F32)).transpose()?;
+        product(&x, &self.weight.to_dtype(DType::F32)?, bias.as_ref())
     }
+}
+
+/// `x·Wᵀ + b` over the last dim of `x`, all in one dtype.
+fn product(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let in_dim = *dims.last().expect("linear input has at least one dim");
+    let rows = x.elem_count() / in_dim;
+    let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
+    let y = match bias {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut out_dims = dims;
+    *out_dims.last_mut().expect("non-empty") = weight.dim(0)?;
+    y.reshape(out_dims)
 }
 
 /// LayerNorm over the last dim, computed in f32 (affine or not).
