@@ -1,10 +1,13 @@
-//! The GPU training loss (0.8·L1 + 0.2·D-SSIM) and its gradient against a plain f64 CPU reference, and
-//! the reference gradient against central finite differences.
+//! The training loss (0.8·L1 + 0.2·D-SSIM) and its gradient, on both devices (the WGSL passes and the
+//! host's Rust), against a plain f64 CPU reference, and the reference gradient against central finite
+//! differences.
 
 use std::sync::OnceLock;
 
 use nvs::gpu::GpuContext;
-use nvs::train::loss::{LossStats, SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, TrainingLoss, ssim_window};
+use nvs::train::loss::{
+    LossDevice, LossStats, SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, TrainingLoss, ssim_window,
+};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 
@@ -127,7 +130,9 @@ struct GpuResult {
     grad: Vec<f32>,
 }
 
-fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32) -> GpuResult {
+const DEVICES: [LossDevice; 2] = [LossDevice::Shader, LossDevice::Host];
+
+fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32, device: LossDevice) -> GpuResult {
     let ctx = context();
     // Alpha lanes hold junk: the loss must ignore them.
     let rgba: Vec<f32> = x
@@ -136,15 +141,13 @@ fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32) -> GpuRe
         .collect();
     let target: Vec<f32> = y.iter().map(|&v| v as f32).collect();
     let rendered = ctx.storage_from("rendered", &rgba);
-    let target = ctx.storage_from("target", &target);
     let v_rendered = ctx.storage_from("v_rendered", &vec![f32::NAN; 4 * w * h]);
     let loss_out = ctx.storage_zeroed("loss", 16);
-    let mut loss = TrainingLoss::new(ctx, w as u32, h as u32).unwrap();
+    let mut loss = TrainingLoss::on(ctx, w as u32, h as u32, device).unwrap();
+    assert_eq!(loss.device(), device);
     loss.ssim_weight = ssim_weight;
-    let mut encoder = ctx.device.create_command_encoder(&Default::default());
-    loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out)
+    loss.evaluate(ctx, &rendered, &target, &v_rendered, &loss_out)
         .unwrap();
-    ctx.queue.submit([encoder.finish()]);
     let stats = LossStats::from_values(&ctx.read_buffer::<f32>(&loss_out, 4)).unwrap();
     GpuResult {
         stats,
@@ -152,12 +155,12 @@ fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32) -> GpuRe
     }
 }
 
-/// Largest GPU-vs-CPU gradient difference relative to the largest reference gradient.
-fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64) -> (f64, f64) {
+/// Largest device-vs-reference gradient difference relative to the largest reference gradient.
+fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64, device: LossDevice) -> (f64, f64) {
     let (x, y) = image_pair(w, h, noise, seed);
     let cpu = reference(&x, &y, w, h, ssim_weight);
-    let gpu = gpu_loss(&x, &y, w, h, ssim_weight as f32);
-    let what = format!("{w}×{h}, noise {noise}, λ {ssim_weight}");
+    let gpu = gpu_loss(&x, &y, w, h, ssim_weight as f32, device);
+    let what = format!("{device:?}: {w}×{h}, noise {noise}, λ {ssim_weight}");
     let rel = |a: f32, b: f64| (f64::from(a) - b).abs() / b.abs().max(1e-3);
     let loss_error = rel(gpu.stats.loss, cpu.loss);
     assert!(
@@ -202,37 +205,67 @@ fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64) -> (f64,
 }
 
 #[test]
-fn gpu_loss_and_gradient_match_the_cpu_reference() {
-    let mut worst = (0.0f64, 0.0f64);
-    // Smaller than the window, non-square, odd sizes, a workgroup-crossing size, and near convergence.
-    for (w, h, noise, lambda, seed) in [
-        (1, 1, 0.2, 0.2, 1),
-        (3, 2, 0.2, 0.2, 2),
-        (37, 23, 0.2, 0.2, 3),
-        (64, 48, 0.01, 0.2, 4),
-        (101, 67, 0.3, 0.5, 5),
-        (160, 120, 0.05, 0.2, 6),
-    ] {
-        let (l, g) = compare(w, h, noise, lambda, seed);
-        worst = (worst.0.max(l), worst.1.max(g));
+fn loss_and_gradient_match_the_cpu_reference_on_both_devices() {
+    for device in DEVICES {
+        let mut worst = (0.0f64, 0.0f64);
+        // Smaller than the window, non-square, odd sizes, a workgroup-crossing size, and near convergence.
+        for (w, h, noise, lambda, seed) in [
+            (1, 1, 0.2, 0.2, 1),
+            (3, 2, 0.2, 0.2, 2),
+            (37, 23, 0.2, 0.2, 3),
+            (64, 48, 0.01, 0.2, 4),
+            (101, 67, 0.3, 0.5, 5),
+            (160, 120, 0.05, 0.2, 6),
+        ] {
+            let (l, g) = compare(w, h, noise, lambda, seed, device);
+            worst = (worst.0.max(l), worst.1.max(g));
+        }
+        println!(
+            "{device:?}: largest relative errors: loss {:e}, gradient {:e} (of its max)",
+            worst.0, worst.1
+        );
     }
-    println!(
-        "largest relative errors: loss {:e}, gradient {:e} (of its max)",
-        worst.0, worst.1
-    );
+}
+
+/// A loss buffer of one f32 receives the loss alone, on both devices.
+#[test]
+fn a_one_value_loss_buffer_receives_the_loss() {
+    let ctx = context();
+    let (w, h) = (20, 14);
+    let (x, y) = image_pair(w, h, 0.2, 31);
+    let expected = reference(&x, &y, w, h, 0.2).loss;
+    let rgba: Vec<f32> = x
+        .chunks(3)
+        .flat_map(|p| [p[0] as f32, p[1] as f32, p[2] as f32, 1.0])
+        .collect();
+    let target: Vec<f32> = y.iter().map(|&v| v as f32).collect();
+    for device in DEVICES {
+        let rendered = ctx.storage_from("rendered", &rgba);
+        let v = ctx.storage_zeroed("v", (16 * w * h) as u64);
+        let out = ctx.storage_zeroed("out", 4);
+        let loss = TrainingLoss::on(ctx, w as u32, h as u32, device).unwrap();
+        loss.evaluate(ctx, &rendered, &target, &v, &out).unwrap();
+        let value = ctx.read_buffer::<f32>(&out, 1)[0];
+        assert!(
+            (f64::from(value) - expected).abs() < 1e-5 * expected,
+            "{device:?}: loss {value} vs {expected}"
+        );
+    }
 }
 
 #[test]
 fn identical_images_give_zero_loss_and_gradient() {
     let (w, h) = (40, 30);
     let (x, _) = image_pair(w, h, 0.1, 9);
-    let gpu = gpu_loss(&x, &x, w, h, 0.2);
-    assert!(gpu.stats.loss.abs() < 1e-6, "loss {}", gpu.stats.loss);
-    assert!((gpu.stats.ssim - 1.0).abs() < 1e-6 && gpu.stats.l1 == 0.0 && gpu.stats.mse == 0.0);
-    assert!(gpu.stats.psnr().is_infinite());
-    let largest = gpu.grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
-    // A real mismatch has gradients of order 1/N = 2.8e-4 here.
-    assert!(largest < 1e-8, "largest gradient {largest}");
+    for device in DEVICES {
+        let gpu = gpu_loss(&x, &x, w, h, 0.2, device);
+        assert!(gpu.stats.loss.abs() < 1e-6, "{device:?}: loss {}", gpu.stats.loss);
+        assert!((gpu.stats.ssim - 1.0).abs() < 1e-6 && gpu.stats.l1 == 0.0 && gpu.stats.mse == 0.0);
+        assert!(gpu.stats.psnr().is_infinite());
+        let largest = gpu.grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        // A real mismatch has gradients of order 1/N = 2.8e-4 here.
+        assert!(largest < 1e-8, "{device:?}: largest gradient {largest}");
+    }
 }
 
 /// The analytic reference gradient against central differences of the reference loss, every lane.
@@ -269,17 +302,20 @@ fn reference_gradient_matches_finite_differences() {
 #[test]
 fn loss_rejects_bad_buffers() {
     let ctx = context();
-    assert!(TrainingLoss::new(ctx, 0, 10).is_err());
-    let loss = TrainingLoss::new(ctx, 8, 8).unwrap();
-    let rgba = ctx.storage_zeroed("rgba", 8 * 8 * 16);
-    let rgb = ctx.storage_zeroed("rgb", 8 * 8 * 12);
-    let short = ctx.storage_zeroed("short", 8 * 8 * 12);
-    let v = ctx.storage_zeroed("v", 8 * 8 * 16);
-    let out = ctx.storage_zeroed("out", 4);
-    let mut encoder = ctx.device.create_command_encoder(&Default::default());
-    assert!(loss.record(ctx, &mut encoder, &short, &rgb, &v, &out).is_err());
-    assert!(loss.record(ctx, &mut encoder, &rgba, &rgb, &rgba, &out).is_err());
-    assert!(loss.record(ctx, &mut encoder, &rgba, &rgb, &v, &out).is_ok());
+    for device in DEVICES {
+        assert!(TrainingLoss::on(ctx, 0, 10, device).is_err());
+        let loss = TrainingLoss::on(ctx, 8, 8, device).unwrap();
+        let rgba = ctx.storage_zeroed("rgba", 8 * 8 * 16);
+        let rgb = vec![0.5f32; 8 * 8 * 3];
+        let short = ctx.storage_zeroed("short", 8 * 8 * 12);
+        let v = ctx.storage_zeroed("v", 8 * 8 * 16);
+        let out = ctx.storage_zeroed("out", 4);
+        assert!(loss.evaluate(ctx, &short, &rgb, &v, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb[1..], &v, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, &short, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, &rgba, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, &v, &out).is_ok());
+    }
 }
 
 /// Timing figures, not a check: `cargo test --release --test loss -- --ignored --nocapture`.
@@ -297,24 +333,23 @@ fn bench_loss() {
             .collect();
         let target: Vec<f32> = y.iter().map(|&v| v as f32).collect();
         let rendered = ctx.storage_from("rendered", &rgba);
-        let target = ctx.storage_from("target", &target);
         let v_rendered = ctx.storage_zeroed("v_rendered", pixels as u64 * 16);
         let loss_out = ctx.storage_zeroed("loss", 4);
-        let loss = TrainingLoss::new(ctx, size, size).unwrap();
-        let mut times = Vec::new();
-        for _ in 0..7 {
-            let start = std::time::Instant::now();
-            let mut encoder = ctx.device.create_command_encoder(&Default::default());
-            loss.record(ctx, &mut encoder, &rendered, &target, &v_rendered, &loss_out)
-                .unwrap();
-            ctx.queue.submit([encoder.finish()]);
-            ctx.wait();
-            times.push(start.elapsed().as_secs_f64());
+        for device in DEVICES {
+            let loss = TrainingLoss::on(ctx, size, size, device).unwrap();
+            let mut times = Vec::new();
+            for _ in 0..7 {
+                let start = std::time::Instant::now();
+                loss.evaluate(ctx, &rendered, &target, &v_rendered, &loss_out)
+                    .unwrap();
+                ctx.wait();
+                times.push(start.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            println!(
+                "loss + gradient {size}×{size} on {device:?}: {:7.2} ms (median of 7)",
+                times[3] * 1e3
+            );
         }
-        times.sort_by(f64::total_cmp);
-        println!(
-            "loss + gradient {size}×{size}: {:7.2} ms (median of 7)",
-            times[3] * 1e3
-        );
     }
 }

@@ -1,5 +1,7 @@
-//! The training loss on the GPU, with its exact gradient: `L = (1 − λ)·L1 + λ·(1 − SSIM)`, λ = 0.2 by
-//! default (3DGS), recorded into a caller's command encoder, no CPU readback.
+//! The training loss with its exact gradient: `L = (1 − λ)·L1 + λ·(1 − SSIM)`, λ = 0.2 by default
+//! (3DGS). On a GPU it runs as the passes of `shaders/loss.wgsl`, with no readback; on a CPU adapter
+//! (lavapipe) the same maths runs as plain Rust on the host (`loss_host.rs`), which is several times faster
+//! there ([`LossDevice`]).
 //!
 //! Images: `rendered` is the rasterizer's RGBA f32 `[H][W][4]` (alpha ignored); `target` is RGB f32
 //! `[H][W][3]`, already composited on the background. With N = 3·H·W:
@@ -20,6 +22,7 @@
 
 use anyhow::{Result, ensure};
 
+use super::loss_host::HostLoss;
 use crate::gpu::{GpuContext, dispatch_size};
 
 /// Weight of the D-SSIM term in 3DGS.
@@ -98,12 +101,43 @@ impl LossStats {
     }
 }
 
-/// Pipelines and intermediate buffers for one image size.
+/// Where the loss runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LossDevice {
+    /// The WGSL passes, on the adapter.
+    Shader,
+    /// Plain Rust on the host cores: the render is read back and the gradient written back.
+    Host,
+}
+
+impl LossDevice {
+    /// `Host` on a CPU adapter, where the "GPU" is the host's cores and a shader's storage accesses run
+    /// one lane at a time (`nvs bench train --profile`: the loss was 62 % of a step at 768×512 on
+    /// lavapipe); `Shader` otherwise.
+    pub fn for_adapter(ctx: &GpuContext) -> LossDevice {
+        if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu {
+            LossDevice::Host
+        } else {
+            LossDevice::Shader
+        }
+    }
+}
+
+/// The loss for one image size: the shader's pipelines and intermediates, or the host's scratch planes.
 pub struct TrainingLoss {
     width: u32,
     height: u32,
     /// λ, the weight of `1 − SSIM`; `1 − λ` weights L1.
     pub ssim_weight: f32,
+    backend: Backend,
+}
+
+enum Backend {
+    Shader(ShaderLoss),
+    Host(HostLoss),
+}
+
+struct ShaderLoss {
     blur_rows_stats: wgpu::ComputePipeline,
     ssim_terms: wgpu::ComputePipeline,
     blur_rows_partials: wgpu::ComputePipeline,
@@ -112,12 +146,19 @@ pub struct TrainingLoss {
     /// Eight RGB planes (as vec4 per pixel): the blurred statistics, then reused for the blurred partials.
     planes: Vec<wgpu::Buffer>,
     partials: wgpu::Buffer,
+    /// The target RGB f32 `[H][W][3]`, uploaded by [`TrainingLoss::evaluate`].
+    target: wgpu::Buffer,
 }
 
 impl TrainingLoss {
-    /// Builds the pipelines and allocates `8·16·W·H` bytes of intermediates. Fails when a plane exceeds
-    /// the adapter's storage binding limit or the size is zero.
+    /// The loss on the device [`LossDevice::for_adapter`] picks.
     pub fn new(ctx: &GpuContext, width: u32, height: u32) -> Result<TrainingLoss> {
+        TrainingLoss::on(ctx, width, height, LossDevice::for_adapter(ctx))
+    }
+
+    /// The loss on `device`. The shader allocates `9·16·W·H` bytes of intermediates on the adapter and
+    /// fails when a plane exceeds its storage binding limit; either fails for an empty size.
+    pub fn on(ctx: &GpuContext, width: u32, height: u32, device: LossDevice) -> Result<TrainingLoss> {
         ensure!(
             width > 0 && height > 0,
             "training loss: image size {width}×{height} is empty"
@@ -128,6 +169,102 @@ impl TrainingLoss {
             "training loss: image {width}×{height} is too large"
         );
         ctx.check_storage_size(pixels * 16, "training loss (RGBA f32 image)")?;
+        let backend = match device {
+            LossDevice::Host => Backend::Host(HostLoss::new(width, height)),
+            LossDevice::Shader => Backend::Shader(ShaderLoss::new(ctx, width, height)),
+        };
+        Ok(TrainingLoss {
+            width,
+            height,
+            ssim_weight: DEFAULT_SSIM_WEIGHT,
+            backend,
+        })
+    }
+
+    pub fn device(&self) -> LossDevice {
+        match self.backend {
+            Backend::Shader(_) => LossDevice::Shader,
+            Backend::Host(_) => LossDevice::Host,
+        }
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// The loss of `rendered` (RGBA f32 `[H][W][4]` on the adapter) against `target` (RGB f32 `[H][W][3]`
+    /// in host memory): writes `∂L/∂rendered` into `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0;
+    /// overwritten, not accumulated) and the loss into `loss_out[0]` (f32). When `loss_out` holds 4 f32 it
+    /// also receives the mean L1, mean SSIM and mean squared error ([`LossStats`]). Submits its own work,
+    /// after anything already submitted; the host device waits for the render.
+    pub fn evaluate(
+        &self,
+        ctx: &GpuContext,
+        rendered: &wgpu::Buffer,
+        target: &[f32],
+        v_rendered: &wgpu::Buffer,
+        loss_out: &wgpu::Buffer,
+    ) -> Result<()> {
+        let pixels = u64::from(self.width) * u64::from(self.height);
+        let size = format!("{}×{}", self.width, self.height);
+        ensure!(
+            rendered.size() >= pixels * 16,
+            "training loss: rendered buffer is smaller than {size} RGBA f32"
+        );
+        ensure!(
+            target.len() as u64 == pixels * 3,
+            "training loss: the target holds {} values, not {size} RGB",
+            target.len()
+        );
+        ensure!(
+            v_rendered.size() >= pixels * 16,
+            "training loss: gradient buffer is smaller than {size} RGBA f32"
+        );
+        ensure!(
+            loss_out.size() >= 4,
+            "training loss: the loss buffer must hold at least one f32"
+        );
+        ensure!(
+            v_rendered != rendered,
+            "training loss: the gradient buffer must differ from the render"
+        );
+        match &self.backend {
+            Backend::Shader(shader) => {
+                ctx.queue
+                    .write_buffer(&shader.target, 0, bytemuck::cast_slice(target));
+                let mut encoder = ctx.device.create_command_encoder(&Default::default());
+                shader.record(
+                    ctx,
+                    &mut encoder,
+                    (self.width, self.height, self.ssim_weight),
+                    rendered,
+                    v_rendered,
+                    loss_out,
+                );
+                ctx.queue.submit([encoder.finish()]);
+            }
+            Backend::Host(host) => {
+                let rgba: Vec<f32> = ctx.read_buffer(rendered, 4 * pixels as usize);
+                let mut grad = vec![0.0f32; 4 * pixels as usize];
+                let stats = host.evaluate(&rgba, target, self.ssim_weight, &mut grad);
+                ctx.queue.write_buffer(v_rendered, 0, bytemuck::cast_slice(&grad));
+                let values = [stats.loss, stats.l1, stats.ssim, stats.mse];
+                let room = (loss_out.size() / 4).min(4) as usize;
+                let values = if room >= 4 { &values[..] } else { &values[..1] };
+                ctx.queue.write_buffer(loss_out, 0, bytemuck::cast_slice(values));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ShaderLoss {
+    fn new(ctx: &GpuContext, width: u32, height: u32) -> ShaderLoss {
+        let pixels = u64::from(width) * u64::from(height);
         let window = ssim_window()
             .iter()
             .map(|&w| format!("{:e}", w as f32))
@@ -135,10 +272,7 @@ impl TrainingLoss {
             .join(", ");
         let source = format!("const WINDOW: array<f32, 11> = array<f32, 11>({window});\n{LOSS_WGSL}");
         let (groups_rows, groups_columns) = workgroups(width, height);
-        Ok(TrainingLoss {
-            width,
-            height,
-            ssim_weight: DEFAULT_SSIM_WEIGHT,
+        ShaderLoss {
             blur_rows_stats: ctx.compute_pipeline("loss_blur_rows_stats", &source, "blur_rows_stats"),
             ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &source, "ssim_terms"),
             blur_rows_partials: ctx.compute_pipeline(
@@ -152,61 +286,31 @@ impl TrainingLoss {
                 .map(|_| ctx.storage_zeroed("loss_plane", pixels * 16))
                 .collect(),
             partials: ctx.storage_zeroed("loss_partials", u64::from(groups_rows + groups_columns) * 16),
-        })
+            target: ctx.storage_zeroed("loss_target", pixels * 12),
+        }
     }
 
-    pub fn width(&self) -> u32 {
-        self.width
-    }
-
-    pub fn height(&self) -> u32 {
-        self.height
-    }
-
-    /// Records the loss of `rendered` (RGBA f32 `[H][W][4]`) against `target` (RGB f32 `[H][W][3]`):
-    /// writes `∂L/∂rendered` into `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0; overwritten, not
-    /// accumulated) and the loss into `loss_out[0]` (f32). When `loss_out` holds 4 f32 it also receives
-    /// the mean L1, mean SSIM and mean squared error ([`LossStats`]).
-    pub fn record(
+    /// Records the five passes for an image of `(width, height)` with D-SSIM weight λ.
+    fn record(
         &self,
         ctx: &GpuContext,
         encoder: &mut wgpu::CommandEncoder,
+        (width, height, ssim_weight): (u32, u32, f32),
         rendered: &wgpu::Buffer,
-        target: &wgpu::Buffer,
         v_rendered: &wgpu::Buffer,
         loss_out: &wgpu::Buffer,
-    ) -> Result<()> {
-        let pixels = u64::from(self.width) * u64::from(self.height);
-        let size = format!("{}×{}", self.width, self.height);
-        ensure!(
-            rendered.size() >= pixels * 16,
-            "training loss: rendered buffer is smaller than {size} RGBA f32"
-        );
-        ensure!(
-            target.size() >= pixels * 12,
-            "training loss: target buffer is smaller than {size} RGB f32"
-        );
-        ensure!(
-            v_rendered.size() >= pixels * 16,
-            "training loss: gradient buffer is smaller than {size} RGBA f32"
-        );
-        ensure!(
-            loss_out.size() >= 4,
-            "training loss: the loss buffer must hold at least one f32"
-        );
-        ensure!(
-            v_rendered != rendered && v_rendered != target,
-            "training loss: the gradient buffer must differ from the images"
-        );
-        let (groups_rows, groups_columns) = workgroups(self.width, self.height);
+    ) {
+        let pixels = u64::from(width) * u64::from(height);
+        let target = &self.target;
+        let (groups_rows, groups_columns) = workgroups(width, height);
         let params = ctx.uniform_from(
             "loss_params",
             &LossParams {
-                width: self.width,
-                height: self.height,
+                width,
+                height,
                 groups_rows,
                 groups_columns,
-                ssim_weight: self.ssim_weight,
+                ssim_weight,
                 inv_count: (1.0 / (3.0 * pixels as f64)) as f32,
                 _pad: [0; 2],
             },
@@ -254,6 +358,5 @@ impl TrainingLoss {
             columns,
         );
         run(&self.finish, &[&self.partials, loss_out, &params], (1, 1));
-        Ok(())
     }
 }

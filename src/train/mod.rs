@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod init;
 pub mod loss;
+mod loss_host;
 pub mod mcmc;
 pub mod params;
 pub mod pose;

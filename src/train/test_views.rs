@@ -79,7 +79,8 @@ pub struct TestPoseOptimiser {
     width: u32,
     height: u32,
     loss: TrainingLoss,
-    target: wgpu::Buffer,
+    /// RGB f32 `[H][W][3]` of the view being optimised.
+    target: Vec<f32>,
     v_rgba: wgpu::Buffer,
     loss_out: wgpu::Buffer,
     grads: Option<GpuGradients>,
@@ -94,14 +95,14 @@ impl TestPoseOptimiser {
             width,
             height,
             loss,
-            target: ctx.storage_zeroed("test_pose_target", pixels * 12),
+            target: Vec::new(),
             v_rgba: ctx.storage_zeroed("test_pose_v_rgba", pixels * 16),
             loss_out: ctx.storage_zeroed("test_pose_loss", 16),
             grads: None,
         })
     }
 
-    /// Renders `camera`, records the loss against the uploaded target and, when `grads` is given, runs
+    /// Renders `camera`, evaluates the loss against the target and, when `grads` is given, runs
     /// the backward into it. Returns the loss statistics (one GPU wait).
     fn evaluate(
         &mut self,
@@ -113,16 +114,8 @@ impl TestPoseOptimiser {
         backward: bool,
     ) -> Result<LossStats> {
         let output = rasterizer.forward(ctx, gaussians, camera, render)?;
-        let mut encoder = ctx.device.create_command_encoder(&Default::default());
-        self.loss.record(
-            ctx,
-            &mut encoder,
-            &output.rgba,
-            &self.target,
-            &self.v_rgba,
-            &self.loss_out,
-        )?;
-        ctx.queue.submit([encoder.finish()]);
+        self.loss
+            .evaluate(ctx, &output.rgba, &self.target, &self.v_rgba, &self.loss_out)?;
         if backward {
             let grads = match &self.grads {
                 Some(g) if g.count == gaussians.count && g.sh_degree == gaussians.sh_degree => g,
@@ -171,8 +164,8 @@ impl TestPoseOptimiser {
             settings.lr_init,
             settings.lr_final
         );
-        ctx.queue
-            .write_buffer(&self.target, 0, bytemuck::cast_slice(target.as_raw()));
+        self.target.clear();
+        self.target.extend_from_slice(target.as_raw());
         let mut refiner = PoseRefiner::new(1);
         let mut losses = Vec::with_capacity(settings.steps + 1);
         let mut best = (f32::INFINITY, 0usize, *camera, f32::NAN);

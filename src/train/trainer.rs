@@ -204,7 +204,7 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 }
 
 /// The loss of one image size: its kernels, the target image, ∂L/∂RGBA and the loss values.
-type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer, wgpu::Buffer);
+type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer);
 
 /// The training state of a run.
 pub struct Trainer<'a> {
@@ -363,11 +363,9 @@ impl<'a> Trainer<'a> {
         let pixels = u64::from(width) * u64::from(height);
         let mut loss = TrainingLoss::new(ctx, width, height)?;
         loss.ssim_weight = self.config.ssim_weight;
-        let target = ctx.storage_zeroed("target", pixels * 12);
         let v_rgba = ctx.storage_zeroed("v_rgba", pixels * 16);
         let loss_out = ctx.storage_zeroed("loss", 16);
-        self.losses
-            .push(((width, height), loss, target, v_rgba, loss_out));
+        self.losses.push(((width, height), loss, v_rgba, loss_out));
         Ok(self.losses.len() - 1)
     }
 
@@ -396,12 +394,8 @@ impl<'a> Trainer<'a> {
             camera.height
         );
         {
-            let (_, loss, target_buf, v_rgba, loss_out) = &self.losses[li];
-            ctx.queue
-                .write_buffer(target_buf, 0, bytemuck::cast_slice(&target.rgb_f32()));
-            let mut encoder = ctx.device.create_command_encoder(&Default::default());
-            loss.record(ctx, &mut encoder, &output.rgba, target_buf, v_rgba, loss_out)?;
-            ctx.queue.submit([encoder.finish()]);
+            let (_, loss, v_rgba, loss_out) = &self.losses[li];
+            loss.evaluate(ctx, &output.rgba, &target.rgb_f32(), v_rgba, loss_out)?;
             ctx.profile_lap("loss");
             self.rasterizer.backward(
                 ctx,
@@ -487,7 +481,7 @@ impl<'a> Trainer<'a> {
                 .step(index, &base, &g, self.config.pose_lr(step), self.config.adam);
         }
         if read_loss {
-            let l: Vec<f32> = ctx.read_buffer(&self.losses[li].4, 1);
+            let l: Vec<f32> = ctx.read_buffer(&self.losses[li].3, 1);
             self.last_loss = Some(l[0]);
         }
         ctx.profile_lap("pose and loss readback");
