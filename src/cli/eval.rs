@@ -91,6 +91,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         background: config.background,
         active_sh_degree: config.active_sh_degree(config.steps),
     };
+    let evaluation_started = std::time::Instant::now();
     let report = evaluate_views(
         &ctx,
         &rasterizer,
@@ -108,7 +109,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         report: report.clone(),
         steps: previous.as_ref().map(|m| m.steps).unwrap_or(config.steps),
         gaussians: gaussians.len() as u32,
+        cameras_seconds: previous.as_ref().and_then(|m| m.cameras_seconds),
         train_seconds: previous.as_ref().and_then(|m| m.train_seconds),
+        // This evaluation's own: the scene's test cameras as they are, no optimisation.
+        evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
+        test_pose_steps: Some(0),
     };
     crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
     if args.table {

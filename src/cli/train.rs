@@ -211,7 +211,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         init: config.init,
         ..args
     };
+    let cameras_started = std::time::Instant::now();
     let scene = load_scene(&scene_args, &options)?;
+    let scene_seconds = cameras_started.elapsed().as_secs_f64();
     let mut config = config;
     if !scene_args.resume {
         config.pose_opt = match scene_args.pose_opt {
@@ -306,6 +308,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         &scene,
         &scene_args.out,
         scene_args.resume,
+        scene_seconds,
         initial,
         &interrupt,
         None,

@@ -54,8 +54,18 @@ pub struct RunMetrics {
     pub report: EvalReport,
     pub steps: u64,
     pub gaussians: u32,
+    /// Wall time of the cameras stage: estimating the cameras (COLMAP-free runs) and the initial points
+    /// (null when unknown, e.g. a resumed run).
+    #[serde(default)]
+    pub cameras_seconds: Option<f64>,
     /// Wall time of training (null when unknown, e.g. re-evaluated without an earlier metrics.json).
     pub train_seconds: Option<f64>,
+    /// Wall time of the evaluation: the test-camera optimisation, rendering and scoring.
+    #[serde(default)]
+    pub evaluation_seconds: Option<f64>,
+    /// Photometric optimisation steps per test camera before scoring (0: the cameras as estimated).
+    #[serde(default)]
+    pub test_pose_steps: Option<usize>,
 }
 
 /// What a finished (or interrupted) run reports.
@@ -556,7 +566,8 @@ impl<'a> Trainer<'a> {
 /// Runs training into `run` (config.json written first), with checkpoints every `checkpoint_every`
 /// steps, at the end, and when `interrupt` is raised (then it stops cleanly after the step). `stop_after`
 /// ends the run early after that step (as an interruption would). Evaluates the test views at the end
-/// unless interrupted.
+/// unless interrupted. `cameras_seconds` is the time already spent on the scene's cameras; the time of
+/// `initial` is added to it in metrics.json.
 #[allow(clippy::too_many_arguments)] // the run's context, inputs and test hooks, each used once
 pub fn train_run(
     ctx: &GpuContext,
@@ -565,6 +576,7 @@ pub fn train_run(
     scene: &Scene,
     run: &Path,
     resume: bool,
+    cameras_seconds: f64,
     initial: impl FnOnce() -> Result<Gaussians>,
     interrupt: &AtomicBool,
     stop_after: Option<u64>,
@@ -583,13 +595,16 @@ pub fn train_run(
     } else {
         None
     };
-    let initial = if checkpoint.is_some() {
-        Gaussians {
+    let initial_started = Instant::now();
+    let (initial, cameras_seconds) = if checkpoint.is_some() {
+        let none = Gaussians {
             sh_degree: config.max_sh_degree,
             ..Default::default()
-        }
+        };
+        (none, None)
     } else {
-        initial()?
+        let g = initial()?;
+        (g, Some(cameras_seconds + initial_started.elapsed().as_secs_f64()))
     };
     crate::io::atomic::write_json(&config_path(run), config)?;
     let mut trainer = Trainer::new(ctx, rasterizer, config.clone(), scene, &initial, checkpoint)?;
@@ -646,11 +661,17 @@ pub fn train_run(
         report: None,
     };
     if !outcome.interrupted && !trainer.test_views().is_empty() {
+        let evaluation_started = Instant::now();
+        let test_pose_steps = if config.pose_opt {
+            config.test_pose.steps
+        } else {
+            0
+        };
         let gaussians = gpu_view(&trainer.params);
         let settings = trainer.settings(config.steps);
         // Estimated test cameras are refined against their photos first (Gaussians frozen), as
         // VGGT-X and InstantSplat evaluate.
-        let test_views = if config.pose_opt && config.test_pose.steps > 0 {
+        let test_views = if test_pose_steps > 0 {
             super::test_views::optimise_test_views(
                 ctx,
                 &trainer.rasterizer,
@@ -685,7 +706,10 @@ pub fn train_run(
             report: report.clone(),
             steps: trainer.step,
             gaussians: trainer.params.count,
+            cameras_seconds,
             train_seconds: Some(train_seconds),
+            evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
+            test_pose_steps: Some(test_pose_steps),
         };
         crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
         outcome.report = Some(report);
