@@ -119,6 +119,28 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     let preview = image::open(&preview_path).unwrap();
     assert!(preview.width() > 2 * render.width() && preview.height() > 2 * render.height());
 
+    // `nvs eval RUN`, from another directory, scores the run's own cameras (the optimised test
+    // cameras) and reproduces the scores of the training run.
+    let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .args(["eval", run.to_str().unwrap()])
+        .current_dir(std::env::temp_dir())
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "nvs eval failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let again = json(&run.join("metrics.json"));
+    let psnr_again = again["psnr"].as_f64().unwrap();
+    assert!(
+        (psnr_again - psnr).abs() < 1e-3,
+        "nvs eval gives {psnr_again} dB, the run {psnr} dB"
+    );
+    assert_eq!(metrics["test_pose_steps"], 10);
+    assert!(metrics["cameras_seconds"].as_f64().is_some_and(|s| s > 0.0));
+    assert!(metrics["evaluation_seconds"].as_f64().is_some_and(|s| s > 0.0));
+
     // `nvs render` along an orbit: the frames and the poses.json of the cameras they show, a posed
     // sequence (how the long-capture runs are generated).
     let orbit = dir.join("orbit");

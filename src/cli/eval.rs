@@ -9,10 +9,10 @@ use anyhow::{Context, Result, bail, ensure};
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{LpipsModels, LpipsOptions, evaluate_dirs};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
-use crate::scene::{LoadOptions, Scene};
+use crate::scene::{LoadOptions, Scene, SceneError};
 use crate::train::config::TrainConfig;
 use crate::train::trainer::{
-    RunMetrics, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir,
+    RunMetrics, cameras_path, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir,
 };
 
 #[derive(clap::Args, Debug)]
@@ -77,9 +77,34 @@ pub fn run(args: EvalArgs) -> Result<()> {
         max_size: config.max_size,
         background: config.background,
     };
-    let scene = Scene::load(&config.scene, &options)
-        .with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
-    let test: Vec<_> = scene.test_views().cloned().collect();
+    // A COLMAP-free run's scene is a folder of images: its cameras are the run's own (RUN/sfm).
+    let scene = match Scene::load(&config.scene, &options) {
+        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
+            Scene::load(&run.join("sfm"), &options)
+        }
+        loaded => loaded,
+    }
+    .with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
+    // The cameras the run ended with (refined training cameras, optimised test cameras).
+    let cameras = cameras_path(run);
+    let entries = if cameras.is_file() {
+        crate::scene::poses_json::read_poses_json(&cameras)?
+    } else {
+        Vec::new()
+    };
+    let test: Vec<_> = scene
+        .test_views()
+        .map(|view| {
+            let mut view = view.clone();
+            if let Some(entry) = entries.iter().find(|e| e.file == view.name) {
+                let camera = entry.camera();
+                if (camera.width, camera.height) == (view.camera.width, view.camera.height) {
+                    view.camera = camera;
+                }
+            }
+            view
+        })
+        .collect();
     ensure!(!test.is_empty(), "{} has no test views", config.scene.display());
     let ply = point_cloud_path(run);
     let gaussians =

@@ -182,7 +182,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         config
     } else {
         TrainConfig {
-            scene: args.scene.clone(),
+            // Absolute, so that `nvs eval RUN` finds the scene from any directory.
+            scene: std::fs::canonicalize(&args.scene).unwrap_or_else(|_| args.scene.clone()),
             steps: args.steps,
             downscale: args.downscale,
             max_size: args.max_size,

@@ -555,6 +555,24 @@ impl<'a> Trainer<'a> {
         entries
     }
 
+    /// The cameras of [`Trainer::camera_entries`] with the test views' cameras taken from `test_views`
+    /// (matched by name), as the evaluation used them.
+    pub fn camera_entries_with_tests(
+        &self,
+        scene: &Scene,
+        test_views: &[View],
+    ) -> Vec<crate::scene::poses_json::PoseEntry> {
+        let mut entries = self.camera_entries(scene);
+        for entry in &mut entries {
+            if let Some(view) = test_views.iter().find(|v| v.name == entry.file) {
+                let fresh =
+                    crate::scene::poses_json::PoseEntry::from_camera(entry.file.clone(), &view.camera);
+                entry.camera_to_world = fresh.camera_to_world;
+            }
+        }
+        entries
+    }
+
     /// Writes the checkpoint, the point cloud and the cameras into `run`.
     pub fn save_state(&self, run: &Path, scene: &Scene) -> Result<()> {
         self.checkpoint().save(&checkpoint_path(run))?;
@@ -684,6 +702,11 @@ pub fn train_run(
         } else {
             trainer.test_views().to_vec()
         };
+        // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
+        crate::scene::poses_json::write_poses_json(
+            &cameras_path(run),
+            &trainer.camera_entries_with_tests(scene, &test_views),
+        )?;
         let report = evaluate_views(
             ctx,
             &trainer.rasterizer,
