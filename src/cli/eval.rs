@@ -136,9 +136,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         gaussians: gaussians.len() as u32,
         cameras_seconds: previous.as_ref().and_then(|m| m.cameras_seconds),
         train_seconds: previous.as_ref().and_then(|m| m.train_seconds),
-        // This evaluation's own: the scene's test cameras as they are, no optimisation.
         evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
-        test_pose_steps: Some(0),
+        // The test cameras scored are the run's (optimised by it), or the scene's as they are.
+        test_pose_steps: if entries.is_empty() {
+            Some(0)
+        } else {
+            previous.as_ref().and_then(|m| m.test_pose_steps)
+        },
     };
     crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
     if args.table {

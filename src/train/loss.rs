@@ -253,9 +253,9 @@ impl TrainingLoss {
                 let stats = host.evaluate(&rgba, target, self.ssim_weight, &mut grad);
                 ctx.queue.write_buffer(v_rendered, 0, bytemuck::cast_slice(&grad));
                 let values = [stats.loss, stats.l1, stats.ssim, stats.mse];
-                let room = (loss_out.size() / 4).min(4) as usize;
-                let values = if room >= 4 { &values[..] } else { &values[..1] };
-                ctx.queue.write_buffer(loss_out, 0, bytemuck::cast_slice(values));
+                let count = if loss_out.size() >= 16 { 4 } else { 1 };
+                ctx.queue
+                    .write_buffer(loss_out, 0, bytemuck::cast_slice(&values[..count]));
             }
         }
         Ok(())

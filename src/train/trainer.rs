@@ -213,7 +213,7 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     )
 }
 
-/// The loss of one image size: its kernels, the target image, ∂L/∂RGBA and the loss values.
+/// The loss of one image size: the loss, ∂L/∂RGBA and the loss values.
 type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer);
 
 /// The training state of a run.
