@@ -69,11 +69,21 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     assert_eq!(config["steps"], 20);
     assert_eq!(config["pose_opt"], true, "estimated poses are refined");
     // Every photo has a camera; i % 8 == 0 in sorted order (0000.jpg, 0008.jpg) are the test views.
+    // `file` is relative to the photo folder, which config.json names.
     let cameras = json(&run.join("cameras.json"));
-    let text = cameras.to_string();
+    let mut files: Vec<&str> = cameras
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["file"].as_str().unwrap())
+        .collect();
+    files.sort();
+    assert_eq!(files, names, "cameras.json names other files");
+    let scene = config["scene"].as_str().unwrap();
     assert!(
-        names.iter().all(|n| text.contains(n.as_str())),
-        "cameras.json lacks a photo: {text}"
+        Path::new(scene).is_absolute() && Path::new(scene).join(files[0]).is_file(),
+        "config.json's scene {scene} does not hold {}",
+        files[0]
     );
     let ply = std::fs::read(run.join("point_cloud.ply")).unwrap();
     assert!(ply.starts_with(b"ply") && ply.len() > 1000);
@@ -102,12 +112,13 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     assert_eq!(renders.len(), 2, "test renders: {renders:?}");
-    for name in ["0000.png", "0008.png"] {
-        assert!(
-            renders.iter().any(|r| r.ends_with(name)),
-            "no render of {name}: {renders:?}"
-        );
-    }
+    let mut renders_sorted = renders.clone();
+    renders_sorted.sort();
+    assert_eq!(
+        renders_sorted,
+        ["0000.png", "0008.png"],
+        "test renders are named by photo"
+    );
     let render = image::open(run.join("renders/test").join(&renders[0])).unwrap();
     assert_eq!(render.width().max(render.height()), 48);
     // The preview a person looks at: test renders beside their ground truth.

@@ -80,7 +80,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     // A COLMAP-free run's scene is a folder of images: its cameras are the run's own (RUN/sfm).
     let scene = match Scene::load(&config.scene, &options) {
         Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
-            Scene::load(&run.join("sfm"), &options)
+            Scene::load_estimated(&run.join("sfm"), &config.scene, &options)
         }
         loaded => loaded,
     }

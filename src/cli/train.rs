@@ -129,19 +129,15 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
         let reconstruction = init
             .estimate(&images, true)
             .with_context(|| format!("estimating cameras for {}", folder.display()))?;
-        // poses.json with absolute image paths, so the scene loads from the run folder.
+        // poses.json names the images relative to the folder they came from (as `nvs poses` does); the
+        // run's config.json holds that folder's absolute path.
         let files: Vec<String> = images
             .iter()
-            .map(|p| {
-                std::fs::canonicalize(p)
-                    .unwrap_or_else(|_| p.clone())
-                    .to_string_lossy()
-                    .into_owned()
-            })
+            .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
             .collect();
         let dir = args.out.join("sfm");
         crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
-        Scene::load(&dir, options)
+        Scene::load_estimated(&dir, folder, options)
             .with_context(|| format!("loading the estimated cameras in {}", dir.display()))
     };
     if args.init == InitKind::Features || args.init == InitKind::Vggt {

@@ -220,51 +220,67 @@ impl Scene {
             "scene folder {} does not exist or is not a folder",
             path.display()
         );
-        if let Some(n) = options.downscale {
-            anyhow::ensure!(n >= 1, "downscale must be at least 1 (got {n})");
-        }
+        check_downscale(options)?;
         let root = path.to_path_buf();
-        let mut scene =
-            if root.join("transforms_train.json").is_file() || root.join("transforms.json").is_file() {
-                load_transforms(&root)?
-            } else if let Some(sparse) = ["sparse/0", "sparse"]
-                .iter()
-                .map(|s| root.join(s))
-                .find(|d| colmap::ColmapModel::detect(d).is_some())
-            {
-                load_colmap(&root, &sparse)?
-            } else if root.join("poses.json").is_file() {
-                load_poses_json(&root)?
-            } else {
-                let mut images = list_images(&root)?;
-                if images.is_empty() && root.join("images").is_dir() {
-                    images = list_images(&root.join("images"))?;
-                }
-                if images.is_empty() {
-                    return Err(SceneError::Empty(root).into());
-                }
-                return Err(SceneError::NoPoses { root, images }.into());
-            };
+        let scene = if root.join("transforms_train.json").is_file() || root.join("transforms.json").is_file()
+        {
+            load_transforms(&root)?
+        } else if let Some(sparse) = ["sparse/0", "sparse"]
+            .iter()
+            .map(|s| root.join(s))
+            .find(|d| colmap::ColmapModel::detect(d).is_some())
+        {
+            load_colmap(&root, &sparse)?
+        } else if root.join("poses.json").is_file() {
+            load_poses_json(&root, &root)?
+        } else {
+            let mut images = list_images(&root)?;
+            if images.is_empty() && root.join("images").is_dir() {
+                images = list_images(&root.join("images"))?;
+            }
+            if images.is_empty() {
+                return Err(SceneError::Empty(root).into());
+            }
+            return Err(SceneError::NoPoses { root, images }.into());
+        };
+        scene.finish(options)
+    }
+
+    /// Loads estimated cameras: `cameras_dir/poses.json` (and `cameras_dir/points.ply` when present),
+    /// whose `file`s are relative to `image_root`, the folder of images they were estimated from. This is
+    /// how a COLMAP-free run keeps its cameras (RUN/sfm) apart from the user's images.
+    pub fn load_estimated(cameras_dir: &Path, image_root: &Path, options: &LoadOptions) -> Result<Scene> {
         anyhow::ensure!(
-            !scene.views.is_empty(),
-            "{}: the camera file lists no images",
-            root.display()
+            cameras_dir.join("poses.json").is_file(),
+            "{} holds no poses.json",
+            cameras_dir.display()
         );
-        scene.background = options.background;
-        for view in &mut scene.views {
+        check_downscale(options)?;
+        load_poses_json(cameras_dir, image_root)?.finish(options)
+    }
+
+    /// The checks and the resizing every loader shares.
+    fn finish(mut self, options: &LoadOptions) -> Result<Scene> {
+        anyhow::ensure!(
+            !self.views.is_empty(),
+            "{}: the camera file lists no images",
+            self.root.display()
+        );
+        self.background = options.background;
+        for view in &mut self.views {
             let (w, h) = target_size(view.camera.width, view.camera.height, options);
             view.camera = view.camera.scaled(w, h);
         }
-        let distorted = scene.views.iter().filter(|v| v.distortion.is_some()).count();
+        let distorted = self.views.iter().filter(|v| v.distortion.is_some()).count();
         if distorted > 0 {
             eprintln!(
                 "warning: {}: {distorted} of {} cameras have lens distortion that is still in the images; \
                  they are treated as ideal pinholes",
-                root.display(),
-                scene.views.len()
+                self.root.display(),
+                self.views.len()
             );
         }
-        Ok(scene)
+        Ok(self)
     }
 
     pub fn train_views(&self) -> impl Iterator<Item = &View> {
@@ -441,8 +457,17 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
     })
 }
 
-fn load_poses_json(root: &Path) -> Result<Scene> {
-    let path = root.join("poses.json");
+fn check_downscale(options: &LoadOptions) -> Result<()> {
+    if let Some(n) = options.downscale {
+        anyhow::ensure!(n >= 1, "downscale must be at least 1 (got {n})");
+    }
+    Ok(())
+}
+
+/// `dir/poses.json`, its `file`s relative to `root` (the same folder for a scene's own poses.json), and
+/// `dir/points.ply` when present.
+fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
+    let path = dir.join("poses.json");
     let mut entries = poses_json::read_poses_json(&path)?;
     entries.sort_by(|a, b| a.file.cmp(&b.file));
     // The LLFF rule counts every image of the folder the posed files live in, so unposed images keep
@@ -482,7 +507,7 @@ fn load_poses_json(root: &Path) -> Result<Scene> {
             distortion: e.distortion.filter(|d| !d.is_zero()),
         });
     }
-    let points_path = root.join("points.ply");
+    let points_path = dir.join("points.ply");
     let points = if points_path.is_file() {
         Some(crate::io::ply::read_point_cloud(&points_path)?)
     } else {
