@@ -1,5 +1,5 @@
-//! CPU kernels where candle's are slow: softmax over the last dim (with a scale folded in), GELU with
-//! erf, stride-1 "same" convolutions and bilinear upsampling.
+//! CPU kernels where candle's are slow: fused (flash) attention, softmax over the last dim (with a
+//! scale folded in), GELU with erf, stride-1 "same" convolutions and bilinear upsampling.
 //!
 //! candle computes `exp` and `erf` with one scalar libm call per element (softmax about 4 ns and
 //! GELU about 7 ns per element on this project's 2-core machine, five to seven times these kernels);
@@ -15,7 +15,9 @@
 //! product per kernel tap straight on shifted views of the padded input, accumulating into the
 //! output, so the input is never copied k² times.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, InplaceOp1, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp1, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// `softmax(scale · x)` over the last dimension, in f32. On the CPU the result is computed in
@@ -205,6 +207,154 @@ impl CustomOp1 for Bilinear {
     }
 }
 
+/// Queries and keys per block of [`fused_attention`], chosen with `attention_speed` (layers.rs): a
+/// block's scores (128 × 512 f32, 256 KiB) with its keys and values (128 KiB each at head size 64)
+/// fill about one Zen L2 cache (512 KiB).
+const ATTENTION_QUERY_BLOCK: usize = 128;
+const ATTENTION_KEY_BLOCK: usize = 512;
+
+/// `softmax(scale · q·kᵀ)·v` for `q: [H, N_q, d]` and `k, v: [H, N_k, d]`, f32 on the CPU, in one
+/// pass per head and block of queries (flash attention): each block of keys is scored by one matrix
+/// product, folded into the rows' running maximum and sum (the online softmax), and its values
+/// multiplied into the output rows. No score matrix larger than one block is ever written, and the
+/// blocks (not the heads) are what rayon spreads over the cores. Returns `None` for other devices
+/// and dtypes, which take the blocked path of candle's matrix products.
+pub(crate) fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f32) -> Result<Option<Tensor>> {
+    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    if !(cpu_f32(q) && cpu_f32(k) && cpu_f32(v)) {
+        return Ok(None);
+    }
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    Ok(Some(q.apply_op3_no_bwd(&k, &v, &FusedAttention { scale })?))
+}
+
+struct FusedAttention {
+    scale: f32,
+}
+
+impl CustomOp3 for FusedAttention {
+    fn name(&self) -> &'static str {
+        "nvs-fused-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        qs: &CpuStorage,
+        ql: &Layout,
+        ks: &CpuStorage,
+        kl: &Layout,
+        vs: &CpuStorage,
+        vl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(q), CpuStorage::F32(k), CpuStorage::F32(v)) = (qs, ks, vs) else {
+            candle_core::bail!("fused attention takes f32");
+        };
+        let (Some((q0, _)), Some((k0, _)), Some((v0, _))) = (
+            ql.contiguous_offsets(),
+            kl.contiguous_offsets(),
+            vl.contiguous_offsets(),
+        ) else {
+            candle_core::bail!("fused attention inputs must be contiguous");
+        };
+        let (heads, n_q, d) = ql.shape().dims3()?;
+        let (k_heads, n_k, k_d) = kl.shape().dims3()?;
+        if (k_heads, k_d) != (heads, d) || vl.dims() != kl.dims() || n_k == 0 || d == 0 {
+            candle_core::bail!(
+                "fused attention: q {:?}, k {:?} and v {:?} do not fit",
+                ql.dims(),
+                kl.dims(),
+                vl.dims()
+            );
+        }
+        let mut out = vec![0f32; heads * n_q * d];
+        if n_q == 0 {
+            return Ok((CpuStorage::F32(out), Shape::from((heads, n_q, d))));
+        }
+        let blocks_per_head = n_q.div_ceil(ATTENTION_QUERY_BLOCK);
+        // Blocks of whole rows, each inside one head.
+        let mut blocks: Vec<(usize, usize, &mut [f32])> = Vec::with_capacity(heads * blocks_per_head);
+        for (head, out_head) in out.chunks_mut(n_q * d).enumerate() {
+            for (b, o) in out_head.chunks_mut(ATTENTION_QUERY_BLOCK * d).enumerate() {
+                blocks.push((head, b * ATTENTION_QUERY_BLOCK, o));
+            }
+        }
+        let (q, k, v) = (
+            &q[q0..q0 + heads * n_q * d],
+            &k[k0..k0 + heads * n_k * d],
+            &v[v0..v0 + heads * n_k * d],
+        );
+        blocks.into_par_iter().for_each(|(head, first, o)| {
+            let rows = o.len() / d;
+            let q_rows = &q[(head * n_q + first) * d..][..rows * d];
+            let keys = &k[head * n_k * d..][..n_k * d];
+            let values = &v[head * n_k * d..][..n_k * d];
+            let mut scores = vec![0f32; rows * ATTENTION_KEY_BLOCK];
+            let mut maxes = vec![f32::NEG_INFINITY; rows];
+            let mut sums = vec![0f32; rows];
+            for start in (0..n_k).step_by(ATTENTION_KEY_BLOCK) {
+                let len = ATTENTION_KEY_BLOCK.min(n_k - start);
+                // SAFETY: scores is `rows × len` with row stride ATTENTION_KEY_BLOCK ≥ len; lhs reads
+                // q_rows (rows × d, row-major); rhs reads keysᵀ, element (c, j) = keys[(start + j)·d + c]
+                // with j < len ≤ n_k − start.
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        len,
+                        d,
+                        scores.as_mut_ptr(),
+                        1,
+                        ATTENTION_KEY_BLOCK as isize,
+                        false,
+                        q_rows.as_ptr(),
+                        1,
+                        d as isize,
+                        keys[start * d..].as_ptr(),
+                        d as isize,
+                        1,
+                        0.0,
+                        self.scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                online_softmax_block(&mut scores, ATTENTION_KEY_BLOCK, len, &mut maxes, &mut sums, o, d);
+                // SAFETY: o is `rows × d` row-major; lhs reads the block's weights (rows × len, row
+                // stride ATTENTION_KEY_BLOCK); rhs reads values rows start..start + len.
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        d,
+                        len,
+                        o.as_mut_ptr(),
+                        1,
+                        d as isize,
+                        true,
+                        scores.as_ptr(),
+                        1,
+                        ATTENTION_KEY_BLOCK as isize,
+                        values[start * d..].as_ptr(),
+                        1,
+                        d as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            }
+            for (row, &sum) in o.chunks_exact_mut(d).zip(&sums) {
+                let inv = 1.0 / sum;
+                row.iter_mut().for_each(|x| *x *= inv);
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((heads, n_q, d))))
+    }
+}
+
 /// Values handed to one rayon task at a time (whole rows for the softmax).
 const TASK_VALUES: usize = 1 << 16;
 
@@ -274,6 +424,19 @@ macro_rules! dispatch {
 }
 
 dispatch!(softmax_rows, softmax_rows_avx2, (values: &mut [f32], row: usize, scale: f32));
+dispatch!(
+    online_softmax_block,
+    online_softmax_block_avx2,
+    (
+        scores: &mut [f32],
+        stride: usize,
+        len: usize,
+        maxes: &mut [f32],
+        sums: &mut [f32],
+        out: &mut [f32],
+        d: usize
+    )
+);
 dispatch!(gelu_in_place, gelu_in_place_avx2, (values: &mut [f32]));
 
 /// The kernels, inlined into each dispatch target so they are compiled for its features.
@@ -321,6 +484,65 @@ mod body {
             for v in r.iter_mut() {
                 *v *= inv;
             }
+        }
+    }
+
+    /// One key block of the online softmax: each row of `scores` (`len` of every `stride` values)
+    /// becomes `e^(s − m')` with `m'` the row's new running maximum; the running sum and the output
+    /// row (`d` values of `out`) are rescaled by `e^(m − m')` and the block's weights added to the sum.
+    #[inline(always)]
+    pub fn online_softmax_block(
+        scores: &mut [f32],
+        stride: usize,
+        len: usize,
+        maxes: &mut [f32],
+        sums: &mut [f32],
+        out: &mut [f32],
+        d: usize,
+    ) {
+        for (r, (m, sum)) in maxes.iter_mut().zip(sums.iter_mut()).enumerate() {
+            let row = &mut scores[r * stride..r * stride + len];
+            let mut lane_max = [f32::NEG_INFINITY; LANES];
+            let mut chunks = row.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (lm, &v) in lane_max.iter_mut().zip(c) {
+                    *lm = if v > *lm { v } else { *lm };
+                }
+            }
+            let mut block_max = chunks
+                .remainder()
+                .iter()
+                .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+            for lm in lane_max {
+                block_max = if lm > block_max { lm } else { block_max };
+            }
+            if !block_max.is_finite() || !sum.is_finite() {
+                // NaN or ±∞ scores have no defined softmax: the row comes out NaN, as candle's does.
+                *sum = f32::NAN;
+                row.fill(f32::NAN);
+                continue;
+            }
+            let new_max = if block_max > *m { block_max } else { *m };
+            let mut lane_sum = [0f32; LANES];
+            let mut chunks = row.chunks_exact_mut(LANES);
+            for c in &mut chunks {
+                for (s, v) in lane_sum.iter_mut().zip(c.iter_mut()) {
+                    *v = exp(*v - new_max);
+                    *s += *v;
+                }
+            }
+            let mut block_sum: f32 = lane_sum.iter().sum();
+            for v in chunks.into_remainder() {
+                *v = exp(*v - new_max);
+                block_sum += *v;
+            }
+            if new_max > *m && *m > f32::NEG_INFINITY {
+                let correction = exp(*m - new_max);
+                *sum *= correction;
+                out[r * d..(r + 1) * d].iter_mut().for_each(|x| *x *= correction);
+            }
+            *m = new_max;
+            *sum += block_sum;
         }
     }
 

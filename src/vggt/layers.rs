@@ -7,7 +7,7 @@
 use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cpu_kernels::{gelu_erf, softmax_last_dim};
+use super::cpu_kernels::{fused_attention, gelu_erf, softmax_last_dim};
 
 /// Upper bound on the bytes of one block of attention scores (f32), so no `N×N` matrix over all
 /// frames is ever held: heads, or one head's queries, are processed in blocks that fit. Small
@@ -198,14 +198,11 @@ impl Rope2d {
     }
 }
 
-/// Softmax attention `softmax(q·kᵀ/√d)·v` for `[B, H, N, d]` inputs, in blocks of queries so the
-/// score matrix held at once stays under [`SCORE_BLOCK_BYTES`]. Computed in f32 whatever the input
-/// dtype; the output has the input dtype.
+/// Softmax attention `softmax(q·kᵀ/√d)·v` for `[B, H, N, d]` inputs, computed in f32 whatever the
+/// input dtype; the output has the input dtype. On the CPU one fused pass
+/// ([`fused_attention`]); elsewhere in blocks of queries so that the score matrix held at once stays
+/// under [`SCORE_BLOCK_BYTES`].
 pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    attention_in_blocks(q, k, v, SCORE_BLOCK_BYTES)
-}
-
-fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usize) -> Result<Tensor> {
     let (b, h, n_q, d) = q.dims4()?;
     let n_k = k.dim(2)?;
     let scale = 1.0 / (d as f32).sqrt();
@@ -213,13 +210,30 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
     // whole of q, k and v again (see `Linear::forward_f32`).
     let dtype = q.dtype();
     let widen = |t: &Tensor| t.to_dtype(DType::F32);
-    let (q, k, v) = (&widen(q)?, &widen(k)?, &widen(v)?);
     let heads = b * h;
     let (q, k, v) = (
-        q.reshape((heads, n_q, d))?,
-        k.reshape((heads, n_k, d))?,
-        v.reshape((heads, n_k, d))?,
+        widen(q)?.reshape((heads, n_q, d))?,
+        widen(k)?.reshape((heads, n_k, d))?,
+        widen(v)?.reshape((heads, n_k, d))?,
     );
+    let out = match fused_attention(&q, &k, &v, scale)? {
+        Some(out) => out,
+        None => attention_in_blocks(&q, &k, &v, scale, SCORE_BLOCK_BYTES)?,
+    };
+    out.reshape((b, h, n_q, d))?.to_dtype(dtype)
+}
+
+/// The attention of `[heads, N, d]` f32 inputs by candle's matrix products, in blocks whose scores
+/// take at most `max_block_bytes`.
+fn attention_in_blocks(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    max_block_bytes: usize,
+) -> Result<Tensor> {
+    let (heads, n_q, _) = q.dims3()?;
+    let n_k = k.dim(1)?;
     // Whole heads per block while they fit, else blocks of one head's queries: each matrix
     // product then has many rows and reuses its packed keys.
     let per_head = n_q * n_k * 4;
@@ -247,12 +261,11 @@ fn attention_in_blocks(q: &Tensor, k: &Tensor, v: &Tensor, max_block_bytes: usiz
             Tensor::cat(&parts, 1)?
         });
     }
-    let out = if outs.len() == 1 {
-        outs.pop().expect("one block")
+    if outs.len() == 1 {
+        Ok(outs.pop().expect("one block"))
     } else {
-        Tensor::cat(&outs, 0)?
-    };
-    out.reshape((b, h, n_q, d))?.to_dtype(dtype)
+        Tensor::cat(&outs, 0)
+    }
 }
 
 /// Multi-head self-attention with a fused qkv projection, optional per-head qk LayerNorm and RoPE.
@@ -404,7 +417,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn blocked_attention_equals_one_block() {
+    fn fused_and_blocked_attention_equal_the_plain_softmax() {
         let dev = Device::Cpu;
         let q = Tensor::randn(0f32, 1.0, (2, 3, 50, 8), &dev).unwrap();
         let k = Tensor::randn(0f32, 1.0, (2, 3, 70, 8), &dev).unwrap();
@@ -428,9 +441,65 @@ mod tests {
         assert!(diff < 1e-5, "{diff}");
         // Budgets of 4 whole heads per block (of 6: the last block short), and of 7 query rows of
         // one head (8 blocks per head, the last one short).
+        let heads = |t: &Tensor| t.reshape((6, t.dim(2).unwrap(), 8)).unwrap();
+        let (q, k, v) = (heads(&q), heads(&k), heads(&v));
+        let scale = 1.0 / (8f32).sqrt();
         for budget in [4 * 50 * 70 * 4, 7 * 70 * 4] {
-            let diff = max_diff(attention_in_blocks(&q, &k, &v, budget).unwrap());
+            let blocked = attention_in_blocks(&q, &k, &v, scale, budget).unwrap();
+            let diff = max_diff(blocked.reshape((2, 3, 50, 8)).unwrap());
             assert!(diff < 1e-5, "budget {budget}: {diff}");
+        }
+    }
+
+    #[test]
+    fn fused_attention_across_block_edges() {
+        // 130 queries (two blocks of 64 and a short one), 1100 keys (two blocks of 512 and a short
+        // one), head size 64; scores up to about ±30 so the running maximum changes between blocks.
+        let dev = Device::Cpu;
+        let q = (Tensor::randn(0f32, 1.0, (3, 130, 64), &dev).unwrap() * 4.0).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (3, 1100, 64), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (3, 1100, 64), &dev).unwrap();
+        let scale = 0.125f32;
+        let fused = fused_attention(&q, &k, &v, scale)
+            .unwrap()
+            .expect("the CPU takes the fused path");
+        let s = (q.matmul(&k.t().unwrap()).unwrap() * f64::from(scale)).unwrap();
+        let reference = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
+        let diff = (fused - reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 2e-5, "{diff}");
+    }
+
+    /// `cargo test --release --lib -- --ignored --nocapture attention_speed`: VGGT-1B's global
+    /// attention over 4 frames at 518×392 (16 heads × 4164 tokens × 64), fused against blocked.
+    #[test]
+    #[ignore]
+    fn attention_speed() {
+        let dev = Device::Cpu;
+        let (heads, n, d) = (16, 4164, 64);
+        let t = || Tensor::randn(0f32, 1.0, (heads, n, d), &dev).unwrap();
+        let (q, k, v) = (t(), t(), t());
+        let gflop = 4.0 * (heads * n * n * d) as f64 / 1e9;
+        for round in 0..2 {
+            let t0 = std::time::Instant::now();
+            let fused = fused_attention(&q, &k, &v, 0.125).unwrap().unwrap();
+            let fused_s = t0.elapsed().as_secs_f64();
+            let t0 = std::time::Instant::now();
+            let blocked = attention_in_blocks(&q, &k, &v, 0.125, SCORE_BLOCK_BYTES).unwrap();
+            let blocked_s = t0.elapsed().as_secs_f64();
+            let diff = (fused - blocked).unwrap().abs().unwrap().max_all().unwrap();
+            println!(
+                "round {round}: fused {fused_s:.2} s ({:.1} GFLOP/s), blocked {blocked_s:.2} s ({:.1} GFLOP/s), \
+                 max difference {diff}",
+                gflop / fused_s,
+                gflop / blocked_s
+            );
         }
     }
 }
