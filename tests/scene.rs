@@ -606,3 +606,88 @@ fn bad_poses_json_files() {
     assert_eq!(e.camera(), cam);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A smooth pattern, in pixel coordinates of the ideal pinhole image.
+fn pattern(u: f64, v: f64) -> [f32; 3] {
+    [
+        (0.5 + 0.4 * (u / 9.0).sin() * (v / 13.0).cos()) as f32,
+        (0.5 + 0.4 * ((u + v) / 11.0).cos()) as f32,
+        (u / 96.0) as f32,
+    ]
+}
+
+#[test]
+fn distorted_images_are_undistorted_to_the_pinhole_camera() {
+    let camera = nvs::camera::Camera {
+        width: 96,
+        height: 64,
+        fx: 80.0,
+        fy: 82.0,
+        cx: 47.0,
+        cy: 33.0,
+        rotation: glam::Mat3::IDENTITY,
+        translation: Vec3::ZERO,
+    };
+    let (fx, fy, cx, cy) = (80.0, 82.0, 47.0, 33.0);
+    let pinhole_pixel = |x: f64, y: f64| (fx * x + cx, fy * y + cy);
+    for k1 in [-0.2, 0.15] {
+        let distortion = Distortion::SimpleRadial { k1 };
+        // The photo through the lens: distorted pixel centre → ideal normalised point → the pattern.
+        let photo = image::Rgb32FImage::from_fn(96, 64, |i, j| {
+            let xd = (f64::from(i) + 0.5 - cx) / fx;
+            let yd = (f64::from(j) + 0.5 - cy) / fy;
+            let [x, y] = nvs::geometry::distortion::undistort(k1, [xd, yd]);
+            let (u, v) = pinhole_pixel(x, y);
+            image::Rgb(pattern(u, v))
+        });
+        let undistorted = nvs::scene::undistort_image(&photo, &camera, &distortion);
+        // Away from the borders (where the source is clamped) it is the pattern at the pixel centres,
+        // up to bilinear interpolation; the distorted photo itself is far from it.
+        let (mut worst, mut photo_worst) = (0f32, 0f32);
+        for j in 8..56 {
+            for i in 8..88 {
+                let want = pattern(f64::from(i) + 0.5, f64::from(j) + 0.5);
+                let got = undistorted.get_pixel(i, j).0;
+                let raw = photo.get_pixel(i, j).0;
+                for c in 0..3 {
+                    worst = worst.max((got[c] - want[c]).abs());
+                    photo_worst = photo_worst.max((raw[c] - want[c]).abs());
+                }
+            }
+        }
+        assert!(worst < 0.01, "k1 {k1}: undistorted image off by {worst}");
+        assert!(
+            photo_worst > 0.05,
+            "k1 {k1}: the test distortion is too weak ({photo_worst})"
+        );
+    }
+    // Radial with k2 = 0 and OpenCV without tangential terms are SIMPLE_RADIAL.
+    let p = [0.3, -0.2];
+    let simple = Distortion::SimpleRadial { k1: 0.1 }.distort(p);
+    assert_eq!(Distortion::Radial { k1: 0.1, k2: 0.0 }.distort(p), simple);
+    assert_eq!(
+        Distortion::Opencv {
+            k1: 0.1,
+            k2: 0.0,
+            p1: 0.0,
+            p2: 0.0
+        }
+        .distort(p),
+        simple
+    );
+    // COLMAP's OPENCV tangential terms.
+    let [x, y] = p;
+    let r2 = x * x + y * y;
+    let got = Distortion::Opencv {
+        k1: 0.0,
+        k2: 0.0,
+        p1: 0.01,
+        p2: 0.02,
+    }
+    .distort(p);
+    let want = [
+        x + 2.0 * 0.01 * x * y + 0.02 * (r2 + 2.0 * x * x),
+        y + 0.01 * (r2 + 2.0 * y * y) + 2.0 * 0.02 * x * y,
+    ];
+    assert!((got[0] - want[0]).abs() < 1e-15 && (got[1] - want[1]).abs() < 1e-15);
+}

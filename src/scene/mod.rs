@@ -47,6 +47,58 @@ impl Distortion {
             Distortion::Opencv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
         }
     }
+
+    /// The distorted normalised coordinates of the ideal ones `[x, y]` (COLMAP's models).
+    pub fn distort(&self, [x, y]: [f64; 2]) -> [f64; 2] {
+        let r2 = x * x + y * y;
+        match *self {
+            Distortion::SimpleRadial { k1 } => crate::geometry::distortion::distort(k1, [x, y]),
+            Distortion::Radial { k1, k2 } => {
+                let d = 1.0 + k1 * r2 + k2 * r2 * r2;
+                [x * d, y * d]
+            }
+            Distortion::Opencv { k1, k2, p1, p2 } => {
+                let d = 1.0 + k1 * r2 + k2 * r2 * r2;
+                [
+                    x * d + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                    y * d + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+                ]
+            }
+        }
+    }
+}
+
+/// The image an ideal pinhole `camera` would have taken, from `image` (at the camera's size) taken
+/// through `distortion`: each pixel centre is distorted into the source and sampled bilinearly
+/// (clamped at the borders), as COLMAP's image undistorter does with the camera kept.
+pub fn undistort_image(
+    image: &image::Rgb32FImage,
+    camera: &Camera,
+    distortion: &Distortion,
+) -> image::Rgb32FImage {
+    let (w, h) = image.dimensions();
+    let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
+    let sample = |u: f64, v: f64| -> [f32; 3] {
+        // Pixel (i, j) has its centre at (i + 0.5, j + 0.5).
+        let (x, y) = (
+            (u - 0.5).clamp(0.0, (w - 1) as f64),
+            (v - 0.5).clamp(0.0, (h - 1) as f64),
+        );
+        let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (ax, ay) = ((x - f64::from(x0)) as f32, (y - f64::from(y0)) as f32);
+        let p = |i, j| image.get_pixel(i, j).0;
+        let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
+        std::array::from_fn(|k| {
+            let top = a[k] + ax * (b[k] - a[k]);
+            let bottom = c[k] + ax * (d[k] - c[k]);
+            top + ay * (bottom - top)
+        })
+    };
+    image::Rgb32FImage::from_fn(w, h, |i, j| {
+        let [xd, yd] = distortion.distort([(f64::from(i) + 0.5 - cx) / fx, (f64::from(j) + 0.5 - cy) / fy]);
+        image::Rgb(sample(fx * xd + cx, fy * yd + cy))
+    })
 }
 
 /// Points with colours (COLMAP `points3D`, a coloured PLY).
@@ -274,8 +326,8 @@ impl Scene {
         let distorted = self.views.iter().filter(|v| v.distortion.is_some()).count();
         if distorted > 0 {
             eprintln!(
-                "warning: {}: {distorted} of {} cameras have lens distortion that is still in the images; \
-                 they are treated as ideal pinholes",
+                "{}: {distorted} of {} cameras have lens distortion; their images are undistorted to \
+                 ideal pinholes when loaded",
                 self.root.display(),
                 self.views.len()
             );
@@ -526,14 +578,19 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
 impl View {
     /// Loads the image as linear-blend-composited RGB in [0, 1] at the camera's size: RGBA is
     /// composited as `rgb·a + background·(1 − a)` (as 3DGS does), then resized (box filter for an
-    /// integer factor, Lanczos3 otherwise).
+    /// integer factor, Lanczos3 otherwise), then undistorted to the ideal pinhole the rasterizer
+    /// renders when the camera has lens distortion.
     pub fn load_rgb(&self, background: [f32; 3]) -> Result<image::Rgb32FImage> {
-        load_rgb_resized(
+        let image = load_rgb_resized(
             &self.image_path,
             background,
             self.camera.width,
             self.camera.height,
-        )
+        )?;
+        Ok(match &self.distortion {
+            Some(d) if !d.is_zero() => undistort_image(&image, &self.camera, d),
+            _ => image,
+        })
     }
 }
 
