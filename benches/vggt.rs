@@ -43,6 +43,23 @@ fn load_average() -> String {
         .to_string()
 }
 
+/// The speed of one large f32 matrix product: the machine's state (its clock and its neighbours
+/// on the host vary between runs) that the table's seconds depend on.
+fn matmul_gflops() -> f64 {
+    let a = Tensor::randn(0f32, 1.0, (4096, 1024), &Device::Cpu).expect("a");
+    let b = Tensor::randn(0f32, 1.0, (1024, 4096), &Device::Cpu).expect("b");
+    let mut rates: Vec<f64> = (0..6)
+        .map(|_| {
+            let t0 = Instant::now();
+            let _ = a.matmul(&b).expect("matmul");
+            2.0 * 4096.0 * 1024.0 * 4096.0 / 1e9 / t0.elapsed().as_secs_f64()
+        })
+        .skip(1)
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    rates[rates.len() / 2]
+}
+
 fn parse_dtype(s: &str) -> VggtDtype {
     match s {
         "f32" => VggtDtype::F32,
@@ -112,6 +129,11 @@ fn main() {
     println!(
         "VGGT-1B (random weights), {width}×{height}, {} threads",
         rayon_threads()
+    );
+    println!(
+        "machine speed now: candle f32 matmul 4096×1024 · 1024×4096 at {:.1} GFLOP/s (median of 5; \
+         ../shared/notes/machine-and-crates.md measured 88 on this machine type)",
+        matmul_gflops()
     );
     println!(
         "| dtype | frames | s/frame (wall) | total s | CPU s/frame | peak RSS GB | RSS after weights GB | load avg at start |"
