@@ -152,6 +152,37 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     assert!(metrics["cameras_seconds"].as_f64().is_some_and(|s| s > 0.0));
     assert!(metrics["evaluation_seconds"].as_f64().is_some_and(|s| s > 0.0));
 
+    // `nvs eval RUN --test-pose-steps N` optimises the test cameras again from their estimated
+    // start: the run's own 10 steps score as the run did (up to the order of the GPU's atomic
+    // sums); 0 scores the estimated cameras, which cameras.json then holds, so a plain `nvs eval`
+    // scores them again.
+    let eval = |extra: &[&str]| -> serde_json::Value {
+        let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
+            .args(["eval", run.to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "nvs eval {extra:?} failed:\n{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        json(&run.join("metrics.json"))
+    };
+    let redone = eval(&["--test-pose-steps", "10"]);
+    assert_eq!(redone["test_pose_steps"], 10);
+    let psnr_redone = redone["psnr"].as_f64().unwrap();
+    assert!(
+        (psnr_redone - psnr).abs() < 0.05,
+        "re-optimised test cameras give {psnr_redone} dB, the run {psnr} dB"
+    );
+    let estimated = eval(&["--test-pose-steps", "0"]);
+    assert_eq!(estimated["test_pose_steps"], 0);
+    let psnr_estimated = estimated["psnr"].as_f64().unwrap();
+    let plain = eval(&[]);
+    assert_eq!(plain["test_pose_steps"], 0);
+    assert!((plain["psnr"].as_f64().unwrap() - psnr_estimated).abs() < 1e-3);
+
     // `nvs render` along an orbit: the frames and the poses.json of the cameras they show, a posed
     // sequence (how the long-capture runs are generated).
     let orbit = dir.join("orbit");

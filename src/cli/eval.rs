@@ -9,8 +9,10 @@ use anyhow::{Context, Result, bail, ensure};
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{LpipsModels, LpipsOptions, evaluate_dirs};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
+use crate::scene::poses_json::{PoseEntry, write_poses_json};
 use crate::scene::{LoadOptions, Scene, SceneError};
 use crate::train::config::TrainConfig;
+use crate::train::test_views::{TestPoseSettings, optimise_test_views};
 use crate::train::trainer::{
     RunMetrics, cameras_path, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir,
 };
@@ -43,6 +45,10 @@ pub struct EvalArgs {
     /// Print the per-image table.
     #[arg(long)]
     pub table: bool,
+    /// Optimise the run's test cameras again, from their estimated start, with this many steps per
+    /// view (the run's other test-pose settings), instead of scoring the cameras the run ended with.
+    #[arg(long, conflicts_with = "renders")]
+    pub test_pose_steps: Option<usize>,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -87,15 +93,20 @@ pub fn run(args: EvalArgs) -> Result<()> {
     .with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
     // The cameras the run ended with (refined training cameras, optimised test cameras).
     let cameras = cameras_path(run);
-    let entries = if cameras.is_file() {
+    let mut entries = if cameras.is_file() {
         crate::scene::poses_json::read_poses_json(&cameras)?
     } else {
         Vec::new()
     };
+    // Re-optimised test cameras start where the run's did: at the estimated ones.
+    let reoptimise = args.test_pose_steps;
     let test: Vec<_> = scene
         .test_views()
         .map(|view| {
             let mut view = view.clone();
+            if reoptimise.is_some() {
+                return view;
+            }
             if let Some(entry) = entries.iter().find(|e| e.file == view.name) {
                 let camera = entry.camera();
                 if (camera.width, camera.height) == (view.camera.width, view.camera.height) {
@@ -117,6 +128,31 @@ pub fn run(args: EvalArgs) -> Result<()> {
         active_sh_degree: config.active_sh_degree(config.steps),
     };
     let evaluation_started = std::time::Instant::now();
+    let test = match reoptimise {
+        Some(steps) => {
+            let test = if steps > 0 {
+                let pose_settings = TestPoseSettings {
+                    steps,
+                    ..config.test_pose
+                };
+                optimise_test_views(&ctx, &rasterizer, &gpu, &settings, &test, &pose_settings)?.0
+            } else {
+                test
+            };
+            // cameras.json then holds the cameras scored, as after training.
+            for entry in &mut entries {
+                if let Some(view) = test.iter().find(|v| v.name == entry.file) {
+                    entry.camera_to_world =
+                        PoseEntry::from_camera(entry.file.clone(), &view.camera).camera_to_world;
+                }
+            }
+            if !entries.is_empty() {
+                write_poses_json(&cameras, &entries)?;
+            }
+            test
+        }
+        None => test,
+    };
     let report = evaluate_views(
         &ctx,
         &rasterizer,
@@ -137,11 +173,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         cameras_seconds: previous.as_ref().and_then(|m| m.cameras_seconds),
         train_seconds: previous.as_ref().and_then(|m| m.train_seconds),
         evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
-        // The test cameras scored are the run's (optimised by it), or the scene's as they are.
-        test_pose_steps: if entries.is_empty() {
-            Some(0)
-        } else {
-            previous.as_ref().and_then(|m| m.test_pose_steps)
+        // The test cameras scored are re-optimised here, the run's (optimised by it), or the scene's
+        // as they are.
+        test_pose_steps: match reoptimise {
+            Some(steps) => Some(steps),
+            None if entries.is_empty() => Some(0),
+            None => previous.as_ref().and_then(|m| m.test_pose_steps),
         },
     };
     crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
