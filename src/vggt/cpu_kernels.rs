@@ -444,43 +444,55 @@ mod body {
     /// Lanes of the manual reductions: independent accumulators the compiler keeps in one register.
     const LANES: usize = 8;
 
+    /// The largest value of `r` (−∞ when empty; NaN compares as smaller).
+    #[inline(always)]
+    fn row_max(r: &[f32]) -> f32 {
+        let mut maxes = [f32::NEG_INFINITY; LANES];
+        let mut chunks = r.chunks_exact(LANES);
+        for c in &mut chunks {
+            for (m, &v) in maxes.iter_mut().zip(c) {
+                *m = if v > *m { v } else { *m };
+            }
+        }
+        let mut max = chunks
+            .remainder()
+            .iter()
+            .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+        for m in maxes {
+            max = if m > max { m } else { max };
+        }
+        max
+    }
+
+    /// Replaces each value `v` of `r` by `e^(v·scale − shift)` and returns their sum.
+    #[inline(always)]
+    fn exp_in_place_sum(r: &mut [f32], scale: f32, shift: f32) -> f32 {
+        let mut sums = [0f32; LANES];
+        let mut chunks = r.chunks_exact_mut(LANES);
+        for c in &mut chunks {
+            for (s, v) in sums.iter_mut().zip(c.iter_mut()) {
+                *v = exp(*v * scale - shift);
+                *s += *v;
+            }
+        }
+        let mut sum: f32 = sums.iter().sum();
+        for v in chunks.into_remainder() {
+            *v = exp(*v * scale - shift);
+            sum += *v;
+        }
+        sum
+    }
+
     #[inline(always)]
     pub fn softmax_rows(values: &mut [f32], row: usize, scale: f32) {
         for r in values.chunks_exact_mut(row) {
-            let mut maxes = [f32::NEG_INFINITY; LANES];
-            let mut chunks = r.chunks_exact(LANES);
-            for c in &mut chunks {
-                for (m, &v) in maxes.iter_mut().zip(c) {
-                    *m = if v > *m { v } else { *m };
-                }
-            }
-            let mut max = chunks
-                .remainder()
-                .iter()
-                .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
-            for m in maxes {
-                max = if m > max { m } else { max };
-            }
+            let max = row_max(r);
             if !max.is_finite() {
                 // A row of −∞ (or with NaN/+∞) has no defined softmax; candle gives NaN too.
                 r.fill(f32::NAN);
                 continue;
             }
-            let shift = max * scale;
-            let mut sums = [0f32; LANES];
-            let mut chunks = r.chunks_exact_mut(LANES);
-            for c in &mut chunks {
-                for (s, v) in sums.iter_mut().zip(c.iter_mut()) {
-                    *v = exp(*v * scale - shift);
-                    *s += *v;
-                }
-            }
-            let mut sum: f32 = sums.iter().sum();
-            for v in chunks.into_remainder() {
-                *v = exp(*v * scale - shift);
-                sum += *v;
-            }
-            let inv = 1.0 / sum;
+            let inv = 1.0 / exp_in_place_sum(r, scale, max * scale);
             for v in r.iter_mut() {
                 *v *= inv;
             }
@@ -502,20 +514,7 @@ mod body {
     ) {
         for (r, (m, sum)) in maxes.iter_mut().zip(sums.iter_mut()).enumerate() {
             let row = &mut scores[r * stride..r * stride + len];
-            let mut lane_max = [f32::NEG_INFINITY; LANES];
-            let mut chunks = row.chunks_exact(LANES);
-            for c in &mut chunks {
-                for (lm, &v) in lane_max.iter_mut().zip(c) {
-                    *lm = if v > *lm { v } else { *lm };
-                }
-            }
-            let mut block_max = chunks
-                .remainder()
-                .iter()
-                .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
-            for lm in lane_max {
-                block_max = if lm > block_max { lm } else { block_max };
-            }
+            let block_max = row_max(row);
             if !block_max.is_finite() || !sum.is_finite() {
                 // NaN or ±∞ scores have no defined softmax: the row comes out NaN, as candle's does.
                 *sum = f32::NAN;
@@ -523,19 +522,7 @@ mod body {
                 continue;
             }
             let new_max = if block_max > *m { block_max } else { *m };
-            let mut lane_sum = [0f32; LANES];
-            let mut chunks = row.chunks_exact_mut(LANES);
-            for c in &mut chunks {
-                for (s, v) in lane_sum.iter_mut().zip(c.iter_mut()) {
-                    *v = exp(*v - new_max);
-                    *s += *v;
-                }
-            }
-            let mut block_sum: f32 = lane_sum.iter().sum();
-            for v in chunks.into_remainder() {
-                *v = exp(*v - new_max);
-                block_sum += *v;
-            }
+            let block_sum = exp_in_place_sum(row, 1.0, new_max);
             if new_max > *m && *m > f32::NEG_INFINITY {
                 let correction = exp(*m - new_max);
                 *sum *= correction;

@@ -416,6 +416,17 @@ impl Block {
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn fused_and_blocked_attention_equal_the_plain_softmax() {
         let dev = Device::Cpu;
@@ -427,16 +438,7 @@ mod tests {
         let s = (q.matmul(&k.t().unwrap()).unwrap() / (8f64).sqrt()).unwrap();
         let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
         let reference = p.matmul(&v).unwrap();
-        let max_diff = |t: Tensor| -> f32 {
-            (t - &reference)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let max_diff = |t: Tensor| max_abs_diff(&t, &reference);
         let diff = max_diff(full);
         assert!(diff < 1e-5, "{diff}");
         // Budgets of 4 whole heads per block (of 6: the last block short), and of 7 query rows of
@@ -465,14 +467,7 @@ mod tests {
             .expect("the CPU takes the fused path");
         let s = (q.matmul(&k.t().unwrap()).unwrap() * f64::from(scale)).unwrap();
         let reference = candle_nn::ops::softmax_last_dim(&s).unwrap().matmul(&v).unwrap();
-        let diff = (fused - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&fused, &reference);
         assert!(diff < 2e-5, "{diff}");
     }
 
