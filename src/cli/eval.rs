@@ -9,12 +9,13 @@ use anyhow::{Context, Result, bail, ensure};
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{LpipsModels, LpipsOptions, evaluate_dirs};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
-use crate::scene::poses_json::{PoseEntry, write_poses_json};
+use crate::scene::poses_json::write_poses_json;
 use crate::scene::{LoadOptions, Scene, SceneError};
 use crate::train::config::TrainConfig;
 use crate::train::test_views::{TestPoseSettings, optimise_test_views};
 use crate::train::trainer::{
-    RunMetrics, cameras_path, config_path, evaluate_views, metrics_path, point_cloud_path, test_renders_dir,
+    RunMetrics, cameras_path, config_path, evaluate_views, metrics_path, point_cloud_path, set_view_cameras,
+    test_renders_dir,
 };
 
 #[derive(clap::Args, Debug)]
@@ -140,12 +141,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 test
             };
             // cameras.json then holds the cameras scored, as after training.
-            for entry in &mut entries {
-                if let Some(view) = test.iter().find(|v| v.name == entry.file) {
-                    entry.camera_to_world =
-                        PoseEntry::from_camera(entry.file.clone(), &view.camera).camera_to_world;
-                }
-            }
+            set_view_cameras(&mut entries, &test);
             if !entries.is_empty() {
                 write_poses_json(&cameras, &entries)?;
             }

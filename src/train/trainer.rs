@@ -563,13 +563,7 @@ impl<'a> Trainer<'a> {
         test_views: &[View],
     ) -> Vec<crate::scene::poses_json::PoseEntry> {
         let mut entries = self.camera_entries(scene);
-        for entry in &mut entries {
-            if let Some(view) = test_views.iter().find(|v| v.name == entry.file) {
-                let fresh =
-                    crate::scene::poses_json::PoseEntry::from_camera(entry.file.clone(), &view.camera);
-                entry.camera_to_world = fresh.camera_to_world;
-            }
-        }
+        set_view_cameras(&mut entries, test_views);
         entries
     }
 
@@ -578,6 +572,16 @@ impl<'a> Trainer<'a> {
         self.checkpoint().save(&checkpoint_path(run))?;
         crate::io::ply::write_gaussians(&point_cloud_path(run), &self.params.download(self.ctx))?;
         crate::scene::poses_json::write_poses_json(&cameras_path(run), &self.camera_entries(scene))
+    }
+}
+
+/// Sets the camera of each entry that names one of `views` (matched by name) to that view's camera.
+pub fn set_view_cameras(entries: &mut [crate::scene::poses_json::PoseEntry], views: &[View]) {
+    for entry in entries {
+        if let Some(view) = views.iter().find(|v| v.name == entry.file) {
+            let fresh = crate::scene::poses_json::PoseEntry::from_camera(entry.file.clone(), &view.camera);
+            entry.camera_to_world = fresh.camera_to_world;
+        }
     }
 }
 
