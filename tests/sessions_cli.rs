@@ -34,7 +34,11 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn features() -> Initializer {
-    Initializer::Features { focal: None }
+    Initializer::Features {
+        focal: None,
+        detector: Default::default(),
+        positioning: Default::default(),
+    }
 }
 
 /// The session run shared by the tests: sessions of 6 images overlapping by 3 (3 sessions).

@@ -191,6 +191,37 @@ fn recovers_synthetic_cameras_points_and_focal() {
 }
 
 #[test]
+fn global_positioning_recovers_synthetic_cameras() {
+    let scene = synthetic(10, 3, 450.0);
+    let options = IncrementalOptions {
+        global_positioning: true,
+        ..IncrementalOptions::default()
+    };
+    let rec = reconstruct(
+        &scene.images,
+        &scene.pairs,
+        450.0,
+        &options,
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(
+        rec.registered(),
+        10,
+        "unregistered: {:?}",
+        rec.unregistered_names()
+    );
+    let m = pose_metrics(&rec, &scene);
+    assert!(m.auc_30 > 0.97 && m.rra_5 == 1.0 && m.rta_5 == 1.0, "{m:?}");
+    assert!(m.centre_error_relative.unwrap() < 0.01, "{m:?}");
+    assert!(
+        rec.mean_reprojection_error < 0.5,
+        "{}",
+        rec.mean_reprojection_error
+    );
+}
+
+#[test]
 fn an_image_whose_pairs_agree_on_a_wrong_rotation_gets_its_true_pose() {
     // Every relative rotation of image 9 is off by the same 60° (as when wrong near-identity pairs agree
     // with each other): rotation averaging gives it a wrong rotation that all its pairs confirm, and

@@ -13,8 +13,8 @@ use crate::sessions::capture::{
     reconstruct_streaming, session_layout,
 };
 use crate::sessions::reference::{align_to_reference, check_reference_files};
-use crate::sfm::Reconstruction;
 use crate::sfm::export::write_reconstruction;
+use crate::sfm::{Detector, Positioning, Reconstruction};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PoseInit {
@@ -40,6 +40,12 @@ pub struct PosesArgs {
     /// VGGT weights (safetensors) for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Feature detector of `--init features`: orb (fast) or sift (for wide baselines).
+    #[arg(long, value_enum, default_value = "orb")]
+    pub features: Detector,
+    /// Camera placement of `--init features`: incremental, or global (all at once, GLOMAP-style).
+    #[arg(long, value_enum, default_value = "incremental")]
+    pub positioning: Positioning,
     /// Shared focal length in pixels (default: EXIF, else 1.2 × the larger side); refined either way.
     #[arg(long)]
     pub focal: Option<f64>,
@@ -87,7 +93,11 @@ pub fn run(args: PosesArgs) -> Result<()> {
         );
     }
     let init = match args.init {
-        PoseInit::Features => Initializer::Features { focal: args.focal },
+        PoseInit::Features => Initializer::Features {
+            focal: args.focal,
+            detector: args.features,
+            positioning: args.positioning,
+        },
         PoseInit::Vggt => Initializer::Vggt {
             weights: args
                 .weights

@@ -12,6 +12,7 @@ use crate::gpu::GpuContext;
 use crate::metrics::eval::{LpipsModels, LpipsOptions};
 use crate::scene::{LoadOptions, Scene, SceneError, SceneSource};
 use crate::sessions::capture::Initializer;
+use crate::sfm::{Detector, Positioning};
 use crate::train::config::{InitKind, TrainConfig};
 use crate::train::trainer::{config_path, peak_rss_mib, train_run};
 
@@ -67,6 +68,12 @@ pub struct TrainArgs {
     /// VGGT weights for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Feature detector of the COLMAP-free feature path: orb (fast) or sift (for wide baselines).
+    #[arg(long, value_enum, default_value = "orb")]
+    pub features: Detector,
+    /// Camera placement of the COLMAP-free feature path: incremental, or global (GLOMAP-style).
+    #[arg(long, value_enum, default_value = "incremental")]
+    pub positioning: Positioning,
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated (0: off).
     #[arg(long, default_value_t = 500)]
     pub test_pose_steps: usize,
@@ -103,7 +110,11 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
                     .clone()
                     .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
             },
-            InitKind::Known | InitKind::Features => Initializer::Features { focal: None },
+            InitKind::Known | InitKind::Features => Initializer::Features {
+                focal: None,
+                detector: args.features,
+                positioning: args.positioning,
+            },
         };
         let mut images = crate::scene::list_images(folder)?;
         if images.is_empty() && folder.join("images").is_dir() {
@@ -137,8 +148,24 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
             .collect();
         let dir = args.out.join("sfm");
         crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
-        Scene::load_estimated(&dir, folder, options)
-            .with_context(|| format!("loading the estimated cameras in {}", dir.display()))
+        let mut scene = Scene::load_estimated(&dir, folder, options)
+            .with_context(|| format!("loading the estimated cameras in {}", dir.display()))?;
+        // The Gaussians start from the points that two training images see, as a run with known
+        // poses triangulates its training images only: the held-out images must not shape the model.
+        // Depth points (VGGT) carry no observations and are all kept.
+        let training: std::collections::HashSet<&str> =
+            scene.train_views().map(|v| v.name.as_str()).collect();
+        let is_training: Vec<bool> = files.iter().map(|f| training.contains(f.as_str())).collect();
+        let cloud = reconstruction.point_cloud(|images| {
+            images.is_empty() || images.iter().filter(|&&i| is_training[i]).count() >= 2
+        });
+        eprintln!(
+            "initial points: {} of the {} estimated points (those two training images see)",
+            cloud.positions.len(),
+            reconstruction.points.len()
+        );
+        scene.points = Some(cloud);
+        Ok(scene)
     };
     if args.init == InitKind::Features || args.init == InitKind::Vggt {
         return estimate(&args.scene);

@@ -1,6 +1,6 @@
 //! Brute-force Hamming matching of binary descriptors with Lowe's ratio test and a mutual (cross) check.
 
-use super::orb::Features;
+use super::orb::{Descriptors, Features};
 use rayon::prelude::*;
 
 /// Parameters of [`match_features`].
@@ -12,6 +12,8 @@ pub struct MatchParams {
     pub max_distance: u32,
     /// Keep only matches that are each other's nearest neighbour in both directions.
     pub mutual: bool,
+    /// Largest angle (radians) between unit SIFT descriptors of a match (COLMAP's `max_distance`).
+    pub max_sift_angle: f32,
 }
 
 impl Default for MatchParams {
@@ -20,6 +22,7 @@ impl Default for MatchParams {
             ratio: 0.8,
             max_distance: 80,
             mutual: true,
+            max_sift_angle: 0.7,
         }
     }
 }
@@ -159,8 +162,16 @@ fn scan_rows_fastest(
 /// Returns `(index in a, index in b)` pairs, sorted by the index in `a`, that pass the ratio test, the
 /// distance limit and (when `params.mutual`) the mutual nearest-neighbour check. One pass over the distance
 /// matrix, split over rows with rayon. Either side empty gives no matches.
+/// SIFT descriptors are matched by [`crate::features::sift::match_sift`] with the ratio and mutual rule of
+/// `params` and its angle limit; descriptors of different kinds never match.
 pub fn match_features(a: &Features, b: &Features, params: &MatchParams) -> Vec<(u32, u32)> {
-    match_descriptors(&a.descriptors, &b.descriptors, params)
+    match (&a.descriptors, &b.descriptors) {
+        (Descriptors::Orb(da), Descriptors::Orb(db)) => match_descriptors(da, db, params),
+        (Descriptors::Sift(da), Descriptors::Sift(db)) => {
+            crate::features::sift::match_sift(da, db, params.ratio, params.max_sift_angle, params.mutual)
+        }
+        _ => Vec::new(),
+    }
 }
 
 /// [`match_features`] on bare descriptor slices.
@@ -313,6 +324,7 @@ mod tests {
                 ratio: 0.6,
                 max_distance: 40,
                 mutual: true,
+                ..Default::default()
             },
         ] {
             let fast = match_descriptors(&a, &b, &params);

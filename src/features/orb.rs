@@ -26,7 +26,35 @@ pub struct Keypoint {
     pub response: f32,
 }
 
-/// Keypoints, descriptors and colours of one image; the three vectors have the same length.
+/// The descriptors of one image's keypoints, of the detector that found them.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Descriptors {
+    /// Steered BRIEF, 256 bits: bit `i` is word `i / 64`, bit `i % 64`.
+    Orb(Vec<[u64; 4]>),
+    /// RootSIFT, 128 bytes ([`crate::features::sift`]).
+    Sift(Vec<crate::features::sift::SiftDescriptor>),
+}
+
+impl Default for Descriptors {
+    fn default() -> Self {
+        Descriptors::Orb(Vec::new())
+    }
+}
+
+impl Descriptors {
+    pub fn len(&self) -> usize {
+        match self {
+            Descriptors::Orb(d) => d.len(),
+            Descriptors::Sift(d) => d.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Keypoints, descriptors and colours of one image; the three have the same length.
 #[derive(Clone, Debug, Default)]
 pub struct Features {
     /// Width of the original image in pixels.
@@ -34,8 +62,7 @@ pub struct Features {
     /// Height of the original image in pixels.
     pub height: u32,
     pub keypoints: Vec<Keypoint>,
-    /// Steered BRIEF, 256 bits: bit `i` is word `i / 64`, bit `i % 64`.
-    pub descriptors: Vec<[u64; 4]>,
+    pub descriptors: Descriptors,
     /// sRGB colour at each keypoint (transparent pixels composited on white).
     pub colors: Vec<[u8; 3]>,
 }
@@ -162,7 +189,7 @@ fn circle_half_widths() -> &'static [i32; 16] {
 }
 
 /// Composites an image on white and returns its colour and its luminance (Rec. 601 weights).
-fn composite_on_white(image: &DynamicImage) -> (RgbImage, GrayImage) {
+pub(crate) fn composite_on_white(image: &DynamicImage) -> (RgbImage, GrayImage) {
     let rgba = image.to_rgba8();
     let (w, h) = rgba.dimensions();
     let mut rgb = RgbImage::new(w, h);
@@ -274,13 +301,15 @@ pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
         })
         .collect();
 
+    let mut descriptors = Vec::new();
     for (kp, d) in per_level.into_iter().flatten() {
         let px = (kp.x.floor() as u32).min(width - 1);
         let py = (kp.y.floor() as u32).min(height - 1);
         features.colors.push(rgb.get_pixel(px, py).0);
         features.keypoints.push(kp);
-        features.descriptors.push(d);
+        descriptors.push(d);
     }
+    features.descriptors = Descriptors::Orb(descriptors);
     features
 }
 
@@ -646,7 +675,11 @@ pub(crate) mod tests {
 
     /// Fraction of matches whose keypoint in b lies within 3 px (times the level scale) of the warped
     /// keypoint of a, and the number of such matches.
-    fn correct_matches(a: &Features, b: &Features, transform: &Matrix3<f64>) -> (f64, usize, usize) {
+    pub(crate) fn correct_matches(
+        a: &Features,
+        b: &Features,
+        transform: &Matrix3<f64>,
+    ) -> (f64, usize, usize) {
         let matches = crate::features::match_features(a, b, &crate::features::MatchParams::default());
         let correct = matches
             .iter()
@@ -787,7 +820,10 @@ pub(crate) mod tests {
             &OrbParams::default(),
         );
         let mut ones = [0usize; 256];
-        for d in &f.descriptors {
+        let Descriptors::Orb(descriptors) = &f.descriptors else {
+            panic!("ORB features carry ORB descriptors")
+        };
+        for d in descriptors {
             for (bit, o) in ones.iter_mut().enumerate() {
                 *o += ((d[bit / 64] >> (bit % 64)) & 1) as usize;
             }

@@ -2,7 +2,7 @@
 //! sequence window) for large ones.
 
 use super::matching::{MatchParams, hamming, match_descriptors};
-use super::orb::Features;
+use super::orb::{Descriptors, Features};
 use rayon::prelude::*;
 
 /// How [`select_pairs`] chooses the pairs to match.
@@ -68,12 +68,21 @@ pub fn quick_match_count(a: &Features, b: &Features, params: &MatchParams) -> us
         return 0;
     }
     let step = (a.descriptors.len() / QUICK_MATCH_SAMPLES).max(1);
-    let sample: Vec<[u64; 4]> = a.descriptors.iter().step_by(step).copied().collect();
     let one_way = MatchParams {
         mutual: false,
         ..params.clone()
     };
-    match_descriptors(&sample, &b.descriptors, &one_way).len()
+    match (&a.descriptors, &b.descriptors) {
+        (Descriptors::Orb(da), Descriptors::Orb(db)) => {
+            let sample: Vec<[u64; 4]> = da.iter().step_by(step).copied().collect();
+            match_descriptors(&sample, db, &one_way).len()
+        }
+        (Descriptors::Sift(da), Descriptors::Sift(db)) => {
+            let sample: Vec<_> = da.iter().step_by(step).copied().collect();
+            super::sift::match_sift(&sample, db, params.ratio, params.max_sift_angle, false).len()
+        }
+        _ => 0,
+    }
 }
 
 /// Keeps the pairs whose [`quick_match_count`] reaches `min_quick_matches` (in parallel over pairs).
@@ -142,8 +151,14 @@ fn nearest_word(words: &[[u64; 4]], d: &[u64; 4]) -> usize {
 ///
 /// The vocabulary is built from the images themselves by k-majority clustering of an even subsample of
 /// their descriptors, seeded by evenly spaced descriptors, so the result is deterministic.
-pub fn global_descriptors(features: &[Features]) -> Vec<Vec<f32>> {
-    let all: Vec<&[u64; 4]> = features.iter().flat_map(|f| f.descriptors.iter()).collect();
+pub fn global_descriptors<'a>(features: &'a [Features]) -> Vec<Vec<f32>> {
+    let binary = |f: &'a Features| -> &'a [[u64; 4]] {
+        match &f.descriptors {
+            Descriptors::Orb(d) => d,
+            Descriptors::Sift(_) => &[],
+        }
+    };
+    let all: Vec<&[u64; 4]> = features.iter().flat_map(|f| binary(f).iter()).collect();
     if all.is_empty() {
         return vec![vec![0.0; VOCABULARY_SIZE]; features.len()];
     }
@@ -178,7 +193,7 @@ pub fn global_descriptors(features: &[Features]) -> Vec<Vec<f32>> {
         .par_iter()
         .map(|f| {
             let mut h = vec![0.0f32; VOCABULARY_SIZE];
-            for d in &f.descriptors {
+            for d in binary(f) {
                 h[nearest_word(&words, d)] += 1.0;
             }
             h
@@ -215,6 +230,13 @@ fn similar_pairs(features: &[Features], neighbors: usize) -> Vec<(usize, usize)>
     let n = features.len();
     if n < 2 || neighbors == 0 {
         return Vec::new();
+    }
+    // The vocabulary is binary: SIFT features are scored by quick matches instead.
+    if features
+        .iter()
+        .any(|f| matches!(f.descriptors, Descriptors::Sift(_)))
+    {
+        return quick_match_pairs(features, neighbors);
     }
     let descriptors = global_descriptors(features);
     (0..n)
@@ -282,7 +304,7 @@ mod tests {
                     height: 100,
                     keypoints: vec![kp; descriptors.len()],
                     colors: vec![[0; 3]; descriptors.len()],
-                    descriptors,
+                    descriptors: Descriptors::Orb(descriptors),
                 }
             })
             .collect()

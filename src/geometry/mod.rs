@@ -3,6 +3,7 @@ pub mod bundle;
 pub mod distortion;
 pub mod essential;
 pub mod pnp;
+pub mod positioning;
 pub mod ransac;
 pub mod rotation;
 pub mod triangulate;

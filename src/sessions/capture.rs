@@ -42,13 +42,17 @@ use crate::geometry::triangulate::{
     TriangulationChecks, View, pixel_reprojection_error, triangulate_checked_pixels,
 };
 use crate::sfm::pipeline::stage_bar;
-use crate::sfm::{GraphStats, Pose, Reconstruction, SfmOptions, SparsePoint};
+use crate::sfm::{Detector, GraphStats, Pose, Positioning, Reconstruction, SfmOptions, SparsePoint};
 
 /// How each piece of the capture gets its cameras: the same code as the single run.
 #[derive(Clone, Debug)]
 pub enum Initializer {
-    /// ORB features and global SfM ([`crate::sfm::estimate_cameras`]), with an optional focal prior.
-    Features { focal: Option<f64> },
+    /// Features and global SfM ([`crate::sfm::estimate_cameras`]), with an optional focal prior.
+    Features {
+        focal: Option<f64>,
+        detector: Detector,
+        positioning: Positioning,
+    },
     /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
     Vggt { weights: PathBuf },
 }
@@ -63,11 +67,15 @@ impl Initializer {
     /// `progress`.
     pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
         match self {
-            Initializer::Features { focal } => {
+            Initializer::Features {
+                focal,
+                detector,
+                positioning,
+            } => {
                 let options = SfmOptions {
                     focal: *focal,
                     progress,
-                    ..SfmOptions::default()
+                    ..SfmOptions::with_method(*detector, *positioning)
                 };
                 crate::sfm::estimate_cameras(images, &options)
             }

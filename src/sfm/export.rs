@@ -7,7 +7,6 @@ use anyhow::Result;
 use nalgebra::{Rotation3, UnitQuaternion};
 
 use super::Reconstruction;
-use crate::scene::PointCloud;
 use crate::scene::colmap::{ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
 use crate::scene::poses_json::{PoseEntry, write_poses_json};
 
@@ -100,14 +99,7 @@ pub fn colmap_model(reconstruction: &Reconstruction, files: &[String]) -> Colmap
 /// Writes `dir/poses.json`, `dir/points.ply` and `dir/colmap/{cameras,images,points3D}.txt`.
 pub fn write_reconstruction(reconstruction: &Reconstruction, files: &[String], dir: &Path) -> Result<()> {
     write_poses_json(&dir.join("poses.json"), &pose_entries(reconstruction, files))?;
-    let cloud = PointCloud {
-        positions: reconstruction
-            .points
-            .iter()
-            .map(|p| p.position.cast::<f32>().into())
-            .collect(),
-        colors: reconstruction.points.iter().map(|p| p.color).collect(),
-    };
+    let cloud = reconstruction.point_cloud(|_| true);
     crate::io::ply::write_point_cloud(&dir.join("points.ply"), &cloud)?;
     colmap_model(reconstruction, files).write_text(&dir.join("colmap"))
 }

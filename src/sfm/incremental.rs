@@ -12,6 +12,7 @@ use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_
 use crate::geometry::distortion::{pixel_to_normalized, project_distorted};
 use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
 use crate::geometry::pnp::{KnownRotationParams, PnpParams, centre_from_known_rotation, pose_from_points};
+use crate::geometry::positioning::{Bearing, PositioningParams, global_positions};
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::rotation::{
     GrowParams, RelativeRotation, RotationAveragingParams, grow_rotations, refine_rotations, rotation_angle,
@@ -55,6 +56,9 @@ pub struct IncrementalOptions {
     /// Fewest inliers and smallest inlier ratio of a re-verified pair.
     pub min_reverified_inliers: usize,
     pub min_reverified_ratio: f64,
+    /// Place all images with averaged rotations at once ([`global_positions`]) instead of growing the
+    /// reconstruction from a seed pair; images it cannot place are still registered incrementally.
+    pub global_positioning: bool,
 }
 
 /// Largest |k1| accepted from bundle adjustment (beyond it a degenerate fit is assumed and k1 kept).
@@ -81,6 +85,7 @@ impl Default for IncrementalOptions {
             reverify_max_error_px: 2.0,
             min_reverified_inliers: 20,
             min_reverified_ratio: 0.2,
+            global_positioning: false,
         }
     }
 }
@@ -296,8 +301,11 @@ pub fn reconstruct_with_candidates(
     progress.set_message("initial pair");
     let mut seeds: Vec<&VerifiedPair> = consistent.iter().collect();
     seeds.sort_by(|a, b| seed_score(b).total_cmp(&seed_score(a)));
-    let mut seeded = false;
-    for seed in seeds.iter().take(10) {
+    let mut seeded = options.global_positioning && mapper.place_globally();
+    if seeded {
+        progress.inc(mapper.registered() as u64);
+    }
+    for seed in seeds.iter().take(if seeded { 0 } else { 10 }) {
         if mapper.initialize(seed) {
             seeded = true;
             mapper.link_partners(seed.j);
@@ -590,6 +598,91 @@ impl Mapper<'_> {
         }
         self.bundle(20, false);
         self.points.iter().flatten().count() >= 30
+    }
+
+    /// Places every image that has an averaged rotation at once ([`global_positions`]): bearings of
+    /// every track observation, centres and points solved together, then the images that keep
+    /// `min_registration_inliers` well-reprojecting observations are registered, their points
+    /// triangulated with the usual checks and bundle-adjusted. `false` (and nothing placed) when fewer
+    /// than three images or 30 points survive.
+    fn place_globally(&mut self) -> bool {
+        let n = self.poses.len();
+        let mut bearings = Vec::new();
+        let mut point_of_track = vec![usize::MAX; self.tracks.len()];
+        let mut points = 0;
+        for (t, track) in self.tracks.iter().enumerate() {
+            let seen: Vec<(usize, usize)> = track
+                .observations
+                .iter()
+                .copied()
+                .filter(|&(im, _)| self.averaged[im].is_some())
+                .collect();
+            if seen.len() < 2 {
+                continue;
+            }
+            point_of_track[t] = points;
+            for (im, kp) in seen {
+                let [x, y] = self.normalized(im, kp);
+                let r = self.averaged[im].unwrap();
+                bearings.push(Bearing {
+                    camera: im,
+                    point: points,
+                    direction: (r.transpose() * Vector3::new(x, y, 1.0)).normalize(),
+                });
+            }
+            points += 1;
+        }
+        if points < 30 {
+            return false;
+        }
+        let found = global_positions(n, points, &bearings, &PositioningParams::default());
+        let mut support = vec![0usize; n];
+        for (b, r) in bearings.iter().zip(&found.residuals) {
+            if *r <= PositioningParams::default().huber {
+                support[b.camera] += 1;
+            }
+        }
+        for (im, &support) in support.iter().enumerate() {
+            self.poses[im] = match (self.averaged[im], found.cameras[im]) {
+                (Some(rotation), Some(centre)) if support >= self.options.min_registration_inliers => {
+                    Some(Pose {
+                        rotation,
+                        translation: -(rotation * centre),
+                    })
+                }
+                _ => None,
+            };
+        }
+        for t in 0..self.tracks.len() {
+            self.points[t] = self.triangulate_track(t);
+        }
+        // Images whose points do not reproject are left for incremental registration.
+        let mut good = vec![0usize; n];
+        for t in 0..self.tracks.len() {
+            for (im, _) in self.good_observations(t) {
+                good[im] += 1;
+            }
+        }
+        for (pose, &good) in self.poses.iter_mut().zip(&good) {
+            if good < self.options.min_registration_inliers {
+                *pose = None;
+            }
+        }
+        if self.registered() < 3 {
+            self.reset();
+            return false;
+        }
+        self.anchor = (0..n).max_by_key(|&im| good[im]).unwrap_or(0);
+        for t in 0..self.tracks.len() {
+            self.points[t] = self.triangulate_track(t);
+        }
+        if self.points.iter().flatten().count() < 30 {
+            self.reset();
+            return false;
+        }
+        self.bundle(30, true);
+        self.retriangulate();
+        true
     }
 
     /// Triangulates a track from its registered observations (all of them, else the best pair that

@@ -90,7 +90,7 @@ pub fn triangulate_known_cameras(
         cameras.len()
     );
     let sfm = SfmOptions::default();
-    let features = detect_all(images, &sfm.orb, progress)?;
+    let features = detect_all(images, &sfm.features, progress)?;
     let cameras: Vec<Camera> = cameras
         .iter()
         .zip(&features)

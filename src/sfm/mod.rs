@@ -34,7 +34,7 @@ pub mod vggt_init;
 use nalgebra::{Matrix3, Vector3};
 
 pub use incremental::{IncrementalOptions, reconstruct, reconstruct_with_candidates};
-pub use pipeline::{SfmOptions, estimate_cameras};
+pub use pipeline::{Detector, Positioning, SfmOptions, estimate_cameras};
 pub use vggt_init::estimate_cameras_vggt;
 
 /// What the reconstruction needs to know about one image: its size and keypoints (pixels, centre of
@@ -119,6 +119,23 @@ pub struct Reconstruction {
     /// View-graph figures: verified pairs given, edges with enough inliers, edges consistent with the
     /// averaged rotations, images in the largest connected component, tracks.
     pub graph: GraphStats,
+}
+
+impl Reconstruction {
+    /// The points whose tracks pass `keep` (given the track's distinct images, sorted), with colours.
+    pub fn point_cloud(&self, keep: impl Fn(&[usize]) -> bool) -> crate::scene::PointCloud {
+        let mut cloud = crate::scene::PointCloud::default();
+        for point in &self.points {
+            let mut images: Vec<usize> = point.track.iter().map(|&(image, _)| image).collect();
+            images.sort_unstable();
+            images.dedup();
+            if keep(&images) {
+                cloud.positions.push(point.position.cast::<f32>().into());
+                cloud.colors.push(point.color);
+            }
+        }
+        cloud
+    }
 }
 
 /// Figures about the view graph of a reconstruction.

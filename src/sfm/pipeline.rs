@@ -13,16 +13,45 @@ use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
 use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
 use crate::features::{
-    Features, MatchParams, OrbParams, PairStrategy, default_focal_prior, detect_orb, focal_from_exif,
-    match_features, select_pairs,
+    FeatureParams, Features, MatchParams, PairStrategy, SiftParams, default_focal_prior, detect_features,
+    focal_from_exif, match_features, select_pairs,
 };
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
 
+/// The feature detector of the built-in initializer.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Detector {
+    /// ORB, 2000 keypoints: fast; enough where neighbouring views overlap well.
+    #[default]
+    Orb,
+    /// SIFT with COLMAP's settings (doubled image, RootSIFT): slower, more distinctive across wide
+    /// baselines.
+    Sift,
+}
+
+/// How the built-in initializer places the cameras once their rotations are averaged.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Positioning {
+    /// From the best seed pair, one image at a time by PnP, each checked against a full-pose RANSAC.
+    #[default]
+    Incremental,
+    /// All images at once from their bearings and averaged rotations (GLOMAP's global positioning),
+    /// then incrementally the images that could not be placed.
+    Global,
+}
+
 /// Settings of [`estimate_cameras`].
 #[derive(Clone, Debug)]
 pub struct SfmOptions {
-    pub orb: OrbParams,
+    /// ORB (the default) or SIFT.
+    pub features: FeatureParams,
     pub matching: MatchParams,
     pub pairs: PairStrategy,
     pub ransac: RansacParams,
@@ -34,10 +63,28 @@ pub struct SfmOptions {
     pub progress: bool,
 }
 
+impl SfmOptions {
+    /// The defaults with the given detector (its default settings) and camera placement.
+    pub fn with_method(detector: Detector, positioning: Positioning) -> SfmOptions {
+        let defaults = SfmOptions::default();
+        SfmOptions {
+            features: match detector {
+                Detector::Orb => FeatureParams::default(),
+                Detector::Sift => FeatureParams::Sift(SiftParams::default()),
+            },
+            mapper: IncrementalOptions {
+                global_positioning: positioning == Positioning::Global,
+                ..defaults.mapper.clone()
+            },
+            ..defaults
+        }
+    }
+}
+
 impl Default for SfmOptions {
     fn default() -> Self {
         SfmOptions {
-            orb: OrbParams::default(),
+            features: FeatureParams::default(),
             matching: MatchParams::default(),
             pairs: PairStrategy::Auto,
             // At least 200 samples: on a pair with a high inlier ratio the adaptive count stops after
@@ -71,13 +118,13 @@ pub(crate) fn stage_bar(show: bool, len: u64, name: &str) -> ProgressBar {
 }
 
 /// Loads and describes one image. Errors name the file.
-fn load_features(path: &Path, params: &OrbParams) -> Result<Features> {
+fn load_features(path: &Path, params: &FeatureParams) -> Result<Features> {
     let image = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
-    Ok(detect_orb(&image, params))
+    Ok(detect_features(&image, params))
 }
 
 /// Features of every image (in parallel), with a progress bar.
-pub fn detect_all(images: &[PathBuf], params: &OrbParams, show: bool) -> Result<Vec<Features>> {
+pub fn detect_all(images: &[PathBuf], params: &FeatureParams, show: bool) -> Result<Vec<Features>> {
     let bar = stage_bar(show, images.len() as u64, "features");
     let features: Result<Vec<Features>> = images
         .par_iter()
@@ -191,7 +238,7 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
             images.len()
         );
     }
-    let features = detect_all(images, &options.orb, options.progress)?;
+    let features = detect_all(images, &options.features, options.progress)?;
     let features_seconds = start.elapsed().as_secs_f64();
     let (width, height) = (features[0].width, features[0].height);
     for (path, f) in images.iter().zip(&features) {
