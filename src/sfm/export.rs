@@ -154,4 +154,32 @@ mod tests {
         assert_eq!(pose_entries(&r, &files)[0].distortion, None);
         assert_eq!(colmap_model(&r, &files).cameras[&1].model, "PINHOLE");
     }
+
+    #[test]
+    fn point_clouds_keep_the_points_whose_images_pass() {
+        let mut r = reconstruction(0.0);
+        let point = |x: f64, track: Vec<(usize, usize)>| crate::sfm::SparsePoint {
+            position: nalgebra::Vector3::new(x, 0.0, 0.0),
+            color: [x as u8, 0, 0],
+            error: 0.0,
+            pixels: vec![[0.0, 0.0]; track.len()],
+            track,
+        };
+        r.points = vec![
+            point(1.0, vec![(0, 3), (1, 4), (2, 5)]),
+            point(2.0, vec![(2, 1), (0, 7), (2, 9)]),
+            point(3.0, Vec::new()),
+        ];
+        // Each point's distinct images, sorted.
+        let seen = std::cell::RefCell::new(Vec::new());
+        let all = r.point_cloud(|images| {
+            seen.borrow_mut().push(images.to_vec());
+            true
+        });
+        assert_eq!(all.positions.len(), 3);
+        assert_eq!(seen.into_inner(), vec![vec![0, 1, 2], vec![0, 2], vec![]]);
+        let two_of_first_two = r.point_cloud(|images| images.iter().filter(|&&i| i < 2).count() >= 2);
+        assert_eq!(two_of_first_two.positions, vec![[1.0, 0.0, 0.0]]);
+        assert_eq!(two_of_first_two.colors, vec![[1, 0, 0]]);
+    }
 }
