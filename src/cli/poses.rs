@@ -40,11 +40,11 @@ pub struct PosesArgs {
     /// VGGT weights (safetensors) for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Feature detector of `--init features`: orb (fast) or sift (for wide baselines).
-    #[arg(long, value_enum, default_value = "orb")]
+    /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.
+    #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
-    /// Camera placement of `--init features`: incremental, or global (all at once, GLOMAP-style).
-    #[arg(long, value_enum, default_value = "incremental")]
+    /// Camera placement of `--init features`: global (all at once, GLOMAP-style) or incremental.
+    #[arg(long, value_enum, default_value = "global")]
     pub positioning: Positioning,
     /// Shared focal length in pixels (default: EXIF, else 1.2 × the larger side); refined either way.
     #[arg(long)]

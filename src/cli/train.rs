@@ -68,11 +68,11 @@ pub struct TrainArgs {
     /// VGGT weights for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Feature detector of the COLMAP-free feature path: orb (fast) or sift (for wide baselines).
-    #[arg(long, value_enum, default_value = "orb")]
+    /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
+    #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
-    /// Camera placement of the COLMAP-free feature path: incremental, or global (GLOMAP-style).
-    #[arg(long, value_enum, default_value = "incremental")]
+    /// Camera placement of the COLMAP-free feature path: global (GLOMAP-style) or incremental.
+    #[arg(long, value_enum, default_value = "global")]
     pub positioning: Positioning,
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated (0: off).
     #[arg(long, default_value_t = 500)]

@@ -30,7 +30,7 @@ pub struct SiftParams {
 impl Default for SiftParams {
     fn default() -> SiftParams {
         SiftParams {
-            max_features: 4000,
+            max_features: 2000,
             first_octave: -1,
             octave_resolution: 3,
             peak_threshold: 0.02 / 3.0,
@@ -129,14 +129,17 @@ impl Plane {
         let (w, h) = (self.width, self.height);
         let mut rows = vec![0.0; w * h];
         rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            // The row with its edge pixels repeated `radius` times each side, so the taps run over
+            // contiguous slices (which vectorise).
             let src = &self.data[y * w..(y + 1) * w];
-            for (x, o) in out.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (k, &weight) in kernel.iter().enumerate() {
-                    let sx = (x + k).saturating_sub(radius).min(w - 1);
-                    acc += weight * src[sx];
+            let mut padded = Vec::with_capacity(w + 2 * radius);
+            padded.extend(std::iter::repeat_n(src[0], radius));
+            padded.extend_from_slice(src);
+            padded.extend(std::iter::repeat_n(src[w - 1], radius));
+            for (k, &weight) in kernel.iter().enumerate() {
+                for (o, &v) in out.iter_mut().zip(&padded[k..k + w]) {
+                    *o += weight * v;
                 }
-                *o = acc;
             }
         });
         let mut data = vec![0.0; w * h];
@@ -261,28 +264,42 @@ pub fn detect_sift(gray: &GrayImage, params: &SiftParams) -> (Vec<SiftKeypoint>,
             .then(a.1.y.total_cmp(&b.1.y))
     });
     let origin = if params.first_octave < 0 { 0.25 } else { 0.5 };
-    let described: Vec<Vec<(SiftKeypoint, SiftDescriptor)>> = found
-        .par_iter()
-        .map(|(o, e)| {
-            let octave = &octaves[*o];
-            let step = 2f32.powi(octave.index);
-            let sigma = SIGMA0 * 2f32.powf(e.scale / s as f32);
-            let image = &octave.gaussians[(e.scale.round() as usize).clamp(0, s + 2)];
-            orientations(image, e.x, e.y, sigma, params.max_orientations)
+    // Only as many extrema as the kept keypoints need are described (each gives one or two), in
+    // chunks, in the order above.
+    let mut kept: Vec<(SiftKeypoint, SiftDescriptor)> = Vec::with_capacity(params.max_features);
+    for chunk in found.chunks(params.max_features.max(1)) {
+        let described: Vec<Vec<(SiftKeypoint, SiftDescriptor)>> = chunk
+            .par_iter()
+            .map(|(o, e)| {
+                let octave = &octaves[*o];
+                let step = 2f32.powi(octave.index);
+                let sigma = SIGMA0 * 2f32.powf(e.scale / s as f32);
+                let image = &octave.gaussians[(e.scale.round() as usize).clamp(0, s + 2)];
+                orientations(image, e.x, e.y, sigma, params.max_orientations)
+                    .into_iter()
+                    .map(|angle| {
+                        let keypoint = SiftKeypoint {
+                            x: origin + e.x * step,
+                            y: origin + e.y * step,
+                            scale: sigma * step,
+                            orientation: angle,
+                        };
+                        (keypoint, descriptor(image, e.x, e.y, sigma, angle))
+                    })
+                    .collect()
+            })
+            .collect();
+        kept.extend(
+            described
                 .into_iter()
-                .map(|angle| {
-                    let keypoint = SiftKeypoint {
-                        x: origin + e.x * step,
-                        y: origin + e.y * step,
-                        scale: sigma * step,
-                        orientation: angle,
-                    };
-                    (keypoint, descriptor(image, e.x, e.y, sigma, angle))
-                })
-                .collect()
-        })
-        .collect();
-    described.into_iter().flatten().take(params.max_features).unzip()
+                .flatten()
+                .take(params.max_features - kept.len()),
+        );
+        if kept.len() >= params.max_features {
+            break;
+        }
+    }
+    kept.into_iter().unzip()
 }
 
 /// A refined scale-space extremum in octave pixels; `scale` is fractional, in steps of the octave.
@@ -545,39 +562,41 @@ pub fn match_sift(
     };
     let (ua, ub) = (unit(a), unit(b));
     let (n, m) = (a.len(), b.len());
-    let mut dots = vec![0f32; n * m];
-    let parallelism = match rayon::current_num_threads() {
-        0 | 1 => gemm::Parallelism::None,
-        t => gemm::Parallelism::Rayon(t),
-    };
-    // SAFETY: dst is n × m row-major (row stride m, column stride 1) inside `dots`; lhs is `ua` as n × 128
-    // (row stride 128); rhs is `ub` read as 128 × m with element (k, j) at j·128 + k, inside `ub`.
-    unsafe {
-        gemm::gemm(
-            n,
-            m,
-            128,
-            dots.as_mut_ptr(),
-            1,
-            m as isize,
-            false,
-            ua.as_ptr(),
-            1,
-            128,
-            ub.as_ptr(),
-            128,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-    let best_of_rows: Vec<(usize, f32, f32)> = dots
-        .par_chunks(m)
-        .map(|row| {
+    // Blocks of rows of `a` against all of `b`: each block's scores update the rows' best two and the
+    // columns' best in one sequential pass, so no n × m matrix is held and nothing is read with a
+    // column stride. One thread per call: callers match many pairs in parallel.
+    let mut dots = vec![0f32; MATCH_BLOCK_ROWS.min(n) * m];
+    let mut rows: Vec<(usize, f32, f32)> = Vec::with_capacity(n);
+    let mut column_best = vec![(f32::MIN, 0usize); if mutual { m } else { 0 }];
+    for start in (0..n).step_by(MATCH_BLOCK_ROWS) {
+        let block = MATCH_BLOCK_ROWS.min(n - start);
+        // SAFETY: dst is block × m row-major (row stride m, column stride 1) inside `dots`; lhs is the
+        // block's rows of `ua` (row stride 128) starting at row `start`; rhs is `ub` read as 128 × m
+        // with element (k, j) at j·128 + k, inside `ub`.
+        unsafe {
+            gemm::gemm(
+                block,
+                m,
+                128,
+                dots.as_mut_ptr(),
+                1,
+                m as isize,
+                false,
+                ua.as_ptr().add(start * 128),
+                1,
+                128,
+                ub.as_ptr(),
+                128,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        for (r, row) in dots[..block * m].chunks_exact(m).enumerate() {
             let (mut best, mut second, mut index) = (f32::MIN, f32::MIN, 0);
             for (j, &d) in row.iter().enumerate() {
                 if d > best {
@@ -588,32 +607,29 @@ pub fn match_sift(
                     second = d;
                 }
             }
-            (index, best, second)
-        })
-        .collect();
-    let best_of_columns: Vec<usize> = if mutual {
-        (0..m)
-            .into_par_iter()
-            .map(|j| {
-                (0..n)
-                    .max_by(|&p, &q| dots[p * m + j].total_cmp(&dots[q * m + j]))
-                    .unwrap_or(0)
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
+            rows.push((index, best, second));
+            if mutual {
+                for (c, &d) in column_best.iter_mut().zip(row) {
+                    if d > c.0 {
+                        *c = (d, start + r);
+                    }
+                }
+            }
+        }
+    }
     let angle = |d: f32| d.clamp(-1.0, 1.0).acos();
-    best_of_rows
-        .iter()
+    rows.iter()
         .enumerate()
         .filter(|(i, (j, best, second))| {
             let (a1, a2) = (angle(*best), angle(*second));
-            a1 < max_angle && (m == 1 || a1 < ratio * a2) && (!mutual || best_of_columns[*j] == *i)
+            a1 < max_angle && (m == 1 || a1 < ratio * a2) && (!mutual || column_best[*j].1 == *i)
         })
         .map(|(i, (j, _, _))| (i as u32, *j as u32))
         .collect()
 }
+
+/// Rows of descriptors scored against the other image's at once by [`match_sift`].
+const MATCH_BLOCK_ROWS: usize = 256;
 
 #[cfg(test)]
 mod tests {
@@ -736,6 +752,56 @@ mod tests {
             assert!(
                 fraction >= min_fraction && correct >= min_correct,
                 "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
+            );
+        }
+    }
+
+    #[test]
+    fn blocked_matching_equals_a_plain_nearest_neighbour_search() {
+        // Descriptors of b are noisy copies of some of a's, in another order, plus distractors.
+        let mut state = 12345u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as u32
+        };
+        let a: Vec<SiftDescriptor> = (0..600)
+            .map(|_| std::array::from_fn(|_| (next() % 200) as u8))
+            .collect();
+        let mut b: Vec<SiftDescriptor> = a
+            .iter()
+            .step_by(2)
+            .map(|d| std::array::from_fn(|k| d[k].saturating_add((next() % 40) as u8)))
+            .collect();
+        b.extend((0..200).map(|_| std::array::from_fn(|_| (next() % 200) as u8)));
+        b.reverse();
+        let unit = |d: &SiftDescriptor| {
+            let norm = d.iter().map(|&x| f64::from(x).powi(2)).sum::<f64>().sqrt();
+            d.iter().map(|&x| f64::from(x) / norm).collect::<Vec<f64>>()
+        };
+        let (ua, ub): (Vec<_>, Vec<_>) = (a.iter().map(unit).collect(), b.iter().map(unit).collect());
+        let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>();
+        for (ratio, max_angle, mutual) in [(0.8, 0.7, true), (0.8, 0.7, false), (0.95, 1.5, true)] {
+            let mut expected = Vec::new();
+            for (i, x) in ua.iter().enumerate() {
+                let mut scored: Vec<(f64, usize)> =
+                    ub.iter().enumerate().map(|(j, y)| (dot(x, y), j)).collect();
+                scored.sort_by(|p, q| q.0.total_cmp(&p.0));
+                let (best, j) = scored[0];
+                let (a1, a2) = (best.clamp(-1.0, 1.0).acos(), scored[1].0.clamp(-1.0, 1.0).acos());
+                let back = (0..ua.len())
+                    .max_by(|&p, &q| dot(&ua[p], &ub[j]).total_cmp(&dot(&ua[q], &ub[j])))
+                    .unwrap();
+                if a1 < max_angle as f64 && a1 < ratio as f64 * a2 && (!mutual || back == i) {
+                    expected.push((i as u32, j as u32));
+                }
+            }
+            let found = match_sift(&a, &b, ratio, max_angle, mutual);
+            assert!(expected.len() > 100, "{} expected matches", expected.len());
+            assert_eq!(
+                found, expected,
+                "ratio {ratio}, max angle {max_angle}, mutual {mutual}"
             );
         }
     }

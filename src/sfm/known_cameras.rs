@@ -12,7 +12,7 @@ use anyhow::{Result, ensure};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use rayon::prelude::*;
 
-use super::pipeline::{SfmOptions, detect_all, stage_bar};
+use super::pipeline::{Detector, Positioning, SfmOptions, detect_all, stage_bar};
 use super::tracks::{PairMatches, build_tracks};
 use crate::camera::Camera;
 use crate::features::{Features, match_features, select_pairs};
@@ -89,7 +89,8 @@ pub fn triangulate_known_cameras(
         images.len(),
         cameras.len()
     );
-    let sfm = SfmOptions::default();
+    // ORB: the cameras are known, so the epipolar check removes wrong matches and speed decides.
+    let sfm = SfmOptions::with_method(Detector::Orb, Positioning::Incremental);
     let features = detect_all(images, &sfm.features, progress)?;
     let cameras: Vec<Camera> = cameras
         .iter()

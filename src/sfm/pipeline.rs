@@ -13,8 +13,8 @@ use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
 use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
 use crate::features::{
-    FeatureParams, Features, MatchParams, PairStrategy, SiftParams, default_focal_prior, detect_features,
-    focal_from_exif, match_features, select_pairs,
+    FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, default_focal_prior,
+    detect_features, focal_from_exif, match_features, select_pairs,
 };
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
@@ -25,11 +25,12 @@ use crate::geometry::two_view::estimate_two_view;
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Detector {
-    /// ORB, 2000 keypoints: fast; enough where neighbouring views overlap well.
-    #[default]
+    /// ORB, 2000 keypoints: fast to describe, but its binary descriptors give many wrong matches
+    /// across wide baselines and on repeated structure.
     Orb,
-    /// SIFT with COLMAP's settings (doubled image, RootSIFT): slower, more distinctive across wide
-    /// baselines.
+    /// SIFT with COLMAP's settings (doubled image, RootSIFT), 2000 keypoints: far fewer wrong matches
+    /// (lego's every-3rd set: 27 of its 30 views within 5° of the reference rotations, against 21 with ORB).
+    #[default]
     Sift,
 }
 
@@ -40,10 +41,11 @@ pub enum Detector {
 #[serde(rename_all = "lowercase")]
 pub enum Positioning {
     /// From the best seed pair, one image at a time by PnP, each checked against a full-pose RANSAC.
-    #[default]
     Incremental,
     /// All images at once from their bearings and averaged rotations (GLOMAP's global positioning),
-    /// then incrementally the images that could not be placed.
+    /// then incrementally the images that could not be placed: an image needs no dozen 2-D–3-D
+    /// correspondences of its own.
+    #[default]
     Global,
 }
 
@@ -66,25 +68,11 @@ pub struct SfmOptions {
 impl SfmOptions {
     /// The defaults with the given detector (its default settings) and camera placement.
     pub fn with_method(detector: Detector, positioning: Positioning) -> SfmOptions {
-        let defaults = SfmOptions::default();
         SfmOptions {
             features: match detector {
-                Detector::Orb => FeatureParams::default(),
+                Detector::Orb => FeatureParams::Orb(OrbParams::default()),
                 Detector::Sift => FeatureParams::Sift(SiftParams::default()),
             },
-            mapper: IncrementalOptions {
-                global_positioning: positioning == Positioning::Global,
-                ..defaults.mapper.clone()
-            },
-            ..defaults
-        }
-    }
-}
-
-impl Default for SfmOptions {
-    fn default() -> Self {
-        SfmOptions {
-            features: FeatureParams::default(),
             matching: MatchParams::default(),
             pairs: PairStrategy::Auto,
             // At least 200 samples: on a pair with a high inlier ratio the adaptive count stops after
@@ -96,10 +84,20 @@ impl Default for SfmOptions {
                 min_iterations: 200,
                 ..RansacParams::default()
             },
-            mapper: IncrementalOptions::default(),
+            mapper: IncrementalOptions {
+                global_positioning: positioning == Positioning::Global,
+                ..IncrementalOptions::default()
+            },
             focal: None,
             progress: true,
         }
+    }
+}
+
+/// SIFT and global positioning.
+impl Default for SfmOptions {
+    fn default() -> Self {
+        SfmOptions::with_method(Detector::default(), Positioning::default())
     }
 }
 
