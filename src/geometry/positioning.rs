@@ -2,7 +2,8 @@
 //! does after rotation averaging. Each observation of point `p` by camera `c` gives the world-frame unit
 //! bearing `d`; the residual `d − s·(X_p − C_c)` with a free scale `s ≥ 0` per observation is linear in
 //! each block of unknowns, so the solver alternates closed-form updates of the scales, the points and the
-//! centres under Huber weights (iteratively reweighted least squares), starting from random positions.
+//! centres under Cauchy weights (iteratively reweighted least squares), starting from a linear solution
+//! ([`linear_centres`]) rather than GLOMAP's random one.
 //! Unlike incremental registration it needs no image to have a dozen 2-D–3-D correspondences on its own:
 //! every track ties its cameras together, which is what wide-baseline sets with few matches per pair
 //! lack.
@@ -21,17 +22,16 @@ pub struct Bearing {
 #[derive(Clone, Debug)]
 pub struct PositioningParams {
     pub iterations: usize,
-    /// Huber threshold on the residual (the bearing is a unit vector, so this is about a chord length).
-    pub huber: f64,
-    pub seed: u64,
+    /// Scale of the Cauchy weights on the residual (the bearing is a unit vector, so this is about a
+    /// chord length; 0.1 ≈ 6°), and the residual below which a bearing counts as fitting.
+    pub robust_scale: f64,
 }
 
 impl Default for PositioningParams {
     fn default() -> Self {
         PositioningParams {
             iterations: 2000,
-            huber: 0.1,
-            seed: 0,
+            robust_scale: 0.1,
         }
     }
 }
@@ -146,7 +146,7 @@ fn solve_connected(
     normalize_gauge(&mut c, &mut x);
     let mut s = vec![1.0f64; bearings.len()];
     let mut w = vec![1.0f64; bearings.len()];
-    let huber = params.huber;
+    let robust_scale = params.robust_scale;
     // The scale (with the weight it implies) that best fits each bearing to the current positions.
     let update_scales = |c: &[Vector3<f64>], x: &[Vector3<f64>], s: &mut [f64], w: &mut [f64]| {
         for (k, b) in bearings.iter().enumerate() {
@@ -158,7 +158,7 @@ fn solve_connected(
                 0.0
             };
             let r = (b.direction - s[k] * diff).norm();
-            w[k] = 1.0 / (1.0 + (r / huber).powi(2));
+            w[k] = 1.0 / (1.0 + (r / robust_scale).powi(2));
         }
     };
     for _ in 0..params.iterations {
@@ -228,7 +228,7 @@ fn triangulate_all(
 
 /// Centres minimising the squared distances of the points from their rays (`(I − d dᵀ)(X − C)`, linear
 /// in both), with the points eliminated in closed form: the smallest eigenvector of the reduced
-/// 3n×3n matrix that is not a common translation, reweighted a few times (Huber on the angle) against
+/// 3n×3n matrix that is not a common translation, reweighted ([`ROUNDS`] times, Cauchy on the angle) against
 /// outliers. Its sign puts most points in front of the cameras.
 const ROUNDS: usize = 10;
 
@@ -314,7 +314,7 @@ fn linear_centres(
         }
         let x = triangulate_all(points, bearings, &centres, &weight);
         // Cauchy weights on the angle between each ray and its point, at twice the median angle (at
-        // least `huber`), so a first solution spoiled by outliers still ranks them last.
+        // least `robust_scale`), so a first solution spoiled by outliers still ranks them last.
         let angles: Vec<f64> = bearings
             .iter()
             .map(|b| match (x[b.point] - centres[b.camera]).try_normalize(1e-15) {
@@ -324,7 +324,7 @@ fn linear_centres(
             .collect();
         let mut sorted = angles.clone();
         sorted.sort_by(f64::total_cmp);
-        let sigma = (2.0 * sorted[sorted.len() / 2]).max(params.huber);
+        let sigma = (2.0 * sorted[sorted.len() / 2]).max(params.robust_scale);
         for (w, a) in weight.iter_mut().zip(&angles) {
             *w = 1.0 / (1.0 + (a / sigma).powi(2));
         }

@@ -608,9 +608,8 @@ impl Mapper<'_> {
     fn place_globally(&mut self) -> bool {
         let n = self.poses.len();
         let mut bearings = Vec::new();
-        let mut point_of_track = vec![usize::MAX; self.tracks.len()];
         let mut points = 0;
-        for (t, track) in self.tracks.iter().enumerate() {
+        for track in &self.tracks {
             let seen: Vec<(usize, usize)> = track
                 .observations
                 .iter()
@@ -620,7 +619,6 @@ impl Mapper<'_> {
             if seen.len() < 2 {
                 continue;
             }
-            point_of_track[t] = points;
             for (im, kp) in seen {
                 let [x, y] = self.normalized(im, kp);
                 let r = self.averaged[im].unwrap();
@@ -638,7 +636,7 @@ impl Mapper<'_> {
         let found = global_positions(n, points, &bearings, &PositioningParams::default());
         let mut support = vec![0usize; n];
         for (b, r) in bearings.iter().zip(&found.residuals) {
-            if *r <= PositioningParams::default().huber {
+            if *r <= PositioningParams::default().robust_scale {
                 support[b.camera] += 1;
             }
         }
