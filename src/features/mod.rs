@@ -21,12 +21,6 @@ pub enum FeatureParams {
     Sift(SiftParams),
 }
 
-impl Default for FeatureParams {
-    fn default() -> Self {
-        FeatureParams::Orb(OrbParams::default())
-    }
-}
-
 /// Keypoints, descriptors and colours of `image` with the chosen detector.
 pub fn detect_features(image: &image::DynamicImage, params: &FeatureParams) -> Features {
     match params {

@@ -1,5 +1,5 @@
-//! From image files to a [`Reconstruction`]: ORB features, pair selection, matching, two-view geometry
-//! and the reconstruction engine, each stage with a progress bar.
+//! From image files to a [`Reconstruction`]: features (SIFT or ORB), pair selection, matching, two-view
+//! geometry and the reconstruction engine, each stage with a progress bar.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -52,7 +52,7 @@ pub enum Positioning {
 /// Settings of [`estimate_cameras`].
 #[derive(Clone, Debug)]
 pub struct SfmOptions {
-    /// ORB (the default) or SIFT.
+    /// SIFT (the default) or ORB.
     pub features: FeatureParams,
     pub matching: MatchParams,
     pub pairs: PairStrategy,

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use super::pipeline::{detect_all, stage_bar};
 use super::{GraphStats, Pose, Reconstruction, SparsePoint};
 use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
-use crate::features::{FeatureParams, MatchParams, match_features};
+use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
 use crate::vggt::config::VggtConfig;
 use crate::vggt::{Vggt, VggtDtype};
 
@@ -93,7 +93,9 @@ pub fn estimate_cameras_vggt(
     let cx = prediction.frames.iter().map(|f| f.camera.cx as f64).sum::<f64>() / n;
     let cy = prediction.frames.iter().map(|f| f.camera.cy as f64).sum::<f64>() / n;
 
-    let features = detect_all(images, &FeatureParams::default(), show_progress)?;
+    // The alignment's matches are filtered by VGGT's cameras (pairs under 30°, histogram weights), so
+    // ORB's speed wins over SIFT's distinctiveness here.
+    let features = detect_all(images, &FeatureParams::Orb(OrbParams::default()), show_progress)?;
     let pairs = pairs_under_rotation(&poses, AlignOptions::default().max_pair_rotation_deg);
     let match_bar = stage_bar(show_progress, pairs.len() as u64, "matching");
     let matching = MatchParams::default();
