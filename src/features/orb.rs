@@ -735,15 +735,29 @@ pub(crate) mod tests {
             (90.0, 1.0, 0.97, 1200),
             (0.0, 0.7, 0.93, 500),
         ] {
-            let (fraction, correct, total) = repeatability(degrees, scale);
-            eprintln!(
-                "rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})"
-            );
-            assert!(
-                fraction >= min_fraction && correct >= min_correct,
-                "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
+            assert_repeatable(
+                degrees,
+                scale,
+                repeatability(degrees, scale),
+                min_fraction,
+                min_correct,
             );
         }
+    }
+
+    /// Prints and checks a [`correct_matches`] result under a rotation by `degrees` and a `scale`.
+    pub(crate) fn assert_repeatable(
+        degrees: f64,
+        scale: f64,
+        (fraction, correct, total): (f64, usize, usize),
+        min_fraction: f64,
+        min_correct: usize,
+    ) {
+        eprintln!("rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})");
+        assert!(
+            fraction >= min_fraction && correct >= min_correct,
+            "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
+        );
     }
 
     #[test]

@@ -730,7 +730,9 @@ mod tests {
 
     #[test]
     fn sift_features_match_under_rotation_and_scale() {
-        use crate::features::orb::tests::{correct_matches, similarity, synthetic_scene, warp};
+        use crate::features::orb::tests::{
+            assert_repeatable, correct_matches, similarity, synthetic_scene, warp,
+        };
         let (w, h) = (320u32, 240u32);
         let base = synthetic_scene(w, h, 42);
         for (degrees, scale, min_fraction, min_correct) in [(30.0, 1.0, 0.9, 80), (0.0, 0.7, 0.9, 60)] {
@@ -745,13 +747,12 @@ mod tests {
             let b = detect_sift_features(&DynamicImage::ImageRgb8(warped), &params);
             assert_eq!(a.keypoints.len(), a.colors.len());
             assert_eq!(a.keypoints.len(), a.descriptors.len());
-            let (fraction, correct, total) = correct_matches(&a, &b, &t);
-            eprintln!(
-                "rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})"
-            );
-            assert!(
-                fraction >= min_fraction && correct >= min_correct,
-                "rotation {degrees}°, scale {scale}: {correct} of {total} correct"
+            assert_repeatable(
+                degrees,
+                scale,
+                correct_matches(&a, &b, &t),
+                min_fraction,
+                min_correct,
             );
         }
     }
