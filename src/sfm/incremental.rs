@@ -590,9 +590,7 @@ impl Mapper<'_> {
             translation: -(rb * cb),
         });
         self.anchor = a;
-        for t in 0..self.tracks.len() {
-            self.points[t] = self.triangulate_track(t);
-        }
+        self.triangulate_all_tracks();
         if self.points.iter().flatten().count() < 30 {
             return false;
         }
@@ -633,10 +631,11 @@ impl Mapper<'_> {
         if points < 30 {
             return false;
         }
-        let found = global_positions(n, points, &bearings, &PositioningParams::default());
+        let params = PositioningParams::default();
+        let found = global_positions(n, points, &bearings, &params);
         let mut support = vec![0usize; n];
         for (b, r) in bearings.iter().zip(&found.residuals) {
-            if *r <= PositioningParams::default().robust_scale {
+            if *r <= params.robust_scale {
                 support[b.camera] += 1;
             }
         }
@@ -651,9 +650,7 @@ impl Mapper<'_> {
                 _ => None,
             };
         }
-        for t in 0..self.tracks.len() {
-            self.points[t] = self.triangulate_track(t);
-        }
+        self.triangulate_all_tracks();
         // Images whose points do not reproject are left for incremental registration.
         let mut good = vec![0usize; n];
         for t in 0..self.tracks.len() {
@@ -671,9 +668,7 @@ impl Mapper<'_> {
             return false;
         }
         self.anchor = (0..n).max_by_key(|&im| good[im]).unwrap_or(0);
-        for t in 0..self.tracks.len() {
-            self.points[t] = self.triangulate_track(t);
-        }
+        self.triangulate_all_tracks();
         if self.points.iter().flatten().count() < 30 {
             self.reset();
             return false;
@@ -681,6 +676,13 @@ impl Mapper<'_> {
         self.bundle(30, true);
         self.retriangulate();
         true
+    }
+
+    /// Every track's point afresh from the current poses (`None` where the checks fail).
+    fn triangulate_all_tracks(&mut self) {
+        for t in 0..self.tracks.len() {
+            self.points[t] = self.triangulate_track(t);
+        }
     }
 
     /// Triangulates a track from its registered observations (all of them, else the best pair that
