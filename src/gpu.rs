@@ -144,7 +144,7 @@ impl GpuContext {
     pub fn describe(&self) -> String {
         let i = &self.adapter_info;
         format!(
-            "{} ({:?}, {:?}, driver {} {}){}",
+            "{} ({:?}, {:?}, driver {} {}){}{}",
             i.name,
             i.backend,
             i.device_type,
@@ -154,6 +154,13 @@ impl GpuContext {
                 ", native f32 atomics"
             } else {
                 ", CAS float atomics"
+            },
+            // wgpu falls back to OpenGL when no Vulkan driver is installed; nvs is tested on Vulkan.
+            if i.backend == wgpu::Backend::Gl {
+                "; OpenGL, which wgpu picks when no Vulkan driver is installed (nvs is tested on \
+                 Vulkan: apt-get install mesa-vulkan-drivers libvulkan1, or the GPU vendor's driver)"
+            } else {
+                ""
             }
         )
     }
