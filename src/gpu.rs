@@ -48,7 +48,8 @@ pub struct Profile {
     mark: Option<std::time::Instant>,
 }
 
-pub const NO_ADAPTER_HELP: &str = "no GPU adapter found: install a Vulkan driver (on Debian/Ubuntu without a GPU: \
+/// How to get the Vulkan driver nvs is tested on: said when no adapter opens, and when wgpu took OpenGL.
+const VULKAN_DRIVER_HELP: &str = "install a Vulkan driver (on Debian/Ubuntu without a GPU: \
      `apt-get install mesa-vulkan-drivers libvulkan1`, Mesa's software renderer lavapipe)";
 
 impl GpuContext {
@@ -65,7 +66,7 @@ impl GpuContext {
             compatible_surface: None,
             apply_limit_buckets: false,
         }))
-        .map_err(|e| anyhow::anyhow!("{NO_ADAPTER_HELP} ({e})"))?;
+        .map_err(|e| anyhow::anyhow!("no GPU adapter found: {VULKAN_DRIVER_HELP} ({e})"))?;
         let available = adapter.features();
         let wanted = wgpu::Features::SHADER_FLOAT32_ATOMIC
             | wgpu::Features::SUBGROUP
@@ -157,10 +158,12 @@ impl GpuContext {
             },
             // wgpu falls back to OpenGL when no Vulkan driver is installed; nvs is tested on Vulkan.
             if i.backend == wgpu::Backend::Gl {
-                "; OpenGL, which wgpu picks when no Vulkan driver is installed (nvs is tested on \
-                 Vulkan: apt-get install mesa-vulkan-drivers libvulkan1, or the GPU vendor's driver)"
+                format!(
+                    "; OpenGL, which wgpu picks when no Vulkan driver is installed (nvs is tested on \
+                     Vulkan: {VULKAN_DRIVER_HELP})"
+                )
             } else {
-                ""
+                String::new()
             }
         )
     }
