@@ -1,6 +1,7 @@
 //! `nvs poses` for long and large captures on the bundled fountain_p11 scene (11 real photos with
-//! ground-truth poses): sessions joined by Sim(3) and a pose graph, the streaming window, metric scale from
-//! a reference cloud, and the errors of bad inputs.
+//! ground-truth poses): sessions joined by Sim(3) and a pose graph, the loop closure across sessions (on
+//! lego's training views), the streaming window, metric scale from a reference cloud, and the errors of
+//! bad inputs.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -50,6 +51,7 @@ fn session_run() -> &'static SessionRun {
             overlap: 3,
             bundle_adjustment: true,
             global_alignment: true,
+            loop_closure: false,
             progress: false,
         };
         reconstruct_in_sessions(&images(), &features(), &options).unwrap()
@@ -165,6 +167,7 @@ fn sessions_that_fail_are_left_out_and_their_images_reported() {
         overlap: 3,
         bundle_adjustment: true,
         global_alignment: false,
+        loop_closure: false,
         progress: false,
     };
     let run = reconstruct_in_sessions(&images, &features(), &options).unwrap();
@@ -183,6 +186,59 @@ fn sessions_that_fail_are_left_out_and_their_images_reported() {
         r.registered(),
         run.skipped_sessions.len(),
         r.unregistered_with_reasons()
+    );
+}
+
+#[test]
+fn loop_closure_joins_sessions_that_share_too_little() {
+    // lego's 100 training views in name order are scattered over the hemisphere: at 200×200 a session of
+    // 30 is too sparse to join its neighbours (without loop closure 3 of 100 images end up registered).
+    // Matching across sessions and solving the whole view graph must give the single run's cameras.
+    let lego = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/lego");
+    let images = nvs::scene::list_images(&lego.join("train")).unwrap();
+    assert_eq!(images.len(), 100);
+    let reference: Vec<PoseEntry> = read_poses_json(&lego.join("poses.json"))
+        .unwrap()
+        .into_iter()
+        .filter(|e| e.file.starts_with("train/"))
+        .collect();
+    assert_eq!(reference.len(), 100);
+    let options = SessionOptions {
+        size: 30,
+        overlap: 10,
+        bundle_adjustment: true,
+        global_alignment: false,
+        loop_closure: true,
+        progress: false,
+    };
+    let run = reconstruct_in_sessions(&images, &features(), &options).unwrap();
+    let closure = run.loop_closure.as_ref().expect("loop closure ran");
+    // Pairs across sessions: all pairs less those inside one of the sessions 0–29, 20–49, 40–69,
+    // 60–89, 70–99.
+    assert_eq!(run.sessions, vec![0..30, 20..50, 40..70, 60..90, 70..100]);
+    assert_eq!(closure.scored_pairs, 3100);
+    assert!(closure.verified_pairs > 100, "{closure:?}");
+    assert!(
+        closure.accepted && closure.whole_set_registered > closure.session_registered,
+        "{closure:?}"
+    );
+    let sessions = score(&run.reconstruction, &reference);
+    let single = score(&features().estimate(&images, false).unwrap(), &reference);
+    eprintln!(
+        "lego 200×200 in sessions of 30/10 with loop closure: {}/100 registered (joined sessions {}), \
+         AUC@30 {:.4}; single run {}/100, AUC@30 {:.4}",
+        sessions.registered_images,
+        closure.session_registered,
+        sessions.auc_30,
+        single.registered_images,
+        single.auc_30
+    );
+    assert!(sessions.registered_images >= 90, "{sessions:?}");
+    assert!(
+        sessions.auc_30 > single.auc_30 - 0.02,
+        "sessions {:.4} against single {:.4}",
+        sessions.auc_30,
+        single.auc_30
     );
 }
 
@@ -507,6 +563,8 @@ fn command_line_writes_metric_outputs_and_names_bad_inputs() {
         "6",
         "--session-overlap",
         "3",
+        // The library run above has no loop closure; the same cameras, so the same frame and scale.
+        "--no-loop-closure",
         "--reference-cloud",
         cloud_arg,
         "--reference-poses",

@@ -57,6 +57,11 @@ pub struct PosesArgs {
     /// memory available.
     #[arg(long)]
     pub session_overlap: Option<usize>,
+    /// Sessions only: do not match images across sessions (the loop closure runs with the feature
+    /// initializer on captures of up to 200 images: every image with its 5 best partners outside its
+    /// sessions, then one solve of the whole view graph).
+    #[arg(long, conflicts_with = "stream")]
+    pub no_loop_closure: bool,
     /// Stream the frames (name order) through a sliding window; memory independent of the sequence
     /// length; writes cameras only.
     #[arg(long, conflicts_with_all = ["session_size", "session_overlap"])]
@@ -135,6 +140,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
             overlap,
             bundle_adjustment: true,
             global_alignment: true,
+            loop_closure: !args.no_loop_closure,
             progress: true,
         };
         let run = reconstruct_in_sessions(&images, &init, &options)
@@ -156,6 +162,24 @@ pub fn run(args: PosesArgs) -> Result<()> {
             eprintln!(
                 "pose graph: cost {:.4} → {:.4} in {} iterations",
                 g.initial_cost, g.final_cost, g.iterations
+            );
+        }
+        if let Some(l) = &run.loop_closure {
+            eprintln!(
+                "loop closure: {} pairs across sessions scored, {} matched, {} verified; the whole view graph \
+                 ({} pairs) registered {} images against {} from the joined sessions: {} ({:.1} s)",
+                l.scored_pairs,
+                l.matched_pairs,
+                l.verified_pairs,
+                l.view_graph_pairs,
+                l.whole_set_registered,
+                l.session_registered,
+                match (&l.failure, l.accepted) {
+                    (Some(why), _) => format!("kept the sessions ({why})"),
+                    (None, true) => "kept the whole-set solve".to_string(),
+                    (None, false) => "kept the sessions".to_string(),
+                },
+                l.seconds
             );
         }
         match &run.bundle {

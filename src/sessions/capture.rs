@@ -5,10 +5,12 @@
 //!   (the code the single run uses), join each session to the growing map by Sim(3) on the shared cameras
 //!   ([`super::join_session`]; a session that cannot be joined is left out and reported), optimise the
 //!   pose graph over all sessions ([`super::optimise_sessions`], first camera fixed), merge the sessions'
-//!   points, bundle-adjust the merged tracks over the whole set ([`crate::geometry::bundle`], up to
-//!   [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment ([`crate::align`]) over the whole set on
+//!   points, close loops across sessions and solve the whole view graph again (feature initializer,
+//!   [`super::loop_closure`]), bundle-adjust the merged tracks over the whole set
+//!   ([`crate::geometry::bundle`], up to [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment ([`crate::align`]) over the whole set on
 //!   the matches the merged tracks imply. A session keeps only its cameras and points once it is done; its
-//!   images and features are dropped with the session's reconstruction.
+//!   images and features are dropped with the session's reconstruction (except for the loop closure,
+//!   which keeps every image's features).
 //!
 //! The global alignment minimises epipolar distances only; after the bundle adjustment it can move the
 //! cameras away from what the tracks say (on fountain_p11 it raised the tracks' reprojection error from
@@ -30,6 +32,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail, ensure};
 use nalgebra::Vector3;
 
+use super::loop_closure::{CaptureGraph, LoopClosureSummary, MAX_LOOP_CLOSURE_IMAGES};
 use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
 use super::{
     CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, join_session, order_images,
@@ -67,19 +70,26 @@ impl Initializer {
     /// `progress`.
     pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
         match self {
+            Initializer::Vggt { weights } => crate::sfm::estimate_cameras_vggt(images, weights, progress),
+            Initializer::Features { .. } => {
+                crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())
+            }
+        }
+    }
+
+    /// The settings of the feature pipeline (`None` for VGGT).
+    pub fn sfm_options(&self, progress: bool) -> Option<SfmOptions> {
+        match self {
             Initializer::Features {
                 focal,
                 detector,
                 positioning,
-            } => {
-                let options = SfmOptions {
-                    focal: *focal,
-                    progress,
-                    ..SfmOptions::with_method(*detector, *positioning)
-                };
-                crate::sfm::estimate_cameras(images, &options)
-            }
-            Initializer::Vggt { weights } => crate::sfm::estimate_cameras_vggt(images, weights, progress),
+            } => Some(SfmOptions {
+                focal: *focal,
+                progress,
+                ..SfmOptions::with_method(*detector, *positioning)
+            }),
+            Initializer::Vggt { .. } => None,
         }
     }
 
@@ -148,6 +158,9 @@ pub struct SessionOptions {
     pub bundle_adjustment: bool,
     /// Run the global alignment ([`crate::align`]) over the whole set at the end.
     pub global_alignment: bool,
+    /// Match images across sessions and solve the whole view graph ([`super::loop_closure`]; feature
+    /// initializer, up to [`MAX_LOOP_CLOSURE_IMAGES`] images).
+    pub loop_closure: bool,
     pub progress: bool,
 }
 
@@ -197,6 +210,8 @@ pub struct SessionRun {
     pub join_rms: Vec<f64>,
     /// The pose-graph optimisation (`None` with a single session).
     pub pose_graph: Option<PoseGraphReport>,
+    /// The loop closure (`None` when off, with VGGT, or above [`MAX_LOOP_CLOSURE_IMAGES`] images).
+    pub loop_closure: Option<LoopClosureSummary>,
     /// The bundle adjustment over the whole set (`None` when off, skipped or without tracks).
     pub bundle: Option<BundleSummary>,
     /// The global alignment (`None` when it was off or had no usable pairs).
@@ -245,6 +260,12 @@ pub fn reconstruct_in_sessions(
     let bar = stage_bar(options.progress, ranges.len() as u64, "sessions");
     let mut pieces = Vec::with_capacity(ranges.len());
     let mut size: Option<(u32, u32)> = None;
+    let mut capture_graph = match init.sfm_options(false) {
+        Some(sfm) if options.loop_closure && ordered.len() <= MAX_LOOP_CLOSURE_IMAGES => {
+            Some(CaptureGraph::new(ordered.len(), ranges.clone(), sfm))
+        }
+        _ => None,
+    };
     for (k, range) in ranges.iter().enumerate() {
         let files = &ordered[range.clone()];
         bar.set_message(format!(
@@ -252,7 +273,11 @@ pub fn reconstruct_in_sessions(
             file_name(&files[0]),
             file_name(&files[files.len() - 1])
         ));
-        let r = init.estimate(files, false).with_context(|| {
+        let r = match capture_graph.as_mut() {
+            Some(graph) => graph.estimate_session(&ordered, range.clone()),
+            None => init.estimate(files, false),
+        }
+        .with_context(|| {
             format!(
                 "session {k} (images {} … {})",
                 file_name(&files[0]),
@@ -415,6 +440,16 @@ pub fn reconstruct_in_sessions(
         graph: GraphStats::default(),
     };
     drop(pieces);
+    let loop_closure = match capture_graph {
+        Some(graph) => {
+            let bar = stage_bar(options.progress, 1, "loop closure");
+            let summary = graph.close_loops(&ordered, &mut reconstruction)?;
+            bar.inc(1);
+            bar.finish();
+            Some(summary)
+        }
+        None => None,
+    };
 
     let merged_points = reconstruction.points.len();
     retriangulate(&mut reconstruction);
@@ -462,6 +497,7 @@ pub fn reconstruct_in_sessions(
         skipped_sessions,
         join_rms,
         pose_graph,
+        loop_closure,
         bundle,
         alignment,
         dropped_points,

@@ -5,6 +5,8 @@
 //! - [`split`]: order the images (name or EXIF time) and split them into overlapping sessions.
 //! - [`join`]: join a session to the growing map by a Sim(3) from the shared cameras (Umeyama, or the
 //!   mean relative rotation on near-linear trajectories, with a RANSAC scale).
+//! - [`loop_closure`]: for the feature initializer, match each image with its best partners outside its
+//!   sessions and solve the whole view graph once more.
 //! - [`pose_graph`]: a Sim(3) pose graph over all sessions (relative poses inside sessions, links between
 //!   the copies of the shared cameras), Levenberg–Marquardt with a Huber loss, the first camera fixed.
 //! - [`metric`]: metric scale from a reference trajectory and a reference cloud (coarse Umeyama, then a
@@ -17,6 +19,7 @@
 
 pub mod capture;
 pub mod join;
+pub mod loop_closure;
 pub mod metric;
 pub mod pose_graph;
 pub mod reference;

@@ -238,8 +238,78 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
     }
     let features = detect_all(images, &options.features, options.progress)?;
     let features_seconds = start.elapsed().as_secs_f64();
+    let estimate = estimate_cameras_from_features(images, &features, options)?;
+    if options.progress {
+        let total = start.elapsed().as_secs_f64();
+        let e = &estimate;
+        eprintln!(
+            "{} (features {:.1} s, matching {} pairs {:.1} s, mapping {:.1} s)",
+            summary(&e.reconstruction, total),
+            features_seconds,
+            e.matched_pairs,
+            e.matching_seconds,
+            e.mapping_seconds
+        );
+    }
+    Ok(estimate.reconstruction)
+}
+
+/// What [`estimate_cameras_from_features`] built, with the view graph it was built from (a session run
+/// keeps the graph for the solve over the whole capture).
+pub struct FeatureEstimate {
+    pub reconstruction: Reconstruction,
+    /// The pairs whose two-view geometry was verified.
+    pub verified: Vec<VerifiedPair>,
+    /// The putative matches of every matched pair with enough of them (verified or not).
+    pub candidates: Vec<PairMatches>,
+    /// The focal length prior (pixels) used for the two-view geometry.
+    pub focal_prior: f64,
+    pub matched_pairs: usize,
+    pub matching_seconds: f64,
+    pub mapping_seconds: f64,
+}
+
+/// The focal length prior of a feature run: `options.focal`, else the EXIF focal of the first image that
+/// has one, else [`default_focal_prior`].
+pub fn focal_prior(images: &[PathBuf], width: u32, height: u32, options: &SfmOptions) -> f64 {
+    options
+        .focal
+        .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
+        .unwrap_or_else(|| default_focal_prior(width, height))
+}
+
+/// The observations (keypoints and their colours) the reconstruction engine works on.
+pub fn observations_of(images: &[PathBuf], features: &[Features]) -> Vec<ImageObservations> {
+    images
+        .iter()
+        .zip(features)
+        .map(|(path, f)| ImageObservations {
+            name: display_name(path),
+            width: f.width,
+            height: f.height,
+            keypoints: f.keypoints.iter().map(|k| [k.x as f64, k.y as f64]).collect(),
+            colors: f.colors.clone(),
+        })
+        .collect()
+}
+
+/// [`estimate_cameras`] from already detected features (`features[k]` of `images[k]`): pair selection,
+/// matching, two-view geometry and the reconstruction engine.
+pub fn estimate_cameras_from_features(
+    images: &[PathBuf],
+    features: &[Features],
+    options: &SfmOptions,
+) -> Result<FeatureEstimate> {
+    let start = Instant::now();
+    if images.len() < 2 || features.len() != images.len() {
+        bail!(
+            "structure from motion needs at least two images with features, got {} images and {} feature sets",
+            images.len(),
+            features.len()
+        );
+    }
     let (width, height) = (features[0].width, features[0].height);
-    for (path, f) in images.iter().zip(&features) {
+    for (path, f) in images.iter().zip(features) {
         if (f.width, f.height) != (width, height) {
             bail!(
                 "all images must have the same size: {} is {}×{}, {} is {}×{}",
@@ -252,13 +322,10 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
             );
         }
     }
-    let focal = options
-        .focal
-        .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
-        .unwrap_or_else(|| default_focal_prior(width, height));
-    let pairs = select_pairs(&features, options.pairs);
+    let focal = focal_prior(images, width, height, options);
+    let pairs = select_pairs(features, options.pairs);
     let (verified, candidates) = verify_pairs_keeping_matches(
-        &features,
+        features,
         &pairs,
         focal,
         &options.matching,
@@ -266,18 +333,8 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         options.mapper.min_reverified_inliers,
         options.progress,
     );
-    let matching_seconds = start.elapsed().as_secs_f64() - features_seconds;
-    let observations: Vec<ImageObservations> = images
-        .iter()
-        .zip(features)
-        .map(|(path, f)| ImageObservations {
-            name: display_name(path),
-            width: f.width,
-            height: f.height,
-            keypoints: f.keypoints.iter().map(|k| [k.x as f64, k.y as f64]).collect(),
-            colors: f.colors,
-        })
-        .collect();
+    let matching_seconds = start.elapsed().as_secs_f64();
+    let observations = observations_of(images, features);
     let bar = stage_bar(options.progress, images.len() as u64, "mapping");
     let reconstruction = reconstruct_with_candidates(
         &observations,
@@ -288,18 +345,15 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
         &bar,
     )?;
     bar.finish();
-    if options.progress {
-        let total = start.elapsed().as_secs_f64();
-        eprintln!(
-            "{} (features {:.1} s, matching {} pairs {:.1} s, mapping {:.1} s)",
-            summary(&reconstruction, total),
-            features_seconds,
-            pairs.len(),
-            matching_seconds,
-            total - features_seconds - matching_seconds
-        );
-    }
-    Ok(reconstruction)
+    Ok(FeatureEstimate {
+        reconstruction,
+        verified,
+        candidates,
+        focal_prior: focal,
+        matched_pairs: pairs.len(),
+        matching_seconds,
+        mapping_seconds: start.elapsed().as_secs_f64() - matching_seconds,
+    })
 }
 
 /// The one-line summary: registered images, points, mean reprojection error, time, and the names of
