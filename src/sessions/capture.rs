@@ -261,7 +261,8 @@ pub fn reconstruct_in_sessions(
     let mut pieces = Vec::with_capacity(ranges.len());
     let mut size: Option<(u32, u32)> = None;
     let mut capture_graph = match init.sfm_options(false) {
-        Some(sfm) if options.loop_closure && ordered.len() <= MAX_LOOP_CLOSURE_IMAGES => {
+        // One session already matched every pair it holds: nothing lies across sessions.
+        Some(sfm) if options.loop_closure && ranges.len() > 1 && ordered.len() <= MAX_LOOP_CLOSURE_IMAGES => {
             Some(CaptureGraph::new(ordered.len(), ranges.clone(), sfm))
         }
         _ => None,
