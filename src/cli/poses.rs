@@ -58,7 +58,7 @@ pub struct PosesArgs {
     #[arg(long)]
     pub session_overlap: Option<usize>,
     /// Sessions only: do not match images across sessions (the loop closure runs with the feature
-    /// initializer on captures of up to 200 images: every image with its 5 best partners outside its
+    /// initializer on captures of up to 200 images: every image with its 10 best partners outside its
     /// sessions, then one solve of the whole view graph).
     #[arg(long, conflicts_with = "stream")]
     pub no_loop_closure: bool,

@@ -29,5 +29,6 @@ pub fn detect_features(image: &image::DynamicImage, params: &FeatureParams) -> F
     }
 }
 pub use pairs::{
-    PairStrategy, filter_pairs_by_quick_matches, global_descriptors, quick_match_count, select_pairs,
+    PairStrategy, best_partners, filter_pairs_by_quick_matches, global_descriptors, quick_match_count,
+    select_pairs,
 };

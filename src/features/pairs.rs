@@ -112,21 +112,35 @@ fn quick_match_pairs(features: &[Features], neighbors: usize) -> Vec<(usize, usi
     }
     let params = MatchParams::default();
     let all: Vec<(usize, usize)> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
-    let counts: Vec<usize> = all
+    best_partners(n, &all, features, &params, neighbors, 0)
+}
+
+/// Each of the `n` images with its `neighbors` partners of highest [`quick_match_count`] among the
+/// candidate `pairs` (scored in parallel; ties to the lower index), leaving out partners with fewer than
+/// `min_score` quick matches, as `(i, j)` with `i < j` (unsorted, possibly repeated).
+pub fn best_partners(
+    n: usize,
+    pairs: &[(usize, usize)],
+    features: &[Features],
+    params: &MatchParams,
+    neighbors: usize,
+    min_score: usize,
+) -> Vec<(usize, usize)> {
+    let counts: Vec<usize> = pairs
         .par_iter()
-        .map(|&(i, j)| quick_match_count(&features[i], &features[j], &params))
+        .map(|&(i, j)| quick_match_count(&features[i], &features[j], params))
         .collect();
     let mut scores: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
-    for (&(i, j), &c) in all.iter().zip(&counts) {
+    for (&(i, j), &c) in pairs.iter().zip(&counts).filter(|(_, c)| **c >= min_score) {
         scores[i].push((c, j));
         scores[j].push((c, i));
     }
-    let mut pairs = Vec::new();
+    let mut best = Vec::new();
     for (i, mut s) in scores.into_iter().enumerate() {
         s.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-        pairs.extend(s.into_iter().take(neighbors).map(|(_, j)| (i.min(j), i.max(j))));
+        best.extend(s.into_iter().take(neighbors).map(|(_, j)| (i.min(j), i.max(j))));
     }
-    pairs
+    best
 }
 
 /// Number of visual words in the vocabulary of [`global_descriptors`].

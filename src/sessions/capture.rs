@@ -7,8 +7,8 @@
 //!   pose graph over all sessions ([`super::optimise_sessions`], first camera fixed), merge the sessions'
 //!   points, close loops across sessions and solve the whole view graph again (feature initializer,
 //!   [`super::loop_closure`]), bundle-adjust the merged tracks over the whole set
-//!   ([`crate::geometry::bundle`], up to [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment ([`crate::align`]) over the whole set on
-//!   the matches the merged tracks imply. A session keeps only its cameras and points once it is done; its
+//!   ([`crate::geometry::bundle`], up to [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment
+//!   ([`crate::align`]) over the whole set on the matches the merged tracks imply. A session keeps only its cameras and points once it is done; its
 //!   images and features are dropped with the session's reconstruction (except for the loop closure,
 //!   which keeps every image's features).
 //!

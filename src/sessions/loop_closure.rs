@@ -14,16 +14,14 @@
 //! at most [`MAX_LOOP_CLOSURE_IMAGES`] images; longer captures keep the session memory bound and go
 //! without it.
 
-use std::collections::HashSet;
 use std::ops::Range;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use indicatif::ProgressBar;
-use rayon::prelude::*;
 
-use crate::features::{Features, quick_match_count};
+use crate::features::{Features, best_partners};
 use crate::sfm::pipeline::{
     detect_all, estimate_cameras_from_features, focal_prior, observations_of, verify_pairs_keeping_matches,
 };
@@ -67,8 +65,9 @@ pub(crate) struct CaptureGraph {
     features: Vec<Option<Features>>,
     verified: Vec<VerifiedPair>,
     candidates: Vec<PairMatches>,
-    verified_keys: HashSet<(usize, usize)>,
-    candidate_keys: HashSet<(usize, usize)>,
+    /// End of the images the sessions estimated so far. Sessions are consecutive ranges, so a pair whose
+    /// later image lies before it was already matched by the previous session.
+    covered_end: usize,
 }
 
 impl CaptureGraph {
@@ -82,8 +81,7 @@ impl CaptureGraph {
             features: vec![None; images],
             verified: Vec::new(),
             candidates: Vec::new(),
-            verified_keys: HashSet::new(),
-            candidate_keys: HashSet::new(),
+            covered_end: 0,
         }
     }
 
@@ -104,19 +102,27 @@ impl CaptureGraph {
         }
         let features: Vec<Features> = range.clone().filter_map(|i| self.features[i].clone()).collect();
         let estimate = estimate_cameras_from_features(&images[range.clone()], &features, &self.options)?;
-        let offset = range.start;
-        for mut p in estimate.verified {
-            p.i += offset;
-            p.j += offset;
-            if self.verified_keys.insert((p.i, p.j)) {
-                self.verified.push(p);
-            }
-        }
-        for (i, j, m) in estimate.candidates {
-            if self.candidate_keys.insert((i + offset, j + offset)) {
-                self.candidates.push((i + offset, j + offset, m));
-            }
-        }
+        let (offset, covered) = (range.start, self.covered_end);
+        let new = |i: usize, j: usize| i.max(j) + offset >= covered;
+        self.verified.extend(
+            estimate
+                .verified
+                .into_iter()
+                .filter(|p| new(p.i, p.j))
+                .map(|mut p| {
+                    p.i += offset;
+                    p.j += offset;
+                    p
+                }),
+        );
+        self.candidates.extend(
+            estimate
+                .candidates
+                .into_iter()
+                .filter(|(i, j, _)| new(*i, *j))
+                .map(|(i, j, m)| (i + offset, j + offset, m)),
+        );
+        self.covered_end = self.covered_end.max(range.end);
         Ok(estimate.reconstruction)
     }
 
@@ -141,26 +147,14 @@ impl CaptureGraph {
             .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
             .filter(|&(i, j)| !sessions.iter().any(|r| r.contains(&i) && r.contains(&j)))
             .collect();
-        let scores: Vec<usize> = cross
-            .par_iter()
-            .map(|&(i, j)| quick_match_count(&features[i], &features[j], &self.options.matching))
-            .collect();
-        let mut partners: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
-        for (&(i, j), &score) in cross.iter().zip(&scores) {
-            if score > 0 {
-                partners[i].push((score, j));
-                partners[j].push((score, i));
-            }
-        }
-        let mut pairs: Vec<(usize, usize)> = Vec::new();
-        for (i, mut best) in partners.into_iter().enumerate() {
-            best.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-            pairs.extend(
-                best.into_iter()
-                    .take(LOOP_CLOSURE_PARTNERS)
-                    .map(|(_, j)| (i.min(j), i.max(j))),
-            );
-        }
+        let mut pairs = best_partners(
+            n,
+            &cross,
+            &features,
+            &self.options.matching,
+            LOOP_CLOSURE_PARTNERS,
+            1,
+        );
         pairs.sort_unstable();
         pairs.dedup();
         let focal = focal_prior(images, map.width, map.height, &self.options);

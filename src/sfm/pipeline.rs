@@ -262,8 +262,6 @@ pub struct FeatureEstimate {
     pub verified: Vec<VerifiedPair>,
     /// The putative matches of every matched pair with enough of them (verified or not).
     pub candidates: Vec<PairMatches>,
-    /// The focal length prior (pixels) used for the two-view geometry.
-    pub focal_prior: f64,
     pub matched_pairs: usize,
     pub matching_seconds: f64,
     pub mapping_seconds: f64,
@@ -349,7 +347,6 @@ pub fn estimate_cameras_from_features(
         reconstruction,
         verified,
         candidates,
-        focal_prior: focal,
         matched_pairs: pairs.len(),
         matching_seconds,
         mapping_seconds: start.elapsed().as_secs_f64() - matching_seconds,
