@@ -216,7 +216,16 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
     assert!(metrics["lpips_alex"].is_null() && metrics["steps"] == 240);
     let saved: TrainConfig =
         serde_json::from_str(&std::fs::read_to_string(config_path(&run)).unwrap()).unwrap();
-    assert_eq!(saved, config);
+    // config.json also holds the length unit the trainer set (the median camera distance, about 4).
+    let length = saved.scene_length.expect("config.json holds the length unit");
+    assert!((length - 4.0).abs() < 0.5, "length unit {length}");
+    assert_eq!(
+        saved,
+        TrainConfig {
+            scene_length: Some(length),
+            ..config.clone()
+        }
+    );
     let cams = nvs::scene::poses_json::read_poses_json(&cameras_path(&run)).unwrap();
     assert_eq!(cams.len(), 16);
     // PLY round trip: the file holds exactly the checkpoint's parameters.
@@ -395,5 +404,127 @@ fn pose_refinement_recovers_perturbed_cameras() {
     eprintln!("pose refinement: rotation {angle0:.3}° → {angle1:.3}°, centre {dist0:.4} → {dist1:.4}");
     assert!(angle1 < 0.4 * angle0, "rotation error {angle0}° → {angle1}°");
     assert!(dist1 < 0.4 * dist0, "centre error {dist0} → {dist1}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Trains `scene` from `initial` for `steps` steps (pose refinement on) and returns the checkpoint.
+fn train_steps(
+    ctx: &GpuContext,
+    raster: &Arc<Rasterizer>,
+    config: TrainConfig,
+    scene: &Scene,
+    initial: &Gaussians,
+    steps: usize,
+) -> Checkpoint {
+    let mut trainer = Trainer::new(ctx, Some(raster.clone()), config, scene, initial, None).unwrap();
+    for _ in 0..steps {
+        trainer.step(false).unwrap();
+    }
+    trainer.checkpoint()
+}
+
+/// The same capture in another unit of length (every position × 10, as metres against decimetres)
+/// trains to the same Gaussians and camera corrections, scaled: the MCMC noise, the scale regulariser and
+/// the pose translation rate are in the scene's length unit. With the constants in the poses' own unit
+/// (as 3DGS-MCMC states them, `scene_length` 1) the two runs part.
+#[test]
+fn training_does_not_depend_on_the_unit_of_length() {
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("units");
+    let scene = synthetic_scene(
+        &ctx,
+        &raster,
+        &dir.join("scene"),
+        &object(200, 4),
+        &orbit_cameras(8, 32),
+    );
+    let k = 10.0f32;
+    let mut scaled = scene.clone();
+    for view in &mut scaled.views {
+        view.camera.translation *= k;
+    }
+    let mut config = small_config(&scene.root, 60);
+    config.pose_opt = true;
+    // Every other Gaussian nearly dead, so the noise (gated by opacity) moves many of them.
+    let mut initial = random_init(&scene, &config);
+    for o in initial.raw_opacities.iter_mut().step_by(2) {
+        *o = (0.01f32 / 0.99).ln();
+    }
+    let mut initial_scaled = initial.clone();
+    for m in &mut initial_scaled.means {
+        *m = m.map(|v| v * k);
+    }
+    for s in &mut initial_scaled.log_scales {
+        *s = s.map(|v| v + k.ln());
+    }
+    let length = nvs::train::init::scene_length(
+        &scene.train_views().map(|v| v.camera).collect::<Vec<_>>(),
+        &initial.means,
+    );
+    assert!(
+        (length - 4.0).abs() < 0.5,
+        "length unit {length} (cameras at radius 4)"
+    );
+
+    // The share of values of the scaled run, brought back to the first run's unit, off by more than
+    // `tol` (relative to each group's range of values).
+    let compare = |a: &Checkpoint, b: &Checkpoint, tol: f32| -> Vec<f64> {
+        assert_eq!(a.count, b.count);
+        let mut shares = Vec::new();
+        for gi in 0..5 {
+            let back = |gi: usize, v: f32| match gi {
+                0 => v / k,
+                1 => v - k.ln(),
+                _ => v,
+            };
+            let range = a.params[gi].iter().fold(0.0f32, |m, x| m.max(x.abs())).max(1e-6);
+            let off = a.params[gi]
+                .iter()
+                .zip(&b.params[gi])
+                .filter(|(x, y)| (**x - back(gi, **y)).abs() > tol * range)
+                .count();
+            shares.push(off as f64 / a.params[gi].len().max(1) as f64);
+        }
+        let (mut worst_t, mut worst_r) = (0.0f64, 0.0f64);
+        for (ra, rb) in a.poses.residuals.iter().zip(&b.poses.residuals) {
+            for i in 0..3 {
+                worst_t = worst_t.max((ra[i] - rb[i] / f64::from(k)).abs());
+            }
+            for i in 3..9 {
+                worst_r = worst_r.max((ra[i] - rb[i]).abs());
+            }
+        }
+        shares.push(worst_t);
+        shares.push(worst_r);
+        shares
+    };
+
+    let a = train_steps(&ctx, &raster, config.clone(), &scene, &initial, 60);
+    let b = train_steps(&ctx, &raster, config.clone(), &scaled, &initial_scaled, 60);
+    assert_eq!(a.scene_length, Some(length));
+    assert!((b.scene_length.unwrap() / (k * length) - 1.0).abs() < 1e-5);
+    let same = compare(&a, &b, 1e-2);
+    eprintln!("unit-free: shares off per group and worst pose differences {same:?}");
+    for (gi, share) in same[..5].iter().enumerate() {
+        assert!(*share <= 0.02, "{:.1} % of group {gi} differs", share * 100.0);
+    }
+    assert!(
+        same[5] < 1e-4 && same[6] < 1e-4,
+        "pose residuals differ: {same:?}"
+    );
+
+    // The constants in the poses' own unit: the decimetre run moves its nearly dead Gaussians
+    // 100 times as far (relative to the scene) and pulls its scales 10 times as hard.
+    let mut own_unit = config.clone();
+    own_unit.scene_length = Some(1.0);
+    let a1 = train_steps(&ctx, &raster, own_unit.clone(), &scene, &initial, 60);
+    let b1 = train_steps(&ctx, &raster, own_unit, &scaled, &initial_scaled, 60);
+    let apart = compare(&a1, &b1, 1e-2);
+    eprintln!("own unit: shares off per group and worst pose differences {apart:?}");
+    assert!(
+        apart[0] > 0.2,
+        "positions agree without the length unit: {apart:?}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -1,6 +1,6 @@
 //! Training checkpoints: one safetensors file holding every parameter group and its two Adam moments
 //! (f32, the live rows only), the pose refiner (residuals, their Adam state and step counts, f64/u64), and
-//! the step, the Gaussian count and the SH degree in the metadata. Random numbers are derived from the
+//! the step, the Gaussian count, the SH degree and the scene's length unit in the metadata. Random numbers are derived from the
 //! run's seed and the step, so the step restores them too. Written atomically.
 
 use std::collections::HashMap;
@@ -31,10 +31,18 @@ pub struct Checkpoint {
     pub exp_avg: HostGroups,
     pub exp_avg_sq: HostGroups,
     pub poses: PoseRefiner,
+    /// The run's length unit ([`super::init::scene_length`]); absent in checkpoints made before it.
+    pub scene_length: Option<f32>,
 }
 
 impl Checkpoint {
-    pub fn capture(ctx: &GpuContext, step: u64, params: &TrainParams, poses: &PoseRefiner) -> Checkpoint {
+    pub fn capture(
+        ctx: &GpuContext,
+        step: u64,
+        params: &TrainParams,
+        poses: &PoseRefiner,
+        scene_length: f32,
+    ) -> Checkpoint {
         let (exp_avg, exp_avg_sq) = params.download_moments(ctx);
         Checkpoint {
             step,
@@ -44,6 +52,7 @@ impl Checkpoint {
             exp_avg,
             exp_avg_sq,
             poses: poses.clone(),
+            scene_length: Some(scene_length),
         }
     }
 
@@ -105,12 +114,16 @@ impl Checkpoint {
             "pose.steps".to_string(),
             TensorView::new(Dtype::U64, vec![cams], &steps)?,
         ));
-        let metadata = HashMap::from([
+        let mut metadata = HashMap::from([
             ("format".to_string(), FORMAT.to_string()),
             ("step".to_string(), self.step.to_string()),
             ("count".to_string(), self.count.to_string()),
             ("sh_degree".to_string(), self.sh_degree.to_string()),
         ]);
+        if let Some(length) = self.scene_length {
+            // `{:?}` writes the shortest text that parses back to the same f32.
+            metadata.insert("scene_length".to_string(), format!("{length:?}"));
+        }
         let bytes = safetensors::serialize(views, Some(metadata))?;
         crate::io::atomic::write_bytes(path, &bytes)
     }
@@ -132,6 +145,17 @@ impl Checkpoint {
         let count: u32 = get("count")?.parse().context("bad `count`")?;
         let sh_degree: u32 = get("sh_degree")?.parse().context("bad `sh_degree`")?;
         ensure!(sh_degree <= 3, "SH degree {sh_degree} is above 3");
+        let scene_length = match meta.get("scene_length") {
+            Some(text) => {
+                let length: f32 = text.parse().context("bad `scene_length`")?;
+                ensure!(
+                    length.is_finite() && length > 0.0,
+                    "`scene_length` {length} is not a positive length"
+                );
+                Some(length)
+            }
+            None => None,
+        };
         let tensors = safetensors::SafeTensors::deserialize(bytes)?;
         let pose_tensor = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
             let t = tensors
@@ -206,6 +230,7 @@ impl Checkpoint {
             exp_avg,
             exp_avg_sq,
             poses,
+            scene_length,
         })
     }
 }
@@ -236,6 +261,7 @@ mod tests {
             exp_avg: make(0.1),
             exp_avg_sq: make(0.01),
             poses,
+            scene_length: Some(7.843_2),
         };
         let dir = std::env::temp_dir().join(format!("nvs-ckpt-{}", std::process::id()));
         let path = checkpoint_path(&dir);

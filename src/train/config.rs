@@ -111,6 +111,11 @@ pub struct TrainConfig {
     /// Photometric optimisation of each held-out camera (Gaussians frozen) before scoring.
     #[serde(default)]
     pub test_pose: crate::train::test_views::TestPoseSettings,
+    /// The unit of length of the MCMC noise, the scale regulariser and the pose translation rates
+    /// ([`crate::train::init::scene_length`]); set from the initial Gaussians when training starts.
+    /// Absent in runs made before it, which keep the poses' own unit (1).
+    #[serde(default)]
+    pub scene_length: Option<f32>,
 }
 
 impl Default for TrainConfig {
@@ -138,6 +143,7 @@ impl Default for TrainConfig {
             adam: AdamHyper::default(),
             mcmc: McmcSettings::default(),
             test_pose: Default::default(),
+            scene_length: None,
         }
     }
 }

@@ -16,6 +16,30 @@ use crate::scene::PointCloud;
 /// The SH degree of every trained scene's buffers (the active degree grows during training).
 pub const TRAIN_SH_DEGREE: u32 = 3;
 
+/// The scene's length unit: the median distance of the camera centres to the per-axis median of `means`
+/// (the initial Gaussians), 1 when either is empty. gsplat normalises its world so that the cameras'
+/// median distance to the scene's focus is 1, and 3DGS-MCMC's constants (the noise `Σ·ε·lr`, the scale
+/// regulariser on `exp(s)`) and gsplat's pose rate hold in that unit. Expressed in this length, they act
+/// alike whatever units the poses are in (metres, millimetres, an SfM's arbitrary scale).
+pub fn scene_length(cameras: &[Camera], means: &[[f32; 3]]) -> f32 {
+    if cameras.is_empty() || means.is_empty() {
+        return 1.0;
+    }
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let focus = glam::Vec3::from_array(std::array::from_fn(|axis| {
+        median(means.iter().map(|m| m[axis]).collect())
+    }));
+    let length = median(cameras.iter().map(|c| (c.centre() - focus).length()).collect());
+    if length.is_finite() && length > 0.0 {
+        length
+    } else {
+        1.0
+    }
+}
+
 /// Centre and radius of the cameras, as 3DGS's `getNerfppNorm`: the centroid of the camera centres and
 /// 1.1 × the largest distance from it (the "scene extent" the position learning rate is scaled by).
 pub fn camera_extent(cameras: &[Camera]) -> ([f32; 3], f32) {

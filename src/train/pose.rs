@@ -143,8 +143,17 @@ impl PoseRefiner {
     }
 
     /// One Adam step of camera `index` from the world-to-camera gradient (12 floats: ∂L/∂R row-major,
-    /// then ∂L/∂t).
-    pub fn step(&mut self, index: usize, base: &Camera, camera_grad: &[f32; 12], lr: f64, hyper: AdamHyper) {
+    /// then ∂L/∂t). The translation's rate is `lr` in units of `length` (the scene's length unit,
+    /// [`crate::train::init::scene_length`]), so it moves cameras alike whatever the scene's units.
+    pub fn step(
+        &mut self,
+        index: usize,
+        base: &Camera,
+        camera_grad: &[f32; 12],
+        lr: f64,
+        length: f64,
+        hyper: AdamHyper,
+    ) {
         let g = |k: usize| f64::from(camera_grad[k]);
         let grad_r: Mat = std::array::from_fn(|i| std::array::from_fn(|j| g(3 * i + j)));
         let grad = residual_gradient(base, &self.residuals[index], &grad_r, [g(9), g(10), g(11)]);
@@ -153,7 +162,8 @@ impl PoseRefiner {
         }
         self.steps[index] += 1;
         let step = self.steps[index];
-        self.adam[index].step(&mut self.residuals[index], &grad, |_| lr, hyper, step);
+        let rate = |i: usize| if i < 3 { lr * length } else { lr };
+        self.adam[index].step(&mut self.residuals[index], &grad, rate, hyper, step);
     }
 
     pub fn camera(&self, index: usize, base: &Camera) -> Camera {

@@ -141,6 +141,7 @@ impl TestPoseOptimiser {
         camera: &Camera,
         target: &image::Rgb32FImage,
         settings: &TestPoseSettings,
+        length: f64,
     ) -> Result<(Camera, TestPoseStats)> {
         ensure!(
             (camera.width, camera.height) == (self.width, self.height),
@@ -199,6 +200,7 @@ impl TestPoseOptimiser {
                 camera,
                 &g,
                 log_lerp(settings.lr_init, settings.lr_final, t),
+                length,
                 settings.adam,
             );
         }
@@ -220,7 +222,9 @@ impl TestPoseOptimiser {
 }
 
 /// Optimises one test camera (builds the loss pipelines for its size; for many views use
-/// [`optimise_test_views`], which reuses them).
+/// [`optimise_test_views`], which reuses them). `length` is the scene's length unit, that of the
+/// translation rates.
+#[allow(clippy::too_many_arguments)] // the frozen model, the view, and the settings
 pub fn optimise_test_camera(
     ctx: &GpuContext,
     rasterizer: &Rasterizer,
@@ -229,9 +233,11 @@ pub fn optimise_test_camera(
     camera: &Camera,
     target: &image::Rgb32FImage,
     settings: &TestPoseSettings,
+    length: f64,
 ) -> Result<(Camera, TestPoseStats)> {
-    TestPoseOptimiser::new(ctx, camera.width, camera.height, settings.ssim_weight)?
-        .optimise(ctx, rasterizer, gaussians, render, camera, target, settings)
+    TestPoseOptimiser::new(ctx, camera.width, camera.height, settings.ssim_weight)?.optimise(
+        ctx, rasterizer, gaussians, render, camera, target, settings, length,
+    )
 }
 
 /// Optimises the camera of every view in `views` (images loaded composited on `render.background`) and
@@ -244,6 +250,7 @@ pub fn optimise_test_views(
     render: &RenderSettings,
     views: &[View],
     settings: &TestPoseSettings,
+    length: f64,
 ) -> Result<(Vec<View>, Vec<TestPoseStats>)> {
     let bar = indicatif::ProgressBar::new(views.len() as u64).with_style(
         indicatif::ProgressStyle::with_template("test poses {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
@@ -271,6 +278,7 @@ pub fn optimise_test_views(
                 &view.camera,
                 &target,
                 settings,
+                length,
             )
             .with_context(|| format!("optimising the camera of test view {}", view.name))?;
         bar.set_message(format!(
@@ -361,6 +369,7 @@ mod tests {
             &estimated,
             &target,
             &settings,
+            1.0,
         )
         .unwrap();
         let (angle, dist) = pose_error(&refined, &truth);
@@ -416,13 +425,23 @@ mod tests {
             &camera,
             &target,
             &settings,
+            1.0,
         )
         .unwrap();
         assert_eq!(same, camera);
         assert_eq!((stats.losses.len(), stats.best_index), (1, 0));
         let wrong = image::Rgb32FImage::new(31, 24);
-        let err = optimise_test_camera(&ctx, &rasterizer, &gaussians, &render, &camera, &wrong, &settings)
-            .unwrap_err();
+        let err = optimise_test_camera(
+            &ctx,
+            &rasterizer,
+            &gaussians,
+            &render,
+            &camera,
+            &wrong,
+            &settings,
+            1.0,
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("31×24"), "{err}");
     }
 }

@@ -249,7 +249,7 @@ impl<'a> Trainer<'a> {
     pub fn new(
         ctx: &'a GpuContext,
         rasterizer: Option<Arc<Rasterizer>>,
-        config: TrainConfig,
+        mut config: TrainConfig,
         scene: &Scene,
         initial: &Gaussians,
         checkpoint: Option<Checkpoint>,
@@ -263,6 +263,15 @@ impl<'a> Trainer<'a> {
         );
         let cameras: Vec<Camera> = train_views.iter().map(|v| v.camera).collect();
         let (_, extent) = super::init::camera_extent(&cameras);
+        // The length unit is fixed when training starts (from the initial Gaussians unless the config
+        // gives one); a resumed run continues in its checkpoint's (none in checkpoints from before the
+        // unit: the poses' own).
+        config.scene_length = match &checkpoint {
+            Some(ck) => ck.scene_length,
+            None => config
+                .scene_length
+                .or_else(|| Some(super::init::scene_length(&cameras, &initial.means))),
+        };
         let bar = progress_bar(
             train_views.len() as u64,
             "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]",
@@ -422,6 +431,7 @@ impl<'a> Trainer<'a> {
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         let mcmc = self.config.mcmc;
+        let length = self.length();
         self.mcmc.record_regularisers(
             ctx,
             &mut encoder,
@@ -429,7 +439,8 @@ impl<'a> Trainer<'a> {
             &self.grads.raw_opacities,
             &self.grads.log_scales,
             mcmc.opacity_reg,
-            mcmc.scale_reg,
+            // The regulariser is on the scales in the scene's length unit.
+            mcmc.scale_reg / length,
         );
         ctx.profile_flush(&mut encoder, "regularisers");
         let lr = self.config.lr;
@@ -478,7 +489,8 @@ impl<'a> Trainer<'a> {
             &mut encoder,
             &self.params,
             noise_seed(self.config.seed, step),
-            mcmc.noise_lr * position_lr,
+            // Σ·ε·lr computed in the length unit and scaled back: Σ is in length², the rate in length.
+            mcmc.noise_lr * position_lr / (length * length),
         );
         ctx.queue.submit([encoder.finish()]);
         ctx.profile_lap("noise");
@@ -487,8 +499,14 @@ impl<'a> Trainer<'a> {
             let g: Vec<f32> = ctx.read_buffer(&self.grads.camera, 12);
             let g: [f32; 12] = g.try_into().expect("12 camera gradients");
             let base = self.train_views[index].camera;
-            self.poses
-                .step(index, &base, &g, self.config.pose_lr(step), self.config.adam);
+            self.poses.step(
+                index,
+                &base,
+                &g,
+                self.config.pose_lr(step),
+                f64::from(length),
+                self.config.adam,
+            );
         }
         if read_loss {
             let l: Vec<f32> = ctx.read_buffer(&self.losses[li].3, 1);
@@ -514,6 +532,11 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// The scene's length unit ([`super::init::scene_length`]); 1 for runs made before it.
+    pub fn length(&self) -> f32 {
+        self.config.scene_length.unwrap_or(1.0)
+    }
+
     pub fn last_loss(&self) -> Option<f32> {
         self.last_loss
     }
@@ -537,7 +560,7 @@ impl<'a> Trainer<'a> {
     }
 
     pub fn checkpoint(&self) -> Checkpoint {
-        Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses)
+        Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses, self.length())
     }
 
     /// The scene's views with the refined training cameras, in the poses.json format.
@@ -628,8 +651,14 @@ pub fn train_run(
         let g = initial()?;
         (g, Some(cameras_seconds + initial_started.elapsed().as_secs_f64()))
     };
-    crate::io::atomic::write_json(&config_path(run), config)?;
     let mut trainer = Trainer::new(ctx, rasterizer, config.clone(), scene, &initial, checkpoint)?;
+    // Written once the trainer has set the scene's length unit, which a resumed run reads back.
+    crate::io::atomic::write_json(&config_path(run), &trainer.config)?;
+    eprintln!(
+        "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
+         regulariser and pose rates are in it)",
+        trainer.length()
+    );
     drop(initial);
     let start_step = trainer.step;
     let end = stop_after.unwrap_or(config.steps).min(config.steps);
@@ -701,6 +730,7 @@ pub fn train_run(
                 &settings,
                 trainer.test_views(),
                 &config.test_pose,
+                f64::from(trainer.length()),
             )?
             .0
         } else {
