@@ -136,10 +136,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     steps,
                     ..config.test_pose
                 };
-                {
-                    let length = f64::from(config.scene_length.unwrap_or(1.0));
-                    optimise_test_views(&ctx, &rasterizer, &gpu, &settings, &test, &pose_settings, length)?.0
-                }
+                let length = f64::from(config.length_unit());
+                optimise_test_views(&ctx, &rasterizer, &gpu, &settings, &test, &pose_settings, length)?.0
             } else {
                 test
             };

@@ -1,7 +1,8 @@
 //! Training checkpoints: one safetensors file holding every parameter group and its two Adam moments
 //! (f32, the live rows only), the pose refiner (residuals, their Adam state and step counts, f64/u64), and
-//! the step, the Gaussian count, the SH degree and the scene's length unit in the metadata. Random numbers are derived from the
-//! run's seed and the step, so the step restores them too. Written atomically.
+//! the step, the Gaussian count, the SH degree and the scene's length unit in the metadata. Random
+//! numbers are derived from the run's seed and the step, so the step restores them too. Written
+//! atomically.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

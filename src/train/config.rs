@@ -159,6 +159,12 @@ pub fn log_lerp(a: f64, b: f64, t: f64) -> f64 {
 }
 
 impl TrainConfig {
+    /// The length unit the run trains in: [`TrainConfig::scene_length`], or 1 (the poses' own unit) for
+    /// runs made before it.
+    pub fn length_unit(&self) -> f32 {
+        self.scene_length.unwrap_or(1.0)
+    }
+
     /// Position learning rate at `step` (1-based), before the scene-extent factor.
     pub fn position_lr(&self, step: u64) -> f64 {
         log_lerp(

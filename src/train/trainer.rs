@@ -534,7 +534,7 @@ impl<'a> Trainer<'a> {
 
     /// The scene's length unit ([`super::init::scene_length`]); 1 for runs made before it.
     pub fn length(&self) -> f32 {
-        self.config.scene_length.unwrap_or(1.0)
+        self.config.length_unit()
     }
 
     pub fn last_loss(&self) -> Option<f32> {
