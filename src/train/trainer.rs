@@ -431,7 +431,7 @@ impl<'a> Trainer<'a> {
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         let mcmc = self.config.mcmc;
-        let length = self.length();
+        let length = self.config.length_unit();
         self.mcmc.record_regularisers(
             ctx,
             &mut encoder,
@@ -532,11 +532,6 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
-    /// The scene's length unit ([`super::init::scene_length`]); 1 for runs made before it.
-    pub fn length(&self) -> f32 {
-        self.config.length_unit()
-    }
-
     pub fn last_loss(&self) -> Option<f32> {
         self.last_loss
     }
@@ -560,7 +555,13 @@ impl<'a> Trainer<'a> {
     }
 
     pub fn checkpoint(&self) -> Checkpoint {
-        Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses, self.length())
+        Checkpoint::capture(
+            self.ctx,
+            self.step,
+            &self.params,
+            &self.poses,
+            self.config.length_unit(),
+        )
     }
 
     /// The scene's views with the refined training cameras, in the poses.json format.
@@ -657,7 +658,7 @@ pub fn train_run(
     eprintln!(
         "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
          regulariser and pose rates are in it)",
-        trainer.length()
+        trainer.config.length_unit()
     );
     drop(initial);
     let start_step = trainer.step;
@@ -730,7 +731,7 @@ pub fn train_run(
                 &settings,
                 trainer.test_views(),
                 &config.test_pose,
-                f64::from(trainer.length()),
+                f64::from(trainer.config.length_unit()),
             )?
             .0
         } else {
