@@ -33,10 +33,17 @@ fn synthetic(n: usize, seed: u64, focal_prior: f64) -> Synthetic {
 /// [`synthetic`] with keypoints distorted by SIMPLE_RADIAL `k1` (the two-view solver still assumes a
 /// pinhole).
 fn synthetic_distorted(n: usize, seed: u64, focal_prior: f64, k1: f64) -> Synthetic {
+    synthetic_on_arc(n, seed, focal_prior, k1, 120.0)
+}
+
+/// [`synthetic_distorted`] with the cameras spread evenly over `arc_deg` (360: a closed loop, the last
+/// camera one step before the first).
+fn synthetic_on_arc(n: usize, seed: u64, focal_prior: f64, k1: f64, arc_deg: f64) -> Synthetic {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let steps = if arc_deg >= 360.0 { n } else { n - 1 } as f64;
     let poses: Vec<Pose> = (0..n)
         .map(|k| {
-            let a = (k as f64 / (n - 1) as f64 - 0.5) * 120f64.to_radians();
+            let a = (k as f64 / steps - 0.5) * arc_deg.to_radians();
             Pose::looking_at_origin(Vector3::new(
                 5.0 * a.sin(),
                 0.5 * (k % 3) as f64 - 0.5,
@@ -480,4 +487,137 @@ fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
         wrong.len(),
         points.len()
     );
+}
+
+/// The true cameras of `scene` as a reconstruction without points.
+fn true_reconstruction(scene: &Synthetic) -> Reconstruction {
+    Reconstruction {
+        names: scene.images.iter().map(|im| im.name.clone()).collect(),
+        width: WIDTH,
+        height: HEIGHT,
+        intrinsics: [FOCAL, WIDTH as f64 / 2.0, HEIGHT as f64 / 2.0],
+        k1: 0.0,
+        poses: scene.poses.iter().copied().map(Some).collect(),
+        points: Vec::new(),
+        mean_reprojection_error: 0.0,
+        unregistered_reasons: vec![None; scene.poses.len()],
+        graph: Default::default(),
+        report: None,
+    }
+}
+
+/// The true cameras with images `block` turned by `degrees` about the vertical through their centroid:
+/// each block is consistent in itself, the whole is bent (as a loop that does not close).
+fn with_rotated_block(scene: &Synthetic, block: std::ops::Range<usize>, degrees: f64) -> Reconstruction {
+    let mut bent = true_reconstruction(scene);
+    let turn = *nalgebra::Rotation3::from_scaled_axis(Vector3::y() * degrees.to_radians()).matrix();
+    let centroid = block
+        .clone()
+        .map(|k| scene.poses[k].centre())
+        .sum::<Vector3<f64>>()
+        / block.len() as f64;
+    for k in block {
+        let pose = scene.poses[k];
+        let centre = centroid + turn * (pose.centre() - centroid);
+        let rotation = pose.rotation * turn.transpose();
+        bent.poses[k] = Some(Pose {
+            rotation,
+            translation: -(rotation * centre),
+        });
+    }
+    bent
+}
+
+#[test]
+fn the_check_passes_true_cameras_and_flags_a_rotated_block() {
+    use nvs::sfm::check::{CheckOptions, check_solution};
+    let scene = synthetic(14, 11, FOCAL);
+    let truth = true_reconstruction(&scene);
+    let options = CheckOptions::default();
+    let check = check_solution(&truth, &scene.images, &scene.pairs, &options);
+    assert!(check.passed, "{:?}", check.doubtful());
+    assert!(check.agreement > 0.95, "{}", check.agreement);
+
+    // The same cameras with 7–13 turned by 12° about their centroid: the pairs across the fold disagree.
+    let bent = with_rotated_block(&scene, 7..14, 12.0);
+    let check = check_solution(&bent, &scene.images, &scene.pairs, &options);
+    assert!(!check.passed);
+    let doubtful = check.doubtful();
+    assert!(
+        !doubtful.is_empty() && check.agreement < 0.9,
+        "{doubtful:?} {}",
+        check.agreement
+    );
+    assert!(!check.worst_pairs.is_empty());
+    for p in &check.worst_pairs {
+        assert!(
+            (p.i < 7) != (p.j < 7),
+            "pair {}-{} within a block disagrees",
+            p.i,
+            p.j
+        );
+    }
+    // An unregistered image fails the check and is named.
+    let mut partial = truth.clone();
+    partial.poses[3] = None;
+    let check = check_solution(&partial, &scene.images, &scene.pairs, &options);
+    assert!(!check.passed && check.doubtful() == vec!["view03.png"]);
+}
+
+#[test]
+fn auto_positioning_repairs_a_bent_global_solution() {
+    // The global solve is stood in for by a bent solution (images 7–13 turned by 15°), the failure the
+    // check exists for; the repair solves the view graph incrementally and must keep that solution.
+    use nvs::sfm::Positioning;
+    use nvs::sfm::check::{CheckOptions, check_solution};
+    use nvs::sfm::pipeline::solve_checked;
+    let scene = synthetic(14, 12, FOCAL);
+    let bent = with_rotated_block(&scene, 7..14, 15.0);
+    let mut told = false;
+    let (rec, check, kept, attempts) = solve_checked(
+        Positioning::Auto,
+        |positioning| match positioning {
+            Positioning::Global => Ok(bent.clone()),
+            _ => reconstruct(
+                &scene.images,
+                &scene.pairs,
+                FOCAL,
+                &IncrementalOptions::default(),
+                &ProgressBar::hidden(),
+            ),
+        },
+        |r| check_solution(r, &scene.images, &scene.pairs, &CheckOptions::default()),
+        |_| told = true,
+    )
+    .unwrap();
+    assert!(told);
+    assert_eq!(kept, Positioning::Incremental);
+    assert_eq!(attempts.len(), 2);
+    assert!(
+        !attempts[0].passed && !attempts[0].doubtful.is_empty(),
+        "{attempts:?}"
+    );
+    assert!(check.passed && attempts[1].passed, "{:?}", check.doubtful());
+    let m = pose_metrics(&rec, &scene);
+    assert!(m.auc_30 > 0.97 && m.rra_5 == 1.0, "{m:?}");
+
+    // A global solution that passes is kept without a second solve; `global` never repairs.
+    for positioning in [Positioning::Auto, Positioning::Global] {
+        let mut solves = 0;
+        let (_, _, kept, attempts) = solve_checked(
+            positioning,
+            |_| {
+                solves += 1;
+                Ok(if positioning == Positioning::Auto {
+                    true_reconstruction(&scene)
+                } else {
+                    bent.clone()
+                })
+            },
+            |r| check_solution(r, &scene.images, &scene.pairs, &CheckOptions::default()),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!((solves, attempts.len(), kept), (1, 1, Positioning::Global));
+    }
 }

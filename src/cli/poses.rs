@@ -43,8 +43,9 @@ pub struct PosesArgs {
     /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.
     #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
-    /// Camera placement of `--init features`: global (all at once, GLOMAP-style) or incremental.
-    #[arg(long, value_enum, default_value = "global")]
+    /// Camera placement of the feature path: auto (global, checked against the verified pairs, and
+    /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
+    #[arg(long, value_enum, default_value = "auto")]
     pub positioning: Positioning,
     /// Shared focal length in pixels (default: EXIF, else 1.2 × the larger side); refined either way.
     #[arg(long)]

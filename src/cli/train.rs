@@ -71,8 +71,9 @@ pub struct TrainArgs {
     /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
     #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
-    /// Camera placement of the COLMAP-free feature path: global (GLOMAP-style) or incremental.
-    #[arg(long, value_enum, default_value = "global")]
+    /// Camera placement of the feature path: auto (global, checked against the verified pairs, and
+    /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
+    #[arg(long, value_enum, default_value = "auto")]
     pub positioning: Positioning,
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated (0: off).
     #[arg(long, default_value_t = 500)]

@@ -1,5 +1,6 @@
 //! Geometric solvers on f64 (nalgebra): two-view geometry, triangulation, rotations, alignment.
 pub mod bundle;
+pub mod calibration;
 pub mod distortion;
 pub mod essential;
 pub mod pnp;

@@ -439,6 +439,7 @@ pub fn reconstruct_in_sessions(
         mean_reprojection_error: f64::NAN,
         unregistered_reasons,
         graph: GraphStats::default(),
+        report: None,
     };
     drop(pieces);
     let loop_closure = match capture_graph {
@@ -994,6 +995,7 @@ pub fn reconstruct_streaming(
         mean_reprojection_error: f64::NAN,
         unregistered_reasons: vec![None; ordered.len()],
         graph: GraphStats::default(),
+        report: None,
     };
     Ok(StreamRun {
         reconstruction,
@@ -1077,6 +1079,7 @@ mod tests {
             mean_reprojection_error: 0.5,
             unregistered_reasons: vec![None, Some("why".into()), None],
             graph: GraphStats::default(),
+            report: None,
         };
         let piece = session_piece(r, 10, 25);
         assert_eq!(piece.registered, vec![10, 12]);

@@ -96,12 +96,17 @@ pub fn colmap_model(reconstruction: &Reconstruction, files: &[String]) -> Colmap
     }
 }
 
-/// Writes `dir/poses.json`, `dir/points.ply` and `dir/colmap/{cameras,images,points3D}.txt`.
+/// Writes `dir/poses.json`, `dir/points.ply`, `dir/colmap/{cameras,images,points3D}.txt` and, when the
+/// reconstruction has one, `dir/report.json` (the focal's source and the check of the solution).
 pub fn write_reconstruction(reconstruction: &Reconstruction, files: &[String], dir: &Path) -> Result<()> {
     write_poses_json(&dir.join("poses.json"), &pose_entries(reconstruction, files))?;
     let cloud = reconstruction.point_cloud(|_| true);
     crate::io::ply::write_point_cloud(&dir.join("points.ply"), &cloud)?;
-    colmap_model(reconstruction, files).write_text(&dir.join("colmap"))
+    colmap_model(reconstruction, files).write_text(&dir.join("colmap"))?;
+    if let Some(report) = &reconstruction.report {
+        crate::io::atomic::write_json(&dir.join("report.json"), report)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -123,6 +128,7 @@ mod tests {
             mean_reprojection_error: 0.0,
             unregistered_reasons: vec![None, Some("why".into())],
             graph: GraphStats::default(),
+            report: None,
         }
     }
 

@@ -1260,6 +1260,7 @@ impl Mapper<'_> {
             },
             unregistered_reasons: vec![None; self.images.len()],
             graph: GraphStats::default(),
+            report: None,
         }
     }
 }

@@ -24,6 +24,7 @@
 //!    and triangulation. The final rounds use tighter robust thresholds (Huber 1 px, outliers above
 //!    2.5 px) than those while images are added (2 px, 4 px).
 
+pub mod check;
 pub mod export;
 pub mod incremental;
 pub mod known_cameras;
@@ -119,6 +120,8 @@ pub struct Reconstruction {
     /// View-graph figures: verified pairs given, edges with enough inliers, edges consistent with the
     /// averaged rotations, images in the largest connected component, tracks.
     pub graph: GraphStats,
+    /// The focal's source and the check of the solution, for the feature initializer's single run.
+    pub report: Option<pipeline::CameraReport>,
 }
 
 impl Reconstruction {

@@ -9,12 +9,16 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector2;
 use rayon::prelude::*;
 
+use super::check::{CheckOptions, SolutionCheck, check_solution, describe_check};
 use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
 use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
 use crate::features::{
     FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, default_focal_prior,
     detect_features, focal_from_exif, match_features, select_pairs,
+};
+use crate::geometry::calibration::{
+    FocalCalibration, WeightedFundamental, calibrate_shared_focal, estimate_fundamental,
 };
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
@@ -40,12 +44,15 @@ pub enum Detector {
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Positioning {
+    /// Global, checked against the verified pairs ([`super::check`]); when the check fails, incremental
+    /// too, keeping whichever solution the check prefers.
+    #[default]
+    Auto,
     /// From the best seed pair, one image at a time by PnP, each checked against a full-pose RANSAC.
     Incremental,
     /// All images at once from their bearings and averaged rotations (GLOMAP's global positioning),
     /// then incrementally the images that could not be placed: an image needs no dozen 2-D–3-D
     /// correspondences of its own.
-    #[default]
     Global,
 }
 
@@ -57,7 +64,11 @@ pub struct SfmOptions {
     pub matching: MatchParams,
     pub pairs: PairStrategy,
     pub ransac: RansacParams,
+    /// The engine's thresholds; its `global_positioning` is set from [`Self::positioning`].
     pub mapper: IncrementalOptions,
+    pub positioning: Positioning,
+    /// The check of the solution, and of the repair's under [`Positioning::Auto`].
+    pub check: CheckOptions,
     /// Shared focal length in pixels; `None` takes the EXIF focal of the first image that has one, else
     /// [`default_focal_prior`]. Bundle adjustment refines it either way.
     pub focal: Option<f64>,
@@ -84,17 +95,16 @@ impl SfmOptions {
                 min_iterations: 200,
                 ..RansacParams::default()
             },
-            mapper: IncrementalOptions {
-                global_positioning: positioning == Positioning::Global,
-                ..IncrementalOptions::default()
-            },
+            mapper: IncrementalOptions::default(),
+            positioning,
+            check: CheckOptions::default(),
             focal: None,
             progress: true,
         }
     }
 }
 
-/// SIFT and global positioning.
+/// SIFT and checked global positioning.
 impl Default for SfmOptions {
     fn default() -> Self {
         SfmOptions::with_method(Detector::default(), Positioning::default())
@@ -159,25 +169,67 @@ pub fn verify_pairs_keeping_matches(
     keep_min_matches: usize,
     show: bool,
 ) -> (Vec<VerifiedPair>, Vec<PairMatches>) {
+    let matched = match_pairs(features, pairs, matching, show);
+    let verified = verify_matched(features, &matched, focal, ransac);
+    let candidates = matched
+        .into_iter()
+        .filter(|(_, _, m)| m.len() >= keep_min_matches)
+        .collect();
+    (verified, candidates)
+}
+
+/// The putative matches of every selected pair (in parallel, with a progress bar); pairs with fewer than
+/// eight are left out (no two-view geometry can be fitted to them).
+pub fn match_pairs(
+    features: &[Features],
+    pairs: &[(usize, usize)],
+    matching: &MatchParams,
+    show: bool,
+) -> Vec<PairMatches> {
     let bar = stage_bar(show, pairs.len() as u64, "matching");
-    let results: Vec<(Option<VerifiedPair>, Option<PairMatches>)> = pairs
+    let matched: Vec<PairMatches> = pairs
         .par_iter()
-        .map(|&(i, j)| {
-            let (a, b) = (&features[i], &features[j]);
-            let matches = match_features(a, b, matching);
+        .filter_map(|&(i, j)| {
+            let matches = match_features(&features[i], &features[j], matching);
             bar.inc(1);
-            let kept = (matches.len() >= keep_min_matches).then(|| (i, j, matches.clone()));
-            (verify_one(features, i, j, &matches, focal, ransac), kept)
+            (matches.len() >= 8).then_some((i, j, matches))
         })
         .collect();
     bar.finish();
-    let mut verified = Vec::new();
-    let mut candidates = Vec::new();
-    for (v, c) in results {
-        verified.extend(v);
-        candidates.extend(c);
-    }
-    (verified, candidates)
+    matched
+}
+
+/// The five-point geometry of every matched pair under the shared `focal` (in parallel); pairs without one
+/// are left out.
+pub fn verify_matched(
+    features: &[Features],
+    matched: &[PairMatches],
+    focal: f64,
+    ransac: &RansacParams,
+) -> Vec<VerifiedPair> {
+    matched
+        .par_iter()
+        .filter_map(|(i, j, m)| verify_one(features, *i, *j, m, focal, ransac))
+        .collect()
+}
+
+/// Pixel positions of the matches of images `i` and `j`.
+fn matched_pixels(
+    features: &[Features],
+    i: usize,
+    j: usize,
+    matches: &[(u32, u32)],
+) -> (Vec<Vector2<f64>>, Vec<Vector2<f64>>) {
+    let (a, b) = (&features[i], &features[j]);
+    let pa = matches
+        .iter()
+        .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
+        .collect();
+    let pb = matches
+        .iter()
+        .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
+        .collect();
+    (pa, pb)
 }
 
 /// The five-point geometry of one matched pair.
@@ -193,14 +245,7 @@ fn verify_one(
     if matches.len() < ransac.min_inliers.max(8) {
         return None;
     }
-    let pa: Vec<Vector2<f64>> = matches
-        .iter()
-        .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
-        .collect();
-    let pb: Vec<Vector2<f64>> = matches
-        .iter()
-        .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
-        .collect();
+    let (pa, pb) = matched_pixels(features, i, j, matches);
     let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
     let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
     let geometry = estimate_two_view(&pa, &pb, ka, kb, ransac)?;
@@ -262,18 +307,132 @@ pub struct FeatureEstimate {
     pub verified: Vec<VerifiedPair>,
     /// The putative matches of every matched pair with enough of them (verified or not).
     pub candidates: Vec<PairMatches>,
+    /// The start focal and where it came from.
+    pub focal: FocalChoice,
     pub matched_pairs: usize,
     pub matching_seconds: f64,
     pub mapping_seconds: f64,
 }
 
-/// The focal length prior of a feature run: `options.focal`, else the EXIF focal of the first image that
-/// has one, else [`default_focal_prior`].
+/// The focal length prior of a feature run before any pair is matched: `options.focal`, else the EXIF
+/// focal of the first image that has one, else [`default_focal_prior`].
 pub fn focal_prior(images: &[PathBuf], width: u32, height: u32, options: &SfmOptions) -> f64 {
     options
         .focal
         .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
         .unwrap_or_else(|| default_focal_prior(width, height))
+}
+
+/// Where the start focal length of a feature run came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FocalSource {
+    /// `--focal`.
+    Given,
+    /// The images' EXIF data.
+    Exif,
+    /// The fundamental matrices of the matched pairs ([`calibrate_shared_focal`]).
+    SelfCalibrated,
+    /// [`default_focal_prior`]: no EXIF and the pairs do not pin the focal down.
+    DefaultPrior,
+}
+
+impl FocalSource {
+    pub fn describe(self) -> &'static str {
+        match self {
+            FocalSource::Given => "given",
+            FocalSource::Exif => "EXIF",
+            FocalSource::SelfCalibrated => "self-calibrated",
+            FocalSource::DefaultPrior => "default prior, 1.2 × the longer side",
+        }
+    }
+}
+
+/// The start focal length of a feature run and the evidence for it. Bundle adjustment refines it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FocalChoice {
+    pub focal: f64,
+    pub source: FocalSource,
+    /// The EXIF focal of the first image that has one.
+    pub exif: Option<f64>,
+    /// What the pairs' fundamental matrices say, when enough pairs had one.
+    pub self_calibration: Option<FocalCalibration>,
+}
+
+/// Pairs whose fundamental matrices the self-calibration uses: those with the most putative matches.
+const CALIBRATION_PAIRS: usize = 60;
+
+/// An EXIF focal is kept unless the pairs pin the focal down further than this ratio away from it.
+const EXIF_TOLERANCE: f64 = 0.15;
+
+/// The shared focal the matched pairs' fundamental matrices agree on (principal point at the centre); `None`
+/// with too few pairs.
+pub fn self_calibrate(
+    features: &[Features],
+    matched: &[PairMatches],
+    width: u32,
+    height: u32,
+    ransac: &RansacParams,
+) -> Option<FocalCalibration> {
+    let mut order: Vec<&PairMatches> = matched.iter().filter(|(_, _, m)| m.len() >= 30).collect();
+    order.sort_by_key(|(_, _, m)| std::cmp::Reverse(m.len()));
+    order.truncate(CALIBRATION_PAIRS);
+    // A tighter threshold than the pairs' verification: the focal lives in the small epipolar errors.
+    let params = RansacParams {
+        max_error_px: ransac.max_error_px.min(2.0),
+        min_iterations: 100,
+        ..ransac.clone()
+    };
+    let fundamentals: Vec<WeightedFundamental> = order
+        .par_iter()
+        .filter_map(|(i, j, m)| {
+            let (pa, pb) = matched_pixels(features, *i, *j, m);
+            let params = RansacParams {
+                seed: params.seed ^ ((*i as u64) << 32 | *j as u64),
+                ..params.clone()
+            };
+            let g = estimate_fundamental(&pa, &pb, &params)?;
+            Some(WeightedFundamental {
+                fundamental: g.fundamental,
+                weight: (g.inliers.len() as f64).sqrt(),
+            })
+        })
+        .collect();
+    calibrate_shared_focal(&fundamentals, width, height)
+}
+
+/// The start focal: `--focal`, else EXIF (unless the pairs clearly disagree with it), else the
+/// self-calibrated focal when the pairs constrain it, else [`default_focal_prior`].
+pub fn choose_focal(
+    images: &[PathBuf],
+    features: &[Features],
+    matched: &[PairMatches],
+    options: &SfmOptions,
+) -> FocalChoice {
+    let (width, height) = (features[0].width, features[0].height);
+    if let Some(focal) = options.focal {
+        return FocalChoice {
+            focal,
+            source: FocalSource::Given,
+            exif: None,
+            self_calibration: None,
+        };
+    }
+    let exif = images.iter().find_map(|p| focal_from_exif(p, width, height));
+    let calibration = self_calibrate(features, matched, width, height, &options.ransac);
+    let pinned = calibration.as_ref().filter(|c| c.constrained).map(|c| c.focal);
+    let (focal, source) = match (exif, pinned) {
+        (Some(e), Some(c)) if (e / c - 1.0).abs() > EXIF_TOLERANCE => (c, FocalSource::SelfCalibrated),
+        (Some(e), _) => (e, FocalSource::Exif),
+        (None, Some(c)) => (c, FocalSource::SelfCalibrated),
+        (None, None) => (default_focal_prior(width, height), FocalSource::DefaultPrior),
+    };
+    FocalChoice {
+        focal,
+        source,
+        exif,
+        self_calibration: calibration,
+    }
 }
 
 /// The observations (keypoints and their colours) the reconstruction engine works on.
@@ -320,37 +479,212 @@ pub fn estimate_cameras_from_features(
             );
         }
     }
-    let focal = focal_prior(images, width, height, options);
     let pairs = select_pairs(features, options.pairs);
-    let (verified, candidates) = verify_pairs_keeping_matches(
-        features,
-        &pairs,
-        focal,
-        &options.matching,
-        &options.ransac,
-        options.mapper.min_reverified_inliers,
-        options.progress,
-    );
+    let matched = match_pairs(features, &pairs, &options.matching, options.progress);
+    let focal_start = Instant::now();
+    let focal = choose_focal(images, features, &matched, options);
+    if options.progress {
+        eprintln!(
+            "{} ({:.2} s)",
+            describe_focal(&focal),
+            focal_start.elapsed().as_secs_f64()
+        );
+    }
+    let verified = verify_matched(features, &matched, focal.focal, &options.ransac);
+    let candidates: Vec<PairMatches> = matched
+        .into_iter()
+        .filter(|(_, _, m)| m.len() >= options.mapper.min_reverified_inliers)
+        .collect();
     let matching_seconds = start.elapsed().as_secs_f64();
     let observations = observations_of(images, features);
     let bar = stage_bar(options.progress, images.len() as u64, "mapping");
-    let reconstruction = reconstruct_with_candidates(
-        &observations,
-        &verified,
-        &candidates,
-        focal,
-        &options.mapper,
-        &bar,
-    )?;
+    let reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)?;
     bar.finish();
     Ok(FeatureEstimate {
         reconstruction,
         verified,
         candidates,
+        focal,
         matched_pairs: pairs.len(),
         matching_seconds,
         mapping_seconds: start.elapsed().as_secs_f64() - matching_seconds,
     })
+}
+
+/// The reconstruction engine on a verified view graph, its solution checked against the pairs
+/// ([`check_solution`]); under [`Positioning::Auto`] a global solution that fails the check is solved again
+/// incrementally and the solution the check prefers is kept. The result carries its [`CameraReport`].
+pub fn solve_view_graph(
+    observations: &[ImageObservations],
+    verified: &[VerifiedPair],
+    candidates: &[PairMatches],
+    focal: &FocalChoice,
+    options: &SfmOptions,
+    bar: &ProgressBar,
+) -> Result<Reconstruction> {
+    let solve = |positioning: Positioning| -> Result<Reconstruction> {
+        let mapper = IncrementalOptions {
+            global_positioning: positioning != Positioning::Incremental,
+            ..options.mapper.clone()
+        };
+        bar.set_position(0);
+        reconstruct_with_candidates(observations, verified, candidates, focal.focal, &mapper, bar)
+    };
+    let check = |r: &Reconstruction| check_solution(r, observations, verified, &options.check);
+    let on_failure = |c: &SolutionCheck| {
+        if options.progress {
+            bar.suspend(|| eprintln!("{} (global positioning); trying incremental", describe_check(c)));
+        }
+    };
+    let (mut reconstruction, check, kept, attempts) =
+        solve_checked(options.positioning, solve, check, on_failure)?;
+    if options.progress {
+        eprintln!("{}", describe_check(&check));
+        if !check.passed {
+            eprintln!(
+                "warning: the cameras failed their check{}: {} — their poses may be wrong; report.json lists \
+                 the pairs that disagree",
+                if attempts.len() > 1 {
+                    " after the repair"
+                } else {
+                    ""
+                },
+                describe_doubts(&check)
+            );
+        }
+    }
+    reconstruction.report = Some(CameraReport {
+        registered: reconstruction.registered(),
+        images: reconstruction.names.len(),
+        focal: focal.clone(),
+        refined_focal: reconstruction.intrinsics[0],
+        k1: reconstruction.k1,
+        positioning: kept,
+        attempts,
+        check,
+    });
+    Ok(reconstruction)
+}
+
+/// The solution of `solve` for `positioning` with its check; under [`Positioning::Auto`] the global
+/// solution, and when it fails `check` (after `on_failure` is told) the incremental one too, keeping the
+/// one the check prefers ([`SolutionCheck::preference`]). Returns the kept solution, its check, its
+/// placement and every attempt.
+pub fn solve_checked(
+    positioning: Positioning,
+    mut solve: impl FnMut(Positioning) -> Result<Reconstruction>,
+    check: impl Fn(&Reconstruction) -> SolutionCheck,
+    on_failure: impl FnOnce(&SolutionCheck),
+) -> Result<(Reconstruction, SolutionCheck, Positioning, Vec<Attempt>)> {
+    let first = match positioning {
+        Positioning::Incremental => Positioning::Incremental,
+        Positioning::Global | Positioning::Auto => Positioning::Global,
+    };
+    let mut reconstruction = solve(first)?;
+    let mut verdict = check(&reconstruction);
+    let mut kept = first;
+    let mut attempts = vec![Attempt::of(first, &verdict)];
+    if positioning == Positioning::Auto && !verdict.passed {
+        on_failure(&verdict);
+        match solve(Positioning::Incremental) {
+            Ok(other) => {
+                let other_verdict = check(&other);
+                attempts.push(Attempt::of(Positioning::Incremental, &other_verdict));
+                if other_verdict.preference() > verdict.preference() {
+                    (reconstruction, verdict, kept) = (other, other_verdict, Positioning::Incremental);
+                }
+            }
+            Err(e) => attempts.push(Attempt {
+                positioning: Positioning::Incremental,
+                passed: false,
+                registered: 0,
+                agreement: 0.0,
+                doubtful: Vec::new(),
+                failure: Some(format!("{e:#}")),
+            }),
+        }
+    }
+    Ok((reconstruction, verdict, kept, attempts))
+}
+
+/// The doubtful images with their reasons, or the share of agreeing matches when no image is doubtful.
+fn describe_doubts(check: &SolutionCheck) -> String {
+    let doubts: Vec<String> = check
+        .images
+        .iter()
+        .filter_map(|i| i.doubt.as_ref().map(|d| format!("{} ({d})", i.name)))
+        .collect();
+    if doubts.is_empty() {
+        format!(
+            "{:.1} % of the verified matches agree with the solution",
+            100.0 * check.agreement
+        )
+    } else {
+        format!("doubtful images: {}", doubts.join("; "))
+    }
+}
+
+/// One solve of the view graph and its check's verdict.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Attempt {
+    pub positioning: Positioning,
+    pub passed: bool,
+    pub registered: usize,
+    pub agreement: f64,
+    pub doubtful: Vec<String>,
+    /// Why the solve failed outright.
+    pub failure: Option<String>,
+}
+
+impl Attempt {
+    fn of(positioning: Positioning, check: &SolutionCheck) -> Attempt {
+        Attempt {
+            positioning,
+            passed: check.passed,
+            registered: check.registered,
+            agreement: check.agreement,
+            doubtful: check.doubtful().into_iter().map(String::from).collect(),
+            failure: None,
+        }
+    }
+}
+
+/// What a user needs to trust (or not) the cameras of a feature run: `report.json` beside the poses.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CameraReport {
+    pub registered: usize,
+    pub images: usize,
+    /// The start focal and its source; bundle adjustment's result.
+    pub focal: FocalChoice,
+    pub refined_focal: f64,
+    pub k1: f64,
+    /// The placement kept, and every solve tried.
+    pub positioning: Positioning,
+    pub attempts: Vec<Attempt>,
+    /// The kept solution against the verified pairs.
+    pub check: SolutionCheck,
+}
+
+/// One line on the start focal: its value, its source and what the pairs said.
+pub fn describe_focal(choice: &FocalChoice) -> String {
+    let mut line = format!("focal: {:.1} px ({})", choice.focal, choice.source.describe());
+    if let Some(c) = &choice.self_calibration {
+        line.push_str(&format!(
+            "; the pairs' fundamental matrices {} {:.1} px ({} of {} pairs agree, cost {:.3} against {:.3} / {:.3} \
+             at ×0.8 / ×1.25)",
+            if c.constrained { "give" } else { "do not pin it down, best" },
+            c.focal,
+            c.agreeing_pairs,
+            c.pairs,
+            c.cost,
+            c.cost_below,
+            c.cost_above
+        ));
+    }
+    if let (Some(e), FocalSource::SelfCalibrated) = (choice.exif, choice.source) {
+        line.push_str(&format!("; EXIF's {e:.1} px disagrees"));
+    }
+    line
 }
 
 /// The one-line summary: registered images, points, mean reprojection error, time, and the names of

@@ -194,6 +194,7 @@ pub fn estimate_cameras_vggt(
             verified_pairs: matches.len(),
             ..GraphStats::default()
         },
+        report: None,
     };
     if show_progress {
         eprintln!(
