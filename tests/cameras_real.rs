@@ -21,10 +21,15 @@ fn temp_dir(name: &str) -> PathBuf {
 /// Runs `nvs poses` on castle_p30's images with `extra` flags; returns its stderr, report.json and
 /// AUC@30 against the ground truth.
 fn poses(name: &str, extra: &[&str]) -> (String, serde_json::Value, f64) {
+    poses_of(&scene().join("images"), &scene().join("poses.json"), name, extra)
+}
+
+/// [`poses`] on the images of `folder`, scored against `reference`.
+fn poses_of(folder: &Path, reference: &Path, name: &str, extra: &[&str]) -> (String, serde_json::Value, f64) {
     let out = temp_dir(name);
     let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
         .arg("poses")
-        .arg(scene().join("images"))
+        .arg(folder)
         .arg("--out")
         .arg(&out)
         .args(extra)
@@ -36,7 +41,7 @@ fn poses(name: &str, extra: &[&str]) -> (String, serde_json::Value, f64) {
     let eval = Command::new(env!("CARGO_BIN_EXE_nvs"))
         .arg("eval-poses")
         .arg(out.join("poses.json"))
-        .arg(scene().join("poses.json"))
+        .arg(reference)
         .arg("--json")
         .arg(&metrics)
         .output()
@@ -87,4 +92,40 @@ fn castle_p30_with_a_wrong_focal_is_caught_and_repaired() {
         "{stderr}"
     );
     assert!(auc < 0.9, "AUC@30 {auc}");
+}
+
+#[test]
+#[ignore = "minutes in the dev profile; run with --release -- --ignored"]
+fn every_second_castle_image_with_a_wrong_focal_is_repaired_under_the_refined_focal() {
+    // 15 images, twice the baselines: started from the prior focal, both placements fail the check, and
+    // the solve from pairs verified under bundle adjustment's focal passes.
+    let dir = temp_dir("every-second");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let truth: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(scene().join("poses.json")).unwrap()).unwrap();
+    let mut kept = Vec::new();
+    for (k, entry) in truth.into_iter().enumerate() {
+        if k % 2 == 0 {
+            let file = entry["file"].as_str().unwrap().to_string();
+            let name = Path::new(&file).file_name().unwrap();
+            std::fs::copy(scene().join(&file), images.join(name)).unwrap();
+            kept.push(entry);
+        }
+    }
+    assert_eq!(kept.len(), 15);
+    let reference = dir.join("reference.json");
+    std::fs::write(&reference, serde_json::to_string(&kept).unwrap()).unwrap();
+    let (stderr, report, auc) = poses_of(&images, &reference, "every-second-out", &["--focal", "921.6"]);
+    let attempts = report["attempts"].as_array().unwrap();
+    assert!(attempts.len() >= 3, "{stderr}");
+    assert_eq!(attempts[0]["passed"], false);
+    assert!(
+        attempts
+            .iter()
+            .any(|a| (a["focal"].as_f64().unwrap() - 921.6).abs() > 50.0)
+    );
+    assert_eq!(report["check"]["passed"], true, "{stderr}");
+    assert!(auc >= 0.98, "AUC@30 {auc}\n{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
 }

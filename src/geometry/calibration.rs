@@ -24,10 +24,13 @@ const SCAN_STEPS: usize = 200;
 /// minimum (GLOMAP uses 0.01 on a similar measure).
 const LOSS_SCALE: f64 = 0.02;
 
-/// A candidate focal is accepted when the cost a factor of [`CONSTRAINT_FACTOR`] away on both sides is at
-/// least [`MIN_CURVATURE`] times the minimum (plus a small floor): the pairs pin the focal down.
+/// The focal is taken as determined when the robust cost a factor of [`CONSTRAINT_FACTOR`] away on either
+/// side exceeds the minimum by at least [`MIN_COST_RISE`] per unit of pair weight. Pairs that disagree
+/// everywhere (wrong matches, look-alike structure) add about the same cost at every focal, so the rise,
+/// unlike the ratio of the costs, does not depend on how many of them there are; a degenerate set (the
+/// optical axes of every pair meeting, as in an orbit) rises by under a tenth of this.
 const CONSTRAINT_FACTOR: f64 = 1.25;
-const MIN_CURVATURE: f64 = 1.5;
+const MIN_COST_RISE: f64 = 0.1;
 
 /// Fewest pairs for an estimate.
 pub const MIN_CALIBRATION_PAIRS: usize = 5;
@@ -164,8 +167,11 @@ pub struct FocalCalibration {
     pub cost: f64,
     pub cost_below: f64,
     pub cost_above: f64,
-    /// Pairs whose gap at the estimate is under the loss scale (the pairs that agree with it).
+    /// Pairs whose gap at the estimate is under the loss scale (the pairs that agree with it), and at a
+    /// factor of 1.25 below and above it.
     pub agreeing_pairs: usize,
+    pub agreeing_below: usize,
+    pub agreeing_above: usize,
     pub pairs: usize,
 }
 
@@ -227,14 +233,18 @@ pub fn calibrate_shared_focal(
     let minimum = cost(focal);
     let cost_below = cost(focal / CONSTRAINT_FACTOR);
     let cost_above = cost(focal * CONSTRAINT_FACTOR);
-    let floor = 0.05;
-    let constrained = cost_below.min(cost_above) >= MIN_CURVATURE * minimum + floor
+    let constrained = cost_below.min(cost_above) - minimum >= MIN_COST_RISE
         && focal > side * SEARCH_RANGE.0 * 1.05
         && focal < side * SEARCH_RANGE.1 / 1.05;
-    let agreeing_pairs = pairs
-        .iter()
-        .filter(|p| essential_gap(&p.fundamental, focal, cx, cy) < LOSS_SCALE)
-        .count();
+    let agreeing = |f: f64| {
+        pairs
+            .iter()
+            .filter(|p| essential_gap(&p.fundamental, f, cx, cy) < LOSS_SCALE)
+            .count()
+    };
+    let agreeing_pairs = agreeing(focal);
+    let agreeing_below = agreeing(focal / CONSTRAINT_FACTOR);
+    let agreeing_above = agreeing(focal * CONSTRAINT_FACTOR);
     Some(FocalCalibration {
         focal,
         constrained,
@@ -242,6 +252,8 @@ pub fn calibrate_shared_focal(
         cost_below,
         cost_above,
         agreeing_pairs,
+        agreeing_below,
+        agreeing_above,
         pairs: pairs.len(),
     })
 }

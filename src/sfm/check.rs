@@ -39,7 +39,7 @@ impl Default for CheckOptions {
             max_epipolar_error_px: 4.0,
             min_pair_agreement: 0.5,
             min_agreement: 0.85,
-            min_image_agreement: 0.5,
+            min_image_agreement: 0.7,
             strong_pair_share: 0.5,
         }
     }

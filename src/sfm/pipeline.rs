@@ -45,7 +45,8 @@ pub enum Detector {
 #[serde(rename_all = "lowercase")]
 pub enum Positioning {
     /// Global, checked against the verified pairs ([`super::check`]); when the check fails, incremental
-    /// too, keeping whichever solution the check prefers.
+    /// too, and when the best of these still fails with a focal that bundle adjustment moved by more than
+    /// 5 %, both again from pairs verified under that focal; the solution the check prefers is kept.
     #[default]
     Auto,
     /// From the best seed pair, one image at a time by PnP, each checked against a full-pose RANSAC.
@@ -359,6 +360,10 @@ pub struct FocalChoice {
     pub self_calibration: Option<FocalCalibration>,
 }
 
+/// A solution that fails its check is solved again from pairs verified under its refined focal when that
+/// differs from the start focal by more than this ratio.
+const REFOCUS_RATIO: f64 = 0.05;
+
 /// Pairs whose fundamental matrices the self-calibration uses: those with the most putative matches.
 const CALIBRATION_PAIRS: usize = 60;
 
@@ -490,16 +495,73 @@ pub fn estimate_cameras_from_features(
             focal_start.elapsed().as_secs_f64()
         );
     }
-    let verified = verify_matched(features, &matched, focal.focal, &options.ransac);
+    let mut verified = verify_matched(features, &matched, focal.focal, &options.ransac);
     let candidates: Vec<PairMatches> = matched
-        .into_iter()
+        .iter()
         .filter(|(_, _, m)| m.len() >= options.mapper.min_reverified_inliers)
+        .cloned()
         .collect();
     let matching_seconds = start.elapsed().as_secs_f64();
     let observations = observations_of(images, features);
     let bar = stage_bar(options.progress, images.len() as u64, "mapping");
-    let reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)?;
+    let mut reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)?;
+    // Under `auto`, a failed solution whose bundle adjustment moved the focal far from its start: the pairs
+    // were verified under a wrong focal, so verify them again under the refined one and solve once more.
+    let refined = reconstruction.intrinsics[0];
+    let failed = reconstruction.report.as_ref().is_some_and(|r| !r.check.passed);
+    if options.positioning == Positioning::Auto
+        && failed
+        && (refined / focal.focal - 1.0).abs() > REFOCUS_RATIO
+    {
+        if options.progress {
+            bar.suspend(|| {
+                eprintln!(
+                    "the solution failed its check and moved the focal from {:.1} to {refined:.1} px; verifying \
+                     the pairs again with it",
+                    focal.focal
+                )
+            });
+        }
+        let reverified = verify_matched(features, &matched, refined, &options.ransac);
+        let refocused = FocalChoice {
+            focal: refined,
+            ..focal.clone()
+        };
+        if let Ok(mut other) =
+            solve_view_graph(&observations, &reverified, &candidates, &refocused, options, &bar)
+            && let (Some(first), Some(second)) = (reconstruction.report.take(), other.report.as_mut())
+        {
+            let mut attempts = first.attempts.clone();
+            attempts.append(&mut second.attempts);
+            if second.check.preference() > first.check.preference() {
+                second.attempts = attempts;
+                second.focal = focal.clone();
+                reconstruction = other;
+                verified = reverified;
+            } else {
+                reconstruction.report = Some(CameraReport { attempts, ..first });
+            }
+        }
+    }
     bar.finish();
+    if options.progress
+        && let Some(report) = &reconstruction.report
+    {
+        let check = &report.check;
+        eprintln!("{}", describe_check(check));
+        if !check.passed {
+            eprintln!(
+                "warning: the cameras failed their check{}: {} — their poses may be wrong; report.json lists \
+                 the pairs that disagree",
+                if report.attempts.len() > 1 {
+                    " after the repair"
+                } else {
+                    ""
+                },
+                describe_doubts(check)
+            );
+        }
+    }
     Ok(FeatureEstimate {
         reconstruction,
         verified,
@@ -538,20 +600,9 @@ pub fn solve_view_graph(
     };
     let (mut reconstruction, check, kept, attempts) =
         solve_checked(options.positioning, solve, check, on_failure)?;
-    if options.progress {
-        eprintln!("{}", describe_check(&check));
-        if !check.passed {
-            eprintln!(
-                "warning: the cameras failed their check{}: {} — their poses may be wrong; report.json lists \
-                 the pairs that disagree",
-                if attempts.len() > 1 {
-                    " after the repair"
-                } else {
-                    ""
-                },
-                describe_doubts(&check)
-            );
-        }
+    let mut attempts = attempts;
+    for a in attempts.iter_mut() {
+        a.focal = focal.focal;
     }
     reconstruction.report = Some(CameraReport {
         registered: reconstruction.registered(),
@@ -600,6 +651,7 @@ pub fn solve_checked(
                 registered: 0,
                 agreement: 0.0,
                 doubtful: Vec::new(),
+                focal: 0.0,
                 failure: Some(format!("{e:#}")),
             }),
         }
@@ -632,6 +684,8 @@ pub struct Attempt {
     pub registered: usize,
     pub agreement: f64,
     pub doubtful: Vec<String>,
+    /// The start focal of the solve (the chosen one, or the refined one of a failed first solve).
+    pub focal: f64,
     /// Why the solve failed outright.
     pub failure: Option<String>,
 }
@@ -644,6 +698,7 @@ impl Attempt {
             registered: check.registered,
             agreement: check.agreement,
             doubtful: check.doubtful().into_iter().map(String::from).collect(),
+            focal: 0.0,
             failure: None,
         }
     }
@@ -654,7 +709,8 @@ impl Attempt {
 pub struct CameraReport {
     pub registered: usize,
     pub images: usize,
-    /// The start focal and its source; bundle adjustment's result.
+    /// The start focal and its source (each attempt's start focal is in `attempts`); bundle adjustment's
+    /// result.
     pub focal: FocalChoice,
     pub refined_focal: f64,
     pub k1: f64,
