@@ -65,6 +65,12 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
             "{file} is missing from the run folder; stderr:\n{stderr}"
         );
     }
+    // The cameras' report: where the focal came from and the check of the solution, also on stderr.
+    let report = json(&run.join("sfm/report.json"));
+    assert_eq!(report["registered"], 11);
+    assert_eq!(report["check"]["passed"], true, "{stderr}");
+    assert!(report["focal"]["source"].is_string());
+    assert!(stderr.contains("check: passed"), "{stderr}");
     let config = json(&run.join("config.json"));
     assert_eq!(config["steps"], 20);
     assert_eq!(config["pose_opt"], true, "estimated poses are refined");

@@ -31,7 +31,8 @@ const DEFAULT_WINDOW: usize = 8;
 pub struct PosesArgs {
     /// Folder of images (PNG or JPEG, all the same size).
     pub folder: PathBuf,
-    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt (and metric.json).
+    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt, report.json (the
+    /// focal's source and the check of the cameras against the verified pairs) and metric.json.
     #[arg(long)]
     pub out: PathBuf,
     /// How the cameras are initialised.
@@ -47,7 +48,8 @@ pub struct PosesArgs {
     /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
     #[arg(long, value_enum, default_value = "auto")]
     pub positioning: Positioning,
-    /// Shared focal length in pixels (default: EXIF, else 1.2 × the larger side); refined either way.
+    /// Shared start focal length in pixels (default: EXIF, else self-calibrated from the pairs'
+    /// fundamental matrices, else 1.2 × the larger side); refined either way.
     #[arg(long)]
     pub focal: Option<f64>,
     /// Reconstruct in overlapping sessions of N images (ordered by EXIF time, else name), joined by

@@ -23,7 +23,7 @@ use indicatif::ProgressBar;
 
 use crate::features::{Features, best_partners};
 use crate::sfm::pipeline::{
-    detect_all, estimate_cameras_from_features, focal_prior, observations_of, verify_pairs_keeping_matches,
+    detect_all, estimate_cameras_from_features, observations_of, verify_pairs_keeping_matches,
 };
 use crate::sfm::reconstruct_with_candidates;
 use crate::sfm::tracks::PairMatches;
@@ -157,7 +157,8 @@ impl CaptureGraph {
         );
         pairs.sort_unstable();
         pairs.dedup();
-        let focal = focal_prior(images, map.width, map.height, &self.options);
+        // The sessions' refined focal (each session self-calibrates when EXIF has none), unless given.
+        let focal = self.options.focal.unwrap_or(map.intrinsics[0]);
         let (loop_verified, loop_candidates) = verify_pairs_keeping_matches(
             &features,
             &pairs,

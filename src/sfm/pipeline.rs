@@ -70,8 +70,8 @@ pub struct SfmOptions {
     pub positioning: Positioning,
     /// The check of the solution, and of the repair's under [`Positioning::Auto`].
     pub check: CheckOptions,
-    /// Shared focal length in pixels; `None` takes the EXIF focal of the first image that has one, else
-    /// [`default_focal_prior`]. Bundle adjustment refines it either way.
+    /// Shared focal length in pixels; `None` chooses one ([`choose_focal`]: EXIF, self-calibration or
+    /// [`default_focal_prior`]). Bundle adjustment refines it either way.
     pub focal: Option<f64>,
     /// Show progress bars and the summary line on stderr.
     pub progress: bool,
@@ -313,15 +313,6 @@ pub struct FeatureEstimate {
     pub matched_pairs: usize,
     pub matching_seconds: f64,
     pub mapping_seconds: f64,
-}
-
-/// The focal length prior of a feature run before any pair is matched: `options.focal`, else the EXIF
-/// focal of the first image that has one, else [`default_focal_prior`].
-pub fn focal_prior(images: &[PathBuf], width: u32, height: u32, options: &SfmOptions) -> f64 {
-    options
-        .focal
-        .or_else(|| images.iter().find_map(|p| focal_from_exif(p, width, height)))
-        .unwrap_or_else(|| default_focal_prior(width, height))
 }
 
 /// Where the start focal length of a feature run came from.
