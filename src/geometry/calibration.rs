@@ -8,8 +8,9 @@
 //! constrain it: when the optical axes of a pair meet (an orbit around an object), the focal cannot be
 //! recovered from that pair, and when all pairs are so the cost is flat and the prior is kept.
 
-use nalgebra::{Matrix3, SMatrix, SVector, Vector2};
+use nalgebra::{Matrix3, Vector2};
 
+use super::essential::epipolar_least_squares;
 use super::ransac::{Estimator, RansacParams, lo_msac};
 
 /// Smallest and largest focal length searched, as multiples of the longer image side (fields of view of
@@ -43,21 +44,13 @@ pub fn fundamental_eight_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option
     }
     let ta = normalising_transform(a)?;
     let tb = normalising_transform(b)?;
-    let mut ata = SMatrix::<f64, 9, 9>::zeros();
-    for (pa, pb) in a.iter().zip(b) {
-        let (x, y) = (ta.0 * (pa.x - ta.1), ta.0 * (pa.y - ta.2));
-        let (u, v) = (tb.0 * (pb.x - tb.1), tb.0 * (pb.y - tb.2));
-        let row = SVector::<f64, 9>::from([u * x, u * y, u, v * x, v * y, v, x, y, 1.0]);
-        ata += row * row.transpose();
-    }
-    let eig = ata.symmetric_eigen();
-    let (min_index, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .min_by(|x, y| x.1.total_cmp(y.1))?;
-    let v = eig.eigenvectors.column(min_index);
-    let f = Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]);
+    let normalised =
+        |t: (f64, f64, f64), p: &Vector2<f64>| Vector2::new(t.0 * (p.x - t.1), t.0 * (p.y - t.2));
+    let f = epipolar_least_squares(
+        a.iter()
+            .zip(b)
+            .map(|(pa, pb)| (normalised(ta, pa), normalised(tb, pb))),
+    )?;
     let svd = f.svd(true, true);
     let (u, vt) = (svd.u?, svd.v_t?);
     let s = svd.singular_values;

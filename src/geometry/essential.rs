@@ -376,15 +376,14 @@ pub fn five_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Vec<Matrix3<f64>> {
     solutions
 }
 
-/// Least-squares essential matrix from eight or more correspondences (normalised coordinates), projected onto
-/// the essential manifold (two equal singular values, one zero). `None` when underdetermined or degenerate.
-pub fn eight_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    if a.len() < 8 || a.len() != b.len() {
-        return None;
-    }
-    // Accumulate AᵀA (9×9) instead of the n×9 matrix: cheap for thousands of inliers.
+/// The unit-norm 3×3 matrix `M` minimising `Σ (bᵀ M a)²` over the correspondences `(a, b)` (homogeneous
+/// with a third coordinate of 1): the smallest eigenvector of the 9×9 normal matrix, accumulated instead of
+/// the n×9 design matrix so thousands of points stay cheap. No rank or singular-value constraint.
+pub fn epipolar_least_squares(
+    correspondences: impl Iterator<Item = (Vector2<f64>, Vector2<f64>)>,
+) -> Option<Matrix3<f64>> {
     let mut ata = SMatrix::<f64, 9, 9>::zeros();
-    for (pa, pb) in a.iter().zip(b) {
+    for (pa, pb) in correspondences {
         let row = SVector::<f64, 9>::from([
             pb.x * pa.x,
             pb.x * pa.y,
@@ -405,7 +404,16 @@ pub fn eight_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix3<f64
         .enumerate()
         .min_by(|x, y| x.1.total_cmp(y.1))?;
     let v = eig.eigenvectors.column(min_index);
-    let e = Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]);
+    Some(Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]))
+}
+
+/// Least-squares essential matrix from eight or more correspondences (normalised coordinates), projected onto
+/// the essential manifold (two equal singular values, one zero). `None` when underdetermined or degenerate.
+pub fn eight_point(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
+    if a.len() < 8 || a.len() != b.len() {
+        return None;
+    }
+    let e = epipolar_least_squares(a.iter().copied().zip(b.iter().copied()))?;
     let svd = e.svd(true, true);
     let (u, vt) = (svd.u?, svd.v_t?);
     let s = (svd.singular_values[0] + svd.singular_values[1]) / 2.0;
