@@ -267,7 +267,7 @@ pub fn check_solution(
             } else if agreement.min(strong_agreement) < options.min_image_agreement {
                 Some(format!(
                     "{:.0} % of its pairs' matches agree with the solution, {:.0} % of its strongest pairs' \
-                     ({} of {} pairs agree)",
+                     matches; {} of {} pairs agree",
                     100.0 * agreement,
                     100.0 * strong_agreement,
                     agreeing_pairs[i],
