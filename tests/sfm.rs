@@ -22,6 +22,8 @@ struct Synthetic {
     poses: Vec<Pose>,
     images: Vec<ImageObservations>,
     pairs: Vec<VerifiedPair>,
+    /// Per image, per keypoint: the scene point it sees.
+    point_of: Vec<Vec<usize>>,
 }
 
 /// `n` cameras on a 120° arc around a cloud of points, keypoints with 0.3 px noise in shuffled order,
@@ -61,6 +63,7 @@ fn synthetic_on_arc(n: usize, seed: u64, focal_prior: f64, k1: f64, arc_deg: f64
         })
         .collect();
     let mut images = Vec::new();
+    let mut point_of = Vec::new();
     // keypoint_of[image][point] = index of the point's keypoint in that image.
     let mut keypoint_of = vec![vec![None; points.len()]; n];
     for (k, pose) in poses.iter().enumerate() {
@@ -83,6 +86,7 @@ fn synthetic_on_arc(n: usize, seed: u64, focal_prior: f64, k1: f64, arc_deg: f64
         for (kp, &(p, _)) in visible.iter().enumerate() {
             keypoint_of[k][p] = Some(kp as u32);
         }
+        point_of.push(visible.iter().map(|&(p, _)| p).collect());
         images.push(ImageObservations {
             name: format!("view{k:02}.png"),
             width: WIDTH,
@@ -130,7 +134,12 @@ fn synthetic_on_arc(n: usize, seed: u64, focal_prior: f64, k1: f64, arc_deg: f64
             });
         }
     }
-    Synthetic { poses, images, pairs }
+    Synthetic {
+        poses,
+        images,
+        pairs,
+        point_of,
+    }
 }
 
 fn sample(pose: &Pose, focal: f64) -> PoseSample {
@@ -620,4 +629,97 @@ fn auto_positioning_repairs_a_bent_global_solution() {
         .unwrap();
         assert_eq!((solves, attempts.len(), kept), (1, 1, Positioning::Global));
     }
+}
+
+/// SIFT-like features of a synthetic scene: one random descriptor per scene point, seen with a little
+/// noise in every image (image `scrambled` gets descriptors of its own, which match nothing).
+fn synthetic_features(
+    scene: &Synthetic,
+    seed: u64,
+    scrambled: Option<usize>,
+) -> Vec<nvs::features::Features> {
+    use nvs::features::{Descriptors, Features, Keypoint};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let points = scene.point_of.iter().flatten().max().map_or(0, |&p| p + 1);
+    let random =
+        |rng: &mut rand::rngs::StdRng| -> [u8; 128] { std::array::from_fn(|_| rng.random_range(0..=255u8)) };
+    let descriptors: Vec<[u8; 128]> = (0..points).map(|_| random(&mut rng)).collect();
+    scene
+        .images
+        .iter()
+        .zip(&scene.point_of)
+        .enumerate()
+        .map(|(k, (image, seen))| Features {
+            width: image.width,
+            height: image.height,
+            keypoints: image
+                .keypoints
+                .iter()
+                .map(|p| Keypoint {
+                    x: p[0] as f32,
+                    y: p[1] as f32,
+                    octave: 0,
+                    angle: 0.0,
+                    response: 1.0,
+                })
+                .collect(),
+            descriptors: Descriptors::Sift(
+                seen.iter()
+                    .map(|&p| {
+                        if Some(k) == scrambled {
+                            random(&mut rng)
+                        } else {
+                            descriptors[p].map(|v| v.saturating_add(rng.random_range(0..8u8)))
+                        }
+                    })
+                    .collect(),
+            ),
+            colors: image.colors.clone(),
+        })
+        .collect()
+}
+
+#[test]
+fn an_image_without_a_verified_pair_is_registered_against_the_model() {
+    use nvs::sfm::pipeline::register_against_model;
+    let scene = synthetic(10, 21, FOCAL);
+    // Images 4 and 7 lost every pair (as when each falls under the two-view thresholds); 7's
+    // descriptors match nothing.
+    let pairs: Vec<VerifiedPair> = scene
+        .pairs
+        .iter()
+        .filter(|p| ![4, 7].contains(&p.i) && ![4, 7].contains(&p.j))
+        .cloned()
+        .collect();
+    let mut rec = reconstruct(
+        &scene.images,
+        &pairs,
+        FOCAL,
+        &IncrementalOptions::default(),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(rec.unregistered_names(), vec!["view04.png", "view07.png"]);
+    let features = synthetic_features(&scene, 22, Some(7));
+    let late = register_against_model(&mut rec, &features);
+    assert_eq!(late.len(), 1, "{late:?}");
+    assert_eq!(late[0].name, "view04.png");
+    assert!(
+        late[0].inliers as f64 > 0.8 * late[0].correspondences as f64,
+        "{late:?}"
+    );
+    assert_eq!(rec.unregistered_names(), vec!["view07.png"]);
+    let m = pose_metrics(&rec, &scene);
+    assert_eq!(m.registered_images, 9);
+    // Every registered pose is right: the pairs among the nine are all within 5°.
+    let pairs_of_nine = 9 * 8 / 2;
+    assert!(m.rra_5 * m.pairs as f64 >= pairs_of_nine as f64 - 0.5, "{m:?}");
+    // The new image's inliers joined the tracks.
+    assert!(
+        rec.points
+            .iter()
+            .filter(|p| p.track.iter().any(|&(i, _)| i == 4))
+            .count()
+            >= late[0].inliers
+    );
 }

@@ -77,6 +77,20 @@ impl Features {
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }
+
+    /// The keypoints `keep` (indices into these), with their descriptors and colours, in that order.
+    pub fn subset(&self, keep: &[usize]) -> Features {
+        Features {
+            width: self.width,
+            height: self.height,
+            keypoints: keep.iter().map(|&k| self.keypoints[k]).collect(),
+            descriptors: match &self.descriptors {
+                Descriptors::Orb(d) => Descriptors::Orb(keep.iter().map(|&k| d[k]).collect()),
+                Descriptors::Sift(d) => Descriptors::Sift(keep.iter().map(|&k| d[k]).collect()),
+            },
+            colors: keep.iter().map(|&k| self.colors[k]).collect(),
+        }
+    }
 }
 
 /// Parameters of [`detect_orb`].

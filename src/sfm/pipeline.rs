@@ -20,6 +20,8 @@ use crate::features::{
 use crate::geometry::calibration::{
     FocalCalibration, WeightedFundamental, calibrate_shared_focal, estimate_fundamental,
 };
+use crate::geometry::distortion::pixel_to_normalized;
+use crate::geometry::pnp::{PnpParams, pose_from_points};
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
 
@@ -534,6 +536,28 @@ pub fn estimate_cameras_from_features(
             }
         }
     }
+    // Images the view graph left out, against the finished model. They have no verified pair, so the
+    // check keeps them doubtful, with what registered them.
+    let late = register_against_model(&mut reconstruction, features);
+    if !late.is_empty() {
+        let mut check = check_solution(&reconstruction, &observations, &verified, &options.check);
+        for registration in &late {
+            if let Some(image) = check.images.iter_mut().find(|i| i.name == registration.name) {
+                image.doubt = Some(format!(
+                    "registered against the model only: {} of {} 2-D–3-D correspondences agree, no verified \
+                     pair confirms it",
+                    registration.inliers, registration.correspondences
+                ));
+            }
+        }
+        check.passed = false;
+        let registered = reconstruction.registered();
+        if let Some(report) = reconstruction.report.as_mut() {
+            report.registered = registered;
+            report.check = check;
+            report.registered_against_model = late;
+        }
+    }
     bar.finish();
     if options.progress
         && let Some(report) = &reconstruction.report
@@ -604,6 +628,7 @@ pub fn solve_view_graph(
         positioning: kept,
         attempts,
         check,
+        registered_against_model: Vec::new(),
     });
     Ok(reconstruction)
 }
@@ -710,6 +735,8 @@ pub struct CameraReport {
     pub attempts: Vec<Attempt>,
     /// The kept solution against the verified pairs.
     pub check: SolutionCheck,
+    /// Images the view graph left out that [`register_against_model`] placed.
+    pub registered_against_model: Vec<ModelRegistration>,
 }
 
 /// One line on the start focal: its value, its source and what the pairs said.
@@ -766,4 +793,129 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         line.push_str(&format!("; not registered: {}", unregistered.join(", ")));
     }
     line
+}
+
+/// Lowe's ratio when an unregistered image is matched against the triangulated keypoints of a registered
+/// one: looser than between image pairs, since only keypoints with a 3-D point compete and the pose
+/// RANSAC against the model verifies what passes.
+const MODEL_MATCH_RATIO: f32 = 0.9;
+
+/// Fewest 2-D–3-D inliers, and smallest inlier share, of a pose found against the model (random
+/// correspondences give about 1 %).
+const MIN_MODEL_INLIERS: usize = 24;
+const MIN_MODEL_INLIER_SHARE: f64 = 0.1;
+
+/// An image registered by [`register_against_model`]: its inliers among its 2-D–3-D correspondences.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ModelRegistration {
+    pub name: String,
+    pub inliers: usize,
+    pub correspondences: usize,
+}
+
+/// Registers the images the view graph left out against the finished model: each is matched with the
+/// triangulated keypoints of every registered image, and a full-pose RANSAC ([`pose_from_points`], 4 px)
+/// on those 2-D–3-D correspondences gives its pose when enough of them agree; its inliers join the points'
+/// tracks. An image with no verified pair, whose pairs all fell below the two-view thresholds, can still
+/// share enough points with the model.
+pub fn register_against_model(
+    reconstruction: &mut Reconstruction,
+    features: &[Features],
+) -> Vec<ModelRegistration> {
+    let n = reconstruction.poses.len();
+    if features.len() != n || reconstruction.points.is_empty() {
+        return Vec::new();
+    }
+    // Per registered image: its keypoints that belong to a point, and that point.
+    let mut model_keypoints: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+    for (p, point) in reconstruction.points.iter().enumerate() {
+        for &(image, kp) in &point.track {
+            if reconstruction.poses[image].is_some() && kp < features[image].len() {
+                model_keypoints[image].push((kp, p));
+            }
+        }
+    }
+    let subsets: Vec<Option<Features>> = (0..n)
+        .map(|r| {
+            let keep: Vec<usize> = model_keypoints[r].iter().map(|&(kp, _)| kp).collect();
+            (!keep.is_empty()).then(|| features[r].subset(&keep))
+        })
+        .collect();
+    let matching = MatchParams {
+        ratio: MODEL_MATCH_RATIO,
+        mutual: false,
+        ..MatchParams::default()
+    };
+    let (intrinsics, k1) = (reconstruction.intrinsics, reconstruction.k1);
+    let unregistered: Vec<usize> = (0..n).filter(|&u| reconstruction.poses[u].is_none()).collect();
+    // (image, pose, its inlier (keypoint, point) pairs, its correspondences)
+    type Found = (usize, super::Pose, Vec<(usize, usize)>, usize);
+    let found: Vec<Found> = unregistered
+        .par_iter()
+        .filter_map(|&u| {
+            // One correspondence per keypoint of u: the first registered image that matches it.
+            let mut point_of: Vec<Option<usize>> = vec![None; features[u].len()];
+            for (r, subset) in subsets.iter().enumerate() {
+                let Some(subset) = subset else { continue };
+                for (ku, ks) in match_features(&features[u], subset, &matching) {
+                    point_of[ku as usize].get_or_insert(model_keypoints[r][ks as usize].1);
+                }
+            }
+            let pairs: Vec<(usize, usize)> = point_of
+                .iter()
+                .enumerate()
+                .filter_map(|(k, p)| p.map(|p| (k, p)))
+                .collect();
+            if pairs.len() < MIN_MODEL_INLIERS {
+                return None;
+            }
+            let points: Vec<nalgebra::Vector3<f64>> = pairs
+                .iter()
+                .map(|&(_, p)| reconstruction.points[p].position)
+                .collect();
+            let observations: Vec<[f64; 2]> = pairs
+                .iter()
+                .map(|&(k, _)| {
+                    let kp = features[u].keypoints[k];
+                    pixel_to_normalized(intrinsics, k1, [kp.x as f64, kp.y as f64])
+                })
+                .collect();
+            let params = PnpParams {
+                max_error_px: 4.0,
+                focal: intrinsics[0],
+                min_iterations: 200,
+                max_iterations: 5000,
+                confidence: 0.9999,
+                seed: 0x6d6f_6465_6c00 + u as u64,
+            };
+            let pose = pose_from_points(&points, &observations, &params)?;
+            let enough = pose.inliers.len() >= MIN_MODEL_INLIERS
+                && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * pairs.len() as f64;
+            enough.then(|| {
+                let inliers = pose.inliers.iter().map(|&k| pairs[k]).collect();
+                let pose = super::Pose {
+                    rotation: pose.rotation,
+                    translation: pose.translation,
+                };
+                (u, pose, inliers, pairs.len())
+            })
+        })
+        .collect();
+    let mut registered = Vec::new();
+    for (u, pose, inliers, correspondences) in found {
+        reconstruction.poses[u] = Some(pose);
+        reconstruction.unregistered_reasons[u] = None;
+        for &(k, p) in &inliers {
+            let kp = features[u].keypoints[k];
+            let point = &mut reconstruction.points[p];
+            point.track.push((u, k));
+            point.pixels.push([kp.x as f64, kp.y as f64]);
+        }
+        registered.push(ModelRegistration {
+            name: reconstruction.names[u].clone(),
+            inliers: inliers.len(),
+            correspondences,
+        });
+    }
+    registered
 }
