@@ -24,6 +24,17 @@ pub enum PoseInit {
     Vggt,
 }
 
+/// What `nvs poses` may write into its output folder.
+const POSES_OUTPUTS: &[&str] = &[
+    "poses.json",
+    "points.ply",
+    "report.json",
+    "metric.json",
+    "colmap/cameras.txt",
+    "colmap/images.txt",
+    "colmap/points3D.txt",
+];
+
 /// Frames per streaming window when --window is not given.
 const DEFAULT_WINDOW: usize = 8;
 
@@ -93,6 +104,8 @@ pub fn run(args: PosesArgs) -> Result<()> {
         check_reference_files(cloud, args.reference_poses.as_deref())?;
     }
     let images = crate::scene::list_images(&args.folder)?;
+    // Checked before the camera stage: never a user's file (a scene's own poses.json), never the input.
+    crate::io::outputs::claim_outputs(&args.out, POSES_OUTPUTS, &[args.folder.as_path()])?;
     if images.len() < 2 {
         bail!(
             "{} holds {} image(s); at least two are needed",

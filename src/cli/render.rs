@@ -242,6 +242,14 @@ pub fn run(args: RenderArgs) -> Result<()> {
             entries_cameras(&entries)
         }
     };
+    // Never a user's file: refuse names nvs did not write there, and the folders this render reads.
+    let mut outputs: Vec<String> = cameras.iter().map(|(name, _)| name.clone()).collect();
+    outputs.push("poses.json".to_string());
+    let mut inputs: Vec<&Path> = vec![args.run.as_path()];
+    if let Some(c) = &config {
+        inputs.push(c.scene.as_path());
+    }
+    crate::io::outputs::claim_outputs(&args.out, &outputs, &inputs)?;
     let background = match (args.background, &config) {
         (Some(b), _) => b.rgb(),
         (None, Some(c)) => c.background,
