@@ -1,5 +1,6 @@
 //! A user's files are never lost: `nvs render` and `nvs poses` refuse to replace a file nvs did not write
-//! and to write into the folder they read, before any work is done, and leave the file untouched.
+//! and to write into the folder they read, `nvs train` to use the photo folder as its run folder, before
+//! any work is done, and leave the files untouched.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -95,5 +96,26 @@ fn poses_never_replaces_a_scenes_poses_json_nor_writes_into_its_input() {
     assert!(!ok && stderr.contains("input folder"), "{stderr}");
     // Refused before the camera stage: nothing was written.
     assert!(!scene.join("points.ply").exists() && !images.join("poses.json").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn train_refuses_the_photo_folder_as_its_run_folder() {
+    let dir = temp_dir("train");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/kermit/images");
+    for entry in std::fs::read_dir(&source).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), photos.join(entry.file_name())).unwrap();
+    }
+    let before = std::fs::read_dir(&photos).unwrap().count();
+    let (ok, stderr) = nvs(&["train", path(&photos), "--out", path(&photos), "--steps", "5"]);
+    assert!(!ok && stderr.contains("run folder of its own"), "{stderr}");
+    assert_eq!(
+        std::fs::read_dir(&photos).unwrap().count(),
+        before,
+        "a file was added to the photos"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

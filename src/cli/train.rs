@@ -192,6 +192,19 @@ fn background_of(args: &TrainArgs) -> [f32; 3] {
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
+    // The run folder is never the scene's or its images' folder: previews and renders would land among
+    // the photos, and the next run would train on them.
+    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
+    if let Some(out) = canonical(&args.out)
+        && [args.scene.clone(), args.scene.join("images")]
+            .iter()
+            .any(|input| canonical(input).as_deref() == Some(out.as_path()))
+    {
+        bail!(
+            "--out {} is the scene's folder or its images'; choose a run folder of its own",
+            args.out.display()
+        );
+    }
     let config = if args.resume {
         let path = config_path(&args.out);
         let text = std::fs::read_to_string(&path)
