@@ -94,6 +94,11 @@ fn poses_never_replaces_a_scenes_poses_json_nor_writes_into_its_input() {
     assert_eq!(std::fs::read(scene.join("poses.json")).unwrap(), reference);
     let (ok, stderr) = nvs(&["poses", path(&images), "--out", path(&images)]);
     assert!(!ok && stderr.contains("input folder"), "{stderr}");
+    // Arguments are checked before the camera stage too.
+    let elsewhere = dir.join("out");
+    let (ok, stderr) = nvs(&["poses", path(&images), "--out", path(&elsewhere), "--focal", "0"]);
+    assert!(!ok && stderr.contains("--focal must be a positive"), "{stderr}");
+    assert!(!elsewhere.exists());
     // Refused before the camera stage: nothing was written.
     assert!(!scene.join("points.ply").exists() && !images.join("poses.json").exists());
     std::fs::remove_dir_all(&dir).ok();

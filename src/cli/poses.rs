@@ -103,6 +103,11 @@ pub fn run(args: PosesArgs) -> Result<()> {
     if let Some(cloud) = &args.reference_cloud {
         check_reference_files(cloud, args.reference_poses.as_deref())?;
     }
+    if let Some(focal) = args.focal
+        && !(focal.is_finite() && focal > 0.0)
+    {
+        bail!("--focal must be a positive number of pixels, got {focal}");
+    }
     let images = crate::scene::list_images(&args.folder)?;
     // Checked before the camera stage: never a user's file (a scene's own poses.json), never the input.
     crate::io::outputs::claim_outputs(&args.out, POSES_OUTPUTS, &[args.folder.as_path()])?;
