@@ -585,6 +585,7 @@ fn auto_positioning_repairs_a_bent_global_solution() {
     let mut told = false;
     let (rec, check, kept, attempts) = solve_checked(
         Positioning::Auto,
+        FOCAL,
         |positioning| match positioning {
             Positioning::Global => Ok(bent.clone()),
             _ => reconstruct(
@@ -615,6 +616,7 @@ fn auto_positioning_repairs_a_bent_global_solution() {
         let mut solves = 0;
         let (_, _, kept, attempts) = solve_checked(
             positioning,
+            FOCAL,
             |_| {
                 solves += 1;
                 Ok(if positioning == Positioning::Auto {

@@ -194,12 +194,8 @@ fn background_of(args: &TrainArgs) -> [f32; 3] {
 pub fn run(args: TrainArgs) -> Result<()> {
     // The run folder is never the scene's or its images' folder: previews and renders would land among
     // the photos, and the next run would train on them.
-    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
-    if let Some(out) = canonical(&args.out)
-        && [args.scene.clone(), args.scene.join("images")]
-            .iter()
-            .any(|input| canonical(input).as_deref() == Some(out.as_path()))
-    {
+    let images = args.scene.join("images");
+    if crate::io::outputs::is_one_of(&args.out, &[args.scene.as_path(), images.as_path()]) {
         bail!(
             "--out {} is the scene's folder or its images'; choose a run folder of its own",
             args.out.display()

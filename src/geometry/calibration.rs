@@ -133,7 +133,7 @@ pub fn estimate_fundamental(
 pub fn essential_gap(fundamental: &Matrix3<f64>, focal: f64, cx: f64, cy: f64) -> f64 {
     let k = Matrix3::new(focal, 0.0, cx, 0.0, focal, cy, 0.0, 0.0, 1.0);
     let e = k.transpose() * fundamental * k;
-    let mut s: Vec<f64> = e.singular_values().iter().copied().collect();
+    let mut s: [f64; 3] = e.singular_values().into();
     s.sort_by(|x, y| y.total_cmp(x));
     let sum = s[0] + s[1];
     if !(sum.is_finite() && sum > 0.0) {
@@ -160,11 +160,8 @@ pub struct FocalCalibration {
     pub cost: f64,
     pub cost_below: f64,
     pub cost_above: f64,
-    /// Pairs whose gap at the estimate is under the loss scale (the pairs that agree with it), and at a
-    /// factor of 1.25 below and above it.
+    /// Pairs whose gap at the estimate is under the loss scale (the pairs that agree with it).
     pub agreeing_pairs: usize,
-    pub agreeing_below: usize,
-    pub agreeing_above: usize,
     pub pairs: usize,
 }
 
@@ -229,15 +226,10 @@ pub fn calibrate_shared_focal(
     let constrained = cost_below.min(cost_above) - minimum >= MIN_COST_RISE
         && focal > side * SEARCH_RANGE.0 * 1.05
         && focal < side * SEARCH_RANGE.1 / 1.05;
-    let agreeing = |f: f64| {
-        pairs
-            .iter()
-            .filter(|p| essential_gap(&p.fundamental, f, cx, cy) < LOSS_SCALE)
-            .count()
-    };
-    let agreeing_pairs = agreeing(focal);
-    let agreeing_below = agreeing(focal / CONSTRAINT_FACTOR);
-    let agreeing_above = agreeing(focal * CONSTRAINT_FACTOR);
+    let agreeing_pairs = pairs
+        .iter()
+        .filter(|p| essential_gap(&p.fundamental, focal, cx, cy) < LOSS_SCALE)
+        .count();
     Some(FocalCalibration {
         focal,
         constrained,
@@ -245,8 +237,6 @@ pub fn calibrate_shared_focal(
         cost_below,
         cost_above,
         agreeing_pairs,
-        agreeing_below,
-        agreeing_above,
         pairs: pairs.len(),
     })
 }

@@ -16,16 +16,11 @@ pub fn claim_outputs<S: AsRef<str>>(dir: &Path, files: &[S], inputs: &[&Path]) -
     if dir.exists() && !dir.is_dir() {
         bail!("{} exists and is not a folder", dir.display());
     }
-    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
-    if let Some(out) = canonical(dir) {
-        for input in inputs {
-            if canonical(input).as_deref() == Some(out.as_path()) {
-                bail!(
-                    "--out {} is an input folder of this command; choose another folder",
-                    dir.display()
-                );
-            }
-        }
+    if is_one_of(dir, inputs) {
+        bail!(
+            "--out {} is an input folder of this command; choose another folder",
+            dir.display()
+        );
     }
     let manifest_path = dir.join(MANIFEST);
     let mut written: BTreeSet<String> = match std::fs::read_to_string(&manifest_path) {
@@ -48,6 +43,12 @@ pub fn claim_outputs<S: AsRef<str>>(dir: &Path, files: &[S], inputs: &[&Path]) -
     text.push('\n');
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create folder {}", dir.display()))?;
     super::atomic::write_bytes(&manifest_path, text.as_bytes())
+}
+
+/// Whether `dir` exists and is the same folder as one of `inputs` (links and `..` resolved).
+pub fn is_one_of(dir: &Path, inputs: &[&Path]) -> bool {
+    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
+    canonical(dir).is_some_and(|out| inputs.iter().any(|input| canonical(input).as_ref() == Some(&out)))
 }
 
 #[cfg(test)]

@@ -184,18 +184,15 @@ pub fn check_solution(
     let mut agreeing = vec![0usize; n];
     let mut pair_count = vec![0usize; n];
     let mut agreeing_pairs = vec![0usize; n];
+    let mut strongest = vec![0usize; n];
     for p in &pairs {
         for image in [p.i, p.j] {
             inliers[image] += p.inliers;
             agreeing[image] += p.agreeing;
             pair_count[image] += 1;
             agreeing_pairs[image] += p.agrees(options) as usize;
+            strongest[image] = strongest[image].max(p.inliers);
         }
-    }
-    let mut strongest = vec![0usize; n];
-    for p in &pairs {
-        strongest[p.i] = strongest[p.i].max(p.inliers);
-        strongest[p.j] = strongest[p.j].max(p.inliers);
     }
     for p in pairs.iter_mut() {
         p.strength = p.inliers as f64 / strongest[p.i].max(strongest[p.j]).max(1) as f64;
@@ -300,9 +297,8 @@ pub fn check_solution(
     } else {
         total_agreeing as f64 / total as f64
     };
-    let registered = reconstruction.registered();
-    let passed =
-        registered == n && agreement >= options.min_agreement && images.iter().all(|i| i.doubt.is_none());
+    // An unregistered image is always doubtful, so this also asks for every image to be registered.
+    let passed = agreement >= options.min_agreement && images.iter().all(|i| i.doubt.is_none());
     let mut worst: Vec<PairCheck> = pairs.iter().filter(|p| !p.agrees(options)).cloned().collect();
     worst.sort_by_key(|p| std::cmp::Reverse(p.inliers - p.agreeing));
     worst.truncate(10);
@@ -310,7 +306,7 @@ pub fn check_solution(
         pairs: pairs.len(),
         agreeing_pairs: pairs.iter().filter(|p| p.agrees(options)).count(),
         agreement,
-        registered,
+        registered: reconstruction.registered(),
         images,
         passed,
         worst_pairs: worst,

@@ -550,7 +550,6 @@ pub fn estimate_cameras_from_features(
                 ));
             }
         }
-        check.passed = false;
         let registered = reconstruction.registered();
         if let Some(report) = reconstruction.report.as_mut() {
             report.registered = registered;
@@ -614,11 +613,7 @@ pub fn solve_view_graph(
         }
     };
     let (mut reconstruction, check, kept, attempts) =
-        solve_checked(options.positioning, solve, check, on_failure)?;
-    let mut attempts = attempts;
-    for a in attempts.iter_mut() {
-        a.focal = focal.focal;
-    }
+        solve_checked(options.positioning, focal.focal, solve, check, on_failure)?;
     reconstruction.report = Some(CameraReport {
         registered: reconstruction.registered(),
         images: reconstruction.names.len(),
@@ -636,9 +631,10 @@ pub fn solve_view_graph(
 /// The solution of `solve` for `positioning` with its check; under [`Positioning::Auto`] the global
 /// solution, and when it fails `check` (after `on_failure` is told) the incremental one too, keeping the
 /// one the check prefers ([`SolutionCheck::preference`]). Returns the kept solution, its check, its
-/// placement and every attempt.
+/// placement and every attempt (each with `focal`, the start focal of the solves).
 pub fn solve_checked(
     positioning: Positioning,
+    focal: f64,
     mut solve: impl FnMut(Positioning) -> Result<Reconstruction>,
     check: impl Fn(&Reconstruction) -> SolutionCheck,
     on_failure: impl FnOnce(&SolutionCheck),
@@ -650,13 +646,13 @@ pub fn solve_checked(
     let mut reconstruction = solve(first)?;
     let mut verdict = check(&reconstruction);
     let mut kept = first;
-    let mut attempts = vec![Attempt::of(first, &verdict)];
+    let mut attempts = vec![Attempt::of(first, focal, &verdict)];
     if positioning == Positioning::Auto && !verdict.passed {
         on_failure(&verdict);
         match solve(Positioning::Incremental) {
             Ok(other) => {
                 let other_verdict = check(&other);
-                attempts.push(Attempt::of(Positioning::Incremental, &other_verdict));
+                attempts.push(Attempt::of(Positioning::Incremental, focal, &other_verdict));
                 if other_verdict.preference() > verdict.preference() {
                     (reconstruction, verdict, kept) = (other, other_verdict, Positioning::Incremental);
                 }
@@ -667,7 +663,7 @@ pub fn solve_checked(
                 registered: 0,
                 agreement: 0.0,
                 doubtful: Vec::new(),
-                focal: 0.0,
+                focal,
                 failure: Some(format!("{e:#}")),
             }),
         }
@@ -707,14 +703,14 @@ pub struct Attempt {
 }
 
 impl Attempt {
-    fn of(positioning: Positioning, check: &SolutionCheck) -> Attempt {
+    fn of(positioning: Positioning, focal: f64, check: &SolutionCheck) -> Attempt {
         Attempt {
             positioning,
             passed: check.passed,
             registered: check.registered,
             agreement: check.agreement,
             doubtful: check.doubtful().into_iter().map(String::from).collect(),
-            focal: 0.0,
+            focal,
             failure: None,
         }
     }
@@ -823,7 +819,8 @@ pub fn register_against_model(
     features: &[Features],
 ) -> Vec<ModelRegistration> {
     let n = reconstruction.poses.len();
-    if features.len() != n || reconstruction.points.is_empty() {
+    let unregistered: Vec<usize> = (0..n).filter(|&u| reconstruction.poses[u].is_none()).collect();
+    if unregistered.is_empty() || features.len() != n || reconstruction.points.is_empty() {
         return Vec::new();
     }
     // Per registered image: its keypoints that belong to a point, and that point.
@@ -847,7 +844,6 @@ pub fn register_against_model(
         ..MatchParams::default()
     };
     let (intrinsics, k1) = (reconstruction.intrinsics, reconstruction.k1);
-    let unregistered: Vec<usize> = (0..n).filter(|&u| reconstruction.poses[u].is_none()).collect();
     // (image, pose, its inlier (keypoint, point) pairs, its correspondences)
     type Found = (usize, super::Pose, Vec<(usize, usize)>, usize);
     let found: Vec<Found> = unregistered
