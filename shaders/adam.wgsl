@@ -20,7 +20,7 @@ struct AdamUniforms {
     _pad1: f32,
 }
 
-@group(0) @binding(0) var<uniform> u: AdamUniforms;
+@group(0) @binding(0) var<storage, read> u: AdamUniforms;
 @group(0) @binding(1) var<storage, read_write> param: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> grad: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> exp_avg: array<vec4<f32>>;

@@ -147,7 +147,7 @@ fn workgroup_sum(t: u32, value: vec4<f32>) -> vec4<f32> {
 @group(0) @binding(4) var<storage, read_write> s1_xx: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> s1_yy: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> s1_dd: array<vec4<f32>>;
-@group(0) @binding(7) var<uniform> s1_params: LossParams;
+@group(0) @binding(7) var<storage, read> s1_params: LossParams;
 
 @compute @workgroup_size(64)
 fn blur_rows_stats(
@@ -196,7 +196,7 @@ fn blur_rows_stats(
 @group(0) @binding(5) var<storage, read_write> s2_a: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> s2_e: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> s2_c: array<vec4<f32>>;
-@group(0) @binding(8) var<uniform> s2_params: LossParams;
+@group(0) @binding(8) var<storage, read> s2_params: LossParams;
 
 @compute @workgroup_size(64)
 fn ssim_terms(
@@ -274,7 +274,7 @@ fn ssim_terms(
 @group(0) @binding(5) var<storage, read_write> s3_h_c: array<vec4<f32>>;
 // [0, groups_rows): Σ(1 − s) of pass 3; then groups_columns L1 and squared-error sums of pass 4.
 @group(0) @binding(6) var<storage, read_write> s3_partials: array<vec4<f32>>;
-@group(0) @binding(7) var<uniform> s3_params: LossParams;
+@group(0) @binding(7) var<storage, read> s3_params: LossParams;
 
 @compute @workgroup_size(64)
 fn blur_rows_partials(
@@ -336,7 +336,7 @@ fn blur_rows_partials(
 @group(0) @binding(4) var<storage, read> s4_target: array<f32>;
 @group(0) @binding(5) var<storage, read_write> s4_v_rendered: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> s4_partials: array<vec4<f32>>;
-@group(0) @binding(7) var<uniform> s4_params: LossParams;
+@group(0) @binding(7) var<storage, read> s4_params: LossParams;
 
 @compute @workgroup_size(64)
 fn gradient(
@@ -395,7 +395,7 @@ fn gradient(
 @group(0) @binding(0) var<storage, read> s5_partials: array<vec4<f32>>;
 // [0]: the loss; when the buffer holds 4 values also [1]: mean L1, [2]: mean SSIM, [3]: mean squared error.
 @group(0) @binding(1) var<storage, read_write> s5_loss: array<f32>;
-@group(0) @binding(2) var<uniform> s5_params: LossParams;
+@group(0) @binding(2) var<storage, read> s5_params: LossParams;
 
 @compute @workgroup_size(64)
 fn finish(@builtin(local_invocation_index) t: u32) {

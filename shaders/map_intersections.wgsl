@@ -5,7 +5,7 @@
 // shortfall with the sentinel tile id `num_tiles`; after the stable sort by tile, `tile_ranges` marks
 // where each tile's run starts and ends.
 
-@group(0) @binding(0) var<uniform> gather_u: Uniforms;
+@group(0) @binding(0) var<storage, read> gather_u: Uniforms;
 @group(0) @binding(1) var<storage, read> gather_order: array<u32>;
 @group(0) @binding(2) var<storage, read> gather_tile_counts: array<u32>;
 @group(0) @binding(3) var<storage, read_write> gathered_counts: array<u32>;
@@ -18,7 +18,7 @@ fn gather_counts(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     }
 }
 
-@group(0) @binding(0) var<uniform> emit_u: Uniforms;
+@group(0) @binding(0) var<storage, read> emit_u: Uniforms;
 @group(0) @binding(1) var<storage, read> emit_order: array<u32>;
 @group(0) @binding(2) var<storage, read> emit_offsets: array<u32>;
 @group(0) @binding(3) var<storage, read> emit_counts: array<u32>;
@@ -59,7 +59,7 @@ fn emit_intersections(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(nu
     }
 }
 
-@group(0) @binding(0) var<uniform> ranges_u: Uniforms;
+@group(0) @binding(0) var<storage, read> ranges_u: Uniforms;
 @group(0) @binding(1) var<storage, read> sorted_tiles: array<u32>;
 @group(0) @binding(2) var<storage, read_write> tile_ranges: array<vec2<u32>>;
 

@@ -13,7 +13,7 @@ struct NoiseUniforms {
     _pad2: f32,
 }
 
-@group(0) @binding(0) var<uniform> u: NoiseUniforms;
+@group(0) @binding(0) var<storage, read> u: NoiseUniforms;
 @group(0) @binding(1) var<storage, read_write> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<f32>;

@@ -13,7 +13,7 @@ struct RegulariseUniforms {
     _pad4: f32,
 }
 
-@group(0) @binding(0) var<uniform> u: RegulariseUniforms;
+@group(0) @binding(0) var<storage, read> u: RegulariseUniforms;
 @group(0) @binding(1) var<storage, read> raw_opacities: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_raw_opacities: array<f32>;

@@ -10,7 +10,7 @@ struct RowUniforms {
     _pad1: u32,
 }
 
-@group(0) @binding(0) var<uniform> u: RowUniforms;
+@group(0) @binding(0) var<storage, read> u: RowUniforms;
 @group(0) @binding(1) var<storage, read_write> data: array<f32>;
 @group(0) @binding(2) var<storage, read> ops: array<vec4<u32>>;
 

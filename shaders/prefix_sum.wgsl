@@ -17,7 +17,7 @@ struct ScanParams {
 
 @group(0) @binding(0) var<storage, read> reduce_input: array<u32>;
 @group(0) @binding(1) var<storage, read_write> block_sums: array<u32>;
-@group(0) @binding(2) var<uniform> reduce_params: ScanParams;
+@group(0) @binding(2) var<storage, read> reduce_params: ScanParams;
 
 var<workgroup> block_total: atomic<u32>;
 
@@ -54,7 +54,7 @@ fn reduce_blocks(
 @group(0) @binding(0) var<storage, read> scan_input: array<u32>;
 @group(0) @binding(1) var<storage, read> block_offsets: array<u32>;
 @group(0) @binding(2) var<storage, read_write> scan_output: array<u32>;
-@group(0) @binding(3) var<uniform> scan_params: ScanParams;
+@group(0) @binding(3) var<storage, read> scan_params: ScanParams;
 
 @compute @workgroup_size(256)
 fn scan_blocks(

@@ -6,7 +6,7 @@
 // `reduce_camera_grads.wgsl`). No workgroup barrier here: on lavapipe a barrier turns the kernel into
 // coroutines whose frames, with this kernel's SH arrays, held about 1.6 MB per dispatch until exit.
 
-@group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: Uniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;

@@ -4,7 +4,7 @@
 // so that the host can refuse an overflowing scene instead of wrapping. No workgroup barrier: on lavapipe
 // a barrier turns the kernel into coroutines whose frames, with the SH arrays, were held until exit.
 
-@group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: Uniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;

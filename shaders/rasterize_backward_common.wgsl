@@ -14,8 +14,8 @@ struct BackwardParams {
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<uniform> u: Uniforms;
-@group(0) @binding(1) var<uniform> params: BackwardParams;
+@group(0) @binding(0) var<storage, read> u: Uniforms;
+@group(0) @binding(1) var<storage, read> params: BackwardParams;
 @group(0) @binding(2) var<storage, read> tile_ranges: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read> isect_splats: array<u32>;
 @group(0) @binding(4) var<storage, read> splats: array<Splat>;

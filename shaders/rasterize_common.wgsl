@@ -5,7 +5,7 @@
 // pixels. Besides RGBA and depth each pixel keeps the final transmittance and one past the last
 // intersection that contributed, which the backward replays up to.
 
-@group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: Uniforms;
 @group(0) @binding(1) var<storage, read> tile_ranges: array<vec2<u32>>;
 @group(0) @binding(2) var<storage, read> isect_splats: array<u32>;
 @group(0) @binding(3) var<storage, read> splats: array<Splat>;

@@ -2,7 +2,7 @@
 // then ∂L/∂t) per workgroup of 256 splats and adds each workgroup's sums with one atomic per component
 // (driver: src/render/rasterizer.rs; `project_common.wgsl` and the float-atomic helpers are prepended).
 
-@group(0) @binding(0) var<uniform> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: Uniforms;
 @group(0) @binding(1) var<storage, read> camera_partials: array<f32>;
 @group(0) @binding(2) var<storage, read_write> v_camera: array<GradAtomic>;
 

@@ -52,7 +52,7 @@ fn packed_field(counts: Packed, digit: u32) -> u32 {
 @group(0) @binding(1) var<storage, read_write> histogram: array<u32>;
 // [block · 256 + invocation]: the counts of the invocation's 16 pairs, reused by `scatter`.
 @group(0) @binding(2) var<storage, read_write> count_per_invocation: array<Packed>;
-@group(0) @binding(3) var<uniform> count_params: SortParams;
+@group(0) @binding(3) var<storage, read> count_params: SortParams;
 
 var<workgroup> block_counts: array<atomic<u32>, 8>;
 
@@ -102,7 +102,7 @@ fn count_digits(
 @group(0) @binding(3) var<storage, read> scatter_counts: array<Packed>;
 @group(0) @binding(4) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
-@group(0) @binding(6) var<uniform> scatter_params: SortParams;
+@group(0) @binding(6) var<storage, read> scatter_params: SortParams;
 
 // Per invocation packed counts, then (scanned in place) the packed count of the same digits among
 // all earlier invocations of the block.

@@ -216,12 +216,16 @@ impl GpuContext {
         })
     }
 
-    /// A uniform buffer holding `value`.
-    pub fn uniform_from<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
+    /// A kernel's parameters (`value`), bound as a read-only storage buffer (`var<storage, read>`).
+    ///
+    /// Never a uniform buffer: lavapipe specialises a kernel on the values in its uniform buffers and
+    /// keeps every specialisation until the device is dropped, so a training step grew the process by
+    /// about a megabyte. The test `kernels_bind_no_uniform_buffers` keeps `var<uniform>` out of `shaders/`.
+    pub fn params_from<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
         self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
             contents: bytemuck::bytes_of(value),
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
         })
     }
 
@@ -359,6 +363,29 @@ pub fn dispatch_size(n: u32, group_size: u32) -> (u32, u32) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kernels_bind_no_uniform_buffers() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(&dir).expect("shaders/ is readable") {
+            let path = entry.expect("a directory entry").path();
+            if path.extension().is_some_and(|e| e == "wgsl") {
+                let source = std::fs::read_to_string(&path).expect("a WGSL file is readable");
+                assert!(
+                    !source.contains("var<uniform>"),
+                    "{} binds a uniform buffer; bind parameters as var<storage, read> (see GpuContext::params_from)",
+                    path.display()
+                );
+                checked += 1;
+            }
+        }
+        assert!(
+            checked > 10,
+            "only {checked} WGSL files found in {}",
+            dir.display()
+        );
+    }
 
     #[test]
     fn dispatch_folds_past_limit() {

@@ -159,7 +159,7 @@ impl PrefixSum {
         kind: ScanKind,
     ) {
         let blocks = count.div_ceil(SCAN_BLOCK);
-        let params = ctx.uniform_from(
+        let params = ctx.params_from(
             "prefix_sum_params",
             &ScanParams {
                 count,

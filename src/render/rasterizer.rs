@@ -509,7 +509,7 @@ pub struct Rasterizer {
 }
 
 /// Storage buffers the widest kernel binds (`project_backward`).
-const MAX_STORAGE_BINDINGS: u32 = 14;
+const MAX_STORAGE_BINDINGS: u32 = 15;
 
 impl Rasterizer {
     /// Compiles every kernel for `ctx` (the float-atomic variant follows `ctx.float_atomics`, the
@@ -617,7 +617,7 @@ impl Rasterizer {
             ],
             counts2: [0, num_tiles, 0, 0],
         };
-        let uniform_buffer = ctx.uniform_from("render_uniforms", &uniforms);
+        let uniform_buffer = ctx.params_from("render_uniforms", &uniforms);
 
         let n64 = u64::from(n);
         // Every buffer is fully written before it is read, except the counters and tile ranges (cleared).
@@ -856,7 +856,7 @@ impl Rasterizer {
         let camera_partials = self
             .pool
             .take(ctx, (nv * CAMERA_GRADS as u64 * 4).max(MIN_BINDING_BYTES));
-        let params = ctx.uniform_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
+        let params = ctx.params_from("backward_params", &[u32::from(v_depth.is_some()), 0, 0, 0]);
         let no_depth;
         let v_depth = match v_depth {
             Some(v) => v,

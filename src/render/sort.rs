@@ -142,7 +142,7 @@ impl RadixSort {
             for p in 0..passes {
                 let shift = p * RADIX_BITS;
                 let bits = (key_bits - shift).min(RADIX_BITS);
-                let params = ctx.uniform_from(
+                let params = ctx.params_from(
                     "radix_sort_params",
                     &SortParams {
                         count,

@@ -98,7 +98,7 @@ pub struct AdamSlot {
 impl AdamSlot {
     pub fn new(ctx: &GpuContext) -> AdamSlot {
         AdamSlot {
-            uniforms: ctx.uniform_from("adam uniforms", &AdamUniforms::zeroed_value()),
+            uniforms: ctx.params_from("adam uniforms", &AdamUniforms::zeroed_value()),
         }
     }
 }

@@ -303,7 +303,7 @@ impl ShaderLoss {
         let pixels = u64::from(width) * u64::from(height);
         let target = &self.target;
         let (groups_rows, groups_columns) = workgroups(width, height);
-        let params = ctx.uniform_from(
+        let params = ctx.params_from(
             "loss_params",
             &LossParams {
                 width,

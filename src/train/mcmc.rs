@@ -11,7 +11,6 @@
 
 use anyhow::Result;
 use rand::RngExt;
-use wgpu::util::DeviceExt;
 
 use super::params::{GROUPS, Group, TrainParams};
 use crate::gpu::{GpuContext, dispatch_size};
@@ -323,11 +322,11 @@ impl McmcKernels {
                 "main",
             ),
             rows: ctx.compute_pipeline("mcmc rows", include_str!("../../shaders/mcmc_rows.wgsl"), "main"),
-            noise_uniforms: ctx.uniform_from(
+            noise_uniforms: ctx.params_from(
                 "mcmc noise uniforms",
                 &<NoiseUniforms as bytemuck::Zeroable>::zeroed(),
             ),
-            regularise_uniforms: ctx.uniform_from(
+            regularise_uniforms: ctx.params_from(
                 "mcmc regularise uniforms",
                 &<RegulariseUniforms as bytemuck::Zeroable>::zeroed(),
             ),
@@ -427,11 +426,7 @@ impl McmcKernels {
             stride,
             _pad: [0; 2],
         };
-        let uniforms = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("mcmc rows uniforms"),
-            contents: bytemuck::bytes_of(&u),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
+        let uniforms = ctx.params_from("mcmc rows uniforms", &u);
         let ops_buffer = ctx.storage_from("mcmc row ops", ops);
         let bind = ctx.bind_group(&self.rows, &[&uniforms, buffer, &ops_buffer]);
         dispatch(encoder, "mcmc rows", &self.rows, &bind, ops.len() as u32 * stride);
