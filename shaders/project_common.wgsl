@@ -91,11 +91,22 @@ struct Projection {
     rect: vec4<u32>,
 }
 
+// Half extents, in pixels, of the box where the splat's alpha reaches 1/255.
+fn screen_extent(cov2d: vec3<f32>, opacity: f32) -> vec2<f32> {
+    let thr = log(255.0 * opacity);
+    return vec2<f32>(sqrt(2.0 * thr * cov2d.x), sqrt(2.0 * thr * cov2d.z));
+}
+
+// The screen radius the trainer bounds: the larger half extent, whole pixels, saturating.
+fn screen_radius(cov2d: vec3<f32>, opacity: f32) -> u32 {
+    let extent = screen_extent(cov2d, opacity);
+    return u32(min(ceil(max(extent.x, extent.y)), 1e9));
+}
+
 // The tile rectangle of the contract's step 9; the count pass stores it and the emit pass reads it back,
 // so both see the same tiles.
 fn tile_rect(u: Uniforms, mean2d: vec2<f32>, cov2d: vec3<f32>, opacity: f32) -> vec4<u32> {
-    let thr = log(255.0 * opacity);
-    let extent = vec2<f32>(sqrt(2.0 * thr * cov2d.x), sqrt(2.0 * thr * cov2d.z));
+    let extent = screen_extent(cov2d, opacity);
     let tiles = vec2<f32>(f32(u.image.z), f32(u.image.w));
     let lo = floor((mean2d - extent) / f32(TILE));
     let hi = ceil((mean2d + extent) / f32(TILE));

@@ -10,7 +10,7 @@
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> raw_opacities: array<f32>;
 @group(0) @binding(5) var<storage, read> sh: array<f32>;
-// [num_visible, intersections low word, intersections high word].
+// [num_visible, intersections low word, intersections high word, largest screen radius].
 @group(0) @binding(6) var<storage, read_write> counters: array<atomic<u32>>;
 @group(0) @binding(7) var<storage, read_write> compact_to_global: array<u32>;
 @group(0) @binding(8) var<storage, read_write> depth_keys: array<u32>;
@@ -20,6 +20,9 @@
 // Tile rectangle packed as (x0 | y0 << 16, x1 | y1 << 16).
 @group(0) @binding(11) var<storage, read_write> rects: array<vec2<u32>>;
 @group(0) @binding(12) var<storage, read_write> splats: array<Splat>;
+// Per Gaussian (global index): the largest screen radius over the renders since the caller cleared it.
+// One invocation per Gaussian, so a plain read-modify-write.
+@group(0) @binding(13) var<storage, read_write> screen_radii: array<u32>;
 
 fn load3(buf_index: u32, which: u32) -> vec3<f32> {
     if which == 0u {
@@ -54,6 +57,9 @@ fn project_forward(
     if !visible {
         return;
     }
+    let radius = screen_radius(proj.cov2d, proj.opacity);
+    atomicMax(&counters[3], radius);
+    screen_radii[g] = max(screen_radii[g], radius);
     let k = atomicAdd(&counters[0], 1u);
     let low = atomicAdd(&counters[1], count);
     if low + count < low {

@@ -563,3 +563,56 @@ fn too_large_scene_is_a_clear_error() {
         "unclear error: {error}"
     );
 }
+
+/// The screen radii the trainer bounds: per Gaussian the larger half extent of its `α ≥ 1/255` box,
+/// whole pixels, raised to the largest over the renders, and the render's largest, against the f64
+/// projection.
+#[test]
+fn screen_radii_match_reference_extents() {
+    let ctx = context(true);
+    let rasterizer = Rasterizer::new(&ctx).unwrap();
+    let first = reference::test_camera(70, 50, 3);
+    // The second view a little closer and aside, so each Gaussian's radius differs between the two.
+    let second = Camera {
+        translation: first.translation + glam::Vec3::new(0.2, -0.1, -0.3),
+        ..first
+    };
+    let cameras = [first, second];
+    let scene = reference::random_scene(300, 1, 5, &cameras[0]);
+    let gpu_scene = GpuGaussians::upload(&ctx, &scene).unwrap();
+    let settings = RenderSettings {
+        background: [0.0; 3],
+        active_sh_degree: 1,
+    };
+    let radii = ctx.storage_zeroed("radii", 300 * 4);
+    let mut expected = vec![0.0f64; 300];
+    for camera in &cameras {
+        let out = rasterizer
+            .forward_tracking_radii(&ctx, &gpu_scene, camera, &settings, Some(&radii))
+            .unwrap();
+        let mut largest = 0.0f64;
+        for (i, p) in reference::project_all(&scene, camera, 1).iter().enumerate() {
+            if let Some(p) = p {
+                let r = p.extent[0].max(p.extent[1]).ceil();
+                expected[i] = expected[i].max(r);
+                largest = largest.max(r);
+            }
+        }
+        assert!(largest > 0.0, "nothing visible");
+        assert!(
+            (f64::from(out.max_screen_radius) - largest).abs() <= 1.0,
+            "largest radius {} px, reference {largest}",
+            out.max_screen_radius
+        );
+    }
+    let got: Vec<u32> = ctx.read_buffer(&radii, 300);
+    let visible = expected.iter().filter(|&&r| r > 0.0).count();
+    assert!(visible > 100, "only {visible} of 300 Gaussians visible");
+    for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+        // Ceil of f32 against ceil of f64: one pixel apart at most, at an integer boundary.
+        assert!(
+            (f64::from(g) - e).abs() <= 1.0,
+            "Gaussian {i}: radius {g} px, reference {e}"
+        );
+    }
+}

@@ -9,10 +9,9 @@ use glam::{Mat4, Vec3};
 use nvs::camera::Camera;
 use nvs::gpu::GpuContext;
 use nvs::metrics::eval::LpipsModels;
-use nvs::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
-use nvs::render::{Gaussians, gaussians::rgb_to_sh_dc};
-use nvs::scene::poses_json::{PoseEntry, write_poses_json};
-use nvs::scene::{LoadOptions, Scene, Split};
+use nvs::render::Gaussians;
+use nvs::render::rasterizer::Rasterizer;
+use nvs::scene::{Scene, Split};
 use nvs::train::checkpoint::{Checkpoint, checkpoint_path};
 use nvs::train::config::TrainConfig;
 use nvs::train::pose::pose_error;
@@ -20,85 +19,14 @@ use nvs::train::trainer::{Trainer, cameras_path, config_path, metrics_path, poin
 use rand::{RngExt, SeedableRng};
 use std::sync::Arc;
 
+mod common;
+use common::{object, orbit_cameras, synthetic_scene};
+
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("nvs-train-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
-}
-
-/// A colourful blob of `n` opaque Gaussians in the unit ball (SH degree 3, view-independent).
-fn object(n: usize, seed: u64) -> Gaussians {
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut g = Gaussians {
-        sh_degree: 3,
-        ..Default::default()
-    };
-    while g.len() < n {
-        let p: [f32; 3] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-        if p.iter().map(|v| v * v).sum::<f32>() > 1.0 {
-            continue;
-        }
-        g.means.push(p);
-        g.log_scales
-            .push(std::array::from_fn(|_| rng.random_range(0.06f32..0.16).ln()));
-        g.quats.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
-        g.raw_opacities.push(rng.random_range(1.0..4.0));
-        let mut sh = vec![0.0; 48];
-        for dc in &mut sh[..3] {
-            *dc = rgb_to_sh_dc(rng.random_range(0.0..1.0));
-        }
-        g.sh.extend(sh);
-    }
-    g
-}
-
-/// Cameras on a sphere of radius 4 looking at the origin (OpenCV axes).
-fn orbit_cameras(count: usize, size: u32) -> Vec<Camera> {
-    (0..count)
-        .map(|i| {
-            let a = i as f32 * 2.399_963; // golden angle
-            let y = 0.8 - 1.6 * (i as f32 + 0.5) / count as f32;
-            let r = (1.0 - y * y).sqrt();
-            let centre = Vec3::new(r * a.cos(), y, r * a.sin()) * 4.0;
-            // OpenCV axes: z towards the origin, x = z × up, y = z × x (down).
-            let z = (-centre).normalize();
-            let x = z.cross(Vec3::Y).normalize();
-            let y = z.cross(x);
-            let c2w = Mat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), centre.extend(1.0));
-            let f = size as f32 * 1.2;
-            Camera::from_camera_to_world(size, size, [f, f, size as f32 / 2.0, size as f32 / 2.0], c2w)
-        })
-        .collect()
-}
-
-/// Renders `truth` from `cameras` into `dir` (PNGs + poses.json, every 4th view a test view) and loads it.
-fn synthetic_scene(
-    ctx: &GpuContext,
-    raster: &Rasterizer,
-    dir: &Path,
-    truth: &Gaussians,
-    cameras: &[Camera],
-) -> Scene {
-    std::fs::create_dir_all(dir).unwrap();
-    let gpu = GpuGaussians::upload(ctx, truth).unwrap();
-    let settings = RenderSettings {
-        background: [1.0; 3],
-        active_sh_degree: 0,
-    };
-    let mut entries = Vec::new();
-    for (i, cam) in cameras.iter().enumerate() {
-        let img = nvs::train::trainer::render_rgb8(ctx, raster, &gpu, cam, &settings).unwrap();
-        let file = format!("view_{i:02}.png");
-        img.save(dir.join(&file)).unwrap();
-        let split = if i % 4 == 0 { Split::Test } else { Split::Train };
-        entries.push(PoseEntry {
-            split: Some(split),
-            ..PoseEntry::from_camera(file, cam)
-        });
-    }
-    write_poses_json(&dir.join("poses.json"), &entries).unwrap();
-    Scene::load(dir, &LoadOptions::default()).unwrap()
 }
 
 fn small_config(scene: &Path, steps: u64) -> TrainConfig {
@@ -525,6 +453,106 @@ fn training_does_not_depend_on_the_unit_of_length() {
     assert!(
         apart[0] > 0.2,
         "positions agree without the length unit: {apart:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Trains `scene` from `initial` for `config.steps` steps and returns the footprint of the last 50
+/// steps, the mean test PSNR and the seconds per step (printed, not asserted).
+fn footprint_and_psnr(
+    ctx: &GpuContext,
+    raster: &Arc<Rasterizer>,
+    config: TrainConfig,
+    scene: &Scene,
+    initial: &Gaussians,
+) -> (nvs::train::trainer::Footprint, f64, f64) {
+    let steps = config.steps;
+    let mut trainer = Trainer::new(ctx, Some(raster.clone()), config, scene, initial, None).unwrap();
+    let mut started = std::time::Instant::now();
+    for step in 1..=steps {
+        if step == steps - 49 {
+            ctx.wait();
+            trainer.take_footprint();
+            started = std::time::Instant::now();
+        }
+        trainer.step(false).unwrap();
+    }
+    ctx.wait();
+    let seconds = started.elapsed().as_secs_f64() / 50.0;
+    let psnr = trainer.quick_psnr().unwrap().unwrap();
+    (trainer.take_footprint(), psnr, seconds)
+}
+
+/// A few initial splats far larger than the scene, and a few just before a camera, cost every render
+/// that sees them. The refinements relocate them (MCMC's relocation, as for dead Gaussians), so after a
+/// few hundred steps the renders cost what they cost without them, and the PSNR is no worse. The cost is
+/// measured by the rasterizer's own counters (intersections: the work of a render), not by the clock.
+#[test]
+fn giant_splats_are_relocated() {
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("giant");
+    // Large enough images (25 tiles) that a splat over all of one costs many times a normal one.
+    let cameras = orbit_cameras(12, 80);
+    let scene = synthetic_scene(&ctx, &raster, &dir.join("scene"), &object(300, 7), &cameras);
+    let config = small_config(&scene.root, 300);
+    let initial = random_init(&scene, &config);
+    let mut giant = initial.clone();
+    // 40 of the 400 with σ 40 (ten times the cameras' distance to the object), opaque.
+    for i in 0..40 {
+        giant.log_scales[i] = [40f32.ln(); 3];
+        giant.raw_opacities[i] = 3.0;
+    }
+    // 10 of normal size 0.2 units in front of a training camera.
+    let train_cameras: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+    let (centre, ahead) = {
+        let c2w = train_cameras[0].camera_to_world();
+        (c2w.w_axis.truncate(), c2w.z_axis.truncate())
+    };
+    for i in 40..50 {
+        giant.means[i] = (centre + 0.2 * ahead + 0.01 * (i as f32) * Vec3::X).to_array();
+        giant.log_scales[i] = [0.1f32.ln(); 3];
+        giant.raw_opacities[i] = 3.0;
+    }
+
+    let (base, base_psnr, base_s) = footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &initial);
+    let (bounded, bounded_psnr, bounded_s) =
+        footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &giant);
+    let mut unbounded_config = config.clone();
+    unbounded_config.mcmc.max_world_scale = f32::INFINITY;
+    unbounded_config.mcmc.max_screen_share = f32::INFINITY;
+    let (unbounded, unbounded_psnr, unbounded_s) =
+        footprint_and_psnr(&ctx, &raster, unbounded_config, &scene, &giant);
+    for (what, f, psnr, s) in [
+        ("without giants", base, base_psnr, base_s),
+        ("giants, bounded", bounded, bounded_psnr, bounded_s),
+        ("giants, unbounded", unbounded, unbounded_psnr, unbounded_s),
+    ] {
+        eprintln!(
+            "{what}: {:.2} intersections per pixel, {:.2} tiles per splat, largest radius {} px, \
+             PSNR {psnr:.2} dB, {:.1} ms/step",
+            f.intersections_per_pixel,
+            f.tiles_per_splat,
+            f.max_screen_radius,
+            1e3 * s
+        );
+    }
+    // Without the bound some giants are still there and in the way: the case is a real one.
+    assert!(
+        unbounded.max_screen_radius > 10 * base.max_screen_radius && unbounded_psnr < base_psnr - 2.0,
+        "without the bound the giant splats did no harm: {unbounded:?}, {unbounded_psnr:.2} dB against \
+         {base:?}, {base_psnr:.2} dB"
+    );
+    assert!(
+        bounded.intersections_per_pixel < 1.2 * base.intersections_per_pixel
+            && bounded.tiles_per_splat < 1.2 * base.tiles_per_splat
+            && bounded.max_screen_radius < 2 * base.max_screen_radius,
+        "giant splats still cost after {} steps: {bounded:?} vs {base:?} without them",
+        config.steps
+    );
+    assert!(
+        bounded_psnr > base_psnr - 0.5,
+        "PSNR {bounded_psnr:.2} dB with giant splats against {base_psnr:.2} dB without"
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }

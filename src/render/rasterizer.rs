@@ -363,6 +363,9 @@ pub struct RenderOutput {
     pub num_visible: u32,
     /// (tile, Gaussian) pairs rasterized.
     pub num_intersections: u32,
+    /// The largest screen radius of a visible Gaussian, pixels (see
+    /// [`Rasterizer::forward_tracking_radii`]).
+    pub max_screen_radius: u32,
     pub(crate) uniforms: wgpu::Buffer,
     pub(crate) compact_to_global: wgpu::Buffer,
     pub(crate) splats: wgpu::Buffer,
@@ -577,6 +580,20 @@ impl Rasterizer {
         camera: &Camera,
         settings: &RenderSettings,
     ) -> Result<RenderOutput> {
+        self.forward_tracking_radii(ctx, gaussians, camera, settings, None)
+    }
+
+    /// [`Rasterizer::forward`] that also raises `screen_radii[g]` (u32 per Gaussian, at least `count`
+    /// entries, cleared by the caller) to each visible Gaussian's screen radius in this render: the
+    /// larger half extent of its `α ≥ 1/255` box, whole pixels. The trainer bounds it.
+    pub fn forward_tracking_radii(
+        &self,
+        ctx: &GpuContext,
+        gaussians: &GpuGaussians,
+        camera: &Camera,
+        settings: &RenderSettings,
+        screen_radii: Option<&wgpu::Buffer>,
+    ) -> Result<RenderOutput> {
         let (width, height) = (camera.width, camera.height);
         ensure!(width > 0 && height > 0, "cannot render a {width}×{height} image");
         let tiles = (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE));
@@ -629,6 +646,17 @@ impl Rasterizer {
         let tile_counts = take(n64 * 4);
         let rects = take(n64 * 8);
         let splats = take(n64 * SPLAT_FLOATS * 4);
+        if let Some(radii) = screen_radii {
+            ensure!(
+                radii.size() >= n64 * 4,
+                "forward: screen_radii holds {} bytes, {n} Gaussians need {}",
+                radii.size(),
+                n64 * 4
+            );
+        }
+        // Without a caller's buffer the radii go to scratch nobody reads.
+        let scratch_radii = screen_radii.is_none().then(|| take(n64 * 4));
+        let radii = screen_radii.unwrap_or_else(|| scratch_radii.as_ref().expect("scratch radii"));
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         encoder.clear_buffer(&counters, 0, Some(16));
@@ -651,6 +679,7 @@ impl Rasterizer {
                     &tile_counts,
                     &rects,
                     &splats,
+                    radii,
                 ],
             );
             pass.set_bind_group(0, &bind, &[]);
@@ -658,9 +687,12 @@ impl Rasterizer {
             pass.dispatch_workgroups(gx, gy, 1);
         }
         ctx.queue.submit([encoder.finish()]);
-        let counts: Vec<u32> = ctx.read_buffer(&counters, 3);
+        let counts: Vec<u32> = ctx.read_buffer(&counters, 4);
+        if let Some(b) = scratch_radii {
+            self.pool.give_back([b]);
+        }
         ctx.profile_lap("forward: project");
-        let (num_visible, num_intersections) = (counts[0], counts[1]);
+        let (num_visible, num_intersections, max_screen_radius) = (counts[0], counts[1], counts[3]);
         if counts[2] != 0 {
             bail!(
                 "the scene has more than 2³² (tile, Gaussian) intersections at {width}×{height}; \
@@ -782,6 +814,7 @@ impl Rasterizer {
             depth,
             num_visible,
             num_intersections,
+            max_screen_radius,
             uniforms: uniform_buffer,
             compact_to_global,
             splats,

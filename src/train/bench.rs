@@ -9,7 +9,7 @@ use anyhow::Result;
 use rand::SeedableRng;
 
 use super::config::TrainConfig;
-use super::trainer::{Trainer, peak_rss_mib};
+use super::trainer::{Trainer, peak_rss_mib, rss_mib};
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::scene::{LoadOptions, Scene};
@@ -81,13 +81,21 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     trainer.step(true)?;
     ctx.set_profiling(args.profile);
     let bar = indicatif::ProgressBar::new(args.steps);
+    ctx.wait();
+    let rss_start = rss_mib();
     let start = Instant::now();
     for i in 0..args.steps {
+        // The footprint of the last 100 steps (a refinement interval).
+        if args.steps - i == 100.min(args.steps) {
+            trainer.take_footprint();
+        }
         trainer.step(i + 1 == args.steps)?;
         bar.inc(1);
     }
     ctx.wait();
     let seconds = start.elapsed().as_secs_f64();
+    let rss_end = rss_mib();
+    let footprint = trainer.take_footprint();
     bar.finish_and_clear();
     let (w, h) = (cams[0].width, cams[0].height);
     println!(
@@ -101,6 +109,16 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         peak_rss_mib()
             .map(|m| format!("{m:.0}"))
             .unwrap_or_else(|| "n/a".into())
+    );
+    let mib = |m: Option<f64>| m.map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "n/a".into());
+    println!(
+        "  RSS {} at the first timed step, {} after the last; last 100 steps: up to {:.2} intersections \
+         per pixel, {:.2} tiles per splat, largest screen radius {} px",
+        mib(rss_start),
+        mib(rss_end),
+        footprint.intersections_per_pixel,
+        footprint.tiles_per_splat,
+        footprint.max_screen_radius
     );
     if let Some(profile) = ctx.set_profiling(false) {
         for (phase, total) in &profile.phases {

@@ -63,6 +63,21 @@ pub struct McmcSettings {
     pub refine_every: u64,
     pub refine_start_of_30k: u64,
     pub refine_stop_of_30k: u64,
+    /// A refinement relocates a Gaussian whose largest scale passes this many scene length units …
+    #[serde(default = "default_max_world_scale")]
+    pub max_world_scale: f32,
+    /// … or whose screen radius since the last refinement passed this share of the longer side of
+    /// the training images ([`super::mcmc::FootprintBounds`]).
+    #[serde(default = "default_max_screen_share")]
+    pub max_screen_share: f32,
+}
+
+fn default_max_world_scale() -> f32 {
+    1.0
+}
+
+fn default_max_screen_share() -> f32 {
+    0.5
 }
 
 impl Default for McmcSettings {
@@ -74,6 +89,8 @@ impl Default for McmcSettings {
             refine_every: 100,
             refine_start_of_30k: 500,
             refine_stop_of_30k: 25_000,
+            max_world_scale: default_max_world_scale(),
+            max_screen_share: default_max_screen_share(),
         }
     }
 }

@@ -482,30 +482,87 @@ impl McmcKernels {
     }
 }
 
-/// One MCMC refinement: relocation of the dead, then 5 % growth up to `cap`, applied on the GPU (buffers
-/// grow as needed). Returns (relocated, added).
+/// The footprint past which a Gaussian is relocated as if it were dead. A splat far larger than the
+/// scene, or one that covers most of a training image, costs every render that sees it (its tiles) and
+/// MCMC's scale regulariser alone does not stop a few from growing; 3DGS prunes the same two ways (world
+/// size against the scene's extent, screen radius). Relocating instead of pruning keeps MCMC's count and
+/// its opacity-preserving split of the sources.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FootprintBounds {
+    /// Largest axis scale (σ), world units.
+    pub max_world_scale: f32,
+    /// Largest screen radius over the renders since the last refinement, pixels.
+    pub max_screen_radius: u32,
+}
+
+/// What one refinement did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RefineReport {
+    /// Dead Gaussians moved onto live ones (the oversized included).
+    pub relocated: usize,
+    /// Of those, the ones relocated for their footprint.
+    pub oversized: usize,
+    pub added: usize,
+}
+
+/// Marks the Gaussians past `bounds` dead in `opacities` (so relocation moves them and samples no copy
+/// from them). Returns how many there were.
+pub fn mark_oversized(
+    opacities: &mut [f64],
+    log_scales: &[f32],
+    screen_radii: &[u32],
+    bounds: &FootprintBounds,
+) -> usize {
+    let log_bound = bounds.max_world_scale.ln();
+    let mut marked = 0;
+    for (i, o) in opacities.iter_mut().enumerate() {
+        let largest = log_scales[3 * i..3 * i + 3]
+            .iter()
+            .copied()
+            .fold(f32::MIN, f32::max);
+        let oversized = largest > log_bound || screen_radii[i] > bounds.max_screen_radius;
+        if oversized && *o > f64::from(MIN_OPACITY) {
+            *o = 0.0;
+            marked += 1;
+        }
+    }
+    marked
+}
+
+/// One MCMC refinement: relocation of the dead and the oversized, then 5 % growth up to `cap`, applied
+/// on the GPU (buffers grow as needed). Clears the screen radii for the next interval.
 pub fn refine(
     ctx: &GpuContext,
     kernels: &McmcKernels,
     params: &mut TrainParams,
     cap: u32,
+    bounds: &FootprintBounds,
     rng: &mut impl rand::Rng,
-) -> Result<(usize, usize)> {
+) -> Result<RefineReport> {
     let mut opacities = opacities_of(&params.download_raw_opacities(ctx));
-    let mut relocated = 0;
+    let oversized = mark_oversized(
+        &mut opacities,
+        &params.download_log_scales(ctx),
+        &params.download_screen_radii(ctx),
+        bounds,
+    );
+    let mut report = RefineReport {
+        oversized,
+        ..RefineReport::default()
+    };
     if let Some(plan) = plan_relocation(&mut opacities, rng) {
-        relocated = plan.copies.len();
+        report.relocated = plan.copies.len();
         kernels.apply(ctx, params, &plan)?;
     }
-    let mut added = 0;
     if let Some(plan) = plan_growth(&mut opacities, cap.max(params.count) as usize, rng) {
-        added = plan.copies.len();
+        report.added = plan.copies.len();
         let new_count = opacities.len() as u32;
         params.ensure_capacity(ctx, new_count, cap.max(new_count))?;
         params.count = new_count;
         kernels.apply(ctx, params, &plan)?;
     }
-    Ok((relocated, added))
+    params.clear_screen_radii(ctx);
+    Ok(report)
 }
 
 #[cfg(test)]
@@ -696,6 +753,47 @@ mod tests {
         }
     }
 
+    const UNBOUNDED: FootprintBounds = FootprintBounds {
+        max_world_scale: f32::INFINITY,
+        max_screen_radius: u32::MAX,
+    };
+
+    #[test]
+    fn gpu_refine_relocates_the_oversized() {
+        let ctx = GpuContext::new().unwrap();
+        let kernels = McmcKernels::new(&ctx);
+        let mut g = small_scene(40);
+        // Gaussian 0 is dead (opacity 0.0025); 20 is huge in the world, 30 on the screen.
+        g.log_scales[20] = [5.0, -1.0, -1.0];
+        let mut params = TrainParams::new(&ctx, &g, 40).unwrap();
+        let mut radii = vec![3u32; 40];
+        radii[30] = 500;
+        ctx.queue
+            .write_buffer(&params.screen_radii, 0, bytemuck::cast_slice(&radii));
+        let bounds = FootprintBounds {
+            max_world_scale: 10.0,
+            max_screen_radius: 100,
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let report = refine(&ctx, &kernels, &mut params, 40, &bounds, &mut rng).unwrap();
+        assert_eq!(
+            report,
+            RefineReport {
+                relocated: 3,
+                oversized: 2,
+                added: 0
+            }
+        );
+        let after = params.download(&ctx);
+        assert!(after.log_scales.iter().flatten().all(|&l| l < 10f32.ln()));
+        for i in [0, 20, 30] {
+            assert_ne!(after.means[i], g.means[i], "Gaussian {i} was not relocated");
+        }
+        let unchanged = (1..40).filter(|&i| after.means[i] == g.means[i]).count();
+        assert_eq!(unchanged, 37);
+        assert!(params.download_screen_radii(&ctx).iter().all(|&r| r == 0));
+    }
+
     #[test]
     #[allow(clippy::needless_range_loop)] // parallel arrays indexed together
     fn gpu_refine_relocates_and_grows() {
@@ -717,8 +815,9 @@ mod tests {
         }
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);
         let mut expected_rng = rand::rngs::StdRng::seed_from_u64(11);
-        let (relocated, added) = refine(&ctx, &kernels, &mut params, 1000, &mut rng).unwrap();
-        assert_eq!((relocated, added, params.count), (8, 2, 42));
+        let report = refine(&ctx, &kernels, &mut params, 1000, &UNBOUNDED, &mut rng).unwrap();
+        assert_eq!((report.relocated, report.added, params.count), (8, 2, 42));
+        assert_eq!(report.oversized, 0);
         assert!(params.capacity >= 42);
         // Replay the plans on the CPU.
         let mut o = opacities_of(&g.raw_opacities);

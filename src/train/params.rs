@@ -66,6 +66,9 @@ pub struct TrainParams {
     pub params: [wgpu::Buffer; 5],
     pub exp_avg: [wgpu::Buffer; 5],
     pub exp_avg_sq: [wgpu::Buffer; 5],
+    /// Per Gaussian (u32, `capacity` rows): the largest screen radius since the last refinement, which
+    /// the renders raise and the refinement reads and clears.
+    pub screen_radii: wgpu::Buffer,
 }
 
 /// Host copies of every group: `[group][count · stride]`.
@@ -176,6 +179,7 @@ impl TrainParams {
             count,
             capacity,
             sh_degree,
+            screen_radii: ctx.storage_zeroed("screen radii", u64::from(capacity) * 4),
             params: make(params, "param")?,
             exp_avg: make(exp_avg, "exp_avg")?,
             exp_avg_sq: make(exp_avg_sq, "exp_avg_sq")?,
@@ -219,6 +223,8 @@ impl TrainParams {
         self.params = params;
         self.exp_avg = exp_avg;
         self.exp_avg_sq = exp_avg_sq;
+        // Radii restart at the growth; the refinement that grows clears them anyway.
+        self.screen_radii = ctx.storage_zeroed("screen radii", u64::from(capacity) * 4);
         self.capacity = capacity;
         Ok(true)
     }
@@ -247,9 +253,25 @@ impl TrainParams {
         ctx.read_buffer::<f32>(&self.params[Group::RawOpacities as usize], self.count as usize)
     }
 
-    /// Bytes held on the GPU by parameters and moments.
+    /// The log scales of the live Gaussians, `[count × 3]`.
+    pub fn download_log_scales(&self, ctx: &GpuContext) -> Vec<f32> {
+        ctx.read_buffer::<f32>(&self.params[Group::LogScales as usize], 3 * self.count as usize)
+    }
+
+    /// The live Gaussians' largest screen radii since the last [`TrainParams::clear_screen_radii`].
+    pub fn download_screen_radii(&self, ctx: &GpuContext) -> Vec<u32> {
+        ctx.read_buffer::<u32>(&self.screen_radii, self.count as usize)
+    }
+
+    pub fn clear_screen_radii(&self, ctx: &GpuContext) {
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        encoder.clear_buffer(&self.screen_radii, 0, None);
+        ctx.queue.submit([encoder.finish()]);
+    }
+
+    /// Bytes held on the GPU by parameters, moments and screen radii.
     pub fn gpu_bytes(&self) -> u64 {
         let per_row: u64 = GROUPS.iter().map(|&g| u64::from(self.stride(g))).sum::<u64>() * 4;
-        3 * per_row * u64::from(self.capacity)
+        (3 * per_row + 4) * u64::from(self.capacity)
     }
 }

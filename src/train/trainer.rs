@@ -20,7 +20,7 @@ use super::adam::{AdamBuffers, AdamKernel, AdamSlot, GroupRates};
 use super::checkpoint::{Checkpoint, checkpoint_path};
 use super::config::TrainConfig;
 use super::loss::TrainingLoss;
-use super::mcmc::{McmcKernels, noise_seed};
+use super::mcmc::{FootprintBounds, McmcKernels, RefineReport, noise_seed};
 use super::params::{GROUPS, Group, TrainParams};
 use super::pose::PoseRefiner;
 use crate::camera::Camera;
@@ -81,12 +81,21 @@ pub struct TrainOutcome {
     pub report: Option<EvalReport>,
 }
 
-/// Peak resident memory of this process in MiB (VmHWM), where /proc is available.
-pub fn peak_rss_mib() -> Option<f64> {
+fn status_mib(field: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
+}
+
+/// Peak resident memory of this process in MiB (VmHWM), where /proc is available.
+pub fn peak_rss_mib() -> Option<f64> {
+    status_mib("VmHWM:")
+}
+
+/// Resident memory of this process now, in MiB (VmRSS), where /proc is available.
+pub fn rss_mib() -> Option<f64> {
+    status_mib("VmRSS:")
 }
 
 fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
@@ -216,6 +225,10 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 /// The loss of one image size: the loss, ∂L/∂RGBA and the loss values.
 type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer);
 
+/// Tiles a visible splat covers on average past which the trainer warns that its renders are costly
+/// (a splat 64 px across covers 16 or more).
+pub const TILES_PER_SPLAT_WARNING: f64 = 16.0;
+
 /// The training state of a run.
 pub struct Trainer<'a> {
     pub config: TrainConfig,
@@ -235,6 +248,41 @@ pub struct Trainer<'a> {
     mcmc: McmcKernels,
     losses: Vec<LossSlot>,
     last_loss: Option<f32>,
+    /// The largest footprint of the steps since [`Trainer::take_footprint`].
+    footprint: Footprint,
+    /// What the latest refinement did.
+    pub last_refine: Option<RefineReport>,
+}
+
+/// How much a render costs, from its counters.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Footprint {
+    /// (tile, Gaussian) intersections per image pixel; each costs a tile's pixels of blending.
+    pub intersections_per_pixel: f64,
+    /// Intersections per visible Gaussian: the tiles a splat covers on average.
+    pub tiles_per_splat: f64,
+    /// The largest screen radius of a visible Gaussian, pixels.
+    pub max_screen_radius: u32,
+}
+
+impl Footprint {
+    fn of(output: &crate::render::RenderOutput) -> Footprint {
+        let pixels = f64::from(output.width) * f64::from(output.height);
+        let intersections = f64::from(output.num_intersections);
+        Footprint {
+            intersections_per_pixel: intersections / pixels,
+            tiles_per_splat: intersections / f64::from(output.num_visible.max(1)),
+            max_screen_radius: output.max_screen_radius,
+        }
+    }
+
+    fn max(self, other: Footprint) -> Footprint {
+        Footprint {
+            intersections_per_pixel: self.intersections_per_pixel.max(other.intersections_per_pixel),
+            tiles_per_splat: self.tiles_per_splat.max(other.tiles_per_splat),
+            max_screen_radius: self.max_screen_radius.max(other.max_screen_radius),
+        }
+    }
 }
 
 fn grads_for(ctx: &GpuContext, params: &TrainParams) -> GpuGradients {
@@ -338,6 +386,8 @@ impl<'a> Trainer<'a> {
             grads,
             losses: Vec::new(),
             last_loss: None,
+            footprint: Footprint::default(),
+            last_refine: None,
         })
     }
 
@@ -399,7 +449,14 @@ impl<'a> Trainer<'a> {
         self.grads.count = self.params.count;
         ctx.profile_start();
 
-        let output = self.rasterizer.forward(ctx, &gaussians, &camera, &settings)?;
+        let output = self.rasterizer.forward_tracking_radii(
+            ctx,
+            &gaussians,
+            &camera,
+            &settings,
+            Some(&self.params.screen_radii),
+        )?;
+        self.footprint = self.footprint.max(Footprint::of(&output));
         ctx.profile_lap("forward");
         let li = self.loss_for(camera.width, camera.height)?;
         let target = &self.targets[index];
@@ -516,13 +573,15 @@ impl<'a> Trainer<'a> {
         if self.config.is_refine_step(step) {
             let mut rng = step_rng(self.config.seed, 2, step);
             let before = self.params.capacity;
-            super::mcmc::refine(
+            let bounds = self.footprint_bounds();
+            self.last_refine = Some(super::mcmc::refine(
                 ctx,
                 &self.mcmc,
                 &mut self.params,
                 self.config.max_gaussians,
+                &bounds,
                 &mut rng,
-            )?;
+            )?);
             if self.params.capacity != before {
                 self.grads = grads_for(ctx, &self.params);
             }
@@ -530,6 +589,27 @@ impl<'a> Trainer<'a> {
         }
         self.step = step;
         Ok(())
+    }
+
+    /// The footprint past which refinements relocate a Gaussian: the config's bounds in the scene's
+    /// length unit and the training images' longer side.
+    pub fn footprint_bounds(&self) -> FootprintBounds {
+        let mcmc = self.config.mcmc;
+        let longest = self
+            .train_views
+            .iter()
+            .map(|v| v.camera.width.max(v.camera.height))
+            .max()
+            .unwrap_or(1);
+        FootprintBounds {
+            max_world_scale: mcmc.max_world_scale * self.config.length_unit(),
+            max_screen_radius: (mcmc.max_screen_share * longest as f32).ceil() as u32,
+        }
+    }
+
+    /// The largest footprint of the steps since the last call, and a fresh start.
+    pub fn take_footprint(&mut self) -> Footprint {
+        std::mem::take(&mut self.footprint)
     }
 
     pub fn last_loss(&self) -> Option<f32> {
@@ -669,12 +749,37 @@ pub fn train_run(
     let started = Instant::now();
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
+    let mut last_footprint_warning: Option<u64> = None;
     while trainer.step < end {
         let step = trainer.step + 1;
         trainer.step(step % 10 == 0 || step == end)?;
         bar.inc(1);
         if config.eval_every > 0 && step % config.eval_every == 0 && step < config.steps {
             psnr = trainer.quick_psnr()?;
+        }
+        if step % 100 == 0 {
+            let footprint = trainer.take_footprint();
+            let bound = trainer.footprint_bounds().max_screen_radius;
+            let costly = footprint.tiles_per_splat > TILES_PER_SPLAT_WARNING
+                || footprint.max_screen_radius > 2 * bound;
+            if costly && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
+                last_footprint_warning = Some(step);
+                bar.suspend(|| {
+                    eprintln!(
+                        "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
+                         (warning above {TILES_PER_SPLAT_WARNING}), {:.1} intersections per pixel, largest \
+                         screen radius {} px (relocated above {bound} px){}",
+                        footprint.tiles_per_splat,
+                        footprint.intersections_per_pixel,
+                        footprint.max_screen_radius,
+                        if step < config.refine_window().1 {
+                            ""
+                        } else {
+                            "; refinement has ended, so oversized splats are no longer relocated"
+                        }
+                    )
+                });
+            }
         }
         if step % 10 == 0 || step == end {
             let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
@@ -686,7 +791,11 @@ pub fn train_run(
             );
             // Without a terminal the bar is hidden: a line every 100 steps instead.
             if !terminal && step % 100 == 0 {
-                eprintln!("step {step}/{}: {message}", config.steps);
+                let oversized = match trainer.last_refine.take() {
+                    Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
+                    _ => String::new(),
+                };
+                eprintln!("step {step}/{}: {message}{oversized}", config.steps);
             }
             bar.set_message(message);
         }
