@@ -124,3 +124,120 @@ fn train_refuses_the_photo_folder_as_its_run_folder() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Trains the bundled lego at 24 px for `steps` steps into `run` with `extra` flags.
+fn train_lego(run: &Path, steps: &str, extra: &[&str]) -> (bool, String) {
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/lego");
+    let mut args = vec![
+        "train",
+        path(&scene),
+        "--out",
+        path(run),
+        "--steps",
+        steps,
+        "--max-size",
+        "24",
+        "--eval-every",
+        "0",
+    ];
+    args.extend_from_slice(extra);
+    nvs(&args)
+}
+
+/// A run folder is not trained over by mistake: a used folder needs `--resume` or `--force`, `--resume`
+/// refuses settings that contradict the run and extends it with a larger `--steps`.
+#[test]
+fn train_keeps_an_existing_run() {
+    let dir = temp_dir("train-used");
+    let run = dir.join("run");
+    let (ok, stderr) = train_lego(&run, "20", &[]);
+    assert!(ok, "{stderr}");
+    let checkpoint = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+
+    let (ok, stderr) = train_lego(&run, "20", &[]);
+    assert!(
+        !ok && stderr.contains("already holds a run") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let (ok, stderr) = train_lego(&run, "20", &["--resume", "--seed", "4"]);
+    assert!(!ok && stderr.contains("--seed 4 (the run has 0)"), "{stderr}");
+    let (ok, stderr) = train_lego(&run, "10", &["--resume"]);
+    assert!(!ok && stderr.contains("can only be extended"), "{stderr}");
+    assert_eq!(
+        std::fs::read(run.join("checkpoint.safetensors")).unwrap(),
+        checkpoint
+    );
+
+    let (ok, stderr) = train_lego(&run, "30", &["--resume"]);
+    assert!(
+        ok && stderr.contains("extending the run from 20 to 30 steps"),
+        "{stderr}"
+    );
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["steps"], 30);
+
+    // A folder of other files is not a run folder either; --force replaces a run.
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    std::fs::write(photos.join("mine.txt"), b"the user's notes").unwrap();
+    let (ok, stderr) = train_lego(&photos, "5", &[]);
+    assert!(
+        !ok && stderr.contains("already holds files (mine.txt)"),
+        "{stderr}"
+    );
+    let (ok, stderr) = train_lego(&run, "10", &["--force"]);
+    assert!(ok, "{stderr}");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["steps"], 10);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// SIGTERM stops training like Ctrl-C: a checkpoint to resume from and exit status 143; a second
+/// training on the same folder meanwhile is refused by the run's lock.
+#[cfg(unix)]
+#[test]
+fn sigterm_stops_training_with_a_checkpoint() {
+    let dir = temp_dir("train-term");
+    let run = dir.join("run");
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/lego");
+    let child = Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .args([
+            "train",
+            path(&scene),
+            "--out",
+            path(&run),
+            "--steps",
+            "100000",
+            "--max-size",
+            "24",
+        ])
+        .args(["--eval-every", "0", "--checkpoint-every", "0"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // config.json is written when the training loop starts.
+    let started = std::time::Instant::now();
+    while !run.join("config.json").is_file() {
+        assert!(started.elapsed().as_secs() < 300, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let (ok, stderr) = train_lego(&run, "10", &["--resume"]);
+    assert!(!ok && stderr.contains("in use by another nvs train"), "{stderr}");
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let killed = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(143), "{stderr}");
+    assert!(
+        stderr.contains("--resume") && stderr.contains("SIGTERM"),
+        "{stderr}"
+    );
+    assert!(run.join("checkpoint.safetensors").is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

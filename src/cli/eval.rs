@@ -128,6 +128,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         background: config.background,
         active_sh_degree: config.active_sh_degree(config.steps),
     };
+    let interrupt = crate::io::interrupt::InterruptFlag::install()?;
+    let stop = |e: anyhow::Error| match e.downcast_ref::<crate::io::interrupt::Interrupted>() {
+        Some(_) => anyhow::Error::from(interrupt.interrupted()),
+        None => e,
+    };
     let evaluation_started = std::time::Instant::now();
     let test = match reoptimise {
         Some(steps) => {
@@ -137,7 +142,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     ..config.test_pose
                 };
                 let length = f64::from(config.length_unit());
-                optimise_test_views(&ctx, &rasterizer, &gpu, &settings, &test, &pose_settings, length)?.0
+                optimise_test_views(
+                    &ctx,
+                    &rasterizer,
+                    &gpu,
+                    &settings,
+                    &test,
+                    &pose_settings,
+                    length,
+                    Some(&interrupt.raised),
+                )
+                .map_err(stop)?
+                .0
             } else {
                 test
             };
@@ -158,7 +174,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         &settings,
         Some(&test_renders_dir(run)),
         &lpips,
-    )?;
+        Some(&interrupt.raised),
+    )
+    .map_err(stop)?;
     // Keep the run's own figures from an earlier metrics.json (train_seconds is null without one).
     let previous: Option<RunMetrics> = std::fs::read_to_string(metrics_path(run))
         .ok()

@@ -10,7 +10,7 @@ mod poses;
 mod render;
 mod train;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -44,7 +44,16 @@ pub enum Command {
 /// Parses the command line, runs the subcommand and returns the process exit code. Errors are printed
 /// as one message with their causes, never as a panic or a backtrace.
 pub fn main() -> i32 {
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let mut cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // `nvs train --resume` tells the options given from those left at their defaults.
+    if let (Command::Train(args), Some(("train", m))) = (&mut cli.command, matches.subcommand()) {
+        args.given = m
+            .ids()
+            .filter(|id| m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine))
+            .map(|id| id.to_string())
+            .collect();
+    }
     let result: anyhow::Result<()> = match cli.command {
         Command::Bench(args) => bench::run(args),
         Command::Poses(args) => poses::run(args),
@@ -56,6 +65,11 @@ pub fn main() -> i32 {
     };
     match result {
         Ok(()) => 0,
+        Err(e) if e.is::<crate::io::interrupt::Interrupted>() => {
+            eprintln!("{e:#}");
+            e.downcast_ref::<crate::io::interrupt::Interrupted>()
+                .map_or(130, |stop| stop.exit_code())
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             1

@@ -1,20 +1,22 @@
 //! `nvs train SCENE --out RUN [...]`: 3DGS-MCMC training with pose refinement into a run folder.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
 use rand::SeedableRng;
 
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
+use crate::io::interrupt::InterruptFlag;
 use crate::metrics::eval::{LpipsModels, LpipsOptions};
 use crate::scene::{LoadOptions, Scene, SceneError, SceneSource};
 use crate::sessions::capture::Initializer;
 use crate::sfm::{Detector, Positioning};
+use crate::train::checkpoint::checkpoint_path;
 use crate::train::config::{InitKind, TrainConfig};
-use crate::train::trainer::{config_path, peak_rss_mib, train_run};
+use crate::train::trainer::{
+    cameras_path, config_path, metrics_path, peak_rss_mib, point_cloud_path, test_renders_dir, train_run,
+};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackgroundArg {
@@ -78,9 +80,16 @@ pub struct TrainArgs {
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated (0: off).
     #[arg(long, default_value_t = 500)]
     pub test_pose_steps: usize,
-    /// Continue the run in --out from its checkpoint, with the settings of its config.json.
-    #[arg(long)]
+    /// Continue the run in --out from its checkpoint, with the settings of its config.json (a larger
+    /// --steps extends it; other settings that differ from the saved ones are refused).
+    #[arg(long, conflicts_with = "force")]
     pub resume: bool,
+    /// Train into an --out that already holds files, replacing the run files there.
+    #[arg(long)]
+    pub force: bool,
+    /// The ids of the options given on the command line (set by the CLI, not a flag).
+    #[arg(skip)]
+    pub given: Vec<String>,
     /// Quick PSNR on a few test views every N steps (0: never).
     #[arg(long, default_value_t = 1000)]
     pub eval_every: u64,
@@ -104,6 +113,16 @@ const MIN_TRIANGULATED_POINTS: usize = 100;
 /// Loads the scene with its cameras; a folder of images only goes through the COLMAP-free path.
 fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
     let estimate = |folder: &Path| -> Result<Scene> {
+        // A resumed run keeps the cameras it was trained with (its checkpoint starts from them).
+        let dir = args.out.join("sfm");
+        if args.resume && dir.join("poses.json").is_file() {
+            eprintln!(
+                "cameras: {} (the run's own estimate)",
+                dir.join("poses.json").display()
+            );
+            return Scene::load_estimated(&dir, folder, options)
+                .with_context(|| format!("loading the estimated cameras in {}", dir.display()));
+        }
         let init = match args.init {
             InitKind::Vggt => Initializer::Vggt {
                 weights: args
@@ -147,7 +166,6 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
             .iter()
             .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
             .collect();
-        let dir = args.out.join("sfm");
         crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
         let mut scene = Scene::load_estimated(&dir, folder, options)
             .with_context(|| format!("loading the estimated cameras in {}", dir.display()))?;
@@ -201,12 +219,21 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.out.display()
         );
     }
+    // One training per run folder at a time; the lock goes with the process.
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create run folder {}", args.out.display()))?;
+    let _lock = lock_run(&args.out)?;
     let config = if args.resume {
         let path = config_path(&args.out);
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("--resume: cannot read {}", path.display()))?;
-        let config: TrainConfig = serde_json::from_str(&text)
+        let mut config: TrainConfig = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a valid config", path.display()))?;
+        check_resume(&args, &config, &path)?;
+        if args.given.iter().any(|g| g == "steps") && args.steps > config.steps {
+            eprintln!("extending the run from {} to {} steps", config.steps, args.steps);
+            config.steps = args.steps;
+        }
         eprintln!(
             "resuming {} with the settings of {}",
             args.out.display(),
@@ -214,6 +241,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
         config
     } else {
+        refuse_used_run_folder(&args.out, args.force)?;
         TrainConfig {
             // Absolute, so that `nvs eval RUN` finds the scene from any directory.
             scene: std::fs::canonicalize(&args.scene).unwrap_or_else(|_| args.scene.clone()),
@@ -280,15 +308,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
 
     let ctx = GpuContext::new()?;
     eprintln!("adapter: {}", ctx.describe());
-    let interrupt = Arc::new(AtomicBool::new(false));
-    {
-        let flag = interrupt.clone();
-        ctrlc::set_handler(move || {
-            eprintln!("\ninterrupted: finishing the step and writing a checkpoint");
-            flag.store(true, Ordering::SeqCst);
-        })
-        .context("cannot install the Ctrl-C handler")?;
-    }
+    // From here on Ctrl-C and SIGTERM stop the run with a checkpoint (before, nothing is lost by dying).
+    let interrupt = InterruptFlag::install()?;
     let initial = || -> Result<crate::render::Gaussians> {
         let g = match &scene.points {
             Some(points) if !points.is_empty() => {
@@ -344,7 +365,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         scene_args.resume,
         scene_seconds,
         initial,
-        &interrupt,
+        &interrupt.raised,
         None,
         &lpips,
     )?;
@@ -380,6 +401,180 @@ pub fn run(args: TrainArgs) -> Result<()> {
             "continue with: nvs train {} --out {} --resume",
             config.scene.display(),
             scene_args.out.display()
+        );
+    }
+    if interrupt.is_raised() {
+        return Err(interrupt.interrupted().into());
+    }
+    Ok(())
+}
+
+/// Takes the run folder's lock (`.nvs-lock`, an advisory lock the system drops with the process).
+fn lock_run(run: &Path) -> Result<std::fs::File> {
+    let path = run.join(".nvs-lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => bail!(
+            "{} is in use by another nvs train (its lock {} is held); wait for it or choose another --out",
+            run.display(),
+            path.display()
+        ),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("cannot lock {}", path.display()))
+        }
+    }
+}
+
+/// A new run goes into an empty (or new) folder; with `force`, into a used one, whose run files are
+/// removed first so nothing of the old run is taken for the new one's.
+fn refuse_used_run_folder(run: &Path, force: bool) -> Result<()> {
+    let entries: Vec<String> = std::fs::read_dir(run)
+        .with_context(|| format!("cannot read run folder {}", run.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|name| name != ".nvs-lock")
+        .collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if !force {
+        let what = if entries.iter().any(|e| e == "config.json") {
+            "a run"
+        } else {
+            "files"
+        };
+        bail!(
+            "--out {} already holds {what} ({}); continue a run with --resume, replace it with --force, \
+             or choose a new folder",
+            run.display(),
+            entries.iter().take(4).cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    // What a run writes (trainer.rs names them), and the camera stage's sfm/.
+    let run_files = [
+        config_path(run),
+        checkpoint_path(run),
+        cameras_path(run),
+        point_cloud_path(run),
+        metrics_path(run),
+        test_renders_dir(run),
+        run.join("preview.png"),
+        run.join("sfm"),
+    ];
+    for path in run_files {
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else if path.exists() {
+            std::fs::remove_file(&path)
+        } else {
+            Ok(())
+        };
+        removed.with_context(|| format!("--force: cannot remove {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `--resume` continues the saved run: a scene or a setting given on the command line that differs from
+/// config.json is refused (only a larger `--steps`, which extends the run, is taken). Options left at
+/// their defaults say nothing.
+fn check_resume(args: &TrainArgs, saved: &TrainConfig, path: &Path) -> Result<()> {
+    let scene = std::fs::canonicalize(&args.scene).unwrap_or_else(|_| args.scene.clone());
+    if scene != saved.scene {
+        bail!(
+            "--resume: the run in {} was trained on {}, not {}",
+            path.parent().unwrap_or(path).display(),
+            saved.scene.display(),
+            scene.display()
+        );
+    }
+    let given = |id: &str| args.given.iter().any(|g| g == id);
+    let mut contradictions = Vec::new();
+    let mut differs = |flag: &str, id: &str, given_value: String, saved_value: String| {
+        if given(id) && given_value != saved_value {
+            contradictions.push(format!("{flag} {given_value} (the run has {saved_value})"));
+        }
+    };
+    let show = |v: &dyn std::fmt::Debug| format!("{v:?}");
+    differs(
+        "--downscale",
+        "downscale",
+        show(&args.downscale),
+        show(&saved.downscale),
+    );
+    differs(
+        "--max-size",
+        "max_size",
+        show(&args.max_size),
+        show(&saved.max_size),
+    );
+    differs(
+        "--max-gaussians",
+        "max_gaussians",
+        args.max_gaussians.to_string(),
+        saved.max_gaussians.to_string(),
+    );
+    differs(
+        "--background",
+        "background",
+        show(
+            &args
+                .background
+                .map(BackgroundArg::rgb)
+                .unwrap_or(saved.background),
+        ),
+        show(&saved.background),
+    );
+    differs(
+        "--pose-opt",
+        "pose_opt",
+        show(&args.pose_opt.map(|p| p == OnOff::On).unwrap_or(saved.pose_opt)),
+        show(&saved.pose_opt),
+    );
+    differs("--init", "init", show(&args.init), show(&saved.init));
+    differs("--weights", "weights", show(&args.weights), show(&saved.weights));
+    differs(
+        "--init-count",
+        "init_count",
+        args.init_count.to_string(),
+        saved.random_init_count.to_string(),
+    );
+    differs("--seed", "seed", args.seed.to_string(), saved.seed.to_string());
+    differs(
+        "--eval-every",
+        "eval_every",
+        args.eval_every.to_string(),
+        saved.eval_every.to_string(),
+    );
+    differs(
+        "--checkpoint-every",
+        "checkpoint_every",
+        args.checkpoint_every.to_string(),
+        saved.checkpoint_every.to_string(),
+    );
+    differs(
+        "--test-pose-steps",
+        "test_pose_steps",
+        args.test_pose_steps.to_string(),
+        saved.test_pose.steps.to_string(),
+    );
+    if given("steps") && args.steps < saved.steps {
+        contradictions.push(format!(
+            "--steps {} (the run has {}; a resumed run can only be extended)",
+            args.steps, saved.steps
+        ));
+    }
+    if !contradictions.is_empty() {
+        bail!(
+            "--resume continues the run with the settings of {}, which the command line contradicts: {}; \
+             drop these flags, or start a new run",
+            path.display(),
+            contradictions.join(", ")
         );
     }
     Ok(())

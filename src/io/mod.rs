@@ -1,5 +1,7 @@
-//! Files in and out: atomic writes (temporary name, then rename) and the 3DGS PLY layout.
+//! Files in and out: atomic writes (temporary name, then rename), the 3DGS PLY layout, the outputs a
+//! command owns, and stopping long work on Ctrl-C or SIGTERM.
 
 pub mod atomic;
+pub mod interrupt;
 pub mod outputs;
 pub mod ply;

@@ -243,6 +243,7 @@ pub fn optimise_test_camera(
 /// Optimises the camera of every view in `views` (images loaded composited on `render.background`) and
 /// returns the views with their refined cameras, plus each view's statistics. Shows progress and ends
 /// with a summary line on stderr.
+#[allow(clippy::too_many_arguments)]
 pub fn optimise_test_views(
     ctx: &GpuContext,
     rasterizer: &Rasterizer,
@@ -251,6 +252,7 @@ pub fn optimise_test_views(
     views: &[View],
     settings: &TestPoseSettings,
     length: f64,
+    interrupt: Option<&std::sync::atomic::AtomicBool>,
 ) -> Result<(Vec<View>, Vec<TestPoseStats>)> {
     let bar = indicatif::ProgressBar::new(views.len() as u64).with_style(
         indicatif::ProgressStyle::with_template("test poses {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
@@ -260,6 +262,7 @@ pub fn optimise_test_views(
     let mut refined = Vec::with_capacity(views.len());
     let mut all_stats = Vec::with_capacity(views.len());
     for view in views {
+        crate::io::interrupt::check(interrupt)?;
         let target = view.load_rgb(render.background)?;
         let size = (view.camera.width, view.camera.height);
         let index = match optimisers.iter().position(|o| (o.width, o.height) == size) {

@@ -178,7 +178,9 @@ pub fn render_file_name(view_name: &str) -> String {
 
 /// Renders `views` (their cameras as given), optionally writes the PNGs to `renders_dir`, and scores
 /// them against their images composited on `background` (PSNR/SSIM/LPIPS of 8-bit renders, as 3DGS
-/// scores its saved PNGs).
+/// scores its saved PNGs). Stops with [`crate::io::interrupt::Interrupted`] between views once
+/// `interrupt` is raised.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate_views(
     ctx: &GpuContext,
     rasterizer: &Rasterizer,
@@ -187,6 +189,7 @@ pub fn evaluate_views(
     settings: &RenderSettings,
     renders_dir: Option<&Path>,
     lpips: &LpipsModels,
+    interrupt: Option<&AtomicBool>,
 ) -> Result<EvalReport> {
     ensure!(!views.is_empty(), "the scene has no test views to evaluate");
     let bar = progress_bar(
@@ -195,6 +198,7 @@ pub fn evaluate_views(
     );
     let mut renders = Vec::with_capacity(views.len());
     for view in views {
+        crate::io::interrupt::check(interrupt)?;
         let img = render_rgb8(ctx, rasterizer, gaussians, &view.camera, settings)
             .with_context(|| format!("rendering test view {}", view.name))?;
         if let Some(dir) = renders_dir {
@@ -822,64 +826,100 @@ pub fn train_run(
         report: None,
     };
     if !outcome.interrupted && !trainer.test_views().is_empty() {
-        let evaluation_started = Instant::now();
-        let test_pose_steps = if config.pose_opt {
-            config.test_pose.steps
-        } else {
-            0
-        };
-        let gaussians = gpu_view(&trainer.params);
-        let settings = trainer.settings(config.steps);
-        // Estimated test cameras are refined against their photos first (Gaussians frozen), as
-        // VGGT-X and InstantSplat evaluate.
-        let test_views = if test_pose_steps > 0 {
-            super::test_views::optimise_test_views(
-                ctx,
-                &trainer.rasterizer,
-                &gaussians,
-                &settings,
-                trainer.test_views(),
-                &config.test_pose,
-                f64::from(trainer.config.length_unit()),
-            )?
-            .0
-        } else {
-            trainer.test_views().to_vec()
-        };
-        // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
-        crate::scene::poses_json::write_poses_json(
-            &cameras_path(run),
-            &trainer.camera_entries_with_tests(scene, &test_views),
-        )?;
-        let report = evaluate_views(
+        match evaluate_run(
+            ctx,
+            &trainer,
+            config,
+            scene,
+            run,
+            cameras_seconds,
+            train_seconds,
+            lpips,
+            interrupt,
+        ) {
+            Ok(report) => outcome.report = Some(report),
+            // Stopped while scoring: the checkpoint holds the finished training, `--resume` scores it.
+            Err(e) if e.downcast_ref::<crate::io::interrupt::Interrupted>().is_some() => {
+                outcome.interrupted = true
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(outcome)
+}
+
+/// Optimises the test cameras (estimated poses), writes cameras.json, scores the test views and writes
+/// their renders, the preview sheet and metrics.json.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_run(
+    ctx: &GpuContext,
+    trainer: &Trainer,
+    config: &TrainConfig,
+    scene: &Scene,
+    run: &Path,
+    cameras_seconds: Option<f64>,
+    train_seconds: f64,
+    lpips: &LpipsModels,
+    interrupt: &AtomicBool,
+) -> Result<EvalReport> {
+    let evaluation_started = Instant::now();
+    let test_pose_steps = if config.pose_opt {
+        config.test_pose.steps
+    } else {
+        0
+    };
+    let gaussians = gpu_view(&trainer.params);
+    let settings = trainer.settings(config.steps);
+    // Estimated test cameras are refined against their photos first (Gaussians frozen), as
+    // VGGT-X and InstantSplat evaluate.
+    let test_views = if test_pose_steps > 0 {
+        super::test_views::optimise_test_views(
             ctx,
             &trainer.rasterizer,
             &gaussians,
-            &test_views,
             &settings,
-            Some(&test_renders_dir(run)),
-            lpips,
-        )?;
-        crate::render::preview::write_test_sheet(
-            &run.join("preview.png"),
-            &test_views,
-            &test_renders_dir(run),
-            |v| render_file_name(&v.name),
-            config.background,
-            8,
-            320,
-        )?;
-        let metrics = RunMetrics {
-            report: report.clone(),
-            steps: trainer.step,
-            gaussians: trainer.params.count,
-            cameras_seconds,
-            train_seconds: Some(train_seconds),
-            evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
-            test_pose_steps: Some(test_pose_steps),
-        };
-        crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
-        outcome.report = Some(report);
-    }
-    Ok(outcome)
+            trainer.test_views(),
+            &config.test_pose,
+            f64::from(trainer.config.length_unit()),
+            Some(interrupt),
+        )?
+        .0
+    } else {
+        trainer.test_views().to_vec()
+    };
+    // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
+    crate::scene::poses_json::write_poses_json(
+        &cameras_path(run),
+        &trainer.camera_entries_with_tests(scene, &test_views),
+    )?;
+    let report = evaluate_views(
+        ctx,
+        &trainer.rasterizer,
+        &gaussians,
+        &test_views,
+        &settings,
+        Some(&test_renders_dir(run)),
+        lpips,
+        Some(interrupt),
+    )?;
+    crate::render::preview::write_test_sheet(
+        &run.join("preview.png"),
+        &test_views,
+        &test_renders_dir(run),
+        |v| render_file_name(&v.name),
+        config.background,
+        8,
+        320,
+    )?;
+    let metrics = RunMetrics {
+        report: report.clone(),
+        steps: trainer.step,
+        gaussians: trainer.params.count,
+        cameras_seconds,
+        train_seconds: Some(train_seconds),
+        evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
+        test_pose_steps: Some(test_pose_steps),
+    };
+    crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
+    Ok(report)
 }
