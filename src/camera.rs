@@ -21,7 +21,54 @@ pub struct Camera {
     pub translation: Vec3,
 }
 
+/// Focal lengths past this many image sides are refused as impossible (a 1e6× telephoto).
+const MAX_FOCAL_PER_SIDE: f32 = 1e6;
+/// Translations past this are refused: squared, they would overflow f32 in the kernels.
+const MAX_TRANSLATION: f32 = 1e9;
+
 impl Camera {
+    /// What makes this camera impossible, naming the field: a zero size, a focal that is not finite
+    /// and positive (or absurdly long), a principal point that is not finite, a rotation that is not
+    /// orthonormal with determinant 1 (within 1e-2), a translation that is not finite or beyond 1e9.
+    pub fn problem(&self) -> Option<String> {
+        if self.width == 0 || self.height == 0 {
+            return Some(format!("the size is {}x{}", self.width, self.height));
+        }
+        let side = self.width.max(self.height) as f32;
+        for (name, f) in [("fx", self.fx), ("fy", self.fy)] {
+            if !(f.is_finite() && f > 0.0 && f <= MAX_FOCAL_PER_SIDE * side) {
+                return Some(format!(
+                    "{name} is {f} (a focal length must be positive, finite and below \
+                     {MAX_FOCAL_PER_SIDE:e} image sides)"
+                ));
+            }
+        }
+        for (name, c) in [("cx", self.cx), ("cy", self.cy)] {
+            if !c.is_finite() {
+                return Some(format!("{name} is {c}"));
+            }
+        }
+        let r = self.rotation;
+        let off = (r.transpose() * r - Mat3::IDENTITY)
+            .to_cols_array()
+            .iter()
+            .fold(0f32, |m, v| m.max(v.abs()));
+        let det = r.determinant();
+        if !(off < 1e-2 && (det - 1.0).abs() < 1e-2) {
+            return Some(format!(
+                "the rotation is not a rotation (|RᵀR − I| up to {off:.3e}, det {det:.4}); a scaled or \
+                 mirrored pose matrix"
+            ));
+        }
+        let t = self.translation;
+        if !(t.is_finite() && t.abs().max_element() <= MAX_TRANSLATION) {
+            return Some(format!(
+                "the translation is {t} (it must be finite and within {MAX_TRANSLATION:e})"
+            ));
+        }
+        None
+    }
+
     /// A camera from its intrinsics and a camera-to-world matrix (OpenCV axes).
     pub fn from_camera_to_world(
         width: u32,

@@ -241,3 +241,72 @@ fn sigterm_stops_training_with_a_checkpoint() {
     assert!(run.join("checkpoint.safetensors").is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Impossible cameras are refused by the loader, naming the file, the image and the field, before they
+/// reach training or an output: poses.json, nerfstudio's transforms.json and a COLMAP text model.
+#[test]
+fn scene_loading_refuses_impossible_cameras() {
+    let dir = temp_dir("cameras");
+    image::RgbImage::new(8, 6).save(dir.join("a.png")).unwrap();
+    let load = |dir: &Path| nvs::scene::Scene::load(dir, &nvs::scene::LoadOptions::default());
+    let refused = |dir: &Path, file: &str, expected: &[&str]| {
+        let message = match load(dir) {
+            Ok(_) => panic!("{file} with {expected:?} loaded"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(
+            message.contains(file)
+                && message.contains("a.png")
+                && expected.iter().any(|e| message.contains(e)),
+            "{message} (expected one of {expected:?})"
+        );
+    };
+    let identity = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+    let scaled = "[[2,0,0,0],[0,2,0,0],[0,0,2,0],[0,0,0,1]]";
+    let far = "[[1,0,0,1e30],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+
+    let poses = |fx: &str, c2w: &str| {
+        format!(
+            r#"[{{"file": "a.png", "width": 8, "height": 6, "fx": {fx}, "fy": 7, "cx": 4, "cy": 3,
+                "camera_to_world": {c2w}}}]"#
+        )
+    };
+    for (fx, c2w, expected) in [
+        ("1e39", identity, &["fx is inf"][..]),
+        ("0", identity, &["fx 0", "fx is 0"][..]),
+        ("7", scaled, &["orthonormal", "not a rotation"][..]),
+        ("7", far, &["the translation is"][..]),
+    ] {
+        std::fs::write(dir.join("poses.json"), poses(fx, c2w)).unwrap();
+        refused(&dir, "poses.json", expected);
+    }
+    std::fs::write(dir.join("poses.json"), poses("7", identity)).unwrap();
+    load(&dir).unwrap();
+    std::fs::remove_file(dir.join("poses.json")).unwrap();
+
+    let transforms = |fx: &str, c2w: &str| {
+        format!(
+            r#"{{"fl_x": {fx}, "fl_y": 7, "cx": 4, "cy": 3, "w": 8, "h": 6,
+                "frames": [{{"file_path": "a.png", "transform_matrix": {c2w}}}]}}"#
+        )
+    };
+    for (fx, c2w, expected) in [
+        ("1e39", identity, "fx is inf"),
+        ("7", scaled, "not a rotation"),
+        ("7", far, "the translation is"),
+    ] {
+        std::fs::write(dir.join("transforms.json"), transforms(fx, c2w)).unwrap();
+        refused(&dir, "transforms", &[expected]);
+    }
+    std::fs::remove_file(dir.join("transforms.json")).unwrap();
+
+    let sparse = dir.join("sparse/0");
+    std::fs::create_dir_all(&sparse).unwrap();
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::rename(dir.join("a.png"), dir.join("images/a.png")).unwrap();
+    std::fs::write(sparse.join("cameras.txt"), "1 PINHOLE 8 6 nan 7 4 3\n").unwrap();
+    std::fs::write(sparse.join("images.txt"), "1 1 0 0 0 0 0 0 1 a.png\n\n").unwrap();
+    std::fs::write(sparse.join("points3D.txt"), "").unwrap();
+    refused(&dir, "COLMAP", &["fx is NaN", "fx"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

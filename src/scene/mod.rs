@@ -318,6 +318,21 @@ impl Scene {
             "{}: the camera file lists no images",
             self.root.display()
         );
+        // One validation for every loader: nothing impossible reaches training or the outputs.
+        let file = match self.source {
+            SceneSource::Transforms => "transforms*.json",
+            SceneSource::Colmap => "the COLMAP model",
+            SceneSource::PosesJson => "poses.json",
+        };
+        for view in &self.views {
+            if let Some(problem) = view.camera.problem() {
+                anyhow::bail!(
+                    "{}: {file}: the camera of {}: {problem}",
+                    self.root.display(),
+                    view.name
+                );
+            }
+        }
         self.background = options.background;
         for view in &mut self.views {
             let (w, h) = target_size(view.camera.width, view.camera.height, options);
