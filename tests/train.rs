@@ -556,3 +556,38 @@ fn giant_splats_are_relocated() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A Gaussian budget beyond what the adapter binds in one buffer is lowered when training starts, so
+/// MCMC's growth never asks for a buffer the adapter refuses mid-run.
+#[test]
+fn gaussian_budget_fits_the_adapter() {
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("budget");
+    let scene = synthetic_scene(
+        &ctx,
+        &raster,
+        &dir.join("scene"),
+        &object(100, 2),
+        &orbit_cameras(4, 24),
+    );
+    let mut config = small_config(&scene.root, 5);
+    config.max_gaussians = u32::MAX;
+    let cap = nvs::train::trainer::adapter_gaussian_cap(&ctx, config.max_sh_degree);
+    let row_bytes = 3 * nvs::render::sh_coeffs(config.max_sh_degree) as u64 * 4;
+    assert!(u64::from(cap) * row_bytes <= ctx.limits.max_storage_buffer_binding_size);
+    assert!(
+        u64::from(cap + 1) * row_bytes
+            > ctx
+                .limits
+                .max_storage_buffer_binding_size
+                .min(ctx.limits.max_buffer_size)
+    );
+    let initial = random_init(&scene, &config);
+    let mut trainer = Trainer::new(&ctx, Some(raster), config, &scene, &initial, None).unwrap();
+    assert_eq!(trainer.gaussian_cap, cap);
+    for _ in 0..5 {
+        trainer.step(false).unwrap();
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

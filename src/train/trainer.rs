@@ -256,6 +256,23 @@ pub struct Trainer<'a> {
     footprint: Footprint,
     /// What the latest refinement did.
     pub last_refine: Option<RefineReport>,
+    /// `config.max_gaussians`, or fewer where the adapter cannot bind that many rows in one buffer.
+    pub gaussian_cap: u32,
+}
+
+/// The most Gaussians of SH degree `sh_degree` whose widest per-Gaussian buffer (the SH coefficients)
+/// the adapter binds as one storage buffer.
+pub fn adapter_gaussian_cap(ctx: &GpuContext, sh_degree: u32) -> u32 {
+    let row_bytes = GROUPS
+        .iter()
+        .map(|&g| u64::from(super::params::group_stride(g, sh_degree)) * 4)
+        .max()
+        .unwrap_or(4);
+    let limit = ctx
+        .limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size);
+    u32::try_from(limit / row_bytes).unwrap_or(u32::MAX)
 }
 
 /// How much a render costs, from its counters.
@@ -324,6 +341,20 @@ impl<'a> Trainer<'a> {
                 .scene_length
                 .or_else(|| Some(super::init::scene_length(&cameras, &initial.means))),
         };
+        // MCMC grows to the cap; past what the adapter binds it would fail mid-run, so the cap is
+        // lowered at the start, and said.
+        let adapter_cap = adapter_gaussian_cap(ctx, config.max_sh_degree);
+        let gaussian_cap = config.max_gaussians.min(adapter_cap);
+        if gaussian_cap < config.max_gaussians {
+            eprintln!(
+                "training at most {gaussian_cap} Gaussians, not {}: this adapter binds at most {} MiB per \
+                 storage buffer (max_storage_buffer_binding_size), and SH degree {} needs {} bytes per Gaussian",
+                config.max_gaussians,
+                ctx.limits.max_storage_buffer_binding_size >> 20,
+                config.max_sh_degree,
+                3 * crate::render::sh_coeffs(config.max_sh_degree) * 4
+            );
+        }
         let bar = progress_bar(
             train_views.len() as u64,
             "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]",
@@ -352,7 +383,7 @@ impl<'a> Trainer<'a> {
                     "initial Gaussians must store SH degree {}",
                     config.max_sh_degree
                 );
-                let n = (initial.len() as u32).min(config.max_gaussians);
+                let n = (initial.len() as u32).min(gaussian_cap);
                 let mut g = initial.clone();
                 if g.len() > n as usize {
                     let k = g.sh_stride() * 3;
@@ -392,6 +423,7 @@ impl<'a> Trainer<'a> {
             last_loss: None,
             footprint: Footprint::default(),
             last_refine: None,
+            gaussian_cap,
         })
     }
 
@@ -582,7 +614,7 @@ impl<'a> Trainer<'a> {
                 ctx,
                 &self.mcmc,
                 &mut self.params,
-                self.config.max_gaussians,
+                self.gaussian_cap,
                 &bounds,
                 &mut rng,
             )?);
