@@ -495,73 +495,45 @@ fn check_resume(args: &TrainArgs, saved: &TrainConfig, path: &Path) -> Result<()
     }
     let given = |id: &str| args.given.iter().any(|g| g == id);
     let mut contradictions = Vec::new();
-    let mut differs = |flag: &str, id: &str, given_value: String, saved_value: String| {
+    let mut differs = |id: &str, given_value: String, saved_value: String| {
         if given(id) && given_value != saved_value {
-            contradictions.push(format!("{flag} {given_value} (the run has {saved_value})"));
+            let flag = id.replace('_', "-");
+            contradictions.push(format!("--{flag} {given_value} (the run has {saved_value})"));
         }
     };
     let show = |v: &dyn std::fmt::Debug| format!("{v:?}");
+    let background = args
+        .background
+        .map(BackgroundArg::rgb)
+        .unwrap_or(saved.background);
+    let pose_opt = args.pose_opt.map(|p| p == OnOff::On).unwrap_or(saved.pose_opt);
+    differs("downscale", show(&args.downscale), show(&saved.downscale));
+    differs("max_size", show(&args.max_size), show(&saved.max_size));
     differs(
-        "--downscale",
-        "downscale",
-        show(&args.downscale),
-        show(&saved.downscale),
-    );
-    differs(
-        "--max-size",
-        "max_size",
-        show(&args.max_size),
-        show(&saved.max_size),
-    );
-    differs(
-        "--max-gaussians",
         "max_gaussians",
-        args.max_gaussians.to_string(),
-        saved.max_gaussians.to_string(),
+        show(&args.max_gaussians),
+        show(&saved.max_gaussians),
     );
+    differs("background", show(&background), show(&saved.background));
+    differs("pose_opt", show(&pose_opt), show(&saved.pose_opt));
+    differs("init", show(&args.init), show(&saved.init));
+    differs("weights", show(&args.weights), show(&saved.weights));
     differs(
-        "--background",
-        "background",
-        show(
-            &args
-                .background
-                .map(BackgroundArg::rgb)
-                .unwrap_or(saved.background),
-        ),
-        show(&saved.background),
-    );
-    differs(
-        "--pose-opt",
-        "pose_opt",
-        show(&args.pose_opt.map(|p| p == OnOff::On).unwrap_or(saved.pose_opt)),
-        show(&saved.pose_opt),
-    );
-    differs("--init", "init", show(&args.init), show(&saved.init));
-    differs("--weights", "weights", show(&args.weights), show(&saved.weights));
-    differs(
-        "--init-count",
         "init_count",
-        args.init_count.to_string(),
-        saved.random_init_count.to_string(),
+        show(&args.init_count),
+        show(&saved.random_init_count),
     );
-    differs("--seed", "seed", args.seed.to_string(), saved.seed.to_string());
+    differs("seed", show(&args.seed), show(&saved.seed));
+    differs("eval_every", show(&args.eval_every), show(&saved.eval_every));
     differs(
-        "--eval-every",
-        "eval_every",
-        args.eval_every.to_string(),
-        saved.eval_every.to_string(),
-    );
-    differs(
-        "--checkpoint-every",
         "checkpoint_every",
-        args.checkpoint_every.to_string(),
-        saved.checkpoint_every.to_string(),
+        show(&args.checkpoint_every),
+        show(&saved.checkpoint_every),
     );
     differs(
-        "--test-pose-steps",
         "test_pose_steps",
-        args.test_pose_steps.to_string(),
-        saved.test_pose.steps.to_string(),
+        show(&args.test_pose_steps),
+        show(&saved.test_pose.steps),
     );
     if given("steps") && args.steps < saved.steps {
         contradictions.push(format!(
