@@ -18,7 +18,8 @@ use crate::sfm::{Detector, Positioning, Reconstruction};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PoseInit {
-    /// ORB features and global SfM (no model weights).
+    /// Local features (SIFT unless `--features orb`), matching and SfM checked against the pairs (no
+    /// model weights).
     Features,
     /// The VGGT feed-forward network (needs --weights).
     Vggt,
