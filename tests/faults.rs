@@ -310,3 +310,54 @@ fn scene_loading_refuses_impossible_cameras() {
     refused(&dir, "COLMAP", &["fx is NaN", "fx"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A 3DGS PLY's rows that cannot be rendered (NaN, a zero quaternion, an impossible scale) are dropped
+/// and counted; a file that is mostly such rows (a wrong byte order reads so) is refused.
+#[test]
+fn ply_rows_that_cannot_be_rendered_are_dropped_or_refused() {
+    let dir = temp_dir("ply");
+    let row = |mean: [f32; 3], log_scale: f32, quat: [f32; 4]| nvs::render::gaussians::Gaussians {
+        sh_degree: 0,
+        means: vec![mean],
+        log_scales: vec![[log_scale; 3]],
+        quats: vec![quat],
+        raw_opacities: vec![1.0],
+        sh: vec![0.5; 3],
+    };
+    let rows = [
+        row([0.0, 0.0, 4.0], -1.0, [1.0, 0.0, 0.0, 0.0]),
+        row([f32::NAN, 0.0, 4.0], -1.0, [1.0, 0.0, 0.0, 0.0]),
+        row([0.0, 1.0, 4.0], -1.0, [0.0; 4]),
+        row([1.0, 0.0, 4.0], 50.0, [1.0, 0.0, 0.0, 0.0]),
+    ];
+    let join = |rows: &[nvs::render::gaussians::Gaussians]| {
+        let mut g = rows[0].clone();
+        for r in &rows[1..] {
+            g.means.extend(&r.means);
+            g.log_scales.extend(&r.log_scales);
+            g.quats.extend(&r.quats);
+            g.raw_opacities.extend(&r.raw_opacities);
+            g.sh.extend(&r.sh);
+        }
+        g
+    };
+    let mut good = vec![rows[0].clone(); 7];
+    good.extend_from_slice(&rows[1..]);
+    let ply = dir.join("some_bad.ply");
+    nvs::io::ply::write_gaussians(&ply, &join(&good)).unwrap();
+    let read = nvs::io::ply::read_gaussians(&ply).unwrap();
+    assert_eq!(read.len(), 7);
+    assert!(read.means.iter().all(|m| *m == [0.0, 0.0, 4.0]));
+
+    let ply = dir.join("mostly_bad.ply");
+    nvs::io::ply::write_gaussians(&ply, &join(&rows)).unwrap();
+    let message = format!("{:#}", nvs::io::ply::read_gaussians(&ply).unwrap_err());
+    assert!(
+        message.contains("3 of its 4 Gaussians cannot be rendered")
+            && message.contains("row 1: a value that is not finite")
+            && message.contains("row 2: a zero quaternion")
+            && message.contains("row 3: a scale beyond"),
+        "{message}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

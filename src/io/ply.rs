@@ -220,7 +220,85 @@ pub fn read_gaussians(path: &Path) -> Result<Gaussians> {
         }
     }
     g.validate().with_context(|| format!("{}", path.display()))?;
-    Ok(g)
+    drop_impossible_rows(path, g)
+}
+
+/// Why Gaussian `i` cannot be rendered, if it cannot: a value that is not finite, a zero quaternion,
+/// a position or scale no scene has (a file in the wrong byte order reads as such numbers).
+fn row_problem(g: &Gaussians, i: usize) -> Option<&'static str> {
+    let k = g.sh_stride() * 3;
+    let finite = g.means[i]
+        .iter()
+        .chain(&g.log_scales[i])
+        .chain(&g.quats[i])
+        .all(|v| v.is_finite())
+        && g.raw_opacities[i].is_finite()
+        && g.sh[i * k..(i + 1) * k].iter().all(|v| v.is_finite());
+    if !finite {
+        return Some("a value that is not finite");
+    }
+    if g.quats[i].iter().map(|q| q * q).sum::<f32>() < 1e-12 {
+        return Some("a zero quaternion");
+    }
+    if g.means[i].iter().any(|v| v.abs() > 1e12) {
+        return Some("a position beyond 1e12");
+    }
+    if g.log_scales[i].iter().any(|&l| l > 30.0) {
+        return Some("a scale beyond e^30");
+    }
+    None
+}
+
+/// Drops the rows that cannot be rendered, with a warning that counts them; fails when they are most
+/// of the file (the layout or byte order is then wrong, not a few rows).
+fn drop_impossible_rows(path: &Path, g: Gaussians) -> Result<Gaussians> {
+    let bad: Vec<(usize, &str)> = (0..g.len())
+        .filter_map(|i| row_problem(&g, i).map(|p| (i, p)))
+        .collect();
+    if bad.is_empty() {
+        return Ok(g);
+    }
+    let examples = bad
+        .iter()
+        .take(3)
+        .map(|(i, p)| format!("row {i}: {p}"))
+        .collect::<Vec<_>>()
+        .join("; ");
+    if 2 * bad.len() > g.len() {
+        bail!(
+            "{}: {} of its {} Gaussians cannot be rendered ({examples}); is it a 3DGS PLY in the layout and \
+             byte order its header declares?",
+            path.display(),
+            bad.len(),
+            g.len()
+        );
+    }
+    eprintln!(
+        "warning: {}: dropped {} of {} Gaussians that cannot be rendered ({examples})",
+        path.display(),
+        bad.len(),
+        g.len()
+    );
+    let keep: Vec<bool> = {
+        let mut keep = vec![true; g.len()];
+        for &(i, _) in &bad {
+            keep[i] = false;
+        }
+        keep
+    };
+    let k = g.sh_stride() * 3;
+    let mut out = Gaussians {
+        sh_degree: g.sh_degree,
+        ..Default::default()
+    };
+    for i in (0..g.len()).filter(|&i| keep[i]) {
+        out.means.push(g.means[i]);
+        out.log_scales.push(g.log_scales[i]);
+        out.quats.push(g.quats[i]);
+        out.raw_opacities.push(g.raw_opacities[i]);
+        out.sh.extend_from_slice(&g.sh[i * k..(i + 1) * k]);
+    }
+    Ok(out)
 }
 
 /// One vertex of a point-cloud PLY.
