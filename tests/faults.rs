@@ -361,3 +361,13 @@ fn ply_rows_that_cannot_be_rendered_are_dropped_or_refused() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Images shrunk to nothing are refused before any work, naming the image.
+#[test]
+fn train_refuses_images_too_small_to_train() {
+    let dir = temp_dir("tiny");
+    let (ok, stderr) = train_lego(&dir.join("run"), "5", &["--downscale", "1000"]);
+    assert!(!ok && stderr.contains("at the loaded size") && stderr.contains("r_0.png"), "{stderr}");
+    assert!(!dir.join("run/config.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -275,6 +275,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     let cameras_started = std::time::Instant::now();
     let scene = load_scene(&scene_args, &options)?;
+    crate::train::trainer::check_training_sizes(&scene.train_views().cloned().collect::<Vec<_>>())?;
     let scene_seconds = cameras_started.elapsed().as_secs_f64();
     let mut config = config;
     if !scene_args.resume {

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
@@ -233,6 +233,27 @@ type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer);
 /// (a splat 64 px across covers 16 or more).
 pub const TILES_PER_SPLAT_WARNING: f64 = 16.0;
 
+/// The shortest image side training accepts: below it a tile and the SSIM window (11 px) see little
+/// but border.
+pub const MIN_TRAIN_SIDE: u32 = 8;
+
+/// Fails, naming the image, when a training view is smaller than [`MIN_TRAIN_SIDE`].
+pub fn check_training_sizes(views: &[View]) -> Result<()> {
+    if let Some(v) = views
+        .iter()
+        .find(|v| v.camera.width.min(v.camera.height) < MIN_TRAIN_SIDE)
+    {
+        bail!(
+            "training image {} is {}x{} at the loaded size; at least {MIN_TRAIN_SIDE} px a side is needed \
+             (use a smaller --downscale or a larger --max-size)",
+            v.name,
+            v.camera.width,
+            v.camera.height
+        );
+    }
+    Ok(())
+}
+
 /// The training state of a run.
 pub struct Trainer<'a> {
     pub config: TrainConfig,
@@ -330,6 +351,7 @@ impl<'a> Trainer<'a> {
             "{}: the scene has no training views",
             scene.root.display()
         );
+        check_training_sizes(&train_views)?;
         let cameras: Vec<Camera> = train_views.iter().map(|v| v.camera).collect();
         let (_, extent) = super::init::camera_extent(&cameras);
         // The length unit is fixed when training starts (from the initial Gaussians unless the config
