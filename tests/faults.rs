@@ -367,7 +367,31 @@ fn ply_rows_that_cannot_be_rendered_are_dropped_or_refused() {
 fn train_refuses_images_too_small_to_train() {
     let dir = temp_dir("tiny");
     let (ok, stderr) = train_lego(&dir.join("run"), "5", &["--downscale", "1000"]);
-    assert!(!ok && stderr.contains("at the loaded size") && stderr.contains("r_0.png"), "{stderr}");
+    assert!(
+        !ok && stderr.contains("at the loaded size") && stderr.contains("r_0.png"),
+        "{stderr}"
+    );
     assert!(!dir.join("run/config.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `nvs eval --renders RUN/renders/test --gt SCENE/test` pairs a run's renders (named `test_r_0.png`
+/// for the view `test/r_0.png`) with the scene's images.
+#[test]
+fn eval_pairs_a_runs_renders_with_the_scenes_test_folder() {
+    let dir = temp_dir("eval-pairs");
+    let (renders, gt) = (dir.join("renders"), dir.join("test"));
+    std::fs::create_dir_all(&renders).unwrap();
+    std::fs::create_dir_all(&gt).unwrap();
+    for name in ["r_0", "r_10"] {
+        let img = image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([(x * 9) as u8, (y * 13) as u8, 90]));
+        img.save(gt.join(format!("{name}.png"))).unwrap();
+        img.save(renders.join(format!("test_{name}.png"))).unwrap();
+    }
+    let (ok, stderr) = nvs(&["eval", "--renders", path(&renders), "--gt", path(&gt)]);
+    assert!(ok, "{stderr}");
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(renders.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["views"], 2, "{metrics}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -235,7 +235,15 @@ pub fn evaluate_dirs(
         .iter()
         .map(|r| {
             let want = stem(r);
-            let g = truth.iter().find(|g| stem(g) == want).with_context(|| {
+            // A run's renders flatten the view's folder into the name (`test/r_0` → `test_r_0.png`), so
+            // against the scene's `test/` folder the folder's name is a prefix to drop.
+            let folder = gt.file_name().map(|f| format!("{}_", f.to_string_lossy()));
+            let unprefixed = folder.as_deref().and_then(|f| want.strip_prefix(f));
+            let g = truth
+                .iter()
+                .find(|g| stem(g) == want)
+                .or_else(|| unprefixed.and_then(|u| truth.iter().find(|g| stem(g) == u)));
+            let g = g.with_context(|| {
                 format!(
                     "{} has no ground-truth image `{want}.*` in {}",
                     r.display(),
