@@ -65,14 +65,15 @@ pub fn main() -> i32 {
     };
     match result {
         Ok(()) => 0,
-        Err(e) if e.is::<crate::io::interrupt::Interrupted>() => {
-            eprintln!("{e:#}");
-            e.downcast_ref::<crate::io::interrupt::Interrupted>()
-                .map_or(130, |stop| stop.exit_code())
-        }
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            1
-        }
+        Err(e) => match e.downcast_ref::<crate::io::interrupt::Interrupted>() {
+            Some(stop) => {
+                eprintln!("{e:#}");
+                stop.exit_code()
+            }
+            None => {
+                eprintln!("error: {e:#}");
+                1
+            }
+        },
     }
 }

@@ -275,7 +275,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     let cameras_started = std::time::Instant::now();
     let scene = load_scene(&scene_args, &options)?;
-    crate::train::trainer::check_training_sizes(&scene.train_views().cloned().collect::<Vec<_>>())?;
+    // Checked again when training starts; here, before the initial points are made.
+    crate::train::trainer::check_training_sizes(scene.train_views())?;
     let scene_seconds = cameras_started.elapsed().as_secs_f64();
     let mut config = config;
     if !scene_args.resume {

@@ -252,8 +252,11 @@ fn row_problem(g: &Gaussians, i: usize) -> Option<&'static str> {
 /// Drops the rows that cannot be rendered, with a warning that counts them; fails when they are most
 /// of the file (the layout or byte order is then wrong, not a few rows).
 fn drop_impossible_rows(path: &Path, g: Gaussians) -> Result<Gaussians> {
-    let bad: Vec<(usize, &str)> = (0..g.len())
-        .filter_map(|i| row_problem(&g, i).map(|p| (i, p)))
+    let problems: Vec<Option<&str>> = (0..g.len()).map(|i| row_problem(&g, i)).collect();
+    let bad: Vec<(usize, &str)> = problems
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| p.map(|p| (i, p)))
         .collect();
     if bad.is_empty() {
         return Ok(g);
@@ -279,26 +282,7 @@ fn drop_impossible_rows(path: &Path, g: Gaussians) -> Result<Gaussians> {
         bad.len(),
         g.len()
     );
-    let keep: Vec<bool> = {
-        let mut keep = vec![true; g.len()];
-        for &(i, _) in &bad {
-            keep[i] = false;
-        }
-        keep
-    };
-    let k = g.sh_stride() * 3;
-    let mut out = Gaussians {
-        sh_degree: g.sh_degree,
-        ..Default::default()
-    };
-    for i in (0..g.len()).filter(|&i| keep[i]) {
-        out.means.push(g.means[i]);
-        out.log_scales.push(g.log_scales[i]);
-        out.quats.push(g.quats[i]);
-        out.raw_opacities.push(g.raw_opacities[i]);
-        out.sh.extend_from_slice(&g.sh[i * k..(i + 1) * k]);
-    }
-    Ok(out)
+    Ok(g.select((0..g.len()).filter(|&i| problems[i].is_none())))
 }
 
 /// One vertex of a point-cloud PLY.

@@ -39,6 +39,23 @@ impl Gaussians {
         sh_coeffs(self.sh_degree)
     }
 
+    /// The Gaussians at `rows`, in that order.
+    pub fn select(&self, rows: impl IntoIterator<Item = usize>) -> Gaussians {
+        let k = self.sh_stride() * 3;
+        let mut out = Gaussians {
+            sh_degree: self.sh_degree,
+            ..Default::default()
+        };
+        for i in rows {
+            out.means.push(self.means[i]);
+            out.log_scales.push(self.log_scales[i]);
+            out.quats.push(self.quats[i]);
+            out.raw_opacities.push(self.raw_opacities[i]);
+            out.sh.extend_from_slice(&self.sh[i * k..(i + 1) * k]);
+        }
+        out
+    }
+
     /// Checks that every array has the length `len()` implies.
     pub fn validate(&self) -> anyhow::Result<()> {
         let n = self.len();

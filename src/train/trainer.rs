@@ -238,9 +238,9 @@ pub const TILES_PER_SPLAT_WARNING: f64 = 16.0;
 pub const MIN_TRAIN_SIDE: u32 = 8;
 
 /// Fails, naming the image, when a training view is smaller than [`MIN_TRAIN_SIDE`].
-pub fn check_training_sizes(views: &[View]) -> Result<()> {
+pub fn check_training_sizes<'v>(views: impl IntoIterator<Item = &'v View>) -> Result<()> {
     if let Some(v) = views
-        .iter()
+        .into_iter()
         .find(|v| v.camera.width.min(v.camera.height) < MIN_TRAIN_SIDE)
     {
         bail!(
@@ -281,14 +281,19 @@ pub struct Trainer<'a> {
     pub gaussian_cap: u32,
 }
 
-/// The most Gaussians of SH degree `sh_degree` whose widest per-Gaussian buffer (the SH coefficients)
-/// the adapter binds as one storage buffer.
-pub fn adapter_gaussian_cap(ctx: &GpuContext, sh_degree: u32) -> u32 {
-    let row_bytes = GROUPS
+/// Bytes per Gaussian of the widest parameter buffer (the SH coefficients).
+fn widest_row_bytes(sh_degree: u32) -> u64 {
+    GROUPS
         .iter()
         .map(|&g| u64::from(super::params::group_stride(g, sh_degree)) * 4)
         .max()
-        .unwrap_or(4);
+        .unwrap_or(4)
+}
+
+/// The most Gaussians of SH degree `sh_degree` whose widest per-Gaussian buffer (the SH coefficients)
+/// the adapter binds as one storage buffer.
+pub fn adapter_gaussian_cap(ctx: &GpuContext, sh_degree: u32) -> u32 {
+    let row_bytes = widest_row_bytes(sh_degree);
     let limit = ctx
         .limits
         .max_storage_buffer_binding_size
@@ -374,7 +379,7 @@ impl<'a> Trainer<'a> {
                 config.max_gaussians,
                 ctx.limits.max_storage_buffer_binding_size >> 20,
                 config.max_sh_degree,
-                3 * crate::render::sh_coeffs(config.max_sh_degree) * 4
+                widest_row_bytes(config.max_sh_degree)
             );
         }
         let bar = progress_bar(
@@ -406,15 +411,7 @@ impl<'a> Trainer<'a> {
                     config.max_sh_degree
                 );
                 let n = (initial.len() as u32).min(gaussian_cap);
-                let mut g = initial.clone();
-                if g.len() > n as usize {
-                    let k = g.sh_stride() * 3;
-                    g.means.truncate(n as usize);
-                    g.log_scales.truncate(n as usize);
-                    g.quats.truncate(n as usize);
-                    g.raw_opacities.truncate(n as usize);
-                    g.sh.truncate(n as usize * k);
-                }
+                let g = initial.select(0..n as usize);
                 (
                     TrainParams::new(ctx, &g, n)?,
                     PoseRefiner::new(train_views.len()),
