@@ -703,7 +703,7 @@ fn an_image_without_a_verified_pair_is_registered_against_the_model() {
     .unwrap();
     assert_eq!(rec.unregistered_names(), vec!["view04.png", "view07.png"]);
     let features = synthetic_features(&scene, 22, Some(7));
-    let late = register_against_model(&mut rec, &features);
+    let late = register_against_model(&mut rec, &features, &SfmOptions::default(), &|_| None).registered;
     assert_eq!(late.len(), 1, "{late:?}");
     assert_eq!(late[0].name, "view04.png");
     assert!(
@@ -724,4 +724,26 @@ fn an_image_without_a_verified_pair_is_registered_against_the_model() {
             .count()
             >= late[0].inliers
     );
+    // Its pairs with the images that see it were verified on their own, for the check.
+    assert!(!late[0].verified_pairs.is_empty(), "{late:?}");
+
+    // Image 7's own descriptors match nothing; more keypoints of it (as the affine-simulated views
+    // give) that do match place it, and index its track entries past its own keypoints.
+    let clean = synthetic_features(&scene, 22, None);
+    let own = features[7].len();
+    let wide = |u: usize| (u == 7).then(|| clean[7].clone());
+    let late = register_against_model(&mut rec, &features, &SfmOptions::default(), &wide);
+    assert_eq!(late.registered.len(), 1);
+    assert_eq!(late.registered[0].name, "view07.png");
+    assert_eq!(late.features[0].0, 7);
+    assert_eq!(late.features[0].1.len(), 2 * own);
+    assert!(
+        late.pairs
+            .iter()
+            .all(|p| p.i == 7 && p.matches.iter().all(|&(k, _)| k as usize >= own))
+    );
+    assert!(!late.pairs.is_empty());
+    assert_eq!(pose_metrics(&rec, &scene).registered_images, 10);
+    let m = pose_metrics(&rec, &scene);
+    assert!(m.rra_5 > 0.99, "{m:?}");
 }

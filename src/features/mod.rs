@@ -1,8 +1,9 @@
 //! Image features without learned weights: ORB keypoints and steered BRIEF descriptors ([`orb`], the
 //! default), SIFT keypoints and RootSIFT descriptors ([`sift`], for wide baselines), brute-force matching
-//! ([`matching`]), the choice of image pairs to match ([`pairs`]) and the focal-length prior from EXIF
+//! ([`matching`]), affine-simulated SIFT for the widest baselines ([`asift`]), the choice of image pairs to match ([`pairs`]) and the focal-length prior from EXIF
 //! ([`focal`]).
 
+pub mod asift;
 pub mod focal;
 pub mod matching;
 pub mod orb;

@@ -78,6 +78,17 @@ impl Features {
         self.keypoints.is_empty()
     }
 
+    /// `other`'s keypoints, descriptors and colours after these (the same detector and image).
+    pub fn append(&mut self, other: Features) {
+        match (&mut self.descriptors, other.descriptors) {
+            (Descriptors::Orb(d), Descriptors::Orb(o)) => d.extend(o),
+            (Descriptors::Sift(d), Descriptors::Sift(o)) => d.extend(o),
+            _ => panic!("Features::append: ORB and SIFT descriptors cannot be mixed"),
+        }
+        self.keypoints.extend(other.keypoints);
+        self.colors.extend(other.colors);
+    }
+
     /// The keypoints `keep` (indices into these), with their descriptors and colours, in that order.
     pub fn subset(&self, keep: &[usize]) -> Features {
         Features {

@@ -13,6 +13,7 @@ use super::check::{CheckOptions, SolutionCheck, check_solution, describe_check};
 use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
 use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
+use crate::features::asift::{TILTS, detect_affine_sift};
 use crate::features::{
     FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, default_focal_prior,
     detect_features, focal_from_exif, match_features, select_pairs,
@@ -218,12 +219,10 @@ pub fn verify_matched(
 
 /// Pixel positions of the matches of images `i` and `j`.
 fn matched_pixels(
-    features: &[Features],
-    i: usize,
-    j: usize,
+    a: &Features,
+    b: &Features,
     matches: &[(u32, u32)],
 ) -> (Vec<Vector2<f64>>, Vec<Vector2<f64>>) {
-    let (a, b) = (&features[i], &features[j]);
     let pa = matches
         .iter()
         .map(|&(k, _)| Vector2::new(a.keypoints[k as usize].x as f64, a.keypoints[k as usize].y as f64))
@@ -244,11 +243,23 @@ fn verify_one(
     focal: f64,
     ransac: &RansacParams,
 ) -> Option<VerifiedPair> {
-    let (a, b) = (&features[i], &features[j]);
+    verify_features(&features[i], &features[j], i, j, matches, focal, ransac)
+}
+
+/// The five-point geometry of the matches of `a` (image `i`) and `b` (image `j`).
+fn verify_features(
+    a: &Features,
+    b: &Features,
+    i: usize,
+    j: usize,
+    matches: &[(u32, u32)],
+    focal: f64,
+    ransac: &RansacParams,
+) -> Option<VerifiedPair> {
     if matches.len() < ransac.min_inliers.max(8) {
         return None;
     }
-    let (pa, pb) = matched_pixels(features, i, j, matches);
+    let (pa, pb) = matched_pixels(a, b, matches);
     let ka = [focal, focal, a.width as f64 / 2.0, a.height as f64 / 2.0];
     let kb = [focal, focal, b.width as f64 / 2.0, b.height as f64 / 2.0];
     let geometry = estimate_two_view(&pa, &pb, ka, kb, ransac)?;
@@ -384,7 +395,7 @@ pub fn self_calibrate(
     let fundamentals: Vec<WeightedFundamental> = order
         .par_iter()
         .filter_map(|(i, j, m)| {
-            let (pa, pb) = matched_pixels(features, *i, *j, m);
+            let (pa, pb) = matched_pixels(&features[*i], &features[*j], m);
             let params = RansacParams {
                 seed: params.seed ^ ((*i as u64) << 32 | *j as u64),
                 ..params.clone()
@@ -536,25 +547,42 @@ pub fn estimate_cameras_from_features(
             }
         }
     }
-    // Images the view graph left out, against the finished model. They have no verified pair, so the
-    // check keeps them doubtful, with what registered them.
-    let late = register_against_model(&mut reconstruction, features);
-    if !late.is_empty() {
-        let mut check = check_solution(&reconstruction, &observations, &verified, &options.check);
-        for registration in &late {
-            if let Some(image) = check.images.iter_mut().find(|i| i.name == registration.name) {
-                image.doubt = Some(format!(
-                    "registered against the model only: {} of {} 2-D–3-D correspondences agree, no verified \
-                     pair confirms it",
+    // Images the view graph left out, against the finished model, with affine-simulated SIFT: an image
+    // the view graph could not join is usually one seen from too far round for plain SIFT. The check
+    // then tests the pairs each placed image verified on its own.
+    let sift = match &options.features {
+        FeatureParams::Sift(params) => Some(params),
+        FeatureParams::Orb(_) => None,
+    };
+    let wide = |u: usize| {
+        let params = sift?;
+        let image = image::open(&images[u]).ok()?;
+        Some(detect_affine_sift(&image, params, &TILTS))
+    };
+    let late = register_against_model(&mut reconstruction, features, options, &wide);
+    if !late.registered.is_empty() {
+        let mut observations = observations;
+        for (u, own) in &late.features {
+            observations[*u] =
+                observations_of(std::slice::from_ref(&images[*u]), std::slice::from_ref(own)).remove(0);
+        }
+        let checked: Vec<VerifiedPair> = verified.iter().chain(&late.pairs).cloned().collect();
+        let mut check = check_solution(&reconstruction, &observations, &checked, &options.check);
+        for registration in &late.registered {
+            if let Some(image) = check.images.iter_mut().find(|i| i.name == registration.name)
+                && let Some(doubt) = image.doubt.as_mut()
+            {
+                *doubt = format!(
+                    "registered against the model: {} of {} 2-D–3-D correspondences agree; {doubt}",
                     registration.inliers, registration.correspondences
-                ));
+                );
             }
         }
         let registered = reconstruction.registered();
         if let Some(report) = reconstruction.report.as_mut() {
             report.registered = registered;
             report.check = check;
-            report.registered_against_model = late;
+            report.registered_against_model = late.registered;
         }
     }
     bar.finish();
@@ -791,88 +819,144 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
     line
 }
 
-/// Lowe's ratio when an unregistered image is matched against the triangulated keypoints of a registered
-/// one: looser than between image pairs, since only keypoints with a 3-D point compete and the pose
-/// RANSAC against the model verifies what passes.
-const MODEL_MATCH_RATIO: f32 = 0.9;
+/// Smallest inlier share of a pair of an image placed against the model (COLMAP's two-view 0.25 is for
+/// mutual nearest neighbours of plain SIFT).
+const LATE_MIN_INLIER_RATIO: f64 = 0.1;
 
 /// Fewest 2-D–3-D inliers, and smallest inlier share, of a pose found against the model (random
 /// correspondences give about 1 %).
 const MIN_MODEL_INLIERS: usize = 24;
 const MIN_MODEL_INLIER_SHARE: f64 = 0.1;
 
-/// An image registered by [`register_against_model`]: its inliers among its 2-D–3-D correspondences.
+/// An image registered by [`register_against_model`]: its inliers among its 2-D–3-D correspondences
+/// (distinct points), and its pairs verified on their own two-view geometry.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ModelRegistration {
     pub name: String,
     pub inliers: usize,
     pub correspondences: usize,
+    /// Registered images it was matched with directly, with the inliers of each pair's own two-view
+    /// geometry (pairs without one are left out).
+    pub verified_pairs: Vec<(String, usize)>,
+}
+
+/// What [`register_against_model`] placed, and the evidence the check reads for it.
+#[derive(Default)]
+pub struct LateRegistration {
+    pub registered: Vec<ModelRegistration>,
+    /// Per placed image: the features it was matched with (its own, then the affine-simulated ones
+    /// when they were given), which its track entries and pairs index.
+    pub features: Vec<(usize, Features)>,
+    /// Pairs of each placed image with the registered images that share most of its points, verified by
+    /// their own five-point geometry, as the view graph's pairs are; the check tests them against the
+    /// solution like any other pair.
+    pub pairs: Vec<VerifiedPair>,
 }
 
 /// Registers the images the view graph left out against the finished model: each is matched with the
 /// triangulated keypoints of every registered image, and a full-pose RANSAC ([`pose_from_points`], 4 px)
 /// on those 2-D–3-D correspondences gives its pose when enough of them agree; its inliers join the points'
 /// tracks. An image with no verified pair, whose pairs all fell below the two-view thresholds, can still
-/// share enough points with the model.
+/// share enough points with the model. `wide_features(u)` gives more keypoints of image `u` to match
+/// (affine-simulated SIFT, [`detect_affine_sift`]), appended to its own; `None` matches its own only.
+/// Each placed image is then matched with the registered images that share most of its points and those
+/// pairs are verified on their own, so the check can confirm or refute the pose.
 pub fn register_against_model(
     reconstruction: &mut Reconstruction,
     features: &[Features],
-) -> Vec<ModelRegistration> {
+    options: &SfmOptions,
+    wide_features: &(dyn Fn(usize) -> Option<Features> + Sync),
+) -> LateRegistration {
     let n = reconstruction.poses.len();
     let unregistered: Vec<usize> = (0..n).filter(|&u| reconstruction.poses[u].is_none()).collect();
     if unregistered.is_empty() || features.len() != n || reconstruction.points.is_empty() {
-        return Vec::new();
+        return LateRegistration::default();
     }
-    // Per registered image: its keypoints that belong to a point, and that point.
-    let mut model_keypoints: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+    // Per registered image and keypoint: the point it observes.
+    let mut point_at: Vec<Vec<Option<usize>>> = features.iter().map(|f| vec![None; f.len()]).collect();
     for (p, point) in reconstruction.points.iter().enumerate() {
         for &(image, kp) in &point.track {
             if reconstruction.poses[image].is_some() && kp < features[image].len() {
-                model_keypoints[image].push((kp, p));
+                point_at[image][kp] = Some(p);
             }
         }
     }
-    let subsets: Vec<Option<Features>> = (0..n)
-        .map(|r| {
-            let keep: Vec<usize> = model_keypoints[r].iter().map(|&(kp, _)| kp).collect();
-            (!keep.is_empty()).then(|| features[r].subset(&keep))
-        })
-        .collect();
+    let registered: Vec<usize> = (0..n).filter(|&v| reconstruction.poses[v].is_some()).collect();
     let matching = MatchParams {
-        ratio: MODEL_MATCH_RATIO,
         mutual: false,
-        ..MatchParams::default()
+        ..options.matching.clone()
+    };
+    // The simulated views' matches carry more outliers than a plain pair's: a lower inlier ratio, with
+    // the samples to find it. The check then tests each such pair against the pose found.
+    let ransac = RansacParams {
+        min_inlier_ratio: LATE_MIN_INLIER_RATIO,
+        min_iterations: 500,
+        max_iterations: 5000,
+        ..options.ransac.clone()
     };
     let (intrinsics, k1) = (reconstruction.intrinsics, reconstruction.k1);
-    // (image, pose, its inlier (keypoint, point) pairs, its correspondences)
-    type Found = (usize, super::Pose, Vec<(usize, usize)>, usize);
+    let points = &reconstruction.points;
+    // (image, its features as matched, pose, its inlier (keypoint, point) pairs, its correspondences,
+    // its verified pairs)
+    type Found = (
+        usize,
+        Features,
+        super::Pose,
+        Vec<(usize, usize)>,
+        usize,
+        Vec<(VerifiedPair, f64)>,
+    );
     let found: Vec<Found> = unregistered
         .par_iter()
         .filter_map(|&u| {
-            // One correspondence per keypoint of u: the first registered image that matches it.
-            let mut point_of: Vec<Option<usize>> = vec![None; features[u].len()];
-            for (r, subset) in subsets.iter().enumerate() {
-                let Some(subset) = subset else { continue };
-                for (ku, ks) in match_features(&features[u], subset, &matching) {
-                    point_of[ku as usize].get_or_insert(model_keypoints[r][ks as usize].1);
+            let mut own = features[u].clone();
+            if let Some(wide) = wide_features(u) {
+                own.append(wide);
+            }
+            // u against every registered image, each pair verified on its own geometry.
+            // (pair, its inlier share)
+            let pairs: Vec<(VerifiedPair, f64)> = registered
+                .par_iter()
+                .filter_map(|&v| {
+                    // One match per keypoint of v: the simulated views repeat u's keypoints.
+                    let mut taken = std::collections::HashSet::new();
+                    let matches: Vec<(u32, u32)> = match_features(&own, &features[v], &matching)
+                        .into_iter()
+                        .filter(|&(_, kv)| taken.insert(kv))
+                        .collect();
+                    let pair = verify_features(&own, &features[v], u, v, &matches, intrinsics[0], &ransac)?;
+                    let share = pair.matches.len() as f64 / matches.len() as f64;
+                    Some((pair, share))
+                })
+                .collect();
+            // Their inliers that see a point of the model: one correspondence per keypoint of u and per
+            // point.
+            let mut point_of: Vec<Option<usize>> = vec![None; own.len()];
+            let mut seen = std::collections::HashSet::new();
+            for (pair, _) in &pairs {
+                for &(ku, kv) in &pair.matches {
+                    if let Some(p) = point_at[pair.j][kv as usize]
+                        && point_of[ku as usize].is_none()
+                        && seen.insert(p)
+                    {
+                        point_of[ku as usize] = Some(p);
+                    }
                 }
             }
-            let pairs: Vec<(usize, usize)> = point_of
+            let correspondences: Vec<(usize, usize)> = point_of
                 .iter()
                 .enumerate()
                 .filter_map(|(k, p)| p.map(|p| (k, p)))
                 .collect();
-            if pairs.len() < MIN_MODEL_INLIERS {
+            if correspondences.len() < MIN_MODEL_INLIERS {
                 return None;
             }
-            let points: Vec<nalgebra::Vector3<f64>> = pairs
-                .iter()
-                .map(|&(_, p)| reconstruction.points[p].position)
-                .collect();
-            let observations: Vec<[f64; 2]> = pairs
+            let positions: Vec<nalgebra::Vector3<f64>> =
+                correspondences.iter().map(|&(_, p)| points[p].position).collect();
+            let observations: Vec<[f64; 2]> = correspondences
                 .iter()
                 .map(|&(k, _)| {
-                    let kp = features[u].keypoints[k];
+                    let kp = own.keypoints[k];
                     pixel_to_normalized(intrinsics, k1, [kp.x as f64, kp.y as f64])
                 })
                 .collect();
@@ -884,34 +968,47 @@ pub fn register_against_model(
                 confidence: 0.9999,
                 seed: 0x6d6f_6465_6c00 + u as u64,
             };
-            let pose = pose_from_points(&points, &observations, &params)?;
+            let pose = pose_from_points(&positions, &observations, &params)?;
             let enough = pose.inliers.len() >= MIN_MODEL_INLIERS
-                && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * pairs.len() as f64;
+                && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * correspondences.len() as f64;
             enough.then(|| {
-                let inliers = pose.inliers.iter().map(|&k| pairs[k]).collect();
+                let inliers = pose.inliers.iter().map(|&k| correspondences[k]).collect();
                 let pose = super::Pose {
                     rotation: pose.rotation,
                     translation: pose.translation,
                 };
-                (u, pose, inliers, pairs.len())
+                (u, own, pose, inliers, correspondences.len(), pairs)
             })
         })
         .collect();
-    let mut registered = Vec::new();
-    for (u, pose, inliers, correspondences) in found {
+    let mut late = LateRegistration::default();
+    for (u, own, pose, inliers, correspondences, pairs) in found {
         reconstruction.poses[u] = Some(pose);
         reconstruction.unregistered_reasons[u] = None;
         for &(k, p) in &inliers {
-            let kp = features[u].keypoints[k];
+            let kp = own.keypoints[k];
             let point = &mut reconstruction.points[p];
             point.track.push((u, k));
             point.pixels.push([kp.x as f64, kp.y as f64]);
         }
-        registered.push(ModelRegistration {
+        // The check reads the pairs that pass the view graph's own standard; the looser ones only
+        // brought correspondences, which the pose RANSAC against the model verified.
+        let confirming: Vec<VerifiedPair> = pairs
+            .into_iter()
+            .filter(|(_, share)| *share >= options.ransac.min_inlier_ratio)
+            .map(|(pair, _)| pair)
+            .collect();
+        late.registered.push(ModelRegistration {
             name: reconstruction.names[u].clone(),
             inliers: inliers.len(),
             correspondences,
+            verified_pairs: confirming
+                .iter()
+                .map(|p| (reconstruction.names[p.j].clone(), p.matches.len()))
+                .collect(),
         });
+        late.pairs.extend(confirming);
+        late.features.push((u, own));
     }
-    registered
+    late
 }
