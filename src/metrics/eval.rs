@@ -265,18 +265,22 @@ pub fn evaluate_dirs(
         &names,
         |i| {
             let (r, g) = &pairs[i];
-            let (w, h) =
-                image::image_dimensions(r).with_context(|| format!("cannot read image {}", r.display()))?;
-            let render = crate::scene::load_rgb_resized(r, background, w, h)?;
-            let (gw, gh) =
-                image::image_dimensions(g).with_context(|| format!("cannot read image {}", g.display()))?;
+            // Both upright, as a viewer compares them.
+            let (stored, turn) = crate::io::photo::stored_size_and_orientation(r)?;
+            let (w, h) = crate::io::photo::oriented_size(stored, turn);
+            let render = crate::scene::load_rgb_resized(r, turn, background, w, h)?;
+            let (stored, gt_turn) = crate::io::photo::stored_size_and_orientation(g)?;
+            let (gw, gh) = crate::io::photo::oriented_size(stored, gt_turn);
             anyhow::ensure!(
                 (gw, gh) == (w, h),
                 "{} is {w}x{h} but its ground truth {} is {gw}x{gh}",
                 r.display(),
                 g.display()
             );
-            Ok((render, crate::scene::load_rgb_resized(g, background, w, h)?))
+            Ok((
+                render,
+                crate::scene::load_rgb_resized(g, gt_turn, background, w, h)?,
+            ))
         },
         lpips,
     )

@@ -517,6 +517,7 @@ mod tests {
                 camera,
                 split: crate::scene::Split::Test,
                 distortion: None,
+                orientation: image::metadata::Orientation::NoTransforms,
             });
         }
         let path = dir.join("preview.png");

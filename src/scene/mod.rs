@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use glam::{Mat3, Quat, Vec3};
+use image::metadata::Orientation;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
@@ -141,6 +142,8 @@ pub struct View {
     pub camera: Camera,
     pub split: Split,
     pub distortion: Option<Distortion>,
+    /// The EXIF orientation applied when the image is loaded (see [`camera_for_image`]).
+    pub orientation: Orientation,
 }
 
 /// How to load a scene.
@@ -242,26 +245,55 @@ pub fn target_size(width: u32, height: u32, options: &LoadOptions) -> (u32, u32)
     (w, h)
 }
 
+/// Which frame a camera file's sizes are in when its image carries an EXIF orientation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Frame {
+    /// The stored pixels, as COLMAP and nerfstudio read them.
+    Stored,
+    /// The photo upright, as nvs's own poses.json describes it.
+    Upright,
+}
+
 /// A camera file's intrinsics are for `(cam_w, cam_h)`; the image on disk may be a resized copy
 /// (e.g. LLFF's images_8 with a full-resolution model). Same aspect ratio → rescale; else an error.
-fn camera_for_image(camera: Camera, image_path: &Path, check_size: bool) -> Result<Camera> {
+/// When the image carries an EXIF orientation that turns it by 90°, the frame whose sides match the
+/// camera's is used (`preferred` when both do); the returned orientation is what loading applies.
+fn camera_for_image(
+    camera: Camera,
+    image_path: &Path,
+    check_size: bool,
+    preferred: Frame,
+) -> Result<(Camera, Orientation)> {
     if !check_size {
-        return Ok(camera);
+        return Ok((camera, Orientation::NoTransforms));
     }
-    let (w, h) = image::image_dimensions(image_path)
+    let (stored, orientation) = crate::io::photo::stored_size_and_orientation(image_path)
         .with_context(|| format!("cannot read the size of {}", image_path.display()))?;
+    let upright = crate::io::photo::oriented_size(stored, orientation);
+    let aspect = |(w, h): (u32, u32)| w as f64 / h as f64;
+    let fits = |size: (u32, u32)| (aspect(size) / aspect((camera.width, camera.height)) - 1.0).abs() < 0.01;
+    let exact = |size: (u32, u32)| size == (camera.width, camera.height);
+    let frames = match preferred {
+        Frame::Upright => [(upright, orientation), (stored, Orientation::NoTransforms)],
+        Frame::Stored => [(stored, Orientation::NoTransforms), (upright, orientation)],
+    };
+    let chosen = frames
+        .iter()
+        .find(|(size, _)| exact(*size))
+        .or_else(|| frames.iter().find(|(size, _)| fits(*size)));
+    let Some(&((w, h), applied)) = chosen else {
+        let (w, h) = frames[0].0;
+        anyhow::bail!(
+            "{} is {w}x{h} but its camera is {}x{} (a different aspect ratio)",
+            image_path.display(),
+            camera.width,
+            camera.height
+        );
+    };
     if (w, h) == (camera.width, camera.height) {
-        return Ok(camera);
+        return Ok((camera, applied));
     }
-    let (sx, sy) = (w as f64 / camera.width as f64, h as f64 / camera.height as f64);
-    anyhow::ensure!(
-        (sx / sy - 1.0).abs() < 0.01,
-        "{} is {w}x{h} but its camera is {}x{} (a different aspect ratio)",
-        image_path.display(),
-        camera.width,
-        camera.height
-    );
-    Ok(camera.scaled(w, h))
+    Ok((camera.scaled(w, h), applied))
 }
 
 impl Scene {
@@ -395,6 +427,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
                     camera,
                     split,
                     distortion: f.distortion,
+                    orientation: Orientation::NoTransforms,
                 });
             }
         }
@@ -405,13 +438,14 @@ fn load_transforms(root: &Path) -> Result<Scene> {
         frames.sort_by(|a, b| a.name.cmp(&b.name));
         for (i, f) in frames.into_iter().enumerate() {
             let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
-            let camera = camera_for_image(camera, &f.image_path, true)?;
+            let (camera, orientation) = camera_for_image(camera, &f.image_path, true, Frame::Stored)?;
             views.push(View {
                 name: f.name,
                 image_path: f.image_path,
                 camera,
                 split: llff_split(i),
                 distortion: f.distortion,
+                orientation,
             });
         }
     }
@@ -501,13 +535,14 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
             im.name,
             image_path.display()
         );
-        let camera = camera_for_image(camera, &image_path, true)?;
+        let (camera, orientation) = camera_for_image(camera, &image_path, true, Frame::Stored)?;
         views.push(View {
             name: format!("images/{}", im.name),
             image_path,
             camera,
             split: llff_split(i),
             distortion,
+            orientation,
         });
     }
     let points = (!model.points.is_empty()).then(|| PointCloud {
@@ -564,14 +599,15 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
                 llff_split(index)
             }
         };
-        let camera =
-            camera_for_image(e.camera(), &image_path, true).with_context(|| format!("{}", path.display()))?;
+        let (camera, orientation) = camera_for_image(e.camera(), &image_path, true, Frame::Upright)
+            .with_context(|| format!("{}", path.display()))?;
         views.push(View {
             name: e.file.clone(),
             image_path,
             camera,
             split,
             distortion: e.distortion.filter(|d| !d.is_zero()),
+            orientation,
         });
     }
     let points_path = dir.join("points.ply");
@@ -598,6 +634,7 @@ impl View {
     pub fn load_rgb(&self, background: [f32; 3]) -> Result<image::Rgb32FImage> {
         let image = load_rgb_resized(
             &self.image_path,
+            self.orientation,
             background,
             self.camera.width,
             self.camera.height,
@@ -609,14 +646,15 @@ impl View {
     }
 }
 
-/// Loads `path` composited on `background` and resized to `width`×`height`.
+/// Loads `path` turned by `orientation`, composited on `background` and resized to `width`×`height`.
 pub fn load_rgb_resized(
     path: &Path,
+    orientation: Orientation,
     background: [f32; 3],
     width: u32,
     height: u32,
 ) -> Result<image::Rgb32FImage> {
-    let decoded = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let decoded = crate::io::photo::open_with_orientation(path, orientation)?;
     let rgba = decoded.to_rgba32f();
     let (w, h) = rgba.dimensions();
     let mut rgb = image::Rgb32FImage::new(w, h);
@@ -658,4 +696,48 @@ pub fn box_downscale(img: &image::Rgb32FImage, factor: u32) -> image::Rgb32FImag
         }
         image::Rgb(acc.map(|v| v * norm))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::photo::tests::jpeg_with_orientation;
+
+    /// A 24×16 photo stored sideways (EXIF orientation 6: upright it is 16×24), with a camera of
+    /// `(w, h)` pixels in a poses.json beside it.
+    fn scene_with_turned_photo(dir: &Path, (w, h): (u32, u32)) -> Result<Scene> {
+        std::fs::create_dir_all(dir).unwrap();
+        let image = image::RgbImage::from_fn(24, 16, |x, y| image::Rgb([(x * 10) as u8, (y * 15) as u8, 90]));
+        std::fs::write(dir.join("photo.jpg"), jpeg_with_orientation(&image, 6)).unwrap();
+        let camera = Camera::from_camera_to_world(
+            w,
+            h,
+            [20.0, 20.0, w as f32 / 2.0, h as f32 / 2.0],
+            glam::Mat4::IDENTITY,
+        );
+        let entry = poses_json::PoseEntry::from_camera("photo.jpg", &camera);
+        poses_json::write_poses_json(&dir.join("poses.json"), &[entry]).unwrap();
+        Scene::load(dir, &LoadOptions::default())
+    }
+
+    #[test]
+    fn a_turned_photo_loads_in_the_frame_its_camera_describes() {
+        let dir = std::env::temp_dir().join(format!("nvs-scene-turned-{}", std::process::id()));
+        // Upright camera (what nvs poses writes): the photo is turned on load.
+        let scene = scene_with_turned_photo(&dir.join("upright"), (16, 24)).unwrap();
+        assert_eq!(scene.views[0].orientation, Orientation::Rotate90);
+        assert_eq!(scene.views[0].load_rgb([0.0; 3]).unwrap().dimensions(), (16, 24));
+        // A camera of the stored pixels (what COLMAP makes of the same file) keeps them as stored.
+        let scene = scene_with_turned_photo(&dir.join("stored"), (24, 16)).unwrap();
+        assert_eq!(scene.views[0].orientation, Orientation::NoTransforms);
+        assert_eq!(scene.views[0].load_rgb([0.0; 3]).unwrap().dimensions(), (24, 16));
+        // Half the size upright is a resized copy of the upright photo.
+        let scene = scene_with_turned_photo(&dir.join("half"), (32, 48)).unwrap();
+        assert_eq!(scene.views[0].orientation, Orientation::Rotate90);
+        assert_eq!(scene.views[0].camera.width, 16);
+        // Neither frame's aspect ratio: refused, naming the image.
+        let err = scene_with_turned_photo(&dir.join("wrong"), (30, 30)).unwrap_err();
+        assert!(format!("{err:#}").contains("photo.jpg"), "{err:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector2;
 use rayon::prelude::*;
@@ -131,7 +131,7 @@ pub(crate) fn stage_bar(show: bool, len: u64, name: &str) -> ProgressBar {
 
 /// Loads and describes one image. Errors name the file.
 fn load_features(path: &Path, params: &FeatureParams) -> Result<Features> {
-    let image = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let image = crate::io::photo::open_photo(path)?;
     Ok(detect_features(&image, params))
 }
 
@@ -556,7 +556,7 @@ pub fn estimate_cameras_from_features(
     };
     let wide = |u: usize| {
         let params = sift?;
-        let image = image::open(&images[u]).ok()?;
+        let image = crate::io::photo::open_photo(&images[u]).ok()?;
         Some(detect_affine_sift(&image, params, &TILTS))
     };
     let late = register_against_model(&mut reconstruction, features, options, &wide);

@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -59,7 +59,7 @@ pub fn estimate_cameras_vggt(
     }
     let decoded: Vec<image::DynamicImage> = images
         .par_iter()
-        .map(|p| image::open(p).with_context(|| format!("cannot read image {}", p.display())))
+        .map(|p| crate::io::photo::open_photo(p))
         .collect::<Result<_>>()?;
     let (width, height) = (decoded[0].width(), decoded[0].height());
     if let Some((p, im)) = images
