@@ -38,6 +38,7 @@ fn features() -> Initializer {
     Initializer::Features {
         focal: None,
         detector: Default::default(),
+        max_image_size: nvs::features::DEFAULT_MAX_IMAGE_SIZE,
         positioning: Default::default(),
     }
 }

@@ -56,6 +56,10 @@ pub struct PosesArgs {
     /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.
     #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
+    /// Longest side in pixels the features are found at: larger photos are shrunk first (0: full
+    /// resolution, at the cost of memory and time).
+    #[arg(long, default_value_t = crate::features::DEFAULT_MAX_IMAGE_SIZE)]
+    pub max_image_size: u32,
     /// Camera placement of the feature path: auto (global, checked against the verified pairs, and
     /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
     #[arg(long, value_enum, default_value = "auto")]
@@ -123,6 +127,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         PoseInit::Features => Initializer::Features {
             focal: args.focal,
             detector: args.features,
+            max_image_size: args.max_image_size,
             positioning: args.positioning,
         },
         PoseInit::Vggt => Initializer::Vggt {

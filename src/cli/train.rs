@@ -133,6 +133,7 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
             InitKind::Known | InitKind::Features => Initializer::Features {
                 focal: None,
                 detector: args.features,
+                max_image_size: crate::features::DEFAULT_MAX_IMAGE_SIZE,
                 positioning: args.positioning,
             },
         };

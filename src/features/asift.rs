@@ -163,6 +163,9 @@ fn simulate(gray: &GrayImage, view: &AffineView, canvas: &Canvas) -> GrayImage {
 /// canvas border makes no features. `angle` is the keypoint's orientation and `response` its scale, both
 /// carried back to the original image through the view's affine map (its mean scale for `response`).
 pub fn detect_affine_sift(image: &DynamicImage, params: &SiftParams, tilts: &[f32]) -> Features {
+    if let Some((small, sx, sy)) = super::shrunk_for_features(image, params.max_image_size) {
+        return detect_affine_sift(&small, params, tilts).in_original(image.width(), image.height(), sx, sy);
+    }
     let (rgb, gray) = composite_on_white(image);
     let (w, h) = (image.width() as f32, image.height() as f32);
     let views = AffineView::all(tilts);

@@ -78,6 +78,22 @@ impl Features {
         self.keypoints.is_empty()
     }
 
+    /// These features of a shrunk copy, in the pixels of the `width`×`height` original: positions
+    /// scaled by `(sx, sy)` (pixel-centre convention kept), SIFT scales by their mean.
+    pub(crate) fn in_original(mut self, width: u32, height: u32, sx: f32, sy: f32) -> Features {
+        let sift = matches!(self.descriptors, Descriptors::Sift(_));
+        for k in &mut self.keypoints {
+            k.x *= sx;
+            k.y *= sy;
+            if sift {
+                k.response *= (sx * sy).sqrt();
+            }
+        }
+        self.width = width;
+        self.height = height;
+        self
+    }
+
     /// `other`'s keypoints, descriptors and colours after these (the same detector and image).
     pub fn append(&mut self, other: Features) {
         match (&mut self.descriptors, other.descriptors) {
@@ -129,6 +145,9 @@ pub struct OrbParams {
     /// the silhouette, which is no fixed 3D point). Off by default: on the NeRF-synthetic lego it lowered
     /// the share of correct two-view geometries (fewer keypoints on a weakly textured object).
     pub reject_silhouette: bool,
+    /// Longest side worked at: larger images are shrunk first, keypoints given in the original's pixels
+    /// (0: the full resolution; see [`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
+    pub max_image_size: u32,
 }
 
 impl Default for OrbParams {
@@ -142,6 +161,7 @@ impl Default for OrbParams {
             edge_threshold: 19,
             harris_k: 0.04,
             reject_silhouette: false,
+            max_image_size: crate::features::DEFAULT_MAX_IMAGE_SIZE,
         }
     }
 }
@@ -262,6 +282,9 @@ fn level_quotas(n_features: usize, scale_factor: f32, n_levels: usize) -> Vec<us
 /// level (under `2 * edge_threshold + 8` pixels on a side) or without texture give empty [`Features`].
 /// Deterministic: the same image and parameters always give the same output.
 pub fn detect_orb(image: &DynamicImage, params: &OrbParams) -> Features {
+    if let Some((small, sx, sy)) = crate::features::shrunk_for_features(image, params.max_image_size) {
+        return detect_orb(&small, params).in_original(image.width(), image.height(), sx, sy);
+    }
     let (width, height) = (image.width(), image.height());
     let mut features = Features {
         width,

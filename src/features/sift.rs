@@ -25,6 +25,9 @@ pub struct SiftParams {
     pub edge_threshold: f32,
     /// Orientations per keypoint (peaks within 80 % of the histogram's highest).
     pub max_orientations: usize,
+    /// Longest side worked at: larger images are shrunk first, keypoints given in the original's pixels
+    /// (0: the full resolution; see [`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
+    pub max_image_size: u32,
 }
 
 impl Default for SiftParams {
@@ -36,6 +39,7 @@ impl Default for SiftParams {
             peak_threshold: 0.02 / 3.0,
             edge_threshold: 10.0,
             max_orientations: 2,
+            max_image_size: crate::features::DEFAULT_MAX_IMAGE_SIZE,
         }
     }
 }
@@ -170,6 +174,9 @@ struct Octave {
 /// the first one at the input resolution, so the doubled image's keypoints share level 0), `angle` its
 /// orientation and `response` its scale σ in pixels.
 pub fn detect_sift_features(image: &DynamicImage, params: &SiftParams) -> Features {
+    if let Some((small, sx, sy)) = crate::features::shrunk_for_features(image, params.max_image_size) {
+        return detect_sift_features(&small, params).in_original(image.width(), image.height(), sx, sy);
+    }
     let (rgb, gray) = composite_on_white(image);
     let (keypoints, descriptors) = detect_sift(&gray, params);
     let (w, h) = (image.width(), image.height());

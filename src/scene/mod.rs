@@ -258,15 +258,7 @@ enum Frame {
 /// (e.g. LLFF's images_8 with a full-resolution model). Same aspect ratio → rescale; else an error.
 /// When the image carries an EXIF orientation that turns it by 90°, the frame whose sides match the
 /// camera's is used (`preferred` when both do); the returned orientation is what loading applies.
-fn camera_for_image(
-    camera: Camera,
-    image_path: &Path,
-    check_size: bool,
-    preferred: Frame,
-) -> Result<(Camera, Orientation)> {
-    if !check_size {
-        return Ok((camera, Orientation::NoTransforms));
-    }
+fn camera_for_image(camera: Camera, image_path: &Path, preferred: Frame) -> Result<(Camera, Orientation)> {
     let (stored, orientation) = crate::io::photo::stored_size_and_orientation(image_path)
         .with_context(|| format!("cannot read the size of {}", image_path.display()))?;
     let upright = crate::io::photo::oriented_size(stored, orientation);
@@ -421,13 +413,14 @@ fn load_transforms(root: &Path) -> Result<Scene> {
             points_path = points_path.or(t.points);
             for f in t.frames {
                 let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
+                let (camera, orientation) = camera_for_image(camera, &f.image_path, Frame::Stored)?;
                 views.push(View {
                     name: f.name,
                     image_path: f.image_path,
                     camera,
                     split,
                     distortion: f.distortion,
-                    orientation: Orientation::NoTransforms,
+                    orientation,
                 });
             }
         }
@@ -438,7 +431,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
         frames.sort_by(|a, b| a.name.cmp(&b.name));
         for (i, f) in frames.into_iter().enumerate() {
             let camera = Camera::from_camera_to_world(f.width, f.height, f.intrinsics, f.camera_to_world);
-            let (camera, orientation) = camera_for_image(camera, &f.image_path, true, Frame::Stored)?;
+            let (camera, orientation) = camera_for_image(camera, &f.image_path, Frame::Stored)?;
             views.push(View {
                 name: f.name,
                 image_path: f.image_path,
@@ -535,7 +528,7 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
             im.name,
             image_path.display()
         );
-        let (camera, orientation) = camera_for_image(camera, &image_path, true, Frame::Stored)?;
+        let (camera, orientation) = camera_for_image(camera, &image_path, Frame::Stored)?;
         views.push(View {
             name: format!("images/{}", im.name),
             image_path,
@@ -599,7 +592,7 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
                 llff_split(index)
             }
         };
-        let (camera, orientation) = camera_for_image(e.camera(), &image_path, true, Frame::Upright)
+        let (camera, orientation) = camera_for_image(e.camera(), &image_path, Frame::Upright)
             .with_context(|| format!("{}", path.display()))?;
         views.push(View {
             name: e.file.clone(),

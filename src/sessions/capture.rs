@@ -54,6 +54,8 @@ pub enum Initializer {
     Features {
         focal: Option<f64>,
         detector: Detector,
+        /// Longest side the features are found at ([`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
+        max_image_size: u32,
         positioning: Positioning,
     },
     /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
@@ -83,12 +85,20 @@ impl Initializer {
             Initializer::Features {
                 focal,
                 detector,
+                max_image_size,
                 positioning,
-            } => Some(SfmOptions {
-                focal: *focal,
-                progress,
-                ..SfmOptions::with_method(*detector, *positioning)
-            }),
+            } => {
+                let mut options = SfmOptions {
+                    focal: *focal,
+                    progress,
+                    ..SfmOptions::with_method(*detector, *positioning)
+                };
+                match &mut options.features {
+                    crate::features::FeatureParams::Sift(p) => p.max_image_size = *max_image_size,
+                    crate::features::FeatureParams::Orb(p) => p.max_image_size = *max_image_size,
+                }
+                Some(options)
+            }
             Initializer::Vggt { .. } => None,
         }
     }
