@@ -808,7 +808,7 @@ fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmen
 /// Bundle adjustment ([`crate::geometry::bundle`]) of all registered cameras, the shared focal length and
 /// the merged tracks, the first registered camera held constant. `None` without tracks or above
 /// [`MAX_BUNDLE_CAMERAS`] cameras.
-fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary> {
+pub fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary> {
     let registered: Vec<usize> = (0..reconstruction.poses.len())
         .filter(|&i| reconstruction.poses[i].is_some())
         .collect();

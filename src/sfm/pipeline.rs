@@ -561,6 +561,9 @@ pub fn estimate_cameras_from_features(
     };
     let late = register_against_model(&mut reconstruction, features, options, &wide);
     if !late.registered.is_empty() {
+        // The placed images join one bundle adjustment of the whole model: their poses were fitted
+        // to their own correspondences alone.
+        crate::sessions::capture::bundle_whole_set(&mut reconstruction);
         let mut observations = observations;
         for (u, own) in &late.features {
             observations[*u] =
