@@ -395,3 +395,28 @@ fn eval_pairs_a_runs_renders_with_the_scenes_test_folder() {
     assert_eq!(metrics["views"], 2, "{metrics}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A file name the outputs could not write exactly (not UTF-8, or with a line break) is refused before
+/// any work, naming the file.
+#[test]
+fn image_names_the_outputs_cannot_hold_are_refused() {
+    use std::os::unix::ffi::OsStrExt;
+    let img = image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([(x * 9) as u8, (y * 13) as u8, 90]));
+    for (label, name, expected) in [
+        ("latin1", &b"caf\xe9.png"[..], "not valid UTF-8"),
+        ("newline", &b"two\nlines.png"[..], "control character"),
+    ] {
+        let dir = temp_dir(&format!("names-{label}"));
+        let photos = dir.join("photos");
+        std::fs::create_dir_all(&photos).unwrap();
+        img.save(photos.join("a.png")).unwrap();
+        img.save(photos.join(std::ffi::OsStr::from_bytes(name))).unwrap();
+        let (ok, stderr) = nvs(&["poses", path(&photos), "--out", path(&dir.join("out"))]);
+        assert!(
+            !ok && stderr.contains(expected) && stderr.contains("rename"),
+            "{stderr}"
+        );
+        assert!(!dir.join("out/poses.json").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

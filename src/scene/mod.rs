@@ -212,11 +212,33 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
             .map(|e| e.to_string_lossy().to_lowercase())
             .unwrap_or_default();
         if path.is_file() && IMAGE_EXTENSIONS.contains(&ext.as_str()) {
+            check_file_name(&path)?;
             images.push(path);
         }
     }
     images.sort();
     Ok(images)
+}
+
+/// Refuses a file name the outputs could not name exactly: poses.json, COLMAP's images.txt and the
+/// reports are UTF-8 text with one image per line.
+pub fn check_file_name(path: &Path) -> Result<()> {
+    let name = path.file_name().unwrap_or_default();
+    let Some(text) = name.to_str() else {
+        anyhow::bail!(
+            "{}: the file name is not valid UTF-8, so poses.json and the COLMAP files could not name it; \
+             rename the file",
+            path.display()
+        );
+    };
+    if let Some(c) = text.chars().find(|c| c.is_control()) {
+        anyhow::bail!(
+            "{}: the file name holds the control character {c:?}, which the line-based COLMAP files cannot \
+             hold; rename the file",
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 /// The LLFF holdout: view `i` of the sorted list is a test view when `i % 8 == 0`.
