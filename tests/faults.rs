@@ -420,3 +420,21 @@ fn image_names_the_outputs_cannot_hold_are_refused() {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// Two copies of one photo: the error says they are the same view, not that nothing overlaps.
+#[test]
+fn copies_of_one_photo_are_named_as_the_same_view() {
+    let dir = temp_dir("same-view");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11/images/0000.jpg");
+    for name in ["a.jpg", "b.jpg"] {
+        std::fs::copy(&source, photos.join(name)).unwrap();
+    }
+    let (ok, stderr) = nvs(&["poses", path(&photos), "--out", path(&dir.join("out"))]);
+    assert!(
+        !ok && stderr.contains("a.jpg and b.jpg show the same view") && stderr.contains("different places"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -277,6 +277,27 @@ fn verify_features(
     })
 }
 
+/// A pair whose matches are (nearly) all where they were: at least this many matches…
+const SAME_VIEW_MIN_MATCHES: usize = 30;
+/// … with a median displacement under this many pixels.
+const SAME_VIEW_MAX_MEDIAN_SHIFT_PX: f64 = 0.5;
+
+/// The matched pairs that are the same view (copies of one photo, or a camera that did not move): many
+/// matches whose median displacement is under half a pixel, as `(i, j, matches)`.
+fn same_view_pairs(features: &[Features], matched: &[PairMatches]) -> Vec<(usize, usize, usize)> {
+    matched
+        .iter()
+        .filter(|(_, _, m)| m.len() >= SAME_VIEW_MIN_MATCHES)
+        .filter_map(|&(i, j, ref m)| {
+            let (pa, pb) = matched_pixels(&features[i], &features[j], m);
+            let mut shifts: Vec<f64> = pa.iter().zip(&pb).map(|(a, b)| (a - b).norm()).collect();
+            let mid = shifts.len() / 2;
+            let (_, median, _) = shifts.select_nth_unstable_by(mid, f64::total_cmp);
+            (*median < SAME_VIEW_MAX_MEDIAN_SHIFT_PX).then_some((i, j, m.len()))
+        })
+        .collect()
+}
+
 /// The image's name for reports: its file name.
 fn display_name(path: &Path) -> String {
     path.file_name()
@@ -508,7 +529,34 @@ pub fn estimate_cameras_from_features(
     let matching_seconds = start.elapsed().as_secs_f64();
     let observations = observations_of(images, features);
     let bar = stage_bar(options.progress, images.len() as u64, "mapping");
-    let mut reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)?;
+    // Copies of one photo (or photos from one spot) match everywhere and give no baseline: say so, and
+    // say it in the error when nothing else overlaps.
+    let same_views = same_view_pairs(features, &matched);
+    let same_views_text = same_views
+        .iter()
+        .map(|&(i, j, m)| {
+            format!(
+                "{} and {} show the same view ({m} matches that have not moved: the camera did not change \
+                 place between them)",
+                display_name(&images[i]),
+                display_name(&images[j])
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ");
+    if options.progress && !same_views.is_empty() {
+        bar.suspend(|| eprintln!("warning: {same_views_text}; such a pair adds nothing to the cameras"));
+    }
+    let mut reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)
+        .map_err(|e| {
+        if same_views.is_empty() {
+            e
+        } else {
+            e.context(format!(
+                "{same_views_text}; structure from motion needs photos taken from different places"
+            ))
+        }
+    })?;
     // Under `auto`, a failed solution whose bundle adjustment moved the focal far from its start: the pairs
     // were verified under a wrong focal, so verify them again under the refined one and solve once more.
     let refined = reconstruction.intrinsics[0];
