@@ -23,7 +23,7 @@ use indicatif::ProgressBar;
 
 use crate::features::{Features, best_partners};
 use crate::sfm::pipeline::{
-    detect_all, estimate_cameras_from_features, observations_of, verify_pairs_keeping_matches,
+    detect_all, estimate_cameras_from_features, observations_of, place_left_out, verify_pairs_keeping_matches,
 };
 use crate::sfm::reconstruct_with_candidates;
 use crate::sfm::tracks::PairMatches;
@@ -174,7 +174,6 @@ impl CaptureGraph {
         let mut candidates = self.candidates;
         candidates.extend(loop_candidates);
         let observations = observations_of(images, &features);
-        drop(features);
         let session_registered = map.registered();
         let solved = reconstruct_with_candidates(
             &observations,
@@ -183,7 +182,12 @@ impl CaptureGraph {
             focal,
             &self.options.mapper,
             &ProgressBar::hidden(),
-        );
+        )
+        .map(|mut whole| {
+            place_left_out(&mut whole, images, &features, &self.options);
+            whole
+        });
+        drop(features);
         let (whole_set_registered, accepted, failure) = match solved {
             Ok(whole) => {
                 let registered = whole.registered();

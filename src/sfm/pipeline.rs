@@ -595,23 +595,10 @@ pub fn estimate_cameras_from_features(
             }
         }
     }
-    // Images the view graph left out, against the finished model, with affine-simulated SIFT: an image
-    // the view graph could not join is usually one seen from too far round for plain SIFT. The check
-    // then tests the pairs each placed image verified on its own.
-    let sift = match &options.features {
-        FeatureParams::Sift(params) => Some(params),
-        FeatureParams::Orb(_) => None,
-    };
-    let wide = |u: usize| {
-        let params = sift?;
-        let image = crate::io::photo::open_photo(&images[u]).ok()?;
-        Some(detect_affine_sift(&image, params, &TILTS))
-    };
-    let late = register_against_model(&mut reconstruction, features, options, &wide);
+    // Images the view graph left out, against the finished model; the check then tests the pairs each
+    // placed image verified on its own.
+    let late = place_left_out(&mut reconstruction, images, features, options);
     if !late.registered.is_empty() {
-        // The placed images join one bundle adjustment of the whole model: their poses were fitted
-        // to their own correspondences alone.
-        crate::sessions::capture::bundle_whole_set(&mut reconstruction);
         let mut observations = observations;
         for (u, own) in &late.features {
             observations[*u] =
@@ -868,6 +855,32 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         line.push_str(&format!("; not registered: {}", unregistered.join(", ")));
     }
     line
+}
+
+/// The images the view graph left out, placed against the finished model ([`register_against_model`])
+/// with affine-simulated SIFT when the detector is SIFT: an image the view graph could not join is
+/// usually one seen from too far round for plain SIFT. The placed images then join one bundle
+/// adjustment of the whole model, since their poses were fitted to their own correspondences alone.
+pub fn place_left_out(
+    reconstruction: &mut Reconstruction,
+    images: &[PathBuf],
+    features: &[Features],
+    options: &SfmOptions,
+) -> LateRegistration {
+    let sift = match &options.features {
+        FeatureParams::Sift(params) => Some(params),
+        FeatureParams::Orb(_) => None,
+    };
+    let wide = |u: usize| {
+        let params = sift?;
+        let image = crate::io::photo::open_photo(&images[u]).ok()?;
+        Some(detect_affine_sift(&image, params, &TILTS))
+    };
+    let late = register_against_model(reconstruction, features, options, &wide);
+    if !late.registered.is_empty() {
+        crate::sessions::capture::bundle_whole_set(reconstruction);
+    }
+    late
 }
 
 /// Smallest inlier share of a pair of an image placed against the model (COLMAP's two-view 0.25 is for
