@@ -415,7 +415,8 @@ fn writes_poses_json_ply_and_colmap_model() {
     .unwrap();
     let dir: PathBuf = std::env::temp_dir().join(format!("nvs-sfm-out-{}", std::process::id()));
     let files: Vec<String> = rec.names.clone();
-    nvs::sfm::export::write_reconstruction(&rec, &files, &dir).unwrap();
+    std::fs::create_dir_all(&dir).unwrap();
+    nvs::sfm::export::write_reconstruction(&rec, &files, &dir, &dir).unwrap();
     let entries = nvs::scene::poses_json::read_poses_json(&dir.join("poses.json")).unwrap();
     assert_eq!(entries.len(), rec.registered());
     for (entry, pose) in entries.iter().zip(rec.poses.iter().flatten()) {

@@ -25,17 +25,6 @@ pub enum PoseInit {
     Vggt,
 }
 
-/// What `nvs poses` may write into its output folder.
-const POSES_OUTPUTS: &[&str] = &[
-    "poses.json",
-    "points.ply",
-    "report.json",
-    "metric.json",
-    "colmap/cameras.txt",
-    "colmap/images.txt",
-    "colmap/points3D.txt",
-];
-
 /// Frames per streaming window when --window is not given.
 const DEFAULT_WINDOW: usize = 8;
 
@@ -43,7 +32,8 @@ const DEFAULT_WINDOW: usize = 8;
 pub struct PosesArgs {
     /// Folder of images (PNG or JPEG, all the same size).
     pub folder: PathBuf,
-    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt, report.json (the
+    /// Output folder: poses.json, points.ply, colmap/{cameras,images,points3D}.txt, COLMAP's layout
+    /// (sparse/0/*.bin and images/ with links to the photos, for other trainers), report.json (the
     /// focal's source and the check of the cameras against the verified pairs) and metric.json.
     #[arg(long)]
     pub out: PathBuf,
@@ -115,7 +105,13 @@ pub fn run(args: PosesArgs) -> Result<()> {
     }
     let images = crate::scene::list_images(&args.folder)?;
     // Checked before the camera stage: never a user's file (a scene's own poses.json), never the input.
-    crate::io::outputs::claim_outputs(&args.out, POSES_OUTPUTS, &[args.folder.as_path()])?;
+    let mut outputs = crate::sfm::export::reconstruction_outputs(
+        &args.out,
+        &relative_files(&images, &args.folder),
+        &args.folder,
+    );
+    outputs.push("metric.json".into());
+    crate::io::outputs::claim_outputs(&args.out, &outputs, &[args.folder.as_path()])?;
     if images.len() < 2 {
         bail!(
             "{} holds {} image(s); at least two are needed",
@@ -283,6 +279,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
     write_reconstruction(
         &reconstruction,
         &relative_files(&ordered, &args.folder),
+        &args.folder,
         &args.out,
     )?;
     eprintln!(

@@ -167,7 +167,7 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
             .iter()
             .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
             .collect();
-        crate::sfm::export::write_reconstruction(&reconstruction, &files, &dir)?;
+        crate::sfm::export::write_reconstruction(&reconstruction, &files, folder, &dir)?;
         let mut scene = Scene::load_estimated(&dir, folder, options)
             .with_context(|| format!("loading the estimated cameras in {}", dir.display()))?;
         // The Gaussians start from the points that two training images see, as a run with known

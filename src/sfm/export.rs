@@ -1,9 +1,10 @@
-//! Writing a [`Reconstruction`]: poses.json, a coloured sparse PLY and a COLMAP text model.
+//! Writing a [`Reconstruction`]: poses.json, a coloured sparse PLY, a COLMAP text model, and the layout other
+//! trainers start from (`images/` and a binary `sparse/0/`, as COLMAP's own output folder).
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use nalgebra::{Rotation3, UnitQuaternion};
 
 use super::Reconstruction;
@@ -96,15 +97,77 @@ pub fn colmap_model(reconstruction: &Reconstruction, files: &[String]) -> Colmap
     }
 }
 
-/// Writes `dir/poses.json`, `dir/points.ply`, `dir/colmap/{cameras,images,points3D}.txt` and, when the
-/// reconstruction has one, `dir/report.json` (the focal's source and the check of the solution).
-pub fn write_reconstruction(reconstruction: &Reconstruction, files: &[String], dir: &Path) -> Result<()> {
+/// The files [`write_reconstruction`] writes into its folder for the images `files`, relative to it
+/// (for the folder's output manifest); `images/…` only when that folder is not `image_folder` itself.
+pub fn reconstruction_outputs(dir: &Path, files: &[String], image_folder: &Path) -> Vec<String> {
+    let mut outputs: Vec<String> = [
+        "poses.json",
+        "points.ply",
+        "report.json",
+        "colmap/cameras.txt",
+        "colmap/images.txt",
+        "colmap/points3D.txt",
+        "sparse/0/cameras.bin",
+        "sparse/0/images.bin",
+        "sparse/0/points3D.bin",
+    ]
+    .map(String::from)
+    .to_vec();
+    if !links_images_in_place(dir, image_folder) {
+        outputs.extend(files.iter().map(|f| format!("images/{f}")));
+    }
+    outputs
+}
+
+/// Whether `dir/images` is the image folder itself (`nvs poses SCENE/images --out SCENE`).
+fn links_images_in_place(dir: &Path, image_folder: &Path) -> bool {
+    crate::io::outputs::is_one_of(&dir.join("images"), &[image_folder])
+}
+
+/// Writes `dir/poses.json`, `dir/points.ply`, `dir/colmap/{cameras,images,points3D}.txt`, when the
+/// reconstruction has one `dir/report.json` (the focal's source and the check of the solution), and
+/// COLMAP's own layout: `dir/sparse/0/{cameras,images,points3D}.bin` and `dir/images/` with a link to
+/// each image of `image_folder` (`files` are relative to it), so that brush, gsplat and graphdeco's
+/// trainer start from `dir` unchanged. Where `dir/images` is `image_folder` itself nothing is linked.
+pub fn write_reconstruction(
+    reconstruction: &Reconstruction,
+    files: &[String],
+    image_folder: &Path,
+    dir: &Path,
+) -> Result<()> {
     write_poses_json(&dir.join("poses.json"), &pose_entries(reconstruction, files))?;
     let cloud = reconstruction.point_cloud(|_| true);
     crate::io::ply::write_point_cloud(&dir.join("points.ply"), &cloud)?;
-    colmap_model(reconstruction, files).write_text(&dir.join("colmap"))?;
+    let model = colmap_model(reconstruction, files);
+    model.write_text(&dir.join("colmap"))?;
+    model.write_binary(&dir.join("sparse/0"))?;
+    if !links_images_in_place(dir, image_folder) {
+        link_images(files, image_folder, &dir.join("images"))?;
+    }
     if let Some(report) = &reconstruction.report {
         crate::io::atomic::write_json(&dir.join("report.json"), report)?;
+    }
+    Ok(())
+}
+
+/// `images/f` → the absolute path of `image_folder/f`, for every `f` (an existing link replaced); a
+/// copy where links are not available.
+fn link_images(files: &[String], image_folder: &Path, images: &Path) -> Result<()> {
+    let folder = std::fs::canonicalize(image_folder)
+        .with_context(|| format!("cannot resolve the image folder {}", image_folder.display()))?;
+    for file in files {
+        let (target, link) = (folder.join(file), images.join(file));
+        if let Some(parent) = link.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        if link.symlink_metadata().is_ok() {
+            std::fs::remove_file(&link).with_context(|| format!("cannot replace {}", link.display()))?;
+        }
+        #[cfg(unix)]
+        let linked = std::os::unix::fs::symlink(&target, &link);
+        #[cfg(not(unix))]
+        let linked = std::fs::copy(&target, &link).map(|_| ());
+        linked.with_context(|| format!("cannot link {} to {}", link.display(), target.display()))?;
     }
     Ok(())
 }
@@ -159,6 +222,65 @@ mod tests {
         let r = reconstruction(0.0);
         assert_eq!(pose_entries(&r, &files)[0].distortion, None);
         assert_eq!(colmap_model(&r, &files).cameras[&1].model, "PINHOLE");
+    }
+
+    /// The folder other trainers start from: `sparse/0` in COLMAP's binary format, read back equal to the
+    /// text model, and `images/` linking every image.
+    #[test]
+    fn colmap_layout_is_written_beside_the_text_model() {
+        let root = std::env::temp_dir().join(format!("nvs-export-layout-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (photos, out) = (root.join("photos"), root.join("out"));
+        std::fs::create_dir_all(&photos).unwrap();
+        let files = vec!["a.png".to_string(), "b.png".to_string()];
+        for f in &files {
+            std::fs::write(photos.join(f), f.as_bytes()).unwrap();
+        }
+        let mut r = reconstruction(0.0198);
+        r.points = vec![crate::sfm::SparsePoint {
+            position: nalgebra::Vector3::new(0.1, 0.2, 0.3),
+            color: [10, 20, 30],
+            error: 0.5,
+            track: vec![(0, 0)],
+            pixels: vec![[30.0, 20.0]],
+        }];
+        write_reconstruction(&r, &files, &photos, &out).unwrap();
+        let binary = ColmapModel::read_binary(&out.join("sparse/0")).unwrap();
+        let text = ColmapModel::read_text(&out.join("colmap")).unwrap();
+        assert_eq!(binary.cameras[&1].model, "SIMPLE_RADIAL");
+        assert_eq!(binary.cameras[&1].params, text.cameras[&1].params);
+        assert_eq!(binary.images.len(), 1);
+        assert_eq!(binary.images.len(), text.images.len());
+        assert_eq!(binary.points.len(), 1);
+        for f in &files {
+            assert_eq!(std::fs::read(out.join("images").join(f)).unwrap(), f.as_bytes());
+        }
+        let outputs = reconstruction_outputs(&out, &files, &photos);
+        assert!(
+            outputs.contains(&"sparse/0/images.bin".to_string())
+                && outputs.contains(&"images/b.png".to_string())
+        );
+        // Written again (a rerun), the links are replaced.
+        write_reconstruction(&r, &files, &photos, &out).unwrap();
+        // Into the folder that holds the photos as `images/`, nothing is linked.
+        let scene = root.join("scene");
+        std::fs::create_dir_all(&scene).unwrap();
+        std::fs::rename(&photos, scene.join("images")).unwrap();
+        write_reconstruction(&r, &files, &scene.join("images"), &scene).unwrap();
+        assert!(
+            !scene
+                .join("images/a.png")
+                .symlink_metadata()
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        assert!(
+            !reconstruction_outputs(&scene, &files, &scene.join("images"))
+                .iter()
+                .any(|o| o.starts_with("images/"))
+        );
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
