@@ -50,6 +50,10 @@ pub struct PosesArgs {
     /// resolution, at the cost of memory and time).
     #[arg(long, default_value_t = crate::features::DEFAULT_MAX_IMAGE_SIZE)]
     pub max_image_size: u32,
+    /// Also write DIR/undistorted/: the photos resampled to ideal pinholes and a PINHOLE COLMAP model,
+    /// for trainers that take no lens distortion (graphdeco's `train.py -s DIR/undistorted`).
+    #[arg(long)]
+    pub undistorted: bool,
     /// Camera placement of the feature path: auto (global, checked against the verified pairs, and
     /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
     #[arg(long, value_enum, default_value = "auto")]
@@ -111,6 +115,12 @@ pub fn run(args: PosesArgs) -> Result<()> {
         &args.folder,
     );
     outputs.push("metric.json".into());
+    if args.undistorted {
+        outputs.extend(crate::sfm::export::undistorted_outputs(&relative_files(
+            &images,
+            &args.folder,
+        )));
+    }
     crate::io::outputs::claim_outputs(&args.out, &outputs, &[args.folder.as_path()])?;
     if images.len() < 2 {
         bail!(
@@ -276,12 +286,11 @@ pub fn run(args: PosesArgs) -> Result<()> {
                 .unwrap_or_default()
         );
     }
-    write_reconstruction(
-        &reconstruction,
-        &relative_files(&ordered, &args.folder),
-        &args.folder,
-        &args.out,
-    )?;
+    let files = relative_files(&ordered, &args.folder);
+    write_reconstruction(&reconstruction, &files, &args.folder, &args.out)?;
+    if args.undistorted {
+        crate::sfm::export::write_undistorted(&reconstruction, &files, &args.folder, &args.out)?;
+    }
     eprintln!(
         "wrote {}: {}/{} images registered, {}, {} points in {:.1} s",
         args.out.display(),

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use nalgebra::{Rotation3, UnitQuaternion};
+use rayon::prelude::*;
 
 use super::Reconstruction;
 use crate::scene::colmap::{ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
@@ -150,6 +151,67 @@ pub fn write_reconstruction(
     Ok(())
 }
 
+/// The files [`write_undistorted`] writes into `dir` for the images `files` (for the output manifest).
+pub fn undistorted_outputs(files: &[String]) -> Vec<String> {
+    let mut outputs: Vec<String> = ["cameras.bin", "images.bin", "points3D.bin"]
+        .iter()
+        .map(|f| format!("undistorted/sparse/0/{f}"))
+        .collect();
+    outputs.extend(files.iter().map(|f| format!("undistorted/images/{f}")));
+    outputs
+}
+
+/// The undistorted variant for trainers that take ideal pinholes only (graphdeco's): every registered
+/// image of `image_folder` resampled to the PINHOLE camera of the same focal and principal point
+/// (`dir/undistorted/images/`, same names, JPEG at quality 95 where the photo was JPEG) and the model
+/// with that camera and the undistorted 2-D points (`dir/undistorted/sparse/0/`).
+pub fn write_undistorted(
+    reconstruction: &Reconstruction,
+    files: &[String],
+    image_folder: &Path,
+    dir: &Path,
+) -> Result<()> {
+    let root = dir.join("undistorted");
+    let mut pinhole = reconstruction.clone();
+    for point in &mut pinhole.points {
+        for pixel in &mut point.pixels {
+            *pixel = crate::geometry::distortion::undistort_pixel(
+                reconstruction.intrinsics,
+                reconstruction.k1,
+                *pixel,
+            );
+        }
+    }
+    pinhole.k1 = 0.0;
+    colmap_model(&pinhole, files).write_binary(&root.join("sparse/0"))?;
+    let distortion = reconstruction.distortion();
+    let written: Result<Vec<()>> = (0..files.len())
+        .into_par_iter()
+        .filter_map(|i| Some((i, reconstruction.camera(i)?)))
+        .map(|(i, camera)| {
+            let source = image_folder.join(&files[i]);
+            let photo = crate::io::photo::open_photo(&source)?.to_rgb32f();
+            let image = match &distortion {
+                Some(d) => crate::scene::undistort_image(&photo, &camera, d),
+                None => photo,
+            };
+            let image = image::DynamicImage::ImageRgb32F(image).to_rgb8();
+            let path = root.join("images").join(&files[i]);
+            let jpeg = matches!(image::ImageFormat::from_path(&path), Ok(image::ImageFormat::Jpeg));
+            if jpeg {
+                let mut bytes = Vec::new();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95)
+                    .encode_image(&image)
+                    .with_context(|| format!("cannot encode {}", path.display()))?;
+                crate::io::atomic::write_bytes(&path, &bytes)
+            } else {
+                crate::io::atomic::save_image(&path, &image::DynamicImage::ImageRgb8(image))
+            }
+        })
+        .collect();
+    written.map(|_| ())
+}
+
 /// `images/f` → the absolute path of `image_folder/f`, for every `f` (an existing link replaced); a
 /// copy where links are not available.
 fn link_images(files: &[String], image_folder: &Path, images: &Path) -> Result<()> {
@@ -280,6 +342,45 @@ mod tests {
                 .iter()
                 .any(|o| o.starts_with("images/"))
         );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// The undistorted variant: a PINHOLE camera, the 2-D points moved as the images are resampled.
+    #[test]
+    fn undistorted_variant_is_pinhole_with_undistorted_points() {
+        let root = std::env::temp_dir().join(format!("nvs-export-undistorted-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let photos = root.join("photos");
+        std::fs::create_dir_all(&photos).unwrap();
+        let files = vec!["a.png".to_string(), "b.png".to_string()];
+        for f in &files {
+            image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 4) as u8, (y * 5) as u8, 100]))
+                .save(photos.join(f))
+                .unwrap();
+        }
+        let mut r = reconstruction(0.05);
+        let corner = [60.0, 44.0];
+        r.points = vec![crate::sfm::SparsePoint {
+            position: nalgebra::Vector3::new(0.1, 0.2, 0.3),
+            color: [10, 20, 30],
+            error: 0.5,
+            track: vec![(0, 0)],
+            pixels: vec![corner],
+        }];
+        write_undistorted(&r, &files, &photos, &root).unwrap();
+        let model = ColmapModel::read_binary(&root.join("undistorted/sparse/0")).unwrap();
+        assert_eq!(model.cameras[&1].model, "PINHOLE");
+        let expected = crate::geometry::distortion::undistort_pixel(r.intrinsics, r.k1, corner);
+        let written = model.images.values().next().unwrap().points2d[0].0;
+        assert!((written[0] - expected[0]).abs() < 1e-9 && (written[1] - expected[1]).abs() < 1e-9);
+        assert!(
+            (written[0] - corner[0]).abs() > 0.5,
+            "k1 = 0.05 moves a corner point"
+        );
+        // Only the registered image is resampled, at the camera's size.
+        let a = image::open(root.join("undistorted/images/a.png")).unwrap();
+        assert_eq!((a.width(), a.height()), (64, 48));
+        assert!(!root.join("undistorted/images/b.png").exists());
         std::fs::remove_dir_all(&root).unwrap();
     }
 
