@@ -6,6 +6,25 @@
 //! wgpu rasterizer) → `train` (3DGS-MCMC with pose refinement) → `metrics` (PSNR, SSIM, LPIPS, poses).
 //! `camera`, `gpu` and `io` are shared by all stages; `cli` is the `nvs` command line.
 
+/// `crate::errln!` that never panics: when stderr is a closed pipe (`nvs train … 2>&1 | head`) the line is
+/// dropped and the work goes on, as a progress line should be.
+#[macro_export]
+macro_rules! errln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
+/// `crate::outln!` that never panics on a closed stdout (`nvs eval … | head -1`): the rest is dropped.
+#[macro_export]
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 pub mod align;
 pub mod camera;
 pub mod cli;

@@ -438,3 +438,26 @@ fn copies_of_one_photo_are_named_as_the_same_view() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A closed stderr (`nvs poses … 2>&1 | head -1`) drops the progress lines; the work finishes and
+/// writes its outputs instead of dying on the first line it cannot print.
+#[test]
+fn a_closed_pipe_drops_the_progress_lines_not_the_work() {
+    use std::process::Stdio;
+    let dir = temp_dir("closed-pipe");
+    let out = dir.join("out");
+    let images = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11/images");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .args(["poses", path(&images), "--out", path(&out)])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Both pipes closed before the first line is written.
+    drop(child.stderr.take());
+    drop(child.stdout.take());
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    assert!(out.join("poses.json").is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -73,7 +73,7 @@ fn bench_render(args: RenderBenchArgs) -> Result<()> {
     anyhow::ensure!(args.repeats > 0, "--repeats must be at least 1");
     anyhow::ensure!(args.sh_degree <= 3, "--sh-degree must be at most 3");
     let ctx = GpuContext::new()?;
-    println!("adapter: {}", ctx.describe());
+    crate::outln!("adapter: {}", ctx.describe());
     let rasterizer = Rasterizer::new(&ctx)?;
     let settings = RenderSettings {
         background: [0.0; 3],
@@ -112,13 +112,19 @@ fn bench_render(args: RenderBenchArgs) -> Result<()> {
     }
     progress.finish_and_clear();
 
-    println!(
+    crate::outln!(
         "{:>9} {:>6} {:>9} {:>11} {:>11} {:>14} {:>12}",
-        "gaussians", "image", "visible", "intersects", "forward ms", "fwd+bwd ms", "fwd Gauss/s"
+        "gaussians",
+        "image",
+        "visible",
+        "intersects",
+        "forward ms",
+        "fwd+bwd ms",
+        "fwd Gauss/s"
     );
     for row in &rows {
         match &row.result {
-            Ok((visible, isects, forward, both)) => println!(
+            Ok((visible, isects, forward, both)) => crate::outln!(
                 "{:>9} {:>5}² {:>9} {:>11} {:>11.1} {:>14.1} {:>12.3e}",
                 row.count,
                 row.size,
@@ -128,11 +134,11 @@ fn bench_render(args: RenderBenchArgs) -> Result<()> {
                 both,
                 row.count as f64 / (forward / 1000.0)
             ),
-            Err(why) => println!("{:>9} {:>5}² {why}", row.count, row.size),
+            Err(why) => crate::outln!("{:>9} {:>5}² {why}", row.count, row.size),
         }
     }
     let measured = rows.iter().filter(|r| r.result.is_ok()).count();
-    println!(
+    crate::outln!(
         "bench render: {measured} of {} cases measured (median of {} runs each, SH degree {})",
         rows.len(),
         args.repeats,

@@ -63,7 +63,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let json = args.json.clone().unwrap_or_else(|| renders.join("metrics.json"));
         report.write_json(&json)?;
         print!("{}", report.table());
-        eprintln!("{} → {}", report.summary(), json.display());
+        crate::errln!("{} → {}", report.summary(), json.display());
         return Ok(());
     }
     let Some(run) = &args.run else {
@@ -200,12 +200,16 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.table {
         print!("{}", report.table());
     } else {
-        println!(
+        crate::outln!(
             "{:>8}  {:>7}  {:>10}  {:>9}  {:>5}",
-            "PSNR", "SSIM", "LPIPS-alex", "LPIPS-vgg", "views"
+            "PSNR",
+            "SSIM",
+            "LPIPS-alex",
+            "LPIPS-vgg",
+            "views"
         );
         let opt = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into());
-        println!(
+        crate::outln!(
             "{:>8.3}  {:>7.4}  {:>10}  {:>9}  {:>5}",
             report.psnr,
             report.ssim,
@@ -218,10 +222,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
             ("vgg", &report.lpips_vgg_unavailable),
         ] {
             if let Some(why) = why {
-                println!("LPIPS-{net} unavailable: {why}");
+                crate::outln!("LPIPS-{net} unavailable: {why}");
             }
         }
     }
-    eprintln!("{} → {}", report.summary(), metrics_path(run).display());
+    crate::errln!("{} → {}", report.summary(), metrics_path(run).display());
     Ok(())
 }

@@ -29,7 +29,7 @@ pub fn run(args: EvalGeometryArgs) -> Result<()> {
             args.reference.display()
         )
     })?;
-    println!("{}", format_table(&metrics));
+    crate::outln!("{}", format_table(&metrics));
     if let Some(path) = &args.json {
         crate::io::atomic::write_json(path, &metrics)?;
     }

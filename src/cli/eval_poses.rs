@@ -80,7 +80,7 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
     let est: Vec<Option<PoseSample>> = matched.iter().map(|m| m.map(sample)).collect();
     let refs: Vec<PoseSample> = reference.iter().map(sample).collect();
     let metrics = evaluate_poses(&est, &refs);
-    println!("{}", format_table(&metrics));
+    crate::outln!("{}", format_table(&metrics));
     let missing: Vec<&str> = reference
         .iter()
         .zip(&matched)
@@ -88,7 +88,7 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
         .map(|(r, _)| r.file.as_str())
         .collect();
     if !missing.is_empty() {
-        println!("not registered: {}", missing.join(", "));
+        crate::outln!("not registered: {}", missing.join(", "));
     }
     if let Some(path) = &args.json {
         crate::io::atomic::write_json(path, &metrics)?;

@@ -67,11 +67,11 @@ pub fn main() -> i32 {
         Ok(()) => 0,
         Err(e) => match e.downcast_ref::<crate::io::interrupt::Interrupted>() {
             Some(stop) => {
-                eprintln!("{e:#}");
+                crate::errln!("{e:#}");
                 stop.exit_code()
             }
             None => {
-                eprintln!("error: {e:#}");
+                crate::errln!("error: {e:#}");
                 1
             }
         },

@@ -147,10 +147,13 @@ pub fn run(args: PosesArgs) -> Result<()> {
         let window = args.window.unwrap_or(DEFAULT_WINDOW);
         let run = reconstruct_streaming(&images, &init, window, true)
             .with_context(|| format!("streaming {}", args.folder.display()))?;
-        eprintln!(
+        crate::errln!(
             "stream: window {} frames, stride {}, {} window estimates, at most {} frames held; drift \
              against a batch run is not measured here",
-            run.window, run.stride, run.estimates, run.peak_frames
+            run.window,
+            run.stride,
+            run.estimates,
+            run.peak_frames
         );
         let pieces = format!("{} windows", run.estimates);
         (run.reconstruction, run.images, pieces)
@@ -161,7 +164,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         let budget = memory_budget();
         let (size, overlap) = session_layout(args.session_size, args.session_overlap, bytes, budget)?;
         if size as u64 * bytes > budget {
-            eprintln!(
+            crate::errln!(
                 "warning: a session of {size} images needs about {} MiB, more than the {} MiB budget \
                  (half the available memory)",
                 (size as u64 * bytes) >> 20,
@@ -179,7 +182,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         let run = reconstruct_in_sessions(&images, &init, &options)
             .with_context(|| format!("reconstructing {} in sessions", args.folder.display()))?;
         let joins: Vec<String> = run.join_rms.iter().map(|e| format!("{e:.3}")).collect();
-        eprintln!(
+        crate::errln!(
             "sessions: {} of {size} images with overlap {overlap} ({} left out), ordered by {}; join RMS \
              centre error [{}]",
             run.sessions.len(),
@@ -192,13 +195,15 @@ pub fn run(args: PosesArgs) -> Result<()> {
             joins.join(", ")
         );
         if let Some(g) = &run.pose_graph {
-            eprintln!(
+            crate::errln!(
                 "pose graph: cost {:.4} → {:.4} in {} iterations",
-                g.initial_cost, g.final_cost, g.iterations
+                g.initial_cost,
+                g.final_cost,
+                g.iterations
             );
         }
         if let Some(l) = &run.loop_closure {
-            eprintln!(
+            crate::errln!(
                 "loop closure: {} pairs across sessions scored, {} matched, {} verified; the whole view graph \
                  ({} pairs) registered {} images against {} from the joined sessions: {} ({:.1} s)",
                 l.scored_pairs,
@@ -216,18 +221,23 @@ pub fn run(args: PosesArgs) -> Result<()> {
             );
         }
         match &run.bundle {
-            Some(b) => eprintln!(
+            Some(b) => crate::errln!(
                 "bundle adjustment over the whole set: {} cameras, {} points, {} observations, RMS {:.3} → \
                  {:.3} px in {} iterations",
-                b.cameras, b.points, b.observations, b.initial_rms, b.final_rms, b.iterations
+                b.cameras,
+                b.points,
+                b.observations,
+                b.initial_rms,
+                b.final_rms,
+                b.iterations
             ),
-            None => eprintln!(
+            None => crate::errln!(
                 "bundle adjustment over the whole set skipped (no tracks, or more than {MAX_BUNDLE_CAMERAS} \
                  cameras)"
             ),
         }
         match &run.alignment {
-            Some(a) => eprintln!(
+            Some(a) => crate::errln!(
                 "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px, track \
                  reprojection error {:.3} → {:.3} px: {}",
                 a.pairs,
@@ -242,10 +252,10 @@ pub fn run(args: PosesArgs) -> Result<()> {
                     "discarded (the tracks fit worse)"
                 }
             ),
-            None => eprintln!("global alignment skipped: the merged points have no tracks to match on"),
+            None => crate::errln!("global alignment skipped: the merged points have no tracks to match on"),
         }
         if run.dropped_points > 0 {
-            eprintln!(
+            crate::errln!(
                 "{} merged points failed re-triangulation from the final cameras and were dropped",
                 run.dropped_points
             );
@@ -260,7 +270,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
     };
     let unregistered = reconstruction.unregistered_with_reasons();
     if !unregistered.is_empty() {
-        eprintln!("not registered: {}", unregistered.join(", "));
+        crate::errln!("not registered: {}", unregistered.join(", "));
     }
     if let Some(cloud) = &args.reference_cloud {
         let bar = crate::sfm::pipeline::stage_bar(true, 1, "metric ICP");
@@ -268,7 +278,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         bar.inc(1);
         bar.finish();
         crate::io::atomic::write_json(&args.out.join("metric.json"), &report)?;
-        eprintln!(
+        crate::errln!(
             "metric: scale {:.6} (box prior {:.6}{}), ICP residual RMS {:.4} (inliers {:.4}, {} of {} points){}",
             report.transform.scale,
             report.box_scale_prior,
@@ -291,7 +301,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
     if args.undistorted {
         crate::sfm::export::write_undistorted(&reconstruction, &files, &args.folder, &args.out)?;
     }
-    eprintln!(
+    crate::errln!(
         "wrote {}: {}/{} images registered, {}, {} points in {:.1} s",
         args.out.display(),
         reconstruction.registered(),

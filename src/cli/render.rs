@@ -284,7 +284,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         .map(|(name, camera)| PoseEntry::from_camera(name.clone(), camera))
         .collect();
     crate::scene::poses_json::write_poses_json(&args.out.join("poses.json"), &entries)?;
-    eprintln!(
+    crate::errln!(
         "rendered {} images of {} Gaussians in {:.1} s → {}",
         cameras.len(),
         gaussians.len(),

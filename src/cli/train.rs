@@ -116,7 +116,7 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
         // A resumed run keeps the cameras it was trained with (its checkpoint starts from them).
         let dir = args.out.join("sfm");
         if args.resume && dir.join("poses.json").is_file() {
-            eprintln!(
+            crate::errln!(
                 "cameras: {} (the run's own estimate)",
                 dir.join("poses.json").display()
             );
@@ -148,7 +148,7 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
                 images.len()
             );
         }
-        eprintln!(
+        crate::errln!(
             "estimating cameras for {} images of {} (COLMAP-free, {})",
             images.len(),
             folder.display(),
@@ -179,7 +179,7 @@ fn load_scene(args: &TrainArgs, options: &LoadOptions) -> Result<Scene> {
         let cloud = reconstruction.point_cloud(|images| {
             images.is_empty() || images.iter().filter(|&&i| is_training[i]).count() >= 2
         });
-        eprintln!(
+        crate::errln!(
             "initial points: {} of the {} estimated points (those two training images see)",
             cloud.positions.len(),
             reconstruction.points.len()
@@ -232,10 +232,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
             .with_context(|| format!("{} is not a valid config", path.display()))?;
         check_resume(&args, &config, &path)?;
         if args.given.iter().any(|g| g == "steps") && args.steps > config.steps {
-            eprintln!("extending the run from {} to {} steps", config.steps, args.steps);
+            crate::errln!("extending the run from {} to {} steps", config.steps, args.steps);
             config.steps = args.steps;
         }
-        eprintln!(
+        crate::errln!(
             "resuming {} with the settings of {}",
             args.out.display(),
             path.display()
@@ -289,7 +289,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let train_count = scene.train_views().count();
     let test_count = scene.test_views().count();
-    eprintln!(
+    crate::errln!(
         "{}: {} training and {} test views at {}x{}, {} poses ({}), pose refinement {}",
         config.scene.display(),
         train_count,
@@ -310,13 +310,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
     );
 
     let ctx = GpuContext::new()?;
-    eprintln!("adapter: {}", ctx.describe());
+    crate::errln!("adapter: {}", ctx.describe());
     // From here on Ctrl-C and SIGTERM stop the run with a checkpoint (before, nothing is lost by dying).
     let interrupt = InterruptFlag::install()?;
     let initial = || -> Result<crate::render::Gaussians> {
         let g = match &scene.points {
             Some(points) if !points.is_empty() => {
-                eprintln!("initialising from {} scene points", points.len());
+                crate::errln!("initialising from {} scene points", points.len());
                 crate::train::init::from_points(points, config.init_scale)
             }
             _ => {
@@ -328,7 +328,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                     let points =
                         crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &options, true)?;
                     if points.len() >= MIN_TRIANGULATED_POINTS {
-                        eprintln!(
+                        crate::errln!(
                             "initialising from {} points triangulated with the known cameras of the {} \
                              training images ({:.1} s)",
                             points.len(),
@@ -337,7 +337,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                         );
                         return Ok(crate::train::init::from_points(&points, config.init_scale));
                     }
-                    eprintln!(
+                    crate::errln!(
                         "only {} points triangulated with the known cameras (fewer than \
                          {MIN_TRIANGULATED_POINTS}): random initialisation instead",
                         points.len()
@@ -345,12 +345,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 }
                 let n = config.random_init_count.min(config.max_gaussians) as usize;
                 match crate::train::init::looked_at_cube(&cams) {
-                    Some((c, half)) => eprintln!(
+                    Some((c, half)) => crate::errln!(
                         "initialising {n} random Gaussians in the cube the cameras look at \
                          (centre {:.2} {:.2} {:.2}, half-width {half:.2})",
-                        c[0], c[1], c[2]
+                        c[0],
+                        c[1],
+                        c[2]
                     ),
-                    None => eprintln!("initialising {n} random Gaussians inside the camera bounds"),
+                    None => crate::errln!("initialising {n} random Gaussians inside the camera bounds"),
                 }
                 let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
                 crate::train::init::random_in_camera_bounds(&cams, n, config.init_scale, &mut rng)
@@ -385,7 +387,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             )
         })
         .unwrap_or_default();
-    eprintln!(
+    crate::errln!(
         "{} {} of {} steps in {:.1} s ({:.2} steps/s), {} Gaussians{memory}{quality} → {}",
         if outcome.interrupted {
             "stopped after"
@@ -400,7 +402,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         scene_args.out.display()
     );
     if outcome.interrupted {
-        eprintln!(
+        crate::errln!(
             "continue with: nvs train {} --out {} --resume",
             config.scene.display(),
             scene_args.out.display()

@@ -801,7 +801,9 @@ pub(crate) mod tests {
         min_fraction: f64,
         min_correct: usize,
     ) {
-        eprintln!("rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})");
+        crate::errln!(
+            "rotation {degrees}°, scale {scale}: {correct} of {total} matches correct ({fraction:.3})"
+        );
         assert!(
             fraction >= min_fraction && correct >= min_correct,
             "rotation {degrees}°, scale {scale}: {correct} of {total} correct"

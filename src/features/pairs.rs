@@ -412,7 +412,7 @@ mod quick_tests {
         let m = MatchParams::default();
         let overlap = quick_match_count(&f[0], &f[1], &m);
         let unrelated = quick_match_count(&f[0], &f[2], &m);
-        eprintln!("quick matches: overlapping {overlap}, unrelated {unrelated}");
+        crate::errln!("quick matches: overlapping {overlap}, unrelated {unrelated}");
         // The synthetic scenes share their shape vocabulary (generic corners), so unrelated pictures still
         // give some ratio-test matches; overlapping ones give several times more.
         assert!(

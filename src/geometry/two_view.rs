@@ -626,7 +626,7 @@ mod tests {
             let t_err = g.translation.dot(&t).clamp(-1.0, 1.0).acos().to_degrees();
             let found_true = g.inliers.iter().filter(|&&i| truth[i]).count();
             let found_false = g.inliers.len() - found_true;
-            eprintln!(
+            crate::errln!(
                 "noise {noise} px, {n_out} outliers: rotation error {rot_err:.4}°, translation {t_err:.4}°, \
                  {found_true}/{} true inliers, {found_false} false, {} iterations",
                 n - n_out,

@@ -276,7 +276,7 @@ fn drop_impossible_rows(path: &Path, g: Gaussians) -> Result<Gaussians> {
             g.len()
         );
     }
-    eprintln!(
+    crate::errln!(
         "warning: {}: dropped {} of {} Gaussians that cannot be rendered ({examples})",
         path.display(),
         bad.len(),

@@ -153,7 +153,7 @@ where
         views: per_image.len(),
         per_image,
     };
-    eprintln!("{}", report.summary());
+    crate::errln!("{}", report.summary());
     Ok(report)
 }
 

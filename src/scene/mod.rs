@@ -386,7 +386,7 @@ impl Scene {
         }
         let distorted = self.views.iter().filter(|v| v.distortion.is_some()).count();
         if distorted > 0 {
-            eprintln!(
+            crate::errln!(
                 "{}: {distorted} of {} cameras have lens distortion; their images are undistorted to \
                  ideal pinholes when loaded",
                 self.root.display(),

@@ -314,7 +314,7 @@ pub fn reconstruct_in_sessions(
         if options.progress {
             // `println` of a bar is silent when stderr is not a terminal; the session lines are wanted.
             bar.suspend(|| {
-                eprintln!(
+                crate::errln!(
                     "session {k}: {}/{} images registered, {} points{}",
                     piece.registered.len(),
                     range.len(),
@@ -374,7 +374,7 @@ pub fn reconstruct_in_sessions(
     ensure!(!joined.is_empty(), "no session registered any image");
     if options.progress {
         for (k, why) in &skipped_sessions {
-            graph_bar.suspend(|| eprintln!("session {k} left out: {why}"));
+            graph_bar.suspend(|| crate::errln!("session {k} left out: {why}"));
         }
     }
     graph_bar.inc(1);

@@ -322,7 +322,7 @@ pub fn estimate_cameras(images: &[PathBuf], options: &SfmOptions) -> Result<Reco
     if options.progress {
         let total = start.elapsed().as_secs_f64();
         let e = &estimate;
-        eprintln!(
+        crate::errln!(
             "{} (features {:.1} s, matching {} pairs {:.1} s, mapping {:.1} s)",
             summary(&e.reconstruction, total),
             features_seconds,
@@ -514,7 +514,7 @@ pub fn estimate_cameras_from_features(
     let focal_start = Instant::now();
     let focal = choose_focal(images, features, &matched, options);
     if options.progress {
-        eprintln!(
+        crate::errln!(
             "{} ({:.2} s)",
             describe_focal(&focal),
             focal_start.elapsed().as_secs_f64()
@@ -545,7 +545,7 @@ pub fn estimate_cameras_from_features(
         .collect::<Vec<_>>()
         .join("; ");
     if options.progress && !same_views.is_empty() {
-        bar.suspend(|| eprintln!("warning: {same_views_text}; such a pair adds nothing to the cameras"));
+        bar.suspend(|| crate::errln!("warning: {same_views_text}; such a pair adds nothing to the cameras"));
     }
     let mut reconstruction = solve_view_graph(&observations, &verified, &candidates, &focal, options, &bar)
         .map_err(|e| {
@@ -567,7 +567,7 @@ pub fn estimate_cameras_from_features(
     {
         if options.progress {
             bar.suspend(|| {
-                eprintln!(
+                crate::errln!(
                     "the solution failed its check and moved the focal from {:.1} to {refined:.1} px; verifying \
                      the pairs again with it",
                     focal.focal
@@ -628,9 +628,9 @@ pub fn estimate_cameras_from_features(
         && let Some(report) = &reconstruction.report
     {
         let check = &report.check;
-        eprintln!("{}", describe_check(check));
+        crate::errln!("{}", describe_check(check));
         if !check.passed {
-            eprintln!(
+            crate::errln!(
                 "warning: the cameras failed their check{}: {} — their poses may be wrong; report.json lists \
                  the pairs that disagree",
                 if report.attempts.len() > 1 {
@@ -675,7 +675,7 @@ pub fn solve_view_graph(
     let check = |r: &Reconstruction| check_solution(r, observations, verified, &options.check);
     let on_failure = |c: &SolutionCheck| {
         if options.progress {
-            bar.suspend(|| eprintln!("{} (global positioning); trying incremental", describe_check(c)));
+            bar.suspend(|| crate::errln!("{} (global positioning); trying incremental", describe_check(c)));
         }
     };
     let (mut reconstruction, check, kept, attempts) =

@@ -197,7 +197,7 @@ pub fn estimate_cameras_vggt(
         report: None,
     };
     if show_progress {
-        eprintln!(
+        crate::errln!(
             "VGGT: {} images, {} points, {note}, {:.1} s",
             reconstruction.registered(),
             reconstruction.points.len(),

@@ -45,7 +45,7 @@ pub struct TrainBenchArgs {
 
 pub fn run(args: TrainBenchArgs) -> Result<()> {
     let ctx = GpuContext::new()?;
-    println!("adapter: {}", ctx.describe());
+    crate::outln!("adapter: {}", ctx.describe());
     let options = LoadOptions {
         downscale: None,
         max_size: Some(args.max_size),
@@ -98,7 +98,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let footprint = trainer.take_footprint();
     bar.finish_and_clear();
     let (w, h) = (cams[0].width, cams[0].height);
-    println!(
+    crate::outln!(
         "train {w}x{h}, {} → {} Gaussians, {} steps: {:.2} steps/s ({:.1} ms/step), loss {:.4}, peak RSS {} MiB",
         start_count,
         trainer.params.count,
@@ -111,7 +111,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
             .unwrap_or_else(|| "n/a".into())
     );
     let mib = |m: Option<f64>| m.map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "n/a".into());
-    println!(
+    crate::outln!(
         "  RSS {} at the first timed step, {} after the last; last 100 steps: up to {:.2} intersections \
          per pixel, {:.2} tiles per splat, largest screen radius {} px",
         mib(rss_start),
@@ -122,7 +122,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     );
     if let Some(profile) = ctx.set_profiling(false) {
         for (phase, total) in &profile.phases {
-            println!("  {phase:<28} {:8.1} ms/step", 1e3 * total / args.steps as f64);
+            crate::outln!("  {phase:<28} {:8.1} ms/step", 1e3 * total / args.steps as f64);
         }
     }
     Ok(())

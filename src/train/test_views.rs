@@ -299,7 +299,7 @@ pub fn optimise_test_views(
     if !all_stats.is_empty() {
         let n = all_stats.len() as f64;
         let mean = |f: fn(&TestPoseStats) -> f64| all_stats.iter().map(f).sum::<f64>() / n;
-        eprintln!(
+        crate::errln!(
             "test poses: {} views × {} steps, PSNR {:.2} → {:.2} dB, mean change {:.3}° / {:.4}",
             all_stats.len(),
             settings.steps,
@@ -376,7 +376,7 @@ mod tests {
         )
         .unwrap();
         let (angle, dist) = pose_error(&refined, &truth);
-        eprintln!(
+        crate::errln!(
             "pose error {angle0:.3}° / {dist0:.4} → {angle:.3}° / {dist:.4}; PSNR {:.2} → {:.2} dB; loss {:.4} → {:.4} (best at {})",
             stats.initial_psnr,
             stats.best_psnr,
@@ -385,7 +385,7 @@ mod tests {
             stats.best_index
         );
         assert_eq!(stats.losses.len(), 26);
-        eprintln!(
+        crate::errln!(
             "losses every 5 steps: {:?}",
             stats.losses.iter().step_by(5).collect::<Vec<_>>()
         );

@@ -373,7 +373,7 @@ impl<'a> Trainer<'a> {
         let adapter_cap = adapter_gaussian_cap(ctx, config.max_sh_degree);
         let gaussian_cap = config.max_gaussians.min(adapter_cap);
         if gaussian_cap < config.max_gaussians {
-            eprintln!(
+            crate::errln!(
                 "training at most {gaussian_cap} Gaussians, not {}: this adapter binds at most {} MiB per \
                  storage buffer (max_storage_buffer_binding_size), and SH degree {} needs {} bytes per Gaussian",
                 config.max_gaussians,
@@ -790,7 +790,7 @@ pub fn train_run(
     let mut trainer = Trainer::new(ctx, rasterizer, config.clone(), scene, &initial, checkpoint)?;
     // Written once the trainer has set the scene's length unit, which a resumed run reads back.
     crate::io::atomic::write_json(&config_path(run), &trainer.config)?;
-    eprintln!(
+    crate::errln!(
         "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
          regulariser and pose rates are in it)",
         trainer.config.length_unit()
@@ -820,7 +820,7 @@ pub fn train_run(
             if costly && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
                 last_footprint_warning = Some(step);
                 bar.suspend(|| {
-                    eprintln!(
+                    crate::errln!(
                         "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
                          (warning above {TILES_PER_SPLAT_WARNING}), {:.1} intersections per pixel, largest \
                          screen radius {} px (relocated above {bound} px){}",
@@ -850,7 +850,7 @@ pub fn train_run(
                     Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
                     _ => String::new(),
                 };
-                eprintln!("step {step}/{}: {message}{oversized}", config.steps);
+                crate::errln!("step {step}/{}: {message}{oversized}", config.steps);
             }
             bar.set_message(message);
         }

@@ -489,7 +489,7 @@ mod tests {
             let blocked = attention_in_blocks(&q, &k, &v, 0.125, SCORE_BLOCK_BYTES).unwrap();
             let blocked_s = t0.elapsed().as_secs_f64();
             let diff = (fused - blocked).unwrap().abs().unwrap().max_all().unwrap();
-            println!(
+            crate::outln!(
                 "round {round}: fused {fused_s:.2} s ({:.1} GFLOP/s), blocked {blocked_s:.2} s ({:.1} GFLOP/s), \
                  max difference {diff}",
                 gflop / fused_s,

@@ -413,7 +413,7 @@ impl Vggt {
         progress.finish_and_clear();
         let prediction = output_to_prediction(&out, images, w, h, colors)?;
         if !progress.is_hidden() {
-            eprintln!(
+            crate::errln!(
                 "vggt: {} images at {w}×{h} ({:?}) in {:.1} s",
                 images.len(),
                 self.dtype,

@@ -56,7 +56,7 @@ fn check(name: &str, got: &Tensor, want: &Tensor, atol: f32, rtol: f32) -> f32 {
         );
         worst = worst.max(d);
     }
-    eprintln!("{name}: max abs err {worst:.2e}");
+    crate::errln!("{name}: max abs err {worst:.2e}");
     worst
 }
 
