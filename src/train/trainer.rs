@@ -219,6 +219,16 @@ pub fn evaluate_views(
     )
 }
 
+/// `seconds` as `1h 02m`, `3m 05s` or `12s`.
+fn format_duration(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match (s / 3600, s / 60 % 60, s % 60) {
+        (0, 0, sec) => format!("{sec}s"),
+        (0, min, sec) => format!("{min}m {sec:02}s"),
+        (h, min, _) => format!("{h}h {min:02}m"),
+    }
+}
+
 fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(len).with_style(
         indicatif::ProgressStyle::with_template(template)
@@ -805,6 +815,7 @@ pub fn train_run(
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
     let mut last_footprint_warning: Option<u64> = None;
+    let mut last_line = (start_step, Instant::now());
     while trainer.step < end {
         let step = trainer.step + 1;
         trainer.step(step % 10 == 0 || step == end)?;
@@ -850,7 +861,15 @@ pub fn train_run(
                     Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
                     _ => String::new(),
                 };
-                crate::errln!("step {step}/{}: {message}{oversized}", config.steps);
+                // The time left at the pace of the last lines: steps slow down as the Gaussians grow.
+                let (since_step, since) = last_line;
+                let recent = (step - since_step) as f64 / since.elapsed().as_secs_f64().max(1e-9);
+                last_line = (step, Instant::now());
+                crate::errln!(
+                    "step {step}/{}: {message}{oversized} | ETA {}",
+                    config.steps,
+                    format_duration((end - step) as f64 / recent.max(1e-9))
+                );
             }
             bar.set_message(message);
         }
@@ -973,4 +992,15 @@ fn evaluate_run(
     };
     crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn durations_read_as_hours_minutes_or_seconds() {
+        assert_eq!(super::format_duration(12.4), "12s");
+        assert_eq!(super::format_duration(185.0), "3m 05s");
+        assert_eq!(super::format_duration(3720.0), "1h 02m");
+        assert_eq!(super::format_duration(-1.0), "0s");
+    }
 }
