@@ -34,6 +34,56 @@ pub fn write_with(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>)
     result.with_context(|| format!("writing {}", path.display()))
 }
 
+/// What a file of a set is filled with.
+pub type Contents<'a> = Box<dyn FnOnce(&mut dyn Write) -> Result<()> + 'a>;
+
+/// Writes a set of files that only make sense together (a COLMAP model's three files) all or none:
+/// every file goes to its temporary name first and only when all of them are written are they renamed
+/// into place, so a full disk or an error leaves the previous set (or none), never a mix.
+pub fn write_set(files: Vec<(PathBuf, Contents<'_>)>) -> Result<()> {
+    let mut written: Vec<(PathBuf, PathBuf)> = Vec::new();
+    let mut result = Ok(());
+    for (path, contents) in files {
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty())
+            && let Err(e) = std::fs::create_dir_all(parent)
+        {
+            result =
+                Err(anyhow::Error::from(e).context(format!("cannot create folder {}", parent.display())));
+            break;
+        }
+        let tmp = temporary_name(&path);
+        let file: Result<()> = (|| {
+            let file =
+                std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+            let mut out = std::io::BufWriter::new(file);
+            contents(&mut out)?;
+            out.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            Ok(())
+        })();
+        written.push((tmp, path.clone()));
+        if let Err(e) = file {
+            result = Err(e.context(format!("writing {}", path.display())));
+            break;
+        }
+    }
+    if result.is_ok() {
+        for (tmp, path) in &written {
+            if let Err(e) = std::fs::rename(tmp, path) {
+                result = Err(anyhow::Error::from(e).context(format!(
+                    "cannot rename {} to {}",
+                    tmp.display(),
+                    path.display()
+                )));
+                break;
+            }
+        }
+    }
+    for (tmp, _) in &written {
+        let _ = std::fs::remove_file(tmp);
+    }
+    result
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
     write_with(path, |w| Ok(w.write_all(bytes)?))
@@ -61,6 +111,39 @@ pub fn save_image(path: &Path, image: &image::DynamicImage) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A set whose last file fails (a full disk) leaves the previous set whole and no temporaries.
+    #[test]
+    fn a_set_is_written_all_or_none() {
+        let dir = std::env::temp_dir().join(format!("nvs-atomic-set-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let set = |first: &'static str, fail: bool| -> Result<()> {
+            write_set(vec![
+                (
+                    dir.join("a.txt"),
+                    Box::new(move |w: &mut dyn Write| -> Result<()> { Ok(w.write_all(first.as_bytes())?) })
+                        as Contents,
+                ),
+                (
+                    dir.join("b.txt"),
+                    Box::new(move |w: &mut dyn Write| -> Result<()> {
+                        w.write_all(b"half")?;
+                        anyhow::ensure!(!fail, "no space left on device");
+                        Ok(w.write_all(first.as_bytes())?)
+                    }) as Contents,
+                ),
+            ])
+        };
+        set("old", false).unwrap();
+        let err = set("new", true).unwrap_err();
+        assert!(format!("{err:#}").contains("b.txt"), "{err:#}");
+        assert_eq!(std::fs::read_to_string(dir.join("a.txt")).unwrap(), "old");
+        assert_eq!(std::fs::read_to_string(dir.join("b.txt")).unwrap(), "halfold");
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 2, "temporaries left");
+        set("new", false).unwrap();
+        assert_eq!(std::fs::read_to_string(dir.join("a.txt")).unwrap(), "new");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn writes_and_leaves_no_temporary() {

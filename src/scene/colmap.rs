@@ -154,125 +154,149 @@ impl ColmapModel {
         Ok(())
     }
 
-    /// Writes `cameras.txt`, `images.txt` and `points3D.txt` into `dir` (each atomically).
+    /// Writes `cameras.txt`, `images.txt` and `points3D.txt` into `dir`, all three or none
+    /// ([`crate::io::atomic::write_set`]).
     pub fn write_text(&self, dir: &Path) -> Result<()> {
-        use crate::io::atomic::write_with;
-        write_with(&dir.join("cameras.txt"), |w| {
-            writeln!(w, "# Camera list with one line of data per camera:")?;
-            writeln!(w, "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]")?;
-            writeln!(w, "# Number of cameras: {}", self.cameras.len())?;
-            for c in self.cameras.values() {
-                write!(w, "{} {} {} {}", c.id, c.model, c.width, c.height)?;
-                for p in &c.params {
-                    write!(w, " {p}")?;
-                }
-                writeln!(w)?;
-            }
-            Ok(())
-        })?;
-        write_with(&dir.join("images.txt"), |w| {
-            writeln!(w, "# Image list with two lines of data per image:")?;
-            writeln!(w, "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME")?;
-            writeln!(w, "#   POINTS2D[] as (X, Y, POINT3D_ID)")?;
-            writeln!(w, "# Number of images: {}", self.images.len())?;
-            for im in self.images.values() {
-                let [qw, qx, qy, qz] = im.qvec;
-                let [tx, ty, tz] = im.tvec;
-                writeln!(
-                    w,
-                    "{} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {} {}",
-                    im.id, im.camera_id, im.name
-                )?;
-                let line: Vec<String> = im
-                    .points2d
-                    .iter()
-                    .map(|([x, y], id)| format!("{x} {y} {id}"))
-                    .collect();
-                writeln!(w, "{}", line.join(" "))?;
-            }
-            Ok(())
-        })?;
-        write_with(&dir.join("points3D.txt"), |w| {
-            writeln!(w, "# 3D point list with one line of data per point:")?;
-            writeln!(
-                w,
-                "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"
-            )?;
-            writeln!(w, "# Number of points: {}", self.points.len())?;
-            for p in &self.points {
-                let [x, y, z] = p.xyz;
-                let [r, g, b] = p.rgb;
-                write!(w, "{} {x} {y} {z} {r} {g} {b} {}", p.id, p.error)?;
-                for (image, idx) in &p.track {
-                    write!(w, " {image} {idx}")?;
-                }
-                writeln!(w)?;
-            }
-            Ok(())
-        })
+        use crate::io::atomic::{Contents, write_set};
+        write_set(vec![
+            (
+                dir.join("cameras.txt"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    writeln!(w, "# Camera list with one line of data per camera:")?;
+                    writeln!(w, "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]")?;
+                    writeln!(w, "# Number of cameras: {}", self.cameras.len())?;
+                    for c in self.cameras.values() {
+                        write!(w, "{} {} {} {}", c.id, c.model, c.width, c.height)?;
+                        for p in &c.params {
+                            write!(w, " {p}")?;
+                        }
+                        writeln!(w)?;
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+            (
+                dir.join("images.txt"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    writeln!(w, "# Image list with two lines of data per image:")?;
+                    writeln!(w, "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME")?;
+                    writeln!(w, "#   POINTS2D[] as (X, Y, POINT3D_ID)")?;
+                    writeln!(w, "# Number of images: {}", self.images.len())?;
+                    for im in self.images.values() {
+                        let [qw, qx, qy, qz] = im.qvec;
+                        let [tx, ty, tz] = im.tvec;
+                        writeln!(
+                            w,
+                            "{} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {} {}",
+                            im.id, im.camera_id, im.name
+                        )?;
+                        let line: Vec<String> = im
+                            .points2d
+                            .iter()
+                            .map(|([x, y], id)| format!("{x} {y} {id}"))
+                            .collect();
+                        writeln!(w, "{}", line.join(" "))?;
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+            (
+                dir.join("points3D.txt"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    writeln!(w, "# 3D point list with one line of data per point:")?;
+                    writeln!(
+                        w,
+                        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"
+                    )?;
+                    writeln!(w, "# Number of points: {}", self.points.len())?;
+                    for p in &self.points {
+                        let [x, y, z] = p.xyz;
+                        let [r, g, b] = p.rgb;
+                        write!(w, "{} {x} {y} {z} {r} {g} {b} {}", p.id, p.error)?;
+                        for (image, idx) in &p.track {
+                            write!(w, " {image} {idx}")?;
+                        }
+                        writeln!(w)?;
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+        ])
     }
 
-    /// Writes `cameras.bin`, `images.bin` and `points3D.bin` into `dir` (each atomically).
+    /// Writes `cameras.bin`, `images.bin` and `points3D.bin` into `dir`, all three or none.
     pub fn write_binary(&self, dir: &Path) -> Result<()> {
-        use crate::io::atomic::write_with;
-        write_with(&dir.join("cameras.bin"), |w| {
-            w.write_all(&(self.cameras.len() as u64).to_le_bytes())?;
-            for c in self.cameras.values() {
-                let (model_id, n) = model_by_name(&c.model)
-                    .with_context(|| format!("camera {}: unknown camera model `{}`", c.id, c.model))?;
-                anyhow::ensure!(
-                    c.params.len() == n,
-                    "camera {}: model {} takes {n} parameters, the camera has {}",
-                    c.id,
-                    c.model,
-                    c.params.len()
-                );
-                w.write_all(&(c.id as i32).to_le_bytes())?;
-                w.write_all(&model_id.to_le_bytes())?;
-                w.write_all(&c.width.to_le_bytes())?;
-                w.write_all(&c.height.to_le_bytes())?;
-                for p in &c.params {
-                    w.write_all(&p.to_le_bytes())?;
-                }
-            }
-            Ok(())
-        })?;
-        write_with(&dir.join("images.bin"), |w| {
-            w.write_all(&(self.images.len() as u64).to_le_bytes())?;
-            for im in self.images.values() {
-                w.write_all(&(im.id as i32).to_le_bytes())?;
-                for v in im.qvec.iter().chain(&im.tvec) {
-                    w.write_all(&v.to_le_bytes())?;
-                }
-                w.write_all(&(im.camera_id as i32).to_le_bytes())?;
-                w.write_all(im.name.as_bytes())?;
-                w.write_all(&[0])?;
-                w.write_all(&(im.points2d.len() as u64).to_le_bytes())?;
-                for ([x, y], id) in &im.points2d {
-                    w.write_all(&x.to_le_bytes())?;
-                    w.write_all(&y.to_le_bytes())?;
-                    w.write_all(&id.to_le_bytes())?;
-                }
-            }
-            Ok(())
-        })?;
-        write_with(&dir.join("points3D.bin"), |w| {
-            w.write_all(&(self.points.len() as u64).to_le_bytes())?;
-            for p in &self.points {
-                w.write_all(&p.id.to_le_bytes())?;
-                for v in &p.xyz {
-                    w.write_all(&v.to_le_bytes())?;
-                }
-                w.write_all(&p.rgb)?;
-                w.write_all(&p.error.to_le_bytes())?;
-                w.write_all(&(p.track.len() as u64).to_le_bytes())?;
-                for (image, idx) in &p.track {
-                    w.write_all(&(*image as i32).to_le_bytes())?;
-                    w.write_all(&(*idx as i32).to_le_bytes())?;
-                }
-            }
-            Ok(())
-        })
+        use crate::io::atomic::{Contents, write_set};
+        write_set(vec![
+            (
+                dir.join("cameras.bin"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    w.write_all(&(self.cameras.len() as u64).to_le_bytes())?;
+                    for c in self.cameras.values() {
+                        let (model_id, n) = model_by_name(&c.model).with_context(|| {
+                            format!("camera {}: unknown camera model `{}`", c.id, c.model)
+                        })?;
+                        anyhow::ensure!(
+                            c.params.len() == n,
+                            "camera {}: model {} takes {n} parameters, the camera has {}",
+                            c.id,
+                            c.model,
+                            c.params.len()
+                        );
+                        w.write_all(&(c.id as i32).to_le_bytes())?;
+                        w.write_all(&model_id.to_le_bytes())?;
+                        w.write_all(&c.width.to_le_bytes())?;
+                        w.write_all(&c.height.to_le_bytes())?;
+                        for p in &c.params {
+                            w.write_all(&p.to_le_bytes())?;
+                        }
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+            (
+                dir.join("images.bin"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    w.write_all(&(self.images.len() as u64).to_le_bytes())?;
+                    for im in self.images.values() {
+                        w.write_all(&(im.id as i32).to_le_bytes())?;
+                        for v in im.qvec.iter().chain(&im.tvec) {
+                            w.write_all(&v.to_le_bytes())?;
+                        }
+                        w.write_all(&(im.camera_id as i32).to_le_bytes())?;
+                        w.write_all(im.name.as_bytes())?;
+                        w.write_all(&[0])?;
+                        w.write_all(&(im.points2d.len() as u64).to_le_bytes())?;
+                        for ([x, y], id) in &im.points2d {
+                            w.write_all(&x.to_le_bytes())?;
+                            w.write_all(&y.to_le_bytes())?;
+                            w.write_all(&id.to_le_bytes())?;
+                        }
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+            (
+                dir.join("points3D.bin"),
+                Box::new(|w: &mut dyn std::io::Write| -> Result<()> {
+                    w.write_all(&(self.points.len() as u64).to_le_bytes())?;
+                    for p in &self.points {
+                        w.write_all(&p.id.to_le_bytes())?;
+                        for v in &p.xyz {
+                            w.write_all(&v.to_le_bytes())?;
+                        }
+                        w.write_all(&p.rgb)?;
+                        w.write_all(&p.error.to_le_bytes())?;
+                        w.write_all(&(p.track.len() as u64).to_le_bytes())?;
+                        for (image, idx) in &p.track {
+                            w.write_all(&(*image as i32).to_le_bytes())?;
+                            w.write_all(&(*idx as i32).to_le_bytes())?;
+                        }
+                    }
+                    Ok(())
+                }) as Contents,
+            ),
+        ])
     }
 }
 
