@@ -62,7 +62,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let report = evaluate_dirs(renders, gt, args.background.rgb(), &lpips)?;
         let json = args.json.clone().unwrap_or_else(|| renders.join("metrics.json"));
         report.write_json(&json)?;
-        print!("{}", report.table());
+        crate::outln!("{}", report.table().trim_end());
         crate::errln!("{} → {}", report.summary(), json.display());
         return Ok(());
     }
@@ -79,19 +79,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     })?;
     let config: TrainConfig =
         serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))?;
-    let options = LoadOptions {
-        downscale: config.downscale,
-        max_size: config.max_size,
-        background: config.background,
-    };
-    // A COLMAP-free run's scene is a folder of images: its cameras are the run's own (RUN/sfm).
-    let scene = match Scene::load(&config.scene, &options) {
-        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
-            Scene::load_estimated(&run.join("sfm"), &config.scene, &options)
-        }
-        loaded => loaded,
-    }
-    .with_context(|| format!("loading the run's scene {}", config.scene.display()))?;
+    let scene = load_run_scene(run, &config)?;
     // The cameras the run ended with (refined training cameras, optimised test cameras).
     let cameras = cameras_path(run);
     let mut entries = if cameras.is_file() {
@@ -198,7 +186,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
     if args.table {
-        print!("{}", report.table());
+        crate::outln!("{}", report.table().trim_end());
     } else {
         crate::outln!(
             "{:>8}  {:>7}  {:>10}  {:>9}  {:>5}",
@@ -228,4 +216,21 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     crate::errln!("{} → {}", report.summary(), metrics_path(run).display());
     Ok(())
+}
+
+/// The scene a run was trained on, loaded as the run loaded it. A COLMAP-free run's scene is a folder
+/// of images: its cameras are the run's own (RUN/sfm).
+pub(crate) fn load_run_scene(run: &std::path::Path, config: &TrainConfig) -> Result<Scene> {
+    let options = LoadOptions {
+        downscale: config.downscale,
+        max_size: config.max_size,
+        background: config.background,
+    };
+    match Scene::load(&config.scene, &options) {
+        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
+            Scene::load_estimated(&run.join("sfm"), &config.scene, &options)
+        }
+        loaded => loaded,
+    }
+    .with_context(|| format!("loading the run's scene {}", config.scene.display()))
 }

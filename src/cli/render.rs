@@ -34,6 +34,11 @@ pub struct RenderArgs {
     /// Image size of an orbit around a PLY that comes without cameras.
     #[arg(long, default_value_t = 512)]
     pub size: u32,
+    /// With `--cameras test`: graphdeco's layout, the renders in DIR/renders/ and each test view's own
+    /// image beside them in DIR/gt/ (as the run loaded it), so `nvs eval --renders DIR/renders --gt
+    /// DIR/gt` and graphdeco's metrics.py score them.
+    #[arg(long)]
+    pub gt: bool,
 }
 
 /// A camera at `centre` looking at `target` with `up` pointing up in the image (OpenCV axes).
@@ -163,6 +168,40 @@ fn orbit_around_points(means: &[[f32; 3]], size: u32, frames: usize) -> Vec<Came
         .collect()
 }
 
+/// Each test view's own image, as the run loaded it (its size, composited on its background), under its
+/// render's name in `dir`.
+fn write_ground_truth(run: &Path, config: &TrainConfig, entries: &[PoseEntry], dir: &Path) -> Result<()> {
+    let scene = super::eval::load_run_scene(run, config)?;
+    for entry in entries.iter().filter(|e| e.split == Some(Split::Test)) {
+        let view = scene
+            .views
+            .iter()
+            .find(|v| v.name == entry.file)
+            .with_context(|| {
+                format!(
+                    "the test camera {} is not a view of {}",
+                    entry.file,
+                    config.scene.display()
+                )
+            })?;
+        ensure!(
+            (view.camera.width, view.camera.height) == (entry.width, entry.height),
+            "{} is {}x{} as loaded, its camera {}x{}",
+            entry.file,
+            view.camera.width,
+            view.camera.height,
+            entry.width,
+            entry.height
+        );
+        let image = image::DynamicImage::ImageRgb32F(view.load_rgb(config.background)?).to_rgb8();
+        crate::io::atomic::save_image(
+            &dir.join(render_file_name(&entry.file)),
+            &image::DynamicImage::ImageRgb8(image),
+        )?;
+    }
+    Ok(())
+}
+
 fn entries_cameras(entries: &[PoseEntry]) -> Vec<(String, Camera)> {
     entries
         .iter()
@@ -242,14 +281,33 @@ pub fn run(args: RenderArgs) -> Result<()> {
             entries_cameras(&entries)
         }
     };
+    ensure!(
+        !args.gt || (args.cameras == "test" && config.is_some()),
+        "--gt writes the test views' own images beside their renders: it needs a run folder and --cameras test"
+    );
+    let renders_dir = if args.gt {
+        args.out.join("renders")
+    } else {
+        args.out.clone()
+    };
+    let prefix = if args.gt { "renders/" } else { "" };
     // Never a user's file: refuse names nvs did not write there, and the folders this render reads.
-    let mut outputs: Vec<String> = cameras.iter().map(|(name, _)| name.clone()).collect();
+    let mut outputs: Vec<String> = cameras
+        .iter()
+        .map(|(name, _)| format!("{prefix}{name}"))
+        .collect();
+    if args.gt {
+        outputs.extend(cameras.iter().map(|(name, _)| format!("gt/{name}")));
+    }
     outputs.push("poses.json".to_string());
     let mut inputs: Vec<&Path> = vec![args.run.as_path()];
     if let Some(c) = &config {
         inputs.push(c.scene.as_path());
     }
     crate::io::outputs::claim_outputs(&args.out, &outputs, &inputs)?;
+    if let (true, Some(config), Some(entries)) = (args.gt, &config, &run_cameras) {
+        write_ground_truth(&args.run, config, entries, &args.out.join("gt"))?;
+    }
     let background = match (args.background, &config) {
         (Some(b), _) => b.rgb(),
         (None, Some(c)) => c.background,
@@ -274,7 +332,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
     for (name, camera) in &cameras {
         let img = render_rgb8(&ctx, &rasterizer, &gpu, camera, &settings)
             .with_context(|| format!("rendering {name}"))?;
-        crate::io::atomic::save_image(&args.out.join(name), &image::DynamicImage::ImageRgb8(img))?;
+        crate::io::atomic::save_image(&renders_dir.join(name), &image::DynamicImage::ImageRgb8(img))?;
         bar.inc(1);
     }
     bar.finish_and_clear();
