@@ -224,17 +224,28 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
         .args(["--out", graphdeco.to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
         .args(["eval", "--renders", graphdeco.join("renders").to_str().unwrap()])
         .args(["--gt", graphdeco.join("gt").to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let scored = json(&graphdeco.join("renders/metrics.json"));
     assert_eq!(scored["views"], plain["views"]);
     let psnr = scored["psnr"].as_f64().unwrap();
-    assert!((psnr - psnr_estimated).abs() < 0.2, "{psnr} against the run's {psnr_estimated}");
+    assert!(
+        (psnr - psnr_estimated).abs() < 0.2,
+        "{psnr} against the run's {psnr_estimated}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -493,3 +493,54 @@ fn metric_timings() {
         "conv 64->192 5x5 at 49x49: candle conv2d {direct_ms:.1} ms, the same product as one matmul {matmul_ms:.1} ms"
     );
 }
+
+/// LPIPS with the real ImageNet trunks, as `nvs weights lpips` sets them up (the test command does), on
+/// the seven image pairs of `lpips_real_io.safetensors` (lpips 0.1.4 in float64): within 1e-4 for both
+/// nets, the identical pair at 0.
+#[test]
+fn lpips_with_the_real_trunks_reproduces_the_lpips_package() {
+    let t = load("lpips_real_io.safetensors");
+    let pairs = [
+        "lego_blur",
+        "lego_noise",
+        "lego_jpeg10",
+        "lego_other_view",
+        "fern_shift",
+        "fern_brightness",
+        "fern_identical",
+    ];
+    let to_image = |x: &Tensor| {
+        let (h, w, c) = x.dims3().unwrap();
+        assert_eq!(c, 3);
+        let data: Vec<f32> = x
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<u8>()
+            .unwrap()
+            .into_iter()
+            .map(|v| v as f32 / 255.0)
+            .collect();
+        Rgb32FImage::from_raw(w as u32, h as u32, data).unwrap()
+    };
+    for net in [LpipsNet::Alex, LpipsNet::Vgg] {
+        let lpips = Lpips::load(net, None).unwrap_or_else(|e| {
+            panic!("{e:#}\n(the test command `bash tests/run.sh` sets the trunks up first)")
+        });
+        for pair in pairs {
+            let a = to_image(&t[&format!("{pair}.image0")]);
+            let b = to_image(&t[&format!("{pair}.image1")]);
+            let got = lpips.distance(&a, &b).unwrap();
+            let want = scalar(&t, &format!("{pair}.lpips_{}", net.name()));
+            println!(
+                "LPIPS-{} {pair}: {got:.8} (fixture {want:.8}, |diff| {:.1e})",
+                net.name(),
+                (got - want).abs()
+            );
+            assert!(
+                (got - want).abs() < 1e-4,
+                "LPIPS-{} {pair}: {got} vs {want}",
+                net.name()
+            );
+        }
+    }
+}

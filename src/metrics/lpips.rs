@@ -177,21 +177,38 @@ fn linear_layers(net: LpipsNet, device: &Device) -> Result<Vec<Tensor>> {
 
 impl Lpips {
     /// Loads the trunk from `trunk_path` (a torchvision `.pth` state dict or a `.safetensors` with
-    /// torchvision's `features.N.{weight,bias}` names), or from torchvision's file in
-    /// [`torch_checkpoint_dir`]. Errors say which file is missing or wrong: LPIPS is then unavailable.
+    /// torchvision's `features.N.{weight,bias}` names), else from nvs's cache (what `nvs weights lpips`
+    /// writes, [`super::lpips_trunks`]), else from torchvision's file in [`torch_checkpoint_dir`]. Errors
+    /// say which file is missing or wrong and how to set it up: LPIPS is then unavailable.
     pub fn load(net: LpipsNet, trunk_path: Option<&Path>) -> Result<Lpips> {
         let path = match trunk_path {
             Some(p) => p.to_path_buf(),
-            None => torch_checkpoint_dir()
-                .context("no home folder to look for torchvision checkpoints in")?
-                .join(net.checkpoint_name()),
+            None => {
+                let cached =
+                    super::lpips_trunks::cache_dir().map(|c| super::lpips_trunks::trunk_file(&c, net));
+                let torch = torch_checkpoint_dir().map(|d| d.join(net.checkpoint_name()));
+                match (cached, torch) {
+                    (Some(c), _) if c.is_file() => c,
+                    (_, Some(t)) if t.is_file() => t,
+                    (cached, _) => bail!(
+                        "LPIPS-{} needs the ImageNet {} trunk, and neither {} nor torchvision's {} is there; set \
+                         it up once with: {}",
+                        net.name(),
+                        net.name(),
+                        cached
+                            .map(|c| c.display().to_string())
+                            .unwrap_or_else(|| "nvs's cache".into()),
+                        net.checkpoint_name(),
+                        super::lpips_trunks::SETUP_COMMAND
+                    ),
+                }
+            }
         };
         if !path.is_file() {
             bail!(
-                "LPIPS-{} needs torchvision's {} ImageNet weights, and {} does not exist (put the file there \
-                 or pass its path)",
+                "LPIPS-{} needs the ImageNet {} trunk, and {} does not exist",
                 net.name(),
-                net.checkpoint_name(),
+                net.name(),
                 path.display()
             );
         }

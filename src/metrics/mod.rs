@@ -7,6 +7,7 @@ pub mod eval;
 pub mod geometry;
 pub mod image;
 pub mod lpips;
+pub mod lpips_trunks;
 pub mod poses;
 
 pub use self::image::{psnr, ssim};
