@@ -374,6 +374,72 @@ fn nerfstudio_transforms_with_intrinsics_and_no_split() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// nerfstudio's fisheye cameras and its own split: OPENCV_FISHEYE is read with k1–k4 (and images are
+/// undistorted through it), `train_filenames` / `val_filenames` / `test_filenames` decide the split,
+/// an unlisted frame is left out, and a model nvs does not have is refused by name.
+#[test]
+fn nerfstudio_fisheye_and_its_filename_split() {
+    let dir = scratch("nerfstudio-fisheye");
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..4 {
+        image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([(x * 6) as u8, (y * 8) as u8, 50]))
+            .save(dir.join(format!("images/f{i}.png")))
+            .unwrap();
+        frames.push(format!(
+            r#"{{"file_path": "images/f{i}.png", "transform_matrix": [[1,0,0,{i}],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}}"#
+        ));
+    }
+    let body = |model: &str| {
+        format!(
+            r#"{{"fl_x": 20.0, "fl_y": 20.0, "cx": 20, "cy": 15, "w": 40, "h": 30, "camera_model": "{model}",
+               "k1": 0.05, "k2": -0.01, "k3": 0.002, "k4": 0.0005,
+               "train_filenames": ["images/f0.png", "./images/f2.png"], "val_filenames": ["images/f1.png"],
+               "frames": [{}]}}"#,
+            frames.join(",")
+        )
+    };
+    write_transforms(&dir, "transforms.json", &body("OPENCV_FISHEYE"));
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    let names: Vec<(&str, Split)> = scene.views.iter().map(|v| (v.name.as_str(), v.split)).collect();
+    assert_eq!(
+        names,
+        [
+            ("images/f0.png", Split::Train),
+            ("images/f1.png", Split::Test),
+            ("images/f2.png", Split::Train)
+        ]
+    );
+    let d = scene.views[0].distortion.unwrap();
+    assert_eq!(
+        d,
+        Distortion::OpencvFisheye {
+            k1: 0.05,
+            k2: -0.01,
+            k3: 0.002,
+            k4: 0.0005
+        }
+    );
+    // The equidistant model: a ray 0.5 off the axis (θ = atan 0.5) lands at θ_d along the same direction.
+    let theta = 0.5f64.atan();
+    let theta_d = theta
+        * (1.0 + 0.05 * theta.powi(2) - 0.01 * theta.powi(4)
+            + 0.002 * theta.powi(6)
+            + 0.0005 * theta.powi(8));
+    let [x, y] = d.distort([0.3, 0.4]);
+    assert!((x - 0.3 * theta_d / 0.5).abs() < 1e-12 && (y - 0.4 * theta_d / 0.5).abs() < 1e-12);
+    assert_eq!(d.distort([0.0, 0.0]), [0.0, 0.0]);
+    assert_eq!(scene.views[0].load_rgb([0.0; 3]).unwrap().dimensions(), (40, 30));
+    // OPENCV with k3/k4 (no such coefficients in that model) and a model nvs lacks: refused by name.
+    write_transforms(&dir, "transforms.json", &body("OPENCV"));
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("k3/k4") && err.contains("frame 0"), "{err}");
+    write_transforms(&dir, "transforms.json", &body("EQUIRECTANGULAR"));
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(err.contains("EQUIRECTANGULAR is not supported"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A COLMAP model of the first `n` lego training views (PINHOLE), with a few points.
 fn lego_colmap(n: usize) -> (ColmapModel, Vec<nvs::scene::View>) {
     let lego = Scene::load(&scenes().join("lego"), &LoadOptions::default()).unwrap();
@@ -508,11 +574,27 @@ fn colmap_intrinsics_and_bad_models() {
 
     std::fs::write(
         sparse.join("cameras.txt"),
-        "1 OPENCV_FISHEYE 64 48 50 50 32 24 0 0 0 0\n",
+        "1 THIN_PRISM_FISHEYE 64 48 50 50 32 24 0 0 0 0 0 0 0 0\n",
     )
     .unwrap();
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));
-    assert!(err.contains("OPENCV_FISHEYE is not supported"), "{err}");
+    assert!(err.contains("THIN_PRISM_FISHEYE is not supported"), "{err}");
+    // OPENCV_FISHEYE is read, with its four coefficients.
+    std::fs::write(
+        sparse.join("cameras.txt"),
+        "1 OPENCV_FISHEYE 64 48 50 50 32 24 0.1 0.01 0.001 0.0001\n",
+    )
+    .unwrap();
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(
+        scene.views[0].distortion,
+        Some(Distortion::OpencvFisheye {
+            k1: 0.1,
+            k2: 0.01,
+            k3: 0.001,
+            k4: 0.0001
+        })
+    );
 
     std::fs::write(sparse.join("cameras.txt"), "1 PINHOLE 64 48 50 50 32\n").unwrap();
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));

@@ -34,9 +34,27 @@ pub enum Split {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum Distortion {
-    SimpleRadial { k1: f64 },
-    Radial { k1: f64, k2: f64 },
-    Opencv { k1: f64, k2: f64, p1: f64, p2: f64 },
+    SimpleRadial {
+        k1: f64,
+    },
+    Radial {
+        k1: f64,
+        k2: f64,
+    },
+    Opencv {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+    },
+    /// The equidistant fisheye of OpenCV and COLMAP: the ray's angle θ is imaged at
+    /// `θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`.
+    OpencvFisheye {
+        k1: f64,
+        k2: f64,
+        k3: f64,
+        k4: f64,
+    },
 }
 
 impl Distortion {
@@ -46,6 +64,8 @@ impl Distortion {
             Distortion::SimpleRadial { k1 } => k1 == 0.0,
             Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
             Distortion::Opencv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
+            // θ is not tan θ: a fisheye without coefficients is still no pinhole.
+            Distortion::OpencvFisheye { .. } => false,
         }
     }
 
@@ -64,6 +84,16 @@ impl Distortion {
                     x * d + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
                     y * d + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
                 ]
+            }
+            Distortion::OpencvFisheye { k1, k2, k3, k4 } => {
+                let r = r2.sqrt();
+                if r < 1e-12 {
+                    return [x, y];
+                }
+                let theta = r.atan();
+                let t2 = theta * theta;
+                let theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
+                [x * theta_d / r, y * theta_d / r]
             }
         }
     }
@@ -458,7 +488,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
                 name: f.name,
                 image_path: f.image_path,
                 camera,
-                split: llff_split(i),
+                split: f.split.unwrap_or(llff_split(i)),
                 distortion: f.distortion,
                 orientation,
             });
@@ -504,9 +534,18 @@ pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Opt
                 p2: p[7],
             }),
         ),
+        "OPENCV_FISHEYE" => (
+            [p[0], p[1], p[2], p[3]],
+            Some(Distortion::OpencvFisheye {
+                k1: p[4],
+                k2: p[5],
+                k3: p[6],
+                k4: p[7],
+            }),
+        ),
         other => anyhow::bail!(
             "camera {}: camera model {other} is not supported (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, \
-             RADIAL, OPENCV)",
+             RADIAL, OPENCV, OPENCV_FISHEYE)",
             camera.id
         ),
     };

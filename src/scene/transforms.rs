@@ -22,8 +22,12 @@ struct Intrinsics {
     h: Option<f64>,
     k1: Option<f64>,
     k2: Option<f64>,
+    k3: Option<f64>,
+    k4: Option<f64>,
     p1: Option<f64>,
     p2: Option<f64>,
+    /// nerfstudio: `OPENCV` (the default), `PINHOLE`, `SIMPLE_PINHOLE` or `OPENCV_FISHEYE`.
+    camera_model: Option<String>,
 }
 
 impl Intrinsics {
@@ -40,8 +44,11 @@ impl Intrinsics {
             h: self.h.or(base.h),
             k1: self.k1.or(base.k1),
             k2: self.k2.or(base.k2),
+            k3: self.k3.or(base.k3),
+            k4: self.k4.or(base.k4),
             p1: self.p1.or(base.p1),
             p2: self.p2.or(base.p2),
+            camera_model: self.camera_model.or_else(|| base.camera_model.clone()),
         }
     }
 }
@@ -61,6 +68,10 @@ struct TransformsFile {
     frames: Vec<Frame>,
     /// nerfstudio: a point cloud for initialisation, relative to the file's folder.
     ply_file_path: Option<String>,
+    /// nerfstudio's own split: frames by `file_path`.
+    train_filenames: Option<Vec<String>>,
+    val_filenames: Option<Vec<String>>,
+    test_filenames: Option<Vec<String>>,
 }
 
 /// The frames of a transforms file and the path of its point cloud (nerfstudio's `ply_file_path`).
@@ -80,6 +91,9 @@ pub(super) struct TransformsFrame {
     /// Camera-to-world, OpenCV axes.
     pub camera_to_world: Mat4,
     pub distortion: Option<Distortion>,
+    /// The file's own split (nerfstudio's `train_filenames`, `val_filenames`, `test_filenames`), when it
+    /// has one; validation frames are held out as test views.
+    pub split: Option<super::Split>,
 }
 
 /// `file_path` relative to the transforms file's folder; NeRF-synthetic leaves the `.png` off.
@@ -136,7 +150,8 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
     let root = path.parent().unwrap_or(Path::new("."));
     let gl_to_cv = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
     let mut frames = Vec::with_capacity(file.frames.len());
-    for (i, frame) in file.frames.into_iter().enumerate() {
+    let mut unlisted = 0usize;
+    for (i, frame) in file.frames.iter().enumerate() {
         let context = || format!("{}: frame {i} (`{}`)", path.display(), frame.file_path);
         let image_path = resolve_image(root, &frame.file_path)
             .with_context(|| {
@@ -172,17 +187,61 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
         let cx = k.cx.unwrap_or(w / 2.0);
         let cy = k.cy.unwrap_or(h / 2.0);
         let c2w_gl = parse_matrix(&frame.transform_matrix).with_context(context)?;
-        let distortion = match (k.k1, k.k2, k.p1, k.p2) {
-            (None, None, None, None) => None,
-            (k1, k2, p1, p2) => {
+        let coefficient = |v: Option<f64>| v.unwrap_or(0.0);
+        let distortion = match k.camera_model.as_deref().unwrap_or("OPENCV") {
+            "PINHOLE" | "SIMPLE_PINHOLE" => None,
+            "OPENCV" => {
+                anyhow::ensure!(
+                    coefficient(k.k3) == 0.0 && coefficient(k.k4) == 0.0,
+                    "{}: k3/k4 are given for an OPENCV camera, whose model has k1, k2, p1, p2 only",
+                    context()
+                );
                 let d = Distortion::Opencv {
-                    k1: k1.unwrap_or(0.0),
-                    k2: k2.unwrap_or(0.0),
-                    p1: p1.unwrap_or(0.0),
-                    p2: p2.unwrap_or(0.0),
+                    k1: coefficient(k.k1),
+                    k2: coefficient(k.k2),
+                    p1: coefficient(k.p1),
+                    p2: coefficient(k.p2),
                 };
                 (!d.is_zero()).then_some(d)
             }
+            "OPENCV_FISHEYE" => {
+                anyhow::ensure!(
+                    coefficient(k.p1) == 0.0 && coefficient(k.p2) == 0.0,
+                    "{}: p1/p2 are given for an OPENCV_FISHEYE camera, whose model has k1–k4 only",
+                    context()
+                );
+                Some(Distortion::OpencvFisheye {
+                    k1: coefficient(k.k1),
+                    k2: coefficient(k.k2),
+                    k3: coefficient(k.k3),
+                    k4: coefficient(k.k4),
+                })
+            }
+            other => bail!(
+                "{}: camera_model {other} is not supported (supported: OPENCV, PINHOLE, SIMPLE_PINHOLE, \
+                 OPENCV_FISHEYE)",
+                context()
+            ),
+        };
+        let listed = |list: &Option<Vec<String>>| {
+            let clean = |p: &str| p.trim_start_matches("./").to_string();
+            list.as_ref()
+                .is_some_and(|l| l.iter().any(|f| clean(f) == clean(&frame.file_path)))
+        };
+        let split = if file.train_filenames.is_some()
+            || file.test_filenames.is_some()
+            || file.val_filenames.is_some()
+        {
+            if listed(&file.train_filenames) {
+                Some(super::Split::Train)
+            } else if listed(&file.val_filenames) || listed(&file.test_filenames) {
+                Some(super::Split::Test)
+            } else {
+                unlisted += 1;
+                continue;
+            }
+        } else {
+            None
         };
         let name = image_path
             .strip_prefix(root)
@@ -197,7 +256,14 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
             intrinsics: [fx as f32, fy as f32, cx as f32, cy as f32],
             camera_to_world: c2w_gl * gl_to_cv,
             distortion,
+            split,
         });
+    }
+    if unlisted > 0 {
+        crate::errln!(
+            "{}: {unlisted} frames are in none of train_filenames, val_filenames, test_filenames and are left out",
+            path.display()
+        );
     }
     let points = file.ply_file_path.map(|p| root.join(p));
     Ok(Transforms { frames, points })
