@@ -219,26 +219,35 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     // graphdeco's layout: the test renders with their own images beside them, scored by `nvs eval
     // --renders --gt` as the run scored itself (8-bit ground truth: within 0.2 dB).
     let graphdeco = dir.join("graphdeco");
-    let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
-        .args(["render", run.to_str().unwrap(), "--cameras", "test", "--gt"])
-        .args(["--out", graphdeco.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
-        .args(["eval", "--renders", graphdeco.join("renders").to_str().unwrap()])
-        .args(["--gt", graphdeco.join("gt").to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    let (renders, gt) = (graphdeco.join("renders"), graphdeco.join("gt"));
+    for args in [
+        vec![
+            "render",
+            run.to_str().unwrap(),
+            "--cameras",
+            "test",
+            "--gt",
+            "--out",
+            graphdeco.to_str().unwrap(),
+        ],
+        vec![
+            "eval",
+            "--renders",
+            renders.to_str().unwrap(),
+            "--gt",
+            gt.to_str().unwrap(),
+        ],
+    ] {
+        let output = Command::new(env!("CARGO_BIN_EXE_nvs"))
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "nvs {args:?}:\n{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
     let scored = json(&graphdeco.join("renders/metrics.json"));
     assert_eq!(scored["views"], plain["views"]);
     let psnr = scored["psnr"].as_f64().unwrap();

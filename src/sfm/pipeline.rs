@@ -213,7 +213,7 @@ pub fn verify_matched(
 ) -> Vec<VerifiedPair> {
     matched
         .par_iter()
-        .filter_map(|(i, j, m)| verify_one(features, *i, *j, m, focal, ransac))
+        .filter_map(|&(i, j, ref m)| verify_features(&features[i], &features[j], i, j, m, focal, ransac))
         .collect()
 }
 
@@ -232,18 +232,6 @@ fn matched_pixels(
         .map(|&(_, k)| Vector2::new(b.keypoints[k as usize].x as f64, b.keypoints[k as usize].y as f64))
         .collect();
     (pa, pb)
-}
-
-/// The five-point geometry of one matched pair.
-fn verify_one(
-    features: &[Features],
-    i: usize,
-    j: usize,
-    matches: &[(u32, u32)],
-    focal: f64,
-    ransac: &RansacParams,
-) -> Option<VerifiedPair> {
-    verify_features(&features[i], &features[j], i, j, matches, focal, ransac)
 }
 
 /// The five-point geometry of the matches of `a` (image `i`) and `b` (image `j`).
