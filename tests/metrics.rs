@@ -544,3 +544,31 @@ fn lpips_with_the_real_trunks_reproduces_the_lpips_package() {
         }
     }
 }
+
+/// LPIPS is undefined on images smaller than the trunk's taps need (AlexNet: 31 px a side): such a set
+/// is scored without it, saying why, instead of failing.
+#[test]
+fn lpips_is_left_out_of_images_too_small_for_it() {
+    let alex = random_alex();
+    let image = |w: u32, h: u32, k: f32| {
+        Rgb32FImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x as f32 * k).sin().abs(), y as f32 / h as f32, 0.5])
+        })
+    };
+    // The smallest side AlexNet takes works; one pixel less is what the trunk cannot take.
+    assert_eq!(LpipsNet::Alex.min_side(), 31);
+    assert!(alex.distance(&image(31, 31, 0.3), &image(31, 31, 0.4)).is_ok());
+    assert!(alex.distance(&image(30, 30, 0.3), &image(30, 30, 0.4)).is_err());
+    let models = LpipsModels {
+        alex: Ok(alex),
+        vgg: Err("not in this test".into()),
+    };
+    let names = vec!["small.png".to_string()];
+    let report =
+        nvs::metrics::evaluate_pairs(&names, |_| Ok((image(24, 24, 0.3), image(24, 24, 0.35))), &models)
+            .unwrap();
+    assert!(report.psnr.is_finite());
+    assert!(report.lpips_alex.is_none());
+    let reason = report.lpips_alex_unavailable.unwrap();
+    assert!(reason.contains("31 px"), "{reason}");
+}

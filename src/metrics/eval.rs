@@ -107,6 +107,8 @@ where
         let (p, s) = rayon::join(|| psnr(&render, &gt), || ssim(&render, &gt));
         let lp = |m: &std::result::Result<Lpips, String>| -> Result<Option<f64>> {
             match m {
+                // Undefined on images this small: left out, and the report says why.
+                Ok(model) if render.width().min(render.height()) < model.net().min_side() => Ok(None),
                 Ok(model) => {
                     Ok(Some(model.distance(&render, &gt).with_context(|| {
                         format!("LPIPS-{} of `{}`", model.net().name(), names[i])
@@ -137,19 +139,32 @@ where
             .collect::<Result<_>>()?
     };
     bar.finish_and_clear();
+    // A net scores the set only when it scored every image.
+    let mean_of = |model: &std::result::Result<Lpips, String>, scores: Vec<Option<f64>>| match model {
+        Err(reason) => (None, Some(reason.clone())),
+        Ok(m) => match scores.iter().copied().collect::<Option<Vec<f64>>>() {
+            Some(all) => (Some(mean(all.into_iter())), None),
+            None => (
+                None,
+                Some(format!(
+                    "LPIPS-{} is undefined on images under {} px a side, and some of these are smaller",
+                    m.net().name(),
+                    m.net().min_side()
+                )),
+            ),
+        },
+    };
+    let (lpips_alex, lpips_alex_unavailable) =
+        mean_of(&lpips.alex, per_image.iter().map(|s| s.lpips_alex).collect());
+    let (lpips_vgg, lpips_vgg_unavailable) =
+        mean_of(&lpips.vgg, per_image.iter().map(|s| s.lpips_vgg).collect());
     let report = EvalReport {
         psnr: mean(per_image.iter().map(|s| s.psnr)),
         ssim: mean(per_image.iter().map(|s| s.ssim)),
-        lpips_alex: lpips
-            .alex
-            .is_ok()
-            .then(|| mean(per_image.iter().filter_map(|s| s.lpips_alex))),
-        lpips_vgg: lpips
-            .vgg
-            .is_ok()
-            .then(|| mean(per_image.iter().filter_map(|s| s.lpips_vgg))),
-        lpips_alex_unavailable: lpips.alex.as_ref().err().cloned(),
-        lpips_vgg_unavailable: lpips.vgg.as_ref().err().cloned(),
+        lpips_alex,
+        lpips_vgg,
+        lpips_alex_unavailable,
+        lpips_vgg_unavailable,
         views: per_image.len(),
         per_image,
     };

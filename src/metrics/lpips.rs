@@ -96,6 +96,16 @@ impl LpipsNet {
         }
     }
 
+    /// The smallest image side on which every tap of the trunk exists (AlexNet's two 3×3 max-pools after
+    /// its stride-4 convolution; VGG's four 2×2 ones before relu5_3): LPIPS is undefined below it, in the
+    /// lpips package too.
+    pub fn min_side(self) -> u32 {
+        match self {
+            LpipsNet::Alex => 31,
+            LpipsNet::Vgg => 16,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             LpipsNet::Alex => "alex",
