@@ -216,9 +216,11 @@ impl Lpips {
         };
         if !path.is_file() {
             bail!(
-                "LPIPS-{} needs the ImageNet {} trunk, and {} does not exist",
+                "LPIPS-{} needs the ImageNet {} trunk (torchvision's {}, or what `nvs weights lpips` writes), and \
+                 {} does not exist",
                 net.name(),
                 net.name(),
+                net.checkpoint_name(),
                 path.display()
             );
         }
