@@ -51,23 +51,42 @@ pub fn photo_size(path: &Path) -> Result<(u32, u32)> {
 
 /// Decodes `path` and applies `orientation` to it.
 pub fn open_with_orientation(path: &Path, orientation: Orientation) -> Result<DynamicImage> {
-    let mut image = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
-    image.apply_orientation(orientation);
-    Ok(image)
+    decode(path, Some(orientation))
 }
 
 /// Decodes the photo at `path` upright, its EXIF orientation applied.
 pub fn open_photo(path: &Path) -> Result<DynamicImage> {
-    let reader = ImageReader::open(path)
-        .with_context(|| format!("cannot read image {}", path.display()))?
+    decode(path, None)
+}
+
+/// Decodes `path`, turned by `orientation` (its own EXIF orientation when `None`). A photo whose pixels
+/// would take more than the memory budget (half of what the system has available) is refused before
+/// anything is allocated, with its size.
+fn decode(path: &Path, orientation: Option<Orientation>) -> Result<DynamicImage> {
+    let cannot = || format!("cannot read image {}", path.display());
+    let mut decoder = ImageReader::open(path)
+        .with_context(cannot)?
         .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?;
-    let mut decoder = reader
+        .with_context(cannot)?
         .into_decoder()
-        .with_context(|| format!("cannot read image {}", path.display()))?;
-    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
-    let mut image = DynamicImage::from_decoder(decoder)
-        .with_context(|| format!("cannot read image {}", path.display()))?;
+        .with_context(cannot)?;
+    let (w, h) = decoder.dimensions();
+    let bytes = decoder.total_bytes();
+    let budget = crate::sessions::capture::memory_budget();
+    anyhow::ensure!(
+        bytes <= budget,
+        "{} is {w}×{h} ({:.0} MP): decoding it needs {:.1} GiB, more than the {:.1} GiB nvs may use (half the \
+         memory available); shrink the photo first",
+        path.display(),
+        w as f64 * h as f64 / 1e6,
+        bytes as f64 / (1u64 << 30) as f64,
+        budget as f64 / (1u64 << 30) as f64
+    );
+    let orientation = match orientation {
+        Some(o) => o,
+        None => decoder.orientation().unwrap_or(Orientation::NoTransforms),
+    };
+    let mut image = DynamicImage::from_decoder(decoder).with_context(cannot)?;
     image.apply_orientation(orientation);
     Ok(image)
 }
@@ -111,6 +130,47 @@ pub(crate) mod tests {
                 image::Rgb([20, 20, 20])
             }
         })
+    }
+
+    /// A PNG header declaring a 200000×200000 16-bit RGBA image (320 GB of pixels) over almost no data:
+    /// refused from its header with its size, before anything is allocated.
+    #[test]
+    fn a_photo_too_large_for_memory_is_refused_from_its_header() {
+        let dir = std::env::temp_dir().join(format!("nvs-photo-huge-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("huge.png");
+        let chunk = |kind: &[u8], data: &[u8]| {
+            let mut crc = flate2::Crc::new();
+            crc.update(kind);
+            crc.update(data);
+            let mut out = (data.len() as u32).to_be_bytes().to_vec();
+            out.extend_from_slice(kind);
+            out.extend_from_slice(data);
+            out.extend_from_slice(&crc.sum().to_be_bytes());
+            out
+        };
+        let mut ihdr = 200_000u32.to_be_bytes().to_vec();
+        ihdr.extend_from_slice(&200_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[16, 6, 0, 0, 0]);
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        png.extend(chunk(b"IHDR", &ihdr));
+        // The first row's filter byte and a few zeros, compressed: a decoder stops reading at the first
+        // IDAT, so this is all it sees before it knows the size.
+        let mut idat = Vec::new();
+        std::io::Write::write_all(
+            &mut flate2::write::ZlibEncoder::new(&mut idat, flate2::Compression::fast()),
+            &[0u8; 64],
+        )
+        .unwrap();
+        png.extend(chunk(b"IDAT", &idat));
+        png.extend(chunk(b"IEND", &[]));
+        std::fs::write(&path, png).unwrap();
+        let err = format!("{:#}", open_photo(&path).unwrap_err());
+        assert!(
+            err.contains("huge.png is 200000×200000") && err.contains("shrink the photo"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

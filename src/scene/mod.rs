@@ -700,6 +700,10 @@ impl View {
     }
 }
 
+/// Photos above this many pixels are shrunk in 8 bits before the float conversion of
+/// [`load_rgb_resized`].
+const LARGE_PHOTO_PIXELS: u64 = 16_000_000;
+
 /// Loads `path` turned by `orientation`, composited on `background` and resized to `width`×`height`.
 pub fn load_rgb_resized(
     path: &Path,
@@ -708,7 +712,14 @@ pub fn load_rgb_resized(
     width: u32,
     height: u32,
 ) -> Result<image::Rgb32FImage> {
-    let decoded = crate::io::photo::open_with_orientation(path, orientation)?;
+    let mut decoded = crate::io::photo::open_with_orientation(path, orientation)?;
+    // A photo far larger than the training size is first shrunk in 8 bits (as graphdeco's loader resizes
+    // with PIL) to twice that size, so the float copy below stays small: a 48 MP photo would otherwise
+    // take 768 MiB as RGBA f32 for a few seconds.
+    let (w, h) = (decoded.width(), decoded.height());
+    if (w as u64) * (h as u64) > LARGE_PHOTO_PIXELS && w > 2 * width && h > 2 * height {
+        decoded = decoded.resize_exact(2 * width, 2 * height, image::imageops::FilterType::Triangle);
+    }
     let rgba = decoded.to_rgba32f();
     let (w, h) = rgba.dimensions();
     let mut rgb = image::Rgb32FImage::new(w, h);
@@ -772,6 +783,35 @@ mod tests {
         let entry = poses_json::PoseEntry::from_camera("photo.jpg", &camera);
         poses_json::write_poses_json(&dir.join("poses.json"), &[entry]).unwrap();
         Scene::load(dir, &LoadOptions::default())
+    }
+
+    /// A photo above 16 MP is shrunk in 8 bits before the float conversion; the result matches the
+    /// smooth image it shows.
+    #[test]
+    fn a_large_photo_loads_at_the_training_size() {
+        let dir = std::env::temp_dir().join(format!("nvs-scene-large-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (w, h) = (4200u32, 4000u32);
+        let value = |x: f32, y: f32| [x, y, 0.5 * (x + y)];
+        let photo = image::RgbImage::from_fn(w, h, |x, y| {
+            let v = value(x as f32 / w as f32, y as f32 / h as f32);
+            image::Rgb(v.map(|c| (c * 255.0).round() as u8))
+        });
+        let path = dir.join("large.png");
+        photo.save(&path).unwrap();
+        let loaded = load_rgb_resized(&path, Orientation::NoTransforms, [0.0; 3], 420, 400).unwrap();
+        assert_eq!(loaded.dimensions(), (420, 400));
+        for (x, y) in [(10, 10), (200, 150), (400, 390)] {
+            let want = value((x as f32 + 0.5) / 420.0, (y as f32 + 0.5) / 400.0);
+            let got = loaded.get_pixel(x, y).0;
+            for c in 0..3 {
+                assert!(
+                    (got[c] - want[c]).abs() < 0.01,
+                    "({x}, {y}): {got:?} against {want:?}"
+                );
+            }
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
