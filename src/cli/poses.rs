@@ -9,8 +9,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 
 use crate::sessions::capture::{
-    Initializer, MAX_BUNDLE_CAMERAS, SessionOptions, memory_budget, reconstruct_in_sessions,
-    reconstruct_streaming, session_layout,
+    Initializer, MAX_BUNDLE_CAMERAS, SessionOptions, reconstruct_in_sessions, reconstruct_streaming,
+    session_layout,
 };
 use crate::sessions::reference::{align_to_reference, check_reference_files};
 use crate::sfm::export::write_reconstruction;
@@ -109,17 +109,11 @@ pub fn run(args: PosesArgs) -> Result<()> {
     }
     let images = crate::scene::list_images(&args.folder)?;
     // Checked before the camera stage: never a user's file (a scene's own poses.json), never the input.
-    let mut outputs = crate::sfm::export::reconstruction_outputs(
-        &args.out,
-        &relative_files(&images, &args.folder),
-        &args.folder,
-    );
+    let names = relative_files(&images, &args.folder);
+    let mut outputs = crate::sfm::export::reconstruction_outputs(&args.out, &names, &args.folder);
     outputs.push("metric.json".into());
     if args.undistorted {
-        outputs.extend(crate::sfm::export::undistorted_outputs(&relative_files(
-            &images,
-            &args.folder,
-        )));
+        outputs.extend(crate::sfm::export::undistorted_outputs(&names));
     }
     crate::io::outputs::claim_outputs(&args.out, &outputs, &[args.folder.as_path()])?;
     if images.len() < 2 {
@@ -161,7 +155,7 @@ pub fn run(args: PosesArgs) -> Result<()> {
         let (width, height) = image::image_dimensions(&images[0])
             .with_context(|| format!("cannot read the size of {}", images[0].display()))?;
         let bytes = init.bytes_per_image(width, height);
-        let budget = memory_budget();
+        let budget = crate::io::memory_budget();
         let (size, overlap) = session_layout(args.session_size, args.session_overlap, bytes, budget)?;
         if size as u64 * bytes > budget {
             crate::errln!(

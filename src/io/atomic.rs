@@ -14,24 +14,7 @@ fn temporary_name(path: &Path) -> PathBuf {
 
 /// Writes the bytes that `write` produces to `path` atomically, creating parent folders.
 pub fn write_with(path: &Path, write: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("cannot create folder {}", parent.display()))?;
-    }
-    let tmp = temporary_name(path);
-    let result = (|| {
-        let file = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-        let mut out = std::io::BufWriter::new(file);
-        write(&mut out)?;
-        let file = out.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-            .with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.with_context(|| format!("writing {}", path.display()))
+    write_set(vec![(path.to_path_buf(), Box::new(write))])
 }
 
 /// What a file of a set is filled with.
@@ -44,15 +27,12 @@ pub fn write_set(files: Vec<(PathBuf, Contents<'_>)>) -> Result<()> {
     let mut written: Vec<(PathBuf, PathBuf)> = Vec::new();
     let mut result = Ok(());
     for (path, contents) in files {
-        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty())
-            && let Err(e) = std::fs::create_dir_all(parent)
-        {
-            result =
-                Err(anyhow::Error::from(e).context(format!("cannot create folder {}", parent.display())));
-            break;
-        }
         let tmp = temporary_name(&path);
         let file: Result<()> = (|| {
+            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent)
+                    .with_context(|| format!("cannot create folder {}", parent.display()))?;
+            }
             let file =
                 std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
             let mut out = std::io::BufWriter::new(file);
@@ -69,15 +49,14 @@ pub fn write_set(files: Vec<(PathBuf, Contents<'_>)>) -> Result<()> {
     if result.is_ok() {
         for (tmp, path) in &written {
             if let Err(e) = std::fs::rename(tmp, path) {
-                result = Err(anyhow::Error::from(e).context(format!(
-                    "cannot rename {} to {}",
-                    tmp.display(),
-                    path.display()
-                )));
+                result = Err(anyhow::Error::from(e)
+                    .context(format!("cannot rename {} to {}", tmp.display(), path.display()))
+                    .context(format!("writing {}", path.display())));
                 break;
             }
         }
     }
+    // Whatever was not renamed into place (all of them after an error) is removed.
     for (tmp, _) in &written {
         let _ = std::fs::remove_file(tmp);
     }

@@ -10,16 +10,26 @@ use anyhow::{Context, Result};
 use image::metadata::Orientation;
 use image::{DynamicImage, ImageDecoder, ImageReader};
 
+/// The decoder of an image file, its header read and no pixels decoded.
+fn open_decoder(path: &Path) -> Result<impl ImageDecoder> {
+    let cannot = || format!("cannot read image {}", path.display());
+    ImageReader::open(path)
+        .with_context(cannot)?
+        .with_guessed_format()
+        .with_context(cannot)?
+        .into_decoder()
+        .with_context(cannot)
+}
+
+/// The EXIF orientation `decoder` reports; a broken EXIF block is no reason to refuse the pixels.
+fn orientation_of(decoder: &mut impl ImageDecoder) -> Orientation {
+    decoder.orientation().unwrap_or(Orientation::NoTransforms)
+}
+
 /// The stored size and the EXIF orientation of an image file, without decoding its pixels.
 pub fn stored_size_and_orientation(path: &Path) -> Result<((u32, u32), Orientation)> {
-    let mut decoder = ImageReader::open(path)
-        .with_context(|| format!("cannot read image {}", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("cannot read image {}", path.display()))?
-        .into_decoder()
-        .with_context(|| format!("cannot read image {}", path.display()))?;
-    // A broken EXIF block is no reason to refuse the pixels.
-    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    let mut decoder = open_decoder(path)?;
+    let orientation = orientation_of(&mut decoder);
     Ok((decoder.dimensions(), orientation))
 }
 
@@ -63,16 +73,10 @@ pub fn open_photo(path: &Path) -> Result<DynamicImage> {
 /// would take more than the memory budget (half of what the system has available) is refused before
 /// anything is allocated, with its size.
 fn decode(path: &Path, orientation: Option<Orientation>) -> Result<DynamicImage> {
-    let cannot = || format!("cannot read image {}", path.display());
-    let mut decoder = ImageReader::open(path)
-        .with_context(cannot)?
-        .with_guessed_format()
-        .with_context(cannot)?
-        .into_decoder()
-        .with_context(cannot)?;
+    let mut decoder = open_decoder(path)?;
     let (w, h) = decoder.dimensions();
     let bytes = decoder.total_bytes();
-    let budget = crate::sessions::capture::memory_budget();
+    let budget = super::memory_budget();
     anyhow::ensure!(
         bytes <= budget,
         "{} is {w}×{h} ({:.0} MP): decoding it needs {:.1} GiB, more than the {:.1} GiB nvs may use (half the \
@@ -82,11 +86,9 @@ fn decode(path: &Path, orientation: Option<Orientation>) -> Result<DynamicImage>
         bytes as f64 / (1u64 << 30) as f64,
         budget as f64 / (1u64 << 30) as f64
     );
-    let orientation = match orientation {
-        Some(o) => o,
-        None => decoder.orientation().unwrap_or(Orientation::NoTransforms),
-    };
-    let mut image = DynamicImage::from_decoder(decoder).with_context(cannot)?;
+    let orientation = orientation.unwrap_or_else(|| orientation_of(&mut decoder));
+    let mut image = DynamicImage::from_decoder(decoder)
+        .with_context(|| format!("cannot read image {}", path.display()))?;
     image.apply_orientation(orientation);
     Ok(image)
 }

@@ -112,18 +112,6 @@ impl Initializer {
     }
 }
 
-/// Half of the memory the system reports available (`MemAvailable` in /proc/meminfo), else 4 GiB.
-pub fn memory_budget() -> u64 {
-    let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
-        s.lines()
-            .find(|l| l.starts_with("MemAvailable:"))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|kb| kb.parse::<u64>().ok())
-            .map(|kb| kb * 1024)
-    });
-    available.unwrap_or(8 << 30) / 2
-}
-
 /// Session size and overlap from the flags: both given are checked; with only the size, the overlap is a
 /// third of it (at least 3); with only the overlap, the size is as many images as `budget_bytes` holds at
 /// `bytes_per_image` each, but at least three times the overlap.

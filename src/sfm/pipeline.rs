@@ -458,14 +458,19 @@ pub fn observations_of(images: &[PathBuf], features: &[Features]) -> Vec<ImageOb
     images
         .iter()
         .zip(features)
-        .map(|(path, f)| ImageObservations {
-            name: display_name(path),
-            width: f.width,
-            height: f.height,
-            keypoints: f.keypoints.iter().map(|k| [k.x as f64, k.y as f64]).collect(),
-            colors: f.colors.clone(),
-        })
+        .map(|(path, f)| observation_of(path, f))
         .collect()
+}
+
+/// What the reconstruction engine sees of one image: its name and keypoints.
+fn observation_of(path: &Path, f: &Features) -> ImageObservations {
+    ImageObservations {
+        name: display_name(path),
+        width: f.width,
+        height: f.height,
+        keypoints: f.keypoints.iter().map(|k| [k.x as f64, k.y as f64]).collect(),
+        colors: f.colors.clone(),
+    }
 }
 
 /// [`estimate_cameras`] from already detected features (`features[k]` of `images[k]`): pair selection,
@@ -589,8 +594,7 @@ pub fn estimate_cameras_from_features(
     if !late.registered.is_empty() {
         let mut observations = observations;
         for (u, own) in &late.features {
-            observations[*u] =
-                observations_of(std::slice::from_ref(&images[*u]), std::slice::from_ref(own)).remove(0);
+            observations[*u] = observation_of(&images[*u], own);
         }
         let checked: Vec<VerifiedPair> = verified.iter().chain(&late.pairs).cloned().collect();
         let mut check = check_solution(&reconstruction, &observations, &checked, &options.check);
