@@ -117,10 +117,8 @@ impl LpipsNet {
 /// PyTorch's hub checkpoint folder: `$TORCH_HOME/hub/checkpoints`, else
 /// `$XDG_CACHE_HOME/torch/hub/checkpoints`, else `~/.cache/torch/hub/checkpoints`.
 pub fn torch_checkpoint_dir() -> Option<PathBuf> {
-    let non_empty = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
-    let torch_home = non_empty("TORCH_HOME")
-        .or_else(|| non_empty("XDG_CACHE_HOME").map(|d| d.join("torch")))
-        .or_else(|| non_empty("HOME").map(|h| h.join(".cache/torch")))?;
+    use super::lpips_trunks::{cache_home, env_dir};
+    let torch_home = env_dir("TORCH_HOME").or_else(|| cache_home().map(|c| c.join("torch")))?;
     Some(torch_home.join("hub/checkpoints"))
 }
 

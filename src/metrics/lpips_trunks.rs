@@ -56,12 +56,19 @@ fn checkpoint(net: LpipsNet) -> &'static Checkpoint {
     }
 }
 
+/// The folder of a non-empty environment variable.
+pub(crate) fn env_dir(key: &str) -> Option<PathBuf> {
+    std::env::var_os(key).filter(|v| !v.is_empty()).map(PathBuf::from)
+}
+
+/// The user's cache folder: `$XDG_CACHE_HOME`, else `~/.cache`.
+pub(crate) fn cache_home() -> Option<PathBuf> {
+    env_dir("XDG_CACHE_HOME").or_else(|| env_dir("HOME").map(|h| h.join(".cache")))
+}
+
 /// nvs's cache folder: `$XDG_CACHE_HOME/nvs`, else `~/.cache/nvs`.
 pub fn cache_dir() -> Option<PathBuf> {
-    let non_empty = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
-    non_empty("XDG_CACHE_HOME")
-        .map(|d| d.join("nvs"))
-        .or_else(|| non_empty("HOME").map(|h| h.join(".cache/nvs")))
+    cache_home().map(|c| c.join("nvs"))
 }
 
 /// Where the converted trunk of `net` lives in `cache`.

@@ -142,6 +142,30 @@ fn parse_matrix(value: &serde_json::Value) -> Result<Mat4> {
     Ok(Mat4::from_cols_array_2d(&m).transpose())
 }
 
+/// `file_path` as the split lists and the frames both may write it.
+fn clean_file_path(path: &str) -> &str {
+    path.trim_start_matches("./")
+}
+
+/// nerfstudio's own split by `file_path`, when the file has one: training frames, and validation or test
+/// frames held out (a frame in both is a training frame).
+fn file_split(file: &TransformsFile) -> Option<std::collections::HashMap<&str, super::Split>> {
+    if file.train_filenames.is_none() && file.val_filenames.is_none() && file.test_filenames.is_none() {
+        return None;
+    }
+    let mut splits = std::collections::HashMap::new();
+    for (list, split) in [
+        (&file.val_filenames, super::Split::Test),
+        (&file.test_filenames, super::Split::Test),
+        (&file.train_filenames, super::Split::Train),
+    ] {
+        for f in list.iter().flatten() {
+            splits.insert(clean_file_path(f), split);
+        }
+    }
+    Some(splits)
+}
+
 /// Reads one transforms file. `path`'s folder is the root the frames' `file_path`s are relative to.
 pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -150,8 +174,20 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
     let root = path.parent().unwrap_or(Path::new("."));
     let gl_to_cv = Mat4::from_diagonal(glam::Vec4::new(1.0, -1.0, -1.0, 1.0));
     let mut frames = Vec::with_capacity(file.frames.len());
+    let split_of = file_split(&file);
     let mut unlisted = 0usize;
     for (i, frame) in file.frames.iter().enumerate() {
+        // A frame outside the file's own split is left out before its image is looked at.
+        let split = match &split_of {
+            Some(splits) => match splits.get(clean_file_path(&frame.file_path)) {
+                Some(&split) => Some(split),
+                None => {
+                    unlisted += 1;
+                    continue;
+                }
+            },
+            None => None,
+        };
         let context = || format!("{}: frame {i} (`{}`)", path.display(), frame.file_path);
         let image_path = resolve_image(root, &frame.file_path)
             .with_context(|| {
@@ -222,26 +258,6 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
                  OPENCV_FISHEYE)",
                 context()
             ),
-        };
-        let listed = |list: &Option<Vec<String>>| {
-            let clean = |p: &str| p.trim_start_matches("./").to_string();
-            list.as_ref()
-                .is_some_and(|l| l.iter().any(|f| clean(f) == clean(&frame.file_path)))
-        };
-        let split = if file.train_filenames.is_some()
-            || file.test_filenames.is_some()
-            || file.val_filenames.is_some()
-        {
-            if listed(&file.train_filenames) {
-                Some(super::Split::Train)
-            } else if listed(&file.val_filenames) || listed(&file.test_filenames) {
-                Some(super::Split::Test)
-            } else {
-                unlisted += 1;
-                continue;
-            }
-        } else {
-            None
         };
         let name = image_path
             .strip_prefix(root)
