@@ -4,7 +4,8 @@
 //! `scene` (images + cameras on disk) → `features` → `geometry` → `sfm` (cameras without weights) or
 //! `vggt` (feed-forward cameras) → `align` (global epipolar alignment) → `render` (the differentiable
 //! wgpu rasterizer) → `train` (3DGS-MCMC with pose refinement) → `metrics` (PSNR, SSIM, LPIPS, poses).
-//! `camera`, `gpu` and `io` are shared by all stages; `cli` is the `nvs` command line.
+//! `camera`, `gpu` and `io` are shared by all stages; `run` puts them together into one run (run
+//! folder, scene, training, evaluation); `cli` is the `nvs` command line, which parses and calls.
 
 /// `crate::errln!` that never panics: when stderr is a closed pipe (`nvs train … 2>&1 | head`) the line is
 /// dropped and the work goes on, as a progress line should be.
@@ -34,6 +35,7 @@ pub mod gpu;
 pub mod io;
 pub mod metrics;
 pub mod render;
+pub mod run;
 pub mod scene;
 pub mod sessions;
 pub mod sfm;

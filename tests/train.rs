@@ -11,16 +11,61 @@ use nvs::gpu::GpuContext;
 use nvs::metrics::eval::LpipsModels;
 use nvs::render::Gaussians;
 use nvs::render::rasterizer::Rasterizer;
+use nvs::run::{RunFolder, TrainJob, TrainOutcome};
 use nvs::scene::{Scene, Split};
 use nvs::train::checkpoint::{Checkpoint, checkpoint_path};
 use nvs::train::config::TrainConfig;
 use nvs::train::pose::pose_error;
-use nvs::train::trainer::{Trainer, cameras_path, config_path, metrics_path, point_cloud_path, train_run};
+use nvs::train::trainer::Trainer;
 use rand::{RngExt, SeedableRng};
 use std::sync::Arc;
 
 mod common;
 use common::{object, orbit_cameras, synthetic_scene};
+
+/// One training stage into `run`, as `nvs train` runs it.
+#[allow(clippy::too_many_arguments)]
+fn train_run(
+    ctx: &GpuContext,
+    rasterizer: Option<Arc<Rasterizer>>,
+    config: &TrainConfig,
+    scene: &Scene,
+    run: &Path,
+    resume: bool,
+    cameras_seconds: f64,
+    initial: impl FnOnce() -> anyhow::Result<Gaussians>,
+    interrupt: &AtomicBool,
+    stop_after: Option<u64>,
+    lpips: &LpipsModels,
+) -> anyhow::Result<TrainOutcome> {
+    let run = RunFolder::new(run);
+    let job = TrainJob {
+        ctx,
+        rasterizer,
+        config,
+        scene,
+        run: &run,
+        resume,
+        cameras_seconds,
+        interrupt,
+        stop_after,
+        lpips,
+    };
+    nvs::run::training::train(&job, initial)
+}
+
+fn config_path(run: &Path) -> PathBuf {
+    RunFolder::new(run).config()
+}
+fn cameras_path(run: &Path) -> PathBuf {
+    RunFolder::new(run).cameras()
+}
+fn point_cloud_path(run: &Path) -> PathBuf {
+    RunFolder::new(run).point_cloud()
+}
+fn metrics_path(run: &Path) -> PathBuf {
+    RunFolder::new(run).metrics()
+}
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("nvs-train-{name}-{}", std::process::id()));

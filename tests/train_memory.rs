@@ -6,9 +6,10 @@ use std::sync::Arc;
 
 use nvs::camera::Camera;
 use nvs::gpu::GpuContext;
+use nvs::io::rss_mib;
 use nvs::render::rasterizer::Rasterizer;
 use nvs::train::config::TrainConfig;
-use nvs::train::trainer::{Trainer, rss_mib};
+use nvs::train::trainer::Trainer;
 use rand::SeedableRng;
 
 mod common;

@@ -46,6 +46,7 @@
 //! stop are constants, the frustum clamp passes gradient only on the unclamped side.
 
 pub mod gaussians;
+pub mod orbit;
 pub mod prefix_sum;
 pub mod preview;
 pub mod rasterizer;

@@ -970,3 +970,21 @@ impl Rasterizer {
         Ok(())
     }
 }
+
+/// Renders `camera` to 8-bit RGB.
+pub fn render_rgb8(
+    ctx: &GpuContext,
+    rasterizer: &Rasterizer,
+    gaussians: &GpuGaussians,
+    camera: &Camera,
+    settings: &RenderSettings,
+) -> Result<image::RgbImage> {
+    let out = rasterizer.forward(ctx, gaussians, camera, settings)?;
+    let rgba = out.read_rgba(ctx);
+    let raw: Vec<u8> = rgba
+        .iter()
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    image::RgbImage::from_raw(out.width, out.height, raw).context("render has the wrong size")
+}

@@ -9,9 +9,10 @@ use anyhow::Result;
 use rand::SeedableRng;
 
 use super::config::TrainConfig;
-use super::trainer::{Trainer, peak_rss_mib, rss_mib};
+use super::trainer::Trainer;
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
+use crate::io::{peak_rss_mib, rss_mib};
 use crate::scene::{LoadOptions, Scene};
 
 #[derive(clap::Args, Debug)]

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use super::adam::AdamHyper;
+use crate::sfm::{Detector, Positioning};
 
 /// Random initial Gaussians when the scene has no points. Between brush's 10 000 and gsplat's 100 000:
 /// MCMC grows the count by 5 % per 100 steps (×3.2 over a 3000-step run), so lego's 3000-step run at
@@ -95,43 +96,87 @@ impl Default for McmcSettings {
     }
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Every setting of a run: the `nvs train` flags (the scene-dependent choices of background and pose
+/// refinement aside, [`crate::run::TrainRequest`]) and `RUN/config.json`. A setting without a flag keeps
+/// its default on the command line and its saved value on `--resume`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, clap::Args)]
 pub struct TrainConfig {
+    /// Scene folder: transforms*.json, a COLMAP sparse/0 (or sparse) model, poses.json, or images only.
     pub scene: PathBuf,
+    /// Training steps.
+    #[arg(long, default_value_t = 30_000)]
     pub steps: u64,
+    /// Divide the image size by this integer factor.
+    #[arg(long)]
     pub downscale: Option<u32>,
+    /// Then shrink so that the longer side is at most this many pixels.
+    #[arg(long)]
     pub max_size: Option<u32>,
+    /// Upper bound on the Gaussian count (MCMC grows by 5 % per refinement up to it).
+    #[arg(long, default_value_t = 1_000_000)]
     pub max_gaussians: u32,
     /// RGB in [0, 1]: the images' transparent pixels are composited on it and the renders use it.
+    #[arg(skip = [1.0; 3])]
     pub background: [f32; 3],
+    #[arg(skip)]
     pub pose_opt: bool,
+    /// Where the cameras come from: the scene's own (known), or the COLMAP-free path (features, vggt).
+    #[arg(long, value_enum, default_value = "known")]
     pub init: InitKind,
+    /// VGGT weights for `--init vggt`.
+    #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Gaussians of a random initialisation (when the scene has no points).
+    /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
+    #[serde(default)]
+    #[arg(long, value_enum, default_value = "sift")]
+    pub features: Detector,
+    /// Camera placement of the feature path: auto (global, checked against the verified pairs, and
+    /// incremental as well when the check fails), global (all at once, GLOMAP-style) or incremental.
+    #[serde(default)]
+    #[arg(long, value_enum, default_value = "auto")]
+    pub positioning: Positioning,
+    /// Random initial Gaussians when the scene has no points (capped by --max-gaussians); MCMC grows
+    /// them by 5 % every 100 steps of the refine window (×3.2 over a 3000-step run; brush starts
+    /// from 10 000, gsplat from 100 000).
+    #[arg(long = "init-count", id = "init_count", default_value_t = DEFAULT_RANDOM_INIT_COUNT)]
     pub random_init_count: u32,
     /// Initial scales are this × the mean distance to the 3 nearest neighbours (gsplat's MCMC preset:
     /// 0.1; small splats start cheap to render and grow where the images need them).
     #[serde(default = "default_init_scale")]
+    #[arg(skip = default_init_scale())]
     pub init_scale: f32,
+    /// Seed of every random choice (initialisation, view order, MCMC sampling and noise).
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Evaluate on (up to `eval_views` of) the test views every this many steps; 0 turns it off.
+    /// Quick PSNR on (up to `eval_views` of) the test views every N steps (0: never).
+    #[arg(long, default_value_t = 1000)]
     pub eval_every: u64,
+    #[arg(skip = TrainConfig::default().eval_views)]
     pub eval_views: usize,
-    /// Write a checkpoint every this many steps; 0 writes one only at the end and on Ctrl-C.
+    /// Write a checkpoint every N steps (0: only at the end and on Ctrl-C).
+    #[arg(long, default_value_t = 5000)]
     pub checkpoint_every: u64,
+    #[arg(skip = TrainConfig::default().sh_degree_interval)]
     pub sh_degree_interval: u64,
+    #[arg(skip = TrainConfig::default().max_sh_degree)]
     pub max_sh_degree: u32,
+    #[arg(skip = TrainConfig::default().ssim_weight)]
     pub ssim_weight: f32,
+    #[arg(skip)]
     pub lr: LearningRates,
+    #[arg(skip)]
     pub adam: AdamHyper,
+    #[arg(skip)]
     pub mcmc: McmcSettings,
     /// Photometric optimisation of each held-out camera (Gaussians frozen) before scoring.
     #[serde(default)]
+    #[command(flatten)]
     pub test_pose: crate::train::test_views::TestPoseSettings,
     /// The unit of length of the MCMC noise, the scale regulariser and the pose translation rates
     /// ([`crate::train::init::scene_length`]); set from the initial Gaussians when training starts.
     /// Absent in runs made before it, which keep the poses' own unit (1).
     #[serde(default)]
+    #[arg(skip)]
     pub scene_length: Option<f32>,
 }
 
@@ -147,6 +192,8 @@ impl Default for TrainConfig {
             pose_opt: false,
             init: InitKind::Known,
             weights: None,
+            features: Detector::default(),
+            positioning: Positioning::default(),
             random_init_count: DEFAULT_RANDOM_INIT_COUNT,
             init_scale: default_init_scale(),
             seed: 0,
@@ -225,6 +272,24 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(clap::Parser)]
+    struct Flags {
+        #[command(flatten)]
+        config: TrainConfig,
+    }
+
+    #[test]
+    fn the_flags_default_to_the_config_defaults() {
+        let parsed = <Flags as clap::Parser>::parse_from(["nvs", "scene"]).config;
+        assert_eq!(
+            parsed,
+            TrainConfig {
+                scene: PathBuf::from("scene"),
+                ..TrainConfig::default()
+            }
+        );
+    }
 
     #[test]
     fn schedules_follow_3dgs() {

@@ -20,16 +20,22 @@ use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSe
 use crate::scene::View;
 
 /// How a test camera is optimised.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
 pub struct TestPoseSettings {
-    /// Adam steps per test view (InstantSplat 500, VGGT-X 5000; 0 scores the estimated camera as is).
+    /// Photometric optimisation steps per test camera before scoring, when poses are estimated
+    /// (InstantSplat 500, VGGT-X 5000; 0 scores the estimated camera as is).
+    #[arg(long = "test-pose-steps", id = "test_pose_steps", default_value_t = 500)]
     pub steps: usize,
     /// Learning rate of the pose residual at the first step.
+    #[arg(skip = TestPoseSettings::default().lr_init)]
     pub lr_init: f64,
     /// Learning rate at the last step (log-linear decay in between).
+    #[arg(skip = TestPoseSettings::default().lr_final)]
     pub lr_final: f64,
     /// λ of the D-SSIM term.
+    #[arg(skip = DEFAULT_SSIM_WEIGHT)]
     pub ssim_weight: f32,
+    #[arg(skip)]
     pub adam: AdamHyper,
 }
 

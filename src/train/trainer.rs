@@ -6,18 +6,14 @@
 //!
 //! Random numbers are functions of (seed, step), so a resumed run draws what the straight run draws.
 
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
-use anyhow::{Context, Result, bail, ensure};
+use anyhow::{Result, bail, ensure};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
-use serde::{Deserialize, Serialize};
 
 use super::adam::{AdamBuffers, AdamKernel, AdamSlot, GroupRates};
-use super::checkpoint::{Checkpoint, checkpoint_path};
+use super::checkpoint::Checkpoint;
 use super::config::TrainConfig;
 use super::loss::TrainingLoss;
 use super::mcmc::{FootprintBounds, McmcKernels, RefineReport, noise_seed};
@@ -25,78 +21,9 @@ use super::params::{GROUPS, Group, TrainParams};
 use super::pose::PoseRefiner;
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
-use crate::metrics::eval::{EvalReport, LpipsModels};
 use crate::render::Gaussians;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
 use crate::scene::{Scene, View};
-
-/// The files of a run folder.
-pub fn config_path(run: &Path) -> PathBuf {
-    run.join("config.json")
-}
-pub fn cameras_path(run: &Path) -> PathBuf {
-    run.join("cameras.json")
-}
-pub fn point_cloud_path(run: &Path) -> PathBuf {
-    run.join("point_cloud.ply")
-}
-pub fn metrics_path(run: &Path) -> PathBuf {
-    run.join("metrics.json")
-}
-pub fn test_renders_dir(run: &Path) -> PathBuf {
-    run.join("renders").join("test")
-}
-
-/// `RUN/metrics.json`: the evaluation report plus the run's figures.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RunMetrics {
-    #[serde(flatten)]
-    pub report: EvalReport,
-    pub steps: u64,
-    pub gaussians: u32,
-    /// Wall time of the cameras stage: estimating the cameras (COLMAP-free runs) and the initial points
-    /// (null when unknown, e.g. a resumed run).
-    #[serde(default)]
-    pub cameras_seconds: Option<f64>,
-    /// Wall time of training (null when unknown, e.g. re-evaluated without an earlier metrics.json).
-    pub train_seconds: Option<f64>,
-    /// Wall time of the evaluation: the test-camera optimisation, rendering and scoring.
-    #[serde(default)]
-    pub evaluation_seconds: Option<f64>,
-    /// Photometric optimisation steps per test camera before scoring (0: the cameras as estimated).
-    #[serde(default)]
-    pub test_pose_steps: Option<usize>,
-}
-
-/// What a finished (or interrupted) run reports.
-#[derive(Clone, Debug)]
-pub struct TrainOutcome {
-    /// Steps completed.
-    pub steps: u64,
-    pub gaussians: u32,
-    pub train_seconds: f64,
-    pub steps_per_second: f64,
-    pub interrupted: bool,
-    pub final_loss: Option<f32>,
-    pub report: Option<EvalReport>,
-}
-
-fn status_mib(field: &str) -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with(field))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
-}
-
-/// Peak resident memory of this process in MiB (VmHWM), where /proc is available.
-pub fn peak_rss_mib() -> Option<f64> {
-    status_mib("VmHWM:")
-}
-
-/// Resident memory of this process now, in MiB (VmRSS), where /proc is available.
-pub fn rss_mib() -> Option<f64> {
-    status_mib("VmRSS:")
-}
 
 fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
     let mix = |v: u64| {
@@ -146,94 +73,6 @@ pub fn gpu_view(params: &TrainParams) -> GpuGaussians {
         raw_opacities: p[Group::RawOpacities as usize].clone(),
         sh: p[Group::Sh as usize].clone(),
     }
-}
-
-/// Renders `camera` to 8-bit RGB.
-pub fn render_rgb8(
-    ctx: &GpuContext,
-    rasterizer: &Rasterizer,
-    gaussians: &GpuGaussians,
-    camera: &Camera,
-    settings: &RenderSettings,
-) -> Result<image::RgbImage> {
-    let out = rasterizer.forward(ctx, gaussians, camera, settings)?;
-    let rgba = out.read_rgba(ctx);
-    let raw: Vec<u8> = rgba
-        .iter()
-        .flat_map(|p| [p[0], p[1], p[2]])
-        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-        .collect();
-    image::RgbImage::from_raw(out.width, out.height, raw).context("render has the wrong size")
-}
-
-fn to_f32(img: &image::RgbImage) -> image::Rgb32FImage {
-    image::DynamicImage::ImageRgb8(img.clone()).to_rgb32f()
-}
-
-/// The file name a view's render gets: its name with folders flattened, as PNG.
-pub fn render_file_name(view_name: &str) -> String {
-    let stem = Path::new(view_name).with_extension("");
-    format!("{}.png", stem.to_string_lossy().replace(['/', '\\'], "_"))
-}
-
-/// Renders `views` (their cameras as given), optionally writes the PNGs to `renders_dir`, and scores
-/// them against their images composited on `background` (PSNR/SSIM/LPIPS of 8-bit renders, as 3DGS
-/// scores its saved PNGs). Stops with [`crate::io::interrupt::Interrupted`] between views once
-/// `interrupt` is raised.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate_views(
-    ctx: &GpuContext,
-    rasterizer: &Rasterizer,
-    gaussians: &GpuGaussians,
-    views: &[View],
-    settings: &RenderSettings,
-    renders_dir: Option<&Path>,
-    lpips: &LpipsModels,
-    interrupt: Option<&AtomicBool>,
-) -> Result<EvalReport> {
-    ensure!(!views.is_empty(), "the scene has no test views to evaluate");
-    let bar = progress_bar(
-        views.len() as u64,
-        "render {bar:30} {pos}/{len} [{elapsed}<{eta}]",
-    );
-    let mut renders = Vec::with_capacity(views.len());
-    for view in views {
-        crate::io::interrupt::check(interrupt)?;
-        let img = render_rgb8(ctx, rasterizer, gaussians, &view.camera, settings)
-            .with_context(|| format!("rendering test view {}", view.name))?;
-        if let Some(dir) = renders_dir {
-            crate::io::atomic::save_image(
-                &dir.join(render_file_name(&view.name)),
-                &image::DynamicImage::ImageRgb8(img.clone()),
-            )?;
-        }
-        renders.push(img);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let names: Vec<String> = views.iter().map(|v| v.name.clone()).collect();
-    crate::metrics::eval::evaluate_pairs(
-        &names,
-        |i| Ok((to_f32(&renders[i]), views[i].load_rgb(settings.background)?)),
-        lpips,
-    )
-}
-
-/// `seconds` as `1h 02m`, `3m 05s` or `12s`.
-fn format_duration(seconds: f64) -> String {
-    let s = seconds.max(0.0).round() as u64;
-    match (s / 3600, s / 60 % 60, s % 60) {
-        (0, 0, sec) => format!("{sec}s"),
-        (0, min, sec) => format!("{min}m {sec:02}s"),
-        (h, min, _) => format!("{h}h {min:02}m"),
-    }
-}
-
-fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
-    indicatif::ProgressBar::new(len).with_style(
-        indicatif::ProgressStyle::with_template(template)
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    )
 }
 
 /// The loss of one image size: the loss, ∂L/∂RGBA and the loss values.
@@ -392,7 +231,7 @@ impl<'a> Trainer<'a> {
                 widest_row_bytes(config.max_sh_degree)
             );
         }
-        let bar = progress_bar(
+        let bar = crate::io::progress::bar(
             train_views.len() as u64,
             "load {bar:30} {pos}/{len} images [{elapsed}<{eta}]",
         );
@@ -693,8 +532,17 @@ impl<'a> Trainer<'a> {
         let mut sum = 0.0;
         for k in 0..take {
             let view = &self.test_views[k * n / take];
-            let img = render_rgb8(self.ctx, &self.rasterizer, &gaussians, &view.camera, &settings)?;
-            sum += crate::metrics::image::psnr(&to_f32(&img), &view.load_rgb(self.config.background)?);
+            let img = crate::render::rasterizer::render_rgb8(
+                self.ctx,
+                &self.rasterizer,
+                &gaussians,
+                &view.camera,
+                &settings,
+            )?;
+            sum += crate::metrics::image::psnr(
+                &image::DynamicImage::ImageRgb8(img).to_rgb32f(),
+                &view.load_rgb(self.config.background)?,
+            );
         }
         Ok(Some(sum / take as f64))
     }
@@ -722,285 +570,5 @@ impl<'a> Trainer<'a> {
             }
         }
         entries
-    }
-
-    /// The cameras of [`Trainer::camera_entries`] with the test views' cameras taken from `test_views`
-    /// (matched by name), as the evaluation used them.
-    pub fn camera_entries_with_tests(
-        &self,
-        scene: &Scene,
-        test_views: &[View],
-    ) -> Vec<crate::scene::poses_json::PoseEntry> {
-        let mut entries = self.camera_entries(scene);
-        set_view_cameras(&mut entries, test_views);
-        entries
-    }
-
-    /// Writes the checkpoint, the point cloud and the cameras into `run`.
-    pub fn save_state(&self, run: &Path, scene: &Scene) -> Result<()> {
-        self.checkpoint().save(&checkpoint_path(run))?;
-        crate::io::ply::write_gaussians(&point_cloud_path(run), &self.params.download(self.ctx))?;
-        crate::scene::poses_json::write_poses_json(&cameras_path(run), &self.camera_entries(scene))
-    }
-}
-
-/// Sets the camera of each entry that names one of `views` (matched by name) to that view's camera.
-pub fn set_view_cameras(entries: &mut [crate::scene::poses_json::PoseEntry], views: &[View]) {
-    for entry in entries {
-        if let Some(view) = views.iter().find(|v| v.name == entry.file) {
-            let fresh = crate::scene::poses_json::PoseEntry::from_camera(entry.file.clone(), &view.camera);
-            entry.camera_to_world = fresh.camera_to_world;
-        }
-    }
-}
-
-/// Runs training into `run` (config.json written first), with checkpoints every `checkpoint_every`
-/// steps, at the end, and when `interrupt` is raised (then it stops cleanly after the step). `stop_after`
-/// ends the run early after that step (as an interruption would). Evaluates the test views at the end
-/// unless interrupted. `cameras_seconds` is the time already spent on the scene's cameras; the time of
-/// `initial` is added to it in metrics.json.
-#[allow(clippy::too_many_arguments)] // the run's context, inputs and test hooks, each used once
-pub fn train_run(
-    ctx: &GpuContext,
-    rasterizer: Option<Arc<Rasterizer>>,
-    config: &TrainConfig,
-    scene: &Scene,
-    run: &Path,
-    resume: bool,
-    cameras_seconds: f64,
-    initial: impl FnOnce() -> Result<Gaussians>,
-    interrupt: &AtomicBool,
-    stop_after: Option<u64>,
-    lpips: &LpipsModels,
-) -> Result<TrainOutcome> {
-    std::fs::create_dir_all(run).with_context(|| format!("cannot create run folder {}", run.display()))?;
-    let checkpoint = if resume {
-        let path = checkpoint_path(run);
-        ensure!(
-            path.is_file(),
-            "--resume: {} has no checkpoint ({} is missing)",
-            run.display(),
-            path.display()
-        );
-        Some(Checkpoint::load(&path)?)
-    } else {
-        None
-    };
-    let initial_started = Instant::now();
-    let (initial, cameras_seconds) = if checkpoint.is_some() {
-        let none = Gaussians {
-            sh_degree: config.max_sh_degree,
-            ..Default::default()
-        };
-        (none, None)
-    } else {
-        let g = initial()?;
-        (g, Some(cameras_seconds + initial_started.elapsed().as_secs_f64()))
-    };
-    let mut trainer = Trainer::new(ctx, rasterizer, config.clone(), scene, &initial, checkpoint)?;
-    // Written once the trainer has set the scene's length unit, which a resumed run reads back.
-    crate::io::atomic::write_json(&config_path(run), &trainer.config)?;
-    crate::errln!(
-        "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
-         regulariser and pose rates are in it)",
-        trainer.config.length_unit()
-    );
-    drop(initial);
-    let start_step = trainer.step;
-    let end = stop_after.unwrap_or(config.steps).min(config.steps);
-    let bar = progress_bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
-    bar.set_position(start_step);
-    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let started = Instant::now();
-    let mut psnr: Option<f64> = None;
-    let mut interrupted = false;
-    let mut last_footprint_warning: Option<u64> = None;
-    let mut last_line = (start_step, Instant::now());
-    while trainer.step < end {
-        let step = trainer.step + 1;
-        trainer.step(step % 10 == 0 || step == end)?;
-        bar.inc(1);
-        if config.eval_every > 0 && step % config.eval_every == 0 && step < config.steps {
-            psnr = trainer.quick_psnr()?;
-        }
-        if step % 100 == 0 {
-            let footprint = trainer.take_footprint();
-            let bound = trainer.footprint_bounds().max_screen_radius;
-            let costly = footprint.tiles_per_splat > TILES_PER_SPLAT_WARNING
-                || footprint.max_screen_radius > 2 * bound;
-            if costly && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
-                last_footprint_warning = Some(step);
-                bar.suspend(|| {
-                    crate::errln!(
-                        "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
-                         (warning above {TILES_PER_SPLAT_WARNING}), {:.1} intersections per pixel, largest \
-                         screen radius {} px (relocated above {bound} px){}",
-                        footprint.tiles_per_splat,
-                        footprint.intersections_per_pixel,
-                        footprint.max_screen_radius,
-                        if step < config.refine_window().1 {
-                            ""
-                        } else {
-                            "; refinement has ended, so oversized splats are no longer relocated"
-                        }
-                    )
-                });
-            }
-        }
-        if step % 10 == 0 || step == end {
-            let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            let message = format!(
-                "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s",
-                trainer.last_loss().unwrap_or(f32::NAN),
-                psnr.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
-                trainer.params.count
-            );
-            // Without a terminal the bar is hidden: a line every 100 steps instead.
-            if !terminal && step % 100 == 0 {
-                let oversized = match trainer.last_refine.take() {
-                    Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
-                    _ => String::new(),
-                };
-                // The time left at the pace of the last lines: steps slow down as the Gaussians grow.
-                let (since_step, since) = last_line;
-                let recent = (step - since_step) as f64 / since.elapsed().as_secs_f64().max(1e-9);
-                last_line = (step, Instant::now());
-                crate::errln!(
-                    "step {step}/{}: {message}{oversized} | ETA {}",
-                    config.steps,
-                    format_duration((end - step) as f64 / recent.max(1e-9))
-                );
-            }
-            bar.set_message(message);
-        }
-        if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
-            trainer.save_state(run, scene)?;
-        }
-        if interrupt.load(Ordering::SeqCst) {
-            interrupted = true;
-            break;
-        }
-    }
-    ctx.wait();
-    let train_seconds = started.elapsed().as_secs_f64();
-    bar.finish_and_clear();
-    trainer.save_state(run, scene)?;
-    let steps_done = trainer.step - start_step;
-    let mut outcome = TrainOutcome {
-        steps: trainer.step,
-        gaussians: trainer.params.count,
-        train_seconds,
-        steps_per_second: steps_done as f64 / train_seconds.max(1e-9),
-        interrupted: interrupted || trainer.step < config.steps,
-        final_loss: trainer.last_loss(),
-        report: None,
-    };
-    if !outcome.interrupted && !trainer.test_views().is_empty() {
-        match evaluate_run(
-            ctx,
-            &trainer,
-            config,
-            scene,
-            run,
-            cameras_seconds,
-            train_seconds,
-            lpips,
-            interrupt,
-        ) {
-            Ok(report) => outcome.report = Some(report),
-            // Stopped while scoring: the checkpoint holds the finished training, `--resume` scores it.
-            Err(e) if e.downcast_ref::<crate::io::interrupt::Interrupted>().is_some() => {
-                outcome.interrupted = true
-            }
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(outcome)
-}
-
-/// Optimises the test cameras (estimated poses), writes cameras.json, scores the test views and writes
-/// their renders, the preview sheet and metrics.json.
-#[allow(clippy::too_many_arguments)]
-fn evaluate_run(
-    ctx: &GpuContext,
-    trainer: &Trainer,
-    config: &TrainConfig,
-    scene: &Scene,
-    run: &Path,
-    cameras_seconds: Option<f64>,
-    train_seconds: f64,
-    lpips: &LpipsModels,
-    interrupt: &AtomicBool,
-) -> Result<EvalReport> {
-    let evaluation_started = Instant::now();
-    let test_pose_steps = if config.pose_opt {
-        config.test_pose.steps
-    } else {
-        0
-    };
-    let gaussians = gpu_view(&trainer.params);
-    let settings = trainer.settings(config.steps);
-    // Estimated test cameras are refined against their photos first (Gaussians frozen), as
-    // VGGT-X and InstantSplat evaluate.
-    let test_views = if test_pose_steps > 0 {
-        super::test_views::optimise_test_views(
-            ctx,
-            &trainer.rasterizer,
-            &gaussians,
-            &settings,
-            trainer.test_views(),
-            &config.test_pose,
-            f64::from(trainer.config.length_unit()),
-            Some(interrupt),
-        )?
-        .0
-    } else {
-        trainer.test_views().to_vec()
-    };
-    // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
-    crate::scene::poses_json::write_poses_json(
-        &cameras_path(run),
-        &trainer.camera_entries_with_tests(scene, &test_views),
-    )?;
-    let report = evaluate_views(
-        ctx,
-        &trainer.rasterizer,
-        &gaussians,
-        &test_views,
-        &settings,
-        Some(&test_renders_dir(run)),
-        lpips,
-        Some(interrupt),
-    )?;
-    crate::render::preview::write_test_sheet(
-        &run.join("preview.png"),
-        &test_views,
-        &test_renders_dir(run),
-        |v| render_file_name(&v.name),
-        config.background,
-        8,
-        320,
-    )?;
-    let metrics = RunMetrics {
-        report: report.clone(),
-        steps: trainer.step,
-        gaussians: trainer.params.count,
-        cameras_seconds,
-        train_seconds: Some(train_seconds),
-        evaluation_seconds: Some(evaluation_started.elapsed().as_secs_f64()),
-        test_pose_steps: Some(test_pose_steps),
-    };
-    crate::io::atomic::write_json(&metrics_path(run), &metrics)?;
-    Ok(report)
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn durations_read_as_hours_minutes_or_seconds() {
-        assert_eq!(super::format_duration(12.4), "12s");
-        assert_eq!(super::format_duration(185.0), "3m 05s");
-        assert_eq!(super::format_duration(3720.0), "1h 02m");
-        assert_eq!(super::format_duration(-1.0), "0s");
     }
 }

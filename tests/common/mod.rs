@@ -73,7 +73,7 @@ pub fn synthetic_scene(
     };
     let mut entries = Vec::new();
     for (i, cam) in cameras.iter().enumerate() {
-        let img = nvs::train::trainer::render_rgb8(ctx, raster, &gpu, cam, &settings).unwrap();
+        let img = nvs::render::rasterizer::render_rgb8(ctx, raster, &gpu, cam, &settings).unwrap();
         let file = format!("view_{i:02}.png");
         img.save(dir.join(&file)).unwrap();
         let split = if i % 4 == 0 { Split::Test } else { Split::Train };

@@ -1,0 +1,209 @@
+//! The run folder of `nvs train`: its files, its lock, and the rule that a new run never mixes with
+//! an old one.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::eval::EvalReport;
+use crate::scene::poses_json::PoseEntry;
+use crate::train::config::TrainConfig;
+
+/// A run folder and the names of what a run writes there.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunFolder {
+    root: PathBuf,
+}
+
+/// `RUN/metrics.json`: the evaluation report plus the run's figures.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunMetrics {
+    #[serde(flatten)]
+    pub report: EvalReport,
+    pub steps: u64,
+    pub gaussians: u32,
+    /// Wall time of the cameras stage: estimating the cameras (COLMAP-free runs) and the initial points
+    /// (null when unknown, e.g. a resumed run).
+    #[serde(default)]
+    pub cameras_seconds: Option<f64>,
+    /// Wall time of training (null when unknown, e.g. re-evaluated without an earlier metrics.json).
+    pub train_seconds: Option<f64>,
+    /// Wall time of the evaluation: the test-camera optimisation, rendering and scoring.
+    #[serde(default)]
+    pub evaluation_seconds: Option<f64>,
+    /// Photometric optimisation steps per test camera before scoring (0: the cameras as estimated).
+    #[serde(default)]
+    pub test_pose_steps: Option<usize>,
+}
+
+/// The lock of a run folder, held while it lives (an advisory lock the system drops with the process).
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunFolder {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        RunFolder { root: root.into() }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    /// The settings of the run ([`TrainConfig`]).
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.json")
+    }
+
+    /// Every camera of the scene as the run ended with it (poses.json format).
+    pub fn cameras(&self) -> PathBuf {
+        self.root.join("cameras.json")
+    }
+
+    pub fn point_cloud(&self) -> PathBuf {
+        self.root.join("point_cloud.ply")
+    }
+
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.json")
+    }
+
+    pub fn checkpoint(&self) -> PathBuf {
+        crate::train::checkpoint::checkpoint_path(&self.root)
+    }
+
+    pub fn test_renders(&self) -> PathBuf {
+        self.root.join("renders").join("test")
+    }
+
+    pub fn preview(&self) -> PathBuf {
+        self.root.join("preview.png")
+    }
+
+    /// The cameras a COLMAP-free run estimated (the layout of `nvs poses`).
+    pub fn sfm(&self) -> PathBuf {
+        self.root.join("sfm")
+    }
+
+    /// Everything a run writes, for `--force` to remove.
+    fn run_files(&self) -> [PathBuf; 8] {
+        [
+            self.config(),
+            self.checkpoint(),
+            self.cameras(),
+            self.point_cloud(),
+            self.metrics(),
+            self.test_renders(),
+            self.preview(),
+            self.sfm(),
+        ]
+    }
+
+    /// The run's settings; the message names the folder when it is not a run.
+    pub fn read_config(&self) -> Result<TrainConfig> {
+        let path = self.config();
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "{} is not a run folder: cannot read {}",
+                self.root.display(),
+                path.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid config", path.display()))
+    }
+
+    /// The run's settings, or none when it has no config.json.
+    pub fn read_config_if_any(&self) -> Result<Option<TrainConfig>> {
+        if self.config().is_file() {
+            self.read_config().map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// The cameras of cameras.json (none when the run has not written it).
+    pub fn read_cameras(&self) -> Result<Vec<PoseEntry>> {
+        let path = self.cameras();
+        if path.is_file() {
+            crate::scene::poses_json::read_poses_json(&path)
+        } else {
+            Ok(Vec::new())
+        }
+    }
+
+    /// An earlier metrics.json, when there is a readable one.
+    pub fn read_metrics(&self) -> Option<RunMetrics> {
+        let text = std::fs::read_to_string(self.metrics()).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    /// Creates the folder and takes its lock (`.nvs-lock`): one training per run folder at a time.
+    pub fn lock(&self) -> Result<RunLock> {
+        std::fs::create_dir_all(&self.root)
+            .with_context(|| format!("cannot create run folder {}", self.root.display()))?;
+        let path = self.root.join(".nvs-lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => Ok(RunLock { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => bail!(
+                "{} is in use by another nvs train (its lock {} is held); wait for it or choose another --out",
+                self.root.display(),
+                path.display()
+            ),
+            Err(std::fs::TryLockError::Error(e)) => {
+                Err(e).with_context(|| format!("cannot lock {}", path.display()))
+            }
+        }
+    }
+
+    /// A new run goes into an empty (or new) folder; with `force`, into a used one, whose run files are
+    /// removed first so nothing of the old run is taken for the new one's.
+    pub fn make_room(&self, force: bool) -> Result<()> {
+        let entries: Vec<String> = std::fs::read_dir(&self.root)
+            .with_context(|| format!("cannot read run folder {}", self.root.display()))?
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|name| name != ".nvs-lock")
+            .collect();
+        if entries.is_empty() {
+            return Ok(());
+        }
+        if !force {
+            let what = if entries.iter().any(|e| e == "config.json") {
+                "a run"
+            } else {
+                "files"
+            };
+            bail!(
+                "--out {} already holds {what} ({}); continue a run with --resume, replace it with --force, \
+                 or choose a new folder",
+                self.root.display(),
+                entries.iter().take(4).cloned().collect::<Vec<_>>().join(", ")
+            );
+        }
+        for path in self.run_files() {
+            let removed = if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else if path.exists() {
+                std::fs::remove_file(&path)
+            } else {
+                Ok(())
+            };
+            removed.with_context(|| format!("--force: cannot remove {}", path.display()))?;
+        }
+        Ok(())
+    }
+}
+
+/// The file name a view's render gets: its name with folders flattened, as PNG.
+pub fn render_file_name(view_name: &str) -> String {
+    let stem = Path::new(view_name).with_extension("");
+    format!("{}.png", stem.to_string_lossy().replace(['/', '\\'], "_"))
+}

@@ -1,0 +1,221 @@
+//! The training stage of a run: the step loop with its progress lines, footprint warnings, checkpoints
+//! and Ctrl-C, then the evaluation of the finished model.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, ensure};
+
+use super::RunFolder;
+use super::evaluate::{EvaluationTimes, evaluate_trained};
+use crate::gpu::GpuContext;
+use crate::metrics::eval::{EvalReport, LpipsModels};
+use crate::render::Gaussians;
+use crate::render::rasterizer::Rasterizer;
+use crate::scene::Scene;
+use crate::train::checkpoint::Checkpoint;
+use crate::train::config::TrainConfig;
+use crate::train::trainer::{TILES_PER_SPLAT_WARNING, Trainer};
+
+/// What a finished (or interrupted) run reports.
+#[derive(Clone, Debug)]
+pub struct TrainOutcome {
+    /// Steps completed.
+    pub steps: u64,
+    pub gaussians: u32,
+    pub train_seconds: f64,
+    pub steps_per_second: f64,
+    pub interrupted: bool,
+    pub final_loss: Option<f32>,
+    pub report: Option<EvalReport>,
+}
+
+/// A training stage to run: the device, the settings, the scene and where it goes.
+pub struct TrainJob<'a> {
+    pub ctx: &'a GpuContext,
+    /// A rasterizer to share (tests build one for several runs); else one is made.
+    pub rasterizer: Option<Arc<Rasterizer>>,
+    pub config: &'a TrainConfig,
+    pub scene: &'a Scene,
+    pub run: &'a RunFolder,
+    /// Continue from the run's checkpoint.
+    pub resume: bool,
+    /// Time already spent on the scene's cameras; the time of the initial Gaussians is added to it.
+    pub cameras_seconds: f64,
+    /// Raised by Ctrl-C or SIGTERM: the run stops cleanly after the step.
+    pub interrupt: &'a AtomicBool,
+    /// Ends the run after this step, as an interruption would (tests).
+    pub stop_after: Option<u64>,
+    pub lpips: &'a LpipsModels,
+}
+
+/// Writes the checkpoint, the point cloud and the cameras of the training state into the run.
+pub fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<()> {
+    trainer.checkpoint().save(&run.checkpoint())?;
+    crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
+    crate::scene::poses_json::write_poses_json(&run.cameras(), &trainer.camera_entries(scene))
+}
+
+/// Trains into the run (config.json written first), with checkpoints every `checkpoint_every` steps,
+/// at the end, and when the interrupt is raised. Evaluates the test views at the end unless
+/// interrupted. `initial` makes the starting Gaussians of a new run.
+pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Result<TrainOutcome> {
+    let TrainJob {
+        ctx,
+        config,
+        scene,
+        run,
+        interrupt,
+        lpips,
+        ..
+    } = *job;
+    let root = run.path();
+    std::fs::create_dir_all(root).with_context(|| format!("cannot create run folder {}", root.display()))?;
+    let checkpoint = if job.resume {
+        let path = run.checkpoint();
+        ensure!(
+            path.is_file(),
+            "--resume: {} has no checkpoint ({} is missing)",
+            root.display(),
+            path.display()
+        );
+        Some(Checkpoint::load(&path)?)
+    } else {
+        None
+    };
+    let initial_started = Instant::now();
+    let (initial, cameras_seconds) = if checkpoint.is_some() {
+        let none = Gaussians {
+            sh_degree: config.max_sh_degree,
+            ..Default::default()
+        };
+        (none, None)
+    } else {
+        let g = initial()?;
+        (
+            g,
+            Some(job.cameras_seconds + initial_started.elapsed().as_secs_f64()),
+        )
+    };
+    let mut trainer = Trainer::new(
+        ctx,
+        job.rasterizer.clone(),
+        config.clone(),
+        scene,
+        &initial,
+        checkpoint,
+    )?;
+    // Written once the trainer has set the scene's length unit, which a resumed run reads back.
+    crate::io::atomic::write_json(&run.config(), &trainer.config)?;
+    crate::errln!(
+        "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
+         regulariser and pose rates are in it)",
+        trainer.config.length_unit()
+    );
+    drop(initial);
+    let start_step = trainer.step;
+    let end = job.stop_after.unwrap_or(config.steps).min(config.steps);
+    let bar = crate::io::progress::bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
+    bar.set_position(start_step);
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let started = Instant::now();
+    let mut psnr: Option<f64> = None;
+    let mut interrupted = false;
+    let mut last_footprint_warning: Option<u64> = None;
+    let mut last_line = (start_step, Instant::now());
+    while trainer.step < end {
+        let step = trainer.step + 1;
+        trainer.step(step % 10 == 0 || step == end)?;
+        bar.inc(1);
+        if config.eval_every > 0 && step % config.eval_every == 0 && step < config.steps {
+            psnr = trainer.quick_psnr()?;
+        }
+        if step % 100 == 0 {
+            let footprint = trainer.take_footprint();
+            let bound = trainer.footprint_bounds().max_screen_radius;
+            let costly = footprint.tiles_per_splat > TILES_PER_SPLAT_WARNING
+                || footprint.max_screen_radius > 2 * bound;
+            if costly && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
+                last_footprint_warning = Some(step);
+                bar.suspend(|| {
+                    crate::errln!(
+                        "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
+                         (warning above {TILES_PER_SPLAT_WARNING}), {:.1} intersections per pixel, largest \
+                         screen radius {} px (relocated above {bound} px){}",
+                        footprint.tiles_per_splat,
+                        footprint.intersections_per_pixel,
+                        footprint.max_screen_radius,
+                        if step < config.refine_window().1 {
+                            ""
+                        } else {
+                            "; refinement has ended, so oversized splats are no longer relocated"
+                        }
+                    )
+                });
+            }
+        }
+        if step % 10 == 0 || step == end {
+            let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            let message = format!(
+                "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s",
+                trainer.last_loss().unwrap_or(f32::NAN),
+                psnr.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
+                trainer.params.count
+            );
+            // Without a terminal the bar is hidden: a line every 100 steps instead.
+            if !terminal && step % 100 == 0 {
+                let oversized = match trainer.last_refine.take() {
+                    Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
+                    _ => String::new(),
+                };
+                // The time left at the pace of the last lines: steps slow down as the Gaussians grow.
+                let (since_step, since) = last_line;
+                let recent = (step - since_step) as f64 / since.elapsed().as_secs_f64().max(1e-9);
+                last_line = (step, Instant::now());
+                crate::errln!(
+                    "step {step}/{}: {message}{oversized} | ETA {}",
+                    config.steps,
+                    crate::io::progress::format_duration((end - step) as f64 / recent.max(1e-9))
+                );
+            }
+            bar.set_message(message);
+        }
+        if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
+            save_state(&trainer, run, scene)?;
+        }
+        if interrupt.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+    }
+    ctx.wait();
+    let train_seconds = started.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    save_state(&trainer, run, scene)?;
+    let steps_done = trainer.step - start_step;
+    let mut outcome = TrainOutcome {
+        steps: trainer.step,
+        gaussians: trainer.params.count,
+        train_seconds,
+        steps_per_second: steps_done as f64 / train_seconds.max(1e-9),
+        interrupted: interrupted || trainer.step < config.steps,
+        final_loss: trainer.last_loss(),
+        report: None,
+    };
+    if !outcome.interrupted && !trainer.test_views().is_empty() {
+        let times = EvaluationTimes {
+            cameras_seconds,
+            train_seconds,
+        };
+        match evaluate_trained(ctx, &trainer, scene, run, times, lpips, interrupt) {
+            Ok(report) => outcome.report = Some(report),
+            // Stopped while scoring: the checkpoint holds the finished training, `--resume` scores it.
+            Err(e) if e.downcast_ref::<crate::io::interrupt::Interrupted>().is_some() => {
+                outcome.interrupted = true
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(outcome)
+}
