@@ -1,4 +1,4 @@
-//! Global alignment, VGGT-X stage 2 (`utils/opt.py`; constants in ../shared/notes/vggt-references.md §2.3):
+//! Global alignment, VGGT-X stage 2 (`utils/opt.py`, with its constants):
 //! refines every camera's rotation and translation and one shared focal length and principal point so that
 //! matches lie on each other's epipolar lines.
 //!

@@ -45,6 +45,7 @@
 //! are: no gradient through α when `o·exp(−σ) > 0.99`, none through a colour clamped at 0, the skips and the
 //! stop are constants, the frustum clamp passes gradient only on the unclamped side.
 
+pub mod bench;
 pub mod gaussians;
 pub mod orbit;
 pub mod prefix_sum;

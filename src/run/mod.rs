@@ -8,6 +8,7 @@
 
 pub mod evaluate;
 pub mod folder;
+pub mod poses;
 pub mod render;
 pub mod scene;
 pub mod training;

@@ -287,7 +287,7 @@ pub fn reconstruct_in_sessions(
             None => size = Some((r.width, r.height)),
             Some((w, h)) => ensure!(
                 (w, h) == (r.width, r.height),
-                "all images must have the same size: session 0 has {w}×{h}, session {k} ({}) has {}×{}",
+                "all images must have the same size: the first session has {w}×{h}, session {k} ({}) has {}×{}",
                 file_name(&files[0]),
                 r.width,
                 r.height

@@ -265,9 +265,9 @@ pub fn join_session(map: &[CameraPose], session: &[CameraPose], params: &JoinPar
 }
 
 /// Joins sessions one after another into a growing map. `sessions[k]` lists `(image, pose in session k's
-/// frame)`; session 0 defines the map frame; each later session is joined on the images it shares with the
+/// frame)`; the first session defines the map frame; each later session is joined on the images it shares with the
 /// map (whose pose is the one of the first session that placed them). Returns each session's
-/// session → map transform and join report (`None` for session 0).
+/// session → map transform and join report (`None` for the first).
 pub fn chain_sessions(
     sessions: &[Vec<(usize, CameraPose)>],
     params: &JoinParams,
