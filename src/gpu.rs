@@ -368,16 +368,22 @@ mod tests {
     fn kernels_bind_no_uniform_buffers() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
         let mut checked = 0;
-        for entry in std::fs::read_dir(&dir).expect("shaders/ is readable") {
-            let path = entry.expect("a directory entry").path();
-            if path.extension().is_some_and(|e| e == "wgsl") {
-                let source = std::fs::read_to_string(&path).expect("a WGSL file is readable");
-                assert!(
-                    !source.contains("var<uniform>"),
-                    "{} binds a uniform buffer; bind parameters as var<storage, read> (see GpuContext::params_from)",
-                    path.display()
-                );
-                checked += 1;
+        // shaders/ holds one folder per owner (primitives, render, train).
+        let mut folders = vec![dir.clone()];
+        while let Some(folder) = folders.pop() {
+            for entry in std::fs::read_dir(&folder).expect("shaders/ is readable") {
+                let path = entry.expect("a directory entry").path();
+                if path.is_dir() {
+                    folders.push(path);
+                } else if path.extension().is_some_and(|e| e == "wgsl") {
+                    let source = std::fs::read_to_string(&path).expect("a WGSL file is readable");
+                    assert!(
+                        !source.contains("var<uniform>"),
+                        "{} binds a uniform buffer; bind parameters as var<storage, read> (see GpuContext::params_from)",
+                        path.display()
+                    );
+                    checked += 1;
+                }
             }
         }
         assert!(

@@ -3,7 +3,7 @@
 //! Hierarchical reduce-then-scan: each workgroup sums a block of [`SCAN_BLOCK`] values; the block totals
 //! are scanned the same way (recursively, until one block remains) into per-block offsets; then each
 //! block is scanned and its offset added (three reads or writes per value in all).
-//! Workgroup scans use shared memory only (`shaders/prefix_sum_workgroup.wgsl`), so no subgroup feature
+//! Workgroup scans use shared memory only (`shaders/primitives/prefix_sum_workgroup.wgsl`), so no subgroup feature
 //! is needed. Sums wrap modulo 2³² like `u32::wrapping_add`.
 
 use std::sync::Mutex;
@@ -16,8 +16,8 @@ use crate::gpu::{GpuContext, dispatch_size};
 pub const SCAN_BLOCK: u32 = 4096;
 
 /// The shared-memory workgroup scan prepended to the scan shader.
-const WORKGROUP_SCAN_WGSL: &str = include_str!("../../shaders/prefix_sum_workgroup.wgsl");
-const PREFIX_SUM_WGSL: &str = include_str!("../../shaders/prefix_sum.wgsl");
+const WORKGROUP_SCAN_WGSL: &str = include_str!("../../shaders/primitives/prefix_sum_workgroup.wgsl");
+const PREFIX_SUM_WGSL: &str = include_str!("../../shaders/primitives/prefix_sum.wgsl");
 
 /// Whether element `i` of the output includes input `i` (inclusive) or only inputs `0..i` (exclusive).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -40,18 +40,20 @@ use crate::render::prefix_sum::PrefixSum;
 use crate::render::sort::RadixSort;
 use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
 
-const COMMON_WGSL: &str = include_str!("../../shaders/project_common.wgsl");
-const SH_WGSL: &str = include_str!("../../shaders/sh.wgsl");
-const PROJECT_FORWARD_WGSL: &str = include_str!("../../shaders/project_forward.wgsl");
-const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/map_intersections.wgsl");
-const RASTERIZE_COMMON_WGSL: &str = include_str!("../../shaders/rasterize_common.wgsl");
-const RASTERIZE_WGSL: &str = include_str!("../../shaders/rasterize.wgsl");
-const RASTERIZE_LANES_WGSL: &str = include_str!("../../shaders/rasterize_lanes.wgsl");
-const RASTERIZE_BACKWARD_COMMON_WGSL: &str = include_str!("../../shaders/rasterize_backward_common.wgsl");
-const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/rasterize_backward.wgsl");
-const RASTERIZE_BACKWARD_LANES_WGSL: &str = include_str!("../../shaders/rasterize_backward_lanes.wgsl");
-const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/project_backward.wgsl");
-const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../shaders/reduce_camera_grads.wgsl");
+const COMMON_WGSL: &str = include_str!("../../shaders/render/project_common.wgsl");
+const SH_WGSL: &str = include_str!("../../shaders/render/sh.wgsl");
+const PROJECT_FORWARD_WGSL: &str = include_str!("../../shaders/render/project_forward.wgsl");
+const MAP_INTERSECTIONS_WGSL: &str = include_str!("../../shaders/render/map_intersections.wgsl");
+const RASTERIZE_COMMON_WGSL: &str = include_str!("../../shaders/render/rasterize_common.wgsl");
+const RASTERIZE_WGSL: &str = include_str!("../../shaders/render/rasterize.wgsl");
+const RASTERIZE_LANES_WGSL: &str = include_str!("../../shaders/render/rasterize_lanes.wgsl");
+const RASTERIZE_BACKWARD_COMMON_WGSL: &str =
+    include_str!("../../shaders/render/rasterize_backward_common.wgsl");
+const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../shaders/render/rasterize_backward.wgsl");
+const RASTERIZE_BACKWARD_LANES_WGSL: &str =
+    include_str!("../../shaders/render/rasterize_backward_lanes.wgsl");
+const PROJECT_BACKWARD_WGSL: &str = include_str!("../../shaders/render/project_backward.wgsl");
+const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../shaders/render/reduce_camera_grads.wgsl");
 
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
 const SPLAT_FLOATS: u64 = 10;

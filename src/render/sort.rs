@@ -4,7 +4,7 @@
 //! Least-significant digit first, [`RADIX_BITS`] bits per pass, only as many passes as the caller's
 //! `key_bits` need (8 for f32 depth bits, 4 for 13-bit tile ids). Each pass: a per-block digit histogram
 //! (`count_digits`), one exclusive [`PrefixSum`] over all histograms, and a stable in-block scatter
-//! (`shaders/sort.wgsl`). Shared memory only, no subgroup operations, so it runs on any adapter
+//! (`shaders/primitives/sort.wgsl`). Shared memory only, no subgroup operations, so it runs on any adapter
 //! (lavapipe's subgroup size of 8 included). Scratch buffers are cached and grow with the largest count.
 
 use std::sync::Mutex;
@@ -20,7 +20,7 @@ pub const RADIX_BITS: u32 = 4;
 pub const SORT_BLOCK: u32 = 4096;
 const BINS: u32 = 1 << RADIX_BITS;
 
-const SORT_WGSL: &str = include_str!("../../shaders/sort.wgsl");
+const SORT_WGSL: &str = include_str!("../../shaders/primitives/sort.wgsl");
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]

@@ -1,4 +1,4 @@
-//! Adam on the GPU (`shaders/adam.wgsl`), PyTorch's bias-corrected formulation, one dispatch per parameter
+//! Adam on the GPU (`shaders/train/adam.wgsl`), PyTorch's bias-corrected formulation, one dispatch per parameter
 //! group, and the plain f64 CPU reference the tests compare it with.
 //!
 //! Per element, at global step `t ≥ 1` with gradient `g`:
@@ -120,7 +120,7 @@ pub struct AdamBuffers<'a> {
 impl AdamKernel {
     pub fn new(ctx: &GpuContext) -> AdamKernel {
         AdamKernel {
-            pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/adam.wgsl"), "main"),
+            pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/train/adam.wgsl"), "main"),
         }
     }
 

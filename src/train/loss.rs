@@ -1,5 +1,5 @@
 //! The training loss with its exact gradient: `L = (1 − λ)·L1 + λ·(1 − SSIM)`, λ = 0.2 by default
-//! (3DGS). On a GPU it runs as the passes of `shaders/loss.wgsl`, with no readback; on a CPU adapter
+//! (3DGS). On a GPU it runs as the passes of `shaders/train/loss.wgsl`, with no readback; on a CPU adapter
 //! (lavapipe) the same maths runs as plain Rust on the host (`loss_host.rs`), which is several times faster
 //! there ([`LossDevice`]).
 //!
@@ -18,7 +18,7 @@
 //! `∂SSIM/∂x = (G∗∂s/∂a + 2x·G∗∂s/∂Exx + y·G∗∂s/∂Exy) / N`. Every convolution runs as a horizontal then a
 //! vertical 11-tap pass (exact for zero padding, because the window is separable). In f32 the kernels
 //! evaluate the same quantities in a form without large cancellations near convergence (through
-//! `(μx − μy)²` and the blurred `(x − y)²`; see `shaders/loss.wgsl`).
+//! `(μx − μy)²` and the blurred `(x − y)²`; see `shaders/train/loss.wgsl`).
 
 use anyhow::{Result, ensure};
 
@@ -33,7 +33,7 @@ pub const SSIM_SIGMA: f64 = 1.5;
 pub const SSIM_C1: f64 = 0.01 * 0.01;
 pub const SSIM_C2: f64 = 0.03 * 0.03;
 
-const LOSS_WGSL: &str = include_str!("../../shaders/loss.wgsl");
+const LOSS_WGSL: &str = include_str!("../../shaders/train/loss.wgsl");
 /// Invocations per workgroup and pixels per invocation along a row or column (as in the shader).
 const WG: u32 = 64;
 const SEGMENT: u32 = 32;

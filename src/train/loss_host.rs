@@ -203,7 +203,7 @@ fn blur_column(
 }
 
 /// From the blurred statistics of one pixel and channel: `[A, E, C, 1 − s]`, in the conditioned form of
-/// `ssim_terms` in `shaders/loss.wgsl` (through δ1 = (μx − μy)² and δ2 = σ²(x − y), no large cancellations).
+/// `ssim_terms` in `shaders/train/loss.wgsl` (through δ1 = (μx − μy)² and δ2 = σ²(x − y), no large cancellations).
 fn ssim_terms(mx: f32, my: f32, exx: f32, eyy: f32, edd: f32) -> [f32; 4] {
     let (c1, c2) = (SSIM_C1 as f32, SSIM_C2 as f32);
     let mean_diff = mx - my;

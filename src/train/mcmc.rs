@@ -1,7 +1,7 @@
 //! 3DGS-MCMC (Kheradmand et al. 2024, as in gsplat's `MCMCStrategy` and ubc-vision/3dgs-mcmc): the
 //! per-step position noise, the gradients of the opacity and scale regularisers, and relocation and growth
-//! every 100 steps. Kernels: `shaders/mcmc_noise.wgsl`, `shaders/mcmc_regularise.wgsl`,
-//! `shaders/mcmc_rows.wgsl`.
+//! every 100 steps. Kernels: `shaders/train/mcmc_noise.wgsl`, `shaders/train/mcmc_regularise.wgsl`,
+//! `shaders/train/mcmc_rows.wgsl`.
 //!
 //! Relocation (the paper's Eq. 9, with gsplat's clamp): a source sampled `N − 1` times gets
 //! `o' = clamp(1 − (1 − o)^(1/N), 0.005, 1 − ε)` and scales `s·o/d` with
@@ -313,15 +313,19 @@ impl McmcKernels {
         McmcKernels {
             noise: ctx.compute_pipeline(
                 "mcmc noise",
-                include_str!("../../shaders/mcmc_noise.wgsl"),
+                include_str!("../../shaders/train/mcmc_noise.wgsl"),
                 "main",
             ),
             regularise: ctx.compute_pipeline(
                 "mcmc regularise",
-                include_str!("../../shaders/mcmc_regularise.wgsl"),
+                include_str!("../../shaders/train/mcmc_regularise.wgsl"),
                 "main",
             ),
-            rows: ctx.compute_pipeline("mcmc rows", include_str!("../../shaders/mcmc_rows.wgsl"), "main"),
+            rows: ctx.compute_pipeline(
+                "mcmc rows",
+                include_str!("../../shaders/train/mcmc_rows.wgsl"),
+                "main",
+            ),
             noise_uniforms: ctx.params_from(
                 "mcmc noise uniforms",
                 &<NoiseUniforms as bytemuck::Zeroable>::zeroed(),
