@@ -14,10 +14,10 @@ use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
 use nvs::scene::PointCloud;
 use nvs::scene::poses_json::{PoseEntry, read_poses_json};
 use nvs::sessions::Similarity3;
-use nvs::sessions::capture::{
-    Initializer, SessionOptions, SessionRun, reconstruct_in_sessions, reconstruct_streaming, session_layout,
-};
+use nvs::sessions::capture::{SessionOptions, SessionRun, reconstruct_in_sessions, session_layout};
 use nvs::sessions::reference::align_to_reference;
+use nvs::sessions::stream_capture::reconstruct_streaming;
+use nvs::sfm::Initializer;
 use nvs::sfm::Reconstruction;
 
 fn scene() -> PathBuf {

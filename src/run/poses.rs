@@ -7,12 +7,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 
-use crate::sessions::capture::{
-    Initializer, MAX_BUNDLE_CAMERAS, SessionOptions, reconstruct_in_sessions, reconstruct_streaming,
-    session_layout,
-};
+use crate::sessions::capture::{SessionOptions, reconstruct_in_sessions, session_layout};
 use crate::sessions::reference::{align_to_reference, check_reference_files};
+use crate::sessions::stream_capture::reconstruct_streaming;
+use crate::sfm::Initializer;
 use crate::sfm::export::write_reconstruction;
+use crate::sfm::whole_set_bundle::MAX_BUNDLE_CAMERAS;
 use crate::sfm::{Detector, Positioning, Reconstruction};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]

@@ -11,7 +11,7 @@ use super::RunFolder;
 use crate::camera::Camera;
 use crate::render::Gaussians;
 use crate::scene::{LoadOptions, Scene, SceneError};
-use crate::sessions::capture::Initializer;
+use crate::sfm::Initializer;
 use crate::train::config::{InitKind, TrainConfig};
 
 /// A posed scene without points starts from points triangulated with its cameras when at least this

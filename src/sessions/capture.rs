@@ -1,25 +1,22 @@
-//! The `nvs poses` pipelines for long and large captures, built on the solvers of this module:
-//!
-//! - [`reconstruct_in_sessions`]: order the images ([`super::order_images`]), split them into overlapping
-//!   sessions ([`super::split_sessions`]), estimate each session's cameras with the chosen [`Initializer`]
-//!   (the code the single run uses), join each session to the growing map by Sim(3) on the shared cameras
-//!   ([`super::join_session`]; a session that cannot be joined is left out and reported), optimise the
-//!   pose graph over all sessions ([`super::optimise_sessions`], first camera fixed), merge the sessions'
-//!   points, close loops across sessions and solve the whole view graph again (feature initializer,
-//!   [`super::loop_closure`]), bundle-adjust the merged tracks over the whole set
-//!   ([`crate::geometry::bundle`], up to [`MAX_BUNDLE_CAMERAS`] cameras) and run the global alignment
-//!   ([`crate::align`]) over the whole set on the matches the merged tracks imply. A session keeps only its cameras and points once it is done; its
-//!   images and features are dropped with the session's reconstruction (except for the loop closure,
-//!   which keeps every image's features).
+//! Overlapping sessions for long and large captures, [`reconstruct_in_sessions`]: order the images
+//! ([`super::order_images`]), split them into overlapping sessions ([`super::split_sessions`]), estimate
+//! each session's cameras with the chosen [`Initializer`] (the code the single run uses), join each
+//! session to the growing map by Sim(3) on the shared cameras ([`super::join_session`]; a session that
+//! cannot be joined is left out and reported), optimise the pose graph over all sessions
+//! ([`super::optimise_sessions`], first camera fixed), merge the sessions' points, close loops across
+//! sessions and solve the whole view graph again (feature initializer, [`super::loop_closure`]),
+//! bundle-adjust the merged tracks over the whole set ([`crate::sfm::whole_set_bundle`]) and run the
+//! global alignment over the whole set ([`super::whole_set`]). A session keeps only its cameras and
+//! points once it is done; its images and features are dropped with the session's reconstruction
+//! (except for the loop closure, which keeps every image's features). Streaming a capture through a
+//! sliding window is [`super::stream_capture`].
 //!
 //! The global alignment minimises epipolar distances only; after the bundle adjustment it can move the
 //! cameras away from what the tracks say (on fountain_p11 it raised the tracks' reprojection error from
 //! 0.49 to 0.56 px), so its cameras are kept only when the re-triangulated tracks fit them at least as
 //! well as before.
-//! - [`reconstruct_streaming`]: frames in name order through a [`super::SlidingWindow`] of `W` frames, each
-//!   window estimated by the initializer; only the cameras leave the window (no points).
 //!
-//! Merging points: the same image gets the same ORB keypoints in every session (detection is
+//! Merging points: the same image gets the same keypoints in every session (detection is
 //! deterministic), so two session points that share an `(image, keypoint)` observation are the same scene
 //! point; they are fused into one track. Every merged track is then re-triangulated from the final cameras
 //! (and dropped when it fails the reprojection and angle checks of the single run's triangulation). Points
@@ -34,83 +31,14 @@ use nalgebra::Vector3;
 
 use super::loop_closure::{CaptureGraph, LoopClosureSummary, MAX_LOOP_CLOSURE_IMAGES};
 use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
-use super::{
-    CameraPose, JoinParams, Similarity3, SlidingWindow, WindowEstimator, join_session, order_images,
-    split_sessions,
-};
-use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
-use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
-use crate::geometry::distortion::undistort_pixel;
+use super::whole_set::{GlobalAlignmentSummary, align_whole_set};
+use super::{CameraPose, JoinParams, Similarity3, join_session, order_images, split_sessions};
 use crate::geometry::triangulate::{
     TriangulationChecks, View, pixel_reprojection_error, triangulate_checked_pixels,
 };
 use crate::sfm::pipeline::stage_bar;
-use crate::sfm::{Detector, GraphStats, Pose, Positioning, Reconstruction, SfmOptions, SparsePoint};
-
-/// How each piece of the capture gets its cameras: the same code as the single run.
-#[derive(Clone, Debug)]
-pub enum Initializer {
-    /// Features and global SfM ([`crate::sfm::estimate_cameras`]), with an optional focal prior.
-    Features {
-        focal: Option<f64>,
-        detector: Detector,
-        /// Longest side the features are found at ([`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
-        max_image_size: u32,
-        positioning: Positioning,
-    },
-    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
-    Vggt { weights: PathBuf },
-}
-
-/// Working memory per VGGT image (activations of the 1B model at 518 px, f32); an estimate.
-const VGGT_BYTES_PER_IMAGE: u64 = 64 << 20;
-/// Working memory per feature-pipeline image: the decoded image, its grey pyramid (f32) and keypoints.
-const FEATURE_BYTES_PER_PIXEL: u64 = 16;
-
-impl Initializer {
-    /// Cameras and points of `images` (all the same size); progress bars and the summary line when
-    /// `progress`.
-    pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
-        match self {
-            Initializer::Vggt { weights } => crate::sfm::estimate_cameras_vggt(images, weights, progress),
-            Initializer::Features { .. } => {
-                crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())
-            }
-        }
-    }
-
-    /// The settings of the feature pipeline (`None` for VGGT).
-    pub fn sfm_options(&self, progress: bool) -> Option<SfmOptions> {
-        match self {
-            Initializer::Features {
-                focal,
-                detector,
-                max_image_size,
-                positioning,
-            } => {
-                let mut options = SfmOptions {
-                    focal: *focal,
-                    progress,
-                    ..SfmOptions::with_method(*detector, *positioning)
-                };
-                match &mut options.features {
-                    crate::features::FeatureParams::Sift(p) => p.max_image_size = *max_image_size,
-                    crate::features::FeatureParams::Orb(p) => p.max_image_size = *max_image_size,
-                }
-                Some(options)
-            }
-            Initializer::Vggt { .. } => None,
-        }
-    }
-
-    /// Estimated working memory of one image of `width × height` pixels.
-    pub fn bytes_per_image(&self, width: u32, height: u32) -> u64 {
-        match self {
-            Initializer::Features { .. } => FEATURE_BYTES_PER_PIXEL * width as u64 * height as u64,
-            Initializer::Vggt { .. } => VGGT_BYTES_PER_IMAGE,
-        }
-    }
-}
+use crate::sfm::whole_set_bundle::{BundleSummary, bundle_whole_set};
+use crate::sfm::{GraphStats, Initializer, Pose, Reconstruction, SparsePoint};
 
 /// Session size and overlap from the flags: both given are checked; with only the size, the overlap is a
 /// third of it (at least 3); with only the overlap, the size is as many images as `budget_bytes` holds at
@@ -152,7 +80,7 @@ pub struct SessionOptions {
     pub size: usize,
     pub overlap: usize,
     /// Bundle-adjust the merged tracks over the whole set after the pose graph (skipped above
-    /// [`MAX_BUNDLE_CAMERAS`] registered images: its reduced camera system is dense).
+    /// [`crate::sfm::whole_set_bundle::MAX_BUNDLE_CAMERAS`] registered images: its reduced camera system is dense).
     pub bundle_adjustment: bool,
     /// Run the global alignment ([`crate::align`]) over the whole set at the end.
     pub global_alignment: bool,
@@ -161,34 +89,6 @@ pub struct SessionOptions {
     pub loop_closure: bool,
     pub progress: bool,
 }
-
-/// What the global alignment over the whole set did.
-#[derive(Clone, Debug)]
-pub struct GlobalAlignmentSummary {
-    pub pairs: usize,
-    pub matches: usize,
-    pub initial_median_error: f64,
-    pub final_median_error: f64,
-    /// Mean reprojection error (px) of the re-triangulated tracks before and after the alignment.
-    pub reprojection_error: (f64, f64),
-    /// Whether its cameras were kept: only when they do not raise the tracks' reprojection error.
-    pub accepted: bool,
-}
-
-/// What the bundle adjustment over the whole set did.
-#[derive(Clone, Debug)]
-pub struct BundleSummary {
-    pub cameras: usize,
-    pub points: usize,
-    pub observations: usize,
-    pub iterations: usize,
-    /// RMS reprojection error (px) before and after.
-    pub initial_rms: f64,
-    pub final_rms: f64,
-}
-
-/// The bundle adjustment over the whole set is skipped above this many registered images.
-pub const MAX_BUNDLE_CAMERAS: usize = 400;
 
 /// The merged result of a session run.
 #[derive(Clone, Debug)]
@@ -228,17 +128,17 @@ struct SessionPiece {
     unregistered: Vec<(usize, String)>,
 }
 
-fn file_name(path: &Path) -> String {
+pub(super) fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| path.display().to_string())
 }
 
-fn camera_pose(pose: &Pose) -> CameraPose {
+pub(super) fn camera_pose(pose: &Pose) -> CameraPose {
     CameraPose::from_world_to_camera(pose.rotation, pose.translation)
 }
 
-fn sfm_pose(pose: &CameraPose) -> Pose {
+pub(super) fn sfm_pose(pose: &CameraPose) -> Pose {
     Pose {
         rotation: pose.rotation,
         translation: pose.translation(),
@@ -669,342 +569,6 @@ fn retriangulate(reconstruction: &mut Reconstruction) {
     };
 }
 
-/// At most this many matches feed the global alignment over the whole set (about 32 bytes each, and as
-/// much again inside the alignment), so its memory does not grow with the length of the capture: the
-/// observation pairs of long tracks grow with its square (150 orbit frames already gave 1.66 M).
-pub const MAX_WHOLE_SET_MATCHES: usize = 400_000;
-
-/// Whether the `m`-th of `total` candidates is kept when `cap` of them are kept evenly spaced.
-fn kept_evenly(m: usize, total: usize, cap: usize) -> bool {
-    total <= cap || (m + 1) * cap / total > m * cap / total
-}
-
-/// Every observation pair of `point` between allowed cameras, as `(i, j, a, b)`: local camera indices
-/// `i < j` (`local` maps images to them, `usize::MAX` when unregistered) and the observations' indices.
-fn observation_pairs<'a>(
-    point: &'a SparsePoint,
-    local: &'a [usize],
-    allowed: &'a std::collections::HashSet<(usize, usize)>,
-) -> impl Iterator<Item = (usize, usize, usize, usize)> + 'a {
-    let track = &point.track;
-    (0..track.len()).flat_map(move |a| {
-        (a + 1..track.len()).filter_map(move |b| {
-            let (la, lb) = (local[track[a].0], local[track[b].0]);
-            if la == usize::MAX || lb == usize::MAX {
-                return None;
-            }
-            let (i, j, a, b) = if la < lb { (la, lb, a, b) } else { (lb, la, b, a) };
-            allowed.contains(&(i, j)).then_some((i, j, a, b))
-        })
-    })
-}
-
-/// The global alignment ([`crate::align::global_alignment`]) over all registered cameras, on the matches
-/// that the merged tracks imply (pairs of observations of a point, between cameras whose relative
-/// rotation the alignment accepts), thinned evenly to at most [`MAX_WHOLE_SET_MATCHES`]. It
-/// moves the cameras and the intrinsics (the points are left for the caller to re-triangulate). `None` when
-/// no pair qualifies.
-fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
-    let registered: Vec<usize> = (0..reconstruction.poses.len())
-        .filter(|&i| reconstruction.poses[i].is_some())
-        .collect();
-    let mut local = vec![usize::MAX; reconstruction.poses.len()];
-    for (k, &i) in registered.iter().enumerate() {
-        local[i] = k;
-    }
-    let poses: Vec<Pose> = registered
-        .iter()
-        .map(|&i| reconstruction.poses[i].unwrap())
-        .collect();
-    let options = AlignOptions::default();
-    let allowed: std::collections::HashSet<(usize, usize)> =
-        pairs_under_rotation(&poses, options.max_pair_rotation_deg)
-            .into_iter()
-            .collect();
-    // Count first, then allocate only what is kept.
-    let total: usize = reconstruction
-        .points
-        .iter()
-        .map(|p| observation_pairs(p, &local, &allowed).count())
-        .sum();
-    let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
-    let mut depths = Vec::new();
-    // The alignment's camera is a pinhole: it gets the keypoints undistorted with the shared k1 (which it
-    // leaves as it is).
-    let (pinhole, k1) = (reconstruction.intrinsics, reconstruction.k1);
-    let mut m = 0;
-    for point in &reconstruction.points {
-        for &(image, _) in &point.track {
-            if let Some(pose) = reconstruction.poses[image] {
-                depths.push((pose.rotation * point.position + pose.translation).z);
-            }
-        }
-        for (i, j, a, b) in observation_pairs(point, &local, &allowed) {
-            m += 1;
-            if !kept_evenly(m - 1, total, MAX_WHOLE_SET_MATCHES) {
-                continue;
-            }
-            let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
-                i,
-                j,
-                points_i: Vec::new(),
-                points_j: Vec::new(),
-            });
-            entry.points_i.push(undistort_pixel(pinhole, k1, point.pixels[a]));
-            entry.points_j.push(undistort_pixel(pinhole, k1, point.pixels[b]));
-        }
-    }
-    if pairs.is_empty() {
-        return None;
-    }
-    depths.retain(|d| d.is_finite() && *d > 0.0);
-    depths.sort_by(f64::total_cmp);
-    let scene_scale = depths.get(depths.len() / 2).copied().unwrap_or(1.0);
-    let mut matches: Vec<PairMatches> = pairs.into_values().collect();
-    matches.sort_by_key(|m| (m.i, m.j));
-    let [focal, cx, cy] = reconstruction.intrinsics;
-    let intrinsics = SharedIntrinsics {
-        focal,
-        cx,
-        cy,
-        width: reconstruction.width,
-        height: reconstruction.height,
-    };
-    let options = AlignOptions {
-        scene_scale,
-        ..options
-    };
-    let result = global_alignment(&poses, intrinsics, &matches, &options)?;
-    for (&i, pose) in registered.iter().zip(&result.poses) {
-        reconstruction.poses[i] = Some(*pose);
-    }
-    reconstruction.intrinsics = [
-        result.intrinsics.focal,
-        result.intrinsics.cx,
-        result.intrinsics.cy,
-    ];
-    Some(GlobalAlignmentSummary {
-        pairs: result.pairs_used,
-        matches: result.matches_used,
-        initial_median_error: result.initial_median_error,
-        final_median_error: result.final_median_error,
-        reprojection_error: (f64::NAN, f64::NAN),
-        accepted: true,
-    })
-}
-
-/// Bundle adjustment ([`crate::geometry::bundle`]) of all registered cameras, the shared focal length and
-/// the merged tracks, the first registered camera held constant. `None` without tracks or above
-/// [`MAX_BUNDLE_CAMERAS`] cameras.
-pub fn bundle_whole_set(reconstruction: &mut Reconstruction) -> Option<BundleSummary> {
-    let registered: Vec<usize> = (0..reconstruction.poses.len())
-        .filter(|&i| reconstruction.poses[i].is_some())
-        .collect();
-    if registered.len() > MAX_BUNDLE_CAMERAS || registered.len() < 2 {
-        return None;
-    }
-    let mut camera = vec![usize::MAX; reconstruction.poses.len()];
-    for (k, &i) in registered.iter().enumerate() {
-        camera[i] = k;
-    }
-    let mut points = Vec::new();
-    let mut owners = Vec::new();
-    let mut observations = Vec::new();
-    for (id, point) in reconstruction.points.iter().enumerate() {
-        if point.track.len() < 2 {
-            continue;
-        }
-        for (&(image, _), &pixel) in point.track.iter().zip(&point.pixels) {
-            observations.push(Observation {
-                camera: camera[image],
-                point: points.len(),
-                pixel,
-            });
-        }
-        points.push(point.position);
-        owners.push(id);
-    }
-    if points.is_empty() {
-        return None;
-    }
-    let mut problem = BundleProblem {
-        rotations: registered
-            .iter()
-            .map(|&i| reconstruction.poses[i].unwrap().rotation)
-            .collect(),
-        translations: registered
-            .iter()
-            .map(|&i| reconstruction.poses[i].unwrap().translation)
-            .collect(),
-        intrinsics: reconstruction.intrinsics,
-        k1: reconstruction.k1,
-        points,
-        observations,
-    };
-    let initial_rms = problem.rms_error();
-    let options = BundleOptions {
-        constant_cameras: (0..registered.len()).map(|k| k == 0).collect(),
-        // Sessions whose cameras have radial distortion (the feature pipeline) keep refining it.
-        refine_k1: reconstruction.k1 != 0.0,
-        ..BundleOptions::default()
-    };
-    let report = bundle_adjust(&mut problem, &options);
-    // A degenerate configuration may pull the focal length away; keep the cameras physical.
-    if !(problem.intrinsics[0] > 0.0 && problem.intrinsics[0].is_finite()) {
-        return None;
-    }
-    reconstruction.intrinsics = problem.intrinsics;
-    if problem.k1.is_finite() {
-        reconstruction.k1 = problem.k1;
-    }
-    for (k, &i) in registered.iter().enumerate() {
-        reconstruction.poses[i] = Some(Pose {
-            rotation: problem.rotations[k],
-            translation: problem.translations[k],
-        });
-    }
-    for (p, &id) in problem.points.iter().zip(&owners) {
-        reconstruction.points[id].position = *p;
-    }
-    Some(BundleSummary {
-        cameras: registered.len(),
-        points: owners.len(),
-        observations: problem.observations.len(),
-        iterations: report.iterations,
-        initial_rms,
-        final_rms: report.rms_error,
-    })
-}
-
-/// The stride of a streaming window of `window` frames: half the window, so that every estimate shares
-/// at least 3 placed frames with the world.
-pub fn stream_stride(window: usize) -> usize {
-    (window / 2).min(window.saturating_sub(3)).max(1)
-}
-
-/// The result of [`reconstruct_streaming`]: cameras only (no points).
-#[derive(Clone, Debug)]
-pub struct StreamRun {
-    /// Frames in name order; intrinsics are the mean over the windows.
-    pub reconstruction: Reconstruction,
-    pub images: Vec<PathBuf>,
-    pub window: usize,
-    pub stride: usize,
-    /// Window estimates made.
-    pub estimates: usize,
-    /// The most frames held at once (never more than `window`).
-    pub peak_frames: usize,
-}
-
-/// Running mean of the windows' intrinsics.
-#[derive(Default)]
-struct WindowStats {
-    intrinsics_sum: [f64; 3],
-    k1_sum: f64,
-    estimates: usize,
-    size: Option<(u32, u32)>,
-}
-
-/// Estimates a window of frames (indices into `images`) with the initializer.
-struct WindowReconstructor<'a> {
-    init: &'a Initializer,
-    images: &'a [PathBuf],
-    stats: &'a mut WindowStats,
-}
-
-impl WindowEstimator<usize> for WindowReconstructor<'_> {
-    fn estimate(&mut self, frames: &[&usize]) -> Result<Vec<CameraPose>> {
-        let paths: Vec<PathBuf> = frames.iter().map(|&&k| self.images[k].clone()).collect();
-        let r = self.init.estimate(&paths, false)?;
-        let missing = r.unregistered_with_reasons();
-        ensure!(
-            missing.is_empty(),
-            "the window could not register {} (a streaming window needs every frame; try a larger --window)",
-            missing.join(", ")
-        );
-        match self.stats.size {
-            None => self.stats.size = Some((r.width, r.height)),
-            Some(size) => ensure!(
-                size == (r.width, r.height),
-                "all images must have the same size: {}×{} then {}×{} ({})",
-                size.0,
-                size.1,
-                r.width,
-                r.height,
-                file_name(&paths[0])
-            ),
-        }
-        for (a, b) in self.stats.intrinsics_sum.iter_mut().zip(r.intrinsics) {
-            *a += b;
-        }
-        self.stats.k1_sum += r.k1;
-        self.stats.estimates += 1;
-        Ok(r.poses.iter().map(|p| camera_pose(p.as_ref().unwrap())).collect())
-    }
-}
-
-/// Cameras of `images` (taken in file-name order) from a sliding window of `window` frames: each frame's
-/// camera is emitted when the window passes it, so at most `window` frames are held at once.
-pub fn reconstruct_streaming(
-    images: &[PathBuf],
-    init: &Initializer,
-    window: usize,
-    progress: bool,
-) -> Result<StreamRun> {
-    let mut ordered = images.to_vec();
-    ordered.sort_by_key(|p| (p.file_name().map(|n| n.to_os_string()), p.clone()));
-    let stride = stream_stride(window);
-    let mut stats = WindowStats::default();
-    let bar = stage_bar(progress, ordered.len() as u64, "stream");
-    let mut poses: Vec<Option<CameraPose>> = vec![None; ordered.len()];
-    let peak_frames = {
-        let estimator = WindowReconstructor {
-            init,
-            images: &ordered,
-            stats: &mut stats,
-        };
-        let mut sliding = SlidingWindow::new(window, stride, estimator, JoinParams::default())
-            .with_context(|| format!("--window {window}"))?;
-        for (k, path) in ordered.iter().enumerate() {
-            bar.set_message(file_name(path));
-            if let Some(e) = sliding.push(k)? {
-                poses[e.frame] = Some(e.pose);
-                bar.inc(1);
-            }
-        }
-        let peak = sliding.peak_len();
-        for e in sliding.finish()? {
-            poses[e.frame] = Some(e.pose);
-            bar.inc(1);
-        }
-        peak
-    };
-    bar.finish();
-    let (width, height) = stats.size.context("streaming: no window was estimated")?;
-    let count = stats.estimates.max(1) as f64;
-    let reconstruction = Reconstruction {
-        names: ordered.iter().map(|p| file_name(p)).collect(),
-        width,
-        height,
-        intrinsics: stats.intrinsics_sum.map(|v| v / count),
-        k1: stats.k1_sum / count,
-        poses: poses.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
-        points: Vec::new(),
-        mean_reprojection_error: f64::NAN,
-        unregistered_reasons: vec![None; ordered.len()],
-        graph: GraphStats::default(),
-        report: None,
-    };
-    Ok(StreamRun {
-        reconstruction,
-        images: ordered,
-        window,
-        stride,
-        estimates: stats.estimates,
-        peak_frames,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1016,21 +580,6 @@ mod tests {
             error: 0.0,
             track: track.to_vec(),
             pixels: track.iter().map(|&(i, k)| [i as f64, k as f64]).collect(),
-        }
-    }
-
-    #[test]
-    fn kept_evenly_keeps_the_cap_spread_over_the_candidates() {
-        for (total, cap) in [(10, 20), (10, 10), (1000, 7), (1001, 400), (65_537, 1000)] {
-            let kept: Vec<usize> = (0..total).filter(|&m| kept_evenly(m, total, cap)).collect();
-            assert_eq!(kept.len(), cap.min(total), "total {total}, cap {cap}");
-            // Evenly spread: no gap between kept candidates is longer than the stride rounded up.
-            let stride = total.div_ceil(cap);
-            assert!(
-                kept.windows(2).all(|w| w[1] - w[0] <= stride),
-                "total {total}, cap {cap}"
-            );
-            assert!(kept[0] < stride && total - 1 - kept[kept.len() - 1] < stride);
         }
     }
 
@@ -1087,17 +636,5 @@ mod tests {
         let tracked: Vec<_> = piece.points.iter().filter(|p| !p.track.is_empty()).collect();
         assert_eq!(tracked.len(), 1);
         assert_eq!(tracked[0].track, vec![(10, 1), (11, 2)]);
-    }
-
-    #[test]
-    fn stream_stride_leaves_three_shared_frames() {
-        for window in 4..40 {
-            let stride = stream_stride(window);
-            assert!(
-                stride >= 1 && stride + 3 <= window,
-                "window {window}: stride {stride}"
-            );
-        }
-        assert_eq!(stream_stride(8), 4);
     }
 }

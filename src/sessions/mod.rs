@@ -25,6 +25,8 @@ pub mod pose_graph;
 pub mod reference;
 pub mod split;
 pub mod stream;
+pub mod stream_capture;
+pub mod whole_set;
 
 use nalgebra::{Matrix3, Vector3};
 

@@ -27,14 +27,17 @@
 pub mod check;
 pub mod export;
 pub mod incremental;
+pub mod initializer;
 pub mod known_cameras;
 pub mod pipeline;
 pub mod tracks;
 pub mod vggt_init;
+pub mod whole_set_bundle;
 
 use nalgebra::{Matrix3, Vector3};
 
 pub use incremental::{IncrementalOptions, reconstruct, reconstruct_with_candidates};
+pub use initializer::Initializer;
 pub use pipeline::{Detector, Positioning, SfmOptions, estimate_cameras};
 pub use vggt_init::estimate_cameras_vggt;
 

@@ -870,7 +870,7 @@ pub fn place_left_out(
     };
     let late = register_against_model(reconstruction, features, options, &wide);
     if !late.registered.is_empty() {
-        crate::sessions::capture::bundle_whole_set(reconstruction);
+        crate::sfm::whole_set_bundle::bundle_whole_set(reconstruction);
     }
     late
 }

@@ -1,0 +1,165 @@
+//! The global alignment over the whole set of a session run, on the matches that the merged tracks
+//! imply.
+
+use std::collections::HashMap;
+
+use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::geometry::distortion::undistort_pixel;
+use crate::sfm::{Pose, Reconstruction, SparsePoint};
+
+/// What the global alignment over the whole set did.
+#[derive(Clone, Debug)]
+pub struct GlobalAlignmentSummary {
+    pub pairs: usize,
+    pub matches: usize,
+    pub initial_median_error: f64,
+    pub final_median_error: f64,
+    /// Mean reprojection error (px) of the re-triangulated tracks before and after the alignment.
+    pub reprojection_error: (f64, f64),
+    /// Whether its cameras were kept: only when they do not raise the tracks' reprojection error.
+    pub accepted: bool,
+}
+
+/// At most this many matches feed the global alignment over the whole set (about 32 bytes each, and as
+/// much again inside the alignment), so its memory does not grow with the length of the capture: the
+/// observation pairs of long tracks grow with its square (150 orbit frames already gave 1.66 M).
+pub const MAX_WHOLE_SET_MATCHES: usize = 400_000;
+
+/// Whether the `m`-th of `total` candidates is kept when `cap` of them are kept evenly spaced.
+fn kept_evenly(m: usize, total: usize, cap: usize) -> bool {
+    total <= cap || (m + 1) * cap / total > m * cap / total
+}
+
+/// Every observation pair of `point` between allowed cameras, as `(i, j, a, b)`: local camera indices
+/// `i < j` (`local` maps images to them, `usize::MAX` when unregistered) and the observations' indices.
+fn observation_pairs<'a>(
+    point: &'a SparsePoint,
+    local: &'a [usize],
+    allowed: &'a std::collections::HashSet<(usize, usize)>,
+) -> impl Iterator<Item = (usize, usize, usize, usize)> + 'a {
+    let track = &point.track;
+    (0..track.len()).flat_map(move |a| {
+        (a + 1..track.len()).filter_map(move |b| {
+            let (la, lb) = (local[track[a].0], local[track[b].0]);
+            if la == usize::MAX || lb == usize::MAX {
+                return None;
+            }
+            let (i, j, a, b) = if la < lb { (la, lb, a, b) } else { (lb, la, b, a) };
+            allowed.contains(&(i, j)).then_some((i, j, a, b))
+        })
+    })
+}
+
+/// The global alignment ([`crate::align::global_alignment`]) over all registered cameras, on the matches
+/// that the merged tracks imply (pairs of observations of a point, between cameras whose relative
+/// rotation the alignment accepts), thinned evenly to at most [`MAX_WHOLE_SET_MATCHES`]. It
+/// moves the cameras and the intrinsics (the points are left for the caller to re-triangulate). `None` when
+/// no pair qualifies.
+pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
+    let registered: Vec<usize> = (0..reconstruction.poses.len())
+        .filter(|&i| reconstruction.poses[i].is_some())
+        .collect();
+    let mut local = vec![usize::MAX; reconstruction.poses.len()];
+    for (k, &i) in registered.iter().enumerate() {
+        local[i] = k;
+    }
+    let poses: Vec<Pose> = registered
+        .iter()
+        .map(|&i| reconstruction.poses[i].unwrap())
+        .collect();
+    let options = AlignOptions::default();
+    let allowed: std::collections::HashSet<(usize, usize)> =
+        pairs_under_rotation(&poses, options.max_pair_rotation_deg)
+            .into_iter()
+            .collect();
+    // Count first, then allocate only what is kept.
+    let total: usize = reconstruction
+        .points
+        .iter()
+        .map(|p| observation_pairs(p, &local, &allowed).count())
+        .sum();
+    let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
+    let mut depths = Vec::new();
+    // The alignment's camera is a pinhole: it gets the keypoints undistorted with the shared k1 (which it
+    // leaves as it is).
+    let (pinhole, k1) = (reconstruction.intrinsics, reconstruction.k1);
+    let mut m = 0;
+    for point in &reconstruction.points {
+        for &(image, _) in &point.track {
+            if let Some(pose) = reconstruction.poses[image] {
+                depths.push((pose.rotation * point.position + pose.translation).z);
+            }
+        }
+        for (i, j, a, b) in observation_pairs(point, &local, &allowed) {
+            m += 1;
+            if !kept_evenly(m - 1, total, MAX_WHOLE_SET_MATCHES) {
+                continue;
+            }
+            let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
+                i,
+                j,
+                points_i: Vec::new(),
+                points_j: Vec::new(),
+            });
+            entry.points_i.push(undistort_pixel(pinhole, k1, point.pixels[a]));
+            entry.points_j.push(undistort_pixel(pinhole, k1, point.pixels[b]));
+        }
+    }
+    if pairs.is_empty() {
+        return None;
+    }
+    depths.retain(|d| d.is_finite() && *d > 0.0);
+    depths.sort_by(f64::total_cmp);
+    let scene_scale = depths.get(depths.len() / 2).copied().unwrap_or(1.0);
+    let mut matches: Vec<PairMatches> = pairs.into_values().collect();
+    matches.sort_by_key(|m| (m.i, m.j));
+    let [focal, cx, cy] = reconstruction.intrinsics;
+    let intrinsics = SharedIntrinsics {
+        focal,
+        cx,
+        cy,
+        width: reconstruction.width,
+        height: reconstruction.height,
+    };
+    let options = AlignOptions {
+        scene_scale,
+        ..options
+    };
+    let result = global_alignment(&poses, intrinsics, &matches, &options)?;
+    for (&i, pose) in registered.iter().zip(&result.poses) {
+        reconstruction.poses[i] = Some(*pose);
+    }
+    reconstruction.intrinsics = [
+        result.intrinsics.focal,
+        result.intrinsics.cx,
+        result.intrinsics.cy,
+    ];
+    Some(GlobalAlignmentSummary {
+        pairs: result.pairs_used,
+        matches: result.matches_used,
+        initial_median_error: result.initial_median_error,
+        final_median_error: result.final_median_error,
+        reprojection_error: (f64::NAN, f64::NAN),
+        accepted: true,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kept_evenly_keeps_the_cap_spread_over_the_candidates() {
+        for (total, cap) in [(10, 20), (10, 10), (1000, 7), (1001, 400), (65_537, 1000)] {
+            let kept: Vec<usize> = (0..total).filter(|&m| kept_evenly(m, total, cap)).collect();
+            assert_eq!(kept.len(), cap.min(total), "total {total}, cap {cap}");
+            // Evenly spread: no gap between kept candidates is longer than the stride rounded up.
+            let stride = total.div_ceil(cap);
+            assert!(
+                kept.windows(2).all(|w| w[1] - w[0] <= stride),
+                "total {total}, cap {cap}"
+            );
+            assert!(kept[0] < stride && total - 1 - kept[kept.len() - 1] < stride);
+        }
+    }
+}
