@@ -11,9 +11,10 @@ use nvs::gpu::GpuContext;
 use nvs::metrics::eval::LpipsModels;
 use nvs::render::Gaussians;
 use nvs::render::rasterizer::Rasterizer;
-use nvs::run::{RunFolder, TrainJob, TrainOutcome};
+use nvs::run::training::train;
+use nvs::run::{RunFolder, TrainJob};
 use nvs::scene::{Scene, Split};
-use nvs::train::checkpoint::{Checkpoint, checkpoint_path};
+use nvs::train::checkpoint::Checkpoint;
 use nvs::train::config::TrainConfig;
 use nvs::train::pose::pose_error;
 use nvs::train::trainer::Trainer;
@@ -22,50 +23,6 @@ use std::sync::Arc;
 
 mod common;
 use common::{object, orbit_cameras, synthetic_scene};
-
-/// One training stage into `run`, as `nvs train` runs it.
-#[allow(clippy::too_many_arguments)]
-fn train_run(
-    ctx: &GpuContext,
-    rasterizer: Option<Arc<Rasterizer>>,
-    config: &TrainConfig,
-    scene: &Scene,
-    run: &Path,
-    resume: bool,
-    cameras_seconds: f64,
-    initial: impl FnOnce() -> anyhow::Result<Gaussians>,
-    interrupt: &AtomicBool,
-    stop_after: Option<u64>,
-    lpips: &LpipsModels,
-) -> anyhow::Result<TrainOutcome> {
-    let run = RunFolder::new(run);
-    let job = TrainJob {
-        ctx,
-        rasterizer,
-        config,
-        scene,
-        run: &run,
-        resume,
-        cameras_seconds,
-        interrupt,
-        stop_after,
-        lpips,
-    };
-    nvs::run::training::train(&job, initial)
-}
-
-fn config_path(run: &Path) -> PathBuf {
-    RunFolder::new(run).config()
-}
-fn cameras_path(run: &Path) -> PathBuf {
-    RunFolder::new(run).cameras()
-}
-fn point_cloud_path(run: &Path) -> PathBuf {
-    RunFolder::new(run).point_cloud()
-}
-fn metrics_path(run: &Path) -> PathBuf {
-    RunFolder::new(run).metrics()
-}
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("nvs-train-{name}-{}", std::process::id()));
@@ -133,20 +90,21 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
     }
     drop(first);
     let never = AtomicBool::new(false);
-    let outcome = train_run(
-        &ctx,
-        Some(raster.clone()),
-        &config,
-        &scene,
-        &run,
-        false,
-        0.0,
-        || Ok(random_init(&scene, &config)),
-        &never,
-        None,
-        &LpipsModels::none("not needed in tests"),
-    )
-    .unwrap();
+    let lpips = LpipsModels::none("not needed in tests");
+    let folder = RunFolder::new(&run);
+    let job = TrainJob {
+        ctx: &ctx,
+        rasterizer: Some(raster.clone()),
+        config: &config,
+        scene: &scene,
+        run: &folder,
+        resume: false,
+        cameras_seconds: 0.0,
+        interrupt: &never,
+        stop_after: None,
+        lpips: &lpips,
+    };
+    let outcome = train(&job, || Ok(random_init(&scene, &config))).unwrap();
     let early_mean = early.iter().sum::<f32>() / early.len() as f32;
     let final_loss = outcome.final_loss.unwrap();
     assert!(final_loss < 0.6 * early_mean, "loss {early_mean} → {final_loss}");
@@ -164,16 +122,16 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
 
     // The run folder.
     for path in [
-        config_path(&run),
-        cameras_path(&run),
-        point_cloud_path(&run),
-        metrics_path(&run),
-        checkpoint_path(&run),
+        folder.config(),
+        folder.cameras(),
+        folder.point_cloud(),
+        folder.metrics(),
+        folder.checkpoint(),
     ] {
         assert!(path.is_file(), "{} is missing", path.display());
     }
     let metrics: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(metrics_path(&run)).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(folder.metrics()).unwrap()).unwrap();
     for key in [
         "psnr",
         "ssim",
@@ -188,7 +146,7 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
     }
     assert!(metrics["lpips_alex"].is_null() && metrics["steps"] == 240);
     let saved: TrainConfig =
-        serde_json::from_str(&std::fs::read_to_string(config_path(&run)).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(folder.config()).unwrap()).unwrap();
     // config.json also holds the length unit the trainer set (the median camera distance, about 4).
     let length = saved.scene_length.expect("config.json holds the length unit");
     assert!((length - 4.0).abs() < 0.5, "length unit {length}");
@@ -199,11 +157,11 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
             ..config.clone()
         }
     );
-    let cams = nvs::scene::poses_json::read_poses_json(&cameras_path(&run)).unwrap();
+    let cams = nvs::scene::poses_json::read_poses_json(&folder.cameras()).unwrap();
     assert_eq!(cams.len(), 16);
     // PLY round trip: the file holds exactly the checkpoint's parameters.
-    let ply = nvs::io::ply::read_gaussians(&point_cloud_path(&run)).unwrap();
-    let ck = Checkpoint::load(&checkpoint_path(&run)).unwrap();
+    let ply = nvs::io::ply::read_gaussians(&folder.point_cloud()).unwrap();
+    let ck = Checkpoint::load(&folder.checkpoint()).unwrap();
     let from_ck = nvs::train::params::groups_to_gaussians(3, &ck.params);
     assert_eq!(ply, from_ck);
     std::fs::remove_dir_all(&dir).unwrap();
@@ -226,54 +184,39 @@ fn resume_continues_like_a_straight_run() {
     let lpips = LpipsModels::none("not needed in tests");
     let never = AtomicBool::new(false);
     let init = || Ok(random_init(&scene, &config));
-    let straight = dir.join("straight");
-    train_run(
-        &ctx,
-        Some(raster.clone()),
-        &config,
-        &scene,
-        &straight,
-        false,
-        0.0,
-        init,
-        &never,
-        None,
-        &lpips,
-    )
-    .unwrap();
-    let split = dir.join("split");
-    let part = train_run(
-        &ctx,
-        Some(raster.clone()),
-        &config,
-        &scene,
-        &split,
-        false,
-        0.0,
-        init,
-        &never,
-        Some(30),
-        &lpips,
-    )
-    .unwrap();
+    let straight = RunFolder::new(dir.join("straight"));
+    let split = RunFolder::new(dir.join("split"));
+    let job = TrainJob {
+        ctx: &ctx,
+        rasterizer: Some(raster.clone()),
+        config: &config,
+        scene: &scene,
+        run: &straight,
+        resume: false,
+        cameras_seconds: 0.0,
+        interrupt: &never,
+        stop_after: None,
+        lpips: &lpips,
+    };
+    train(&job, init).unwrap();
+    let first_half = TrainJob {
+        rasterizer: Some(raster.clone()),
+        run: &split,
+        stop_after: Some(30),
+        ..job
+    };
+    let part = train(&first_half, init).unwrap();
     assert!(part.interrupted && part.steps == 30 && part.report.is_none());
-    let rest = train_run(
-        &ctx,
-        Some(raster.clone()),
-        &config,
-        &scene,
-        &split,
-        true,
-        0.0,
-        init,
-        &never,
-        None,
-        &lpips,
-    )
-    .unwrap();
+    let second_half = TrainJob {
+        rasterizer: Some(raster.clone()),
+        run: &split,
+        resume: true,
+        ..job
+    };
+    let rest = train(&second_half, init).unwrap();
     assert_eq!(rest.steps, 60);
-    let a = Checkpoint::load(&checkpoint_path(&straight)).unwrap();
-    let b = Checkpoint::load(&checkpoint_path(&split)).unwrap();
+    let a = Checkpoint::load(&straight.checkpoint()).unwrap();
+    let b = Checkpoint::load(&split.checkpoint()).unwrap();
     assert_eq!((a.step, a.count), (b.step, b.count));
     // GPU float atomics add in any order, so the runs agree within float tolerance, not bit for bit;
     // MCMC relocation can then pick a different sample for a few rows, so a small share of values may

@@ -89,9 +89,9 @@ where
     F: Fn(usize) -> Result<(Rgb32FImage, Rgb32FImage)> + Sync,
 {
     anyhow::ensure!(!names.is_empty(), "no images to evaluate");
-    let bar = indicatif::ProgressBar::new(names.len() as u64).with_style(
-        indicatif::ProgressStyle::with_template("eval {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    let bar = crate::io::progress::bar(
+        names.len() as u64,
+        "eval {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]",
     );
     let score = |i: usize| -> Result<ImageScores> {
         let (render, gt) = load_pair(i).with_context(|| format!("loading pair `{}`", names[i]))?;

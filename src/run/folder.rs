@@ -71,7 +71,7 @@ impl RunFolder {
     }
 
     pub fn checkpoint(&self) -> PathBuf {
-        crate::train::checkpoint::checkpoint_path(&self.root)
+        self.root.join("checkpoint.safetensors")
     }
 
     pub fn test_renders(&self) -> PathBuf {

@@ -110,6 +110,7 @@ pub fn train(request: TrainRequest) -> Result<TrainSummary> {
     // 2. The scene and its cameras (estimated when it has none).
     let cameras_started = Instant::now();
     let scene = scene::load_for_training(&config, &run, request.resume)?;
+    // The trainer checks the sizes too; here, before the initial points are made.
     crate::train::trainer::check_training_sizes(scene.train_views())?;
     let cameras_seconds = cameras_started.elapsed().as_secs_f64();
     if !request.resume {

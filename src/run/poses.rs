@@ -2,7 +2,7 @@
 //! streamed through a sliding window; optionally brought to a reference's metric frame
 //! ([`crate::sessions::capture`], [`crate::sessions::reference`]).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -89,13 +89,6 @@ pub struct PosesRequest {
     pub reference_poses: Option<PathBuf>,
 }
 
-fn relative_files(images: &[PathBuf], folder: &Path) -> Vec<String> {
-    images
-        .iter()
-        .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
-        .collect()
-}
-
 /// What `nvs poses` wrote.
 pub struct PosesSummary {
     pub registered: usize,
@@ -120,7 +113,7 @@ pub fn estimate_poses(args: &PosesRequest) -> Result<PosesSummary> {
     }
     let images = crate::scene::list_images(&args.folder)?;
     // Checked before the camera stage: never a user's file (a scene's own poses.json), never the input.
-    let names = relative_files(&images, &args.folder);
+    let names = crate::scene::relative_names(&images, &args.folder);
     let mut outputs = crate::sfm::export::reconstruction_outputs(&args.out, &names, &args.folder);
     outputs.push("metric.json".into());
     if args.undistorted {
@@ -186,7 +179,7 @@ pub fn estimate_poses(args: &PosesRequest) -> Result<PosesSummary> {
                 .unwrap_or_default()
         );
     }
-    let files = relative_files(&ordered, &args.folder);
+    let files = crate::scene::relative_names(&ordered, &args.folder);
     write_reconstruction(&reconstruction, &files, &args.folder, &args.out)?;
     if args.undistorted {
         crate::sfm::export::write_undistorted(&reconstruction, &files, &args.folder, &args.out)?;

@@ -33,18 +33,30 @@ pub fn load_options(config: &TrainConfig) -> LoadOptions {
 pub fn load_for_training(config: &TrainConfig, run: &RunFolder, resume: bool) -> Result<Scene> {
     let options = load_options(config);
     let estimated = run.sfm().join("poses.json");
-    let estimate = || -> Result<Scene> {
+    // The photos, when the scene's loader has listed them already.
+    let estimate = |photos: Option<Vec<PathBuf>>| -> Result<Scene> {
         if resume && estimated.is_file() {
             crate::errln!("cameras: {} (the run's own estimate)", estimated.display());
             return load_estimated(config, run, &options);
         }
-        estimate_cameras(config, run, &options)
+        let photos = match photos {
+            Some(photos) => photos,
+            None => crate::scene::scene_photos(&config.scene)?,
+        };
+        estimate_cameras(config, run, &options, photos)
     };
     if config.init != InitKind::Known {
-        return estimate();
+        return estimate(None);
     }
     match Scene::load(&config.scene, &options) {
-        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => estimate(),
+        // Only a folder without cameras is taken apart here; any other error keeps its context.
+        Err(e) if matches!(e.downcast_ref::<SceneError>(), Some(SceneError::NoPoses { .. })) => {
+            match e.downcast::<SceneError>() {
+                Ok(SceneError::NoPoses { images, .. }) => estimate(Some(images)),
+                Ok(other) => Err(other.into()),
+                Err(e) => Err(e),
+            }
+        }
         loaded => loaded,
     }
 }
@@ -69,7 +81,12 @@ fn load_estimated(config: &TrainConfig, run: &RunFolder, options: &LoadOptions) 
 
 /// The COLMAP-free camera stage of a run: the cameras of the scene folder's images, written into
 /// `RUN/sfm`, and the scene with them, starting from the points two training images see.
-fn estimate_cameras(config: &TrainConfig, run: &RunFolder, options: &LoadOptions) -> Result<Scene> {
+fn estimate_cameras(
+    config: &TrainConfig,
+    run: &RunFolder,
+    options: &LoadOptions,
+    images: Vec<PathBuf>,
+) -> Result<Scene> {
     let folder = config.scene.as_path();
     let init = match config.init {
         InitKind::Vggt => Initializer::Vggt {
@@ -85,10 +102,6 @@ fn estimate_cameras(config: &TrainConfig, run: &RunFolder, options: &LoadOptions
             positioning: config.positioning,
         },
     };
-    let mut images = crate::scene::list_images(folder)?;
-    if images.is_empty() && folder.join("images").is_dir() {
-        images = crate::scene::list_images(&folder.join("images"))?;
-    }
     if images.len() < 2 {
         bail!(
             "{} holds {} image(s); at least two are needed",
@@ -111,10 +124,7 @@ fn estimate_cameras(config: &TrainConfig, run: &RunFolder, options: &LoadOptions
         .with_context(|| format!("estimating cameras for {}", folder.display()))?;
     // poses.json names the images relative to the folder they came from (as `nvs poses` does); the
     // run's config.json holds that folder's absolute path.
-    let files: Vec<String> = images
-        .iter()
-        .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
-        .collect();
+    let files = crate::scene::relative_names(&images, folder);
     crate::sfm::export::write_reconstruction(&reconstruction, &files, folder, &run.sfm())?;
     let mut scene = load_estimated(config, run, options)?;
     // The Gaussians start from the points that two training images see, as a run with known poses

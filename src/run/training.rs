@@ -63,16 +63,19 @@ pub fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<(
 pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Result<TrainOutcome> {
     let TrainJob {
         ctx,
+        ref rasterizer,
         config,
         scene,
         run,
+        resume,
+        cameras_seconds: earlier_seconds,
         interrupt,
+        stop_after,
         lpips,
-        ..
     } = *job;
     let root = run.path();
     std::fs::create_dir_all(root).with_context(|| format!("cannot create run folder {}", root.display()))?;
-    let checkpoint = if job.resume {
+    let checkpoint = if resume {
         let path = run.checkpoint();
         ensure!(
             path.is_file(),
@@ -93,14 +96,11 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         (none, None)
     } else {
         let g = initial()?;
-        (
-            g,
-            Some(job.cameras_seconds + initial_started.elapsed().as_secs_f64()),
-        )
+        (g, Some(earlier_seconds + initial_started.elapsed().as_secs_f64()))
     };
     let mut trainer = Trainer::new(
         ctx,
-        job.rasterizer.clone(),
+        rasterizer.clone(),
         config.clone(),
         scene,
         &initial,
@@ -115,7 +115,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     );
     drop(initial);
     let start_step = trainer.step;
-    let end = job.stop_after.unwrap_or(config.steps).min(config.steps);
+    let end = stop_after.unwrap_or(config.steps).min(config.steps);
     let bar = crate::io::progress::bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
     bar.set_position(start_step);
     let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());

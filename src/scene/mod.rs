@@ -230,6 +230,24 @@ pub struct Scene {
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["png", "jpg", "jpeg", "tif", "tiff"];
 
+/// The photos of a scene folder without cameras: the images directly in `root`, else those in
+/// `root/images`.
+pub fn scene_photos(root: &Path) -> Result<Vec<PathBuf>> {
+    let images = list_images(root)?;
+    if images.is_empty() && root.join("images").is_dir() {
+        return list_images(&root.join("images"));
+    }
+    Ok(images)
+}
+
+/// Each image's path relative to `folder`, as poses.json names it.
+pub fn relative_names(images: &[PathBuf], folder: &Path) -> Vec<String> {
+    images
+        .iter()
+        .map(|p| p.strip_prefix(folder).unwrap_or(p).to_string_lossy().into_owned())
+        .collect()
+}
+
 /// Image files directly in `dir`, sorted by file name.
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut images = Vec::new();
@@ -362,10 +380,7 @@ impl Scene {
         } else if root.join("poses.json").is_file() {
             load_poses_json(&root, &root)?
         } else {
-            let mut images = list_images(&root)?;
-            if images.is_empty() && root.join("images").is_dir() {
-                images = list_images(&root.join("images"))?;
-            }
+            let images = scene_photos(&root)?;
             if images.is_empty() {
                 return Err(SceneError::Empty(root).into());
             }

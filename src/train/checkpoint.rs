@@ -5,7 +5,7 @@
 //! atomically.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail, ensure};
 use safetensors::tensor::{Dtype, TensorView};
@@ -15,11 +15,6 @@ use super::pose::PoseRefiner;
 use crate::gpu::GpuContext;
 
 const FORMAT: &str = "nvs-train-checkpoint-1";
-
-/// The file name of the checkpoint in a run folder.
-pub fn checkpoint_path(run: &Path) -> PathBuf {
-    run.join("checkpoint.safetensors")
-}
 
 /// Everything a checkpoint holds, on the host.
 #[derive(Clone, Debug, PartialEq)]
@@ -265,7 +260,7 @@ mod tests {
             scene_length: Some(7.843_2),
         };
         let dir = std::env::temp_dir().join(format!("nvs-ckpt-{}", std::process::id()));
-        let path = checkpoint_path(&dir);
+        let path = dir.join("checkpoint.safetensors");
         ck.save(&path).unwrap();
         assert_eq!(Checkpoint::load(&path).unwrap(), ck);
         std::fs::write(&path, b"not a checkpoint").unwrap();

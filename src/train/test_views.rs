@@ -260,9 +260,9 @@ pub fn optimise_test_views(
     length: f64,
     interrupt: Option<&std::sync::atomic::AtomicBool>,
 ) -> Result<(Vec<View>, Vec<TestPoseStats>)> {
-    let bar = indicatif::ProgressBar::new(views.len() as u64).with_style(
-        indicatif::ProgressStyle::with_template("test poses {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    let bar = crate::io::progress::bar(
+        views.len() as u64,
+        "test poses {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]",
     );
     let mut optimisers: Vec<TestPoseOptimiser> = Vec::new();
     let mut refined = Vec::with_capacity(views.len());

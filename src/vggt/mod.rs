@@ -404,10 +404,9 @@ impl Vggt {
     fn predict_at(&self, images: &[image::DynamicImage], w: usize, h: usize) -> Result<VggtPrediction> {
         let start = Instant::now();
         let (tensor, colors) = self.preprocess_at(images, w, h)?;
-        let progress = indicatif::ProgressBar::new((self.config.depth + 3) as u64);
-        progress.set_style(
-            indicatif::ProgressStyle::with_template("vggt {bar:30} {pos}/{len} [{elapsed}<{eta}]")
-                .expect("valid progress template"),
+        let progress = crate::io::progress::bar(
+            (self.config.depth + 3) as u64,
+            "vggt {bar:30} {pos}/{len} [{elapsed}<{eta}]",
         );
         let out = self.forward_with_progress(&tensor, &progress)?;
         progress.finish_and_clear();
