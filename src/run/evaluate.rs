@@ -225,10 +225,7 @@ pub fn evaluate_run(
         ctx: &ctx,
         rasterizer: &rasterizer,
         gaussians: &gpu,
-        settings: RenderSettings {
-            background: config.background,
-            active_sh_degree: config.active_sh_degree(config.steps),
-        },
+        settings: config.render_settings(config.steps),
     };
     let interrupt = crate::io::interrupt::InterruptFlag::install()?;
     let stop = |e: anyhow::Error| match e.downcast_ref::<crate::io::interrupt::Interrupted>() {

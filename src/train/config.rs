@@ -246,6 +246,14 @@ impl TrainConfig {
         )
     }
 
+    /// How the model is rendered at `step`; after the last step, how the finished run renders.
+    pub fn render_settings(&self, step: u64) -> crate::render::RenderSettings {
+        crate::render::RenderSettings {
+            background: self.background,
+            active_sh_degree: self.active_sh_degree(step),
+        }
+    }
+
     /// Active SH degree at `step` (1-based): one more every `sh_degree_interval` steps (3DGS raises it at
     /// steps 1000, 2000, 3000).
     pub fn active_sh_degree(&self, step: u64) -> u32 {

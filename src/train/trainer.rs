@@ -322,10 +322,7 @@ impl<'a> Trainer<'a> {
     }
 
     pub fn settings(&self, step: u64) -> RenderSettings {
-        RenderSettings {
-            background: self.config.background,
-            active_sh_degree: self.config.active_sh_degree(step),
-        }
+        self.config.render_settings(step)
     }
 
     fn loss_for(&mut self, width: u32, height: u32) -> Result<usize> {
