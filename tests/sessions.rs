@@ -6,13 +6,14 @@ use std::cell::Cell;
 use std::rc::Rc;
 
 use nalgebra::{Matrix3, Vector3};
+use nvs::geometry::Pose;
 use nvs::geometry::rotation::{exp_so3, rotation_angle};
 use nvs::metrics::geometry::KdTree;
 use nvs::sessions::pose_graph::{Session, SessionGraphParams};
 use nvs::sessions::{
-    CameraPose, IcpParams, JoinParams, Similarity3, SlidingWindow, WindowEstimator, aligned_centre_rmse,
-    chain_sessions, coarse_from_trajectory, icp_sim3, inverse, join_session, linearity, optimise_sessions,
-    ransac_scale, split_sessions,
+    IcpParams, JoinParams, Similarity3, SlidingWindow, WindowEstimator, aligned_centre_rmse, chain_sessions,
+    coarse_from_trajectory, icp_sim3, inverse, join_session, linearity, optimise_sessions, ransac_scale,
+    split_sessions,
 };
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -24,18 +25,15 @@ fn gaussian_vector(rng: &mut StdRng, sigma: f64) -> Vector3<f64> {
 }
 
 /// A camera at `centre` looking at `target` (OpenCV axes).
-fn look_at(centre: Vector3<f64>, target: Vector3<f64>) -> CameraPose {
+fn look_at(centre: Vector3<f64>, target: Vector3<f64>) -> Pose {
     let z = (target - centre).normalize();
     let x = Vector3::new(0.0, 1.0, 0.0).cross(&z).normalize();
     let y = z.cross(&x);
-    CameraPose {
-        rotation: Matrix3::from_columns(&[x, y, z]).transpose(),
-        centre,
-    }
+    Pose::from_centre(Matrix3::from_columns(&[x, y, z]).transpose(), centre)
 }
 
 /// Cameras on a wavy circle of radius 4 looking at the origin; `turns` of the full circle over `n` cameras.
-fn orbit(n: usize, turns: f64) -> Vec<CameraPose> {
+fn orbit(n: usize, turns: f64) -> Vec<Pose> {
     (0..n)
         .map(|k| {
             let a = turns * std::f64::consts::TAU * k as f64 / n as f64;
@@ -47,11 +45,11 @@ fn orbit(n: usize, turns: f64) -> Vec<CameraPose> {
         .collect()
 }
 
-fn noisy(pose: &CameraPose, rng: &mut StdRng, rotation_sigma: f64, centre_sigma: f64) -> CameraPose {
-    CameraPose {
-        rotation: exp_so3(&gaussian_vector(rng, rotation_sigma)) * pose.rotation,
-        centre: pose.centre + gaussian_vector(rng, centre_sigma),
-    }
+fn noisy(pose: &Pose, rng: &mut StdRng, rotation_sigma: f64, centre_sigma: f64) -> Pose {
+    Pose::from_centre(
+        exp_so3(&gaussian_vector(rng, rotation_sigma)) * pose.rotation,
+        pose.centre() + gaussian_vector(rng, centre_sigma),
+    )
 }
 
 fn known_sim() -> Similarity3 {
@@ -76,7 +74,7 @@ fn joining_recovers_a_known_similarity_under_noise() {
     let map = orbit(40, 0.5)[..15].to_vec();
     let truth = known_sim(); // session → map
     let to_session = inverse(&truth);
-    let session: Vec<CameraPose> = map
+    let session: Vec<Pose> = map
         .iter()
         .map(|p| noisy(&p.transformed(&to_session), &mut rng, 0.002, 0.004))
         .collect();
@@ -102,31 +100,31 @@ fn joining_recovers_a_known_similarity_under_noise() {
 fn the_linearity_rule_takes_the_rotation_from_the_cameras_on_straight_paths() {
     let mut rng = StdRng::seed_from_u64(2);
     // A straight dolly shot: centres on a line, cameras looking sideways at a wall.
-    let line: Vec<CameraPose> = (0..12)
+    let line: Vec<Pose> = (0..12)
         .map(|k| {
             let c = Vector3::new(0.3 * k as f64, 0.0, 0.0);
             look_at(c, c + Vector3::new(0.2, 0.1, 5.0))
         })
         .collect();
-    let (score, axis) = linearity(&line.iter().map(|p| p.centre).collect::<Vec<_>>()).unwrap();
+    let (score, axis) = linearity(&line.iter().map(|p| p.centre()).collect::<Vec<_>>()).unwrap();
     assert!(score > 0.999 && axis.x.abs() > 0.999, "{score} {axis:?}");
     let arc = orbit(12, 1.0);
-    let (arc_score, _) = linearity(&arc.iter().map(|p| p.centre).collect::<Vec<_>>()).unwrap();
+    let (arc_score, _) = linearity(&arc.iter().map(|p| p.centre()).collect::<Vec<_>>()).unwrap();
     assert!(arc_score < 0.5, "a full circle is far from a line: {arc_score}");
 
     let truth = known_sim();
     let to_session = inverse(&truth);
-    let session: Vec<CameraPose> = line
+    let session: Vec<Pose> = line
         .iter()
         .map(|p| noisy(&p.transformed(&to_session), &mut rng, 0.002, 0.01))
         .collect();
-    let line: Vec<CameraPose> = line.iter().map(|p| noisy(p, &mut rng, 0.0, 0.01)).collect();
+    let line: Vec<Pose> = line.iter().map(|p| noisy(p, &mut rng, 0.0, 0.01)).collect();
     let join = join_session(&line, &session, &JoinParams::default()).unwrap();
     assert!(join.linear);
     let (ds, dr, _) = sim_error(&join.transform, &truth);
     assert!(ds < 0.02 && dr < 0.3, "linear rule: scale {ds}, rotation {dr}°");
     // Umeyama alone cannot fix the roll about the line: its rotation is far off here.
-    let centres = |v: &[CameraPose]| v.iter().map(|p| p.centre).collect::<Vec<_>>();
+    let centres = |v: &[Pose]| v.iter().map(|p| p.centre()).collect::<Vec<_>>();
     let umeyama = nvs::geometry::umeyama::umeyama(&centres(&session), &centres(&line), true).unwrap();
     let umeyama_error = rotation_angle(&umeyama.rotation, &truth.rotation).to_degrees();
     assert!(
@@ -146,7 +144,7 @@ fn the_linearity_rule_takes_the_rotation_from_the_cameras_on_straight_paths() {
 #[test]
 fn scale_ransac_rejects_outlier_cameras() {
     let mut rng = StdRng::seed_from_u64(3);
-    let map: Vec<Vector3<f64>> = orbit(60, 0.6)[..20].iter().map(|p| p.centre).collect();
+    let map: Vec<Vector3<f64>> = orbit(60, 0.6)[..20].iter().map(|p| p.centre()).collect();
     let truth = known_sim();
     let to_session = inverse(&truth);
     let mut session: Vec<Vector3<f64>> = map
@@ -174,14 +172,11 @@ fn scale_ransac_rejects_outlier_cameras() {
         umeyama.scale
     );
     // The whole join uses the inlier cameras only.
-    let map_poses: Vec<CameraPose> = orbit(60, 0.6)[..20].to_vec();
-    let session_poses: Vec<CameraPose> = map_poses
+    let map_poses: Vec<Pose> = orbit(60, 0.6)[..20].to_vec();
+    let session_poses: Vec<Pose> = map_poses
         .iter()
         .zip(&session)
-        .map(|(p, c)| CameraPose {
-            centre: *c,
-            ..p.transformed(&to_session)
-        })
+        .map(|(p, c)| Pose::from_centre(p.transformed(&to_session).rotation, *c))
         .collect();
     let join = join_session(&map_poses, &session_poses, &JoinParams::default()).unwrap();
     let (ds, dr, dt) = sim_error(&join.transform, &truth);
@@ -206,7 +201,7 @@ fn scale_ransac_rejects_outlier_cameras() {
 /// Sessions of `truth` (global image lists), each in a random frame of its own, distorted by a bend that
 /// grows along the session (`bend` radians and `stretch` per camera) and by noise.
 fn session_estimates(
-    truth: &[CameraPose],
+    truth: &[Pose],
     images: &[Vec<usize>],
     bend: f64,
     stretch: f64,
@@ -227,17 +222,14 @@ fn session_estimates(
                     translation: gaussian_vector(&mut rng, 3.0),
                 }
             };
-            let first = truth[list[0]].centre;
+            let first = truth[list[0]].centre();
             let poses = list
                 .iter()
                 .enumerate()
                 .map(|(m, &i)| {
                     let turn = exp_so3(&Vector3::new(0.0, bend * m as f64, 0.0));
-                    let c = first + turn * (truth[i].centre - first) * (1.0 + stretch * m as f64);
-                    let bent = CameraPose {
-                        rotation: truth[i].rotation * turn.transpose(),
-                        centre: c,
-                    };
+                    let c = first + turn * (truth[i].centre() - first) * (1.0 + stretch * m as f64);
+                    let bent = Pose::from_centre(truth[i].rotation * turn.transpose(), c);
                     let local = if k == 0 {
                         bent
                     } else {
@@ -255,9 +247,9 @@ fn session_estimates(
         .collect()
 }
 
-fn ate(poses: &[Option<CameraPose>], truth: &[CameraPose]) -> f64 {
-    let est: Vec<Vector3<f64>> = poses.iter().map(|p| p.unwrap().centre).collect();
-    aligned_centre_rmse(&est, &truth.iter().map(|p| p.centre).collect::<Vec<_>>()).unwrap()
+fn ate(poses: &[Option<Pose>], truth: &[Pose]) -> f64 {
+    let est: Vec<Vector3<f64>> = poses.iter().map(|p| p.unwrap().centre()).collect();
+    aligned_centre_rmse(&est, &truth.iter().map(|p| p.centre()).collect::<Vec<_>>()).unwrap()
 }
 
 #[test]
@@ -300,10 +292,10 @@ fn the_pose_graph_recovers_exact_sessions_from_perturbed_joins() {
     for (i, t) in truth.iter().enumerate() {
         let p = result.poses[i].unwrap();
         assert!(
-            (p.centre - t.centre).norm() < 1e-5,
+            (p.centre() - t.centre()).norm() < 1e-5,
             "camera {i}: {:?} vs {:?}",
-            p.centre,
-            t.centre
+            p.centre(),
+            t.centre()
         );
         assert!(rotation_angle(&p.rotation, &t.rotation) < 1e-6);
     }
@@ -323,14 +315,14 @@ fn the_pose_graph_spreads_the_drift_of_a_loop() {
     let chain_only = lists.len();
     lists.push((66..72).chain(0..6).collect());
     let sessions = session_estimates(&truth, &lists, 0.004, 0.001, 1.0, 6);
-    let as_pairs = |s: &[Session]| -> Vec<Vec<(usize, CameraPose)>> {
+    let as_pairs = |s: &[Session]| -> Vec<Vec<(usize, Pose)>> {
         s.iter()
             .map(|s| s.images.iter().copied().zip(s.poses.iter().copied()).collect())
             .collect()
     };
     // The chained map without the loop session: what a sequential join gives.
     let chained = chain_sessions(&as_pairs(&sessions[..chain_only]), &JoinParams::default()).unwrap();
-    let mut first_placement: Vec<Option<CameraPose>> = vec![None; n];
+    let mut first_placement: Vec<Option<Pose>> = vec![None; n];
     for (s, (t, _)) in sessions[..chain_only].iter().zip(&chained) {
         for (&i, p) in s.images.iter().zip(&s.poses) {
             first_placement[i].get_or_insert(p.transformed(t));
@@ -338,8 +330,8 @@ fn the_pose_graph_spreads_the_drift_of_a_loop() {
     }
     let drifted = ate(&first_placement, &truth);
     let loop_gap =
-        |poses: &[Option<CameraPose>]| (poses[0].unwrap().centre - poses[n - 1].unwrap().centre).norm();
-    let true_gap = (truth[0].centre - truth[n - 1].centre).norm();
+        |poses: &[Option<Pose>]| (poses[0].unwrap().centre() - poses[n - 1].unwrap().centre()).norm();
+    let true_gap = (truth[0].centre() - truth[n - 1].centre()).norm();
 
     let all = chain_sessions(&as_pairs(&sessions), &JoinParams::default()).unwrap();
     let transforms: Vec<Similarity3> = all.iter().map(|(t, _)| *t).collect();
@@ -455,12 +447,12 @@ fn icp_with_the_scale_prior_recovers_a_known_similarity() {
 
 /// A frame of the mock stream: its true pose, counted while alive.
 struct LiveFrame {
-    truth: CameraPose,
+    truth: Pose,
     alive: Rc<Cell<usize>>,
 }
 
 impl LiveFrame {
-    fn new(truth: CameraPose, alive: &Rc<Cell<usize>>) -> LiveFrame {
+    fn new(truth: Pose, alive: &Rc<Cell<usize>>) -> LiveFrame {
         alive.set(alive.get() + 1);
         LiveFrame {
             truth,
@@ -481,7 +473,7 @@ struct MockEstimator {
 }
 
 impl WindowEstimator<LiveFrame> for MockEstimator {
-    fn estimate(&mut self, frames: &[&LiveFrame]) -> anyhow::Result<Vec<CameraPose>> {
+    fn estimate(&mut self, frames: &[&LiveFrame]) -> anyhow::Result<Vec<Pose>> {
         let frame = Similarity3 {
             scale: self.rng.random_range(0.5..2.0),
             rotation: exp_so3(&gaussian_vector(&mut self.rng, 1.0)),
@@ -506,7 +498,7 @@ fn the_streaming_window_holds_at_most_w_frames_and_drifts_little() {
         rng: StdRng::seed_from_u64(8),
     };
     let mut window = SlidingWindow::new(w, stride, estimator, JoinParams::default()).unwrap();
-    let mut streamed: Vec<Option<CameraPose>> = vec![None; n];
+    let mut streamed: Vec<Option<Pose>> = vec![None; n];
     let mut order = Vec::new();
     for pose in &truth {
         if let Some(e) = window.push(LiveFrame::new(*pose, &alive)).unwrap() {
@@ -535,7 +527,7 @@ fn the_streaming_window_holds_at_most_w_frames_and_drifts_little() {
     let mut batch_estimator = MockEstimator {
         rng: StdRng::seed_from_u64(9),
     };
-    let batch: Vec<Option<CameraPose>> = batch_estimator
+    let batch: Vec<Option<Pose>> = batch_estimator
         .estimate(&frames.iter().collect::<Vec<_>>())
         .unwrap()
         .into_iter()
@@ -544,21 +536,21 @@ fn the_streaming_window_holds_at_most_w_frames_and_drifts_little() {
     let streamed_ate = ate(&streamed, &truth);
     let batch_ate = ate(&batch, &truth);
     let stream_vs_batch = aligned_centre_rmse(
-        &streamed.iter().map(|p| p.unwrap().centre).collect::<Vec<_>>(),
-        &batch.iter().map(|p| p.unwrap().centre).collect::<Vec<_>>(),
+        &streamed.iter().map(|p| p.unwrap().centre()).collect::<Vec<_>>(),
+        &batch.iter().map(|p| p.unwrap().centre()).collect::<Vec<_>>(),
     )
     .unwrap();
     let end_drift = {
         let sim = nvs::geometry::umeyama::umeyama(
             &streamed[..w]
                 .iter()
-                .map(|p| p.unwrap().centre)
+                .map(|p| p.unwrap().centre())
                 .collect::<Vec<_>>(),
-            &truth[..w].iter().map(|p| p.centre).collect::<Vec<_>>(),
+            &truth[..w].iter().map(|p| p.centre()).collect::<Vec<_>>(),
             true,
         )
         .unwrap();
-        (sim.transform_point(&streamed[n - 1].unwrap().centre) - truth[n - 1].centre).norm()
+        (sim.transform_point(&streamed[n - 1].unwrap().centre()) - truth[n - 1].centre()).norm()
     };
     println!(
         "streaming {n} frames, W = {w}, stride {stride}: ATE {streamed_ate:.4} vs batch {batch_ate:.4} (radius 4), stream vs batch {stream_vs_batch:.4}, last-frame drift {end_drift:.4} when anchored on the first window"

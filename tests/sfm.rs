@@ -5,11 +5,12 @@ use std::path::PathBuf;
 
 use indicatif::ProgressBar;
 use nalgebra::{Vector2, Vector3};
+use nvs::geometry::Pose;
 use nvs::geometry::ransac::RansacParams;
 use nvs::geometry::two_view::estimate_two_view;
 use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
 use nvs::sfm::{
-    ImageObservations, IncrementalOptions, Pose, Reconstruction, SfmOptions, VerifiedPair, estimate_cameras,
+    ImageObservations, IncrementalOptions, Reconstruction, SfmOptions, VerifiedPair, estimate_cameras,
     reconstruct,
 };
 use rand::{RngExt, SeedableRng};

@@ -21,8 +21,8 @@
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector4};
 use rayon::prelude::*;
 
+use crate::geometry::Pose;
 use crate::geometry::rotation::{rotation_angle, skew};
-use crate::sfm::Pose;
 
 /// Long side of the VGGT input (px) at which the VGGT-X constants are defined.
 pub const REFERENCE_LONG_SIDE: f64 = 518.0;

@@ -560,7 +560,7 @@ mod tests {
         let mut translations = Vec::new();
         for k in 0..cameras {
             let a = k as f64 / cameras as f64 * 1.5;
-            let pose = crate::sfm::Pose::looking_at_origin(Vector3::new(
+            let pose = crate::geometry::Pose::looking_at_origin(Vector3::new(
                 4.0 * a.sin(),
                 0.3 * (k % 2) as f64,
                 -4.0 * a.cos(),

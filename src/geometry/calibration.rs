@@ -400,7 +400,7 @@ mod tests {
         let cameras: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..8)
             .map(|i| {
                 let angle = i as f64 * 0.4;
-                let pose = crate::sfm::Pose::looking_at_origin(Vector3::new(
+                let pose = crate::geometry::Pose::looking_at_origin(Vector3::new(
                     4.0 * angle.cos(),
                     0.0,
                     4.0 * angle.sin(),

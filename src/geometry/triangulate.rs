@@ -7,6 +7,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use super::Pose;
 use super::distortion::{pixel_to_normalized, project_distorted};
 
 /// A ray through `centre` along the unit vector `direction`.
@@ -53,19 +54,6 @@ pub fn max_triangulation_angle(point: &Vector3<f64>, centres: &[Vector3<f64>]) -
     best
 }
 
-/// A calibrated view of a triangulation problem: its world-to-camera `rotation` and `translation`.
-#[derive(Clone, Copy, Debug)]
-pub struct View {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-}
-
-impl View {
-    pub fn centre(&self) -> Vector3<f64> {
-        -(self.rotation.transpose() * self.translation)
-    }
-}
-
 /// Thresholds a triangulated point must pass.
 #[derive(Clone, Debug)]
 pub struct TriangulationChecks {
@@ -86,7 +74,7 @@ impl Default for TriangulationChecks {
 
 /// Reprojection error in pixels of `point` seen at normalised image coordinates `observed` (x/z, y/z) by
 /// `view`, with focal `focal`; `None` when the point is not in front of the camera.
-pub fn reprojection_error(view: &View, point: &Vector3<f64>, observed: &[f64; 2], focal: f64) -> Option<f64> {
+pub fn reprojection_error(view: &Pose, point: &Vector3<f64>, observed: &[f64; 2], focal: f64) -> Option<f64> {
     let p = view.rotation * point + view.translation;
     if p.z <= 1e-9 {
         return None;
@@ -99,7 +87,7 @@ pub fn reprojection_error(view: &View, point: &Vector3<f64>, observed: &[f64; 2]
 /// Triangulates one point from observations in normalised image coordinates and checks it: in front of
 /// every view, every reprojection error within bounds, and a large enough triangulation angle.
 pub fn triangulate_checked(
-    views: &[View],
+    views: &[Pose],
     observations: &[[f64; 2]],
     focal: f64,
     checks: &TriangulationChecks,
@@ -118,14 +106,14 @@ pub fn triangulate_checked(
             return None;
         }
     }
-    let centres: Vec<Vector3<f64>> = views.iter().map(View::centre).collect();
+    let centres: Vec<Vector3<f64>> = views.iter().map(Pose::centre).collect();
     (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
 }
 
 /// Reprojection error in pixels of `point` observed at `pixel` by `view` under the shared camera
 /// `[f, cx, cy]` with radial distortion `k1` (see [`super::distortion`]); `None` behind the camera.
 pub fn pixel_reprojection_error(
-    view: &View,
+    view: &Pose,
     point: &Vector3<f64>,
     pixel: &[f64; 2],
     intrinsics: [f64; 3],
@@ -139,7 +127,7 @@ pub fn pixel_reprojection_error(
 /// distortion `k1`: the rays come from the undistorted keypoints, the reprojection check is on the
 /// (distorted) pixels.
 pub fn triangulate_checked_pixels(
-    views: &[View],
+    views: &[Pose],
     pixels: &[[f64; 2]],
     intrinsics: [f64; 3],
     k1: f64,
@@ -168,12 +156,12 @@ mod tests {
     use crate::geometry::rotation::exp_so3;
     use rand::{RngExt, SeedableRng};
 
-    fn look_views() -> Vec<View> {
+    fn look_views() -> Vec<Pose> {
         (0..4)
             .map(|k| {
                 let rotation = exp_so3(&Vector3::new(0.0, 0.15 * k as f64, 0.02 * k as f64));
                 let centre = Vector3::new(0.5 * k as f64, 0.1 * k as f64, -5.0);
-                View {
+                Pose {
                     rotation,
                     translation: -(rotation * centre),
                 }
@@ -181,7 +169,7 @@ mod tests {
             .collect()
     }
 
-    fn project(view: &View, x: &Vector3<f64>) -> [f64; 2] {
+    fn project(view: &Pose, x: &Vector3<f64>) -> [f64; 2] {
         let p = view.rotation * x + view.translation;
         [p.x / p.z, p.y / p.z]
     }

@@ -32,13 +32,14 @@ use nalgebra::Vector3;
 use super::loop_closure::{CaptureGraph, LoopClosureSummary, MAX_LOOP_CLOSURE_IMAGES};
 use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
 use super::whole_set::{GlobalAlignmentSummary, align_whole_set};
-use super::{CameraPose, JoinParams, Similarity3, join_session, order_images, split_sessions};
+use super::{JoinParams, Similarity3, join_session, order_images, split_sessions};
+use crate::geometry::Pose;
 use crate::geometry::triangulate::{
-    TriangulationChecks, View, pixel_reprojection_error, triangulate_checked_pixels,
+    TriangulationChecks, pixel_reprojection_error, triangulate_checked_pixels,
 };
 use crate::sfm::pipeline::stage_bar;
 use crate::sfm::whole_set_bundle::{BundleSummary, bundle_whole_set};
-use crate::sfm::{GraphStats, Initializer, Pose, Reconstruction, SparsePoint};
+use crate::sfm::{GraphStats, Initializer, Reconstruction, SparsePoint};
 
 /// Session size and overlap from the flags: both given are checked; with only the size, the overlap is a
 /// third of it (at least 3); with only the overlap, the size is as many images as `budget_bytes` holds at
@@ -121,7 +122,7 @@ pub struct SessionRun {
 /// One finished session: only what the merge needs (global image indices).
 struct SessionPiece {
     registered: Vec<usize>,
-    poses: Vec<CameraPose>,
+    poses: Vec<Pose>,
     points: Vec<SparsePoint>,
     intrinsics: [f64; 3],
     k1: f64,
@@ -132,17 +133,6 @@ pub(super) fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| path.display().to_string())
-}
-
-pub(super) fn camera_pose(pose: &Pose) -> CameraPose {
-    CameraPose::from_world_to_camera(pose.rotation, pose.translation)
-}
-
-pub(super) fn sfm_pose(pose: &CameraPose) -> Pose {
-    Pose {
-        rotation: pose.rotation,
-        translation: pose.translation(),
-    }
 }
 
 /// Cameras and points of `images` reconstructed in overlapping sessions and merged (see the module
@@ -225,7 +215,7 @@ pub fn reconstruct_in_sessions(
     // Join each session to the growing map on the registered cameras it shares with it (as
     // `chain_sessions`, but a session that cannot be joined is left out and reported, not fatal).
     let n = ordered.len();
-    let mut placed: Vec<Option<CameraPose>> = vec![None; n];
+    let mut placed: Vec<Option<Pose>> = vec![None; n];
     let mut joined: Vec<(usize, Similarity3)> = Vec::new();
     let mut join_rms = Vec::new();
     let mut skipped_sessions = Vec::new();
@@ -237,7 +227,7 @@ pub fn reconstruct_in_sessions(
             }
             Similarity3::identity()
         } else {
-            let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = piece
+            let (map, local): (Vec<Pose>, Vec<Pose>) = piece
                 .registered
                 .iter()
                 .zip(&piece.poses)
@@ -266,7 +256,7 @@ pub fn reconstruct_in_sessions(
         }
     }
     graph_bar.inc(1);
-    let (world, pose_graph): (Vec<Option<CameraPose>>, Option<PoseGraphReport>) = if joined.len() == 1 {
+    let (world, pose_graph): (Vec<Option<Pose>>, Option<PoseGraphReport>) = if joined.len() == 1 {
         (placed, None)
     } else {
         let sessions: Vec<Session> = joined
@@ -293,7 +283,7 @@ pub fn reconstruct_in_sessions(
     let total_registered: usize = joined.iter().map(|&(k, _)| pieces[k].registered.len()).sum();
     for &(k, chained) in &joined {
         let piece = &pieces[k];
-        let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = piece
+        let (map, local): (Vec<Pose>, Vec<Pose>) = piece
             .registered
             .iter()
             .zip(&piece.poses)
@@ -332,7 +322,7 @@ pub fn reconstruct_in_sessions(
         height,
         intrinsics,
         k1,
-        poses: world.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
+        poses: world,
         points: merger.finish(),
         mean_reprojection_error: f64::NAN,
         unregistered_reasons,
@@ -417,7 +407,7 @@ fn session_piece(r: Reconstruction, offset: usize, max_untracked: usize) -> Sess
         match pose {
             Some(p) => {
                 registered.push(offset + i);
-                poses.push(camera_pose(p));
+                poses.push(*p);
             }
             None => unregistered.push((
                 offset + i,
@@ -514,13 +504,6 @@ impl PointMerger {
     }
 }
 
-fn view(pose: &Pose) -> View {
-    View {
-        rotation: pose.rotation,
-        translation: pose.translation,
-    }
-}
-
 /// Re-triangulates every track of two or more registered observations from the current cameras, drops
 /// the points that fail the checks, and recomputes the mean reprojection error.
 fn retriangulate(reconstruction: &mut Reconstruction) {
@@ -545,7 +528,7 @@ fn retriangulate(reconstruction: &mut Reconstruction) {
         if track.len() < 2 {
             return false;
         }
-        let views: Vec<View> = track.iter().map(|o| view(poses[o.0].as_ref().unwrap())).collect();
+        let views: Vec<Pose> = track.iter().map(|o| poses[o.0].unwrap()).collect();
         let Some(position) = triangulate_checked_pixels(&views, &pixels, intrinsics, k1, &checks) else {
             return false;
         };

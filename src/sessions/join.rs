@@ -25,11 +25,12 @@
 //!    rotations) projected back onto SO(3) by SVD.
 //! 4. **Translation** `t = mean(c_map) − s·R·mean(c_session)` over the inlier cameras.
 
+use crate::geometry::Pose;
 use anyhow::{Result, bail, ensure};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rand::{RngExt, SeedableRng};
 
-use super::{CameraPose, Similarity3};
+use super::Similarity3;
 use crate::geometry::rotation::orthonormalize;
 use crate::geometry::umeyama::umeyama;
 
@@ -194,7 +195,7 @@ pub fn ransac_scale(
 /// The Sim(3) taking the session frame onto the map frame from the poses of the cameras both hold
 /// (`map[i]` and `session[i]` are the same image). Needs at least two shared cameras (three when the
 /// trajectory is not near-linear).
-pub fn join_session(map: &[CameraPose], session: &[CameraPose], params: &JoinParams) -> Result<Join> {
+pub fn join_session(map: &[Pose], session: &[Pose], params: &JoinParams) -> Result<Join> {
     ensure!(
         map.len() == session.len(),
         "joining a session: {} map poses but {} session poses for the shared cameras",
@@ -206,8 +207,8 @@ pub fn join_session(map: &[CameraPose], session: &[CameraPose], params: &JoinPar
         "joining a session needs at least 2 shared cameras, got {}",
         map.len()
     );
-    let map_centres: Vec<Vector3<f64>> = map.iter().map(|p| p.centre).collect();
-    let session_centres: Vec<Vector3<f64>> = session.iter().map(|p| p.centre).collect();
+    let map_centres: Vec<Vector3<f64>> = map.iter().map(|p| p.centre()).collect();
+    let session_centres: Vec<Vector3<f64>> = session.iter().map(|p| p.centre()).collect();
     let Some((score, _)) = linearity(&session_centres) else {
         bail!("joining a session: the shared cameras' centres all coincide in the session frame");
     };
@@ -269,20 +270,20 @@ pub fn join_session(map: &[CameraPose], session: &[CameraPose], params: &JoinPar
 /// map (whose pose is the one of the first session that placed them). Returns each session's
 /// session → map transform and join report (`None` for the first).
 pub fn chain_sessions(
-    sessions: &[Vec<(usize, CameraPose)>],
+    sessions: &[Vec<(usize, Pose)>],
     params: &JoinParams,
 ) -> Result<Vec<(Similarity3, Option<Join>)>> {
-    let mut placed: std::collections::HashMap<usize, CameraPose> = std::collections::HashMap::new();
+    let mut placed: std::collections::HashMap<usize, Pose> = std::collections::HashMap::new();
     let mut out = Vec::with_capacity(sessions.len());
     for (k, session) in sessions.iter().enumerate() {
         let (transform, join) = if k == 0 {
             (Similarity3::identity(), None)
         } else {
-            let shared: Vec<(CameraPose, CameraPose)> = session
+            let shared: Vec<(Pose, Pose)> = session
                 .iter()
                 .filter_map(|(image, pose)| placed.get(image).map(|m| (*m, *pose)))
                 .collect();
-            let (map, local): (Vec<CameraPose>, Vec<CameraPose>) = shared.into_iter().unzip();
+            let (map, local): (Vec<Pose>, Vec<Pose>) = shared.into_iter().unzip();
             let join = join_session(&map, &local, params).map_err(|e| e.context(format!("session {k}")))?;
             (join.transform, Some(join))
         };

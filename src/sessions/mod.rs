@@ -14,7 +14,7 @@
 //! - [`stream`]: a FIFO window of W frames that a per-window estimator drives; each frame is emitted once
 //!   the window has passed it.
 //!
-//! All in f64. Cameras are [`CameraPose`]s (a world-to-camera rotation and a centre); a
+//! All in f64. Cameras are [`Pose`]s (a world-to-camera rotation and a centre); a
 //! [`Similarity3`] `x ↦ s·R·x + t` maps one session's frame into another's.
 
 pub mod capture;
@@ -28,7 +28,7 @@ pub mod stream;
 pub mod stream_capture;
 pub mod whole_set;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 
 pub use crate::geometry::umeyama::Similarity3;
 pub use join::{Join, JoinParams, chain_sessions, join_session, linearity, ransac_scale};
@@ -39,80 +39,6 @@ pub use pose_graph::{
 };
 pub use split::{order_images, split_sessions};
 pub use stream::{EmittedFrame, SlidingWindow, WindowEstimator};
-
-/// A camera's pose: `rotation` is the world-to-camera rotation (OpenCV axes, as [`crate::camera::Camera`]),
-/// `centre` the camera centre in world coordinates.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct CameraPose {
-    pub rotation: Matrix3<f64>,
-    pub centre: Vector3<f64>,
-}
-
-impl CameraPose {
-    /// From a world-to-camera rotation and translation (`x_cam = R·x + t`).
-    pub fn from_world_to_camera(rotation: Matrix3<f64>, translation: Vector3<f64>) -> CameraPose {
-        CameraPose {
-            rotation,
-            centre: -(rotation.transpose() * translation),
-        }
-    }
-
-    /// The world-to-camera translation `t = −R·c`.
-    pub fn translation(&self) -> Vector3<f64> {
-        -(self.rotation * self.centre)
-    }
-
-    /// The pose of a [`crate::camera::Camera`].
-    pub fn from_camera(camera: &crate::camera::Camera) -> CameraPose {
-        let r = camera.rotation.to_cols_array();
-        let rotation = Matrix3::from_column_slice(&r.map(|v| v as f64));
-        let t = camera.translation;
-        CameraPose::from_world_to_camera(rotation, Vector3::new(t.x as f64, t.y as f64, t.z as f64))
-    }
-
-    /// `camera` with this pose (intrinsics kept).
-    pub fn to_camera(&self, camera: &crate::camera::Camera) -> crate::camera::Camera {
-        let r = self.rotation.map(|v| v as f32);
-        let t = self.translation().map(|v| v as f32);
-        crate::camera::Camera {
-            rotation: glam::Mat3::from_cols_slice(r.as_slice()),
-            translation: glam::Vec3::new(t.x, t.y, t.z),
-            ..*camera
-        }
-    }
-
-    /// The camera-to-world rotation `Rᵀ`.
-    pub fn camera_to_world_rotation(&self) -> Matrix3<f64> {
-        self.rotation.transpose()
-    }
-
-    /// The same camera seen in the frame that `sim` maps this frame into: centre `s·R·c + t`, world-to-camera
-    /// rotation `R_cam·Rᵀ` (the scale does not change directions).
-    pub fn transformed(&self, sim: &Similarity3) -> CameraPose {
-        CameraPose {
-            rotation: self.rotation * sim.rotation.transpose(),
-            centre: sim.transform_point(&self.centre),
-        }
-    }
-
-    /// The camera-to-world similarity with scale `scale`: it maps camera coordinates (in units of `scale`)
-    /// to world points.
-    pub fn to_similarity(&self, scale: f64) -> Similarity3 {
-        Similarity3 {
-            scale,
-            rotation: self.rotation.transpose(),
-            translation: self.centre,
-        }
-    }
-
-    /// The pose of a camera-to-world similarity (its scale dropped).
-    pub fn from_similarity(sim: &Similarity3) -> CameraPose {
-        CameraPose {
-            rotation: sim.rotation.transpose(),
-            centre: sim.translation,
-        }
-    }
-}
 
 /// `a ∘ b`: first `b`, then `a`.
 pub fn compose(a: &Similarity3, b: &Similarity3) -> Similarity3 {
@@ -148,16 +74,15 @@ pub fn aligned_centre_rmse(estimated: &[Vector3<f64>], reference: &[Vector3<f64>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Pose;
     use crate::geometry::rotation::exp_so3;
 
     #[test]
     fn conversions_and_similarity_algebra_are_consistent() {
-        let pose = CameraPose {
-            rotation: exp_so3(&Vector3::new(0.2, -0.4, 0.9)),
-            centre: Vector3::new(1.0, 2.0, -3.0),
-        };
-        let back = CameraPose::from_world_to_camera(pose.rotation, pose.translation());
-        assert!((back.centre - pose.centre).norm() < 1e-12);
+        let pose = Pose::from_centre(
+            exp_so3(&Vector3::new(0.2, -0.4, 0.9)),
+            Vector3::new(1.0, 2.0, -3.0),
+        );
         let camera = crate::camera::Camera {
             width: 10,
             height: 8,
@@ -168,8 +93,10 @@ mod tests {
             rotation: glam::Mat3::IDENTITY,
             translation: glam::Vec3::ZERO,
         };
-        let round = CameraPose::from_camera(&pose.to_camera(&camera));
-        assert!((round.rotation - pose.rotation).norm() < 1e-6 && (round.centre - pose.centre).norm() < 1e-5);
+        let round = Pose::from_camera(&pose.to_camera(&camera));
+        assert!(
+            (round.rotation - pose.rotation).norm() < 1e-6 && (round.centre() - pose.centre()).norm() < 1e-5
+        );
         assert!(((pose.to_camera(&camera).centre().x as f64) - 1.0).abs() < 1e-5);
 
         let a = Similarity3 {
@@ -188,10 +115,10 @@ mod tests {
         );
         assert!((inverse(&a).transform_point(&a.transform_point(&x)) - x).norm() < 1e-12);
         // A point in front of the camera stays at the same camera-space direction after transforming both.
-        let p = pose.centre + pose.rotation.transpose() * Vector3::new(0.1, 0.2, 1.0);
+        let p = pose.centre() + pose.rotation.transpose() * Vector3::new(0.1, 0.2, 1.0);
         let moved = pose.transformed(&a);
-        let before = (pose.rotation * (p - pose.centre)).normalize();
-        let after = (moved.rotation * (a.transform_point(&p) - moved.centre)).normalize();
+        let before = (pose.rotation * (p - pose.centre())).normalize();
+        let after = (moved.rotation * (a.transform_point(&p) - moved.centre())).normalize();
         assert!((before - after).norm() < 1e-12);
     }
 }

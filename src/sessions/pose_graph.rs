@@ -18,13 +18,14 @@
 //! and any later revisit (a loop) are linked alike. The first camera of the first session is fixed. Each
 //! image's pose is then the mean of its copies.
 
+use crate::geometry::Pose;
 use std::collections::HashMap;
 
 use anyhow::{Result, bail, ensure};
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, Vector3};
 
 use super::join::{JoinParams, join_session};
-use super::{CameraPose, Similarity3, compose, inverse};
+use super::{Similarity3, compose, inverse};
 use crate::geometry::rotation::{exp_so3, orthonormalize};
 
 type Matrix7 = SMatrix<f64, 7, 7>;
@@ -331,7 +332,7 @@ pub fn optimise_pose_graph(
 #[derive(Clone, Debug)]
 pub struct Session {
     pub images: Vec<usize>,
-    pub poses: Vec<CameraPose>,
+    pub poses: Vec<Pose>,
 }
 
 /// Settings of [`optimise_sessions`].
@@ -371,7 +372,7 @@ impl Default for SessionGraphParams {
 pub struct SessionGraphResult {
     /// Per global image index (up to the largest one seen), its pose in the world; `None` for images in no
     /// session.
-    pub poses: Vec<Option<CameraPose>>,
+    pub poses: Vec<Option<Pose>>,
     pub report: PoseGraphReport,
     /// Pairs of sessions linked through shared images (consecutive ones and loops).
     pub linked_sessions: Vec<(usize, usize)>,
@@ -405,7 +406,7 @@ pub fn optimise_sessions(
         let mut steps: Vec<f64> = session
             .poses
             .windows(2)
-            .map(|w| (w[1].centre - w[0].centre).norm())
+            .map(|w| (w[1].centre() - w[0].centre()).norm())
             .collect();
         steps.retain(|d| *d > 0.0 && d.is_finite());
         steps.sort_by(f64::total_cmp);
@@ -456,8 +457,8 @@ pub fn optimise_sessions(
                 let position = sessions[s].images.iter().position(|&i| i == image).unwrap();
                 sessions[s].poses[position]
             };
-            let in_k: Vec<CameraPose> = shared.iter().map(|&i| pose_in(k, i)).collect();
-            let in_l: Vec<CameraPose> = shared.iter().map(|&i| pose_in(l, i)).collect();
+            let in_k: Vec<Pose> = shared.iter().map(|&i| pose_in(k, i)).collect();
+            let in_l: Vec<Pose> = shared.iter().map(|&i| pose_in(l, i)).collect();
             // Session l → session k; its scale is the ratio of their units.
             let join = join_session(&in_k, &in_l, &params.join)
                 .map_err(|e| e.context(format!("linking sessions {k} and {l}")))?;
@@ -499,21 +500,16 @@ pub fn optimise_sessions(
     let mut sums: Vec<Option<CopySum>> = vec![None; images];
     for map in &node_of {
         for (&image, &node) in map {
-            let pose = CameraPose::from_similarity(&nodes[node]);
+            let pose = Pose::from_similarity(&nodes[node]);
             let entry = sums[image].get_or_insert((Matrix3::zeros(), Vector3::zeros(), 0.0));
             entry.0 += pose.camera_to_world_rotation();
-            entry.1 += pose.centre;
+            entry.1 += pose.centre();
             entry.2 += 1.0;
         }
     }
     let poses = sums
         .into_iter()
-        .map(|s| {
-            s.map(|(r, c, n)| CameraPose {
-                rotation: orthonormalize(&r).transpose(),
-                centre: c / n,
-            })
-        })
+        .map(|s| s.map(|(r, c, n)| Pose::from_centre(orthonormalize(&r).transpose(), c / n)))
         .collect();
     Ok(SessionGraphResult {
         poses,

@@ -16,9 +16,9 @@ use anyhow::{Context, Result, bail, ensure};
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use super::{CameraPose, IcpParams, Similarity3, bounding_box_scale_prior, coarse_from_trajectory, icp_sim3};
+use super::{IcpParams, Similarity3, bounding_box_scale_prior, coarse_from_trajectory, icp_sim3};
 use crate::metrics::geometry::{KdTree, positions_f64};
-use crate::sfm::{Pose, Reconstruction};
+use crate::sfm::Reconstruction;
 
 /// The box prior is used when it is within this factor of the trajectory's scale.
 pub const PRIOR_AGREEMENT: f64 = 1.25;
@@ -95,11 +95,7 @@ fn file_name(file: &str) -> &str {
 /// Moves `reconstruction`'s cameras and points by `sim`.
 pub fn transform_reconstruction(reconstruction: &mut Reconstruction, sim: &Similarity3) {
     for pose in reconstruction.poses.iter_mut().flatten() {
-        let moved = CameraPose::from_world_to_camera(pose.rotation, pose.translation).transformed(sim);
-        *pose = Pose {
-            rotation: moved.rotation,
-            translation: moved.translation(),
-        };
+        *pose = pose.transformed(sim);
     }
     for point in &mut reconstruction.points {
         point.position = sim.transform_point(&point.position);

@@ -6,17 +6,17 @@
 //! move it, so an emitted pose never changes). A frame is emitted when it leaves the window, so at most
 //! `W` frames are ever held, whatever the length of the sequence. The first window defines the world.
 
+use crate::geometry::Pose;
 use std::collections::VecDeque;
 
 use anyhow::{Context, Result, ensure};
 
-use super::CameraPose;
 use super::join::{JoinParams, join_session};
 
 /// What the window drives: poses of the given frames (oldest first), all in one frame of the estimator's
 /// choice (any Sim(3) of the world).
 pub trait WindowEstimator<F> {
-    fn estimate(&mut self, frames: &[&F]) -> Result<Vec<CameraPose>>;
+    fn estimate(&mut self, frames: &[&F]) -> Result<Vec<Pose>>;
 }
 
 /// A frame leaving the window with its final pose; `index` counts pushes from 0.
@@ -24,13 +24,13 @@ pub trait WindowEstimator<F> {
 pub struct EmittedFrame<F> {
     pub index: usize,
     pub frame: F,
-    pub pose: CameraPose,
+    pub pose: Pose,
 }
 
 struct Slot<F> {
     index: usize,
     frame: F,
-    pose: Option<CameraPose>,
+    pose: Option<Pose>,
 }
 
 /// The FIFO window; see the module documentation.
@@ -167,8 +167,8 @@ impl<F, E: WindowEstimator<F>> SlidingWindow<F, E> {
             }
             return Ok(());
         }
-        let world: Vec<CameraPose> = placed.iter().map(|&k| self.window[k].pose.unwrap()).collect();
-        let local: Vec<CameraPose> = placed.iter().map(|&k| poses[k]).collect();
+        let world: Vec<Pose> = placed.iter().map(|&k| self.window[k].pose.unwrap()).collect();
+        let local: Vec<Pose> = placed.iter().map(|&k| poses[k]).collect();
         let join = join_session(&world, &local, &self.join)
             .with_context(|| format!("streaming: joining the window of frames {first}..={last}"))?;
         for (slot, pose) in self.window.iter_mut().zip(&poses) {

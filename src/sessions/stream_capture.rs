@@ -1,12 +1,13 @@
 //! Streaming: frames in name order through a [`super::SlidingWindow`] of `W` frames, each window
 //! estimated by the initializer; only the cameras leave the window (no points).
 
+use crate::geometry::Pose;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, ensure};
 
-use super::capture::{camera_pose, file_name, sfm_pose};
-use super::{CameraPose, JoinParams, SlidingWindow, WindowEstimator};
+use super::capture::file_name;
+use super::{JoinParams, SlidingWindow, WindowEstimator};
 use crate::sfm::pipeline::stage_bar;
 use crate::sfm::{GraphStats, Initializer, Reconstruction};
 
@@ -47,7 +48,7 @@ struct WindowReconstructor<'a> {
 }
 
 impl WindowEstimator<usize> for WindowReconstructor<'_> {
-    fn estimate(&mut self, frames: &[&usize]) -> Result<Vec<CameraPose>> {
+    fn estimate(&mut self, frames: &[&usize]) -> Result<Vec<Pose>> {
         let paths: Vec<PathBuf> = frames.iter().map(|&&k| self.images[k].clone()).collect();
         let r = self.init.estimate(&paths, false)?;
         let missing = r.unregistered_with_reasons();
@@ -73,7 +74,7 @@ impl WindowEstimator<usize> for WindowReconstructor<'_> {
         }
         self.stats.k1_sum += r.k1;
         self.stats.estimates += 1;
-        Ok(r.poses.iter().map(|p| camera_pose(p.as_ref().unwrap())).collect())
+        Ok(r.poses.iter().map(|p| p.unwrap()).collect())
     }
 }
 
@@ -90,7 +91,7 @@ pub fn reconstruct_streaming(
     let stride = stream_stride(window);
     let mut stats = WindowStats::default();
     let bar = stage_bar(progress, ordered.len() as u64, "stream");
-    let mut poses: Vec<Option<CameraPose>> = vec![None; ordered.len()];
+    let mut poses: Vec<Option<Pose>> = vec![None; ordered.len()];
     let peak_frames = {
         let estimator = WindowReconstructor {
             init,
@@ -122,7 +123,7 @@ pub fn reconstruct_streaming(
         height,
         intrinsics: stats.intrinsics_sum.map(|v| v / count),
         k1: stats.k1_sum / count,
-        poses: poses.iter().map(|p| p.as_ref().map(sfm_pose)).collect(),
+        poses,
         points: Vec::new(),
         mean_reprojection_error: f64::NAN,
         unregistered_reasons: vec![None; ordered.len()],

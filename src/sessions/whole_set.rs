@@ -4,8 +4,9 @@
 use std::collections::HashMap;
 
 use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::geometry::Pose;
 use crate::geometry::distortion::undistort_pixel;
-use crate::sfm::{Pose, Reconstruction, SparsePoint};
+use crate::sfm::{Reconstruction, SparsePoint};
 
 /// What the global alignment over the whole set did.
 #[derive(Clone, Debug)]

@@ -237,8 +237,9 @@ fn link_images(files: &[String], image_folder: &Path, images: &Path) -> Result<(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Pose;
     use crate::scene::Distortion;
-    use crate::sfm::{GraphStats, Pose};
+    use crate::sfm::GraphStats;
 
     fn reconstruction(k1: f64) -> Reconstruction {
         let pose = Pose::looking_at_origin(nalgebra::Vector3::new(0.0, 0.0, -4.0));

@@ -16,8 +16,9 @@ use super::pipeline::{Detector, Positioning, SfmOptions, detect_all, stage_bar};
 use super::tracks::{PairMatches, build_tracks};
 use crate::camera::Camera;
 use crate::features::{Features, match_features, select_pairs};
+use crate::geometry::Pose;
 use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
-use crate::geometry::triangulate::{TriangulationChecks, View, intersect_rays, max_triangulation_angle};
+use crate::geometry::triangulate::{TriangulationChecks, intersect_rays, max_triangulation_angle};
 use crate::scene::PointCloud;
 
 /// Thresholds of [`triangulate_known_cameras`].
@@ -44,15 +45,6 @@ impl Default for KnownCameraOptions {
     }
 }
 
-fn view_of(camera: &Camera) -> View {
-    let r = camera.rotation;
-    let t = camera.translation;
-    View {
-        rotation: Matrix3::from_fn(|i, j| f64::from(r.col(j)[i])),
-        translation: Vector3::new(f64::from(t.x), f64::from(t.y), f64::from(t.z)),
-    }
-}
-
 fn intrinsics_of(camera: &Camera) -> [f64; 4] {
     [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from)
 }
@@ -64,7 +56,7 @@ fn keypoint_pixel(features: &Features, keypoint: usize) -> Vector2<f64> {
 
 /// The fundamental matrix of cameras `a` → `b` (`x_bᵀ F x_a = 0` in pixels).
 fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
-    let (va, vb) = (view_of(a), view_of(b));
+    let (va, vb) = (Pose::from_camera(a), Pose::from_camera(b));
     let rotation = vb.rotation * va.rotation.transpose();
     let translation = vb.translation - rotation * va.translation;
     fundamental_from_essential(
@@ -119,7 +111,7 @@ pub fn triangulate_known_cameras(
     bar.finish();
     let counts: Vec<usize> = features.iter().map(Features::len).collect();
     let tracks = build_tracks(&counts, &matches);
-    let views: Vec<View> = cameras.iter().map(view_of).collect();
+    let views: Vec<Pose> = cameras.iter().map(Pose::from_camera).collect();
     let min_angle = options.min_triangulation_angle_deg.to_radians();
     let points: Vec<([f32; 3], [u8; 3])> = tracks
         .par_iter()

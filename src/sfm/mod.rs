@@ -36,6 +36,8 @@ pub mod whole_set_bundle;
 
 use nalgebra::{Matrix3, Vector3};
 
+use crate::geometry::Pose;
+
 pub use incremental::{IncrementalOptions, reconstruct, reconstruct_with_candidates};
 pub use initializer::Initializer;
 pub use pipeline::{Detector, Positioning, SfmOptions, estimate_cameras};
@@ -64,32 +66,6 @@ pub struct VerifiedPair {
     pub translation: Vector3<f64>,
     /// Median parallax of the inliers in degrees.
     pub median_triangulation_angle_deg: f64,
-}
-
-/// A world-to-camera pose.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Pose {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-}
-
-impl Pose {
-    pub fn centre(&self) -> Vector3<f64> {
-        -(self.rotation.transpose() * self.translation)
-    }
-
-    /// A camera at `centre` looking at the origin, image x along `y × forward` (world y down in the
-    /// image): how the synthetic scenes of the tests place their cameras.
-    pub fn looking_at_origin(centre: Vector3<f64>) -> Pose {
-        let z = (-centre).normalize();
-        let x = Vector3::y().cross(&z).normalize();
-        let y = z.cross(&x);
-        let rotation = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-        Pose {
-            rotation,
-            translation: -(rotation * centre),
-        }
-    }
 }
 
 /// A sparse scene point with its colour, mean reprojection error (pixels) and `(image, keypoint)` track.

@@ -957,7 +957,7 @@ pub fn register_against_model(
     type Found = (
         usize,
         Features,
-        super::Pose,
+        crate::geometry::Pose,
         Vec<(usize, usize)>,
         usize,
         Vec<(VerifiedPair, f64)>,
@@ -1029,7 +1029,7 @@ pub fn register_against_model(
                 && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * correspondences.len() as f64;
             enough.then(|| {
                 let inliers = pose.inliers.iter().map(|&k| correspondences[k]).collect();
-                let pose = super::Pose {
+                let pose = crate::geometry::Pose {
                     rotation: pose.rotation,
                     translation: pose.translation,
                 };

@@ -16,9 +16,10 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::pipeline::{detect_all, stage_bar};
-use super::{GraphStats, Pose, Reconstruction, SparsePoint};
+use super::{GraphStats, Reconstruction, SparsePoint};
 use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
+use crate::geometry::Pose;
 use crate::vggt::config::VggtConfig;
 use crate::vggt::{Vggt, VggtDtype};
 

@@ -1,7 +1,8 @@
 //! Bundle adjustment of a whole reconstruction: every registered camera, the shared focal length and
 //! every track, after the pieces of a capture have been put together.
 
-use super::{Pose, Reconstruction};
+use super::Reconstruction;
+use crate::geometry::Pose;
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 
 /// What the bundle adjustment over the whole set did.

@@ -5,120 +5,91 @@
 //! The rasterizer's gradient with respect to the world-to-camera `R'`, `t'` is chained to the residual
 //! here on the CPU (in f64); each camera has its own Adam state, stepped when the camera is used.
 
-use glam::{Mat3, Vec3};
+use nalgebra::{Matrix3, Vector3};
 
 use super::adam::{AdamHyper, CpuAdam};
 use crate::camera::Camera;
+use crate::geometry::Pose;
+use crate::geometry::rotation::rotation_angle;
 
-pub type Mat = [[f64; 3]; 3];
 pub type Residual = [f64; 9];
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-fn six_d(residual: &Residual) -> ([f64; 3], [f64; 3]) {
+fn six_d(residual: &Residual) -> (Vector3<f64>, Vector3<f64>) {
     (
-        [1.0 + residual[3], residual[4], residual[5]],
-        [residual[6], 1.0 + residual[7], residual[8]],
+        Vector3::new(1.0 + residual[3], residual[4], residual[5]),
+        Vector3::new(residual[6], 1.0 + residual[7], residual[8]),
     )
 }
 
-/// Gram–Schmidt of the 6-D rotation (identity added): the rows of `Rδ`.
-pub fn rotation_6d_to_matrix(a1: [f64; 3], a2: [f64; 3]) -> Mat {
-    let b1 = scale(a1, 1.0 / dot(a1, a1).sqrt());
-    let u = sub(a2, scale(b1, dot(b1, a2)));
-    let b2 = scale(u, 1.0 / dot(u, u).sqrt());
-    [b1, b2, cross(b1, b2)]
+/// Gram–Schmidt of the 6-D rotation (identity added): `Rδ`, whose rows are b1, b2, b3 = b1 × b2.
+pub fn rotation_6d_to_matrix(a1: Vector3<f64>, a2: Vector3<f64>) -> Matrix3<f64> {
+    let b1 = a1 / a1.norm();
+    let u = a2 - b1 * b1.dot(&a2);
+    let b2 = u / u.norm();
+    Matrix3::from_rows(&[b1.transpose(), b2.transpose(), b1.cross(&b2).transpose()])
 }
 
-/// The gradient with respect to `(a1, a2)` of a loss whose gradient with respect to the rows of
+/// The gradient with respect to `(a1, a2)` of a loss whose gradient with respect to
 /// `rotation_6d_to_matrix(a1, a2)` is `g`.
-pub fn rotation_6d_backward(a1: [f64; 3], a2: [f64; 3], g: &Mat) -> ([f64; 3], [f64; 3]) {
-    let n1 = dot(a1, a1).sqrt();
-    let b1 = scale(a1, 1.0 / n1);
-    let u = sub(a2, scale(b1, dot(b1, a2)));
-    let nu = dot(u, u).sqrt();
-    let b2 = scale(u, 1.0 / nu);
+pub fn rotation_6d_backward(
+    a1: Vector3<f64>,
+    a2: Vector3<f64>,
+    g: &Matrix3<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let row = |i: usize| -> Vector3<f64> { g.row(i).transpose() };
+    let n1 = a1.norm();
+    let b1 = a1 / n1;
+    let u = a2 - b1 * b1.dot(&a2);
+    let nu = u.norm();
+    let b2 = u / nu;
     // b3 = b1 × b2.
-    let gb1 = add(g[0], cross(b2, g[2]));
-    let gb2 = add(g[1], cross(g[2], b1));
+    let gb1 = row(0) + b2.cross(&row(2));
+    let gb2 = row(1) + row(2).cross(&b1);
     // b2 = u/|u|.
-    let gu = scale(sub(gb2, scale(b2, dot(b2, gb2))), 1.0 / nu);
+    let gu = (gb2 - b2 * b2.dot(&gb2)) / nu;
     // u = a2 − (b1·a2)·b1.
-    let b1_gu = dot(b1, gu);
-    let ga2 = sub(gu, scale(b1, b1_gu));
-    let gb1 = sub(gb1, add(scale(a2, b1_gu), scale(gu, dot(b1, a2))));
+    let b1_gu = b1.dot(&gu);
+    let ga2 = gu - b1 * b1_gu;
+    let gb1 = gb1 - (a2 * b1_gu + gu * b1.dot(&a2));
     // b1 = a1/|a1|.
-    let ga1 = scale(sub(gb1, scale(b1, dot(b1, gb1))), 1.0 / n1);
+    let ga1 = (gb1 - b1 * b1.dot(&gb1)) / n1;
     (ga1, ga2)
 }
 
-fn mat_of(m: Mat3) -> Mat {
-    // glam is column-major: row i is (col0[i], col1[i], col2[i]).
-    std::array::from_fn(|i| std::array::from_fn(|j| f64::from(m.col(j)[i])))
-}
-
-/// World-to-camera `(R', t')` of `base` with `residual` applied, in f64 (rows of R').
-pub fn refined_world_to_camera(base: &Camera, residual: &Residual) -> (Mat, [f64; 3]) {
+/// The world-to-camera pose of `base` with `residual` applied, in f64.
+pub fn refined_world_to_camera(base: &Camera, residual: &Residual) -> Pose {
     let (a1, a2) = six_d(residual);
     let rd = rotation_6d_to_matrix(a1, a2);
-    let r0 = mat_of(base.rotation);
-    let t0 = [0, 1, 2].map(|i| f64::from(base.translation[i]));
-    let dt = [residual[0], residual[1], residual[2]];
-    let shifted = sub(t0, dt);
+    let start = Pose::from_camera(base);
+    let dt = Vector3::new(residual[0], residual[1], residual[2]);
     // R' = Rδᵀ·R0, t' = Rδᵀ·(t0 − Δt).
-    let r: Mat = std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| rd[k][i] * r0[k][j]).sum()));
-    let t = std::array::from_fn(|i| (0..3).map(|k| rd[k][i] * shifted[k]).sum());
-    (r, t)
+    Pose {
+        rotation: rd.transpose() * start.rotation,
+        translation: rd.transpose() * (start.translation - dt),
+    }
 }
 
 /// `base` with `residual` applied.
 pub fn refined_camera(base: &Camera, residual: &Residual) -> Camera {
-    let (r, t) = refined_world_to_camera(base, residual);
-    let col = |j: usize| Vec3::new(r[0][j] as f32, r[1][j] as f32, r[2][j] as f32);
-    Camera {
-        rotation: Mat3::from_cols(col(0), col(1), col(2)),
-        translation: Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32),
-        ..*base
-    }
+    refined_world_to_camera(base, residual).to_camera(base)
 }
 
-/// Chains `∂L/∂R'` (row-major) and `∂L/∂t'` of the refined world-to-camera to the 9-D residual.
-pub fn residual_gradient(base: &Camera, residual: &Residual, grad_r: &Mat, grad_t: [f64; 3]) -> Residual {
+/// Chains `∂L/∂R'` and `∂L/∂t'` of the refined world-to-camera to the 9-D residual.
+pub fn residual_gradient(
+    base: &Camera,
+    residual: &Residual,
+    grad_r: &Matrix3<f64>,
+    grad_t: Vector3<f64>,
+) -> Residual {
     let (a1, a2) = six_d(residual);
     let rd = rotation_6d_to_matrix(a1, a2);
-    let r0 = mat_of(base.rotation);
-    let t0 = [0, 1, 2].map(|i| f64::from(base.translation[i]));
-    let shifted = sub(t0, [residual[0], residual[1], residual[2]]);
+    let start = Pose::from_camera(base);
+    let shifted = start.translation - Vector3::new(residual[0], residual[1], residual[2]);
     // With P = Rδᵀ: ∂L/∂P = G_R·R0ᵀ + G_t·(t0 − Δt)ᵀ, and ∂L/∂Rδ = (∂L/∂P)ᵀ.
-    let g_p: Mat = std::array::from_fn(|i| {
-        std::array::from_fn(|j| (0..3).map(|k| grad_r[i][k] * r0[j][k]).sum::<f64>() + grad_t[i] * shifted[j])
-    });
-    let g_rd: Mat = std::array::from_fn(|i| std::array::from_fn(|j| g_p[j][i]));
+    let g_p = grad_r * start.rotation.transpose() + grad_t * shifted.transpose();
     // ∂L/∂Δt = −Rδ·G_t.
-    let g_dt: [f64; 3] = std::array::from_fn(|i| -(0..3).map(|k| rd[i][k] * grad_t[k]).sum::<f64>());
-    let (ga1, ga2) = rotation_6d_backward(a1, a2, &g_rd);
+    let g_dt = -(rd * grad_t);
+    let (ga1, ga2) = rotation_6d_backward(a1, a2, &g_p.transpose());
     [
         g_dt[0], g_dt[1], g_dt[2], ga1[0], ga1[1], ga1[2], ga2[0], ga2[1], ga2[2],
     ]
@@ -155,8 +126,13 @@ impl PoseRefiner {
         hyper: AdamHyper,
     ) {
         let g = |k: usize| f64::from(camera_grad[k]);
-        let grad_r: Mat = std::array::from_fn(|i| std::array::from_fn(|j| g(3 * i + j)));
-        let grad = residual_gradient(base, &self.residuals[index], &grad_r, [g(9), g(10), g(11)]);
+        let grad_r = Matrix3::from_fn(|i, j| g(3 * i + j));
+        let grad = residual_gradient(
+            base,
+            &self.residuals[index],
+            &grad_r,
+            Vector3::new(g(9), g(10), g(11)),
+        );
         if grad.iter().any(|v| !v.is_finite()) {
             return;
         }
@@ -173,18 +149,15 @@ impl PoseRefiner {
 
 /// Rotation angle in degrees between two world-to-camera rotations, and the distance between centres.
 pub fn pose_error(a: &Camera, b: &Camera) -> (f64, f64) {
-    let ra = mat_of(a.rotation);
-    let rb = mat_of(b.rotation);
-    let trace: f64 = (0..3)
-        .map(|i| (0..3).map(|k| ra[i][k] * rb[i][k]).sum::<f64>())
-        .sum();
-    let angle = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    let (ra, rb) = (Pose::from_camera(a).rotation, Pose::from_camera(b).rotation);
+    let angle = rotation_angle(&ra, &rb).to_degrees();
     (angle, f64::from((a.centre() - b.centre()).length()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glam::Vec3;
 
     fn base() -> Camera {
         let c2w = glam::Mat4::from_rotation_translation(
@@ -205,10 +178,11 @@ mod tests {
         let res = [0.1, -0.2, 0.05, 0.02, -0.03, 0.01, 0.04, 0.02, -0.05];
         let (a1, a2) = six_d(&res);
         let rd = rotation_6d_to_matrix(a1, a2);
+        let col = |j: usize| Vec3::new(rd[(0, j)] as f32, rd[(1, j)] as f32, rd[(2, j)] as f32);
         let t = glam::Mat4::from_cols(
-            Vec3::new(rd[0][0] as f32, rd[1][0] as f32, rd[2][0] as f32).extend(0.0),
-            Vec3::new(rd[0][1] as f32, rd[1][1] as f32, rd[2][1] as f32).extend(0.0),
-            Vec3::new(rd[0][2] as f32, rd[1][2] as f32, rd[2][2] as f32).extend(0.0),
+            col(0).extend(0.0),
+            col(1).extend(0.0),
+            col(2).extend(0.0),
             glam::Vec4::new(res[0] as f32, res[1] as f32, res[2] as f32, 1.0),
         );
         let want = cam.camera_to_world() * t;
@@ -220,22 +194,18 @@ mod tests {
     fn residual_gradient_matches_finite_differences() {
         let cam = base();
         // A smooth scalar function of (R', t') with known gradient: L = Σ W∘R' + w·t' + ½|t'|².
-        let w: Mat = [[0.3, -1.2, 0.5], [0.7, 0.1, -0.4], [-0.9, 0.6, 0.2]];
-        let wt = [0.4, -0.8, 1.1];
+        let w = Matrix3::new(0.3, -1.2, 0.5, 0.7, 0.1, -0.4, -0.9, 0.6, 0.2);
+        let wt = Vector3::new(0.4, -0.8, 1.1);
         let loss = |res: &Residual| {
-            let (r, t) = refined_world_to_camera(&cam, res);
-            let mut l = 0.0;
-            for i in 0..3 {
-                for j in 0..3 {
-                    l += w[i][j] * r[i][j];
-                }
-                l += wt[i] * t[i] + 0.5 * t[i] * t[i];
-            }
-            l
+            let Pose {
+                rotation: r,
+                translation: t,
+            } = refined_world_to_camera(&cam, res);
+            w.component_mul(&r).sum() + wt.dot(&t) + 0.5 * t.norm_squared()
         };
         let res = [0.1, -0.2, 0.05, 0.02, -0.03, 0.01, 0.04, 0.02, -0.05];
-        let (_, t) = refined_world_to_camera(&cam, &res);
-        let grad_t = [wt[0] + t[0], wt[1] + t[1], wt[2] + t[2]];
+        let t = refined_world_to_camera(&cam, &res).translation;
+        let grad_t = wt + t;
         let g = residual_gradient(&cam, &res, &w, grad_t);
         for k in 0..9 {
             let h = 1e-6;

@@ -4,10 +4,11 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::IncrementalOptions;
 use super::view_graph::Partner;
+use crate::geometry::Pose;
 use crate::geometry::distortion::{pixel_to_normalized, project_distorted};
-use crate::geometry::triangulate::{TriangulationChecks, View};
+use crate::geometry::triangulate::TriangulationChecks;
 use crate::sfm::tracks::{PairMatches, Track, build_tracks};
-use crate::sfm::{GraphStats, ImageObservations, Pose, Reconstruction, SparsePoint, VerifiedPair};
+use crate::sfm::{GraphStats, ImageObservations, Reconstruction, SparsePoint, VerifiedPair};
 
 pub(super) struct Mapper<'a> {
     pub(super) images: &'a [ImageObservations],
@@ -83,13 +84,6 @@ impl<'a> Mapper<'a> {
     /// Normalised coordinates of a keypoint, undistorted with the current `k1`.
     pub(super) fn normalized(&self, image: usize, keypoint: usize) -> [f64; 2] {
         pixel_to_normalized(self.intrinsics, self.k1, self.images[image].keypoints[keypoint])
-    }
-
-    pub(super) fn view(&self, image: usize) -> Option<View> {
-        self.poses[image].map(|p| View {
-            rotation: p.rotation,
-            translation: p.translation,
-        })
     }
 
     pub(super) fn checks(&self) -> TriangulationChecks {

@@ -5,9 +5,9 @@ use nalgebra::Vector3;
 
 use super::mapper::Mapper;
 use super::{IncrementalOptions, MAX_K1};
+use crate::geometry::Pose;
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::triangulate::max_triangulation_angle;
-use crate::sfm::Pose;
 
 impl<'a> Mapper<'a> {
     /// The final refinement with `final_options` (the tighter thresholds): bundle adjustment and

@@ -5,10 +5,10 @@ use indicatif::ProgressBar;
 use nalgebra::Vector3;
 
 use super::mapper::Mapper;
+use crate::geometry::Pose;
 use crate::geometry::bundle::{BundleOptions, BundleProblem, Observation, bundle_adjust};
 use crate::geometry::pnp::{KnownRotationParams, PnpParams, centre_from_known_rotation, pose_from_points};
 use crate::geometry::rotation::rotation_angle;
-use crate::sfm::Pose;
 
 /// While some image can be registered with this many times `min_registration_inliers` supporting
 /// keypoints, weaker poses wait.

@@ -6,8 +6,9 @@ use indicatif::ProgressBar;
 use nalgebra::{Matrix3, Vector3};
 
 use super::mapper::Mapper;
+use crate::geometry::Pose;
 use crate::geometry::positioning::{Bearing, PositioningParams, global_positions};
-use crate::sfm::{Pose, VerifiedPair};
+use crate::sfm::VerifiedPair;
 
 impl Mapper<'_> {
     /// Places the first cameras: every image by global positioning when the options ask for it and it

@@ -33,7 +33,7 @@ impl Mapper<'_> {
             let rays: Vec<Ray> = subset
                 .iter()
                 .map(|&(im, kp)| {
-                    let v = self.view(im).unwrap();
+                    let v = self.poses[im].unwrap();
                     let [x, y] = self.normalized(im, kp);
                     Ray {
                         centre: v.centre(),
@@ -49,7 +49,7 @@ impl Mapper<'_> {
             }
             let centres: Vec<Vector3<f64>> = subset
                 .iter()
-                .map(|&(im, _)| self.view(im).unwrap().centre())
+                .map(|&(im, _)| self.poses[im].unwrap().centre())
                 .collect();
             (max_triangulation_angle(&point, &centres) >= checks.min_angle).then_some(point)
         };
