@@ -34,6 +34,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod io;
 pub mod metrics;
+pub mod point_cloud;
 pub mod render;
 pub mod run;
 pub mod scene;

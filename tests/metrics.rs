@@ -414,7 +414,7 @@ fn gaussian_ply_round_trip_and_layout() {
     let err = format!("{:#}", nvs::io::ply::read_gaussians(&bad).unwrap_err());
     assert!(err.contains("bad.ply"), "{err}");
     let points_only = dir.join("points.ply");
-    let cloud = nvs::scene::PointCloud {
+    let cloud = nvs::point_cloud::PointCloud {
         positions: vec![[1.0, 2.0, 3.0]],
         colors: vec![[4, 5, 6]],
     };
@@ -427,7 +427,7 @@ fn gaussian_ply_round_trip_and_layout() {
 #[test]
 fn point_cloud_ply_round_trip() {
     let dir = scratch("points");
-    let cloud = nvs::scene::PointCloud {
+    let cloud = nvs::point_cloud::PointCloud {
         positions: (0..100)
             .map(|i| [i as f32 * 0.5, -(i as f32), 1e-3 * i as f32])
             .collect(),

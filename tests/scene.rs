@@ -349,7 +349,7 @@ fn nerfstudio_transforms_with_intrinsics_and_no_split() {
         frames.join(",")
     );
     let body = body.replacen('{', r#"{"ply_file_path": "sparse_pc.ply", "#, 1);
-    let cloud = nvs::scene::PointCloud {
+    let cloud = nvs::point_cloud::PointCloud {
         positions: vec![[0.5, 0.25, 2.0]; 4],
         colors: vec![[9, 8, 7]; 4],
     };

@@ -572,7 +572,7 @@ fn the_streaming_window_holds_at_most_w_frames_and_drifts_little() {
 
 #[test]
 fn eval_geometry_command_writes_the_metrics() {
-    use nvs::scene::PointCloud;
+    use nvs::point_cloud::PointCloud;
     let dir = std::env::temp_dir().join(format!("nvs-eval-geometry-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let reference = PointCloud {

@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 use nvs::geometry::rotation::exp_so3;
 use nvs::geometry::triangulate::{Ray, intersect_rays};
 use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
-use nvs::scene::PointCloud;
+use nvs::point_cloud::PointCloud;
 use nvs::scene::poses_json::{PoseEntry, read_poses_json};
 use nvs::sessions::Similarity3;
 use nvs::sessions::capture::{SessionOptions, SessionRun, reconstruct_in_sessions, session_layout};

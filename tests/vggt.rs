@@ -375,7 +375,7 @@ fn vggt_predict_matches_forward_and_scales_cameras() {
     assert_eq!(capped.positions.len(), 1000);
     let frame0 = &prediction.frames[0];
     let first = cloud.positions[0];
-    let px = frame0.model_camera.project(first).unwrap();
+    let px = frame0.model_camera.project(first.into()).unwrap();
     let i = frame0
         .depth_confidence
         .iter()

@@ -33,7 +33,7 @@ const EPSILON: f64 = 1e-8;
 
 /// Matches of one image pair in pixels of the working resolution.
 #[derive(Clone, Debug)]
-pub struct PairMatches {
+pub struct PixelMatches {
     pub i: usize,
     pub j: usize,
     pub points_i: Vec<[f64; 2]>,
@@ -263,7 +263,7 @@ fn rotation_and_derivatives(q: &Vector4<f64>) -> (Matrix3<f64>, [Matrix3<f64>; 4
 
 /// The problem data that stay fixed during the optimisation.
 pub(crate) struct Problem<'a> {
-    pub pairs: Vec<&'a PairMatches>,
+    pub pairs: Vec<&'a PixelMatches>,
     /// Per pair, per match: its weight (√ of the normalised histogram weight).
     pub weights: Vec<Vec<f64>>,
     pub weight_sum: f64,
@@ -393,7 +393,7 @@ impl Problem<'_> {
 }
 
 /// Symmetric epipolar errors of every match at the given cameras.
-fn all_errors(pairs: &[&PairMatches], poses: &[Pose], f: f64, cx: f64, cy: f64) -> Vec<Vec<f64>> {
+fn all_errors(pairs: &[&PixelMatches], poses: &[Pose], f: f64, cx: f64, cy: f64) -> Vec<Vec<f64>> {
     pairs
         .par_iter()
         .map(|p| {
@@ -477,7 +477,7 @@ fn flatten_gradient(g: &Gradient) -> Vec<f64> {
 pub fn global_alignment(
     poses: &[Pose],
     intrinsics: SharedIntrinsics,
-    matches: &[PairMatches],
+    matches: &[PixelMatches],
     options: &AlignOptions,
 ) -> Option<AlignResult> {
     let n = poses.len();
@@ -485,7 +485,7 @@ pub fn global_alignment(
         pairs_under_rotation(poses, options.max_pair_rotation_deg)
             .into_iter()
             .collect();
-    let pairs: Vec<&PairMatches> = matches
+    let pairs: Vec<&PixelMatches> = matches
         .iter()
         .filter(|p| {
             let key = (p.i.min(p.j), p.i.max(p.j));

@@ -3,7 +3,7 @@ use crate::geometry::rotation::exp_so3;
 use rand::{RngExt, SeedableRng};
 
 /// Cameras on an arc looking at a cloud of points, with exact matches between all pairs.
-fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics, Vec<PairMatches>) {
+fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics, Vec<PixelMatches>) {
     let intrinsics = SharedIntrinsics {
         focal: 300.0,
         cx: 160.0,
@@ -40,7 +40,7 @@ fn scene(rng: &mut impl RngExt, cameras: usize) -> (Vec<Pose>, SharedIntrinsics,
     let mut matches = Vec::new();
     for i in 0..cameras {
         for j in i + 1..cameras {
-            matches.push(PairMatches {
+            matches.push(PixelMatches {
                 i,
                 j,
                 points_i: points.iter().map(|x| project(&poses[i], x)).collect(),
@@ -98,7 +98,7 @@ fn loss_gradient_matches_finite_differences() {
         p.rotation = exp_so3(&omega) * p.rotation;
         p.translation += Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), 0.05);
     }
-    let refs: Vec<&PairMatches> = matches.iter().collect();
+    let refs: Vec<&PixelMatches> = matches.iter().collect();
     // d = |a|·c is not differentiable where a match lies exactly on its epipolar line (ε smooths a
     // ~1e-4 px band), so matches within 0.05 px of it get weight 0 and finite differences stay valid.
     let weights: Vec<Vec<f64>> = matches

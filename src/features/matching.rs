@@ -27,6 +27,9 @@ impl Default for MatchParams {
     }
 }
 
+/// Matches `(keypoint in i, keypoint in j)` of the image pair `(i, j)`.
+pub type PairMatches = (usize, usize, Vec<(u32, u32)>);
+
 /// Hamming distance between two 256-bit descriptors.
 #[inline(always)]
 pub fn hamming(a: &[u64; 4], b: &[u64; 4]) -> u32 {

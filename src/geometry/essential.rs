@@ -6,10 +6,7 @@
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
 
-/// `[v]ₓ`, the cross-product matrix: `skew(v) * w == v.cross(&w)`.
-pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
+use super::rotation::skew;
 
 /// The essential matrix `[t]ₓ R` of the relative pose `x_b = R x_a + t`.
 pub fn essential_from_pose(rotation: &Matrix3<f64>, translation: &Vector3<f64>) -> Matrix3<f64> {

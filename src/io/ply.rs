@@ -16,8 +16,8 @@ use ply_rs_bw::ply::{
 };
 use ply_rs_bw::writer::Writer;
 
+use crate::point_cloud::PointCloud;
 use crate::render::gaussians::{Gaussians, sh_coeffs};
-use crate::scene::PointCloud;
 
 /// Fixed slots: x y z nx ny nz f_dc_0..2 opacity scale_0..2 rot_0..3, then f_rest_0..44.
 const FIXED: [&str; 17] = [

@@ -15,7 +15,7 @@ use anyhow::{Result, bail, ensure};
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use crate::scene::PointCloud;
+use crate::point_cloud::PointCloud;
 
 /// An exact nearest-neighbour index over 3-D points: a balanced k-d tree split at the median of the axis of
 /// largest spread, stored as a permutation of the point indices (the node of a range is its middle element).

@@ -10,8 +10,11 @@
 //! `i % 8 == 0` (the LLFF convention).
 
 pub mod colmap;
+mod images;
 pub mod poses_json;
 mod transforms;
+
+pub use images::{Distortion, box_downscale, load_rgb_resized, undistort_image};
 
 use std::path::{Path, PathBuf};
 
@@ -21,6 +24,7 @@ use image::metadata::Orientation;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
+use crate::point_cloud::PointCloud;
 
 /// Train or test view.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -28,126 +32,6 @@ use crate::camera::Camera;
 pub enum Split {
     Train,
     Test,
-}
-
-/// Lens distortion still present in an image, COLMAP's models on normalised image coordinates.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "model", rename_all = "SCREAMING_SNAKE_CASE")]
-pub enum Distortion {
-    SimpleRadial {
-        k1: f64,
-    },
-    Radial {
-        k1: f64,
-        k2: f64,
-    },
-    Opencv {
-        k1: f64,
-        k2: f64,
-        p1: f64,
-        p2: f64,
-    },
-    /// The equidistant fisheye of OpenCV and COLMAP: the ray's angle θ is imaged at
-    /// `θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`.
-    OpencvFisheye {
-        k1: f64,
-        k2: f64,
-        k3: f64,
-        k4: f64,
-    },
-}
-
-impl Distortion {
-    /// True when every coefficient is zero (an ideal pinhole).
-    pub fn is_zero(&self) -> bool {
-        match *self {
-            Distortion::SimpleRadial { k1 } => k1 == 0.0,
-            Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
-            Distortion::Opencv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
-            // θ is not tan θ: a fisheye without coefficients is still no pinhole.
-            Distortion::OpencvFisheye { .. } => false,
-        }
-    }
-
-    /// The distorted normalised coordinates of the ideal ones `[x, y]` (COLMAP's models).
-    pub fn distort(&self, [x, y]: [f64; 2]) -> [f64; 2] {
-        let r2 = x * x + y * y;
-        match *self {
-            Distortion::SimpleRadial { k1 } => crate::geometry::distortion::distort(k1, [x, y]),
-            Distortion::Radial { k1, k2 } => {
-                let d = 1.0 + k1 * r2 + k2 * r2 * r2;
-                [x * d, y * d]
-            }
-            Distortion::Opencv { k1, k2, p1, p2 } => {
-                let d = 1.0 + k1 * r2 + k2 * r2 * r2;
-                [
-                    x * d + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-                    y * d + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
-                ]
-            }
-            Distortion::OpencvFisheye { k1, k2, k3, k4 } => {
-                let r = r2.sqrt();
-                if r < 1e-12 {
-                    return [x, y];
-                }
-                let theta = r.atan();
-                let t2 = theta * theta;
-                let theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
-                [x * theta_d / r, y * theta_d / r]
-            }
-        }
-    }
-}
-
-/// The image an ideal pinhole `camera` would have taken, from `image` (at the camera's size) taken
-/// through `distortion`: each pixel centre is distorted into the source and sampled bilinearly
-/// (clamped at the borders), as COLMAP's image undistorter does with the camera kept.
-pub fn undistort_image(
-    image: &image::Rgb32FImage,
-    camera: &Camera,
-    distortion: &Distortion,
-) -> image::Rgb32FImage {
-    let (w, h) = image.dimensions();
-    let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
-    let sample = |u: f64, v: f64| -> [f32; 3] {
-        // Pixel (i, j) has its centre at (i + 0.5, j + 0.5).
-        let (x, y) = (
-            (u - 0.5).clamp(0.0, (w - 1) as f64),
-            (v - 0.5).clamp(0.0, (h - 1) as f64),
-        );
-        let (x0, y0) = (x.floor() as u32, y.floor() as u32);
-        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-        let (ax, ay) = ((x - f64::from(x0)) as f32, (y - f64::from(y0)) as f32);
-        let p = |i, j| image.get_pixel(i, j).0;
-        let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
-        std::array::from_fn(|k| {
-            let top = a[k] + ax * (b[k] - a[k]);
-            let bottom = c[k] + ax * (d[k] - c[k]);
-            top + ay * (bottom - top)
-        })
-    };
-    image::Rgb32FImage::from_fn(w, h, |i, j| {
-        let [xd, yd] = distortion.distort([(f64::from(i) + 0.5 - cx) / fx, (f64::from(j) + 0.5 - cy) / fy]);
-        image::Rgb(sample(fx * xd + cx, fy * yd + cy))
-    })
-}
-
-/// Points with colours (COLMAP `points3D`, a coloured PLY).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct PointCloud {
-    pub positions: Vec<[f32; 3]>,
-    /// 8-bit sRGB colours, one per position.
-    pub colors: Vec<[u8; 3]>,
-}
-
-impl PointCloud {
-    pub fn len(&self) -> usize {
-        self.positions.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.positions.is_empty()
-    }
 }
 
 /// Which loader made a scene.
@@ -713,69 +597,6 @@ impl View {
             _ => image,
         })
     }
-}
-
-/// Photos above this many pixels are shrunk in 8 bits before the float conversion of
-/// [`load_rgb_resized`].
-const LARGE_PHOTO_PIXELS: u64 = 16_000_000;
-
-/// Loads `path` turned by `orientation`, composited on `background` and resized to `width`×`height`.
-pub fn load_rgb_resized(
-    path: &Path,
-    orientation: Orientation,
-    background: [f32; 3],
-    width: u32,
-    height: u32,
-) -> Result<image::Rgb32FImage> {
-    let mut decoded = crate::io::photo::open_with_orientation(path, orientation)?;
-    // A photo far larger than the training size is first shrunk in 8 bits (as graphdeco's loader resizes
-    // with PIL) to twice that size, so the float copy below stays small: a 48 MP photo would otherwise
-    // take 768 MiB as RGBA f32 for a few seconds.
-    let (w, h) = (decoded.width(), decoded.height());
-    if (w as u64) * (h as u64) > LARGE_PHOTO_PIXELS && w > 2 * width && h > 2 * height {
-        decoded = decoded.resize_exact(2 * width, 2 * height, image::imageops::FilterType::Triangle);
-    }
-    let rgba = decoded.to_rgba32f();
-    let (w, h) = rgba.dimensions();
-    let mut rgb = image::Rgb32FImage::new(w, h);
-    for (out, px) in rgb.pixels_mut().zip(rgba.pixels()) {
-        let [r, g, b, a] = px.0;
-        out.0 = [
-            r * a + background[0] * (1.0 - a),
-            g * a + background[1] * (1.0 - a),
-            b * a + background[2] * (1.0 - a),
-        ];
-    }
-    if (w, h) == (width, height) {
-        return Ok(rgb);
-    }
-    if w % width == 0 && h % height == 0 && w / width == h / height {
-        return Ok(box_downscale(&rgb, w / width));
-    }
-    Ok(image::imageops::resize(
-        &rgb,
-        width,
-        height,
-        image::imageops::FilterType::Lanczos3,
-    ))
-}
-
-/// Averages `factor`×`factor` blocks (area filter for an exact integer downscale).
-pub fn box_downscale(img: &image::Rgb32FImage, factor: u32) -> image::Rgb32FImage {
-    let (w, h) = (img.width() / factor, img.height() / factor);
-    let norm = 1.0 / (factor * factor) as f32;
-    image::Rgb32FImage::from_fn(w, h, |x, y| {
-        let mut acc = [0.0f32; 3];
-        for dy in 0..factor {
-            for dx in 0..factor {
-                let p = img.get_pixel(x * factor + dx, y * factor + dy).0;
-                for c in 0..3 {
-                    acc[c] += p[c];
-                }
-            }
-        }
-        image::Rgb(acc.map(|v| v * norm))
-    })
 }
 
 #[cfg(test)]

@@ -21,12 +21,12 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use indicatif::ProgressBar;
 
+use crate::features::matching::PairMatches;
 use crate::features::{Features, best_partners};
 use crate::sfm::pipeline::{
     detect_all, estimate_cameras_from_features, observations_of, place_left_out, verify_pairs_keeping_matches,
 };
 use crate::sfm::reconstruct_with_candidates;
-use crate::sfm::tracks::PairMatches;
 use crate::sfm::{Reconstruction, SfmOptions, VerifiedPair};
 
 /// Captures of at most this many images get the loop closure (it scores every pair across sessions and

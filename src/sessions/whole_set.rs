@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::geometry::Pose;
 use crate::geometry::distortion::undistort_pixel;
 use crate::sfm::{Reconstruction, SparsePoint};
@@ -79,7 +79,7 @@ pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlig
         .iter()
         .map(|p| observation_pairs(p, &local, &allowed).count())
         .sum();
-    let mut pairs: HashMap<(usize, usize), PairMatches> = HashMap::new();
+    let mut pairs: HashMap<(usize, usize), PixelMatches> = HashMap::new();
     let mut depths = Vec::new();
     // The alignment's camera is a pinhole: it gets the keypoints undistorted with the shared k1 (which it
     // leaves as it is).
@@ -96,7 +96,7 @@ pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlig
             if !kept_evenly(m - 1, total, MAX_WHOLE_SET_MATCHES) {
                 continue;
             }
-            let entry = pairs.entry((i, j)).or_insert_with(|| PairMatches {
+            let entry = pairs.entry((i, j)).or_insert_with(|| PixelMatches {
                 i,
                 j,
                 points_i: Vec::new(),
@@ -112,7 +112,7 @@ pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlig
     depths.retain(|d| d.is_finite() && *d > 0.0);
     depths.sort_by(f64::total_cmp);
     let scene_scale = depths.get(depths.len() / 2).copied().unwrap_or(1.0);
-    let mut matches: Vec<PairMatches> = pairs.into_values().collect();
+    let mut matches: Vec<PixelMatches> = pairs.into_values().collect();
     matches.sort_by_key(|m| (m.i, m.j));
     let [focal, cx, cy] = reconstruction.intrinsics;
     let intrinsics = SharedIntrinsics {

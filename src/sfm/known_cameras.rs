@@ -13,13 +13,14 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use rayon::prelude::*;
 
 use super::pipeline::{Detector, Positioning, SfmOptions, detect_all, stage_bar};
-use super::tracks::{PairMatches, build_tracks};
+use super::tracks::build_tracks;
 use crate::camera::Camera;
+use crate::features::matching::PairMatches;
 use crate::features::{Features, match_features, select_pairs};
 use crate::geometry::Pose;
 use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
 use crate::geometry::triangulate::{TriangulationChecks, intersect_rays, max_triangulation_angle};
-use crate::scene::PointCloud;
+use crate::point_cloud::PointCloud;
 
 /// Thresholds of [`triangulate_known_cameras`].
 #[derive(Clone, Debug)]

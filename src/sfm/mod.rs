@@ -105,8 +105,8 @@ pub struct Reconstruction {
 
 impl Reconstruction {
     /// The points whose tracks pass `keep` (given the track's distinct images, sorted), with colours.
-    pub fn point_cloud(&self, keep: impl Fn(&[usize]) -> bool) -> crate::scene::PointCloud {
-        let mut cloud = crate::scene::PointCloud::default();
+    pub fn point_cloud(&self, keep: impl Fn(&[usize]) -> bool) -> crate::point_cloud::PointCloud {
+        let mut cloud = crate::point_cloud::PointCloud::default();
         for point in &self.points {
             let mut images: Vec<usize> = point.track.iter().map(|&(image, _)| image).collect();
             images.sort_unstable();

@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use super::check::{CheckOptions, SolutionCheck, check_solution, describe_check};
 use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
-use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
 use crate::features::asift::{TILTS, detect_affine_sift};
+use crate::features::matching::PairMatches;
 use crate::features::{
     FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, default_focal_prior,
     detect_features, focal_from_exif, match_features, select_pairs,

@@ -1,5 +1,7 @@
 //! Feature tracks: connected components of the match graph over (image, keypoint) nodes, by union-find.
 
+use crate::features::matching::PairMatches;
+
 /// One track: the keypoints, one per image, that show the same scene point.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Track {
@@ -43,9 +45,6 @@ impl UnionFind {
         }
     }
 }
-
-/// Matches `(keypoint in i, keypoint in j)` of the image pair `(i, j)`.
-pub type PairMatches = (usize, usize, Vec<(u32, u32)>);
 
 /// Builds tracks from pairwise matches. `keypoint_counts[i]` is the number of keypoints of image `i`;
 /// `pairs` holds `(i, j, matches)` with matches `(keypoint in i, keypoint in j)`. A track that reaches two

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::pipeline::{detect_all, stage_bar};
 use super::{GraphStats, Reconstruction, SparsePoint};
-use crate::align::{AlignOptions, PairMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
 use crate::geometry::Pose;
 use crate::vggt::config::VggtConfig;
@@ -100,7 +100,7 @@ pub fn estimate_cameras_vggt(
     let pairs = pairs_under_rotation(&poses, AlignOptions::default().max_pair_rotation_deg);
     let match_bar = stage_bar(show_progress, pairs.len() as u64, "matching");
     let matching = MatchParams::default();
-    let matches: Vec<PairMatches> = pairs
+    let matches: Vec<PixelMatches> = pairs
         .par_iter()
         .map(|&(i, j)| {
             let m = match_features(&features[i], &features[j], &matching);
@@ -109,7 +109,7 @@ pub fn estimate_cameras_vggt(
                 let kp = f.keypoints[k as usize];
                 [kp.x as f64, kp.y as f64]
             };
-            PairMatches {
+            PixelMatches {
                 i,
                 j,
                 points_i: m.iter().map(|&(a, _)| point(&features[i], a)).collect(),

@@ -10,8 +10,8 @@ use rand::RngExt;
 use rayon::prelude::*;
 
 use crate::camera::Camera;
+use crate::point_cloud::PointCloud;
 use crate::render::{Gaussians, gaussians::rgb_to_sh_dc, sh_coeffs};
-use crate::scene::PointCloud;
 
 /// The SH degree of every trained scene's buffers (the active degree grows during training).
 pub const TRAIN_SH_DEGREE: u32 = 3;

@@ -40,6 +40,7 @@ use candle_core::{DType, Device, Tensor};
 use glam::Vec3;
 
 use crate::camera::Camera;
+use crate::point_cloud::PointCloud;
 pub use aggregator::Aggregated;
 pub use config::VggtConfig;
 use layers::Weights;
@@ -110,13 +111,6 @@ pub struct Preprocessed {
     pub height: usize,
     /// Per image, the resized colours (row-major, 8-bit).
     pub colors: Vec<Vec<[u8; 3]>>,
-}
-
-/// Coloured points.
-#[derive(Clone, Debug, Default)]
-pub struct PointCloud {
-    pub positions: Vec<Vec3>,
-    pub colors: Vec<[u8; 3]>,
 }
 
 /// The model resolution VGGT-X uses for an image of `width × height`: long side 518, the other side
@@ -580,12 +574,9 @@ impl VggtPrediction {
         for n in 0..count {
             let (f, i) = kept[(n as f64 * step) as usize];
             let frame = &self.frames[f];
-            cloud.positions.push(pose::unproject_pixel(
-                &frame.model_camera,
-                i % w,
-                i / w,
-                frame.depth[i],
-            ));
+            cloud
+                .positions
+                .push(pose::unproject_pixel(&frame.model_camera, i % w, i / w, frame.depth[i]).to_array());
             cloud.colors.push(frame.colors[i]);
         }
         cloud

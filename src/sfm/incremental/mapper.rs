@@ -4,10 +4,11 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::IncrementalOptions;
 use super::view_graph::Partner;
+use crate::features::matching::PairMatches;
 use crate::geometry::Pose;
 use crate::geometry::distortion::{pixel_to_normalized, project_distorted};
 use crate::geometry::triangulate::TriangulationChecks;
-use crate::sfm::tracks::{PairMatches, Track, build_tracks};
+use crate::sfm::tracks::{Track, build_tracks};
 use crate::sfm::{GraphStats, ImageObservations, Reconstruction, SparsePoint, VerifiedPair};
 
 pub(super) struct Mapper<'a> {

@@ -16,8 +16,8 @@ pub mod view_graph;
 use anyhow::{Result, bail};
 use indicatif::ProgressBar;
 
-use super::tracks::PairMatches;
 use super::{ImageObservations, Reconstruction, VerifiedPair};
+use crate::features::matching::PairMatches;
 use mapper::Mapper;
 
 /// Thresholds of the reconstruction.

@@ -7,12 +7,12 @@ use nalgebra::{Matrix3, Vector2};
 use rayon::prelude::*;
 
 use super::IncrementalOptions;
+use crate::features::matching::PairMatches;
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::rotation::{
     GrowParams, RelativeRotation, RotationAveragingParams, grow_rotations, refine_rotations, rotation_angle,
 };
 use crate::geometry::two_view::translation_from_known_rotation;
-use crate::sfm::tracks::PairMatches;
 use crate::sfm::{GraphStats, ImageObservations, Reconstruction, VerifiedPair};
 
 /// The view graph after rotation averaging.
