@@ -685,7 +685,7 @@ fn synthetic_features(
 
 #[test]
 fn an_image_without_a_verified_pair_is_registered_against_the_model() {
-    use nvs::sfm::pipeline::register_against_model;
+    use nvs::sfm::late_registration::register_against_model;
     let scene = synthetic(10, 21, FOCAL);
     // Images 4 and 7 lost every pair (as when each falls under the two-view thresholds); 7's
     // descriptors match nothing.

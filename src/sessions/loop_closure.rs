@@ -23,8 +23,9 @@ use indicatif::ProgressBar;
 
 use crate::features::matching::PairMatches;
 use crate::features::{Features, best_partners};
+use crate::sfm::late_registration::place_left_out;
 use crate::sfm::pipeline::{
-    detect_all, estimate_cameras_from_features, observations_of, place_left_out, verify_pairs_keeping_matches,
+    detect_all, estimate_cameras_from_features, observations_of, verify_pairs_keeping_matches,
 };
 use crate::sfm::reconstruct_with_candidates;
 use crate::sfm::{Reconstruction, SfmOptions, VerifiedPair};

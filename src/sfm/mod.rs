@@ -26,9 +26,11 @@
 
 pub mod check;
 pub mod export;
+pub mod focal;
 pub mod incremental;
 pub mod initializer;
 pub mod known_cameras;
+pub mod late_registration;
 pub mod pipeline;
 pub mod tracks;
 pub mod vggt_init;

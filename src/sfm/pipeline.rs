@@ -10,19 +10,15 @@ use nalgebra::Vector2;
 use rayon::prelude::*;
 
 use super::check::{CheckOptions, SolutionCheck, check_solution, describe_check};
+use super::focal::{FocalChoice, choose_focal, describe_focal};
 use super::incremental::{IncrementalOptions, reconstruct_with_candidates};
+use super::late_registration::{ModelRegistration, place_left_out};
 use super::{ImageObservations, Reconstruction, VerifiedPair};
-use crate::features::asift::{TILTS, detect_affine_sift};
 use crate::features::matching::PairMatches;
 use crate::features::{
-    FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, default_focal_prior,
-    detect_features, focal_from_exif, match_features, select_pairs,
+    FeatureParams, Features, MatchParams, OrbParams, PairStrategy, SiftParams, detect_features,
+    match_features, select_pairs,
 };
-use crate::geometry::calibration::{
-    FocalCalibration, WeightedFundamental, calibrate_shared_focal, estimate_fundamental,
-};
-use crate::geometry::distortion::pixel_to_normalized;
-use crate::geometry::pnp::{PnpParams, pose_from_points};
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
 
@@ -218,7 +214,7 @@ pub fn verify_matched(
 }
 
 /// Pixel positions of the matches of images `i` and `j`.
-fn matched_pixels(
+pub(super) fn matched_pixels(
     a: &Features,
     b: &Features,
     matches: &[(u32, u32)],
@@ -235,7 +231,7 @@ fn matched_pixels(
 }
 
 /// The five-point geometry of the matches of `a` (image `i`) and `b` (image `j`).
-fn verify_features(
+pub(super) fn verify_features(
     a: &Features,
     b: &Features,
     i: usize,
@@ -337,121 +333,9 @@ pub struct FeatureEstimate {
     pub mapping_seconds: f64,
 }
 
-/// Where the start focal length of a feature run came from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum FocalSource {
-    /// `--focal`.
-    Given,
-    /// The images' EXIF data.
-    Exif,
-    /// The fundamental matrices of the matched pairs ([`calibrate_shared_focal`]).
-    SelfCalibrated,
-    /// [`default_focal_prior`]: no EXIF and the pairs do not pin the focal down.
-    DefaultPrior,
-}
-
-impl FocalSource {
-    pub fn describe(self) -> &'static str {
-        match self {
-            FocalSource::Given => "given",
-            FocalSource::Exif => "EXIF",
-            FocalSource::SelfCalibrated => "self-calibrated",
-            FocalSource::DefaultPrior => "default prior, 1.2 × the longer side",
-        }
-    }
-}
-
-/// The start focal length of a feature run and the evidence for it. Bundle adjustment refines it.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct FocalChoice {
-    pub focal: f64,
-    pub source: FocalSource,
-    /// The EXIF focal of the first image that has one.
-    pub exif: Option<f64>,
-    /// What the pairs' fundamental matrices say, when enough pairs had one.
-    pub self_calibration: Option<FocalCalibration>,
-}
-
 /// A solution that fails its check is solved again from pairs verified under its refined focal when that
 /// differs from the start focal by more than this ratio.
 const REFOCUS_RATIO: f64 = 0.05;
-
-/// Pairs whose fundamental matrices the self-calibration uses: those with the most putative matches.
-const CALIBRATION_PAIRS: usize = 60;
-
-/// An EXIF focal is kept unless the pairs pin the focal down further than this ratio away from it.
-const EXIF_TOLERANCE: f64 = 0.15;
-
-/// The shared focal the matched pairs' fundamental matrices agree on (principal point at the centre); `None`
-/// with too few pairs.
-pub fn self_calibrate(
-    features: &[Features],
-    matched: &[PairMatches],
-    width: u32,
-    height: u32,
-    ransac: &RansacParams,
-) -> Option<FocalCalibration> {
-    let mut order: Vec<&PairMatches> = matched.iter().filter(|(_, _, m)| m.len() >= 30).collect();
-    order.sort_by_key(|(_, _, m)| std::cmp::Reverse(m.len()));
-    order.truncate(CALIBRATION_PAIRS);
-    // A tighter threshold than the pairs' verification: the focal lives in the small epipolar errors.
-    let params = RansacParams {
-        max_error_px: ransac.max_error_px.min(2.0),
-        min_iterations: 100,
-        ..ransac.clone()
-    };
-    let fundamentals: Vec<WeightedFundamental> = order
-        .par_iter()
-        .filter_map(|(i, j, m)| {
-            let (pa, pb) = matched_pixels(&features[*i], &features[*j], m);
-            let params = RansacParams {
-                seed: params.seed ^ ((*i as u64) << 32 | *j as u64),
-                ..params.clone()
-            };
-            let g = estimate_fundamental(&pa, &pb, &params)?;
-            Some(WeightedFundamental {
-                fundamental: g.fundamental,
-                weight: (g.inliers.len() as f64).sqrt(),
-            })
-        })
-        .collect();
-    calibrate_shared_focal(&fundamentals, width, height)
-}
-
-/// The start focal: `--focal`, else EXIF (unless the pairs clearly disagree with it), else the
-/// self-calibrated focal when the pairs constrain it, else [`default_focal_prior`].
-pub fn choose_focal(
-    images: &[PathBuf],
-    features: &[Features],
-    matched: &[PairMatches],
-    options: &SfmOptions,
-) -> FocalChoice {
-    let (width, height) = (features[0].width, features[0].height);
-    if let Some(focal) = options.focal {
-        return FocalChoice {
-            focal,
-            source: FocalSource::Given,
-            exif: None,
-            self_calibration: None,
-        };
-    }
-    let exif = images.iter().find_map(|p| focal_from_exif(p, width, height));
-    let calibration = self_calibrate(features, matched, width, height, &options.ransac);
-    let pinned = calibration.as_ref().filter(|c| c.constrained).map(|c| c.focal);
-    let (focal, source) = match (exif, pinned) {
-        (Some(e), Some(c)) if (e / c - 1.0).abs() > EXIF_TOLERANCE => (c, FocalSource::SelfCalibrated),
-        (Some(e), _) => (e, FocalSource::Exif),
-        (None, Some(c)) => (c, FocalSource::SelfCalibrated),
-        (None, None) => (default_focal_prior(width, height), FocalSource::DefaultPrior),
-    };
-    FocalChoice {
-        focal,
-        source,
-        exif,
-        self_calibration: calibration,
-    }
-}
 
 /// The observations (keypoints and their colours) the reconstruction engine works on.
 pub fn observations_of(images: &[PathBuf], features: &[Features]) -> Vec<ImageObservations> {
@@ -793,28 +677,6 @@ pub struct CameraReport {
     pub registered_against_model: Vec<ModelRegistration>,
 }
 
-/// One line on the start focal: its value, its source and what the pairs said.
-pub fn describe_focal(choice: &FocalChoice) -> String {
-    let mut line = format!("focal: {:.1} px ({})", choice.focal, choice.source.describe());
-    if let Some(c) = &choice.self_calibration {
-        line.push_str(&format!(
-            "; the pairs' fundamental matrices {} {:.1} px ({} of {} pairs agree, cost {:.3} against {:.3} / {:.3} \
-             at ×0.8 / ×1.25)",
-            if c.constrained { "give" } else { "do not pin it down, best" },
-            c.focal,
-            c.agreeing_pairs,
-            c.pairs,
-            c.cost,
-            c.cost_below,
-            c.cost_above
-        ));
-    }
-    if let (Some(e), FocalSource::SelfCalibrated) = (choice.exif, choice.source) {
-        line.push_str(&format!("; EXIF's {e:.1} px disagrees"));
-    }
-    line
-}
-
 /// The one-line summary: registered images, points, mean reprojection error, time, and the names of
 /// images left out.
 pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
@@ -847,224 +709,4 @@ pub fn summary(reconstruction: &Reconstruction, seconds: f64) -> String {
         line.push_str(&format!("; not registered: {}", unregistered.join(", ")));
     }
     line
-}
-
-/// The images the view graph left out, placed against the finished model ([`register_against_model`])
-/// with affine-simulated SIFT when the detector is SIFT: an image the view graph could not join is
-/// usually one seen from too far round for plain SIFT. The placed images then join one bundle
-/// adjustment of the whole model, since their poses were fitted to their own correspondences alone.
-pub fn place_left_out(
-    reconstruction: &mut Reconstruction,
-    images: &[PathBuf],
-    features: &[Features],
-    options: &SfmOptions,
-) -> LateRegistration {
-    let sift = match &options.features {
-        FeatureParams::Sift(params) => Some(params),
-        FeatureParams::Orb(_) => None,
-    };
-    let wide = |u: usize| {
-        let params = sift?;
-        let image = crate::io::photo::open_photo(&images[u]).ok()?;
-        Some(detect_affine_sift(&image, params, &TILTS))
-    };
-    let late = register_against_model(reconstruction, features, options, &wide);
-    if !late.registered.is_empty() {
-        crate::sfm::whole_set_bundle::bundle_whole_set(reconstruction);
-    }
-    late
-}
-
-/// Smallest inlier share of a pair of an image placed against the model (COLMAP's two-view 0.25 is for
-/// mutual nearest neighbours of plain SIFT).
-const LATE_MIN_INLIER_RATIO: f64 = 0.1;
-
-/// Fewest 2-D–3-D inliers, and smallest inlier share, of a pose found against the model (random
-/// correspondences give about 1 %).
-const MIN_MODEL_INLIERS: usize = 24;
-const MIN_MODEL_INLIER_SHARE: f64 = 0.1;
-
-/// An image registered by [`register_against_model`]: its inliers among its 2-D–3-D correspondences
-/// (distinct points), and its pairs verified on their own two-view geometry.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct ModelRegistration {
-    pub name: String,
-    pub inliers: usize,
-    pub correspondences: usize,
-    /// Registered images it was matched with directly, with the inliers of each pair's own two-view
-    /// geometry (pairs without one are left out).
-    pub verified_pairs: Vec<(String, usize)>,
-}
-
-/// What [`register_against_model`] placed, and the evidence the check reads for it.
-#[derive(Default)]
-pub struct LateRegistration {
-    pub registered: Vec<ModelRegistration>,
-    /// Per placed image: the features it was matched with (its own, then the affine-simulated ones
-    /// when they were given), which its track entries and pairs index.
-    pub features: Vec<(usize, Features)>,
-    /// Pairs of each placed image with the registered images that share most of its points, verified by
-    /// their own five-point geometry, as the view graph's pairs are; the check tests them against the
-    /// solution like any other pair.
-    pub pairs: Vec<VerifiedPair>,
-}
-
-/// Registers the images the view graph left out against the finished model: each is matched with the
-/// triangulated keypoints of every registered image, and a full-pose RANSAC ([`pose_from_points`], 4 px)
-/// on those 2-D–3-D correspondences gives its pose when enough of them agree; its inliers join the points'
-/// tracks. An image with no verified pair, whose pairs all fell below the two-view thresholds, can still
-/// share enough points with the model. `wide_features(u)` gives more keypoints of image `u` to match
-/// (affine-simulated SIFT, [`detect_affine_sift`]), appended to its own; `None` matches its own only.
-/// Each placed image is then matched with the registered images that share most of its points and those
-/// pairs are verified on their own, so the check can confirm or refute the pose.
-pub fn register_against_model(
-    reconstruction: &mut Reconstruction,
-    features: &[Features],
-    options: &SfmOptions,
-    wide_features: &(dyn Fn(usize) -> Option<Features> + Sync),
-) -> LateRegistration {
-    let n = reconstruction.poses.len();
-    let unregistered: Vec<usize> = (0..n).filter(|&u| reconstruction.poses[u].is_none()).collect();
-    if unregistered.is_empty() || features.len() != n || reconstruction.points.is_empty() {
-        return LateRegistration::default();
-    }
-    // Per registered image and keypoint: the point it observes.
-    let mut point_at: Vec<Vec<Option<usize>>> = features.iter().map(|f| vec![None; f.len()]).collect();
-    for (p, point) in reconstruction.points.iter().enumerate() {
-        for &(image, kp) in &point.track {
-            if reconstruction.poses[image].is_some() && kp < features[image].len() {
-                point_at[image][kp] = Some(p);
-            }
-        }
-    }
-    let registered: Vec<usize> = (0..n).filter(|&v| reconstruction.poses[v].is_some()).collect();
-    let matching = MatchParams {
-        mutual: false,
-        ..options.matching.clone()
-    };
-    // The simulated views' matches carry more outliers than a plain pair's: a lower inlier ratio, with
-    // the samples to find it. The check then tests each such pair against the pose found.
-    let ransac = RansacParams {
-        min_inlier_ratio: LATE_MIN_INLIER_RATIO,
-        min_iterations: 500,
-        max_iterations: 5000,
-        ..options.ransac.clone()
-    };
-    let (intrinsics, k1) = (reconstruction.intrinsics, reconstruction.k1);
-    let points = &reconstruction.points;
-    // (image, its features as matched, pose, its inlier (keypoint, point) pairs, its correspondences,
-    // its verified pairs)
-    type Found = (
-        usize,
-        Features,
-        crate::geometry::Pose,
-        Vec<(usize, usize)>,
-        usize,
-        Vec<(VerifiedPair, f64)>,
-    );
-    let found: Vec<Found> = unregistered
-        .par_iter()
-        .filter_map(|&u| {
-            let mut own = features[u].clone();
-            if let Some(wide) = wide_features(u) {
-                own.append(wide);
-            }
-            // u against every registered image, each pair verified on its own geometry.
-            // (pair, its inlier share)
-            let pairs: Vec<(VerifiedPair, f64)> = registered
-                .par_iter()
-                .filter_map(|&v| {
-                    // One match per keypoint of v: the simulated views repeat u's keypoints.
-                    let mut taken = std::collections::HashSet::new();
-                    let matches: Vec<(u32, u32)> = match_features(&own, &features[v], &matching)
-                        .into_iter()
-                        .filter(|&(_, kv)| taken.insert(kv))
-                        .collect();
-                    let pair = verify_features(&own, &features[v], u, v, &matches, intrinsics[0], &ransac)?;
-                    let share = pair.matches.len() as f64 / matches.len() as f64;
-                    Some((pair, share))
-                })
-                .collect();
-            // Their inliers that see a point of the model: one correspondence per keypoint of u and per
-            // point.
-            let mut point_of: Vec<Option<usize>> = vec![None; own.len()];
-            let mut seen = std::collections::HashSet::new();
-            for (pair, _) in &pairs {
-                for &(ku, kv) in &pair.matches {
-                    if let Some(p) = point_at[pair.j][kv as usize]
-                        && point_of[ku as usize].is_none()
-                        && seen.insert(p)
-                    {
-                        point_of[ku as usize] = Some(p);
-                    }
-                }
-            }
-            let correspondences: Vec<(usize, usize)> = point_of
-                .iter()
-                .enumerate()
-                .filter_map(|(k, p)| p.map(|p| (k, p)))
-                .collect();
-            if correspondences.len() < MIN_MODEL_INLIERS {
-                return None;
-            }
-            let positions: Vec<nalgebra::Vector3<f64>> =
-                correspondences.iter().map(|&(_, p)| points[p].position).collect();
-            let observations: Vec<[f64; 2]> = correspondences
-                .iter()
-                .map(|&(k, _)| {
-                    let kp = own.keypoints[k];
-                    pixel_to_normalized(intrinsics, k1, [kp.x as f64, kp.y as f64])
-                })
-                .collect();
-            let params = PnpParams {
-                max_error_px: 4.0,
-                focal: intrinsics[0],
-                min_iterations: 200,
-                max_iterations: 5000,
-                confidence: 0.9999,
-                seed: 0x6d6f_6465_6c00 + u as u64,
-            };
-            let pose = pose_from_points(&positions, &observations, &params)?;
-            let enough = pose.inliers.len() >= MIN_MODEL_INLIERS
-                && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * correspondences.len() as f64;
-            enough.then(|| {
-                let inliers = pose.inliers.iter().map(|&k| correspondences[k]).collect();
-                let pose = crate::geometry::Pose {
-                    rotation: pose.rotation,
-                    translation: pose.translation,
-                };
-                (u, own, pose, inliers, correspondences.len(), pairs)
-            })
-        })
-        .collect();
-    let mut late = LateRegistration::default();
-    for (u, own, pose, inliers, correspondences, pairs) in found {
-        reconstruction.poses[u] = Some(pose);
-        reconstruction.unregistered_reasons[u] = None;
-        for &(k, p) in &inliers {
-            let kp = own.keypoints[k];
-            let point = &mut reconstruction.points[p];
-            point.track.push((u, k));
-            point.pixels.push([kp.x as f64, kp.y as f64]);
-        }
-        // The check reads the pairs that pass the view graph's own standard; the looser ones only
-        // brought correspondences, which the pose RANSAC against the model verified.
-        let confirming: Vec<VerifiedPair> = pairs
-            .into_iter()
-            .filter(|(_, share)| *share >= options.ransac.min_inlier_ratio)
-            .map(|(pair, _)| pair)
-            .collect();
-        late.registered.push(ModelRegistration {
-            name: reconstruction.names[u].clone(),
-            inliers: inliers.len(),
-            correspondences,
-            verified_pairs: confirming
-                .iter()
-                .map(|p| (reconstruction.names[p.j].clone(), p.matches.len()))
-                .collect(),
-        });
-        late.pairs.extend(confirming);
-        late.features.push((u, own));
-    }
-    late
 }
