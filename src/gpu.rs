@@ -1,7 +1,10 @@
-//! The wgpu device every GPU stage shares, and the few buffer helpers they all use.
+//! The wgpu device every GPU stage shares, the few buffer helpers they all use, and [`Kernel`], the one
+//! way a compute kernel is built and dispatched ([`wgsl`] composes its source).
 //!
 //! Adapter selection honours `WGPU_BACKEND` / `WGPU_ADAPTER_NAME`. On a machine without a GPU, Mesa's
 //! software Vulkan driver (lavapipe) is the adapter; without any adapter the error says how to get one.
+
+pub mod wgsl;
 
 use std::sync::{Arc, Mutex};
 
@@ -266,26 +269,89 @@ impl GpuContext {
             .poll(wgpu::PollType::wait_indefinitely())
             .expect("the GPU device was lost");
     }
+}
 
-    /// A compute pipeline from WGSL source with an automatic layout.
-    pub fn compute_pipeline(&self, label: &str, source: &str, entry: &str) -> wgpu::ComputePipeline {
-        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(label),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        });
-        self.device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: Default::default(),
-                cache: None,
-            })
+/// A compute kernel before it is built: its composed WGSL, the entry point, and the [`wgsl::Defs`] it
+/// was composed with (which say what the device must support). Each kernel module lists every one it
+/// builds, so the tests can validate them all.
+#[derive(Clone, Debug)]
+pub struct KernelSource {
+    pub label: &'static str,
+    pub wgsl: String,
+    pub entry: &'static str,
+    pub defs: wgsl::Defs,
+}
+
+impl KernelSource {
+    /// `entry` of the WGSL composed from `parts` with `defs`.
+    pub fn new(label: &'static str, parts: &[&str], entry: &'static str, defs: wgsl::Defs) -> KernelSource {
+        KernelSource {
+            label,
+            wgsl: wgsl::compose(parts, &defs),
+            entry,
+            defs,
+        }
+    }
+}
+
+/// A compiled compute kernel. Its buffers are bound to group 0 at bindings 0, 1, 2, … in the order given.
+pub struct Kernel {
+    label: &'static str,
+    pipeline: wgpu::ComputePipeline,
+}
+
+/// How many workgroups a dispatch runs, in x and y.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Workgroups {
+    pub x: u32,
+    pub y: u32,
+}
+
+impl Workgroups {
+    /// Enough workgroups of `group_size` invocations for `invocations` (at least one), folded into 2-D past
+    /// the 65 535 per-dimension limit; kernels recover their index as `gid.x + gid.y · nwg.x · group_size`.
+    pub fn covering(invocations: u32, group_size: u32) -> Workgroups {
+        let (x, y) = dispatch_size(invocations, group_size);
+        Workgroups { x, y }
     }
 
-    /// A bind group binding `buffers` to group 0 at bindings 0, 1, 2, … of `pipeline`.
-    pub fn bind_group(&self, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+    /// Exactly `x × y` workgroups (one per image tile, say).
+    pub fn grid(x: u32, y: u32) -> Workgroups {
+        Workgroups { x, y }
+    }
+}
+
+impl Kernel {
+    /// Builds the pipeline of `source` with an automatic layout.
+    pub fn new(ctx: &GpuContext, source: &KernelSource) -> Kernel {
+        let module = ctx.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(source.label),
+            source: wgpu::ShaderSource::Wgsl(source.wgsl.as_str().into()),
+        });
+        let pipeline = ctx
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(source.label),
+                layout: None,
+                module: &module,
+                entry_point: Some(source.entry),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        Kernel {
+            label: source.label,
+            pipeline,
+        }
+    }
+
+    /// Records one dispatch into an open compute pass, with `buffers` bound in order.
+    pub fn record(
+        &self,
+        ctx: &GpuContext,
+        pass: &mut wgpu::ComputePass,
+        buffers: &[&wgpu::Buffer],
+        groups: Workgroups,
+    ) {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
@@ -294,11 +360,29 @@ impl GpuContext {
                 resource: b.as_entire_binding(),
             })
             .collect();
-        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &pipeline.get_bind_group_layout(0),
+        let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(self.label),
+            layout: &self.pipeline.get_bind_group_layout(0),
             entries: &entries,
-        })
+        });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(groups.x, groups.y, 1);
+    }
+
+    /// Records one dispatch in a compute pass of its own on `encoder`.
+    pub fn dispatch(
+        &self,
+        ctx: &GpuContext,
+        encoder: &mut wgpu::CommandEncoder,
+        buffers: &[&wgpu::Buffer],
+        groups: Workgroups,
+    ) {
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(self.label),
+            timestamp_writes: None,
+        });
+        self.record(ctx, &mut pass, buffers, groups);
     }
 }
 
@@ -350,7 +434,7 @@ impl BufferPool {
 }
 
 /// Workgroup counts for `n` invocations of `group_size`, folded into 2-D past the 65 535 limit.
-pub fn dispatch_size(n: u32, group_size: u32) -> (u32, u32) {
+fn dispatch_size(n: u32, group_size: u32) -> (u32, u32) {
     let groups = n.div_ceil(group_size).max(1);
     if groups <= 65_535 {
         (groups, 1)

@@ -1,12 +1,12 @@
-// Backward of the projection, one invocation per visible splat (driver: src/render/rasterizer.rs;
-// `project_common.wgsl` and the float-atomic helpers are prepended). Chains the splat gradients of
-// `rasterize_backward` through colour (SH and view direction), opacity, the conic, the EWA covariance,
-// the Jacobian and the projection into the Gaussian's parameters (dense writes at its global index,
-// every Gaussian appears once) and the camera's R and t (12 values per splat, summed by
+// Backward of the projection, one invocation per visible splat (composed in
+// src/render/rasterizer/kernels.rs; `project_common.wgsl` and `sh.wgsl` are prepended). Chains the splat
+// gradients of `rasterize_backward` through colour (SH and view direction), opacity, the conic, the EWA
+// covariance, the Jacobian and the projection into the Gaussian's parameters (dense writes at its global
+// index, every Gaussian appears once) and the camera's R and t (12 values per splat, summed by
 // `reduce_camera_grads.wgsl`). No workgroup barrier here: on lavapipe a barrier turns the kernel into
 // coroutines whose frames, with this kernel's SH arrays, held about 1.6 MB per dispatch until exit.
 
-@group(0) @binding(0) var<storage, read> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;
@@ -32,7 +32,7 @@ fn load_vec3(buffer_is_mean: bool, i: u32) -> vec3<f32> {
 }
 
 fn store_v_sh(g: u32, k: u32, v: vec3<f32>) {
-    let i = 3u * (u.counts.y * g + k);
+    let i = 3u * (u.stored_sh_coeffs * g + k);
     v_sh[i] = v.x;
     v_sh[i + 1u] = v.y;
     v_sh[i + 2u] = v.z;
@@ -74,7 +74,7 @@ fn project_backward(
     let c = gid.x + gid.y * nwg.x * 256u;
     var v_rot = mat3x3<f32>(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
     var v_trans = vec3<f32>(0.0);
-    if c < u.counts.w {
+    if c < u.visible_count {
         let g = compact_to_global[c];
         visible[g] = 1u;
         let base = c * 10u;
@@ -91,15 +91,15 @@ fn project_backward(
             let raw_opacity = raw_opacities[g];
             let proj = project_gaussian(u, mean, load_vec3(false, g), quat, raw_opacity);
             let rot = camera_rotation(u);
-            let trans = u.trans.xyz;
+            let trans = u.translation;
 
             // Colour: SH at the view direction d = (μ − C)/|μ − C|.
             let centre = camera_centre(u);
             let dir_raw = mean - centre;
             let dir_len = length(dir_raw);
             let dir = dir_raw / dir_len;
-            let k_stored = u.counts.y;
-            let k_active = u.counts.z;
+            let k_stored = u.stored_sh_coeffs;
+            let k_active = u.active_sh_coeffs;
             let coeffs = load_sh(g);
             let basis = sh_basis16(dir);
             let basis_grad = sh_basis_grad16(dir);
@@ -167,8 +167,8 @@ fn project_backward(
             let v_quat = (v_qn - proj.qn * dot(proj.qn, v_qn)) / proj.q_norm;
 
             // T = J·R.
-            let fx = u.focal.x;
-            let fy = u.focal.y;
+            let fx = u.fx;
+            let fy = u.fy;
             let p = proj.p;
             let z = p.z;
             let tx = proj.txy.x;
@@ -227,7 +227,7 @@ fn project_backward(
             }
         }
     }
-    if c < u.counts.w {
+    if c < u.visible_count {
         let slot = c * CAMERA_GRADS;
         for (var r = 0u; r < 3u; r++) {
             for (var col = 0u; col < 3u; col++) {

@@ -1,6 +1,7 @@
-// Shared by every rasterizer kernel (driver: src/render/rasterizer.rs): the per-render uniforms, the
-// projected-splat record, and the per-Gaussian projection maths of the contract in src/render/mod.rs.
-// The forward projection and the backward's recomputation both call `project_gaussian`, so they agree.
+// Shared by every rasterizer kernel (composed in src/render/rasterizer/kernels.rs): the per-render
+// uniforms, the projected-splat record, and the per-Gaussian projection maths of the contract in
+// src/render/mod.rs. The forward projection and the backward's recomputation both call
+// `project_gaussian`, so they agree.
 
 const TILE: u32 = 16u;
 const ALPHA_MIN: f32 = 0.00392156862745098; // 1/255
@@ -9,21 +10,36 @@ const T_MIN: f32 = 1e-4;
 const NEAR: f32 = 0.01;
 const BLUR: f32 = 0.3;
 
-struct Uniforms {
-    // Rows of the world-to-camera rotation R (xyz; w unused) and the translation t.
-    rot0: vec4<f32>,
-    rot1: vec4<f32>,
-    rot2: vec4<f32>,
-    trans: vec4<f32>,
-    // fx, fy, cx, cy.
-    focal: vec4<f32>,
-    background: vec4<f32>,
-    // width, height, tiles_x, tiles_y.
-    image: vec4<u32>,
-    // Gaussians, stored SH coefficients per channel, active SH coefficients, visible Gaussians.
-    counts: vec4<u32>,
-    // intersections, tiles, (unused), (unused).
-    counts2: vec4<u32>,
+struct RenderUniforms {
+    // The rows of the world-to-camera rotation R, and the translation t.
+    rotation_row0: vec3<f32>,
+    _pad0: f32,
+    rotation_row1: vec3<f32>,
+    _pad1: f32,
+    rotation_row2: vec3<f32>,
+    _pad2: f32,
+    translation: vec3<f32>,
+    _pad3: f32,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    background: vec3<f32>,
+    _pad4: f32,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    gaussian_count: u32,
+    // SH coefficients per colour channel as stored, and of the active degree.
+    stored_sh_coeffs: u32,
+    active_sh_coeffs: u32,
+    // Set after the projection's count readback, like `intersection_count`.
+    visible_count: u32,
+    intersection_count: u32,
+    tile_count: u32,
+    _pad5: u32,
+    _pad6: u32,
 }
 
 // One visible Gaussian as the rasterizer sees it (compact index order).
@@ -48,9 +64,9 @@ fn is_finite3(v: vec3<f32>) -> bool {
     return is_finite(v.x) && is_finite(v.y) && is_finite(v.z);
 }
 
-fn camera_rotation(u: Uniforms) -> mat3x3<f32> {
+fn camera_rotation(u: RenderUniforms) -> mat3x3<f32> {
     // WGSL matrices are column-major: the columns of R are built from its rows.
-    return transpose(mat3x3<f32>(u.rot0.xyz, u.rot1.xyz, u.rot2.xyz));
+    return transpose(mat3x3<f32>(u.rotation_row0, u.rotation_row1, u.rotation_row2));
 }
 
 fn quat_to_rotation(q: vec4<f32>) -> mat3x3<f32> {
@@ -105,9 +121,9 @@ fn screen_radius(cov2d: vec3<f32>, opacity: f32) -> u32 {
 
 // The tile rectangle of the contract's step 9; the count pass stores it and the emit pass reads it back,
 // so both see the same tiles.
-fn tile_rect(u: Uniforms, mean2d: vec2<f32>, cov2d: vec3<f32>, opacity: f32) -> vec4<u32> {
+fn tile_rect(u: RenderUniforms, mean2d: vec2<f32>, cov2d: vec3<f32>, opacity: f32) -> vec4<u32> {
     let extent = screen_extent(cov2d, opacity);
-    let tiles = vec2<f32>(f32(u.image.z), f32(u.image.w));
+    let tiles = vec2<f32>(f32(u.tiles_x), f32(u.tiles_y));
     let lo = floor((mean2d - extent) / f32(TILE));
     let hi = ceil((mean2d + extent) / f32(TILE));
     if !(is_finite(lo.x) && is_finite(lo.y) && is_finite(hi.x) && is_finite(hi.y)) {
@@ -118,7 +134,7 @@ fn tile_rect(u: Uniforms, mean2d: vec2<f32>, cov2d: vec3<f32>, opacity: f32) -> 
     return vec4<u32>(u32(lo_c.x), u32(hi_c.x), u32(lo_c.y), u32(hi_c.y));
 }
 
-fn project_gaussian(u: Uniforms, mean: vec3<f32>, log_scale: vec3<f32>, quat: vec4<f32>, raw_opacity: f32)
+fn project_gaussian(u: RenderUniforms, mean: vec3<f32>, log_scale: vec3<f32>, quat: vec4<f32>, raw_opacity: f32)
     -> Projection {
     var r: Projection;
     r.visible = false;
@@ -127,7 +143,7 @@ fn project_gaussian(u: Uniforms, mean: vec3<f32>, log_scale: vec3<f32>, quat: ve
         return r;
     }
     let rot = camera_rotation(u);
-    let p = rot * mean + u.trans.xyz;
+    let p = rot * mean + u.translation;
     r.p = p;
     if !(p.z > NEAR) || !is_finite3(p) {
         return r;
@@ -143,12 +159,12 @@ fn project_gaussian(u: Uniforms, mean: vec3<f32>, log_scale: vec3<f32>, quat: ve
     let m = mat3x3<f32>(r.rq[0] * r.scale.x, r.rq[1] * r.scale.y, r.rq[2] * r.scale.z);
     r.cov3d = m * transpose(m);
 
-    let fx = u.focal.x;
-    let fy = u.focal.y;
-    let cx = u.focal.z;
-    let cy = u.focal.w;
-    let w = f32(u.image.x);
-    let h = f32(u.image.y);
+    let fx = u.fx;
+    let fy = u.fy;
+    let cx = u.cx;
+    let cy = u.cy;
+    let w = f32(u.width);
+    let h = f32(u.height);
     let z = p.z;
     let ux = p.x / z;
     let uy = p.y / z;
@@ -266,8 +282,8 @@ fn sh_basis_grad16(d: vec3<f32>) -> array<vec3<f32>, 16> {
 }
 
 // Camera centre C = −Rᵀ·t.
-fn camera_centre(u: Uniforms) -> vec3<f32> {
-    return -(transpose(camera_rotation(u)) * u.trans.xyz);
+fn camera_centre(u: RenderUniforms) -> vec3<f32> {
+    return -(transpose(camera_rotation(u)) * u.translation);
 }
 
 // The pixels of quad `g` (0..64) of tile `tile_xy`: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.

@@ -1,10 +1,11 @@
-// Project pass, one invocation per Gaussian (driver: src/render/rasterizer.rs; `project_common.wgsl` is
-// prepended). Culls, computes the splat and its tile rectangle, and appends each visible Gaussian to the
-// compact arrays with a global atomic. The intersection total is a 64-bit counter (low word, high word)
-// so that the host can refuse an overflowing scene instead of wrapping. No workgroup barrier: on lavapipe
-// a barrier turns the kernel into coroutines whose frames, with the SH arrays, were held until exit.
+// Project pass, one invocation per Gaussian (composed in src/render/rasterizer/kernels.rs;
+// `project_common.wgsl` is prepended). Culls, computes the splat and its tile rectangle, and appends
+// each visible Gaussian to the compact arrays with a global atomic. The intersection total is a 64-bit
+// counter (low word, high word) so that the host can refuse an overflowing scene instead of wrapping. No
+// workgroup barrier: on lavapipe a barrier turns the kernel into coroutines whose frames, with the SH
+// arrays, were held until exit.
 
-@group(0) @binding(0) var<storage, read> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;
 @group(0) @binding(2) var<storage, read> log_scales: array<f32>;
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;
@@ -37,7 +38,7 @@ fn project_forward(
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
     let g = gid.x + gid.y * nwg.x * 256u;
-    let n = u.counts.x;
+    let n = u.gaussian_count;
     var visible = false;
     var proj: Projection;
     var count = 0u;

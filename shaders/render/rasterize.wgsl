@@ -1,7 +1,8 @@
-// Forward rasterization through workgroup memory, for any adapter (driver: src/render/rasterizer.rs;
-// `project_common.wgsl` and `rasterize_common.wgsl` are prepended; `@q` lines are repeated per quad).
-// The tile's splats, already in depth order, are staged through workgroup memory 64 at a time,
-// composited front to back, and the tile stops as soon as every pixel is done.
+// Forward rasterization through workgroup memory, for any adapter (composed in
+// src/render/rasterizer/kernels.rs; `project_common.wgsl` and `rasterize_common.wgsl` are prepended;
+// `@q` lines are repeated per quad). The tile's splats, already in depth order, are staged through
+// workgroup memory 64 at a time, composited front to back, and the tile stops as soon as every pixel is
+// done.
 
 const BATCH: u32 = 64u;
 
@@ -11,9 +12,9 @@ var<workgroup> all_done: u32;
 
 @compute @workgroup_size(@THREADS)
 fn rasterize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let width = u.image.x;
-    let height = u.image.y;
-    let range = tile_ranges[wid.y * u.image.z + wid.x];
+    let width = u.width;
+    let height = u.height;
+    let range = tile_ranges[wid.y * u.tiles_x + wid.x];
     var quad_@q = forward_quad(wid.xy, @qu * THREADS + lid, width, height);
     var counted = false;
     if lid == 0u {

@@ -1,9 +1,9 @@
-// Backward rasterization through workgroup memory, for any adapter (driver: src/render/rasterizer.rs;
-// `project_common.wgsl`, the float-atomic helpers and `rasterize_backward_common.wgsl` are prepended;
-// `@q` lines are repeated per quad). The tile's splats are staged 64 at a time; an invocation sums its
-// own pixels' gradients of a splat, the tile's invocations then sum in workgroup memory (over a
-// subgroup first where subgroups exist, see `accumulate`), and one global atomic add per component per
-// splat and batch goes to `v_splats`.
+// Backward rasterization through workgroup memory, for any adapter (composed in
+// src/render/rasterizer/kernels.rs; `project_common.wgsl` and `rasterize_backward_common.wgsl` are
+// prepended; `@q` lines are repeated per quad, `//@if` lines kept per flag; the rules: src/gpu/wgsl.rs).
+// The tile's splats are staged 64 at a time; an invocation sums its own pixels' gradients of a splat,
+// the tile's invocations then sum in workgroup memory (over a subgroup first where subgroups exist, see
+// `accumulate`), and one global atomic add per component per splat and batch goes to `v_splats`.
 
 const BATCH: u32 = 64u;
 
@@ -35,17 +35,36 @@ fn shared_add_all(j: u32, g: SplatGrads) {
     }
 }
 
-//ACCUMULATE
+// Adds one splat's gradient of this invocation's pixels to the tile's sum in workgroup memory: summed
+// over the subgroup first where subgroups exist, so one lane per subgroup adds.
+//@if subgroups
+fn accumulate(j: u32, g: SplatGrads, lane: u32) {
+    if subgroupAny(g.contributes) {
+        let sum = SplatGrads(subgroupAdd(g.g0), subgroupAdd(g.g1), subgroupAdd(g.g2), true);
+        if lane == 0u {
+            shared_add_all(j, sum);
+        }
+    }
+}
+//@else
+fn accumulate(j: u32, g: SplatGrads) {
+    if g.contributes {
+        shared_add_all(j, g);
+    }
+}
+//@end
 
 @compute @workgroup_size(@THREADS)
 fn rasterize_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
-    //LANE_BUILTIN
+//@if subgroups
+    @builtin(subgroup_invocation_id) lane: u32,
+//@end
 ) {
-    let width = u.image.x;
-    let height = u.image.y;
-    let range = tile_ranges[wid.y * u.image.z + wid.x];
+    let width = u.width;
+    let height = u.height;
+    let range = tile_ranges[wid.y * u.tiles_x + wid.x];
     var quad_@q = backward_quad(wid.xy, @qu * THREADS + lid, width, height);
     var my_end = range.x;
     my_end = max(my_end, quad_end(quad_@q));
@@ -78,7 +97,11 @@ fn rasterize_backward(
             let s = batch[j];
             var grads = no_grads();
             backprop(&quad_@q, s, batch_start + j, &grads);
-            accumulate(j, grads, LANE_ARG);
+//@if subgroups
+            accumulate(j, grads, lane);
+//@else
+            accumulate(j, grads);
+//@end
         }
         workgroupBarrier();
         for (var i = lid; i < n; i += THREADS) {

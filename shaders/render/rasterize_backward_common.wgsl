@@ -1,11 +1,34 @@
 // What the two backward rasterization kernels share (`rasterize_backward.wgsl`,
-// `rasterize_backward_lanes.wgsl`; driver: src/render/rasterizer.rs; `project_common.wgsl` and the
-// float-atomic helpers are prepended): the bindings, a quad's replay state and the gradient of one
-// splat over a quad. One workgroup per 16×16 tile, pixels owned as in the forward. Each pixel replays
-// its forward compositing front to back, up to the last intersection that contributed, and computes
-// per splat the gradient of (2D mean, conic, opacity, colour, depth); the kernels sum it over the tile
-// and add it once per splat and batch to `v_splats[compact · 10 + k]`,
-// k = (mean x, mean y, conic a, b, c, opacity, r, g, b, z).
+// `rasterize_backward_lanes.wgsl`; composed in src/render/rasterizer/kernels.rs; `project_common.wgsl`
+// is prepended; `//@if` lines are kept per flag; the rules: src/gpu/wgsl.rs): the float-atomic add, the
+// bindings, a quad's replay state and the gradient of one splat over a quad. One workgroup per 16×16
+// tile, pixels owned as in the forward. Each pixel replays its forward compositing front to back, up to
+// the last intersection that contributed, and computes per splat the gradient of (2D mean, conic,
+// opacity, colour, depth); the kernels sum it over the tile and add it once per splat and batch to
+// `v_splats[compact · 10 + k]`, k = (mean x, mean y, conic a, b, c, opacity, r, g, b, z).
+
+// Adds to the global gradient with a native f32 atomic add where the device has one, else with a
+// compare-exchange loop on the bit pattern.
+//@if float_atomics
+alias GradAtomic = atomic<f32>;
+
+fn grad_add_v_splats(i: u32, v: f32) {
+    atomicAdd(&v_splats[i], v);
+}
+//@else
+alias GradAtomic = atomic<u32>;
+
+fn grad_add_v_splats(i: u32, v: f32) {
+    var old = atomicLoad(&v_splats[i]);
+    loop {
+        let r = atomicCompareExchangeWeak(&v_splats[i], old, bitcast<u32>(bitcast<f32>(old) + v));
+        if r.exchanged {
+            break;
+        }
+        old = r.old_value;
+    }
+}
+//@end
 
 struct BackwardParams {
     has_v_depth: u32,
@@ -14,7 +37,7 @@ struct BackwardParams {
     _pad2: u32,
 }
 
-@group(0) @binding(0) var<storage, read> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> params: BackwardParams;
 @group(0) @binding(2) var<storage, read> tile_ranges: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read> isect_splats: array<u32>;

@@ -1,10 +1,10 @@
 // Backward rasterization through subgroup broadcasts, for adapters whose subgroup is exactly the tile's
-// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (driver: src/render/rasterizer.rs;
-// `project_common.wgsl`, the float-atomic helpers and `rasterize_backward_common.wgsl` are prepended;
-// `@q` lines are repeated per quad and the `//@lanes{` block per lane). Each lane reads one splat of the
-// next `THREADS` into registers; the subgroup takes them in turn by broadcast, sums each one's gradient
-// over the tile with a subgroup sum, and the lane that read a splat keeps its sum and adds it to
-// `v_splats`: no workgroup memory and no barriers.
+// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (composed in src/render/rasterizer/kernels.rs;
+// `project_common.wgsl` and `rasterize_backward_common.wgsl` are prepended; `@q` lines are repeated per
+// quad and the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into
+// registers; the subgroup takes them in turn by broadcast, sums each one's gradient over the tile with a
+// subgroup sum, and the lane that read a splat keeps its sum and adds it to `v_splats`: no workgroup
+// memory and no barriers.
 
 @compute @workgroup_size(@THREADS)
 fn rasterize_backward(
@@ -12,9 +12,9 @@ fn rasterize_backward(
     @builtin(local_invocation_index) lid: u32,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let width = u.image.x;
-    let height = u.image.y;
-    let range = tile_ranges[wid.y * u.image.z + wid.x];
+    let width = u.width;
+    let height = u.height;
+    let range = tile_ranges[wid.y * u.tiles_x + wid.x];
     var quad_@q = backward_quad(wid.xy, @qu * THREADS + lid, width, height);
     var my_end = range.x;
     my_end = max(my_end, quad_end(quad_@q));

@@ -1,11 +1,11 @@
-// What the two forward rasterization kernels share (`rasterize.wgsl`, `rasterize_lanes.wgsl`; driver:
-// src/render/rasterizer.rs; `project_common.wgsl` is prepended): the bindings, a quad's compositing
-// state and the compositing of one splat over a quad. One workgroup per 16×16 tile; each invocation
-// owns `QUADS` vec4 quads of pixels (a column of 4 pixels each), so that one splat read serves many
-// pixels. Besides RGBA and depth each pixel keeps the final transmittance and one past the last
-// intersection that contributed, which the backward replays up to.
+// What the two forward rasterization kernels share (`rasterize.wgsl`, `rasterize_lanes.wgsl`; composed
+// in src/render/rasterizer/kernels.rs; `project_common.wgsl` is prepended): the bindings, a quad's
+// compositing state and the compositing of one splat over a quad. One workgroup per 16×16 tile; each
+// invocation owns `QUADS` vec4 quads of pixels (a column of 4 pixels each), so that one splat read
+// serves many pixels. Besides RGBA and depth each pixel keeps the final transmittance and one past the
+// last intersection that contributed, which the backward replays up to.
 
-@group(0) @binding(0) var<storage, read> u: Uniforms;
+@group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> tile_ranges: array<vec2<u32>>;
 @group(0) @binding(2) var<storage, read> isect_splats: array<u32>;
 @group(0) @binding(3) var<storage, read> splats: array<Splat>;
@@ -65,7 +65,7 @@ fn write_quad(q: ForwardQuad, width: u32) {
     for (var k = 0u; k < 4u; k++) {
         if q.at.inside[k] {
             let pix = q.at.pys[k] * width + q.at.px;
-            out_rgba[pix] = vec4<f32>(vec3<f32>(q.r[k], q.g[k], q.b[k]) + q.t[k] * u.background.xyz, 1.0 - q.t[k]);
+            out_rgba[pix] = vec4<f32>(vec3<f32>(q.r[k], q.g[k], q.b[k]) + q.t[k] * u.background, 1.0 - q.t[k]);
             out_depth[pix] = q.depth[k];
             out_final_t[pix] = q.t[k];
             out_last[pix] = q.last[k];

@@ -1,9 +1,9 @@
 // Forward rasterization through subgroup broadcasts, for adapters whose subgroup is exactly the tile's
-// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (driver: src/render/rasterizer.rs;
+// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (composed in src/render/rasterizer/kernels.rs;
 // `project_common.wgsl` and `rasterize_common.wgsl` are prepended; `@q` lines are repeated per quad and
-// the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into registers and the
-// subgroup takes them in turn by broadcast: on a CPU adapter a workgroup-memory read costs a loop over
-// the lanes, a broadcast from a constant lane one register move.
+// the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into registers and
+// the subgroup takes them in turn by broadcast: on a CPU adapter a workgroup-memory read costs a loop
+// over the lanes, a broadcast from a constant lane one register move.
 
 @compute @workgroup_size(@THREADS)
 fn rasterize(
@@ -11,9 +11,9 @@ fn rasterize(
     @builtin(local_invocation_index) lid: u32,
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
-    let width = u.image.x;
-    let height = u.image.y;
-    let range = tile_ranges[wid.y * u.image.z + wid.x];
+    let width = u.width;
+    let height = u.height;
+    let range = tile_ranges[wid.y * u.tiles_x + wid.x];
     var quad_@q = forward_quad(wid.xy, @qu * THREADS + lid, width, height);
     for (var batch_start = range.x; batch_start < range.y; batch_start += THREADS) {
         let all_mine_done = true

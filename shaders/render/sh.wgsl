@@ -1,15 +1,15 @@
-// SH coefficient access shared by the project kernels (driver: src/render/rasterizer.rs; prepended after
-// `project_common.wgsl` to kernels that bind `sh`). Constant indices only, so the arrays stay in
-// registers on CPU adapters.
+// SH coefficient access shared by the project kernels (composed in src/render/rasterizer/kernels.rs;
+// prepended after `project_common.wgsl` to kernels that bind `sh`). Constant indices only, so the arrays
+// stay in registers on CPU adapters.
 
 fn sh_coeff(g: u32, k: u32) -> vec3<f32> {
-    let i = 3u * (u.counts.y * g + k);
+    let i = 3u * (u.stored_sh_coeffs * g + k);
     return vec3<f32>(sh[i], sh[i + 1u], sh[i + 2u]);
 }
 
 // The active coefficients of Gaussian g, zero above the active degree.
 fn load_sh(g: u32) -> array<vec3<f32>, 16> {
-    let k_active = u.counts.z;
+    let k_active = u.active_sh_coeffs;
     var c: array<vec3<f32>, 16>;
     c[0] = sh_coeff(g, 0u);
     if k_active > 1u {

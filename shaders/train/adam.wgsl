@@ -17,7 +17,7 @@ struct AdamUniforms {
     eps: f32,
     bias_correction1: f32,
     bias_correction2_sqrt: f32,
-    _pad1: f32,
+    _pad0: f32,
 }
 
 @group(0) @binding(0) var<storage, read> u: AdamUniforms;

@@ -10,7 +10,8 @@ use std::sync::Mutex;
 
 use anyhow::{Result, ensure};
 
-use crate::gpu::{GpuContext, dispatch_size};
+use crate::gpu::wgsl::Defs;
+use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
 
 /// Values scanned by one workgroup (256 invocations × 16 consecutive values).
 pub const SCAN_BLOCK: u32 = 4096;
@@ -26,13 +27,25 @@ pub enum ScanKind {
     Inclusive,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ScanParams {
-    count: u32,
-    inclusive: u32,
-    num_blocks: u32,
-    has_offsets: u32,
+crate::wgsl_struct! {
+    /// One level's parameters (`ScanParams` in `prefix_sum.wgsl`).
+    pub(crate) struct ScanParams {
+        count: u32,
+        /// 1: inclusive, 0: exclusive.
+        inclusive: u32,
+        num_blocks: u32,
+        /// 1: the level has more than one block, so block offsets are added.
+        has_offsets: u32,
+    }
+}
+
+/// The scan's kernels: reduce_blocks, scan_blocks.
+pub(crate) fn kernel_sources() -> [KernelSource; 2] {
+    let parts = [WORKGROUP_SCAN_WGSL, PREFIX_SUM_WGSL];
+    [
+        KernelSource::new("prefix_sum_reduce_blocks", &parts, "reduce_blocks", Defs::PLAIN),
+        KernelSource::new("prefix_sum_scan_blocks", &parts, "scan_blocks", Defs::PLAIN),
+    ]
 }
 
 /// Scratch of one level of the hierarchy: the block totals and their exclusive scan (the block offsets).
@@ -44,17 +57,17 @@ struct Level {
 
 /// The scan pipelines (built once per [`GpuContext`]) and a growing cache of scratch buffers.
 pub struct PrefixSum {
-    reduce_blocks: wgpu::ComputePipeline,
-    scan_blocks: wgpu::ComputePipeline,
+    reduce_blocks: Kernel,
+    scan_blocks: Kernel,
     levels: Mutex<Vec<Level>>,
 }
 
 impl PrefixSum {
     pub fn new(ctx: &GpuContext) -> PrefixSum {
-        let source = format!("{WORKGROUP_SCAN_WGSL}\n{PREFIX_SUM_WGSL}");
+        let [reduce_blocks, scan_blocks] = kernel_sources().map(|k| Kernel::new(ctx, &k));
         PrefixSum {
-            reduce_blocks: ctx.compute_pipeline("prefix_sum_reduce_blocks", &source, "reduce_blocks"),
-            scan_blocks: ctx.compute_pipeline("prefix_sum_scan_blocks", &source, "scan_blocks"),
+            reduce_blocks,
+            scan_blocks,
             levels: Mutex::new(Vec::new()),
         }
     }
@@ -169,15 +182,10 @@ impl PrefixSum {
             },
         );
         let level = &levels[0];
-        let (gx, gy) = dispatch_size(blocks, 1);
+        let groups = Workgroups::covering(blocks, 1);
         if blocks > 1 {
-            pass.set_pipeline(&self.reduce_blocks);
-            pass.set_bind_group(
-                0,
-                &ctx.bind_group(&self.reduce_blocks, &[input, &level.block_sums, &params]),
-                &[],
-            );
-            pass.dispatch_workgroups(gx, gy, 1);
+            self.reduce_blocks
+                .record(ctx, pass, &[input, &level.block_sums, &params], groups);
             self.record_in_pass(
                 ctx,
                 pass,
@@ -189,13 +197,8 @@ impl PrefixSum {
             );
         }
         // With one block the offsets are not read; the binding only has to be valid.
-        pass.set_pipeline(&self.scan_blocks);
-        pass.set_bind_group(
-            0,
-            &ctx.bind_group(&self.scan_blocks, &[input, &level.scanned_sums, output, &params]),
-            &[],
-        );
-        pass.dispatch_workgroups(gx, gy, 1);
+        self.scan_blocks
+            .record(ctx, pass, &[input, &level.scanned_sums, output, &params], groups);
     }
 }
 

@@ -11,7 +11,8 @@ use std::sync::Mutex;
 
 use anyhow::{Result, ensure};
 
-use crate::gpu::{GpuContext, dispatch_size};
+use crate::gpu::wgsl::Defs;
+use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
 use crate::render::prefix_sum::{PrefixSum, ScanHandle};
 
 /// Key bits consumed per pass.
@@ -22,13 +23,27 @@ const BINS: u32 = 1 << RADIX_BITS;
 
 const SORT_WGSL: &str = include_str!("../../shaders/primitives/sort.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SortParams {
-    count: u32,
-    shift: u32,
-    mask: u32,
-    num_blocks: u32,
+crate::wgsl_struct! {
+    /// One pass's parameters (`SortParams` in `sort.wgsl`).
+    pub(crate) struct SortParams {
+        count: u32,
+        shift: u32,
+        mask: u32,
+        num_blocks: u32,
+    }
+}
+
+/// The sort's kernels: count_digits, scatter.
+pub(crate) fn kernel_sources() -> [KernelSource; 2] {
+    [
+        KernelSource::new(
+            "radix_sort_count_digits",
+            &[SORT_WGSL],
+            "count_digits",
+            Defs::PLAIN,
+        ),
+        KernelSource::new("radix_sort_scatter", &[SORT_WGSL], "scatter", Defs::PLAIN),
+    ]
 }
 
 /// Ping-pong partners of the caller's buffers and the histogram, sized for `capacity` pairs.
@@ -44,17 +59,18 @@ struct Scratch {
 
 /// The sort pipelines, built once per [`GpuContext`], and a growing cache of scratch buffers.
 pub struct RadixSort {
-    count_digits: wgpu::ComputePipeline,
-    scatter: wgpu::ComputePipeline,
+    count_digits: Kernel,
+    scatter: Kernel,
     prefix_sum: PrefixSum,
     scratch: Mutex<Option<Scratch>>,
 }
 
 impl RadixSort {
     pub fn new(ctx: &GpuContext) -> RadixSort {
+        let [count_digits, scatter] = kernel_sources().map(|k| Kernel::new(ctx, &k));
         RadixSort {
-            count_digits: ctx.compute_pipeline("radix_sort_count_digits", SORT_WGSL, "count_digits"),
-            scatter: ctx.compute_pipeline("radix_sort_scatter", SORT_WGSL, "scatter"),
+            count_digits,
+            scatter,
             prefix_sum: PrefixSum::new(ctx),
             scratch: Mutex::new(None),
         }
@@ -133,7 +149,7 @@ impl RadixSort {
         let scan = ScanHandle::new(ctx, &self.prefix_sum, histogram_len);
 
         let passes = Self::passes(key_bits);
-        let (gx, gy) = dispatch_size(num_blocks, 1);
+        let groups = Workgroups::covering(num_blocks, 1);
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("radix_sort"),
@@ -156,16 +172,12 @@ impl RadixSort {
                 } else {
                     (&scratch.keys, &scratch.values, keys, values)
                 };
-                pass.set_pipeline(&self.count_digits);
-                pass.set_bind_group(
-                    0,
-                    &ctx.bind_group(
-                        &self.count_digits,
-                        &[src_keys, &scratch.histogram, &scratch.invocation_counts, &params],
-                    ),
-                    &[],
+                self.count_digits.record(
+                    ctx,
+                    &mut pass,
+                    &[src_keys, &scratch.histogram, &scratch.invocation_counts, &params],
+                    groups,
                 );
-                pass.dispatch_workgroups(gx, gy, 1);
                 scan.exclusive_in_pass(
                     ctx,
                     &mut pass,
@@ -173,24 +185,20 @@ impl RadixSort {
                     &scratch.digit_offsets,
                     histogram_len,
                 );
-                pass.set_pipeline(&self.scatter);
-                pass.set_bind_group(
-                    0,
-                    &ctx.bind_group(
-                        &self.scatter,
-                        &[
-                            src_keys,
-                            src_values,
-                            &scratch.digit_offsets,
-                            &scratch.invocation_counts,
-                            dst_keys,
-                            dst_values,
-                            &params,
-                        ],
-                    ),
-                    &[],
+                self.scatter.record(
+                    ctx,
+                    &mut pass,
+                    &[
+                        src_keys,
+                        src_values,
+                        &scratch.digit_offsets,
+                        &scratch.invocation_counts,
+                        dst_keys,
+                        dst_values,
+                        &params,
+                    ],
+                    groups,
                 );
-                pass.dispatch_workgroups(gx, gy, 1);
             }
         }
         if passes % 2 == 1 {

@@ -6,7 +6,8 @@
 
 use anyhow::Result;
 
-use crate::gpu::{GpuContext, dispatch_size};
+use crate::gpu::wgsl::Defs;
+use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
 
 /// The hyperparameters shared by every group (3DGS: β 0.9 / 0.999, ε 1e-15).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -65,28 +66,40 @@ impl GroupRates {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct AdamUniforms {
-    rows: u32,
-    row_vec4s: u32,
-    active_vec4s: u32,
-    head: u32,
-    lr_head: f32,
-    lr_tail: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    bias_correction1: f32,
-    bias_correction2_sqrt: f32,
-    _pad1: f32,
+crate::wgsl_struct! {
+    /// One group's step (`AdamUniforms` in `adam.wgsl`).
+    pub(crate) struct AdamUniforms {
+        rows: u32,
+        row_vec4s: u32,
+        /// Leading vec4s of each row that are updated.
+        active_vec4s: u32,
+        /// Values of each row that take `lr_head`; the rest take `lr_tail`.
+        head: u32,
+        lr_head: f32,
+        lr_tail: f32,
+        beta1: f32,
+        beta2: f32,
+        eps: f32,
+        /// 1 − β₁ᵗ.
+        bias_correction1: f32,
+        /// √(1 − β₂ᵗ).
+        bias_correction2_sqrt: f32,
+        _pad0: f32,
+    }
+}
+
+const ADAM_WGSL: &str = include_str!("../../shaders/train/adam.wgsl");
+
+/// The Adam kernel.
+pub(crate) fn kernel_sources() -> [KernelSource; 1] {
+    [KernelSource::new("adam", &[ADAM_WGSL], "main", Defs::PLAIN)]
 }
 
 const WG_SIZE: u32 = 256;
 
 /// The compiled Adam kernel.
 pub struct AdamKernel {
-    pipeline: wgpu::ComputePipeline,
+    kernel: Kernel,
 }
 
 /// The uniform buffer one group's dispatch reads; one per group so several groups can be recorded into
@@ -119,9 +132,8 @@ pub struct AdamBuffers<'a> {
 
 impl AdamKernel {
     pub fn new(ctx: &GpuContext) -> AdamKernel {
-        AdamKernel {
-            pipeline: ctx.compute_pipeline("adam", include_str!("../../shaders/train/adam.wgsl"), "main"),
-        }
+        let [kernel] = kernel_sources().map(|k| Kernel::new(ctx, &k));
+        AdamKernel { kernel }
     }
 
     /// Records one Adam step over the first `elements` values of a group, at global step `step ≥ 1`.
@@ -188,12 +200,13 @@ impl AdamKernel {
             eps: hyper.eps,
             bias_correction1: (1.0 - f64::from(hyper.beta1).powf(t)) as f32,
             bias_correction2_sqrt: (1.0 - f64::from(hyper.beta2).powf(t)).sqrt() as f32,
-            _pad1: 0.0,
+            _pad0: 0.0,
         };
         ctx.queue
             .write_buffer(&slot.uniforms, 0, bytemuck::bytes_of(&uniforms));
-        let bind_group = ctx.bind_group(
-            &self.pipeline,
+        self.kernel.dispatch(
+            ctx,
+            encoder,
             &[
                 &slot.uniforms,
                 buffers.param,
@@ -201,15 +214,8 @@ impl AdamKernel {
                 buffers.exp_avg,
                 buffers.exp_avg_sq,
             ],
+            Workgroups::covering(rows * active_vec4s, WG_SIZE),
         );
-        let (x, y) = dispatch_size(rows * active_vec4s, WG_SIZE);
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("adam"),
-            timestamp_writes: None,
-        });
-        pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &bind_group, &[]);
-        pass.dispatch_workgroups(x, y, 1);
         Ok(())
     }
 }

@@ -23,7 +23,8 @@
 use anyhow::{Result, ensure};
 
 use super::loss_host::HostLoss;
-use crate::gpu::{GpuContext, dispatch_size};
+use crate::gpu::wgsl::Defs;
+use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
 
 /// Weight of the D-SSIM term in 3DGS.
 pub const DEFAULT_SSIM_WEIGHT: f32 = 0.2;
@@ -49,16 +50,40 @@ pub fn ssim_window() -> [f64; 2 * SSIM_WINDOW_RADIUS + 1] {
     window.map(|w| w / sum)
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct LossParams {
-    width: u32,
-    height: u32,
-    groups_rows: u32,
-    groups_columns: u32,
-    ssim_weight: f32,
-    inv_count: f32,
-    _pad: [u32; 2],
+crate::wgsl_struct! {
+    /// What every loss pass reads (`LossParams` in `loss.wgsl`).
+    pub(crate) struct LossParams {
+        width: u32,
+        height: u32,
+        /// Workgroups of the horizontal passes and of the vertical ones.
+        groups_rows: u32,
+        groups_columns: u32,
+        ssim_weight: f32,
+        /// 1 / (3·W·H).
+        inv_count: f32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+/// The loss passes in order: blur_rows_stats, ssim_terms, blur_rows_partials, gradient, finish. The SSIM
+/// window is written into the WGSL from the same f64 values the host reference uses.
+pub(crate) fn kernel_sources() -> [KernelSource; 5] {
+    let window = ssim_window()
+        .iter()
+        .map(|&w| format!("{:e}", w as f32))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let window = format!("const WINDOW: array<f32, 11> = array<f32, 11>({window});");
+    let parts = [window.as_str(), LOSS_WGSL];
+    [
+        ("loss_blur_rows_stats", "blur_rows_stats"),
+        ("loss_ssim_terms", "ssim_terms"),
+        ("loss_blur_rows_partials", "blur_rows_partials"),
+        ("loss_gradient", "gradient"),
+        ("loss_finish", "finish"),
+    ]
+    .map(|(label, entry)| KernelSource::new(label, &parts, entry, Defs::PLAIN))
 }
 
 /// Workgroups of the horizontal passes (one invocation per row segment) and of the vertical ones.
@@ -138,11 +163,11 @@ enum Backend {
 }
 
 struct ShaderLoss {
-    blur_rows_stats: wgpu::ComputePipeline,
-    ssim_terms: wgpu::ComputePipeline,
-    blur_rows_partials: wgpu::ComputePipeline,
-    gradient: wgpu::ComputePipeline,
-    finish: wgpu::ComputePipeline,
+    blur_rows_stats: Kernel,
+    ssim_terms: Kernel,
+    blur_rows_partials: Kernel,
+    gradient: Kernel,
+    finish: Kernel,
     /// Eight RGB planes (as vec4 per pixel): the blurred statistics, then reused for the blurred partials.
     planes: Vec<wgpu::Buffer>,
     partials: wgpu::Buffer,
@@ -265,23 +290,15 @@ impl TrainingLoss {
 impl ShaderLoss {
     fn new(ctx: &GpuContext, width: u32, height: u32) -> ShaderLoss {
         let pixels = u64::from(width) * u64::from(height);
-        let window = ssim_window()
-            .iter()
-            .map(|&w| format!("{:e}", w as f32))
-            .collect::<Vec<_>>()
-            .join(", ");
-        let source = format!("const WINDOW: array<f32, 11> = array<f32, 11>({window});\n{LOSS_WGSL}");
         let (groups_rows, groups_columns) = workgroups(width, height);
+        let [blur_rows_stats, ssim_terms, blur_rows_partials, gradient, finish] =
+            kernel_sources().map(|k| Kernel::new(ctx, &k));
         ShaderLoss {
-            blur_rows_stats: ctx.compute_pipeline("loss_blur_rows_stats", &source, "blur_rows_stats"),
-            ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &source, "ssim_terms"),
-            blur_rows_partials: ctx.compute_pipeline(
-                "loss_blur_rows_partials",
-                &source,
-                "blur_rows_partials",
-            ),
-            gradient: ctx.compute_pipeline("loss_gradient", &source, "gradient"),
-            finish: ctx.compute_pipeline("loss_finish", &source, "finish"),
+            blur_rows_stats,
+            ssim_terms,
+            blur_rows_partials,
+            gradient,
+            finish,
             planes: (0..8)
                 .map(|_| ctx.storage_zeroed("loss_plane", pixels * 16))
                 .collect(),
@@ -312,20 +329,19 @@ impl ShaderLoss {
                 groups_columns,
                 ssim_weight,
                 inv_count: (1.0 / (3.0 * pixels as f64)) as f32,
-                _pad: [0; 2],
+                _pad0: 0,
+                _pad1: 0,
             },
         );
         let p = &self.planes;
-        let rows = dispatch_size(groups_rows, 1);
-        let columns = dispatch_size(groups_columns, 1);
+        let rows = Workgroups::covering(groups_rows, 1);
+        let columns = Workgroups::covering(groups_columns, 1);
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("training_loss"),
             timestamp_writes: None,
         });
-        let mut run = |pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], groups: (u32, u32)| {
-            pass.set_pipeline(pipeline);
-            pass.set_bind_group(0, &ctx.bind_group(pipeline, buffers), &[]);
-            pass.dispatch_workgroups(groups.0, groups.1, 1);
+        let mut run = |kernel: &Kernel, buffers: &[&wgpu::Buffer], groups: Workgroups| {
+            kernel.record(ctx, &mut pass, buffers, groups);
         };
         // Planes 0..5: blurred x, y, x², y², (x − y)²; 5..8: the partials A, E, C; then 0..3: their row blurs.
         run(
@@ -357,6 +373,10 @@ impl ShaderLoss {
             ],
             columns,
         );
-        run(&self.finish, &[&self.partials, loss_out, &params], (1, 1));
+        run(
+            &self.finish,
+            &[&self.partials, loss_out, &params],
+            Workgroups::grid(1, 1),
+        );
     }
 }
