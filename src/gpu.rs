@@ -311,8 +311,16 @@ impl Workgroups {
     /// Enough workgroups of `group_size` invocations for `invocations` (at least one), folded into 2-D past
     /// the 65 535 per-dimension limit; kernels recover their index as `gid.x + gid.y · nwg.x · group_size`.
     pub fn covering(invocations: u32, group_size: u32) -> Workgroups {
-        let (x, y) = dispatch_size(invocations, group_size);
-        Workgroups { x, y }
+        let groups = invocations.div_ceil(group_size).max(1);
+        if groups <= 65_535 {
+            Workgroups { x: groups, y: 1 }
+        } else {
+            let y = groups.div_ceil(65_535);
+            Workgroups {
+                x: groups.div_ceil(y),
+                y,
+            }
+        }
     }
 
     /// Exactly `x × y` workgroups (one per image tile, say).
@@ -433,17 +441,6 @@ impl BufferPool {
     }
 }
 
-/// Workgroup counts for `n` invocations of `group_size`, folded into 2-D past the 65 535 limit.
-fn dispatch_size(n: u32, group_size: u32) -> (u32, u32) {
-    let groups = n.div_ceil(group_size).max(1);
-    if groups <= 65_535 {
-        (groups, 1)
-    } else {
-        let y = groups.div_ceil(65_535);
-        (groups.div_ceil(y), y)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -479,9 +476,12 @@ mod tests {
 
     #[test]
     fn dispatch_folds_past_limit() {
-        assert_eq!(dispatch_size(0, 256), (1, 1));
-        assert_eq!(dispatch_size(256 * 65_535, 256), (65_535, 1));
-        let (x, y) = dispatch_size(256 * 65_536, 256);
+        assert_eq!(Workgroups::covering(0, 256), Workgroups::grid(1, 1));
+        assert_eq!(
+            Workgroups::covering(256 * 65_535, 256),
+            Workgroups::grid(65_535, 1)
+        );
+        let Workgroups { x, y } = Workgroups::covering(256 * 65_536, 256);
         assert!(x <= 65_535 && x * y >= 65_536);
     }
 }
