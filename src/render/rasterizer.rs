@@ -28,9 +28,9 @@
 //!
 //! Float atomics are native `atomic<f32>` where the adapter has SHADER_FLOAT32_ATOMIC and
 //! [`GpuContext::float_atomics`] is set, else a compare-exchange loop on `atomic<u32>`; both variants are
-//! composed from one source ([`kernels`], by the rules of [`crate::gpu::wgsl`]).
+//! composed from one source (`kernels`, by the rules of [`crate::gpu::wgsl`]).
 //!
-//! Submodules: [`kernels`] (which WGSL each kernel is composed from, per variant), `buffers` (the GPU
+//! Submodules: `kernels` (which WGSL each kernel is composed from, per variant), `buffers` (the GPU
 //! parameters, gradients and render outputs), `forward` and `backward` (the passes).
 
 mod backward;
