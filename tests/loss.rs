@@ -5,9 +5,8 @@
 use std::sync::OnceLock;
 
 use nvs::gpu::GpuContext;
-use nvs::train::loss::{
-    LossDevice, LossStats, SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, TrainingLoss, ssim_window,
-};
+use nvs::metrics::image::{SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, ssim_window};
+use nvs::train::loss::{LossDevice, LossStats, TrainingLoss};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 

@@ -59,7 +59,7 @@ fn scratch(name: &str) -> PathBuf {
 fn ssim_and_psnr_reproduce_the_3dgs_fixture() {
     let t = load("ssim_psnr_io.safetensors");
     let window = t["gaussian_window_1d_f64"].to_vec1::<f64>().unwrap();
-    for (ours, theirs) in nvs::metrics::image::gaussian_window().iter().zip(&window) {
+    for (ours, theirs) in nvs::metrics::image::ssim_window().iter().zip(&window) {
         assert!((ours - theirs).abs() < 1e-15, "window {ours} vs {theirs}");
     }
     for pair in 0..4 {

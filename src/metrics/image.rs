@@ -8,10 +8,13 @@
 use image::Rgb32FImage;
 use rayon::prelude::*;
 
-pub const SSIM_WINDOW: usize = 11;
+/// The SSIM window: 11 taps (radius 5), Gaussian of σ 1.5; the constants C1 and C2 for data range 1.
+/// The training loss uses the same ([`crate::train::loss`]).
+pub const SSIM_WINDOW_RADIUS: usize = 5;
+pub const SSIM_WINDOW: usize = 2 * SSIM_WINDOW_RADIUS + 1;
 pub const SSIM_SIGMA: f64 = 1.5;
-const C1: f64 = 0.01 * 0.01;
-const C2: f64 = 0.03 * 0.03;
+pub const SSIM_C1: f64 = 0.01 * 0.01;
+pub const SSIM_C2: f64 = 0.03 * 0.03;
 
 fn assert_same_size(a: &Rgb32FImage, b: &Rgb32FImage) {
     assert_eq!(
@@ -40,18 +43,19 @@ pub fn psnr(a: &Rgb32FImage, b: &Rgb32FImage) -> f64 {
     -10.0 * mse(a, b).log10()
 }
 
-/// The normalised 1-D Gaussian window `g[x] ∝ exp(−(x − 5)² / (2·1.5²))`, x = 0..10.
-pub fn gaussian_window() -> [f64; SSIM_WINDOW] {
-    let half = (SSIM_WINDOW / 2) as f64;
-    let g: [f64; SSIM_WINDOW] =
-        std::array::from_fn(|i| (-((i as f64 - half).powi(2)) / (2.0 * SSIM_SIGMA * SSIM_SIGMA)).exp());
+/// The normalised 1-D SSIM window (taps −5..=5): `exp(−k²/(2σ²)) / Σ`, as graphdeco's `gaussian()`.
+pub fn ssim_window() -> [f64; SSIM_WINDOW] {
+    let g: [f64; SSIM_WINDOW] = std::array::from_fn(|i| {
+        let k = i as f64 - SSIM_WINDOW_RADIUS as f64;
+        (-(k * k) / (2.0 * SSIM_SIGMA * SSIM_SIGMA)).exp()
+    });
     let sum: f64 = g.iter().sum();
     g.map(|v| v / sum)
 }
 
 /// Separable zero-padded "same" filtering of a `w`×`h` plane.
 fn filter_same(plane: &[f64], w: usize, h: usize, g: &[f64; SSIM_WINDOW]) -> Vec<f64> {
-    let r = SSIM_WINDOW as isize / 2;
+    let r = SSIM_WINDOW_RADIUS as isize;
     let mut horizontal = vec![0.0; w * h];
     horizontal.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let src = &plane[y * w..(y + 1) * w];
@@ -85,7 +89,7 @@ fn filter_same(plane: &[f64], w: usize, h: usize, g: &[f64; SSIM_WINDOW]) -> Vec
 pub fn ssim_map(a: &Rgb32FImage, b: &Rgb32FImage) -> [Vec<f64>; 3] {
     assert_same_size(a, b);
     let (w, h) = (a.width() as usize, a.height() as usize);
-    let g = gaussian_window();
+    let g = ssim_window();
     std::array::from_fn(|c| {
         let x: Vec<f64> = a.as_raw().iter().skip(c).step_by(3).map(|&v| v as f64).collect();
         let y: Vec<f64> = b.as_raw().iter().skip(c).step_by(3).map(|&v| v as f64).collect();
@@ -99,7 +103,8 @@ pub fn ssim_map(a: &Rgb32FImage, b: &Rgb32FImage) -> [Vec<f64>; 3] {
                 let s11 = e11[i] - m1 * m1;
                 let s22 = e22[i] - m2 * m2;
                 let s12 = e12[i] - m1 * m2;
-                ((2.0 * m1 * m2 + C1) * (2.0 * s12 + C2)) / ((m1 * m1 + m2 * m2 + C1) * (s11 + s22 + C2))
+                ((2.0 * m1 * m2 + SSIM_C1) * (2.0 * s12 + SSIM_C2))
+                    / ((m1 * m1 + m2 * m2 + SSIM_C1) * (s11 + s22 + SSIM_C2))
             })
             .collect()
     })

@@ -81,6 +81,22 @@ impl Gaussians {
     }
 }
 
+/// The opacity of a pre-sigmoid `raw` opacity, `1 / (1 + e^(−raw))`, written so that neither branch
+/// overflows.
+pub fn sigmoid(raw: f64) -> f64 {
+    if raw >= 0.0 {
+        1.0 / (1.0 + (-raw).exp())
+    } else {
+        let e = raw.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// The pre-sigmoid opacity of opacity `o` in (0, 1), the inverse of [`sigmoid`].
+pub fn logit(o: f64) -> f64 {
+    (o / (1.0 - o)).ln()
+}
+
 /// SH value that makes colour `rgb` in [0, 1] after the `+ 0.5` offset: `(rgb − 0.5) / Y₀₀`.
 pub fn rgb_to_sh_dc(rgb: f32) -> f32 {
     (rgb - 0.5) / 0.282_094_8

@@ -49,6 +49,7 @@ use forward::project_state;
 use nalgebra::{Matrix2x3, Matrix3, Vector3, Vector4};
 
 use crate::camera::Camera;
+use crate::render::gaussians::sigmoid;
 use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
 
 const NEAR_PLANE: f64 = 0.01;
@@ -200,15 +201,6 @@ struct ProjectionState {
     view_dir: Vector3<f64>,
     view_dir_length: f64,
     basis: [f64; 16],
-}
-
-fn sigmoid(x: f64) -> f64 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
 }
 
 /// The rotation matrix of the unit quaternion `(w, x, y, z)` (contract step 3).

@@ -24,6 +24,8 @@ pub struct Model<'a> {
     pub rasterizer: &'a Rasterizer,
     pub gaussians: &'a GpuGaussians,
     pub settings: RenderSettings,
+    /// The run's scene length unit, in which test-view poses move ([`crate::train::init::SceneScale`]).
+    pub length_unit: f64,
 }
 
 /// Wall times of the stages before the evaluation, for metrics.json.
@@ -34,12 +36,11 @@ pub struct EvaluationTimes {
 }
 
 /// The test views with their cameras optimised photometrically (`settings.steps` per view; none: as
-/// given). `length_unit` is the run's scene length unit.
+/// given).
 pub fn optimised_test_views(
     model: &Model,
     views: &[View],
     settings: &TestPoseSettings,
-    length_unit: f64,
     interrupt: &AtomicBool,
 ) -> Result<Vec<View>> {
     if settings.steps == 0 {
@@ -52,7 +53,7 @@ pub fn optimised_test_views(
         &model.settings,
         views,
         settings,
-        length_unit,
+        model.length_unit,
         Some(interrupt),
     )?
     .0)
@@ -144,14 +145,9 @@ pub(super) fn evaluate_trained(
         rasterizer: &trainer.rasterizer,
         gaussians: &gaussians,
         settings: trainer.settings(config.steps),
+        length_unit: f64::from(trainer.scale.length),
     };
-    let test_views = optimised_test_views(
-        &model,
-        trainer.test_views(),
-        &test_pose,
-        f64::from(config.length_unit()),
-        interrupt,
-    )?;
+    let test_views = optimised_test_views(&model, trainer.test_views(), &test_pose, interrupt)?;
     // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
     let mut entries = trainer.camera_entries(scene);
     set_view_cameras(&mut entries, &test_views);
@@ -163,7 +159,7 @@ pub(super) fn evaluate_trained(
         lpips,
         Some(interrupt),
     )?;
-    crate::render::preview::write_test_sheet(
+    super::test_sheet::write_test_sheet(
         &run.preview(),
         &test_views,
         &run.test_renders(),
@@ -226,6 +222,7 @@ pub fn evaluate_run(
         rasterizer: &rasterizer,
         gaussians: &gpu,
         settings: config.render_settings(config.steps),
+        length_unit: f64::from(config.length_unit()),
     };
     let interrupt = crate::io::interrupt::InterruptFlag::install()?;
     let stop = |e: anyhow::Error| match e.downcast_ref::<crate::io::interrupt::Interrupted>() {
@@ -239,9 +236,7 @@ pub fn evaluate_run(
                 steps,
                 ..config.test_pose
             };
-            let length = f64::from(config.length_unit());
-            let test =
-                optimised_test_views(&model, &test, &settings, length, &interrupt.raised).map_err(stop)?;
+            let test = optimised_test_views(&model, &test, &settings, &interrupt.raised).map_err(stop)?;
             // cameras.json then holds the cameras scored, as after training.
             set_view_cameras(&mut entries, &test);
             if !entries.is_empty() {

@@ -11,6 +11,7 @@ pub mod folder;
 pub mod poses;
 pub mod render;
 pub mod scene;
+pub mod test_sheet;
 pub mod training;
 
 use std::path::{Path, PathBuf};

@@ -111,7 +111,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     crate::errln!(
         "scene length unit {:.4} (the cameras' median distance to the initial Gaussians; MCMC noise, scale \
          regulariser and pose rates are in it)",
-        trainer.config.length_unit()
+        trainer.scale.length
     );
     drop(initial);
     let start_step = trainer.step;

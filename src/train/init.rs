@@ -13,6 +13,26 @@ use crate::camera::Camera;
 use crate::point_cloud::PointCloud;
 use crate::render::{Gaussians, gaussians::rgb_to_sh_dc, sh_coeffs};
 
+/// The two scales of a scene, fixed when training starts and read from this one place: 3DGS's camera
+/// `extent` (the position learning rate is multiplied by it) and the `length` unit of the MCMC noise,
+/// the scale regulariser, the footprint bounds and the pose translation rates ([`scene_length`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SceneScale {
+    pub extent: f32,
+    pub length: f32,
+}
+
+impl SceneScale {
+    /// The scales of training `cameras` starting from Gaussians at `means`; a `saved_length` (from the
+    /// config or a checkpoint) is kept so that a resumed run continues in its own unit.
+    pub fn measure(cameras: &[Camera], means: &[[f32; 3]], saved_length: Option<f32>) -> SceneScale {
+        SceneScale {
+            extent: camera_extent(cameras).1,
+            length: saved_length.unwrap_or_else(|| scene_length(cameras, means)),
+        }
+    }
+}
+
 /// The SH degree of every trained scene's buffers (the active degree grows during training).
 pub const TRAIN_SH_DEGREE: u32 = 3;
 

@@ -25,30 +25,15 @@ use anyhow::{Result, ensure};
 use super::loss_host::HostLoss;
 use crate::gpu::wgsl::Defs;
 use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
+use crate::metrics::image::ssim_window;
 
 /// Weight of the D-SSIM term in 3DGS.
 pub const DEFAULT_SSIM_WEIGHT: f32 = 0.2;
-/// SSIM window: 11 taps, Gaussian of σ 1.5.
-pub const SSIM_WINDOW_RADIUS: usize = 5;
-pub const SSIM_SIGMA: f64 = 1.5;
-pub const SSIM_C1: f64 = 0.01 * 0.01;
-pub const SSIM_C2: f64 = 0.03 * 0.03;
 
 const LOSS_WGSL: &str = include_str!("../../shaders/train/loss.wgsl");
 /// Invocations per workgroup and pixels per invocation along a row or column (as in the shader).
 const WG: u32 = 64;
 const SEGMENT: u32 = 32;
-
-/// The normalised 1-D SSIM window (taps −5..=5): `exp(−k²/(2σ²)) / Σ`, as graphdeco's `gaussian()`.
-pub fn ssim_window() -> [f64; 2 * SSIM_WINDOW_RADIUS + 1] {
-    let mut window = [0.0; 2 * SSIM_WINDOW_RADIUS + 1];
-    for (i, w) in window.iter_mut().enumerate() {
-        let k = i as f64 - SSIM_WINDOW_RADIUS as f64;
-        *w = (-(k * k) / (2.0 * SSIM_SIGMA * SSIM_SIGMA)).exp();
-    }
-    let sum: f64 = window.iter().sum();
-    window.map(|w| w / sum)
-}
 
 crate::wgsl_struct! {
     /// What every loss pass reads (`LossParams` in `loss.wgsl`).

@@ -12,7 +12,8 @@ use std::sync::Mutex;
 
 use rayon::prelude::*;
 
-use super::loss::{LossStats, SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, ssim_window};
+use super::loss::LossStats;
+use crate::metrics::image::{SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, ssim_window};
 
 const TAPS: usize = 2 * SSIM_WINDOW_RADIUS + 1;
 /// Values per pixel of the statistics planes and of the partials planes.

@@ -15,6 +15,7 @@ use rand::seq::SliceRandom;
 use super::adam::{AdamBuffers, AdamKernel, AdamSlot, GroupRates};
 use super::checkpoint::Checkpoint;
 use super::config::TrainConfig;
+use super::init::SceneScale;
 use super::loss::TrainingLoss;
 use super::mcmc::{FootprintBounds, McmcKernels, RefineReport, noise_seed};
 use super::params::{GROUPS, Group, TrainParams};
@@ -112,7 +113,7 @@ pub struct Trainer<'a> {
     pub poses: PoseRefiner,
     /// Steps completed.
     pub step: u64,
-    pub extent: f32,
+    pub scale: SceneScale,
     train_views: Vec<View>,
     test_views: Vec<View>,
     targets: Vec<TargetImage>,
@@ -207,16 +208,14 @@ impl<'a> Trainer<'a> {
         );
         check_training_sizes(&train_views)?;
         let cameras: Vec<Camera> = train_views.iter().map(|v| v.camera).collect();
-        let (_, extent) = super::init::camera_extent(&cameras);
         // The length unit is fixed when training starts (from the initial Gaussians unless the config
         // gives one); a resumed run continues in its checkpoint's (none in checkpoints from before the
         // unit: the poses' own).
-        config.scene_length = match &checkpoint {
-            Some(ck) => ck.scene_length,
-            None => config
-                .scene_length
-                .or_else(|| Some(super::init::scene_length(&cameras, &initial.means))),
+        let scale = match &checkpoint {
+            Some(ck) => SceneScale::measure(&cameras, &[], Some(ck.scene_length.unwrap_or(1.0))),
+            None => SceneScale::measure(&cameras, &initial.means, config.scene_length),
         };
+        config.scene_length = Some(scale.length);
         // MCMC grows to the cap; past what the adapter binds it would fail mid-run, so the cap is
         // lowered at the start, and said.
         let adapter_cap = adapter_gaussian_cap(ctx, config.max_sh_degree);
@@ -282,7 +281,7 @@ impl<'a> Trainer<'a> {
             params,
             poses,
             step,
-            extent,
+            scale,
             train_views,
             test_views,
             targets,
@@ -389,7 +388,7 @@ impl<'a> Trainer<'a> {
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
         let mcmc = self.config.mcmc;
-        let length = self.config.length_unit();
+        let length = self.scale.length;
         self.mcmc.record_regularisers(
             ctx,
             &mut encoder,
@@ -402,7 +401,7 @@ impl<'a> Trainer<'a> {
         );
         ctx.profile_flush(&mut encoder, "regularisers");
         let lr = self.config.lr;
-        let position_lr = (self.config.position_lr(step) * f64::from(self.extent)) as f32;
+        let position_lr = (self.config.position_lr(step) * f64::from(self.scale.extent)) as f32;
         let grad_buffers = [
             &self.grads.means,
             &self.grads.log_scales,
@@ -503,7 +502,7 @@ impl<'a> Trainer<'a> {
             .max()
             .unwrap_or(1);
         FootprintBounds {
-            max_world_scale: mcmc.max_world_scale * self.config.length_unit(),
+            max_world_scale: mcmc.max_world_scale * self.scale.length,
             max_screen_radius: (mcmc.max_screen_share * longest as f32).ceil() as u32,
         }
     }
@@ -545,13 +544,7 @@ impl<'a> Trainer<'a> {
     }
 
     pub fn checkpoint(&self) -> Checkpoint {
-        Checkpoint::capture(
-            self.ctx,
-            self.step,
-            &self.params,
-            &self.poses,
-            self.config.length_unit(),
-        )
+        Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses, self.scale.length)
     }
 
     /// The scene's views with the refined training cameras, in the poses.json format.

@@ -1,8 +1,8 @@
 //! The position noise's random numbers and displacement, evaluated on the host exactly as the noise
 //! kernel draws them (the tests compare the two).
 
-use super::relocation::sigmoid;
 use super::{NOISE_GATE_K, NOISE_GATE_T};
+use crate::render::gaussians::sigmoid;
 
 /// The PCG hash of the noise kernel.
 pub fn pcg(v: u32) -> u32 {

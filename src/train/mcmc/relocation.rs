@@ -4,6 +4,7 @@
 use rand::RngExt;
 
 use super::{GROWTH, MAX_RELOCATION_RATIO, MIN_OPACITY};
+use crate::render::gaussians::{logit, sigmoid};
 
 /// `C(n, k)` for `n, k < MAX_RELOCATION_RATIO`.
 pub fn binomial_table() -> Vec<Vec<f64>> {
@@ -32,14 +33,6 @@ pub fn relocated_opacity_and_scale(o: f64, n: usize, binomial: &[Vec<f64>]) -> (
         }
     }
     (new_o, o / denom)
-}
-
-pub(super) fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-fn logit(p: f64) -> f64 {
-    (p / (1.0 - p)).ln()
 }
 
 /// A source's new values, after relocation or growth.

@@ -2,10 +2,11 @@
 
 use rand::SeedableRng;
 
-use super::relocation::{multinomial, sigmoid};
+use super::relocation::multinomial;
 use super::*;
 use crate::gpu::GpuContext;
 use crate::render::Gaussians;
+use crate::render::gaussians::sigmoid;
 use crate::train::params::{GROUPS, TrainParams};
 
 #[test]
