@@ -8,6 +8,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use nalgebra::{Matrix3, Vector3};
+use nvs::geometry::Pose;
 use nvs::geometry::rotation::exp_so3;
 use nvs::geometry::triangulate::{Ray, intersect_rays};
 use nvs::metrics::poses::{PoseMetrics, PoseSample, evaluate_poses};
@@ -65,8 +66,7 @@ fn sample_of_entry(e: &PoseEntry) -> PoseSample {
     let rotation = r_c2w.transpose();
     let centre = Vector3::new(m[0][3], m[1][3], m[2][3]);
     PoseSample {
-        rotation,
-        translation: -(rotation * centre),
+        pose: Pose::from_centre(rotation, centre),
         focal: (e.fx + e.fy) / 2.0,
         width: e.width as f64,
     }
@@ -88,8 +88,7 @@ fn score(reconstruction: &Reconstruction, reference: &[PoseEntry]) -> PoseMetric
             let i = reconstruction.names.iter().position(|n| n == name_of(&r.file))?;
             let pose = reconstruction.poses[i]?;
             Some(PoseSample {
-                rotation: pose.rotation,
-                translation: pose.translation,
+                pose,
                 focal: reconstruction.intrinsics[0],
                 width: reconstruction.width as f64,
             })

@@ -145,8 +145,7 @@ fn synthetic_on_arc(n: usize, seed: u64, focal_prior: f64, k1: f64, arc_deg: f64
 
 fn sample(pose: &Pose, focal: f64) -> PoseSample {
     PoseSample {
-        rotation: pose.rotation,
-        translation: pose.translation,
+        pose: *pose,
         focal,
         width: WIDTH as f64,
     }

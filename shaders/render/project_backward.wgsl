@@ -4,7 +4,7 @@
 // covariance, the Jacobian and the projection into the Gaussian's parameters (dense writes at its global
 // index, every Gaussian appears once) and the camera's R and t (12 values per splat, summed by
 // `reduce_camera_grads.wgsl`). No workgroup barrier here: on lavapipe a barrier turns the kernel into
-// coroutines whose frames, with this kernel's SH arrays, held about 1.6 MB per dispatch until exit.
+// coroutines whose frames, with this kernel's SH arrays, stay allocated per dispatch until exit.
 
 @group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> means: array<f32>;

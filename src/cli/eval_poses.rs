@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, bail};
 use nalgebra::{Matrix3, Vector3};
 
+use crate::geometry::Pose;
 use crate::metrics::poses::{PoseSample, evaluate_poses, format_table};
 use crate::scene::poses_json::{PoseEntry, read_poses_json};
 
@@ -27,8 +28,7 @@ fn sample(entry: &PoseEntry) -> PoseSample {
     let centre = Vector3::new(m[0][3], m[1][3], m[2][3]);
     let rotation = r_c2w.transpose();
     PoseSample {
-        rotation,
-        translation: -(rotation * centre),
+        pose: Pose::from_centre(rotation, centre),
         focal: (entry.fx + entry.fy) / 2.0,
         width: entry.width as f64,
     }

@@ -10,6 +10,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rand::{RngExt, SeedableRng};
 
+use super::Pose;
 use super::ransac::required_iterations;
 use super::triangulate::{Ray, intersect_rays};
 use super::umeyama::umeyama;
@@ -305,8 +306,7 @@ pub struct PnpParams {
 /// A full camera pose from [`pose_from_points`] and its inliers (ascending).
 #[derive(Clone, Debug)]
 pub struct PnpPose {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
+    pub pose: Pose,
     pub inliers: Vec<usize>,
 }
 
@@ -372,8 +372,10 @@ pub fn pose_from_points(
                 let inliers = inliers_of(&rotation, &translation);
                 needed = required_iterations(inliers.len() as f64 / n as f64, 3, params.confidence);
                 best = Some(PnpPose {
-                    rotation,
-                    translation,
+                    pose: Pose {
+                        rotation,
+                        translation,
+                    },
                     inliers,
                 });
             }
@@ -383,7 +385,7 @@ pub fn pose_from_points(
     // Local refinement on the inliers: alternately the rotation that best aligns the bearings with the
     // directions to the points from the centre (Wahba's problem), and the centre for that rotation (the
     // rays' intersection), while the inlier set does not shrink.
-    let mut centre = -(best.rotation.transpose() * best.translation);
+    let mut centre = best.pose.centre();
     for _ in 0..10 {
         let mut b = Matrix3::zeros();
         for &k in &best.inliers {
@@ -416,8 +418,10 @@ pub fn pose_from_points(
         let moved = (new_centre - centre).norm();
         centre = new_centre;
         best = PnpPose {
-            rotation,
-            translation,
+            pose: Pose {
+                rotation,
+                translation,
+            },
             inliers,
         };
         if moved < 1e-9 {
@@ -586,8 +590,8 @@ mod tests {
             seed: 3,
         };
         let pose = pose_from_points(&points, &observations, &params).expect("pose");
-        let found_centre = -(pose.rotation.transpose() * pose.translation);
-        assert!(rotation_angle(&pose.rotation, &rotation).to_degrees() < 0.5);
+        let found_centre = pose.pose.centre();
+        assert!(rotation_angle(&pose.pose.rotation, &rotation).to_degrees() < 0.5);
         assert!(
             (found_centre - centre).norm() < 0.05,
             "centre error {}",

@@ -9,24 +9,24 @@
 //! - camera-centre error after a Sim(3) Umeyama alignment of estimated onto reference centres (absolute,
 //!   and relative to the reference cameras' extent), and the ratio of estimated to reference focal length.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use serde::Serialize;
 
+use crate::geometry::Pose;
 use crate::geometry::rotation::rotation_angle;
 use crate::geometry::umeyama::umeyama;
 
-/// A world-to-camera pose with its focal length (pixels) and image width, for one image.
+/// A camera's pose with its focal length (pixels) and image width, for one image.
 #[derive(Clone, Copy, Debug)]
 pub struct PoseSample {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
+    pub pose: Pose,
     pub focal: f64,
     pub width: f64,
 }
 
 impl PoseSample {
     pub fn centre(&self) -> Vector3<f64> {
-        -(self.rotation.transpose() * self.translation)
+        self.pose.centre()
     }
 }
 
@@ -61,8 +61,8 @@ pub fn pair_errors(
     ref_j: &PoseSample,
 ) -> (f64, f64) {
     let rel = |a: &PoseSample, b: &PoseSample| {
-        let r = b.rotation * a.rotation.transpose();
-        (r, b.translation - r * a.translation)
+        let r = b.pose.rotation * a.pose.rotation.transpose();
+        (r, b.pose.translation - r * a.pose.translation)
     };
     let (re, te) = rel(est_i, est_j);
     let (rr, tr) = rel(ref_i, ref_j);
@@ -237,8 +237,7 @@ mod tests {
                 let rotation = exp_so3(&Vector3::new(0.0, a, 0.1));
                 let centre = Vector3::new(3.0 * a.sin(), 0.2, -3.0 * a.cos());
                 PoseSample {
-                    rotation,
-                    translation: -(rotation * centre),
+                    pose: Pose::from_centre(rotation, centre),
                     focal: 500.0,
                     width: 400.0,
                 }
@@ -255,11 +254,10 @@ mod tests {
         let estimated: Vec<Option<PoseSample>> = reference
             .iter()
             .map(|p| {
-                let rotation = p.rotation * q.transpose();
+                let rotation = p.pose.rotation * q.transpose();
                 let centre = 2.0 * q * p.centre() + d;
                 Some(PoseSample {
-                    rotation,
-                    translation: -(rotation * centre),
+                    pose: Pose::from_centre(rotation, centre),
                     focal: 1000.0,
                     width: 800.0,
                 })
@@ -296,11 +294,12 @@ mod tests {
         // Reverse the baseline of camera 1 around camera 0 (same rotation): 180° → folded to 0°.
         let c0 = reference[0].centre();
         let c1 = 2.0 * c0 - reference[1].centre();
-        flipped[1].translation = -(flipped[1].rotation * c1);
+        flipped[1].pose = Pose::from_centre(flipped[1].pose.rotation, c1);
         let (_, rte) = pair_errors(&flipped[0], &flipped[1], &reference[0], &reference[1]);
         assert!(rte < 1e-6);
         let mut rotated = reference.clone();
-        rotated[1].rotation = exp_so3(&Vector3::new(0.0, 0.0, 10f64.to_radians())) * rotated[1].rotation;
+        rotated[1].pose.rotation =
+            exp_so3(&Vector3::new(0.0, 0.0, 10f64.to_radians())) * rotated[1].pose.rotation;
         let (rre, _) = pair_errors(&rotated[0], &rotated[1], &reference[0], &reference[1]);
         assert!((rre - 10.0).abs() < 1e-9);
     }

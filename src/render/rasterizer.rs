@@ -21,8 +21,8 @@
 //! subgroup takes them in turn by broadcast from a constant lane, with subgroup sums for the gradients
 //! (`*_lanes.wgsl`); elsewhere splats are staged 64 at a time through workgroup memory and gradients
 //! summed there (`rasterize.wgsl`, `rasterize_backward.wgsl`). On lavapipe a workgroup-memory read is a
-//! loop over the lanes and a constant-lane broadcast one register move: at 200×200 with 32k trained
-//! Gaussians the lanes kernels take forward 121 → 51 ms and backward 200 → 110 ms. The per-quad maths is
+//! loop over the lanes and a constant-lane broadcast one register move, so there the lanes kernels are
+//! the faster. The per-quad maths is
 //! written once (`rasterize_common.wgsl`, `rasterize_backward_common.wgsl`) and every variant is tested
 //! against the CPU reference.
 //!

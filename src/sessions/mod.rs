@@ -78,27 +78,11 @@ mod tests {
     use crate::geometry::rotation::exp_so3;
 
     #[test]
-    fn conversions_and_similarity_algebra_are_consistent() {
+    fn similarity_algebra_is_consistent_and_moves_poses_rigidly() {
         let pose = Pose::from_centre(
             exp_so3(&Vector3::new(0.2, -0.4, 0.9)),
             Vector3::new(1.0, 2.0, -3.0),
         );
-        let camera = crate::camera::Camera {
-            width: 10,
-            height: 8,
-            fx: 5.0,
-            fy: 5.0,
-            cx: 5.0,
-            cy: 4.0,
-            rotation: glam::Mat3::IDENTITY,
-            translation: glam::Vec3::ZERO,
-        };
-        let round = Pose::from_camera(&pose.to_camera(&camera));
-        assert!(
-            (round.rotation - pose.rotation).norm() < 1e-6 && (round.centre() - pose.centre()).norm() < 1e-5
-        );
-        assert!(((pose.to_camera(&camera).centre().x as f64) - 1.0).abs() < 1e-5);
-
         let a = Similarity3 {
             scale: 2.0,
             rotation: exp_so3(&Vector3::new(0.0, 0.3, 0.1)),

@@ -193,11 +193,7 @@ pub fn register_against_model(
                 && pose.inliers.len() as f64 >= MIN_MODEL_INLIER_SHARE * correspondences.len() as f64;
             enough.then(|| {
                 let inliers = pose.inliers.iter().map(|&k| correspondences[k]).collect();
-                let pose = crate::geometry::Pose {
-                    rotation: pose.rotation,
-                    translation: pose.translation,
-                };
-                (u, own, pose, inliers, correspondences.len(), pairs)
+                (u, own, pose.pose, inliers, correspondences.len(), pairs)
             })
         })
         .collect();

@@ -127,10 +127,7 @@ impl Mapper<'_> {
         if let Some(found) = pose_from_points(&points, &observations, &params)
             && found.inliers.len() >= 2 * min_inliers
         {
-            let start = Pose {
-                rotation: found.rotation,
-                translation: found.translation,
-            };
+            let start = found.pose;
             let pose = self.refine_pose(image, start, &points, &keypoints, &found.inliers);
             let support = self.supported_keypoints(image, &pose, &points, &keypoints);
             let wins = match best {
