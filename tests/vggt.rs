@@ -412,3 +412,100 @@ fn vggt_predict_chunked_merges_overlapping_chunks() {
     assert!(model.predict_chunked(&images, 3, 3).is_err());
     assert!(model.predict_chunked(&images, 3, 0).is_err());
 }
+
+/// A fresh temporary folder for one test.
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("nvs-vggt-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn the_architecture_comes_from_a_config_beside_the_weights_or_the_flag_or_is_vggt_1b() {
+    let dir = temp_dir("config");
+    let weights = dir.join("model.safetensors");
+    std::fs::write(&weights, b"not read here").unwrap();
+    // Nothing beside the weights: VGGT-1B.
+    assert_eq!(
+        VggtConfig::for_weights(&weights, None).unwrap(),
+        VggtConfig::vggt_1b()
+    );
+    // Hugging Face's config.json: VGGT's constructor arguments over VGGT-1B.
+    std::fs::write(
+        dir.join("config.json"),
+        r#"{"img_size": 518, "patch_size": 14, "embed_dim": 1024, "enable_camera": true,
+            "enable_point": true, "enable_depth": true, "enable_track": true}"#,
+    )
+    .unwrap();
+    assert_eq!(
+        VggtConfig::for_weights(&weights, None).unwrap(),
+        VggtConfig::vggt_1b()
+    );
+    // The flag wins over the file beside the weights; the reference's full JSON is read as such.
+    let tiny = dir_config_path();
+    assert_eq!(
+        VggtConfig::for_weights(&weights, Some(&tiny)).unwrap(),
+        tiny_config()
+    );
+    // Bad files are named with what is wrong.
+    for (text, wanted) in [
+        (r#"{"img_size": 518, "depth": 3}"#, "unknown field depth"),
+        (r#"{"enable_depth": false}"#, "enable_depth"),
+        ("{", "not valid JSON"),
+    ] {
+        std::fs::write(dir.join("config.json"), text).unwrap();
+        let err = VggtConfig::for_weights(&weights, None).unwrap_err();
+        let message = format!("{err:#}");
+        assert!(
+            message.contains("config.json") && message.contains(wanted),
+            "{message}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn dir_config_path() -> PathBuf {
+    dir().join("vggt_tiny_config.json")
+}
+
+/// The camera initializer run by `--init vggt` with the tiny model: its architecture from the
+/// config.json beside the weights, VGGT over three photos of a bundled scene, then the alignment and
+/// the depth points. Random weights give meaningless cameras; this checks the path, not the quality.
+#[test]
+fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
+    let folder = temp_dir("initializer");
+    let weights = folder.join("model.safetensors");
+    std::fs::copy(dir().join("vggt_tiny.safetensors"), &weights).unwrap();
+    let scene = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fern/images_8");
+    let images: Vec<PathBuf> = ["image000.png", "image001.png", "image002.png"]
+        .iter()
+        .map(|name| scene.join(name))
+        .collect();
+    // Without its architecture the tiny model is read as VGGT-1B, and the error says how to name it.
+    let err = nvs::sfm::estimate_cameras_vggt(&images, &weights, None, false).unwrap_err();
+    let message = format!("{err:#}");
+    assert!(
+        message.contains("VGGT-1B")
+            && message.contains("--vggt-config")
+            && message.contains("model.safetensors"),
+        "{message}"
+    );
+    std::fs::copy(dir_config_path(), folder.join("config.json")).unwrap();
+    let reconstruction = nvs::sfm::estimate_cameras_vggt(&images, &weights, None, false).unwrap();
+    assert_eq!(
+        reconstruction.names,
+        ["image000.png", "image001.png", "image002.png"]
+    );
+    assert_eq!(reconstruction.registered(), 3);
+    assert_eq!((reconstruction.width, reconstruction.height), (504, 378));
+    assert!(reconstruction.intrinsics.iter().all(|v| v.is_finite()));
+    assert!(!reconstruction.points.is_empty());
+    assert!(
+        reconstruction
+            .points
+            .iter()
+            .all(|p| p.position.iter().all(|v| v.is_finite()))
+    );
+    std::fs::remove_dir_all(&folder).unwrap();
+}

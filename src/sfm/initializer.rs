@@ -18,8 +18,12 @@ pub enum Initializer {
         max_image_size: u32,
         positioning: Positioning,
     },
-    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
-    Vggt { weights: PathBuf },
+    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]); `config` is the
+    /// architecture's file (`--vggt-config`), else the one beside the weights, else VGGT-1B.
+    Vggt {
+        weights: PathBuf,
+        config: Option<PathBuf>,
+    },
 }
 
 /// Working memory per VGGT image (activations of the 1B model at 518 px, f32); an estimate.
@@ -32,7 +36,9 @@ impl Initializer {
     /// `progress`.
     pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
         match self {
-            Initializer::Vggt { weights } => crate::sfm::estimate_cameras_vggt(images, weights, progress),
+            Initializer::Vggt { weights, config } => {
+                crate::sfm::estimate_cameras_vggt(images, weights, config.as_deref(), progress)
+            }
             Initializer::Features { .. } => {
                 crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())
             }

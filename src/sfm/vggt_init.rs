@@ -11,8 +11,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Result, bail};
-use nalgebra::{Matrix3, Vector3};
+use anyhow::{Context, Result, bail};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::pipeline::{detect_all, stage_bar};
@@ -29,20 +29,13 @@ const CHUNK_OVERLAP: usize = 16;
 /// At most this many points in the cloud.
 const MAX_POINTS: usize = 500_000;
 
-fn pose_of(camera: &crate::camera::Camera) -> Pose {
-    let r = camera.rotation;
-    let rotation = Matrix3::from_fn(|i, j| r.col(j)[i] as f64);
-    let t = camera.translation;
-    Pose {
-        rotation,
-        translation: Vector3::new(t.x as f64, t.y as f64, t.z as f64),
-    }
-}
-
-/// VGGT cameras refined by the global alignment, for the given images (all the same size).
+/// VGGT cameras refined by the global alignment, for the given images (all the same size). The
+/// architecture is `config` when given, else the `config.json` beside `weights`, else VGGT-1B
+/// ([`VggtConfig::for_weights`]).
 pub fn estimate_cameras_vggt(
     images: &[PathBuf],
     weights: &Path,
+    config: Option<&Path>,
     show_progress: bool,
 ) -> Result<Reconstruction> {
     let start = Instant::now();
@@ -79,11 +72,27 @@ pub fn estimate_cameras_vggt(
         );
     }
     let bar = stage_bar(show_progress, 1, "vggt");
-    let model = Vggt::load(weights, VggtConfig::vggt_1b(), VggtDtype::F32)?;
+    let architecture = VggtConfig::for_weights(weights, config)?;
+    let model = Vggt::load(weights, architecture, VggtDtype::F32).with_context(|| {
+        format!(
+            "the weights are read as {} (give the architecture of other weights with a config.json beside \
+             them or --vggt-config FILE)",
+            match config {
+                Some(path) => format!("the architecture of {}", path.display()),
+                None if weights.with_file_name("config.json").is_file() =>
+                    "the config.json beside them".into(),
+                None => "VGGT-1B".into(),
+            }
+        )
+    })?;
     let prediction = model.predict_chunked(&decoded, CHUNK_SIZE, CHUNK_OVERLAP)?;
     bar.inc(1);
     bar.finish();
-    let poses: Vec<Pose> = prediction.frames.iter().map(|f| pose_of(&f.camera)).collect();
+    let poses: Vec<Pose> = prediction
+        .frames
+        .iter()
+        .map(|f| Pose::from_camera(&f.camera))
+        .collect();
     let n = poses.len() as f64;
     let focal = prediction
         .frames

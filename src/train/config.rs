@@ -126,6 +126,11 @@ pub struct TrainConfig {
     /// VGGT weights for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// The architecture of the VGGT weights (the reference's JSON or a Hugging Face config.json);
+    /// default: the config.json beside the weights, else VGGT-1B.
+    #[arg(long)]
+    #[serde(default)]
+    pub vggt_config: Option<PathBuf>,
     /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
     #[serde(default)]
     #[arg(long, value_enum, default_value = "sift")]
@@ -192,6 +197,7 @@ impl Default for TrainConfig {
             pose_opt: false,
             init: InitKind::Known,
             weights: None,
+            vggt_config: None,
             features: Detector::default(),
             positioning: Positioning::default(),
             random_init_count: DEFAULT_RANDOM_INIT_COUNT,

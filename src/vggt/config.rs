@@ -1,6 +1,8 @@
 //! Sizes of a VGGT model: the published VGGT-1B and the tiny random-weight fixture model, plus the
 //! list of every tensor name and shape such a model's state dict must hold (track head excluded).
 
+use std::path::Path;
+
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +60,69 @@ impl VggtConfig {
             dpt_out_channels: [256, 512, 1024, 1024],
             dpt_layers: [4, 11, 17, 23],
         }
+    }
+
+    /// The architecture of the weights at `weights`: the config file `config` when given
+    /// (`--vggt-config`), else the `config.json` beside the weights (the Hugging Face layout), else
+    /// VGGT-1B. Loading the weights then checks every tensor's name and shape against it, so weights of
+    /// another architecture without a config fail there, naming the first tensor that differs.
+    pub fn for_weights(weights: &Path, config: Option<&Path>) -> Result<VggtConfig> {
+        let beside = weights.with_file_name("config.json");
+        match config {
+            Some(path) => Self::from_json_file(path),
+            None if beside.is_file() => Self::from_json_file(&beside),
+            None => Ok(Self::vggt_1b()),
+        }
+    }
+
+    /// A config file: the reference's full JSON ([`VggtConfig::from_reference_json`], recognised by its
+    /// `aggregator` section) or the `config.json` Hugging Face's `PyTorchModelHubMixin` writes beside
+    /// `model.safetensors` (VGGT's constructor arguments `img_size`, `patch_size`, `embed_dim` and the
+    /// `enable_*` switches, the rest of the architecture being VGGT-1B's).
+    pub fn from_json_file(path: &Path) -> Result<VggtConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the VGGT config {}", path.display()))?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("the VGGT config {} is not valid JSON", path.display()))?;
+        let parsed = if value.get("aggregator").is_some() {
+            Self::from_reference_json(&text)
+        } else {
+            Self::from_hub_json(&value)
+        };
+        parsed.with_context(|| format!("the VGGT config {}", path.display()))
+    }
+
+    /// VGGT-1B with the constructor arguments of a Hugging Face `config.json`.
+    fn from_hub_json(value: &serde_json::Value) -> Result<VggtConfig> {
+        let object = value.as_object().context("not a JSON object")?;
+        let mut config = Self::vggt_1b();
+        for (key, v) in object {
+            let size = || -> Result<usize> {
+                v.as_u64()
+                    .map(|x| x as usize)
+                    .with_context(|| format!("field {key} = {v} is not a non-negative integer"))
+            };
+            match key.as_str() {
+                "img_size" => config.img_size = size()?,
+                "patch_size" => config.patch_size = size()?,
+                "embed_dim" => {
+                    config.embed_dim = size()?;
+                    config.dino_dim = config.embed_dim;
+                }
+                "enable_camera" | "enable_depth" | "enable_point" => {
+                    if v.as_bool() != Some(true) {
+                        bail!("{key} is {v}: the port loads the camera, depth and point heads");
+                    }
+                }
+                // The track head's tensors are not loaded.
+                "enable_track" => {}
+                _ => bail!(
+                    "unknown field {key}: expected VGGT's constructor arguments (img_size, patch_size,                      embed_dim, enable_camera, enable_point, enable_depth, enable_track) or the reference's                      full config (with an `aggregator` section)"
+                ),
+            }
+        }
+        config.validate()?;
+        Ok(config)
     }
 
     /// Reads a config in the layout of the PyTorch reference's JSON (as in `vggt_tiny_config.json`:
