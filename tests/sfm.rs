@@ -395,7 +395,7 @@ fn bad_input_gives_clear_errors() {
     let err = nvs::sfm::estimate_cameras_vggt(
         &[dir.join("x.png"), dir.join("y.png")],
         &dir.join("none.safetensors"),
-        None,
+        &Default::default(),
         false,
     )
     .unwrap_err();

@@ -483,7 +483,7 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
         .map(|name| scene.join(name))
         .collect();
     // Without its architecture the tiny model is read as VGGT-1B, and the error says how to name it.
-    let err = nvs::sfm::estimate_cameras_vggt(&images, &weights, None, false).unwrap_err();
+    let err = nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), false).unwrap_err();
     let message = format!("{err:#}");
     assert!(
         message.contains("VGGT-1B")
@@ -492,7 +492,8 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
         "{message}"
     );
     std::fs::copy(dir_config_path(), folder.join("config.json")).unwrap();
-    let reconstruction = nvs::sfm::estimate_cameras_vggt(&images, &weights, None, false).unwrap();
+    let reconstruction =
+        nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), false).unwrap();
     assert_eq!(
         reconstruction.names,
         ["image000.png", "image001.png", "image002.png"]
@@ -507,5 +508,41 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
             .iter()
             .all(|p| p.position.iter().all(|v| v.is_finite()))
     );
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+/// `nvs poses --init vggt` with the tiny model: VGGT in bf16 (the default) over every frame in one
+/// pass, the alignment, and the cameras written as poses.json.
+#[test]
+fn nvs_poses_runs_vggt_in_bf16_in_one_pass() {
+    let folder = temp_dir("poses-cli");
+    let images = folder.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let scene = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fern/images_8");
+    for name in ["image000.png", "image001.png", "image002.png"] {
+        std::fs::copy(scene.join(name), images.join(name)).unwrap();
+    }
+    let weights = folder.join("tiny.safetensors");
+    std::fs::copy(dir().join("vggt_tiny.safetensors"), &weights).unwrap();
+    let out = folder.join("out");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .arg("poses")
+        .arg(&images)
+        .arg("--out")
+        .arg(&out)
+        .args(["--init", "vggt", "--weights"])
+        .arg(&weights)
+        .arg("--vggt-config")
+        .arg(dir_config_path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("VGGT (bf16, one pass of 3 frames, 8 frames per frame-attention call)"),
+        "{stderr}"
+    );
+    let entries = nvs::scene::poses_json::read_poses_json(&out.join("poses.json")).unwrap();
+    assert_eq!(entries.len(), 3);
     std::fs::remove_dir_all(&folder).unwrap();
 }

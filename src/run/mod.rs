@@ -217,6 +217,9 @@ fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig
             "out" | "resume" | "force" | "scene" | "steps" => continue,
             "init_count" => "/random_init_count".to_string(),
             "test_pose_steps" => "/test_pose/steps".to_string(),
+            "vggt_dtype" => "/vggt/dtype".to_string(),
+            "vggt_chunk" => "/vggt/frame_chunk".to_string(),
+            "vggt_config" => "/vggt/config".to_string(),
             other => format!("/{other}"),
         };
         let (a, s) = (asked_json.pointer(&pointer), saved_json.pointer(&pointer));

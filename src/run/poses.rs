@@ -42,10 +42,8 @@ pub struct PosesRequest {
     /// VGGT weights (safetensors) for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// The architecture of the VGGT weights (the reference's JSON or a Hugging Face config.json);
-    /// default: the config.json beside the weights, else VGGT-1B.
-    #[arg(long)]
-    pub vggt_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub vggt: crate::sfm::vggt_init::VggtSettings,
     /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.
     #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
@@ -143,7 +141,7 @@ pub fn estimate_poses(args: &PosesRequest) -> Result<PosesSummary> {
                 .weights
                 .clone()
                 .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
-            config: args.vggt_config.clone(),
+            settings: args.vggt.clone(),
         },
     };
     let (mut reconstruction, ordered, pieces) = if args.stream {

@@ -94,7 +94,7 @@ fn estimate_cameras(
                 .weights
                 .clone()
                 .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
-            config: config.vggt_config.clone(),
+            settings: config.vggt.clone(),
         },
         InitKind::Known | InitKind::Features => Initializer::Features {
             focal: None,

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
+use super::vggt_init::{VGGT_BYTES_PER_IMAGE, VggtSettings};
 use super::{Detector, Positioning, Reconstruction, SfmOptions};
 
 /// How each piece of the capture gets its cameras: the same code as the single run.
@@ -18,16 +19,13 @@ pub enum Initializer {
         max_image_size: u32,
         positioning: Positioning,
     },
-    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]); `config` is the
-    /// architecture's file (`--vggt-config`), else the one beside the weights, else VGGT-1B.
+    /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
     Vggt {
         weights: PathBuf,
-        config: Option<PathBuf>,
+        settings: VggtSettings,
     },
 }
 
-/// Working memory per VGGT image (activations of the 1B model at 518 px, f32); an estimate.
-const VGGT_BYTES_PER_IMAGE: u64 = 64 << 20;
 /// Working memory per feature-pipeline image: the decoded image, its grey pyramid (f32) and keypoints.
 const FEATURE_BYTES_PER_PIXEL: u64 = 16;
 
@@ -36,8 +34,8 @@ impl Initializer {
     /// `progress`.
     pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
         match self {
-            Initializer::Vggt { weights, config } => {
-                crate::sfm::estimate_cameras_vggt(images, weights, config.as_deref(), progress)
+            Initializer::Vggt { weights, settings } => {
+                crate::sfm::estimate_cameras_vggt(images, weights, settings, progress)
             }
             Initializer::Features { .. } => {
                 crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())

@@ -21,23 +21,55 @@ use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignmen
 use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
 use crate::geometry::Pose;
 use crate::vggt::config::VggtConfig;
-use crate::vggt::{Vggt, VggtDtype};
+use crate::vggt::{Vggt, VggtDtype, VggtOptions};
 
-/// Images per VGGT pass (VGGT-X's `demo_colmap.py` default chunk) and the overlap between chunks.
-const CHUNK_SIZE: usize = 256;
-const CHUNK_OVERLAP: usize = 16;
+/// Images shared by consecutive passes when a capture is too large for one pass.
+const PASS_OVERLAP: usize = 16;
+
+/// Working memory per VGGT image (activations of the 1B model at 518 px); an estimate.
+pub const VGGT_BYTES_PER_IMAGE: u64 = 64 << 20;
+
+/// How VGGT runs: the flags `--vggt-dtype`, `--vggt-chunk` and `--vggt-config` of `nvs train` and
+/// `nvs poses`.
+#[derive(clap::Args, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VggtSettings {
+    /// Precision of VGGT's matrix products (LayerNorm, softmax, the residual stream and the output
+    /// layers stay f32 either way).
+    #[arg(long = "vggt-dtype", id = "vggt_dtype", value_enum, default_value = "bf16")]
+    pub dtype: VggtDtype,
+    /// Frames per DINO / frame-attention call; the global attention still sees every frame.
+    #[arg(long = "vggt-chunk", id = "vggt_chunk", default_value_t = 8)]
+    pub frame_chunk: usize,
+    /// The architecture of the weights (the reference's JSON or a Hugging Face config.json); default:
+    /// the config.json beside the weights, else VGGT-1B.
+    #[arg(long = "vggt-config", id = "vggt_config")]
+    pub config: Option<PathBuf>,
+}
+
+impl Default for VggtSettings {
+    fn default() -> Self {
+        VggtSettings {
+            dtype: VggtDtype::Bf16,
+            frame_chunk: 8,
+            config: None,
+        }
+    }
+}
 /// At most this many points in the cloud.
 const MAX_POINTS: usize = 500_000;
 
 /// VGGT cameras refined by the global alignment, for the given images (all the same size). The
-/// architecture is `config` when given, else the `config.json` beside `weights`, else VGGT-1B
-/// ([`VggtConfig::for_weights`]).
+/// architecture is `settings.config` when given, else the `config.json` beside `weights`, else VGGT-1B
+/// ([`VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
+/// frame; only when the memory budget cannot hold them are they split into overlapping passes merged
+/// by Umeyama, and that is said.
 pub fn estimate_cameras_vggt(
     images: &[PathBuf],
     weights: &Path,
-    config: Option<&Path>,
+    settings: &VggtSettings,
     show_progress: bool,
 ) -> Result<Reconstruction> {
+    let config = settings.config.as_deref();
     let start = Instant::now();
     if images.len() < 2 {
         bail!(
@@ -73,7 +105,7 @@ pub fn estimate_cameras_vggt(
     }
     let bar = stage_bar(show_progress, 1, "vggt");
     let architecture = VggtConfig::for_weights(weights, config)?;
-    let model = Vggt::load(weights, architecture, VggtDtype::F32).with_context(|| {
+    let model = Vggt::load(weights, architecture, settings.dtype).with_context(|| {
         format!(
             "the weights are read as {} (give the architecture of other weights with a config.json beside \
              them or --vggt-config FILE)",
@@ -85,7 +117,34 @@ pub fn estimate_cameras_vggt(
             }
         )
     })?;
-    let prediction = model.predict_chunked(&decoded, CHUNK_SIZE, CHUNK_OVERLAP)?;
+    let model = model.with_options(VggtOptions {
+        frame_chunk: settings.frame_chunk.max(1),
+        ..VggtOptions::default()
+    });
+    let per_pass = single_pass_frames(crate::io::memory_budget(), VGGT_BYTES_PER_IMAGE);
+    let passes = if images.len() <= per_pass {
+        format!("one pass of {} frames", images.len())
+    } else {
+        format!(
+            "{} frames need about {:.1} GiB, over the memory budget (half the available memory), so they \
+             run in passes of {per_pass} frames sharing {PASS_OVERLAP}, merged by Umeyama",
+            images.len(),
+            (images.len() as u64 * VGGT_BYTES_PER_IMAGE) as f64 / f64::from(1u32 << 30)
+        )
+    };
+    let prediction = if images.len() <= per_pass {
+        model.predict(&decoded)?
+    } else {
+        model.predict_chunked(&decoded, per_pass, PASS_OVERLAP)?
+    };
+    let run_note = format!(
+        "{}, {passes}, {} frames per frame-attention call",
+        match settings.dtype {
+            VggtDtype::Bf16 => "bf16",
+            VggtDtype::F32 => "f32",
+        },
+        settings.frame_chunk.max(1)
+    );
     bar.inc(1);
     bar.finish();
     let poses: Vec<Pose> = prediction
@@ -208,11 +267,28 @@ pub fn estimate_cameras_vggt(
     };
     if show_progress {
         crate::errln!(
-            "VGGT: {} images, {} points, {note}, {:.1} s",
+            "VGGT ({run_note}): {} images, {} points, {note}, {:.1} s",
             reconstruction.registered(),
             reconstruction.points.len(),
             start.elapsed().as_secs_f64()
         );
     }
     Ok(reconstruction)
+}
+
+/// The most frames one VGGT pass may take within `budget` bytes at `bytes_per_frame`: all of them
+/// unless the budget says otherwise, and never fewer than enough for passes to overlap.
+fn single_pass_frames(budget: u64, bytes_per_frame: u64) -> usize {
+    ((budget / bytes_per_frame.max(1)) as usize).max(3 * PASS_OVERLAP)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_capture_is_split_only_past_the_budget_and_passes_can_overlap() {
+        assert_eq!(single_pass_frames(100 << 30, 64 << 20), 1600);
+        assert_eq!(single_pass_frames(1 << 20, 64 << 20), 3 * PASS_OVERLAP);
+    }
 }

@@ -126,11 +126,10 @@ pub struct TrainConfig {
     /// VGGT weights for `--init vggt`.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// The architecture of the VGGT weights (the reference's JSON or a Hugging Face config.json);
-    /// default: the config.json beside the weights, else VGGT-1B.
-    #[arg(long)]
+    /// How VGGT runs for `--init vggt`.
+    #[command(flatten)]
     #[serde(default)]
-    pub vggt_config: Option<PathBuf>,
+    pub vggt: crate::sfm::vggt_init::VggtSettings,
     /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
     #[serde(default)]
     #[arg(long, value_enum, default_value = "sift")]
@@ -197,7 +196,7 @@ impl Default for TrainConfig {
             pose_opt: false,
             init: InitKind::Known,
             weights: None,
-            vggt_config: None,
+            vggt: crate::sfm::vggt_init::VggtSettings::default(),
             features: Detector::default(),
             positioning: Positioning::default(),
             random_init_count: DEFAULT_RANDOM_INIT_COUNT,
