@@ -105,6 +105,17 @@ pub fn estimate_cameras_vggt(
     }
     let bar = stage_bar(show_progress, 1, "vggt");
     let architecture = VggtConfig::for_weights(weights, config)?;
+    // The weights stay in memory for the pass (f32 on disk, heavy layers in the chosen dtype).
+    let parameters: u64 = architecture
+        .expected_tensors()
+        .iter()
+        .map(|(_, shape)| shape.iter().product::<usize>() as u64)
+        .sum();
+    let weight_bytes = parameters
+        * match settings.dtype {
+            VggtDtype::Bf16 => 2,
+            VggtDtype::F32 => 4,
+        };
     let model = Vggt::load(weights, architecture, settings.dtype).with_context(|| {
         format!(
             "the weights are read as {} (give the architecture of other weights with a config.json beside \
@@ -121,7 +132,10 @@ pub fn estimate_cameras_vggt(
         frame_chunk: settings.frame_chunk.max(1),
         ..VggtOptions::default()
     });
-    let per_pass = single_pass_frames(crate::io::memory_budget(), VGGT_BYTES_PER_IMAGE);
+    let per_pass = single_pass_frames(
+        crate::io::memory_budget().saturating_sub(weight_bytes),
+        VGGT_BYTES_PER_IMAGE,
+    );
     let passes = if images.len() <= per_pass {
         format!("one pass of {} frames", images.len())
     } else {
