@@ -298,6 +298,8 @@ impl KernelSource {
 pub struct Kernel {
     label: &'static str,
     pipeline: wgpu::ComputePipeline,
+    /// The pipeline's bind group layout, taken once: every dispatch binds against it.
+    layout: wgpu::BindGroupLayout,
 }
 
 /// How many workgroups a dispatch runs, in x and y.
@@ -348,6 +350,7 @@ impl Kernel {
             });
         Kernel {
             label: source.label,
+            layout: pipeline.get_bind_group_layout(0),
             pipeline,
         }
     }
@@ -370,7 +373,7 @@ impl Kernel {
             .collect();
         let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(self.label),
-            layout: &self.pipeline.get_bind_group_layout(0),
+            layout: &self.layout,
             entries: &entries,
         });
         pass.set_pipeline(&self.pipeline);

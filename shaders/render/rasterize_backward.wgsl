@@ -1,9 +1,9 @@
 // Backward rasterization through workgroup memory, for any adapter (composed in
-// src/render/rasterizer/kernels.rs; `project_common.wgsl` and `rasterize_backward_common.wgsl` are
-// prepended; `@q` lines are repeated per quad, `//@if` lines kept per flag; the rules: src/gpu/wgsl.rs).
+// src/render/rasterizer/kernels.rs; `project_common.wgsl`, `grad_atomic.wgsl` and
+// `rasterize_backward_common.wgsl` are prepended; `@q` lines are repeated per quad, `//@if` lines kept per flag; the rules: src/gpu/wgsl.rs).
 // The tile's splats are staged 64 at a time; an invocation sums its own pixels' gradients of a splat,
 // the tile's invocations then sum in workgroup memory (over a subgroup first where subgroups exist, see
-// `accumulate`), and one global atomic add per component per splat and batch goes to `v_splats`.
+// `accumulate`), and one global atomic add per component per splat and batch goes to `grad_out`.
 
 const BATCH: u32 = 64u;
 
@@ -109,7 +109,7 @@ fn rasterize_backward(
             for (var k = 0u; k < GRADS; k++) {
                 let v = bitcast<f32>(atomicLoad(&batch_grads[i * GRADS + k]));
                 if v != 0.0 {
-                    grad_add_v_splats(base + k, v);
+                    grad_add(base + k, v);
                 }
             }
         }

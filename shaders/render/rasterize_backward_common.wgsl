@@ -1,34 +1,11 @@
 // What the two backward rasterization kernels share (`rasterize_backward.wgsl`,
 // `rasterize_backward_lanes.wgsl`; composed in src/render/rasterizer/kernels.rs; `project_common.wgsl`
-// is prepended; `//@if` lines are kept per flag; the rules: src/gpu/wgsl.rs): the float-atomic add, the
+// and `grad_atomic.wgsl` are prepended; `//@if` lines are kept per flag; the rules: src/gpu/wgsl.rs): the
 // bindings, a quad's replay state and the gradient of one splat over a quad. One workgroup per 16×16
 // tile, pixels owned as in the forward. Each pixel replays its forward compositing front to back, up to
 // the last intersection that contributed, and computes per splat the gradient of (2D mean, conic,
 // opacity, colour, depth); the kernels sum it over the tile and add it once per splat and batch to
-// `v_splats[compact · 10 + k]`, k = (mean x, mean y, conic a, b, c, opacity, r, g, b, z).
-
-// Adds to the global gradient with a native f32 atomic add where the device has one, else with a
-// compare-exchange loop on the bit pattern.
-//@if float_atomics
-alias GradAtomic = atomic<f32>;
-
-fn grad_add_v_splats(i: u32, v: f32) {
-    atomicAdd(&v_splats[i], v);
-}
-//@else
-alias GradAtomic = atomic<u32>;
-
-fn grad_add_v_splats(i: u32, v: f32) {
-    var old = atomicLoad(&v_splats[i]);
-    loop {
-        let r = atomicCompareExchangeWeak(&v_splats[i], old, bitcast<u32>(bitcast<f32>(old) + v));
-        if r.exchanged {
-            break;
-        }
-        old = r.old_value;
-    }
-}
-//@end
+// `grad_out[compact · 10 + k]`, k = (mean x, mean y, conic a, b, c, opacity, r, g, b, z).
 
 struct BackwardParams {
     has_v_depth: u32,
@@ -48,7 +25,7 @@ struct BackwardParams {
 @group(0) @binding(8) var<storage, read> out_last: array<u32>;
 @group(0) @binding(9) var<storage, read> v_rgba: array<vec4<f32>>;
 @group(0) @binding(10) var<storage, read> v_depth: array<f32>;
-@group(0) @binding(11) var<storage, read_write> v_splats: array<GradAtomic>;
+@group(0) @binding(11) var<storage, read_write> grad_out: array<GradAtomic>;
 
 const THREADS: u32 = @THREADSu;
 const QUADS: u32 = @QUADSu;
@@ -183,11 +160,11 @@ fn backprop(q: ptr<function, BackwardQuad>, s: StagedSplat, index: u32, grads: p
 
 fn global_add(i: u32, v: f32) {
     if v != 0.0 {
-        grad_add_v_splats(i, v);
+        grad_add(i, v);
     }
 }
 
-// A splat's gradient as the 10 values of its `v_splats` row, in order.
+// A splat's gradient as the 10 values of its `grad_out` row, in order.
 fn grad_values(g: SplatGrads) -> array<f32, 10> {
     return array<f32, 10>(g.g0.x, g.g0.y, g.g0.z, g.g0.w, g.g1.x, g.g1.y, g.g1.z, g.g1.w, g.g2.x, g.g2.y);
 }

@@ -1,9 +1,9 @@
 // Backward rasterization through subgroup broadcasts, for adapters whose subgroup is exactly the tile's
 // `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (composed in src/render/rasterizer/kernels.rs;
-// `project_common.wgsl` and `rasterize_backward_common.wgsl` are prepended; `@q` lines are repeated per
+// `project_common.wgsl`, `grad_atomic.wgsl` and `rasterize_backward_common.wgsl` are prepended; `@q` lines are repeated per
 // quad and the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into
 // registers; the subgroup takes them in turn by broadcast, sums each one's gradient over the tile with a
-// subgroup sum, and the lane that read a splat keeps its sum and adds it to `v_splats`: no workgroup
+// subgroup sum, and the lane that read a splat keeps its sum and adds it to `grad_out`: no workgroup
 // memory and no barriers.
 
 @compute @workgroup_size(@THREADS)

@@ -1,33 +1,11 @@
 // The camera gradient of a render: sums the 12 per-splat values `project_backward` wrote (∂L/∂R
 // row-major, then ∂L/∂t) per workgroup of 256 splats and adds each workgroup's sums with one atomic per
-// component (composed in src/render/rasterizer/kernels.rs; `project_common.wgsl` is prepended; `//@if`
-// lines are kept per flag; the rules: src/gpu/wgsl.rs).
+// component (composed in src/render/rasterizer/kernels.rs; `project_common.wgsl` and
+// `grad_atomic.wgsl` are prepended; `//@if` lines are kept per flag; the rules: src/gpu/wgsl.rs).
 
 @group(0) @binding(0) var<storage, read> u: RenderUniforms;
 @group(0) @binding(1) var<storage, read> camera_partials: array<f32>;
-@group(0) @binding(2) var<storage, read_write> v_camera: array<GradAtomic>;
-
-// A native f32 atomic add where the device has one, else a compare-exchange loop on the bit pattern.
-//@if float_atomics
-alias GradAtomic = atomic<f32>;
-
-fn grad_add_v_camera(i: u32, v: f32) {
-    atomicAdd(&v_camera[i], v);
-}
-//@else
-alias GradAtomic = atomic<u32>;
-
-fn grad_add_v_camera(i: u32, v: f32) {
-    var old = atomicLoad(&v_camera[i]);
-    loop {
-        let r = atomicCompareExchangeWeak(&v_camera[i], old, bitcast<u32>(bitcast<f32>(old) + v));
-        if r.exchanged {
-            break;
-        }
-        old = r.old_value;
-    }
-}
-//@end
+@group(0) @binding(2) var<storage, read_write> grad_out: array<GradAtomic>;
 
 const CAMERA_GRADS: u32 = 12u;
 
@@ -51,7 +29,7 @@ fn reduce_camera_grads(
             sum += partials[i * CAMERA_GRADS + lid];
         }
         if sum != 0.0 {
-            grad_add_v_camera(lid, sum);
+            grad_add(lid, sum);
         }
     }
 }

@@ -14,7 +14,7 @@
 //! - [`stream`]: a FIFO window of W frames that a per-window estimator drives; each frame is emitted once
 //!   the window has passed it.
 //!
-//! All in f64. Cameras are [`Pose`]s (a world-to-camera rotation and a centre); a
+//! All in f64. Cameras are [`crate::geometry::Pose`]s (a world-to-camera rotation and translation); a
 //! [`Similarity3`] `x ↦ s·R·x + t` maps one session's frame into another's.
 
 pub mod capture;

@@ -70,7 +70,7 @@ pub struct SfmOptions {
     /// The check of the solution, and of the repair's under [`Positioning::Auto`].
     pub check: CheckOptions,
     /// Shared focal length in pixels; `None` chooses one ([`choose_focal`]: EXIF, self-calibration or
-    /// [`default_focal_prior`]). Bundle adjustment refines it either way.
+    /// [`crate::features::default_focal_prior`]). Bundle adjustment refines it either way.
     pub focal: Option<f64>,
     /// Show progress bars and the summary line on stderr.
     pub progress: bool,
@@ -673,7 +673,7 @@ pub struct CameraReport {
     pub attempts: Vec<Attempt>,
     /// The kept solution against the verified pairs.
     pub check: SolutionCheck,
-    /// Images the view graph left out that [`register_against_model`] placed.
+    /// Images the view graph left out that [`super::late_registration::register_against_model`] placed.
     pub registered_against_model: Vec<ModelRegistration>,
 }
 

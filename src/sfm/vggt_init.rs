@@ -20,7 +20,7 @@ use super::{GraphStats, Reconstruction, SparsePoint};
 use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
 use crate::geometry::Pose;
-use crate::vggt::config::VggtConfig;
+use crate::vggt::config::ArchitectureSource;
 use crate::vggt::{Vggt, VggtDtype, VggtOptions};
 
 /// Images shared by consecutive passes when a capture is too large for one pass.
@@ -60,7 +60,7 @@ const MAX_POINTS: usize = 500_000;
 
 /// VGGT cameras refined by the global alignment, for the given images (all the same size). The
 /// architecture is `settings.config` when given, else the `config.json` beside `weights`, else VGGT-1B
-/// ([`VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
+/// ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
 /// frame; only when the memory budget cannot hold them are they split into overlapping passes merged
 /// by Umeyama, and that is said.
 pub fn estimate_cameras_vggt(
@@ -69,7 +69,6 @@ pub fn estimate_cameras_vggt(
     settings: &VggtSettings,
     show_progress: bool,
 ) -> Result<Reconstruction> {
-    let config = settings.config.as_deref();
     let start = Instant::now();
     if images.len() < 2 {
         bail!(
@@ -104,60 +103,42 @@ pub fn estimate_cameras_vggt(
         );
     }
     let bar = stage_bar(show_progress, 1, "vggt");
-    let architecture = VggtConfig::for_weights(weights, config)?;
-    // The weights stay in memory for the pass (f32 on disk, heavy layers in the chosen dtype).
-    let parameters: u64 = architecture
-        .expected_tensors()
-        .iter()
-        .map(|(_, shape)| shape.iter().product::<usize>() as u64)
-        .sum();
-    let weight_bytes = parameters
-        * match settings.dtype {
-            VggtDtype::Bf16 => 2,
-            VggtDtype::F32 => 4,
-        };
+    let source = ArchitectureSource::of(weights, settings.config.as_deref());
+    let architecture = source.read()?;
+    // The weights stay in memory for the pass, the heavy layers in the chosen dtype.
+    let weight_bytes = architecture.parameter_count() * settings.dtype.bytes();
     let model = Vggt::load(weights, architecture, settings.dtype).with_context(|| {
         format!(
-            "the weights are read as {} (give the architecture of other weights with a config.json beside \
-             them or --vggt-config FILE)",
-            match config {
-                Some(path) => format!("the architecture of {}", path.display()),
-                None if weights.with_file_name("config.json").is_file() =>
-                    "the config.json beside them".into(),
-                None => "VGGT-1B".into(),
-            }
+            "the weights are read as {source} (give the architecture of other weights with a config.json \
+             beside them or --vggt-config FILE)"
         )
     })?;
+    let frame_chunk = settings.frame_chunk.max(1);
     let model = model.with_options(VggtOptions {
-        frame_chunk: settings.frame_chunk.max(1),
+        frame_chunk,
         ..VggtOptions::default()
     });
     let per_pass = single_pass_frames(
         crate::io::memory_budget().saturating_sub(weight_bytes),
         VGGT_BYTES_PER_IMAGE,
     );
-    let passes = if images.len() <= per_pass {
-        format!("one pass of {} frames", images.len())
+    let (prediction, passes) = if images.len() <= per_pass {
+        (
+            model.predict(&decoded)?,
+            format!("one pass of {} frames", images.len()),
+        )
     } else {
-        format!(
+        let passes = format!(
             "{} frames need about {:.1} GiB, over the memory budget (half the available memory), so they \
              run in passes of {per_pass} frames sharing {PASS_OVERLAP}, merged by Umeyama",
             images.len(),
             (images.len() as u64 * VGGT_BYTES_PER_IMAGE) as f64 / f64::from(1u32 << 30)
-        )
-    };
-    let prediction = if images.len() <= per_pass {
-        model.predict(&decoded)?
-    } else {
-        model.predict_chunked(&decoded, per_pass, PASS_OVERLAP)?
+        );
+        (model.predict_chunked(&decoded, per_pass, PASS_OVERLAP)?, passes)
     };
     let run_note = format!(
-        "{}, {passes}, {} frames per frame-attention call",
-        match settings.dtype {
-            VggtDtype::Bf16 => "bf16",
-            VggtDtype::F32 => "f32",
-        },
-        settings.frame_chunk.max(1)
+        "{}, {passes}, {frame_chunk} frames per frame-attention call",
+        settings.dtype.name()
     );
     bar.inc(1);
     bar.finish();

@@ -1,7 +1,7 @@
 //! Sizes of a VGGT model: the published VGGT-1B and the tiny random-weight fixture model, plus the
 //! list of every tensor name and shape such a model's state dict must hold (track head excluded).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -37,6 +37,49 @@ pub struct VggtConfig {
     pub dpt_layers: [usize; 4],
 }
 
+/// Where the architecture of a weights file is read from, in the order of [`VggtConfig::for_weights`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum ArchitectureSource {
+    /// `--vggt-config FILE`.
+    Given(PathBuf),
+    /// The `config.json` beside the weights.
+    Beside(PathBuf),
+    /// Nothing says otherwise: the published VGGT-1B.
+    Vggt1b,
+}
+
+impl ArchitectureSource {
+    pub fn of(weights: &Path, config: Option<&Path>) -> ArchitectureSource {
+        let beside = weights.with_file_name("config.json");
+        match config {
+            Some(path) => ArchitectureSource::Given(path.to_path_buf()),
+            None if beside.is_file() => ArchitectureSource::Beside(beside),
+            None => ArchitectureSource::Vggt1b,
+        }
+    }
+
+    pub fn read(&self) -> Result<VggtConfig> {
+        match self {
+            ArchitectureSource::Given(path) | ArchitectureSource::Beside(path) => {
+                VggtConfig::from_json_file(path)
+            }
+            ArchitectureSource::Vggt1b => Ok(VggtConfig::vggt_1b()),
+        }
+    }
+}
+
+impl std::fmt::Display for ArchitectureSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ArchitectureSource::Given(path) => write!(f, "the architecture of {}", path.display()),
+            ArchitectureSource::Beside(path) => {
+                write!(f, "the architecture of {} beside them", path.display())
+            }
+            ArchitectureSource::Vggt1b => write!(f, "VGGT-1B"),
+        }
+    }
+}
+
 impl VggtConfig {
     /// The published VGGT-1B (`facebook/VGGT-1B`).
     pub fn vggt_1b() -> VggtConfig {
@@ -67,12 +110,15 @@ impl VggtConfig {
     /// VGGT-1B. Loading the weights then checks every tensor's name and shape against it, so weights of
     /// another architecture without a config fail there, naming the first tensor that differs.
     pub fn for_weights(weights: &Path, config: Option<&Path>) -> Result<VggtConfig> {
-        let beside = weights.with_file_name("config.json");
-        match config {
-            Some(path) => Self::from_json_file(path),
-            None if beside.is_file() => Self::from_json_file(&beside),
-            None => Ok(Self::vggt_1b()),
-        }
+        ArchitectureSource::of(weights, config).read()
+    }
+
+    /// Elements of all the weights this architecture loads.
+    pub fn parameter_count(&self) -> u64 {
+        self.expected_tensors()
+            .iter()
+            .map(|(_, shape)| shape.iter().product::<usize>() as u64)
+            .sum()
     }
 
     /// A config file: the reference's full JSON ([`VggtConfig::from_reference_json`], recognised by its
@@ -369,12 +415,7 @@ mod tests {
     #[test]
     fn vggt_1b_parameter_count_matches_reference() {
         // 1,190,596,120 elements without the track head (vggt_1b_keys.txt, fixtures README §1.1).
-        let total: usize = VggtConfig::vggt_1b()
-            .expected_tensors()
-            .iter()
-            .map(|(_, s)| s.iter().product::<usize>())
-            .sum();
-        assert_eq!(total, 1_190_596_120);
+        assert_eq!(VggtConfig::vggt_1b().parameter_count(), 1_190_596_120);
         assert_eq!(VggtConfig::vggt_1b().expected_tensors().len(), 1403);
     }
 }

@@ -61,6 +61,16 @@ impl VggtDtype {
             VggtDtype::Bf16 => DType::BF16,
         }
     }
+
+    /// `f32` or `bf16`.
+    pub fn name(self) -> &'static str {
+        self.dtype().as_str()
+    }
+
+    /// Bytes per element of the heavy layers' weights.
+    pub fn bytes(self) -> u64 {
+        self.dtype().size_in_bytes() as u64
+    }
 }
 
 /// Raw model outputs for `S` frames at the model resolution `H×W`, all f32.

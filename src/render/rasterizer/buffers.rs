@@ -109,7 +109,7 @@ pub struct RenderOutput {
     /// (tile, Gaussian) pairs rasterized.
     pub num_intersections: u32,
     /// The largest screen radius of a visible Gaussian, pixels (see
-    /// [`Rasterizer::forward_tracking_radii`]).
+    /// [`super::Rasterizer::forward_tracking_radii`]).
     pub max_screen_radius: u32,
     pub(crate) uniforms: wgpu::Buffer,
     pub(crate) compact_to_global: wgpu::Buffer,
@@ -153,7 +153,7 @@ impl RenderOutput {
 }
 
 /// Gradients of a scalar loss for one camera, as GPU buffers in the layouts of [`GpuGaussians`].
-/// [`Rasterizer::backward`] overwrites all of them.
+/// [`super::Rasterizer::backward`] overwrites all of them.
 pub struct GpuGradients {
     pub count: u32,
     pub sh_degree: u32,

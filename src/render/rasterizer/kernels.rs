@@ -17,6 +17,7 @@ const RASTERIZE_BACKWARD_WGSL: &str = include_str!("../../../shaders/render/rast
 const RASTERIZE_BACKWARD_LANES_WGSL: &str =
     include_str!("../../../shaders/render/rasterize_backward_lanes.wgsl");
 const PROJECT_BACKWARD_WGSL: &str = include_str!("../../../shaders/render/project_backward.wgsl");
+const GRAD_ATOMIC_WGSL: &str = include_str!("../../../shaders/render/grad_atomic.wgsl");
 const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../../shaders/render/reduce_camera_grads.wgsl");
 
 /// The pixel quads per invocation the kernels can be built for.
@@ -125,7 +126,12 @@ pub fn kernel_sources(variant: RasterizerVariant) -> [KernelSource; 8] {
         ),
         KernelSource::new(
             "rasterize_backward",
-            &[COMMON_WGSL, RASTERIZE_BACKWARD_COMMON_WGSL, rasterize_backward],
+            &[
+                COMMON_WGSL,
+                GRAD_ATOMIC_WGSL,
+                RASTERIZE_BACKWARD_COMMON_WGSL,
+                rasterize_backward,
+            ],
             "rasterize_backward",
             tile,
         ),
@@ -137,7 +143,7 @@ pub fn kernel_sources(variant: RasterizerVariant) -> [KernelSource; 8] {
         ),
         KernelSource::new(
             "reduce_camera_grads",
-            &[COMMON_WGSL, REDUCE_CAMERA_GRADS_WGSL],
+            &[COMMON_WGSL, GRAD_ATOMIC_WGSL, REDUCE_CAMERA_GRADS_WGSL],
             "reduce_camera_grads",
             Defs {
                 float_atomics: variant.float_atomics,

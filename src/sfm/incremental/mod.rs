@@ -56,7 +56,7 @@ pub struct IncrementalOptions {
     /// Fewest inliers and smallest inlier ratio of a re-verified pair.
     pub min_reverified_inliers: usize,
     pub min_reverified_ratio: f64,
-    /// Place all images with averaged rotations at once ([`global_positions`]) instead of growing the
+    /// Place all images with averaged rotations at once ([`crate::geometry::positioning::global_positions`]) instead of growing the
     /// reconstruction from a seed pair; images it cannot place are still registered incrementally.
     pub global_positioning: bool,
 }
