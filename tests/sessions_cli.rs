@@ -41,6 +41,7 @@ fn features() -> Initializer {
         detector: Default::default(),
         max_image_size: nvs::features::DEFAULT_MAX_IMAGE_SIZE,
         positioning: Default::default(),
+        align: Default::default(),
     }
 }
 

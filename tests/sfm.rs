@@ -396,6 +396,7 @@ fn bad_input_gives_clear_errors() {
         &[dir.join("x.png"), dir.join("y.png")],
         &dir.join("none.safetensors"),
         &Default::default(),
+        Default::default(),
         false,
     )
     .unwrap_err();

@@ -483,7 +483,9 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
         .map(|name| scene.join(name))
         .collect();
     // Without its architecture the tiny model is read as VGGT-1B, and the error says how to name it.
-    let err = nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), false).unwrap_err();
+    let err =
+        nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), Default::default(), false)
+            .unwrap_err();
     let message = format!("{err:#}");
     assert!(
         message.contains("VGGT-1B")
@@ -493,7 +495,8 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
     );
     std::fs::copy(dir_config_path(), folder.join("config.json")).unwrap();
     let reconstruction =
-        nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), false).unwrap();
+        nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), Default::default(), false)
+            .unwrap();
     assert_eq!(
         reconstruction.names,
         ["image000.png", "image001.png", "image002.png"]

@@ -7,7 +7,7 @@
 //!   `a = x_jᵀ F x_i`, `l = F x_i`, `l' = Fᵀ x_j`, ε = 1e-8, and `F = K⁻ᵀ [t]× R K⁻¹` of the relative pose.
 //! - Weights, computed once from the initial cameras: a 100-bin histogram over [0, 20) px (constants for a
 //!   518 px long side, scaled to the working resolution); a match gets the fraction of matches in its
-//!   bin, 0 at 20 px or more; then normalised to mean 1 and square-rooted.
+//!   bin, 0 at 20 px or more; then normalised to mean 1 ([`match_weights`]) and square-rooted.
 //! - Loss: VGGT-X takes the mean of `w·d` over a zero-padded (pairs × max matches) array with `w` divided by
 //!   its mean over that array; the padding cancels, so the loss is exactly `Σ w·d / Σ w` over real matches.
 //! - Adam with betas (0.9, 0.9), no weight decay, full batch; learning rate 1e-2 when the initial median
@@ -30,6 +30,24 @@ pub const REFERENCE_LONG_SIDE: f64 = 518.0;
 pub const HISTOGRAM_RANGE_PX: f64 = 20.0;
 pub const HISTOGRAM_BINS: usize = 100;
 const EPSILON: f64 = 1e-8;
+
+/// Whether the global alignment refines the initial cameras: `--align on|off` of `nvs poses` and
+/// `nvs train`.
+#[derive(
+    clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum AlignMode {
+    #[default]
+    On,
+    Off,
+}
+
+impl AlignMode {
+    pub fn is_on(self) -> bool {
+        self == AlignMode::On
+    }
+}
 
 /// Matches of one image pair in pixels of the working resolution.
 #[derive(Clone, Debug)]
@@ -83,8 +101,62 @@ pub struct AlignResult {
     pub initial_median_error: f64,
     pub final_median_error: f64,
     pub base_learning_rate: f64,
-    /// Loss at each iteration (before its step).
+    /// Loss (the weighted mean epipolar error, px) at each iteration before its step.
     pub losses: Vec<f64>,
+    /// The loss at the aligned cameras.
+    pub final_loss: f64,
+    /// Per pair of the input matches, per match: its histogram weight (see [`MatchWeights`]).
+    pub match_weights: Vec<Vec<f64>>,
+}
+
+/// The histogram weights of every match at the initial cameras, before the square root: mean 1 over
+/// the matches of the pairs under the rotation limit; 0 for errors at or beyond the histogram's range and
+/// for the matches of other pairs. VGGT-X starts the Gaussians from the matches whose weight is above 0.1.
+#[derive(Clone, Debug)]
+pub struct MatchWeights {
+    /// Per pair of the input matches, per match.
+    pub weights: Vec<Vec<f64>>,
+    /// Indices of the pairs under the rotation limit with matches.
+    pub used_pairs: Vec<usize>,
+    /// Initial error of every match of the used pairs, pair by pair.
+    pub errors: Vec<Vec<f64>>,
+}
+
+/// [`MatchWeights`] of `matches` at `poses` (translations already in the alignment's unit).
+pub fn match_weights(
+    poses: &[Pose],
+    intrinsics: SharedIntrinsics,
+    matches: &[PixelMatches],
+    max_pair_rotation_deg: f64,
+) -> MatchWeights {
+    let n = poses.len();
+    let allowed: std::collections::HashSet<(usize, usize)> =
+        pairs_under_rotation(poses, max_pair_rotation_deg)
+            .into_iter()
+            .collect();
+    let used_pairs: Vec<usize> = (0..matches.len())
+        .filter(|&k| {
+            let p = &matches[k];
+            let key = (p.i.min(p.j), p.i.max(p.j));
+            p.i < n && p.j < n && allowed.contains(&key) && !p.points_i.is_empty()
+        })
+        .collect();
+    let used: Vec<&PixelMatches> = used_pairs.iter().map(|&k| &matches[k]).collect();
+    let errors = all_errors(&used, poses, intrinsics.focal, intrinsics.cx, intrinsics.cy);
+    let flat_errors: Vec<f64> = errors.iter().flatten().copied().collect();
+    let scale = f64::from(intrinsics.width.max(intrinsics.height)) / REFERENCE_LONG_SIDE;
+    let flat = histogram_weights(&flat_errors, scale);
+    let mut weights: Vec<Vec<f64>> = matches.iter().map(|m| vec![0.0; m.points_i.len()]).collect();
+    let mut offset = 0;
+    for (&k, e) in used_pairs.iter().zip(&errors) {
+        weights[k] = flat[offset..offset + e.len()].to_vec();
+        offset += e.len();
+    }
+    MatchWeights {
+        weights,
+        used_pairs,
+        errors,
+    }
 }
 
 /// Pairs `i < j` whose relative rotation is under `max_deg`.
@@ -140,7 +212,8 @@ pub fn symmetric_epipolar_distance(fm: &Matrix3<f64>, xi: &[f64; 2], xj: &[f64; 
 }
 
 /// Histogram weights of the initial errors: fraction of matches in the error's bin (0 at or beyond the
-/// range), normalised to mean 1, then square-rooted. `scale` is the working long side over 518.
+/// range), normalised to mean 1 (the optimiser takes their square roots). `scale` is the working long
+/// side over 518.
 /// All-zero weights (every error beyond the range) are returned as zeros.
 pub fn histogram_weights(errors: &[f64], scale: f64) -> Vec<f64> {
     let range = HISTOGRAM_RANGE_PX * scale;
@@ -161,7 +234,7 @@ pub fn histogram_weights(errors: &[f64], scale: f64) -> Vec<f64> {
     if mean <= 0.0 {
         return vec![0.0; errors.len()];
     }
-    raw.iter().map(|w| (w / mean).sqrt()).collect()
+    raw.iter().map(|w| w / mean).collect()
 }
 
 /// VGGT-X's base learning rate from the median initial error (pixels at the working resolution).
@@ -481,20 +554,6 @@ pub fn global_alignment(
     options: &AlignOptions,
 ) -> Option<AlignResult> {
     let n = poses.len();
-    let allowed: std::collections::HashSet<(usize, usize)> =
-        pairs_under_rotation(poses, options.max_pair_rotation_deg)
-            .into_iter()
-            .collect();
-    let pairs: Vec<&PixelMatches> = matches
-        .iter()
-        .filter(|p| {
-            let key = (p.i.min(p.j), p.i.max(p.j));
-            p.i < n && p.j < n && allowed.contains(&key) && !p.points_i.is_empty()
-        })
-        .collect();
-    if pairs.is_empty() {
-        return None;
-    }
     let (w, h) = (intrinsics.width as f64, intrinsics.height as f64);
     let scale = w.max(h) / REFERENCE_LONG_SIDE;
     let scene_scale = if options.scene_scale > 0.0 {
@@ -509,19 +568,22 @@ pub fn global_alignment(
             translation: p.translation / scene_scale,
         })
         .collect();
-    let errors = all_errors(&pairs, &scaled, intrinsics.focal, intrinsics.cx, intrinsics.cy);
-    let flat_errors: Vec<f64> = errors.iter().flatten().copied().collect();
-    let flat_weights = histogram_weights(&flat_errors, scale);
-    let weight_sum: f64 = flat_weights.iter().sum();
+    let initial = match_weights(&scaled, intrinsics, matches, options.max_pair_rotation_deg);
+    if initial.used_pairs.is_empty() {
+        return None;
+    }
+    let pairs: Vec<&PixelMatches> = initial.used_pairs.iter().map(|&k| &matches[k]).collect();
+    // The optimiser weighs each match by the square root of its histogram weight.
+    let weights: Vec<Vec<f64>> = initial
+        .used_pairs
+        .iter()
+        .map(|&k| initial.weights[k].iter().map(|w| w.sqrt()).collect())
+        .collect();
+    let weight_sum: f64 = weights.iter().flatten().sum();
     if weight_sum <= 0.0 {
         return None;
     }
-    let mut weights = Vec::with_capacity(pairs.len());
-    let mut offset = 0;
-    for e in &errors {
-        weights.push(flat_weights[offset..offset + e.len()].to_vec());
-        offset += e.len();
-    }
+    let flat_errors: Vec<f64> = initial.errors.iter().flatten().copied().collect();
     let initial_median_error = median(flat_errors.clone());
     let base = base_learning_rate(initial_median_error, scale);
     let problem = Problem {
@@ -576,6 +638,7 @@ pub fn global_alignment(
         width: intrinsics.width,
         height: intrinsics.height,
     };
+    let (final_loss, _) = problem.loss_and_gradient(&result);
     let final_errors = all_errors(&pairs, &out_poses, f, out_intrinsics.cx, out_intrinsics.cy);
     Some(AlignResult {
         poses: out_poses,
@@ -586,6 +649,8 @@ pub fn global_alignment(
         final_median_error: median(final_errors.into_iter().flatten().collect()),
         base_learning_rate: base,
         losses,
+        final_loss,
+        match_weights: initial.weights,
     })
 }
 

@@ -163,8 +163,8 @@ fn histogram_weights_follow_bin_frequencies() {
     // one is at 20 px (weight 0).
     let errors = [0.05, 0.1, 0.15, 1.05, 20.0];
     let w = histogram_weights(&errors, 1.0);
-    // Raw weights 3/5, 3/5, 3/5, 1/5, 0 with mean 2/5: normalised 1.5, 1.5, 1.5, 0.5, 0; then √.
-    let expected = [1.5f64.sqrt(), 1.5f64.sqrt(), 1.5f64.sqrt(), 0.5f64.sqrt(), 0.0];
+    // Raw weights 3/5, 3/5, 3/5, 1/5, 0 with mean 2/5: normalised 1.5, 1.5, 1.5, 0.5, 0.
+    let expected = [1.5, 1.5, 1.5, 0.5, 0.0];
     for (a, b) in w.iter().zip(expected) {
         assert!((a - b).abs() < 1e-12, "{w:?}");
     }
@@ -224,6 +224,15 @@ fn alignment_reduces_epipolar_error_of_perturbed_cameras() {
         result.final_median_error
     );
     assert!(result.losses.last().unwrap() < &(0.5 * result.losses[0]));
+    assert!(result.final_loss < 0.5 * result.losses[0]);
+    // The histogram weights: one per input match, mean 1 over the matches used.
+    assert_eq!(result.match_weights.len(), matches.len());
+    for (w, m) in result.match_weights.iter().zip(&matches) {
+        assert_eq!(w.len(), m.points_i.len());
+    }
+    // Unused pairs weigh 0, so the sum is the number of matches used.
+    let sum: f64 = result.match_weights.iter().flatten().sum();
+    assert!((sum / result.matches_used as f64 - 1.0).abs() < 1e-9, "{sum}");
     // Relative rotations get closer to the truth.
     let rel_error = |p: &[Pose]| -> f64 {
         (1..p.len())

@@ -176,6 +176,8 @@ pub(super) fn evaluate_trained(
         train_seconds: Some(times.train_seconds),
         evaluation_seconds: Some(started.elapsed().as_secs_f64()),
         test_pose_steps: Some(test_pose.steps),
+        test_protocol: (test_pose.steps > 0).then_some(test_pose.protocol),
+        test_pose_lr: (test_pose.steps > 0).then_some(test_pose.lr),
     };
     crate::io::atomic::write_json(&run.metrics(), &metrics)?;
     Ok(report)
@@ -269,6 +271,14 @@ pub fn evaluate_run(
             Some(steps) => Some(steps),
             None if entries.is_empty() => Some(0),
             None => previous.as_ref().and_then(|m| m.test_pose_steps),
+        },
+        test_protocol: match test_pose_steps {
+            Some(steps) => (steps > 0).then_some(config.test_pose.protocol),
+            None => previous.as_ref().and_then(|m| m.test_protocol),
+        },
+        test_pose_lr: match test_pose_steps {
+            Some(steps) => (steps > 0).then_some(config.test_pose.lr),
+            None => previous.as_ref().and_then(|m| m.test_pose_lr),
         },
     };
     crate::io::atomic::write_json(&run.metrics(), &metrics)?;

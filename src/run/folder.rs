@@ -35,6 +35,11 @@ pub struct RunMetrics {
     /// Photometric optimisation steps per test camera before scoring (0: the cameras as estimated).
     #[serde(default)]
     pub test_pose_steps: Option<usize>,
+    /// The test-view protocol and its learning rates (null when the test cameras were scored as given).
+    #[serde(default)]
+    pub test_protocol: Option<crate::train::test_views::TestProtocol>,
+    #[serde(default)]
+    pub test_pose_lr: Option<crate::train::test_views::RateRange>,
 }
 
 /// The lock of a run folder, held while it lives (an advisory lock the system drops with the process).

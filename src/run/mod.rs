@@ -177,6 +177,7 @@ fn new_config(request: &TrainRequest) -> TrainConfig {
         None if scene::is_blender_scene(&request.config.scene) => [1.0; 3],
         None => [0.0; 3],
     };
+    config.test_pose = config.test_pose.with_protocol_defaults(&request.given);
     config
 }
 
@@ -213,23 +214,30 @@ fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig
     let mut contradictions = Vec::new();
     for id in &request.given {
         // Where each flag is saved in config.json; flags that are not settings say nothing here.
-        let pointer = match id.as_str() {
+        let pointers: Vec<String> = match id.as_str() {
             "out" | "resume" | "force" | "scene" | "steps" => continue,
-            "init_count" => "/random_init_count".to_string(),
-            "test_pose_steps" => "/test_pose/steps".to_string(),
-            "vggt_dtype" => "/vggt/dtype".to_string(),
-            "vggt_chunk" => "/vggt/frame_chunk".to_string(),
-            "vggt_config" => "/vggt/config".to_string(),
-            other => format!("/{other}"),
+            "init_count" => vec!["/random_init_count".into()],
+            "protocol" => vec!["/test_pose/protocol".into()],
+            "test_pose_steps" => vec!["/test_pose/steps".into()],
+            "test_pose_lr" => vec!["/test_pose/lr_init".into(), "/test_pose/lr_final".into()],
+            "vggt_dtype" => vec!["/vggt/dtype".into()],
+            "vggt_chunk" => vec!["/vggt/frame_chunk".into()],
+            "vggt_config" => vec!["/vggt/config".into()],
+            other => vec![format!("/{other}")],
         };
-        let (a, s) = (asked_json.pointer(&pointer), saved_json.pointer(&pointer));
+        let read = |json: &serde_json::Value| -> Vec<String> {
+            pointers
+                .iter()
+                .map(|p| json.pointer(p).map(|v| v.to_string()).unwrap_or_default())
+                .collect()
+        };
+        let (a, s) = (read(&asked_json), read(&saved_json));
         if a != s {
-            let show = |v: Option<&serde_json::Value>| v.map(|v| v.to_string()).unwrap_or_default();
             contradictions.push(format!(
                 "--{} {} (the run has {})",
                 id.replace('_', "-"),
-                show(a),
-                show(s)
+                a.join(":"),
+                s.join(":")
             ));
         }
     }

@@ -44,6 +44,11 @@ pub struct PosesRequest {
     pub weights: Option<PathBuf>,
     #[command(flatten)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
+    /// The global alignment (VGGT-X's epipolar objective) of the initial cameras: on or off. After the
+    /// feature SfM its cameras are kept only when the re-triangulated tracks fit them at least as well;
+    /// in sessions it runs once over the whole set.
+    #[arg(long, value_enum, default_value = "on")]
+    pub align: crate::align::AlignMode,
     /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.
     #[arg(long, value_enum, default_value = "sift")]
     pub features: Detector,
@@ -135,6 +140,7 @@ pub fn estimate_poses(args: &PosesRequest) -> Result<PosesSummary> {
             detector: args.features,
             max_image_size: args.max_image_size,
             positioning: args.positioning,
+            align: args.align,
         },
         PoseInit::Vggt => Initializer::Vggt {
             weights: args
@@ -142,6 +148,7 @@ pub fn estimate_poses(args: &PosesRequest) -> Result<PosesSummary> {
                 .clone()
                 .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
             settings: args.vggt.clone(),
+            align: args.align,
         },
     };
     let (mut reconstruction, ordered, pieces) = if args.stream {
@@ -235,7 +242,7 @@ fn in_sessions(args: &PosesRequest, images: &[PathBuf], init: &Initializer) -> R
         size,
         overlap,
         bundle_adjustment: true,
-        global_alignment: true,
+        global_alignment: init.align().is_on(),
         loop_closure: !args.no_loop_closure,
         progress: true,
     };
@@ -296,23 +303,8 @@ fn in_sessions(args: &PosesRequest, images: &[PathBuf], init: &Initializer) -> R
              cameras)"
         ),
     }
-    match &run.alignment {
-        Some(a) => crate::errln!(
-            "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px, track \
-             reprojection error {:.3} → {:.3} px: {}",
-            a.pairs,
-            a.matches,
-            a.initial_median_error,
-            a.final_median_error,
-            a.reprojection_error.0,
-            a.reprojection_error.1,
-            if a.accepted {
-                "kept"
-            } else {
-                "discarded (the tracks fit worse)"
-            }
-        ),
-        None => crate::errln!("global alignment skipped: the merged points have no tracks to match on"),
+    if options.global_alignment {
+        crate::errln!("{}", crate::sfm::alignment::describe(run.alignment.as_ref()));
     }
     if run.dropped_points > 0 {
         crate::errln!(

@@ -95,12 +95,14 @@ fn estimate_cameras(
                 .clone()
                 .context("--init vggt needs --weights FILE (VGGT-1B model.safetensors)")?,
             settings: config.vggt.clone(),
+            align: config.align,
         },
         InitKind::Known | InitKind::Features => Initializer::Features {
             focal: None,
             detector: config.features,
             max_image_size: crate::features::DEFAULT_MAX_IMAGE_SIZE,
             positioning: config.positioning,
+            align: config.align,
         },
     };
     if images.len() < 2 {

@@ -6,15 +6,13 @@
 //! ([`super::optimise_sessions`], first camera fixed), merge the sessions' points, close loops across
 //! sessions and solve the whole view graph again (feature initializer, [`super::loop_closure`]),
 //! bundle-adjust the merged tracks over the whole set ([`crate::sfm::whole_set_bundle`]) and run the
-//! global alignment over the whole set ([`super::whole_set`]). A session keeps only its cameras and
+//! global alignment over the whole set ([`crate::sfm::alignment`]). A session keeps only its cameras and
 //! points once it is done; its images and features are dropped with the session's reconstruction
 //! (except for the loop closure, which keeps every image's features). Streaming a capture through a
 //! sliding window is [`super::stream_capture`].
 //!
-//! The global alignment minimises epipolar distances only; after the bundle adjustment it can move the
-//! cameras away from what the tracks say (on fountain_p11 it raised the tracks' reprojection error from
-//! 0.49 to 0.56 px), so its cameras are kept only when the re-triangulated tracks fit them at least as
-//! well as before.
+//! The global alignment's cameras are kept only when the re-triangulated tracks fit them at least as well
+//! as before ([`crate::sfm::alignment::align_checked`]).
 //!
 //! Merging points: the same image gets the same keypoints in every session (detection is
 //! deterministic), so two session points that share an `(image, keypoint)` observation are the same scene
@@ -31,12 +29,10 @@ use nalgebra::Vector3;
 
 use super::loop_closure::{CaptureGraph, LoopClosureSummary, MAX_LOOP_CLOSURE_IMAGES};
 use super::pose_graph::{PoseGraphReport, Session, SessionGraphParams, optimise_sessions};
-use super::whole_set::{GlobalAlignmentSummary, align_whole_set};
 use super::{JoinParams, Similarity3, join_session, order_images, split_sessions};
+use crate::align::AlignMode;
 use crate::geometry::Pose;
-use crate::geometry::triangulate::{
-    TriangulationChecks, pixel_reprojection_error, triangulate_checked_pixels,
-};
+use crate::sfm::alignment::{GlobalAlignmentSummary, align_checked, retriangulate};
 use crate::sfm::pipeline::stage_bar;
 use crate::sfm::whole_set_bundle::{BundleSummary, bundle_whole_set};
 use crate::sfm::{GraphStats, Initializer, Reconstruction, SparsePoint};
@@ -155,6 +151,12 @@ pub fn reconstruct_in_sessions(
         }
         _ => None,
     };
+    // The alignment over the whole set replaces the feature pieces' own; VGGT's depth points have no
+    // tracks for it, so VGGT pieces keep theirs.
+    let piece_init = match init {
+        Initializer::Features { .. } if options.global_alignment => init.with_align(AlignMode::Off),
+        _ => init.clone(),
+    };
     for (k, range) in ranges.iter().enumerate() {
         let files = &ordered[range.clone()];
         bar.set_message(format!(
@@ -164,7 +166,7 @@ pub fn reconstruct_in_sessions(
         ));
         let r = match capture_graph.as_mut() {
             Some(graph) => graph.estimate_session(&ordered, range.clone()),
-            None => init.estimate(files, false),
+            None => piece_init.estimate(files, false),
         }
         .with_context(|| {
             format!(
@@ -357,21 +359,7 @@ pub fn reconstruct_in_sessions(
     };
     let alignment = if options.global_alignment {
         let bar = stage_bar(options.progress, 1, "alignment");
-        let mut aligned = reconstruction.clone();
-        let summary = align_whole_set(&mut aligned).map(|mut summary| {
-            retriangulate(&mut aligned);
-            summary.reprojection_error = (
-                reconstruction.mean_reprojection_error,
-                aligned.mean_reprojection_error,
-            );
-            // The epipolar loss ignores the 3-D consistency of the tracks; keep its cameras only when the
-            // tracks agree with them at least as well.
-            summary.accepted = aligned.mean_reprojection_error <= reconstruction.mean_reprojection_error;
-            if summary.accepted {
-                reconstruction = aligned;
-            }
-            summary
-        });
+        let summary = align_checked(&mut reconstruction);
         bar.inc(1);
         bar.finish();
         summary
@@ -502,54 +490,6 @@ impl PointMerger {
         }
         self.points
     }
-}
-
-/// Re-triangulates every track of two or more registered observations from the current cameras, drops
-/// the points that fail the checks, and recomputes the mean reprojection error.
-fn retriangulate(reconstruction: &mut Reconstruction) {
-    let checks = TriangulationChecks::default();
-    let intrinsics = reconstruction.intrinsics;
-    let k1 = reconstruction.k1;
-    let poses = &reconstruction.poses;
-    let mut error_sum = 0.0;
-    let mut observations = 0usize;
-    reconstruction.points.retain_mut(|point| {
-        if point.track.is_empty() {
-            return true;
-        }
-        let mut track = Vec::with_capacity(point.track.len());
-        let mut pixels = Vec::with_capacity(point.track.len());
-        for (&o, &px) in point.track.iter().zip(&point.pixels) {
-            if poses[o.0].is_some() {
-                track.push(o);
-                pixels.push(px);
-            }
-        }
-        if track.len() < 2 {
-            return false;
-        }
-        let views: Vec<Pose> = track.iter().map(|o| poses[o.0].unwrap()).collect();
-        let Some(position) = triangulate_checked_pixels(&views, &pixels, intrinsics, k1, &checks) else {
-            return false;
-        };
-        let errors: Vec<f64> = views
-            .iter()
-            .zip(&pixels)
-            .filter_map(|(v, p)| pixel_reprojection_error(v, &position, p, intrinsics, k1))
-            .collect();
-        error_sum += errors.iter().sum::<f64>();
-        observations += errors.len();
-        point.position = position;
-        point.error = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
-        point.track = track;
-        point.pixels = pixels;
-        true
-    });
-    reconstruction.mean_reprojection_error = if observations > 0 {
-        error_sum / observations as f64
-    } else {
-        f64::NAN
-    };
 }
 
 #[cfg(test)]

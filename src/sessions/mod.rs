@@ -26,7 +26,6 @@ pub mod reference;
 pub mod split;
 pub mod stream;
 pub mod stream_capture;
-pub mod whole_set;
 
 use nalgebra::Vector3;
 

@@ -7,6 +7,7 @@ use anyhow::Result;
 
 use super::vggt_init::{VGGT_BYTES_PER_IMAGE, VggtSettings};
 use super::{Detector, Positioning, Reconstruction, SfmOptions};
+use crate::align::AlignMode;
 
 /// How each piece of the capture gets its cameras: the same code as the single run.
 #[derive(Clone, Debug)]
@@ -18,11 +19,16 @@ pub enum Initializer {
         /// Longest side the features are found at ([`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
         max_image_size: u32,
         positioning: Positioning,
+        /// The global alignment after the feature SfM, kept only when the tracks fit it
+        /// ([`crate::sfm::alignment::align_checked`]).
+        align: AlignMode,
     },
     /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).
     Vggt {
         weights: PathBuf,
         settings: VggtSettings,
+        /// The global alignment of VGGT's cameras on feature matches.
+        align: AlignMode,
     },
 }
 
@@ -34,13 +40,45 @@ impl Initializer {
     /// `progress`.
     pub fn estimate(&self, images: &[PathBuf], progress: bool) -> Result<Reconstruction> {
         match self {
-            Initializer::Vggt { weights, settings } => {
-                crate::sfm::estimate_cameras_vggt(images, weights, settings, progress)
-            }
-            Initializer::Features { .. } => {
-                crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())
+            Initializer::Vggt {
+                weights,
+                settings,
+                align,
+            } => crate::sfm::estimate_cameras_vggt(images, weights, settings, *align, progress),
+            Initializer::Features { align, .. } => {
+                let mut reconstruction =
+                    crate::sfm::estimate_cameras(images, &self.sfm_options(progress).unwrap_or_default())?;
+                if align.is_on() {
+                    let bar = super::pipeline::stage_bar(progress, 1, "alignment");
+                    let summary = super::alignment::align_checked(&mut reconstruction);
+                    bar.inc(1);
+                    bar.finish();
+                    if progress {
+                        crate::errln!("{}", super::alignment::describe(summary.as_ref()));
+                    }
+                    if let Some(report) = reconstruction.report.as_mut() {
+                        report.alignment = summary;
+                    }
+                }
+                Ok(reconstruction)
             }
         }
+    }
+
+    /// Whether the global alignment runs after the initial cameras.
+    pub fn align(&self) -> AlignMode {
+        match self {
+            Initializer::Features { align, .. } | Initializer::Vggt { align, .. } => *align,
+        }
+    }
+
+    /// The same initializer with the alignment set to `align`.
+    pub fn with_align(&self, align: AlignMode) -> Initializer {
+        let mut init = self.clone();
+        match &mut init {
+            Initializer::Features { align: a, .. } | Initializer::Vggt { align: a, .. } => *a = align,
+        }
+        init
     }
 
     /// The settings of the feature pipeline (`None` for VGGT).
@@ -51,6 +89,7 @@ impl Initializer {
                 detector,
                 max_image_size,
                 positioning,
+                ..
             } => {
                 let mut options = SfmOptions {
                     focal: *focal,

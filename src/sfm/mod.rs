@@ -24,6 +24,7 @@
 //!    and triangulation. The final rounds use tighter robust thresholds (Huber 1 px, outliers above
 //!    2.5 px) than those while images are added (2 px, 4 px).
 
+pub mod alignment;
 pub mod check;
 pub mod export;
 pub mod focal;

@@ -566,6 +566,7 @@ pub fn solve_view_graph(
         attempts,
         check,
         registered_against_model: Vec::new(),
+        alignment: None,
     });
     Ok(reconstruction)
 }
@@ -675,6 +676,9 @@ pub struct CameraReport {
     pub check: SolutionCheck,
     /// Images the view graph left out that [`super::late_registration::register_against_model`] placed.
     pub registered_against_model: Vec<ModelRegistration>,
+    /// The global alignment after the SfM (`--align on`); `check` is of the cameras before it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<super::alignment::GlobalAlignmentSummary>,
 }
 
 /// The one-line summary: registered images, points, mean reprojection error, time, and the names of

@@ -2,8 +2,11 @@
 //!
 //! VGGT predicts every image's camera and depth in one pass; pairs whose predicted relative rotation is
 //! under 30° are matched and the alignment refines the cameras and the shared intrinsics on them. The
-//! points are VGGT's depth unprojected through the aligned cameras (pixels with depth confidence at or
-//! above the 0.5 % quantile, as VGGT-X filters them).
+//! points are VGGT's depth unprojected through the aligned cameras at the matched pixels, as VGGT-X
+//! starts its Gaussians: both ends of every match whose histogram weight at VGGT's cameras is above 0.1
+//! ([`crate::align::MatchWeights`]), with depth confidence at or above the 0.5 % quantile, at most 500 k.
+//! Only when fewer than [`MIN_MATCHED_POINTS`] remain does every confident pixel count instead (and the
+//! log says so).
 //!
 //! Deviation from VGGT-X: the matches come from our ORB features (brute-force Hamming, mutual and ratio
 //! test, no RANSAC) instead of XFeat*, which needs learned weights of its own.
@@ -17,7 +20,10 @@ use rayon::prelude::*;
 
 use super::pipeline::{detect_all, stage_bar};
 use super::{GraphStats, Reconstruction, SparsePoint};
-use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
+use crate::align::{
+    AlignMode, AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, match_weights,
+    pairs_under_rotation,
+};
 use crate::features::{FeatureParams, MatchParams, OrbParams, match_features};
 use crate::geometry::Pose;
 use crate::vggt::config::ArchitectureSource;
@@ -58,6 +64,12 @@ impl Default for VggtSettings {
 /// At most this many points in the cloud.
 const MAX_POINTS: usize = 500_000;
 
+/// Matches whose histogram weight is above this give the initial points (VGGT-X's threshold).
+pub const MATCHED_POINT_MIN_WEIGHT: f64 = 0.1;
+
+/// Fewer matched points than this and the points come from every confident pixel instead.
+pub const MIN_MATCHED_POINTS: usize = 1000;
+
 /// VGGT cameras refined by the global alignment, for the given images (all the same size). The
 /// architecture is `settings.config` when given, else the `config.json` beside `weights`, else VGGT-1B
 /// ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
@@ -67,6 +79,7 @@ pub fn estimate_cameras_vggt(
     images: &[PathBuf],
     weights: &Path,
     settings: &VggtSettings,
+    align: AlignMode,
     show_progress: bool,
 ) -> Result<Reconstruction> {
     let start = Instant::now();
@@ -188,48 +201,80 @@ pub fn estimate_cameras_vggt(
         width,
         height,
     };
-    let aligned = global_alignment(&poses, intrinsics, &matches, &AlignOptions::default());
-    let (poses, intrinsics, note) = match aligned {
-        Some(a) => {
-            let note = format!(
-                "global alignment: {} pairs, {} matches, median epipolar error {:.2} → {:.2} px",
-                a.pairs_used, a.matches_used, a.initial_median_error, a.final_median_error
-            );
-            (a.poses, a.intrinsics, note)
+    let options = AlignOptions::default();
+    let (poses, intrinsics, weights, note) = if align.is_on() {
+        match global_alignment(&poses, intrinsics, &matches, &options) {
+            Some(a) => {
+                let note = format!(
+                    "global alignment: {} pairs, {} matches, weighted mean epipolar error {:.3} → {:.3} px \
+                     (median {:.2} → {:.2} px)",
+                    a.pairs_used,
+                    a.matches_used,
+                    a.losses.first().copied().unwrap_or(f64::NAN),
+                    a.final_loss,
+                    a.initial_median_error,
+                    a.final_median_error
+                );
+                (a.poses, a.intrinsics, a.match_weights, note)
+            }
+            None => {
+                let weights =
+                    match_weights(&poses, intrinsics, &matches, options.max_pair_rotation_deg).weights;
+                let note = "global alignment skipped: no pair under 30° with usable matches".to_string();
+                (poses, intrinsics, weights, note)
+            }
         }
-        None => (
+    } else {
+        let weights = match_weights(&poses, intrinsics, &matches, options.max_pair_rotation_deg).weights;
+        (
             poses,
             intrinsics,
-            "global alignment skipped: no pair under 30° with usable matches".to_string(),
-        ),
+            weights,
+            "global alignment off (--align off)".to_string(),
+        )
     };
 
-    // Depth unprojected through the aligned cameras at the model resolution.
+    // Depth unprojected through the (aligned) cameras at the model resolution.
     let min_confidence = prediction.confidence_quantile(0.005);
     let (mw, mh) = (prediction.model_width, prediction.model_height);
     let sx = mw as f64 / width as f64;
     let sy = mh as f64 / height as f64;
-    let mut points = Vec::new();
-    for (k, frame) in prediction.frames.iter().enumerate() {
+    let unproject = |k: usize, i: usize| -> Option<SparsePoint> {
+        let frame = &prediction.frames[k];
+        let (d, c) = (frame.depth[i], frame.depth_confidence[i]);
+        if c < min_confidence || !d.is_finite() || d <= 0.0 {
+            return None;
+        }
         let pose = poses[k];
         let (f_x, f_y) = (intrinsics.focal * sx, intrinsics.focal * sy);
         let (c_x, c_y) = (intrinsics.cx * sx, intrinsics.cy * sy);
-        for (i, (&d, &c)) in frame.depth.iter().zip(&frame.depth_confidence).enumerate() {
-            if c < min_confidence || !d.is_finite() || d <= 0.0 {
-                continue;
-            }
-            let (u, v) = ((i % mw) as f64 + 0.5, (i / mw) as f64 + 0.5);
-            let camera_point = Vector3::new((u - c_x) / f_x * d as f64, (v - c_y) / f_y * d as f64, d as f64);
-            let position = pose.rotation.transpose() * (camera_point - pose.translation);
-            points.push(SparsePoint {
-                position,
-                color: frame.colors[i],
-                error: 0.0,
-                track: Vec::new(),
-                pixels: Vec::new(),
-            });
-        }
-    }
+        let (u, v) = ((i % mw) as f64 + 0.5, (i / mw) as f64 + 0.5);
+        let camera_point = Vector3::new((u - c_x) / f_x * d as f64, (v - c_y) / f_y * d as f64, d as f64);
+        Some(SparsePoint {
+            position: pose.rotation.transpose() * (camera_point - pose.translation),
+            color: frame.colors[i],
+            error: 0.0,
+            track: Vec::new(),
+            pixels: Vec::new(),
+        })
+    };
+    let matched = matched_pixels(&matches, &weights, (sx, sy), (mw, mh));
+    let mut points: Vec<SparsePoint> = matched.iter().filter_map(|&(k, i)| unproject(k, i)).collect();
+    let points_note = if points.len() >= MIN_MATCHED_POINTS {
+        format!(
+            "points from the matched pixels (weight > {MATCHED_POINT_MIN_WEIGHT}, confidence ≥ the 0.5 % quantile)"
+        )
+    } else {
+        let matched_points = points.len();
+        points = (0..prediction.frames.len())
+            .flat_map(|k| (0..mw * mh).map(move |i| (k, i)))
+            .filter_map(|(k, i)| unproject(k, i))
+            .collect();
+        format!(
+            "points from every confident pixel: only {matched_points} matched pixels (weight > \
+             {MATCHED_POINT_MIN_WEIGHT}) have confident depth, fewer than {MIN_MATCHED_POINTS}"
+        )
+    };
     if points.len() > MAX_POINTS {
         let step = points.len() as f64 / MAX_POINTS as f64;
         points = (0..MAX_POINTS)
@@ -262,13 +307,38 @@ pub fn estimate_cameras_vggt(
     };
     if show_progress {
         crate::errln!(
-            "VGGT ({run_note}): {} images, {} points, {note}, {:.1} s",
+            "VGGT ({run_note}): {} images, {note}, {} {points_note}, {:.1} s",
             reconstruction.registered(),
             reconstruction.points.len(),
             start.elapsed().as_secs_f64()
         );
     }
     Ok(reconstruction)
+}
+
+/// The distinct `(frame, pixel index)` at the model resolution of both ends of every match whose weight
+/// is above [`MATCHED_POINT_MIN_WEIGHT`] (pixel centres at half-integers: a keypoint at `x` lies in
+/// pixel `⌊x·s⌋`).
+fn matched_pixels(
+    matches: &[PixelMatches],
+    weights: &[Vec<f64>],
+    (sx, sy): (f64, f64),
+    (mw, mh): (usize, usize),
+) -> Vec<(usize, usize)> {
+    let index = |p: &[f64; 2]| -> Option<usize> {
+        let (u, v) = ((p[0] * sx).floor(), (p[1] * sy).floor());
+        (u >= 0.0 && v >= 0.0 && (u as usize) < mw && (v as usize) < mh).then(|| v as usize * mw + u as usize)
+    };
+    let mut pixels = std::collections::BTreeSet::new();
+    for (pair, weights) in matches.iter().zip(weights) {
+        for ((a, b), &w) in pair.points_i.iter().zip(&pair.points_j).zip(weights) {
+            if w > MATCHED_POINT_MIN_WEIGHT {
+                pixels.extend(index(a).map(|i| (pair.i, i)));
+                pixels.extend(index(b).map(|i| (pair.j, i)));
+            }
+        }
+    }
+    pixels.into_iter().collect()
 }
 
 /// The most frames one VGGT pass may take within `budget` bytes at `bytes_per_frame`: all of them
@@ -280,6 +350,29 @@ fn single_pass_frames(budget: u64, bytes_per_frame: u64) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn matched_pixels_are_both_ends_of_the_heavy_matches_once_each() {
+        let matches = [
+            PixelMatches {
+                i: 0,
+                j: 1,
+                points_i: vec![[0.5, 0.5], [3.9, 1.2], [7.5, 7.5]],
+                points_j: vec![[1.5, 0.5], [3.9, 1.2], [-0.5, 2.0]],
+            },
+            PixelMatches {
+                i: 0,
+                j: 2,
+                points_i: vec![[0.7, 0.2]],
+                points_j: vec![[4.0, 4.0]],
+            },
+        ];
+        // The second match is too light; the third's end in image 1 lies outside.
+        let weights = [vec![1.0, 0.1, 2.0], vec![0.5]];
+        // Model resolution half the image's: 4 × 4 pixels.
+        let pixels = matched_pixels(&matches, &weights, (0.5, 0.5), (4, 4));
+        assert_eq!(pixels, vec![(0, 0), (0, 15), (1, 0), (2, 10)]);
+    }
 
     #[test]
     fn a_capture_is_split_only_past_the_budget_and_passes_can_overlap() {

@@ -130,6 +130,11 @@ pub struct TrainConfig {
     #[command(flatten)]
     #[serde(default)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
+    /// The global alignment (VGGT-X's epipolar objective) of the estimated cameras: on or off. After the
+    /// feature SfM its cameras are kept only when the re-triangulated tracks fit them at least as well.
+    #[serde(default)]
+    #[arg(long, value_enum, default_value = "on")]
+    pub align: crate::align::AlignMode,
     /// Feature detector of the COLMAP-free feature path: sift (distinctive across wide baselines) or orb.
     #[serde(default)]
     #[arg(long, value_enum, default_value = "sift")]
@@ -197,6 +202,7 @@ impl Default for TrainConfig {
             init: InitKind::Known,
             weights: None,
             vggt: crate::sfm::vggt_init::VggtSettings::default(),
+            align: crate::align::AlignMode::default(),
             features: Detector::default(),
             positioning: Positioning::default(),
             random_init_count: DEFAULT_RANDOM_INIT_COUNT,

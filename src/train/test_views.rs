@@ -5,8 +5,9 @@
 //! Each step renders the current camera, takes the training loss `(1 − λ)·L1 + λ·(1 − SSIM)` against the
 //! test image on the GPU, runs the rasterizer's backward for the 12 camera-gradient floats, and takes one
 //! Adam step of the same 9-D pose residual the training cameras use ([`PoseRefiner`]). The learning rate
-//! decays log-linearly from `lr_init` to `lr_final`. The camera of the lowest loss seen is returned (the
-//! last update is rendered once more so that it can win too).
+//! decays log-linearly from `lr.start` to `lr.end`. Under InstantSplat's protocol the camera of the
+//! lowest loss seen is returned (the last update is rendered once more so that it can win too); under
+//! VGGT-X's, the last one ([`TestProtocol`]).
 
 use anyhow::{Context, Result, ensure};
 
@@ -19,19 +20,112 @@ use crate::gpu::GpuContext;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
 use crate::scene::View;
 
-/// How a test camera is optimised.
+/// Whose test-view protocol the evaluation follows: `--protocol`.
+#[derive(
+    clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum TestProtocol {
+    /// InstantSplat's: 500 steps per view at 1e-3 → 1e-4, the camera of the lowest loss kept.
+    #[default]
+    Instantsplat,
+    /// VGGT-X's: 5000 steps per view at 1e-4 → 1e-5, the last camera kept.
+    #[value(name = "vggt-x")]
+    VggtX,
+}
+
+impl TestProtocol {
+    pub fn steps(self) -> usize {
+        match self {
+            TestProtocol::Instantsplat => 500,
+            TestProtocol::VggtX => 5000,
+        }
+    }
+
+    pub fn rates(self) -> RateRange {
+        match self {
+            TestProtocol::Instantsplat => RateRange {
+                start: 1e-3,
+                end: 1e-4,
+            },
+            TestProtocol::VggtX => RateRange {
+                start: 1e-4,
+                end: 1e-5,
+            },
+        }
+    }
+
+    /// Whether the camera of the lowest loss is returned (else the last one).
+    pub fn keeps_best(self) -> bool {
+        self == TestProtocol::Instantsplat
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TestProtocol::Instantsplat => "instantsplat",
+            TestProtocol::VggtX => "vggt-x",
+        }
+    }
+}
+
+/// A learning rate decayed log-linearly from `start` to `end`; `A:B` on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RateRange {
+    #[serde(rename = "lr_init")]
+    pub start: f64,
+    #[serde(rename = "lr_final")]
+    pub end: f64,
+}
+
+impl std::str::FromStr for RateRange {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        let rate = |s: &str| -> Result<f64, String> {
+            match s.trim().parse::<f64>() {
+                Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+                _ => Err(format!("{s:?} is not a positive learning rate")),
+            }
+        };
+        let (a, b) = text
+            .split_once(':')
+            .ok_or_else(|| format!("{text:?} is not START:END (for example 1e-4:1e-5)"))?;
+        Ok(RateRange {
+            start: rate(a)?,
+            end: rate(b)?,
+        })
+    }
+}
+
+impl std::fmt::Display for RateRange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:e}:{:e}", self.start, self.end)
+    }
+}
+
+/// How a test camera is optimised. The steps and rates left unset on the command line are the
+/// protocol's ([`TestPoseSettings::for_protocol`]).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
 pub struct TestPoseSettings {
+    /// The test-view protocol: instantsplat (500 steps per view at 1e-3 → 1e-4, the best-loss camera)
+    /// or vggt-x (5000 steps at 1e-4 → 1e-5, the last camera); --test-pose-steps and --test-pose-lr
+    /// override its steps and rates.
+    #[serde(default)]
+    #[arg(
+        long = "protocol",
+        id = "protocol",
+        value_enum,
+        default_value = "instantsplat"
+    )]
+    pub protocol: TestProtocol,
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated
-    /// (InstantSplat 500, VGGT-X 5000; 0 scores the estimated camera as is).
+    /// (0 scores the estimated camera as is; default: the protocol's).
     #[arg(long = "test-pose-steps", id = "test_pose_steps", default_value_t = 500)]
     pub steps: usize,
-    /// Learning rate of the pose residual at the first step.
-    #[arg(skip = TestPoseSettings::default().lr_init)]
-    pub lr_init: f64,
-    /// Learning rate at the last step (log-linear decay in between).
-    #[arg(skip = TestPoseSettings::default().lr_final)]
-    pub lr_final: f64,
+    /// Learning rate of the pose residual, START:END, log-linear in between (default: the protocol's).
+    #[serde(flatten)]
+    #[arg(long = "test-pose-lr", id = "test_pose_lr", default_value = "1e-3:1e-4")]
+    pub lr: RateRange,
     /// λ of the D-SSIM term.
     #[arg(skip = DEFAULT_SSIM_WEIGHT)]
     pub ssim_weight: f32,
@@ -40,14 +134,39 @@ pub struct TestPoseSettings {
 }
 
 impl Default for TestPoseSettings {
-    /// InstantSplat's budget (500 steps per view) at its rotation rate (1e-3, decayed to 1e-4).
     fn default() -> Self {
+        TestPoseSettings::for_protocol(TestProtocol::default())
+    }
+}
+
+impl TestPoseSettings {
+    /// The protocol's steps and rates.
+    pub fn for_protocol(protocol: TestProtocol) -> Self {
         TestPoseSettings {
-            steps: 500,
-            lr_init: 1e-3,
-            lr_final: 1e-4,
+            protocol,
+            steps: protocol.steps(),
+            lr: protocol.rates(),
             ssim_weight: DEFAULT_SSIM_WEIGHT,
             adam: AdamHyper::default(),
+        }
+    }
+
+    /// These settings with the protocol's steps and rates where the command line did not give them
+    /// (`given` holds the ids of the flags given).
+    pub fn with_protocol_defaults(self, given: &[String]) -> Self {
+        let given = |id: &str| given.iter().any(|g| g == id);
+        TestPoseSettings {
+            steps: if given("test_pose_steps") {
+                self.steps
+            } else {
+                self.protocol.steps()
+            },
+            lr: if given("test_pose_lr") {
+                self.lr
+            } else {
+                self.protocol.rates()
+            },
+            ..self
         }
     }
 }
@@ -60,7 +179,7 @@ pub struct TestPoseStats {
     /// The loss of the camera rendered at each step (before that step's update), then of the final one:
     /// `steps + 1` values, `losses[0]` being the estimated camera's.
     pub losses: Vec<f32>,
-    /// Index into `losses` of the camera returned.
+    /// Index into `losses` of the camera returned (the lowest loss, or the last under VGGT-X's protocol).
     pub best_index: usize,
     /// PSNR (dB, unclamped render) of the estimated and of the returned camera.
     pub initial_psnr: f32,
@@ -166,10 +285,9 @@ impl TestPoseOptimiser {
             camera.height
         );
         ensure!(
-            settings.lr_init > 0.0 && settings.lr_final > 0.0,
-            "test pose learning rates must be positive (got {} → {})",
-            settings.lr_init,
-            settings.lr_final
+            settings.lr.start > 0.0 && settings.lr.end > 0.0,
+            "test pose learning rates must be positive (got {})",
+            settings.lr
         );
         self.target.clear();
         self.target.extend_from_slice(target.as_raw());
@@ -189,7 +307,7 @@ impl TestPoseOptimiser {
                 initial_psnr = stats.psnr();
             }
             losses.push(stats.loss);
-            if stats.loss < best.0 {
+            if stats.loss < best.0 || (last && !settings.protocol.keeps_best()) {
                 best = (stats.loss, step, current, stats.psnr());
             }
             if last {
@@ -205,7 +323,7 @@ impl TestPoseOptimiser {
                 0,
                 camera,
                 &g,
-                log_lerp(settings.lr_init, settings.lr_final, t),
+                log_lerp(settings.lr.start, settings.lr.end, t),
                 length,
                 settings.adam,
             );
@@ -366,8 +484,10 @@ mod tests {
 
         let settings = TestPoseSettings {
             steps: 25,
-            lr_init: 3e-3,
-            lr_final: 1e-3,
+            lr: RateRange {
+                start: 3e-3,
+                end: 1e-3,
+            },
             ..Default::default()
         };
         let (refined, stats) = optimise_test_camera(
@@ -409,6 +529,94 @@ mod tests {
         // The reported change is the distance between the estimated and the returned camera.
         let (change, _) = pose_error(&estimated, &refined);
         assert!((stats.rotation_change_deg - change).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_protocols_set_steps_rates_and_the_camera_kept() {
+        let vggt_x = TestPoseSettings::for_protocol(TestProtocol::VggtX);
+        assert_eq!((vggt_x.steps, vggt_x.lr.start, vggt_x.lr.end), (5000, 1e-4, 1e-5));
+        assert!(!TestProtocol::VggtX.keeps_best() && TestProtocol::Instantsplat.keeps_best());
+        assert_eq!(TestPoseSettings::default().steps, 500);
+        // Flags given on the command line win over the protocol's values.
+        let asked = TestPoseSettings {
+            protocol: TestProtocol::VggtX,
+            steps: 20,
+            lr: "2e-4:2e-5".parse().unwrap(),
+            ..Default::default()
+        };
+        let none = asked.with_protocol_defaults(&[]);
+        assert_eq!((none.steps, none.lr), (5000, TestProtocol::VggtX.rates()));
+        let both = asked.with_protocol_defaults(&["test_pose_steps".into(), "test_pose_lr".into()]);
+        assert_eq!((both.steps, both.lr.start, both.lr.end), (20, 2e-4, 2e-5));
+        for bad in ["1e-4", "a:1e-5", "1e-4:0", "1e-4:-1", "1e-4:inf"] {
+            assert!(bad.parse::<RateRange>().is_err(), "{bad}");
+        }
+        assert_eq!(
+            TestProtocol::VggtX
+                .rates()
+                .to_string()
+                .parse::<RateRange>()
+                .unwrap(),
+            TestProtocol::VggtX.rates()
+        );
+    }
+
+    /// Under VGGT-X's protocol the last camera is returned, even when an earlier one had a lower loss.
+    #[test]
+    fn vggt_x_keeps_the_last_camera() {
+        let ctx = GpuContext::new().unwrap();
+        let rasterizer = Rasterizer::new(&ctx).unwrap();
+        let truth = test_camera(48, 48, 5);
+        let mut scene = random_scene(80, 0, 5, &truth);
+        scene.raw_opacities.iter_mut().for_each(|o| *o = o.abs() + 1.0);
+        let gaussians = GpuGaussians::upload(&ctx, &scene).unwrap();
+        let render = RenderSettings {
+            background: [0.2, 0.3, 0.4],
+            active_sh_degree: 0,
+        };
+        let rgba = rasterizer
+            .forward(&ctx, &gaussians, &truth, &render)
+            .unwrap()
+            .read_rgba(&ctx);
+        let raw: Vec<f32> = rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).collect();
+        let target = image::Rgb32FImage::from_raw(48, 48, raw).unwrap();
+        // Starting next to the true camera with a far too large rate: the loss at step 0 is the lowest.
+        let start = refined_camera(&truth, &[0.01, 0.0, 0.0, 0.0, 0.005, 0.0, 0.0, 0.0, 0.0]);
+        let settings = TestPoseSettings {
+            steps: 6,
+            lr: "0.3:0.3".parse().unwrap(),
+            ..TestPoseSettings::for_protocol(TestProtocol::VggtX)
+        };
+        let (last, stats) = optimise_test_camera(
+            &ctx,
+            &rasterizer,
+            &gaussians,
+            &render,
+            &start,
+            &target,
+            &settings,
+            1.0,
+        )
+        .unwrap();
+        assert_eq!(stats.best_index, 6);
+        assert!(stats.losses[0] < stats.losses[6], "{:?}", stats.losses);
+        assert_ne!(last, start);
+        let best = TestPoseSettings {
+            protocol: TestProtocol::Instantsplat,
+            ..settings
+        };
+        let (kept, stats) = optimise_test_camera(
+            &ctx,
+            &rasterizer,
+            &gaussians,
+            &render,
+            &start,
+            &target,
+            &best,
+            1.0,
+        )
+        .unwrap();
+        assert_eq!((stats.best_index, kept), (0, start));
     }
 
     #[test]

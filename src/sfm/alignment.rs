@@ -1,15 +1,21 @@
-//! The global alignment over the whole set of a session run, on the matches that the merged tracks
-//! imply.
+//! The global alignment ([`crate::align`]) of a reconstruction with tracks (the feature initializer's, or
+//! a session run's merged one), on the matches its tracks imply, kept only when the re-triangulated tracks
+//! fit the aligned cameras at least as well: the epipolar loss ignores the 3-D consistency of the tracks,
+//! so after a bundle adjustment it can move the cameras away from what the tracks say (on fountain_p11
+//! it raised the tracks' reprojection error from 0.49 to 0.56 px).
 
 use std::collections::HashMap;
 
 use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
 use crate::geometry::Pose;
 use crate::geometry::distortion::undistort_pixel;
+use crate::geometry::triangulate::{
+    TriangulationChecks, pixel_reprojection_error, triangulate_checked_pixels,
+};
 use crate::sfm::{Reconstruction, SparsePoint};
 
-/// What the global alignment over the whole set did.
-#[derive(Clone, Debug)]
+/// What the global alignment over the whole set did (in report.json as `alignment`).
+#[derive(Clone, Debug, serde::Serialize)]
 pub struct GlobalAlignmentSummary {
     pub pairs: usize,
     pub matches: usize,
@@ -143,6 +149,93 @@ pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlig
         reprojection_error: (f64::NAN, f64::NAN),
         accepted: true,
     })
+}
+
+/// The log line of an alignment (`None`: it found no pair to work on).
+pub fn describe(summary: Option<&GlobalAlignmentSummary>) -> String {
+    match summary {
+        Some(a) => format!(
+            "global alignment: {} pairs, {} matches, median epipolar error {:.3} → {:.3} px, track \
+             reprojection error {:.3} → {:.3} px: {}",
+            a.pairs,
+            a.matches,
+            a.initial_median_error,
+            a.final_median_error,
+            a.reprojection_error.0,
+            a.reprojection_error.1,
+            if a.accepted {
+                "kept"
+            } else {
+                "discarded (the tracks fit worse)"
+            }
+        ),
+        None => "global alignment skipped: no two cameras under 30° share a track".to_string(),
+    }
+}
+
+/// [`align_whole_set`] on a copy, re-triangulated, and kept only when its tracks' mean reprojection error
+/// is not above the reconstruction's. `None` when no pair qualifies (the reconstruction is unchanged).
+pub fn align_checked(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
+    let mut aligned = reconstruction.clone();
+    let mut summary = align_whole_set(&mut aligned)?;
+    retriangulate(&mut aligned);
+    summary.reprojection_error = (
+        reconstruction.mean_reprojection_error,
+        aligned.mean_reprojection_error,
+    );
+    summary.accepted = aligned.mean_reprojection_error <= reconstruction.mean_reprojection_error;
+    if summary.accepted {
+        *reconstruction = aligned;
+    }
+    Some(summary)
+}
+
+/// Re-triangulates every track of two or more registered observations from the current cameras, drops
+/// the points that fail the checks, and recomputes the mean reprojection error.
+pub fn retriangulate(reconstruction: &mut Reconstruction) {
+    let checks = TriangulationChecks::default();
+    let intrinsics = reconstruction.intrinsics;
+    let k1 = reconstruction.k1;
+    let poses = &reconstruction.poses;
+    let mut error_sum = 0.0;
+    let mut observations = 0usize;
+    reconstruction.points.retain_mut(|point| {
+        if point.track.is_empty() {
+            return true;
+        }
+        let mut track = Vec::with_capacity(point.track.len());
+        let mut pixels = Vec::with_capacity(point.track.len());
+        for (&o, &px) in point.track.iter().zip(&point.pixels) {
+            if poses[o.0].is_some() {
+                track.push(o);
+                pixels.push(px);
+            }
+        }
+        if track.len() < 2 {
+            return false;
+        }
+        let views: Vec<Pose> = track.iter().map(|o| poses[o.0].unwrap()).collect();
+        let Some(position) = triangulate_checked_pixels(&views, &pixels, intrinsics, k1, &checks) else {
+            return false;
+        };
+        let errors: Vec<f64> = views
+            .iter()
+            .zip(&pixels)
+            .filter_map(|(v, p)| pixel_reprojection_error(v, &position, p, intrinsics, k1))
+            .collect();
+        error_sum += errors.iter().sum::<f64>();
+        observations += errors.len();
+        point.position = position;
+        point.error = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
+        point.track = track;
+        point.pixels = pixels;
+        true
+    });
+    reconstruction.mean_reprojection_error = if observations > 0 {
+        error_sum / observations as f64
+    } else {
+        f64::NAN
+    };
 }
 
 #[cfg(test)]
