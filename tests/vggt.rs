@@ -514,8 +514,8 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
     std::fs::remove_dir_all(&folder).unwrap();
 }
 
-/// `nvs poses --init vggt` with the tiny model: VGGT in bf16 (the default) over every frame in one
-/// pass, the alignment, and the cameras written as poses.json.
+/// `nvs poses --init vggt --align off` with the tiny model: VGGT in bf16 (the default) over every frame
+/// in one pass, no alignment, and the cameras written as poses.json.
 #[test]
 fn nvs_poses_runs_vggt_in_bf16_in_one_pass() {
     let folder = temp_dir("poses-cli");
@@ -537,15 +537,114 @@ fn nvs_poses_runs_vggt_in_bf16_in_one_pass() {
         .arg(&weights)
         .arg("--vggt-config")
         .arg(dir_config_path())
+        .args(["--align", "off"])
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{stderr}");
     assert!(
-        stderr.contains("VGGT (bf16, one pass of 3 frames, 8 frames per frame-attention call)"),
+        stderr.contains("VGGT (bf16, one pass of 3 frames, 8 frames per frame-attention call)")
+            && stderr.contains("global alignment off"),
         "{stderr}"
     );
     let entries = nvs::scene::poses_json::read_poses_json(&out.join("poses.json")).unwrap();
     assert_eq!(entries.len(), 3);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+/// The number before `after` in `text`, e.g. `number_before(s, " points from")`.
+fn number_before(text: &str, after: &str) -> Option<f64> {
+    let head = &text[..text.find(after)?];
+    head.rsplit(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// The VGGT-X pipeline end to end with the tiny model (random weights, so meaningless cameras: the
+/// plumbing and the invariants are checked, not the quality): `nvs train DIR --init vggt` runs VGGT in
+/// bf16 in one pass, the global alignment lowers its objective, the Gaussians start from the depth at
+/// the matched pixels, training refines the poses and the evaluation optimises the test cameras under
+/// VGGT-X's protocol and writes metrics.json.
+#[test]
+fn nvs_train_runs_the_vggt_x_pipeline_with_the_tiny_model() {
+    let folder = temp_dir("train-cli");
+    let images = folder.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let scene = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fern/images_8");
+    // Nine photos: image000 and image008 are the test views (every 8th).
+    for k in 0..9 {
+        let name = format!("image{k:03}.png");
+        std::fs::copy(scene.join(&name), images.join(&name)).unwrap();
+    }
+    let weights = folder.join("tiny.safetensors");
+    std::fs::copy(dir().join("vggt_tiny.safetensors"), &weights).unwrap();
+    std::fs::copy(dir_config_path(), folder.join("config.json")).unwrap();
+    let run = folder.join("run");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_nvs"))
+        .arg("train")
+        .arg(&images)
+        .arg("--out")
+        .arg(&run)
+        .args(["--init", "vggt", "--weights"])
+        .arg(&weights)
+        .args([
+            "--steps",
+            "20",
+            "--max-size",
+            "48",
+            "--eval-every",
+            "0",
+            "--checkpoint-every",
+            "0",
+            "--protocol",
+            "vggt-x",
+            "--test-pose-steps",
+            "5",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    // 1. VGGT in bf16, every frame in one pass.
+    assert!(
+        stderr.contains("VGGT (bf16, one pass of 9 frames, 8 frames per frame-attention call)"),
+        "{stderr}"
+    );
+    // 2. The alignment lowered its objective, the weighted mean epipolar error.
+    let line = stderr.lines().find(|l| l.starts_with("VGGT (")).unwrap();
+    let errors = line
+        .split("weighted mean epipolar error ")
+        .nth(1)
+        .and_then(|rest| rest.split(" px").next())
+        .and_then(|pair| pair.split_once(" → "))
+        .map(|(a, b)| (a.parse::<f64>().unwrap(), b.parse::<f64>().unwrap()))
+        .unwrap_or_else(|| panic!("no alignment figures in {line}"));
+    assert!(errors.1 < errors.0, "{line}");
+    // 3. The initial Gaussians are the depth at the matched pixels.
+    let matched = number_before(line, " points from the matched pixels").unwrap_or_else(|| panic!("{line}"));
+    assert!(matched >= 1000.0, "{line}");
+    assert!(
+        stderr.contains(&format!("initialising from {matched} scene points")),
+        "{stderr}"
+    );
+    // 4. Training refined the poses; the evaluation followed VGGT-X's protocol.
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["pose_opt"], true);
+    assert_eq!(config["vggt"]["dtype"], "bf16");
+    assert_eq!(config["align"], "on");
+    assert_eq!(config["test_pose"]["protocol"], "vggt-x");
+    assert_eq!(config["test_pose"]["lr_init"], 1e-4);
+    assert!(stderr.contains("test poses: 2 views × 5 steps"), "{stderr}");
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["test_protocol"], "vggt-x");
+    assert_eq!(metrics["test_pose_steps"], 5);
+    assert_eq!(metrics["test_pose_lr"]["lr_final"], 1e-5);
+    assert!(metrics["psnr"].as_f64().is_some_and(f64::is_finite), "{metrics}");
+    let entries = nvs::scene::poses_json::read_poses_json(&run.join("sfm/poses.json")).unwrap();
+    assert_eq!(entries.len(), 9);
+    assert!(run.join("point_cloud.ply").is_file() && run.join("cameras.json").is_file());
     std::fs::remove_dir_all(&folder).unwrap();
 }

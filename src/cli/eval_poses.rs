@@ -42,13 +42,20 @@ fn file_name(file: &str) -> &str {
 }
 
 /// For each reference entry, the estimated entry of the same image: same `file`, else the same file name
-/// when that name is unique among the estimates (the two files may be relative to different folders).
+/// when that name is unique among the estimates and among the references (the two files may be relative
+/// to different folders, but `train/r_0.png` and `test/r_0.png` are different images).
 pub fn pair_entries<'a>(estimated: &'a [PoseEntry], reference: &[PoseEntry]) -> Vec<Option<&'a PoseEntry>> {
+    let unique = |entries: &[PoseEntry], name: &str| {
+        entries.iter().filter(|e| file_name(&e.file) == name).count() == 1
+    };
     reference
         .iter()
         .map(|r| {
             estimated.iter().find(|e| e.file == r.file).or_else(|| {
                 let name = file_name(&r.file);
+                if !unique(reference, name) {
+                    return None;
+                }
                 let mut same = estimated.iter().filter(|e| file_name(&e.file) == name);
                 match (same.next(), same.next()) {
                     (Some(e), None) => Some(e),
@@ -57,6 +64,52 @@ pub fn pair_entries<'a>(estimated: &'a [PoseEntry], reference: &[PoseEntry]) -> 
             })
         })
         .collect()
+}
+
+/// Reference files that share their file name with another reference file (so they match an estimate
+/// only by their full `file`).
+fn shared_names(reference: &[PoseEntry]) -> Vec<&str> {
+    reference
+        .iter()
+        .map(|r| r.file.as_str())
+        .filter(|f| {
+            reference
+                .iter()
+                .filter(|o| file_name(&o.file) == file_name(f))
+                .count()
+                > 1
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(file: &str) -> PoseEntry {
+        let camera = crate::render::reference::test_camera(16, 16, 0);
+        PoseEntry::from_camera(file, &camera)
+    }
+
+    #[test]
+    fn a_file_name_matches_only_when_it_names_one_image_on_both_sides() {
+        let reference = [
+            entry("train/r_0.png"),
+            entry("test/r_0.png"),
+            entry("train/r_1.png"),
+        ];
+        let estimated = [entry("r_0.png"), entry("r_1.png"), entry("test/r_0.png")];
+        let matched: Vec<Option<&str>> = pair_entries(&estimated, &reference)
+            .iter()
+            .map(|m| m.map(|e| e.file.as_str()))
+            .collect();
+        // train/r_0.png shares its name with test/r_0.png: only the full file matches.
+        assert_eq!(matched, [None, Some("test/r_0.png"), Some("r_1.png")]);
+        assert_eq!(shared_names(&reference), ["train/r_0.png", "test/r_0.png"]);
+        // Two estimates of one name match neither.
+        let doubled = [entry("a/r_1.png"), entry("b/r_1.png")];
+        assert_eq!(pair_entries(&doubled, &reference[2..]), [None]);
+    }
 }
 
 pub fn run(args: EvalPosesArgs) -> Result<()> {
@@ -70,9 +123,20 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
         );
     }
     let matched = pair_entries(&estimated, &reference);
+    let shared = shared_names(&reference);
+    let ambiguity = if shared.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "; {} reference images share their file name with another ({}, …), so they match only by their \
+             full file: name the estimated images as the reference does, or give a reference of one folder",
+            shared.len(),
+            shared.iter().take(2).copied().collect::<Vec<_>>().join(", ")
+        )
+    };
     if matched.iter().all(|m| m.is_none()) {
         bail!(
-            "no image of {} appears in {} (matched by file, then by file name)",
+            "no image of {} appears in {} (matched by file, then by file name){ambiguity}",
             args.reference.display(),
             args.estimated.display()
         );
@@ -89,6 +153,9 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
         .collect();
     if !missing.is_empty() {
         crate::outln!("not registered: {}", missing.join(", "));
+    }
+    if !ambiguity.is_empty() && !missing.is_empty() {
+        crate::errln!("note: {}", ambiguity.trim_start_matches("; "));
     }
     if let Some(path) = &args.json {
         crate::io::atomic::write_json(path, &metrics)?;

@@ -45,7 +45,7 @@ pub struct PosesRequest {
     #[command(flatten)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
     /// The global alignment (VGGT-X's epipolar objective) of the initial cameras: on or off. After the
-    /// feature SfM its cameras are kept only when the re-triangulated tracks fit them at least as well;
+    /// feature SfM its cameras are kept only when they lower the median epipolar error;
     /// in sessions it runs once over the whole set.
     #[arg(long, value_enum, default_value = "on")]
     pub align: crate::align::AlignMode,

@@ -11,8 +11,8 @@
 //! (except for the loop closure, which keeps every image's features). Streaming a capture through a
 //! sliding window is [`super::stream_capture`].
 //!
-//! The global alignment's cameras are kept only when the re-triangulated tracks fit them at least as well
-//! as before ([`crate::sfm::alignment::align_checked`]).
+//! The global alignment's cameras are kept only when they lower the median epipolar error of the matches
+//! ([`crate::sfm::alignment::align_checked`]).
 //!
 //! Merging points: the same image gets the same keypoints in every session (detection is
 //! deterministic), so two session points that share an `(image, keypoint)` observation are the same scene

@@ -1,9 +1,10 @@
 //! The global alignment ([`crate::align`]) of a reconstruction with tracks (the feature initializer's, or
-//! a session run's merged one), on the matches its tracks imply, kept only when the re-triangulated tracks
-//! fit the aligned cameras at least as well: the epipolar loss ignores the 3-D consistency of the tracks,
-//! so after a bundle adjustment it can move the cameras away from what the tracks say (on fountain_p11
-//! it raised the tracks' reprojection error from 0.49 to 0.56 px).
-
+//! a session run's merged one), on the matches its tracks imply, kept only when it lowers the median
+//! epipolar error of those matches. Its objective is a histogram-weighted mean, which it can lower by
+//! trading the bulk of the matches for the tail; when the median rises, the cameras got worse (fern:
+//! median 0.434 → 0.459 px, AUC@30 0.9972 → 0.9949 against the reference), and where it fell they got
+//! better (castle_p30 0.9905 → 0.9937, lego 0.9869 → 0.9942). The tracks' reprojection error is no guide:
+//! after a bundle adjustment, which minimised it, any other cameras raise it (docs/cameras.md).
 use std::collections::HashMap;
 
 use crate::align::{AlignOptions, PixelMatches, SharedIntrinsics, global_alignment, pairs_under_rotation};
@@ -23,7 +24,7 @@ pub struct GlobalAlignmentSummary {
     pub final_median_error: f64,
     /// Mean reprojection error (px) of the re-triangulated tracks before and after the alignment.
     pub reprojection_error: (f64, f64),
-    /// Whether its cameras were kept: only when they do not raise the tracks' reprojection error.
+    /// Whether its cameras were kept: only when they lowered the median epipolar error.
     pub accepted: bool,
 }
 
@@ -166,15 +167,15 @@ pub fn describe(summary: Option<&GlobalAlignmentSummary>) -> String {
             if a.accepted {
                 "kept"
             } else {
-                "discarded (the tracks fit worse)"
+                "discarded (the median epipolar error rose)"
             }
         ),
         None => "global alignment skipped: no two cameras under 30° share a track".to_string(),
     }
 }
 
-/// [`align_whole_set`] on a copy, re-triangulated, and kept only when its tracks' mean reprojection error
-/// is not above the reconstruction's. `None` when no pair qualifies (the reconstruction is unchanged).
+/// [`align_whole_set`] on a copy, kept (re-triangulated) only when it lowered the median epipolar error
+/// of its matches. `None` when no pair qualifies (the reconstruction is unchanged).
 pub fn align_checked(reconstruction: &mut Reconstruction) -> Option<GlobalAlignmentSummary> {
     let mut aligned = reconstruction.clone();
     let mut summary = align_whole_set(&mut aligned)?;
@@ -183,7 +184,7 @@ pub fn align_checked(reconstruction: &mut Reconstruction) -> Option<GlobalAlignm
         reconstruction.mean_reprojection_error,
         aligned.mean_reprojection_error,
     );
-    summary.accepted = aligned.mean_reprojection_error <= reconstruction.mean_reprojection_error;
+    summary.accepted = summary.final_median_error < summary.initial_median_error;
     if summary.accepted {
         *reconstruction = aligned;
     }

@@ -19,8 +19,8 @@ pub enum Initializer {
         /// Longest side the features are found at ([`crate::features::DEFAULT_MAX_IMAGE_SIZE`]).
         max_image_size: u32,
         positioning: Positioning,
-        /// The global alignment after the feature SfM, kept only when the tracks fit it
-        /// ([`crate::sfm::alignment::align_checked`]).
+        /// The global alignment after the feature SfM, kept only when it lowers the median
+        /// epipolar error ([`crate::sfm::alignment::align_checked`]).
         align: AlignMode,
     },
     /// VGGT and the global alignment ([`crate::sfm::estimate_cameras_vggt`]).

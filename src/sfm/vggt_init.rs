@@ -1,7 +1,8 @@
 //! Cameras from the VGGT network followed by the VGGT-X global alignment ([`crate::align`]).
 //!
 //! VGGT predicts every image's camera and depth in one pass; pairs whose predicted relative rotation is
-//! under 30° are matched and the alignment refines the cameras and the shared intrinsics on them. The
+//! under 30° are matched and the alignment refines the cameras and the shared intrinsics on them (kept
+//! when it lowers the median epipolar error of the matches, as after the feature SfM). The
 //! points are VGGT's depth unprojected through the aligned cameras at the matched pixels, as VGGT-X
 //! starts its Gaussians: both ends of every match whose histogram weight at VGGT's cameras is above 0.1
 //! ([`crate::align::MatchWeights`]), with depth confidence at or above the 0.5 % quantile, at most 500 k.
@@ -205,17 +206,25 @@ pub fn estimate_cameras_vggt(
     let (poses, intrinsics, weights, note) = if align.is_on() {
         match global_alignment(&poses, intrinsics, &matches, &options) {
             Some(a) => {
+                // As after the feature SfM (crate::sfm::alignment): cameras that raise the median
+                // epipolar error are worse than VGGT's own.
+                let kept = a.final_median_error < a.initial_median_error;
                 let note = format!(
                     "global alignment: {} pairs, {} matches, weighted mean epipolar error {:.3} → {:.3} px \
-                     (median {:.2} → {:.2} px)",
+                     (median {:.2} → {:.2} px){}",
                     a.pairs_used,
                     a.matches_used,
                     a.losses.first().copied().unwrap_or(f64::NAN),
                     a.final_loss,
                     a.initial_median_error,
-                    a.final_median_error
+                    a.final_median_error,
+                    if kept { "" } else { ", discarded (the median rose)" }
                 );
-                (a.poses, a.intrinsics, a.match_weights, note)
+                if kept {
+                    (a.poses, a.intrinsics, a.match_weights, note)
+                } else {
+                    (poses, intrinsics, a.match_weights, note)
+                }
             }
             None => {
                 let weights =

@@ -131,7 +131,7 @@ pub struct TrainConfig {
     #[serde(default)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
     /// The global alignment (VGGT-X's epipolar objective) of the estimated cameras: on or off. After the
-    /// feature SfM its cameras are kept only when the re-triangulated tracks fit them at least as well.
+    /// feature SfM its cameras are kept only when they lower the median epipolar error.
     #[serde(default)]
     #[arg(long, value_enum, default_value = "on")]
     pub align: crate::align::AlignMode,

@@ -49,8 +49,11 @@ use layers::Weights;
 /// bf16 and multiplies in bf16; LayerNorm, RoPE, softmax, the residual stream, the pose embedding,
 /// the last MLP layer of the camera head and the last DPT convolutions stay f32.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum VggtDtype {
+    #[serde(alias = "F32")]
     F32,
+    #[serde(alias = "Bf16")]
     Bf16,
 }
 
