@@ -82,36 +82,6 @@ fn shared_names(reference: &[PoseEntry]) -> Vec<&str> {
         .collect()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn entry(file: &str) -> PoseEntry {
-        let camera = crate::render::reference::test_camera(16, 16, 0);
-        PoseEntry::from_camera(file, &camera)
-    }
-
-    #[test]
-    fn a_file_name_matches_only_when_it_names_one_image_on_both_sides() {
-        let reference = [
-            entry("train/r_0.png"),
-            entry("test/r_0.png"),
-            entry("train/r_1.png"),
-        ];
-        let estimated = [entry("r_0.png"), entry("r_1.png"), entry("test/r_0.png")];
-        let matched: Vec<Option<&str>> = pair_entries(&estimated, &reference)
-            .iter()
-            .map(|m| m.map(|e| e.file.as_str()))
-            .collect();
-        // train/r_0.png shares its name with test/r_0.png: only the full file matches.
-        assert_eq!(matched, [None, Some("test/r_0.png"), Some("r_1.png")]);
-        assert_eq!(shared_names(&reference), ["train/r_0.png", "test/r_0.png"]);
-        // Two estimates of one name match neither.
-        let doubled = [entry("a/r_1.png"), entry("b/r_1.png")];
-        assert_eq!(pair_entries(&doubled, &reference[2..]), [None]);
-    }
-}
-
 pub fn run(args: EvalPosesArgs) -> Result<()> {
     let estimated = read_poses_json(&args.estimated)?;
     let reference = read_poses_json(&args.reference)?;
@@ -161,4 +131,34 @@ pub fn run(args: EvalPosesArgs) -> Result<()> {
         crate::io::atomic::write_json(path, &metrics)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(file: &str) -> PoseEntry {
+        let camera = crate::render::reference::test_camera(16, 16, 0);
+        PoseEntry::from_camera(file, &camera)
+    }
+
+    #[test]
+    fn a_file_name_matches_only_when_it_names_one_image_on_both_sides() {
+        let reference = [
+            entry("train/r_0.png"),
+            entry("test/r_0.png"),
+            entry("train/r_1.png"),
+        ];
+        let estimated = [entry("r_0.png"), entry("r_1.png"), entry("test/r_0.png")];
+        let matched: Vec<Option<&str>> = pair_entries(&estimated, &reference)
+            .iter()
+            .map(|m| m.map(|e| e.file.as_str()))
+            .collect();
+        // train/r_0.png shares its name with test/r_0.png: only the full file matches.
+        assert_eq!(matched, [None, Some("test/r_0.png"), Some("r_1.png")]);
+        assert_eq!(shared_names(&reference), ["train/r_0.png", "test/r_0.png"]);
+        // Two estimates of one name match neither.
+        let doubled = [entry("a/r_1.png"), entry("b/r_1.png")];
+        assert_eq!(pair_entries(&doubled, &reference[2..]), [None]);
+    }
 }
