@@ -1,17 +1,20 @@
 //! VGGT-1B speed and memory on this machine: the full-size architecture with random weights made in
-//! memory (no file), seconds per frame and peak RSS for S frames at 518×392 in f32 and bf16.
+//! memory (no file), run as the pipeline runs it (every frame in one pass, 8 frames per DINO /
+//! frame-attention call, [`VggtOptions::default`]).
 //!
-//! `cargo bench --bench vggt -- [--frames 2,4,8] [--dtype f32,bf16] [--width 518 --height 392]`
+//! `cargo bench --bench vggt -- [--frames 2,4,8] [--dtype bf16|f32,bf16] [--width 518 --height 392]
+//! [--growth-frames 8,16,32|none] [--growth-width 224 --growth-height 168]`
 //!
-//! Each configuration runs in a child process so its peak RSS (VmHWM) is its own. Reference
-//! (issue 5, PyTorch on this CPU, same architecture, random weights, 518×392, f32): 45.9 s/frame
-//! at 2 frames and 34.7 s/frame at 4, peak RSS 6.4 GB and 7.2 GB.
+//! The first table is seconds per frame and peak RSS at the model's input size (bf16, the pipeline's
+//! default, unless `--dtype` says otherwise); the second is peak RSS in bf16 for more frames at a
+//! reduced size, to show how memory grows with the frames. Each configuration runs in a child process
+//! so its peak RSS (VmHWM) is its own.
 
 use std::process::Command;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use nvs::vggt::{Vggt, VggtConfig, VggtDtype};
+use nvs::vggt::{Vggt, VggtConfig, VggtDtype, VggtOptions};
 
 fn peak_rss_bytes() -> u64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -71,7 +74,9 @@ fn parse_dtype(s: &str) -> VggtDtype {
 /// Child: build, run once, print one `RESULT` line.
 fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
     let t0 = Instant::now();
-    let model = Vggt::random(VggtConfig::vggt_1b(), dtype).expect("random VGGT-1B");
+    let model = Vggt::random(VggtConfig::vggt_1b(), dtype)
+        .expect("random VGGT-1B")
+        .with_options(VggtOptions::default());
     let build_s = t0.elapsed().as_secs_f64();
     let rss_weights = peak_rss_bytes();
     let images = Tensor::rand(0f32, 1.0, (frames, 3, height, width), &Device::Cpu).expect("images");
@@ -115,65 +120,105 @@ fn main() {
         child(parse_dtype(dtype), frames.parse().expect("frames"), width, height);
         return;
     }
-    let frames: Vec<usize> = value("--frames")
-        .unwrap_or_else(|| "2,4,8".into())
-        .split(',')
-        .map(|f| f.parse().expect("--frames"))
-        .collect();
+    let list = |flag: &str, default: &str| -> Vec<usize> {
+        let spec = value(flag).unwrap_or_else(|| default.into());
+        if spec == "none" {
+            return Vec::new();
+        }
+        spec.split(',').map(|f| f.parse().expect(flag)).collect()
+    };
+    let frames = list("--frames", "2,4,8");
     let dtypes: Vec<String> = value("--dtype")
-        .unwrap_or_else(|| "f32,bf16".into())
+        .unwrap_or_else(|| "bf16".into())
         .split(',')
         .map(String::from)
         .collect();
-    let exe = std::env::current_exe().expect("own executable");
+    let growth_frames = list("--growth-frames", "8,16,32");
+    let growth_width: usize = value("--growth-width")
+        .map(|v| v.parse().expect("--growth-width"))
+        .unwrap_or(224);
+    let growth_height: usize = value("--growth-height")
+        .map(|v| v.parse().expect("--growth-height"))
+        .unwrap_or(168);
+    let options = VggtOptions::default();
     println!(
-        "VGGT-1B (random weights), {width}×{height}, {} threads",
-        rayon_threads()
+        "VGGT-1B (random weights), {} threads, one pass over all frames, {} frames per frame-attention call",
+        rayon_threads(),
+        options.frame_chunk
     );
     println!(
-        "machine speed now: candle f32 matmul 4096×1024 · 1024×4096 at {:.1} GFLOP/s (median of 5; \
-         ../shared/notes/machine-and-crates.md measured 88 on this machine type)",
+        "machine speed now: candle f32 matmul 4096×1024 · 1024×4096 at {:.1} GFLOP/s (median of 5)",
         matmul_gflops()
     );
+    println!("\nspeed and memory at {width}×{height}");
     println!(
         "| dtype | frames | s/frame (wall) | total s | CPU s/frame | peak RSS GB | RSS after weights GB | load avg at start |"
     );
     println!("|---|---|---|---|---|---|---|---|");
     for dtype in &dtypes {
         for &n in &frames {
-            let output = Command::new(&exe)
-                .args([
-                    "--child",
-                    &format!("{dtype}:{n}"),
-                    "--width",
-                    &width.to_string(),
-                    "--height",
-                    &height.to_string(),
-                ])
-                .output()
-                .expect("run child");
-            let stdout = String::from_utf8_lossy(&output.stdout);
-            match stdout.lines().find(|l| l.starts_with("RESULT ")) {
-                Some(line) => {
-                    let f: Vec<&str> = line.split_whitespace().collect();
-                    println!(
-                        "| {} | {} | {} | {} | {} | {} | {} | {} |",
-                        f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
-                    );
-                }
-                None => println!(
-                    "| {dtype} | {n} | failed: {} |",
-                    String::from_utf8_lossy(&output.stderr)
-                        .lines()
-                        .last()
-                        .unwrap_or("")
-                ),
+            if let Some(f) = run_child(dtype, n, width, height) {
+                println!(
+                    "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                    f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
+                );
             }
         }
     }
-    println!(
-        "reference (PyTorch, f32): 45.9 s/frame at 2 frames (6.4 GB), 34.7 s/frame at 4 frames (7.2 GB)"
-    );
+    if growth_frames.is_empty() {
+        return;
+    }
+    println!("\nmemory against frames, bf16 at {growth_width}×{growth_height}");
+    println!("| frames | peak RSS GB | peak RSS above the weights GB | MB per added frame | total s |");
+    println!("|---|---|---|---|---|");
+    let mut previous: Option<(usize, f64)> = None;
+    for &n in &growth_frames {
+        if let Some(f) = run_child("bf16", n, growth_width, growth_height) {
+            // RESULT dtype frames s/frame total-s CPU-s/frame peak-GB weights-GB load.
+            let (peak, weights): (f64, f64) =
+                (f[6].parse().unwrap_or(f64::NAN), f[7].parse().unwrap_or(f64::NAN));
+            let per_frame = previous
+                .map(|(m, p)| format!("{:.1}", (peak - p) * 1e3 / (n - m) as f64))
+                .unwrap_or_else(|| "".into());
+            println!(
+                "| {n} | {peak:.2} | {:.2} | {per_frame} | {} |",
+                peak - weights,
+                f[4]
+            );
+            previous = Some((n, peak));
+        }
+    }
+}
+
+/// Runs one configuration in a child process; the fields of its `RESULT` line, or `None` (the failure
+/// printed as a row).
+fn run_child(dtype: &str, frames: usize, width: usize, height: usize) -> Option<Vec<String>> {
+    let exe = std::env::current_exe().expect("own executable");
+    let output = Command::new(&exe)
+        .args([
+            "--child",
+            &format!("{dtype}:{frames}"),
+            "--width",
+            &width.to_string(),
+            "--height",
+            &height.to_string(),
+        ])
+        .output()
+        .expect("run child");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    match stdout.lines().find(|l| l.starts_with("RESULT ")) {
+        Some(line) => Some(line.split_whitespace().map(String::from).collect()),
+        None => {
+            println!(
+                "| {dtype} | {frames} | failed: {} |",
+                String::from_utf8_lossy(&output.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("")
+            );
+            None
+        }
+    }
 }
 
 fn rayon_threads() -> usize {

@@ -294,4 +294,5 @@ fn colmap_free_train_with_vggt_names_the_missing_weights() {
         "the missing file is not named in:\n{stderr}"
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -197,6 +197,9 @@ fn lpips_is_unavailable_without_trunk_weights() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("features."), "{err}");
+    for dir in [missing.parent().unwrap(), bogus.parent().unwrap()] {
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }
 
 #[test]
