@@ -444,12 +444,22 @@ mod tests {
 
     /// A known camera, a scene it sees and its render as the test image; the estimated camera is the
     /// known one turned by about 1.5° and shifted by a few hundredths of the scene depth.
-    #[test]
-    fn recovers_a_perturbed_test_camera() {
+    /// A textured random scene of `count` Gaussians in front of a `size × size` camera, and its render
+    /// from that camera as the test image.
+    struct TestScene {
+        ctx: GpuContext,
+        rasterizer: Rasterizer,
+        truth: Camera,
+        gaussians: GpuGaussians,
+        render: RenderSettings,
+        target: image::Rgb32FImage,
+    }
+
+    fn test_scene(size: u32, count: usize, seed: u64) -> TestScene {
         let ctx = GpuContext::new().unwrap();
         let rasterizer = Rasterizer::new(&ctx).unwrap();
-        let truth = test_camera(64, 64, 11);
-        let mut scene = random_scene(120, 0, 5, &truth);
+        let truth = test_camera(size, size, seed);
+        let mut scene = random_scene(count, 0, 5, &truth);
         // Opaque enough to give texture everywhere; the scene's own opacities reach down to 0.02.
         scene.raw_opacities.iter_mut().for_each(|o| *o = o.abs() + 1.0);
         let gaussians = GpuGaussians::upload(&ctx, &scene).unwrap();
@@ -462,7 +472,27 @@ mod tests {
             .unwrap()
             .read_rgba(&ctx);
         let raw: Vec<f32> = rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).collect();
-        let target = image::Rgb32FImage::from_raw(64, 64, raw).unwrap();
+        let target = image::Rgb32FImage::from_raw(size, size, raw).unwrap();
+        TestScene {
+            ctx,
+            rasterizer,
+            truth,
+            gaussians,
+            render,
+            target,
+        }
+    }
+
+    #[test]
+    fn recovers_a_perturbed_test_camera() {
+        let TestScene {
+            ctx,
+            rasterizer,
+            truth,
+            gaussians,
+            render,
+            target,
+        } = test_scene(64, 120, 11);
 
         let turn = 1.5f64.to_radians().tan();
         let estimated = refined_camera(
@@ -564,22 +594,14 @@ mod tests {
     /// Under VGGT-X's protocol the last camera is returned, even when an earlier one had a lower loss.
     #[test]
     fn vggt_x_keeps_the_last_camera() {
-        let ctx = GpuContext::new().unwrap();
-        let rasterizer = Rasterizer::new(&ctx).unwrap();
-        let truth = test_camera(48, 48, 5);
-        let mut scene = random_scene(80, 0, 5, &truth);
-        scene.raw_opacities.iter_mut().for_each(|o| *o = o.abs() + 1.0);
-        let gaussians = GpuGaussians::upload(&ctx, &scene).unwrap();
-        let render = RenderSettings {
-            background: [0.2, 0.3, 0.4],
-            active_sh_degree: 0,
-        };
-        let rgba = rasterizer
-            .forward(&ctx, &gaussians, &truth, &render)
-            .unwrap()
-            .read_rgba(&ctx);
-        let raw: Vec<f32> = rgba.iter().flat_map(|p| [p[0], p[1], p[2]]).collect();
-        let target = image::Rgb32FImage::from_raw(48, 48, raw).unwrap();
+        let TestScene {
+            ctx,
+            rasterizer,
+            truth,
+            gaussians,
+            render,
+            target,
+        } = test_scene(48, 80, 5);
         // Starting next to the true camera with a far too large rate: the loss at step 0 is the lowest.
         let start = refined_camera(&truth, &[0.01, 0.0, 0.0, 0.0, 0.005, 0.0, 0.0, 0.0, 0.0]);
         let settings = TestPoseSettings {
