@@ -44,9 +44,9 @@ pub struct PosesRequest {
     pub weights: Option<PathBuf>,
     #[command(flatten)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
-    /// The global alignment (VGGT-X's epipolar objective) of the initial cameras: on or off. After the
-    /// feature SfM its cameras are kept only when they lower the median epipolar error;
-    /// in sessions it runs once over the whole set.
+    /// The global alignment (VGGT-X's epipolar objective) of the initial cameras, after either
+    /// initializer: on or off. Its cameras are kept only when they lower the median epipolar error of
+    /// the matches; in sessions it runs once over the whole set.
     #[arg(long, value_enum, default_value = "on")]
     pub align: crate::align::AlignMode,
     /// Feature detector of `--init features`: sift (distinctive across wide baselines) or orb.

@@ -130,8 +130,9 @@ pub struct TrainConfig {
     #[command(flatten)]
     #[serde(default)]
     pub vggt: crate::sfm::vggt_init::VggtSettings,
-    /// The global alignment (VGGT-X's epipolar objective) of the estimated cameras: on or off. After the
-    /// feature SfM its cameras are kept only when they lower the median epipolar error.
+    /// The global alignment (VGGT-X's epipolar objective) of the estimated cameras, after either
+    /// initializer: on or off. Its cameras are kept only when they lower the median epipolar error of
+    /// the matches.
     #[serde(default)]
     #[arg(long, value_enum, default_value = "on")]
     pub align: crate::align::AlignMode,

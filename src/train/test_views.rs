@@ -120,11 +120,21 @@ pub struct TestPoseSettings {
     pub protocol: TestProtocol,
     /// Photometric optimisation steps per test camera before scoring, when poses are estimated
     /// (0 scores the estimated camera as is; default: the protocol's).
-    #[arg(long = "test-pose-steps", id = "test_pose_steps", default_value_t = 500)]
+    #[arg(
+        long = "test-pose-steps",
+        id = "test_pose_steps",
+        default_value_t = 500,
+        hide_default_value = true
+    )]
     pub steps: usize,
     /// Learning rate of the pose residual, START:END, log-linear in between (default: the protocol's).
     #[serde(flatten)]
-    #[arg(long = "test-pose-lr", id = "test_pose_lr", default_value = "1e-3:1e-4")]
+    #[arg(
+        long = "test-pose-lr",
+        id = "test_pose_lr",
+        default_value = "1e-3:1e-4",
+        hide_default_value = true
+    )]
     pub lr: RateRange,
     /// λ of the D-SSIM term.
     #[arg(skip = DEFAULT_SSIM_WEIGHT)]
