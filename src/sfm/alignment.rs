@@ -242,6 +242,111 @@ pub fn retriangulate(reconstruction: &mut Reconstruction) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::rotation::exp_so3;
+    use nalgebra::Vector3;
+    use rand::{RngExt, SeedableRng};
+
+    /// Six cameras on an arc looking at a cloud of 400 points, every point seen by every camera (exact
+    /// pixels), `[f, cx, cy]` = [300, 160, 120] on 320×240 images.
+    fn scene() -> (Vec<Pose>, Reconstruction) {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let intrinsics = [300.0, 160.0, 120.0];
+        let poses: Vec<Pose> = (0..6)
+            .map(|k| {
+                let angle = (k as f64 - 2.5) * 0.08;
+                let centre = Vector3::new(4.0 * angle.sin(), 0.1 * k as f64, -4.0 * angle.cos());
+                Pose::looking_at_origin(centre)
+            })
+            .collect();
+        let points = (0..400)
+            .map(|_| {
+                let position = Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+                let pixels: Vec<[f64; 2]> = poses
+                    .iter()
+                    .map(|p| {
+                        let c = p.rotation * position + p.translation;
+                        [
+                            intrinsics[0] * c.x / c.z + intrinsics[1],
+                            intrinsics[0] * c.y / c.z + intrinsics[2],
+                        ]
+                    })
+                    .collect();
+                SparsePoint {
+                    position,
+                    color: [0; 3],
+                    error: 0.0,
+                    track: (0..6).map(|k| (k, 0)).collect(),
+                    pixels,
+                }
+            })
+            .collect();
+        let reconstruction = Reconstruction {
+            names: (0..6).map(|k| format!("{k}.png")).collect(),
+            width: 320,
+            height: 240,
+            intrinsics,
+            k1: 0.0,
+            poses: poses.iter().copied().map(Some).collect(),
+            points,
+            mean_reprojection_error: 0.0,
+            unregistered_reasons: vec![None; 6],
+            graph: Default::default(),
+            report: None,
+        };
+        (poses, reconstruction)
+    }
+
+    /// Cameras turned off the truth are aligned and kept (the median falls, the rotations come closer);
+    /// exact cameras are not moved; a reconstruction without tracks has nothing to align.
+    #[test]
+    fn the_alignment_is_kept_when_it_lowers_the_median_and_moves_nothing_without_tracks() {
+        let (truth, mut reconstruction) = scene();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for pose in reconstruction.poses.iter_mut().skip(1).flatten() {
+            let omega = Vector3::from_fn(|_, _| rng.random_range(-0.004..0.004));
+            pose.rotation = exp_so3(&omega) * pose.rotation;
+        }
+        retriangulate(&mut reconstruction);
+        let angle = |r: &Reconstruction| -> f64 {
+            (1..6)
+                .map(|k| {
+                    let p = r.poses[k].unwrap();
+                    let relative = p.rotation * r.poses[0].unwrap().rotation.transpose();
+                    let true_relative = truth[k].rotation * truth[0].rotation.transpose();
+                    crate::geometry::rotation::rotation_angle(&relative, &true_relative)
+                })
+                .sum()
+        };
+        let before = angle(&reconstruction);
+        let summary = align_checked(&mut reconstruction).expect("pairs under 30°");
+        assert!(
+            summary.accepted && summary.final_median_error < summary.initial_median_error,
+            "{summary:?}"
+        );
+        assert!(
+            angle(&reconstruction) < before,
+            "{} → {}",
+            before,
+            angle(&reconstruction)
+        );
+
+        // At the exact cameras every error is at its floor: the alignment can only raise the median, and
+        // the cameras stay.
+        let (_, mut exact) = scene();
+        let poses = exact.poses.clone();
+        let summary = align_checked(&mut exact).expect("pairs under 30°");
+        assert!(!summary.accepted, "{summary:?}");
+        assert_eq!(exact.poses, poses);
+
+        let mut untracked = reconstruction.clone();
+        untracked.points.iter_mut().for_each(|p| {
+            p.track.clear();
+            p.pixels.clear();
+        });
+        let poses = untracked.poses.clone();
+        assert!(align_checked(&mut untracked).is_none());
+        assert_eq!(untracked.poses, poses);
+    }
 
     #[test]
     fn kept_evenly_keeps_the_cap_spread_over_the_candidates() {
