@@ -109,6 +109,14 @@ pub struct AlignResult {
     pub match_weights: Vec<Vec<f64>>,
 }
 
+impl AlignResult {
+    /// Whether the aligned cameras are worth keeping: the objective is a histogram-weighted mean, which
+    /// can fall while the bulk of the matches fits worse; the median says which (docs/benchmarks.md).
+    pub fn lowered_median_error(&self) -> bool {
+        self.final_median_error < self.initial_median_error
+    }
+}
+
 /// The histogram weights of every match at the initial cameras, before the square root: mean 1 over
 /// the matches of the pairs under the rotation limit; 0 for errors at or beyond the histogram's range and
 /// for the matches of other pairs. VGGT-X starts the Gaussians from the matches whose weight is above 0.1.
@@ -122,7 +130,7 @@ pub struct MatchWeights {
     pub errors: Vec<Vec<f64>>,
 }
 
-/// [`MatchWeights`] of `matches` at `poses` (translations already in the alignment's unit).
+/// [`MatchWeights`] of `matches` at `poses` (the errors do not depend on the translations' unit).
 pub fn match_weights(
     poses: &[Pose],
     intrinsics: SharedIntrinsics,

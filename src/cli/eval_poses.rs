@@ -41,26 +41,30 @@ fn file_name(file: &str) -> &str {
         .unwrap_or(file)
 }
 
+/// How many entries carry each file name.
+fn name_counts(entries: &[PoseEntry]) -> std::collections::HashMap<&str, usize> {
+    let mut counts = std::collections::HashMap::new();
+    for e in entries {
+        *counts.entry(file_name(&e.file)).or_insert(0) += 1;
+    }
+    counts
+}
+
 /// For each reference entry, the estimated entry of the same image: same `file`, else the same file name
 /// when that name is unique among the estimates and among the references (the two files may be relative
 /// to different folders, but `train/r_0.png` and `test/r_0.png` are different images).
 pub fn pair_entries<'a>(estimated: &'a [PoseEntry], reference: &[PoseEntry]) -> Vec<Option<&'a PoseEntry>> {
-    let unique = |entries: &[PoseEntry], name: &str| {
-        entries.iter().filter(|e| file_name(&e.file) == name).count() == 1
-    };
+    let reference_names = name_counts(reference);
+    let estimated_names = name_counts(estimated);
     reference
         .iter()
         .map(|r| {
             estimated.iter().find(|e| e.file == r.file).or_else(|| {
                 let name = file_name(&r.file);
-                if !unique(reference, name) {
-                    return None;
-                }
-                let mut same = estimated.iter().filter(|e| file_name(&e.file) == name);
-                match (same.next(), same.next()) {
-                    (Some(e), None) => Some(e),
-                    _ => None,
-                }
+                let unique = reference_names.get(name) == Some(&1) && estimated_names.get(name) == Some(&1);
+                unique
+                    .then(|| estimated.iter().find(|e| file_name(&e.file) == name))
+                    .flatten()
             })
         })
         .collect()
@@ -69,16 +73,11 @@ pub fn pair_entries<'a>(estimated: &'a [PoseEntry], reference: &[PoseEntry]) -> 
 /// Reference files that share their file name with another reference file (so they match an estimate
 /// only by their full `file`).
 fn shared_names(reference: &[PoseEntry]) -> Vec<&str> {
+    let counts = name_counts(reference);
     reference
         .iter()
         .map(|r| r.file.as_str())
-        .filter(|f| {
-            reference
-                .iter()
-                .filter(|o| file_name(&o.file) == file_name(f))
-                .count()
-                > 1
-        })
+        .filter(|f| counts[file_name(f)] > 1)
         .collect()
 }
 

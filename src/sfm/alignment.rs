@@ -148,7 +148,7 @@ pub fn align_whole_set(reconstruction: &mut Reconstruction) -> Option<GlobalAlig
         initial_median_error: result.initial_median_error,
         final_median_error: result.final_median_error,
         reprojection_error: (f64::NAN, f64::NAN),
-        accepted: true,
+        accepted: result.lowered_median_error(),
     })
 }
 
@@ -184,7 +184,6 @@ pub fn align_checked(reconstruction: &mut Reconstruction) -> Option<GlobalAlignm
         reconstruction.mean_reprojection_error,
         aligned.mean_reprojection_error,
     );
-    summary.accepted = summary.final_median_error < summary.initial_median_error;
     if summary.accepted {
         *reconstruction = aligned;
     }

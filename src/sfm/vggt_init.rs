@@ -203,44 +203,42 @@ pub fn estimate_cameras_vggt(
         height,
     };
     let options = AlignOptions::default();
-    let (poses, intrinsics, weights, note) = if align.is_on() {
-        match global_alignment(&poses, intrinsics, &matches, &options) {
-            Some(a) => {
-                // As after the feature SfM (crate::sfm::alignment): cameras that raise the median
-                // epipolar error are worse than VGGT's own.
-                let kept = a.final_median_error < a.initial_median_error;
-                let note = format!(
-                    "global alignment: {} pairs, {} matches, weighted mean epipolar error {:.3} → {:.3} px \
-                     (median {:.2} → {:.2} px){}",
-                    a.pairs_used,
-                    a.matches_used,
-                    a.losses.first().copied().unwrap_or(f64::NAN),
-                    a.final_loss,
-                    a.initial_median_error,
-                    a.final_median_error,
-                    if kept { "" } else { ", discarded (the median rose)" }
-                );
-                if kept {
-                    (a.poses, a.intrinsics, a.match_weights, note)
-                } else {
-                    (poses, intrinsics, a.match_weights, note)
-                }
-            }
-            None => {
-                let weights =
-                    match_weights(&poses, intrinsics, &matches, options.max_pair_rotation_deg).weights;
-                let note = "global alignment skipped: no pair under 30° with usable matches".to_string();
-                (poses, intrinsics, weights, note)
-            }
-        }
+    let aligned = if align.is_on() {
+        global_alignment(&poses, intrinsics, &matches, &options)
     } else {
-        let weights = match_weights(&poses, intrinsics, &matches, options.max_pair_rotation_deg).weights;
-        (
-            poses,
-            intrinsics,
-            weights,
-            "global alignment off (--align off)".to_string(),
-        )
+        None
+    };
+    let note = match &aligned {
+        // As after the feature SfM (crate::sfm::alignment): cameras that raise the median epipolar
+        // error are worse than VGGT's own.
+        Some(a) => format!(
+            "global alignment: {} pairs, {} matches, weighted mean epipolar error {:.3} → {:.3} px \
+             (median {:.2} → {:.2} px){}",
+            a.pairs_used,
+            a.matches_used,
+            a.losses.first().copied().unwrap_or(f64::NAN),
+            a.final_loss,
+            a.initial_median_error,
+            a.final_median_error,
+            if a.lowered_median_error() {
+                ""
+            } else {
+                ", discarded (the median rose)"
+            }
+        ),
+        None if align.is_on() => {
+            "global alignment skipped: no pair under 30° with usable matches".to_string()
+        }
+        None => "global alignment off (--align off)".to_string(),
+    };
+    // The weights are those at VGGT's cameras either way, as VGGT-X takes them.
+    let (poses, intrinsics, weights) = match aligned {
+        Some(a) if a.lowered_median_error() => (a.poses, a.intrinsics, a.match_weights),
+        Some(a) => (poses, intrinsics, a.match_weights),
+        None => {
+            let weights = match_weights(&poses, intrinsics, &matches, options.max_pair_rotation_deg).weights;
+            (poses, intrinsics, weights)
+        }
     };
 
     // Depth unprojected through the (aligned) cameras at the model resolution.
@@ -248,6 +246,8 @@ pub fn estimate_cameras_vggt(
     let (mw, mh) = (prediction.model_width, prediction.model_height);
     let sx = mw as f64 / width as f64;
     let sy = mh as f64 / height as f64;
+    let (f_x, f_y) = (intrinsics.focal * sx, intrinsics.focal * sy);
+    let (c_x, c_y) = (intrinsics.cx * sx, intrinsics.cy * sy);
     let unproject = |k: usize, i: usize| -> Option<SparsePoint> {
         let frame = &prediction.frames[k];
         let (d, c) = (frame.depth[i], frame.depth_confidence[i]);
@@ -255,8 +255,6 @@ pub fn estimate_cameras_vggt(
             return None;
         }
         let pose = poses[k];
-        let (f_x, f_y) = (intrinsics.focal * sx, intrinsics.focal * sy);
-        let (c_x, c_y) = (intrinsics.cx * sx, intrinsics.cy * sy);
         let (u, v) = ((i % mw) as f64 + 0.5, (i / mw) as f64 + 0.5);
         let camera_point = Vector3::new((u - c_x) / f_x * d as f64, (v - c_y) / f_y * d as f64, d as f64);
         Some(SparsePoint {

@@ -132,7 +132,7 @@ pub struct TestPoseSettings {
     #[arg(
         long = "test-pose-lr",
         id = "test_pose_lr",
-        default_value = "1e-3:1e-4",
+        default_value_t = TestProtocol::Instantsplat.rates(),
         hide_default_value = true
     )]
     pub lr: RateRange,
