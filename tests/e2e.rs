@@ -85,6 +85,19 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
         .collect();
     files.sort();
     assert_eq!(files, names, "cameras.json names other files");
+    // Each entry also carries graphdeco's keys: the centre and the camera-to-world rotation.
+    for (i, entry) in cameras.as_array().unwrap().iter().enumerate() {
+        let c2w = &entry["camera_to_world"];
+        let stem = entry["file"].as_str().unwrap().split('.').next().unwrap();
+        assert_eq!(entry["id"], i);
+        assert_eq!(entry["img_name"], stem);
+        for r in 0..3 {
+            assert_eq!(entry["position"][r], c2w[r][3], "{entry}");
+            for c in 0..3 {
+                assert_eq!(entry["rotation"][r][c], c2w[r][c], "{entry}");
+            }
+        }
+    }
     let scene = config["scene"].as_str().unwrap();
     assert!(
         Path::new(scene).is_absolute() && Path::new(scene).join(files[0]).is_file(),

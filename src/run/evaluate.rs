@@ -13,7 +13,7 @@ use super::folder::{RunMetrics, render_file_name};
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{EvalReport, LpipsModels};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings, render_rgb8};
-use crate::scene::poses_json::{PoseEntry, write_poses_json};
+use crate::scene::poses_json::PoseEntry;
 use crate::scene::{Scene, View};
 use crate::train::test_views::{TestPoseSettings, optimise_test_views};
 use crate::train::trainer::{Trainer, gpu_view};
@@ -151,7 +151,7 @@ pub(super) fn evaluate_trained(
     // cameras.json then holds the cameras the scores come from, so `nvs eval RUN` reproduces them.
     let mut entries = trainer.camera_entries(scene);
     set_view_cameras(&mut entries, &test_views);
-    write_poses_json(&run.cameras(), &entries)?;
+    run.write_cameras(&entries)?;
     let report = score_views(
         &model,
         &test_views,
@@ -242,7 +242,7 @@ pub fn evaluate_run(
             // cameras.json then holds the cameras scored, as after training.
             set_view_cameras(&mut entries, &test);
             if !entries.is_empty() {
-                write_poses_json(&run.cameras(), &entries)?;
+                run.write_cameras(&entries)?;
             }
             test
         }

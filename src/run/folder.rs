@@ -42,6 +42,38 @@ pub struct RunMetrics {
     pub test_pose_lr: Option<crate::train::test_views::RateRange>,
 }
 
+/// One entry of cameras.json: a poses.json entry and graphdeco's camera keys.
+#[derive(Serialize)]
+struct RunCamera<'a> {
+    #[serde(flatten)]
+    pose: &'a PoseEntry,
+    id: usize,
+    /// The image's file name without its extension, as graphdeco names cameras.
+    img_name: String,
+    /// The camera centre in world coordinates.
+    position: [f64; 3],
+    /// The camera-to-world rotation, row-major, OpenCV axes (graphdeco's convention).
+    rotation: [[f64; 3]; 3],
+}
+
+impl<'a> RunCamera<'a> {
+    fn new(id: usize, pose: &'a PoseEntry) -> Self {
+        let m = &pose.camera_to_world;
+        let name = Path::new(&pose.file)
+            .file_name()
+            .map_or_else(|| pose.file.clone(), |n| n.to_string_lossy().into_owned());
+        // graphdeco keeps the name up to its first dot.
+        let img_name = name.split('.').next().unwrap_or_default().to_string();
+        RunCamera {
+            pose,
+            id,
+            img_name,
+            position: [m[0][3], m[1][3], m[2][3]],
+            rotation: [0, 1, 2].map(|r| [m[r][0], m[r][1], m[r][2]]),
+        }
+    }
+}
+
 /// The lock of a run folder, held while it lives (an advisory lock the system drops with the process).
 #[derive(Debug)]
 pub struct RunLock {
@@ -62,9 +94,22 @@ impl RunFolder {
         self.root.join("config.json")
     }
 
-    /// Every camera of the scene as the run ended with it (poses.json format).
+    /// Every camera of the scene as the run ended with it (poses.json format, with graphdeco's keys).
     pub fn cameras(&self) -> PathBuf {
         self.root.join("cameras.json")
+    }
+
+    /// Writes cameras.json: each entry in the poses.json format, plus the keys graphdeco's 3DGS writes
+    /// in its own cameras.json (`id`, `img_name`, `position`, `rotation`), so the viewers and scripts
+    /// made for graphdeco's runs read ours. The two schemas share `width`, `height`, `fx`, `fy` with
+    /// the same meaning, and readers of either ignore the other's keys.
+    pub fn write_cameras(&self, entries: &[PoseEntry]) -> Result<()> {
+        let entries: Vec<RunCamera> = entries
+            .iter()
+            .enumerate()
+            .map(|(id, pose)| RunCamera::new(id, pose))
+            .collect();
+        crate::io::atomic::write_json(&self.cameras(), &entries)
     }
 
     pub fn point_cloud(&self) -> PathBuf {
@@ -211,4 +256,62 @@ impl RunFolder {
 pub fn render_file_name(view_name: &str) -> String {
     let stem = Path::new(view_name).with_extension("");
     format!("{}.png", stem.to_string_lossy().replace(['/', '\\'], "_"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cameras_json_holds_both_schemas() {
+        let dir = std::env::temp_dir().join(format!("nvs-run-cameras-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let run = RunFolder::new(&dir);
+        let pose = glam::Mat4::from_rotation_translation(
+            glam::Quat::from_rotation_y(0.4) * glam::Quat::from_rotation_x(-0.2),
+            glam::Vec3::new(1.0, -2.0, 3.5),
+        );
+        let camera = crate::camera::Camera::from_camera_to_world(64, 48, [50.0, 51.0, 32.0, 24.0], pose);
+        let entries = vec![
+            PoseEntry::from_camera("images/r_7.png", &camera),
+            PoseEntry::from_camera("b.JPG", &camera),
+        ];
+        run.write_cameras(&entries).unwrap();
+
+        // Read back as poses.json, the graphdeco keys ignored (serde_json parses to within an ulp).
+        let back = run.read_cameras().unwrap();
+        assert_eq!(back.len(), 2);
+        for (read, written) in back.iter().zip(&entries) {
+            assert_eq!(
+                (&read.file, read.width, read.fx),
+                (&written.file, written.width, written.fx)
+            );
+            let (a, b) = (
+                read.camera_to_world.as_flattened(),
+                written.camera_to_world.as_flattened(),
+            );
+            assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12), "{read:?}");
+        }
+        // graphdeco's reading: the camera centre and the camera-to-world rotation, OpenCV axes.
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.cameras()).unwrap()).unwrap();
+        let first = &json[0];
+        assert_eq!(first["id"], 0);
+        assert_eq!(first["img_name"], "r_7");
+        assert_eq!(json[1]["img_name"], "b");
+        assert_eq!(json[1]["id"], 1);
+        let centre = camera.camera_to_world().w_axis;
+        let rotation = glam::Mat3::from_mat4(camera.camera_to_world());
+        for r in 0..3 {
+            let position = first["position"][r].as_f64().unwrap() as f32;
+            assert!((position - centre[r]).abs() < 1e-5, "{first}");
+            for c in 0..3 {
+                let value = first["rotation"][r][c].as_f64().unwrap() as f32;
+                assert!((value - rotation.col(c)[r]).abs() < 1e-6, "{first}");
+            }
+        }
+        assert_eq!(first["fx"], 50.0);
+        assert_eq!(first["width"], 64);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

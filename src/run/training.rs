@@ -54,7 +54,7 @@ pub struct TrainJob<'a> {
 pub fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<()> {
     trainer.checkpoint().save(&run.checkpoint())?;
     crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
-    crate::scene::poses_json::write_poses_json(&run.cameras(), &trainer.camera_entries(scene))
+    run.write_cameras(&trainer.camera_entries(scene))
 }
 
 /// Trains into the run (config.json written first), with checkpoints every `checkpoint_every` steps,
