@@ -461,3 +461,73 @@ fn a_closed_pipe_drops_the_progress_lines_not_the_work() {
     assert!(out.join("poses.json").is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `nvs poses` under an address-space limit (`ulimit -v`, 2 GB): three 12 MP photos are worked at the
+/// bounded feature size and registered; a photo whose pixels alone would take most of the limit is
+/// refused by name from the memory left, not aborted in the allocator.
+#[test]
+fn large_photos_stay_within_an_address_space_limit() {
+    let dir = temp_dir("ulimit");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11/images");
+    for i in 0..3 {
+        let image = image::open(source.join(format!("{i:04}.jpg"))).unwrap().to_rgb8();
+        let large = image::imageops::resize(&image, 4243, 2829, image::imageops::FilterType::Triangle);
+        large.save(photos.join(format!("{i:04}.jpg"))).unwrap();
+    }
+    let limited = |out: &Path| {
+        let script = format!(
+            "ulimit -v 2000000 && exec '{}' poses '{}' --out '{}'",
+            env!("CARGO_BIN_EXE_nvs"),
+            path(&photos),
+            path(out)
+        );
+        let output = Command::new("sh").args(["-c", &script]).output().unwrap();
+        (
+            output.status,
+            String::from_utf8_lossy(&output.stderr).into_owned(),
+        )
+    };
+    let (status, stderr) = limited(&dir.join("out"));
+    assert!(status.success(), "{status:?}\n{stderr}");
+    assert!(stderr.contains("3/3 images registered"), "{stderr}");
+
+    // 20000×20000 RGB, 1.2 GB of pixels, all zeros (a few MB compressed).
+    write_blank_png(&photos.join("huge.png"), 20_000, 20_000);
+    let (status, stderr) = limited(&dir.join("out2"));
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("huge.png is 20000×20000") && stderr.contains("shrink the photo"),
+        "{stderr}"
+    );
+    assert!(!dir.join("out2/poses.json").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A black RGB PNG of `width`×`height`, written row by row so the test never holds its pixels.
+fn write_blank_png(path: &Path, width: u32, height: u32) {
+    use std::io::Write;
+    let chunk = |out: &mut Vec<u8>, kind: &[u8], data: &[u8]| {
+        let mut crc = flate2::Crc::new();
+        crc.update(kind);
+        crc.update(data);
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&crc.sum().to_be_bytes());
+    };
+    let mut ihdr = width.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&height.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    let mut encoder = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::fast());
+    let row = vec![0u8; 1 + 3 * width as usize];
+    for _ in 0..height {
+        encoder.write_all(&row).unwrap();
+    }
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    chunk(&mut png, b"IHDR", &ihdr);
+    chunk(&mut png, b"IDAT", &encoder.finish().unwrap());
+    chunk(&mut png, b"IEND", &[]);
+    std::fs::write(path, png).unwrap();
+}

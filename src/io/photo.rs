@@ -79,8 +79,9 @@ fn decode(path: &Path, orientation: Option<Orientation>) -> Result<DynamicImage>
     let budget = super::memory_budget();
     anyhow::ensure!(
         bytes <= budget,
-        "{} is {w}×{h} ({:.0} MP): decoding it needs {:.1} GiB, more than the {:.1} GiB nvs may use (half the \
-         memory available); shrink the photo first",
+        "{} is {w}×{h} ({:.0} MP): decoding it needs {:.1} GiB, more than the {:.1} GiB nvs may use (half of \
+         what the process can still take: the memory available, `ulimit -v`, the cgroup's limit); shrink the \
+         photo first",
         path.display(),
         w as f64 * h as f64 / 1e6,
         bytes as f64 / (1u64 << 30) as f64,
