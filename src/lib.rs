@@ -42,3 +42,4 @@ pub mod sessions;
 pub mod sfm;
 pub mod train;
 pub mod vggt;
+pub mod view;

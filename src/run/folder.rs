@@ -42,6 +42,17 @@ pub struct RunMetrics {
     pub test_pose_lr: Option<crate::train::test_views::RateRange>,
 }
 
+/// `RUN/progress.json`: where a training run is, for `nvs view` to show beside the model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunProgress {
+    pub step: u64,
+    pub steps: u64,
+    pub loss: Option<f32>,
+    pub gaussians: u32,
+    /// False once the training has ended (finished or stopped).
+    pub training: bool,
+}
+
 /// One entry of cameras.json: a poses.json entry and graphdeco's camera keys.
 #[derive(Serialize)]
 struct RunCamera<'a> {
@@ -120,6 +131,11 @@ impl RunFolder {
         self.root.join("metrics.json")
     }
 
+    /// The training's progress (step, loss, Gaussians), rewritten with each snapshot of point_cloud.ply.
+    pub fn progress(&self) -> PathBuf {
+        self.root.join("progress.json")
+    }
+
     pub fn checkpoint(&self) -> PathBuf {
         self.root.join("checkpoint.safetensors")
     }
@@ -138,9 +154,10 @@ impl RunFolder {
     }
 
     /// Everything a run writes, for `--force` to remove.
-    fn run_files(&self) -> [PathBuf; 8] {
+    fn run_files(&self) -> [PathBuf; 9] {
         [
             self.config(),
+            self.progress(),
             self.checkpoint(),
             self.cameras(),
             self.point_cloud(),
@@ -171,6 +188,10 @@ impl RunFolder {
         } else {
             Ok(None)
         }
+    }
+
+    pub fn write_progress(&self, progress: &RunProgress) -> Result<()> {
+        crate::io::atomic::write_json(&self.progress(), progress)
     }
 
     /// The cameras of cameras.json (none when the run has not written it).

@@ -71,6 +71,12 @@ pub struct TrainRequest {
     /// Train into an --out that already holds files, replacing the run files there.
     #[arg(long)]
     pub force: bool,
+    /// Serve the run in the browser while it trains (the page of `nvs view`, at --host:--port), and
+    /// after training until Ctrl-C.
+    #[arg(long)]
+    pub view: bool,
+    #[command(flatten)]
+    pub view_address: crate::view::ViewAddress,
     /// The ids of the options given on the command line (set by the CLI, not a flag).
     #[arg(skip)]
     pub given: Vec<String>,
@@ -107,6 +113,15 @@ pub fn train(request: TrainRequest) -> Result<TrainSummary> {
     };
     ensure!(config.steps > 0, "--steps must be at least 1");
     ensure!(config.max_gaussians > 0, "--max-gaussians must be at least 1");
+    // The page is served from the start, so a port in use is said before any work.
+    let viewer = match request.view {
+        true => {
+            let server = crate::view::start(crate::view::Site::Run(run.clone()), &request.view_address)?;
+            crate::errln!("viewing the run at {}", server.url());
+            Some(server)
+        }
+        false => None,
+    };
 
     // 2. The scene and its cameras (estimated when it has none).
     let cameras_started = Instant::now();
@@ -159,12 +174,22 @@ pub fn train(request: TrainRequest) -> Result<TrainSummary> {
         lpips: &lpips,
     };
     let outcome = training::train(&job, || scene::initial_gaussians(&scene, &config))?;
-    Ok(TrainSummary {
+    let summary = TrainSummary {
         config,
         outcome,
         peak_rss_mib: crate::io::peak_rss_mib(),
         interrupted: interrupt.is_raised().then(|| interrupt.interrupted()),
-    })
+    };
+    if let (Some(server), None) = (&viewer, summary.interrupted) {
+        crate::errln!(
+            "training has ended; still viewing the run at {} (Ctrl-C to stop)",
+            server.url()
+        );
+        while !interrupt.is_raised() {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+    }
+    Ok(summary)
 }
 
 /// The settings of a new run: the flags, the scene's path made absolute (so `nvs eval RUN` finds it from
@@ -215,7 +240,7 @@ fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig
     for id in &request.given {
         // Where each flag is saved in config.json; flags that are not settings say nothing here.
         let pointers: Vec<String> = match id.as_str() {
-            "out" | "resume" | "force" | "scene" | "steps" => continue,
+            "out" | "resume" | "force" | "scene" | "steps" | "view" | "port" | "host" => continue,
             "init_count" => vec!["/random_init_count".into()],
             "protocol" => vec!["/test_pose/protocol".into()],
             "test_pose_steps" => vec!["/test_pose/steps".into()],

@@ -57,6 +57,24 @@ pub fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<(
     run.write_cameras(&trainer.camera_entries(scene))
 }
 
+/// Rewrites point_cloud.ply with the Gaussians of this step, cameras.json, then progress.json: what `nvs view`
+/// follows while the run trains.
+fn write_snapshot(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<()> {
+    crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
+    run.write_cameras(&trainer.camera_entries(scene))?;
+    write_progress(trainer, run, true)
+}
+
+fn write_progress(trainer: &Trainer, run: &RunFolder, training: bool) -> Result<()> {
+    run.write_progress(&crate::run::folder::RunProgress {
+        step: trainer.step,
+        steps: trainer.config.steps,
+        loss: trainer.last_loss(),
+        gaussians: trainer.params.count,
+        training,
+    })
+}
+
 /// Trains into the run (config.json written first), with checkpoints every `checkpoint_every` steps,
 /// at the end, and when the interrupt is raised. Evaluates the test views at the end unless
 /// interrupted. `initial` makes the starting Gaussians of a new run.
@@ -183,6 +201,9 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         }
         if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
             save_state(&trainer, run, scene)?;
+            write_progress(&trainer, run, true)?;
+        } else if config.snapshot_every > 0 && step % config.snapshot_every == 0 && step < end {
+            write_snapshot(&trainer, run, scene)?;
         }
         if interrupt.load(Ordering::SeqCst) {
             interrupted = true;
@@ -193,6 +214,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     let train_seconds = started.elapsed().as_secs_f64();
     bar.finish_and_clear();
     save_state(&trainer, run, scene)?;
+    write_progress(&trainer, run, false)?;
     let steps_done = trainer.step - start_step;
     let mut outcome = TrainOutcome {
         steps: trainer.step,

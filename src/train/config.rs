@@ -96,6 +96,10 @@ impl Default for McmcSettings {
     }
 }
 
+const fn default_snapshot_every() -> u64 {
+    500
+}
+
 /// Every setting of a run: the `nvs train` flags (the scene-dependent choices of background and pose
 /// refinement aside, [`crate::run::TrainRequest`]) and `RUN/config.json`. A setting without a flag keeps
 /// its default on the command line and its saved value on `--resume`.
@@ -166,6 +170,11 @@ pub struct TrainConfig {
     /// Write a checkpoint every N steps (0: only at the end and on Ctrl-C).
     #[arg(long, default_value_t = 5000)]
     pub checkpoint_every: u64,
+    /// Rewrite point_cloud.ply and progress.json every N steps, for `nvs view` to follow (0: only with
+    /// the checkpoints).
+    #[serde(default = "default_snapshot_every")]
+    #[arg(long, default_value_t = default_snapshot_every())]
+    pub snapshot_every: u64,
     #[arg(skip = TrainConfig::default().sh_degree_interval)]
     pub sh_degree_interval: u64,
     #[arg(skip = TrainConfig::default().max_sh_degree)]
@@ -212,6 +221,7 @@ impl Default for TrainConfig {
             eval_every: 1000,
             eval_views: 8,
             checkpoint_every: 5000,
+            snapshot_every: default_snapshot_every(),
             sh_degree_interval: 1000,
             max_sh_degree: 3,
             ssim_weight: 0.2,

@@ -1,0 +1,260 @@
+//! What `nvs view` answers to each request: the page and its vendored assets, compiled into the binary,
+//! and a fixed set of the run's files, each by name or by camera index. No request path is ever joined
+//! onto a folder, so nothing outside the run can be reached, whatever the path spells.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::{Value, json};
+
+use crate::run::folder::RunFolder;
+
+/// What a request is answered with.
+#[derive(Debug)]
+pub enum Reply {
+    Asset {
+        content_type: &'static str,
+        bytes: &'static [u8],
+    },
+    Json(Value),
+    File {
+        content_type: &'static str,
+        path: PathBuf,
+    },
+    NotFound,
+}
+
+/// What is being viewed: a run folder, or a 3DGS PLY file made anywhere.
+#[derive(Clone, Debug)]
+pub enum Site {
+    Run(RunFolder),
+    Ply(PathBuf),
+}
+
+/// The page, its script and the vendored renderer (three.js and Spark, MIT; their licences beside them).
+const ASSETS: &[(&str, &str, &[u8])] = &[
+    (
+        "index.html",
+        "text/html; charset=utf-8",
+        include_bytes!("../../viewer/index.html"),
+    ),
+    (
+        "viewer.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/viewer.js"),
+    ),
+    (
+        "three.module.min.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/vendor/three.module.min.js"),
+    ),
+    (
+        "three.core.min.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/vendor/three.core.min.js"),
+    ),
+    (
+        "spark.module.min.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/vendor/spark.module.min.js"),
+    ),
+    (
+        "addons/controls/OrbitControls.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/vendor/addons/controls/OrbitControls.js"),
+    ),
+    (
+        "addons/postprocessing/Pass.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../viewer/vendor/addons/postprocessing/Pass.js"),
+    ),
+    (
+        "LICENSE-three",
+        "text/plain; charset=utf-8",
+        include_bytes!("../../viewer/vendor/LICENSE-three"),
+    ),
+    (
+        "LICENSE-spark",
+        "text/plain; charset=utf-8",
+        include_bytes!("../../viewer/vendor/LICENSE-spark"),
+    ),
+];
+
+impl Site {
+    /// The PLY the page shows: the run's point_cloud.ply (rewritten by a training run every
+    /// `--snapshot-every` steps), or the file given.
+    pub fn splats(&self) -> PathBuf {
+        match self {
+            Site::Run(run) => run.point_cloud(),
+            Site::Ply(path) => path.clone(),
+        }
+    }
+
+    /// The answer to a GET of `url` (path and query).
+    pub fn reply(&self, url: &str) -> Reply {
+        let path = url.split(['?', '#']).next().unwrap_or_default();
+        match path {
+            "/" | "/index.html" => asset("index.html"),
+            "/api/run" => Reply::Json(self.description()),
+            "/api/progress" => Reply::Json(self.progress()),
+            "/splats.ply" if self.splats().is_file() => Reply::File {
+                content_type: "application/octet-stream",
+                path: self.splats(),
+            },
+            _ => {
+                if let Some(name) = path.strip_prefix("/assets/") {
+                    asset(name)
+                } else if let Some(index) = path.strip_prefix("/image/") {
+                    self.image(index)
+                } else {
+                    Reply::NotFound
+                }
+            }
+        }
+    }
+
+    /// The run for the page: its name, background, cameras and metrics.
+    fn description(&self) -> Value {
+        match self {
+            Site::Ply(path) => json!({
+                "name": path.file_name().map(|n| n.to_string_lossy().into_owned()),
+                "background": null,
+                "cameras": [],
+                "metrics": null,
+            }),
+            Site::Run(run) => {
+                let config = run.read_config_if_any().ok().flatten();
+                let background = config.as_ref().map(|c| c.background);
+                let cameras: Vec<Value> = run
+                    .read_cameras()
+                    .unwrap_or_default()
+                    .iter()
+                    .enumerate()
+                    .map(|(index, entry)| {
+                        json!({
+                            "index": index,
+                            "file": entry.file,
+                            "split": entry.split,
+                            "width": entry.width,
+                            "height": entry.height,
+                            "fx": entry.fx,
+                            "fy": entry.fy,
+                            "cx": entry.cx,
+                            "cy": entry.cy,
+                            "camera_to_world": entry.camera_to_world,
+                            "image": self.image_path(index).is_some(),
+                        })
+                    })
+                    .collect();
+                let metrics = std::fs::read_to_string(run.metrics())
+                    .ok()
+                    .and_then(|text| serde_json::from_str::<Value>(&text).ok());
+                json!({
+                    "name": run.path().file_name().map(|n| n.to_string_lossy().into_owned()),
+                    "background": background,
+                    "cameras": cameras,
+                    "metrics": metrics,
+                    "steps": config.map(|c| c.steps),
+                })
+            }
+        }
+    }
+
+    /// The model's version (its file's modification time and length: the page reloads when it
+    /// changes) and the training's progress.json when there is one.
+    fn progress(&self) -> Value {
+        let version = std::fs::metadata(self.splats()).ok().map(|m| {
+            let modified = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos());
+            format!("{modified}-{}", m.len())
+        });
+        let progress = match self {
+            Site::Run(run) => std::fs::read_to_string(run.progress())
+                .ok()
+                .and_then(|text| serde_json::from_str::<Value>(&text).ok()),
+            Site::Ply(_) => None,
+        };
+        json!({ "version": version, "progress": progress })
+    }
+
+    /// The ground-truth image of camera `index` (decimal digits only), as the run's scene holds it.
+    fn image(&self, index: &str) -> Reply {
+        if index.is_empty() || !index.bytes().all(|b| b.is_ascii_digit()) || index.len() > 9 {
+            return Reply::NotFound;
+        }
+        let Ok(index) = index.parse::<usize>() else {
+            return Reply::NotFound;
+        };
+        match self.image_path(index) {
+            Some(path) => Reply::File {
+                content_type: image_type(&path),
+                path,
+            },
+            None => Reply::NotFound,
+        }
+    }
+
+    /// The file of camera `index`: the entry's `file` in the scene folder config.json names, when it is
+    /// an image file there.
+    fn image_path(&self, index: usize) -> Option<PathBuf> {
+        let Site::Run(run) = self else { return None };
+        let config = run.read_config_if_any().ok()??;
+        let entry = run.read_cameras().ok()?.into_iter().nth(index)?;
+        let path = config.scene.join(&entry.file);
+        (path.is_file() && image_type(&path) != "application/octet-stream").then_some(path)
+    }
+}
+
+fn asset(name: &str) -> Reply {
+    match ASSETS.iter().find(|(n, _, _)| *n == name) {
+        Some(&(_, content_type, bytes)) => Reply::Asset { content_type, bytes },
+        None => Reply::NotFound,
+    }
+}
+
+fn image_type(path: &Path) -> &'static str {
+    let extension = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match extension.as_deref() {
+        Some("png") => "image/png",
+        Some("jpg" | "jpeg") => "image/jpeg",
+        Some("webp") => "image/webp",
+        Some("gif") => "image/gif",
+        _ => "application/octet-stream",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_asset_is_found_and_nothing_else() {
+        let site = Site::Ply(PathBuf::from("/nonexistent/model.ply"));
+        for (name, _, bytes) in ASSETS {
+            match site.reply(&format!("/assets/{name}")) {
+                Reply::Asset { bytes: b, .. } => assert_eq!(b.len(), bytes.len()),
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+        assert!(matches!(site.reply("/"), Reply::Asset { .. }));
+        assert!(matches!(site.reply("/?camera=3"), Reply::Asset { .. }));
+        for url in [
+            "/assets/../Cargo.toml",
+            "/assets/%2e%2e/Cargo.toml",
+            "/assets//etc/passwd",
+            "/assets/",
+            "/etc/passwd",
+            "//etc/passwd",
+            "/splats.ply",
+            "/image/0",
+            "/image/-1",
+            "/image/1e3",
+            "/image/0/../../x",
+            "/api/run/..",
+        ] {
+            assert!(matches!(site.reply(url), Reply::NotFound), "{url}");
+        }
+    }
+}
