@@ -531,3 +531,18 @@ fn write_blank_png(path: &Path, width: u32, height: u32) {
     chunk(&mut png, b"IEND", &[]);
     std::fs::write(path, png).unwrap();
 }
+
+/// Without a terminal the progress bar is hidden and a line every 100 steps says where the run is and
+/// the time left at its recent pace.
+#[test]
+fn progress_lines_without_a_terminal_give_the_time_left() {
+    let dir = temp_dir("eta");
+    let (ok, stderr) = train_lego(&dir.join("run"), "100", &[]);
+    assert!(ok, "{stderr}");
+    let line = stderr
+        .lines()
+        .find(|l| l.starts_with("step 100/100:"))
+        .unwrap_or_else(|| panic!("no progress line in:\n{stderr}"));
+    assert!(line.contains("steps/s") && line.contains("| ETA "), "{line}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -240,6 +240,9 @@ async function loadRun() {
   if (run.background) {
     const [r, g, b] = run.background;
     renderer.setClearColor(new THREE.Color().setRGB(r, g, b, THREE.SRGBColorSpace), 1);
+    // Transparent ground truth is shown on the background the run composites it on.
+    const css = `rgb(${[r, g, b].map((v) => Math.round(255 * v)).join(',')})`;
+    document.getElementById('truth-image').style.background = css;
   }
   const training = run.cameras.filter((c) => c.split !== 'test');
   frameCameras(training.length ? training : run.cameras);

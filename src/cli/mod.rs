@@ -35,7 +35,7 @@ pub enum Command {
     /// Accuracy, Completeness, Chamfer and colour distances of a point-cloud PLY against a reference PLY.
     EvalGeometry(eval_geometry::EvalGeometryArgs),
     /// Trains 3D Gaussians (3DGS-MCMC, pose refinement) on a scene into a run folder.
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// Renders a run (or a 3DGS PLY) from its test cameras, an orbit, or a poses.json, to PNGs.
     Render(render::RenderArgs),
     /// PSNR, SSIM, LPIPS of a run's test views (rewrites metrics.json), or of --renders against --gt.
@@ -65,7 +65,7 @@ pub fn main() -> i32 {
         Command::Poses(args) => poses::run(args),
         Command::EvalPoses(args) => eval_poses::run(args),
         Command::EvalGeometry(args) => eval_geometry::run(args),
-        Command::Train(args) => train::run(args),
+        Command::Train(args) => train::run(*args),
         Command::Render(args) => render::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Weights(args) => weights::run(args),

@@ -142,6 +142,8 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     let mut interrupted = false;
     let mut last_footprint_warning: Option<u64> = None;
     let mut last_line = (start_step, Instant::now());
+    // Snapshots written for `nvs view`, and the seconds they took.
+    let mut snapshots = (0u32, 0.0f64);
     while trainer.step < end {
         let step = trainer.step + 1;
         trainer.step(step % 10 == 0 || step == end)?;
@@ -203,7 +205,10 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             save_state(&trainer, run, scene)?;
             write_progress(&trainer, run, true)?;
         } else if config.snapshot_every > 0 && step % config.snapshot_every == 0 && step < end {
+            let written = Instant::now();
             write_snapshot(&trainer, run, scene)?;
+            snapshots.0 += 1;
+            snapshots.1 += written.elapsed().as_secs_f64();
         }
         if interrupt.load(Ordering::SeqCst) {
             interrupted = true;
@@ -213,6 +218,15 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     ctx.wait();
     let train_seconds = started.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    if snapshots.0 > 0 {
+        crate::errln!(
+            "{} snapshots of point_cloud.ply for nvs view (every {} steps) took {:.1} s, {:.1} % of the training",
+            snapshots.0,
+            config.snapshot_every,
+            snapshots.1,
+            100.0 * snapshots.1 / train_seconds.max(1e-9)
+        );
+    }
     save_state(&trainer, run, scene)?;
     write_progress(&trainer, run, false)?;
     let steps_done = trainer.step - start_step;

@@ -1,11 +1,12 @@
 // Loads the page of `nvs view` in Debian's Chromium (headless, software WebGL) and screenshots its view.
 //
-//   node shot.mjs URL OUT.png [--camera K] [--frames N] [--newer OUT2.png] [--timeout SECONDS]
+//   node shot.mjs URL OUT.png [--camera K] [--frames N] [--newer OUT2.png] [--page PAGE.png] [--timeout SECONDS]
 //
 // Waits until the page shows a model (and, with --camera, camera K) and has drawn N frames since (60
 // by default: Spark sorts the splats in a worker over the first frames), then writes the canvas to
 // OUT.png. With --newer it then waits for a model of a later training step, drawn as many frames, and
-// writes that view to OUT2.png. Prints the page's state (window.nvsView) at each shot as JSON.
+// writes that view to OUT2.png. --page also writes the whole page (the README's picture). Prints the
+// page's state (window.nvsView) at each shot as JSON.
 import { chromium } from 'playwright-core';
 
 const [url, out, ...rest] = process.argv.slice(2);
@@ -42,6 +43,7 @@ try {
      ${cameraIndex === null ? 'true' : `window.nvsView.camera === ${cameraIndex}`}`,
   );
   await page.locator('#view').screenshot({ path: out });
+  if (option('--page')) await page.screenshot({ path: option('--page') });
   const first = await page.evaluate(() => ({ ...window.nvsView }));
   console.log(JSON.stringify(first));
   if (newer) {
