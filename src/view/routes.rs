@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use serde_json::{Value, json};
 
 use crate::run::folder::RunFolder;
+use crate::scene::poses_json::PoseEntry;
+use crate::train::config::TrainConfig;
 
 /// What a request is answered with.
 #[derive(Debug)]
@@ -124,9 +126,8 @@ impl Site {
             Site::Run(run) => {
                 let config = run.read_config_if_any().ok().flatten();
                 let background = config.as_ref().map(|c| c.background);
-                let cameras: Vec<Value> = run
-                    .read_cameras()
-                    .unwrap_or_default()
+                let entries = run.read_cameras().unwrap_or_default();
+                let cameras: Vec<Value> = entries
                     .iter()
                     .enumerate()
                     .map(|(index, entry)| {
@@ -141,7 +142,7 @@ impl Site {
                             "cx": entry.cx,
                             "cy": entry.cy,
                             "camera_to_world": entry.camera_to_world,
-                            "image": self.image_path(index).is_some(),
+                            "image": config.as_ref().and_then(|c| image_file(c, entry)).is_some(),
                         })
                     })
                     .collect();
@@ -196,15 +197,26 @@ impl Site {
         }
     }
 
-    /// The file of camera `index`: the entry's `file` in the scene folder config.json names, when it is
-    /// an image file there.
+    /// The image of camera `index` (see [`image_file`]).
     fn image_path(&self, index: usize) -> Option<PathBuf> {
         let Site::Run(run) = self else { return None };
         let config = run.read_config_if_any().ok()??;
         let entry = run.read_cameras().ok()?.into_iter().nth(index)?;
-        let path = config.scene.join(&entry.file);
-        (path.is_file() && image_type(&path) != "application/octet-stream").then_some(path)
+        image_file(&config, &entry)
     }
+}
+
+/// A camera's image: the entry's `file` in the scene folder config.json names, when it is an image
+/// file there (a `file` that climbs out of the scene folder names nothing).
+fn image_file(config: &TrainConfig, entry: &PoseEntry) -> Option<PathBuf> {
+    let inside = Path::new(&entry.file)
+        .components()
+        .all(|c| matches!(c, std::path::Component::Normal(_) | std::path::Component::CurDir));
+    if !inside {
+        return None;
+    }
+    let path = config.scene.join(&entry.file);
+    (path.is_file() && image_type(&path) != "application/octet-stream").then_some(path)
 }
 
 fn asset(name: &str) -> Reply {
@@ -256,5 +268,34 @@ mod tests {
         ] {
             assert!(matches!(site.reply(url), Reply::NotFound), "{url}");
         }
+    }
+
+    #[test]
+    fn a_cameras_image_must_lie_in_the_scene_folder() {
+        let dir = std::env::temp_dir().join(format!("nvs-view-images-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("scene/images")).unwrap();
+        for name in ["scene/images/a.png", "outside.png", "scene/notes.txt"] {
+            std::fs::write(dir.join(name), b"x").unwrap();
+        }
+        let config = TrainConfig {
+            scene: dir.join("scene"),
+            ..TrainConfig::default()
+        };
+        let camera =
+            crate::camera::Camera::from_camera_to_world(4, 4, [4.0, 4.0, 2.0, 2.0], glam::Mat4::IDENTITY);
+        let image = |file: &str| image_file(&config, &PoseEntry::from_camera(file, &camera));
+        assert_eq!(image("images/a.png"), Some(dir.join("scene/images/a.png")));
+        assert_eq!(image("./images/a.png"), Some(dir.join("scene/./images/a.png")));
+        for file in [
+            "../outside.png",
+            "images/../../outside.png",
+            "notes.txt",
+            "images/missing.png",
+        ] {
+            assert_eq!(image(file), None, "{file}");
+        }
+        let outside = dir.join("outside.png");
+        assert_eq!(image(outside.to_str().unwrap()), None, "an absolute path");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
