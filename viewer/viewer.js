@@ -264,11 +264,14 @@ async function loadSplats(version, step) {
       splats.dispose();
     }
     splats = mesh;
-    if (!run.cameras.length && mesh.getBoundingBox) {
-      const box = mesh.getBoundingBox(true);
-      box.getCenter(sceneCentre);
-      sceneSize = Math.max(box.getSize(new THREE.Vector3()).length(), 1e-3);
-      camera.position.copy(sceneCentre).add(new THREE.Vector3(0, 0, 1.5 * sceneSize));
+    if (!run.cameras.length && run.frame && !moved) {
+      // A PLY without cameras: in front of the bulk of its splats.
+      sceneCentre.fromArray(run.frame.centre);
+      sceneSize = run.frame.radius;
+      camera.position.copy(sceneCentre).add(new THREE.Vector3(0, 0, 2.5 * sceneSize));
+      camera.near = 0.01 * sceneSize;
+      camera.far = 1000 * sceneSize;
+      camera.updateProjectionMatrix();
       controls.target.copy(sceneCentre);
       controls.update();
     }

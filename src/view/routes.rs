@@ -122,6 +122,7 @@ impl Site {
                 "background": null,
                 "cameras": [],
                 "metrics": null,
+                "frame": crate::io::ply::read_gaussians(path).ok().and_then(|g| frame(&g.means)),
             }),
             Site::Run(run) => {
                 let config = run.read_config_if_any().ok().flatten();
@@ -219,6 +220,26 @@ fn image_file(config: &TrainConfig, entry: &PoseEntry) -> Option<PathBuf> {
     (path.is_file() && image_type(&path) != "application/octet-stream").then_some(path)
 }
 
+/// Where to look at a model without cameras: the per-axis median of the splats' centres and the 90th
+/// percentile of their distances to it (a bounding box would follow the few splats far out).
+fn frame(means: &[[f32; 3]]) -> Option<Value> {
+    if means.is_empty() {
+        return None;
+    }
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let centre: [f32; 3] = std::array::from_fn(|axis| median(means.iter().map(|m| m[axis]).collect()));
+    let mut distances: Vec<f32> = means
+        .iter()
+        .map(|m| (0..3).map(|a| (m[a] - centre[a]).powi(2)).sum::<f32>().sqrt())
+        .collect();
+    distances.sort_by(f32::total_cmp);
+    let radius = distances[(distances.len() * 9) / 10].max(1e-6);
+    Some(json!({ "centre": centre, "radius": radius }))
+}
+
 fn asset(name: &str) -> Reply {
     match ASSETS.iter().find(|(n, _, _)| *n == name) {
         Some(&(_, content_type, bytes)) => Reply::Asset { content_type, bytes },
@@ -268,6 +289,28 @@ mod tests {
         ] {
             assert!(matches!(site.reply(url), Reply::NotFound), "{url}");
         }
+    }
+
+    #[test]
+    fn a_model_without_cameras_is_framed_by_the_bulk_of_its_splats() {
+        let mut means: Vec<[f32; 3]> = (0..100)
+            .map(|i| [1.0 + (i % 10) as f32 * 0.1, 2.0, -1.0])
+            .collect();
+        means.extend([[1e4, 0.0, 0.0], [0.0, -1e4, 0.0]]);
+        let frame = frame(&means).unwrap();
+        let centre: Vec<f64> = frame["centre"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(
+            (centre[0] - 1.5).abs() < 0.11 && centre[1] == 2.0 && centre[2] == -1.0,
+            "{frame}"
+        );
+        let radius = frame["radius"].as_f64().unwrap();
+        assert!(radius > 0.3 && radius < 0.6, "{frame}");
+        assert!(super::frame(&[]).is_none());
     }
 
     #[test]
