@@ -92,7 +92,6 @@ function setCanvasSize(width, height) {
 function shownSize(c) {
   const w = Number(params.get('width'));
   const h = Number(params.get('height'));
-  if (w > 0 && h > 0 && state.camera === null) return [w, h];
   if (w > 0 && h > 0 && Number(params.get('camera')) === c.index) return [w, h];
   const truth = c.split === 'test' && c.image;
   const room = [main.clientWidth / (truth ? 2 : 1) - 12, main.clientHeight - 40];

@@ -62,6 +62,13 @@ impl InterruptFlag {
         self.raised.load(Ordering::SeqCst)
     }
 
+    /// Blocks until the flag is raised (a server's main thread, waiting for Ctrl-C).
+    pub fn wait(&self) {
+        while !self.is_raised() {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+    }
+
     /// What stopped the work.
     pub fn interrupted(&self) -> Interrupted {
         Interrupted {

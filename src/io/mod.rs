@@ -57,14 +57,18 @@ fn cgroup_room() -> Option<u64> {
 }
 
 fn status_bytes(field: &str) -> Option<u64> {
-    status_mib(field).map(|mib| (mib * 1024.0 * 1024.0) as u64)
+    status_kib(field).map(|kib| kib * 1024)
+}
+
+/// A field of /proc/self/status, in kB as it is written there.
+fn status_kib(field: &str) -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn status_mib(field: &str) -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with(field))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
+    status_kib(field).map(|kib| kib as f64 / 1024.0)
 }
 
 /// Peak resident memory of this process in MiB (VmHWM), where /proc is available.

@@ -114,14 +114,13 @@ pub fn train(request: TrainRequest) -> Result<TrainSummary> {
     ensure!(config.steps > 0, "--steps must be at least 1");
     ensure!(config.max_gaussians > 0, "--max-gaussians must be at least 1");
     // The page is served from the start, so a port in use is said before any work.
-    let viewer = match request.view {
-        true => {
-            let server = crate::view::start(crate::view::Site::Run(run.clone()), &request.view_address)?;
-            crate::errln!("viewing the run at {}", server.url());
-            Some(server)
-        }
-        false => None,
-    };
+    let viewer = request
+        .view
+        .then(|| crate::view::start(crate::view::Site::Run(run.clone()), &request.view_address))
+        .transpose()?;
+    if let Some(server) = &viewer {
+        crate::errln!("viewing the run at {}", server.url());
+    }
 
     // 2. The scene and its cameras (estimated when it has none).
     let cameras_started = Instant::now();
@@ -185,9 +184,7 @@ pub fn train(request: TrainRequest) -> Result<TrainSummary> {
             "training has ended; still viewing the run at {} (Ctrl-C to stop)",
             server.url()
         );
-        while !interrupt.is_raised() {
-            std::thread::sleep(std::time::Duration::from_millis(100));
-        }
+        interrupt.wait();
     }
     Ok(summary)
 }

@@ -50,22 +50,17 @@ pub struct TrainJob<'a> {
     pub lpips: &'a LpipsModels,
 }
 
-/// Writes the checkpoint, the point cloud and the cameras of the training state into the run.
-pub fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<()> {
+/// Writes the checkpoint and a snapshot of the training state into the run.
+fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene, training: bool) -> Result<()> {
     trainer.checkpoint().save(&run.checkpoint())?;
-    crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
-    run.write_cameras(&trainer.camera_entries(scene))
+    write_snapshot(trainer, run, scene, training)
 }
 
-/// Rewrites point_cloud.ply with the Gaussians of this step, cameras.json, then progress.json: what `nvs view`
-/// follows while the run trains.
-fn write_snapshot(trainer: &Trainer, run: &RunFolder, scene: &Scene) -> Result<()> {
+/// Rewrites point_cloud.ply with the Gaussians of this step, cameras.json, then progress.json (`training`:
+/// whether the run goes on): what `nvs view` follows while the run trains.
+fn write_snapshot(trainer: &Trainer, run: &RunFolder, scene: &Scene, training: bool) -> Result<()> {
     crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
     run.write_cameras(&trainer.camera_entries(scene))?;
-    write_progress(trainer, run, true)
-}
-
-fn write_progress(trainer: &Trainer, run: &RunFolder, training: bool) -> Result<()> {
     run.write_progress(&crate::run::folder::RunProgress {
         step: trainer.step,
         steps: trainer.config.steps,
@@ -202,11 +197,10 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             bar.set_message(message);
         }
         if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
-            save_state(&trainer, run, scene)?;
-            write_progress(&trainer, run, true)?;
+            save_state(&trainer, run, scene, true)?;
         } else if config.snapshot_every > 0 && step % config.snapshot_every == 0 && step < end {
             let written = Instant::now();
-            write_snapshot(&trainer, run, scene)?;
+            write_snapshot(&trainer, run, scene, true)?;
             snapshots.0 += 1;
             snapshots.1 += written.elapsed().as_secs_f64();
         }
@@ -227,8 +221,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             100.0 * snapshots.1 / train_seconds.max(1e-9)
         );
     }
-    save_state(&trainer, run, scene)?;
-    write_progress(&trainer, run, false)?;
+    save_state(&trainer, run, scene, false)?;
     let steps_done = trainer.step - start_step;
     let mut outcome = TrainOutcome {
         steps: trainer.step,

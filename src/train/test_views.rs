@@ -452,8 +452,6 @@ mod tests {
     use crate::render::reference::{random_scene, test_camera};
     use crate::train::pose::refined_camera;
 
-    /// A known camera, a scene it sees and its render as the test image; the estimated camera is the
-    /// known one turned by about 1.5° and shifted by a few hundredths of the scene depth.
     /// A textured random scene of `count` Gaussians in front of a `size × size` camera, and its render
     /// from that camera as the test image.
     struct TestScene {
@@ -493,6 +491,8 @@ mod tests {
         }
     }
 
+    /// A known camera, a scene it sees and its render as the test image; the estimated camera is the
+    /// known one turned by about 1.5° and shifted by a few hundredths of the scene depth.
     #[test]
     fn recovers_a_perturbed_test_camera() {
         let TestScene {

@@ -138,9 +138,7 @@ pub fn view(request: &ViewRequest) -> Result<()> {
         request.target.display(),
         server.url()
     );
-    while !interrupt.is_raised() {
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    interrupt.wait();
     drop(server);
     crate::errln!("stopped");
     Ok(())
