@@ -422,14 +422,15 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 #[test]
-fn the_architecture_comes_from_a_config_beside_the_weights_or_the_flag_or_is_vggt_1b() {
+fn the_architecture_comes_from_a_config_beside_the_weights_or_the_flag_or_the_tensor_shapes() {
     let dir = temp_dir("config");
     let weights = dir.join("model.safetensors");
-    std::fs::write(&weights, b"not read here").unwrap();
-    // Nothing beside the weights: VGGT-1B.
-    assert_eq!(
-        VggtConfig::for_weights(&weights, None).unwrap(),
-        VggtConfig::vggt_1b()
+    std::fs::write(&weights, b"not a safetensors file").unwrap();
+    // Nothing beside the weights: their tensor shapes, so a file that has none is named.
+    let message = format!("{:#}", VggtConfig::for_weights(&weights, None).unwrap_err());
+    assert!(
+        message.contains("model.safetensors") && message.contains("not a readable safetensors file"),
+        "{message}"
     );
     // Hugging Face's config.json: VGGT's constructor arguments over VGGT-1B.
     std::fs::write(
@@ -465,6 +466,65 @@ fn the_architecture_comes_from_a_config_beside_the_weights_or_the_flag_or_is_vgg
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The published VGGT-1B state dict's names and shapes (`vggt_1b_keys.txt`, track head included).
+fn vggt_1b_shapes() -> HashMap<String, Vec<usize>> {
+    std::fs::read_to_string(dir().join("vggt_1b_keys.txt"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .map(|l| {
+            let mut cols = l.split('\t');
+            let name = cols.next().unwrap().to_string();
+            (name, serde_json::from_str(cols.next().unwrap()).unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn the_architecture_is_read_from_the_tensor_shapes() {
+    // The published file's shapes give VGGT-1B.
+    assert_eq!(
+        VggtConfig::from_tensor_shapes(&vggt_1b_shapes()).unwrap(),
+        VggtConfig::vggt_1b()
+    );
+    // Another width, head count, MLP ratio, register count, patch and image size at VGGT's depth
+    // comes back as it was made, the unstored sizes following VGGT's conventions.
+    let other = VggtConfig {
+        patch_size: 16,
+        img_size: 512,
+        dino_dim: 768,
+        dino_heads: 12,
+        dino_depth: 12,
+        dino_registers: 0,
+        embed_dim: 768,
+        num_heads: 12,
+        camera_heads: 12,
+        aggregator_registers: 2,
+        mlp_ratio: 3,
+        camera_trunk_depth: 2,
+        dpt_features: 128,
+        dpt_out_channels: [96, 192, 384, 768],
+        ..VggtConfig::vggt_1b()
+    };
+    let shapes: HashMap<String, Vec<usize>> = other.expected_tensors().into_iter().collect();
+    assert_eq!(VggtConfig::from_tensor_shapes(&shapes).unwrap(), other);
+    // The tiny fixture's depth of 6 leaves the DPT heads' layers unknown: the message says to give a
+    // config, and names the file.
+    let tiny_file = dir().join("vggt_tiny.safetensors");
+    let message = format!("{:#}", VggtConfig::for_weights(&tiny_file, None).unwrap_err());
+    assert!(
+        message.contains("vggt_tiny.safetensors")
+            && message.contains("6 alternating-attention layers")
+            && message.contains("--vggt-config"),
+        "{message}"
+    );
+    // A state dict of something else names the first tensor it lacks.
+    let mut shapes = vggt_1b_shapes();
+    shapes.remove("aggregator.camera_token");
+    let message = format!("{:#}", VggtConfig::from_tensor_shapes(&shapes).unwrap_err());
+    assert!(message.contains("no tensor aggregator.camera_token"), "{message}");
+}
+
 fn dir_config_path() -> PathBuf {
     dir().join("vggt_tiny_config.json")
 }
@@ -482,13 +542,14 @@ fn the_vggt_initializer_runs_the_tiny_model_from_a_config_beside_its_weights() {
         .iter()
         .map(|name| scene.join(name))
         .collect();
-    // Without its architecture the tiny model is read as VGGT-1B, and the error says how to name it.
+    // Without its architecture the tiny model's shapes leave its DPT layers unknown, and the error says
+    // how to name them.
     let err =
         nvs::sfm::estimate_cameras_vggt(&images, &weights, &Default::default(), Default::default(), false)
             .unwrap_err();
     let message = format!("{err:#}");
     assert!(
-        message.contains("VGGT-1B")
+        message.contains("6 alternating-attention layers")
             && message.contains("--vggt-config")
             && message.contains("model.safetensors"),
         "{message}"

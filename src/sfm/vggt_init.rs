@@ -48,7 +48,7 @@ pub struct VggtSettings {
     #[arg(long = "vggt-chunk", id = "vggt_chunk", default_value_t = 8)]
     pub frame_chunk: usize,
     /// The architecture of the weights (the reference's JSON or a Hugging Face config.json); default:
-    /// the config.json beside the weights, else VGGT-1B.
+    /// the config.json beside the weights, else the weights' own tensor shapes.
     #[arg(long = "vggt-config", id = "vggt_config")]
     pub config: Option<PathBuf>,
 }
@@ -72,8 +72,8 @@ pub const MATCHED_POINT_MIN_WEIGHT: f64 = 0.1;
 pub const MIN_MATCHED_POINTS: usize = 1000;
 
 /// VGGT cameras refined by the global alignment, for the given images (all the same size). The
-/// architecture is `settings.config` when given, else the `config.json` beside `weights`, else VGGT-1B
-/// ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
+/// architecture is `settings.config` when given, else the `config.json` beside `weights`, else the
+/// weights' tensor shapes ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
 /// frame; only when the memory budget cannot hold them are they split into overlapping passes merged
 /// by Umeyama, and that is said.
 pub fn estimate_cameras_vggt(
@@ -119,6 +119,9 @@ pub fn estimate_cameras_vggt(
     let bar = stage_bar(show_progress, 1, "vggt");
     let source = ArchitectureSource::of(weights, settings.config.as_deref());
     let architecture = source.read()?;
+    if show_progress {
+        crate::errln!("VGGT architecture: {}, {source}", architecture.summary());
+    }
     // The weights stay in memory for the pass, the heavy layers in the chosen dtype.
     let weight_bytes = architecture.parameter_count() * settings.dtype.bytes();
     let model = Vggt::load(weights, architecture, settings.dtype).with_context(|| {

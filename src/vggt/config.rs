@@ -1,6 +1,8 @@
-//! Sizes of a VGGT model: the published VGGT-1B and the tiny random-weight fixture model, plus the
-//! list of every tensor name and shape such a model's state dict must hold (track head excluded).
+//! Sizes of a VGGT model: the published VGGT-1B and the tiny random-weight fixture model, the sizes
+//! a weights file's tensor shapes imply, plus the list of every tensor name and shape such a model's
+//! state dict must hold (track head excluded).
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -44,8 +46,9 @@ pub enum ArchitectureSource {
     Given(PathBuf),
     /// The `config.json` beside the weights.
     Beside(PathBuf),
-    /// Nothing says otherwise: the published VGGT-1B.
-    Vggt1b,
+    /// No config: the sizes the weights' own tensor shapes imply ([`VggtConfig::from_tensor_shapes`]),
+    /// VGGT-1B's for the published file.
+    Shapes(PathBuf),
 }
 
 impl ArchitectureSource {
@@ -54,7 +57,7 @@ impl ArchitectureSource {
         match config {
             Some(path) => ArchitectureSource::Given(path.to_path_buf()),
             None if beside.is_file() => ArchitectureSource::Beside(beside),
-            None => ArchitectureSource::Vggt1b,
+            None => ArchitectureSource::Shapes(weights.to_path_buf()),
         }
     }
 
@@ -63,7 +66,10 @@ impl ArchitectureSource {
             ArchitectureSource::Given(path) | ArchitectureSource::Beside(path) => {
                 VggtConfig::from_json_file(path)
             }
-            ArchitectureSource::Vggt1b => Ok(VggtConfig::vggt_1b()),
+            ArchitectureSource::Shapes(path) => {
+                VggtConfig::from_tensor_shapes(&super::weights::tensor_shapes(path)?)
+                    .with_context(|| format!("the architecture of {}", path.display()))
+            }
         }
     }
 }
@@ -75,7 +81,13 @@ impl std::fmt::Display for ArchitectureSource {
             ArchitectureSource::Beside(path) => {
                 write!(f, "the architecture of {} beside them", path.display())
             }
-            ArchitectureSource::Vggt1b => write!(f, "VGGT-1B"),
+            ArchitectureSource::Shapes(path) => {
+                write!(
+                    f,
+                    "the architecture the tensor shapes of {} imply",
+                    path.display()
+                )
+            }
         }
     }
 }
@@ -106,11 +118,22 @@ impl VggtConfig {
     }
 
     /// The architecture of the weights at `weights`: the config file `config` when given
-    /// (`--vggt-config`), else the `config.json` beside the weights (the Hugging Face layout), else
-    /// VGGT-1B. Loading the weights then checks every tensor's name and shape against it, so weights of
-    /// another architecture without a config fail there, naming the first tensor that differs.
+    /// (`--vggt-config`), else the `config.json` beside the weights (the Hugging Face layout), else the
+    /// sizes the file's tensor shapes imply. Loading the weights then checks every tensor's name and
+    /// shape against it, naming the first tensor that differs.
     pub fn for_weights(weights: &Path, config: Option<&Path>) -> Result<VggtConfig> {
         ArchitectureSource::of(weights, config).read()
+    }
+
+    /// The architecture in a few words, for the log.
+    pub fn summary(&self) -> String {
+        if *self == Self::vggt_1b() {
+            return "VGGT-1B".into();
+        }
+        format!(
+            "width {}, {} frame/global layer pairs of {} heads, DINO of {} blocks, {}-px patches",
+            self.embed_dim, self.depth, self.num_heads, self.dino_depth, self.patch_size
+        )
     }
 
     /// Elements of all the weights this architecture loads.
@@ -234,6 +257,100 @@ impl VggtConfig {
         {
             bail!("config: point_head and depth_head sizes differ, which this port does not support");
         }
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The sizes a state dict's tensor shapes fix: patch size, image size, widths, depths, register
+    /// counts, the MLP ratio, the aggregator's heads (its q_norm spans one head), the camera trunk's
+    /// depth and the DPT widths. What no tensor stores is VGGT's own choice, which every published
+    /// VGGT shares: DINO heads of the aggregator's head width (ViT-L/14: 64), as many camera-head heads
+    /// as aggregator heads, 4 camera iterations, RoPE base 100, and the DPT heads reading aggregator
+    /// layers 4, 11, 17 and 23 — which needs 24 layers, so weights of another depth need a config.
+    pub fn from_tensor_shapes(shapes: &HashMap<String, Vec<usize>>) -> Result<VggtConfig> {
+        let shape = |name: &str| -> Result<&[usize]> {
+            shapes
+                .get(name)
+                .map(Vec::as_slice)
+                .with_context(|| format!("no tensor {name}: not a VGGT state dict"))
+        };
+        let dim = |name: &str, rank: usize, axis: usize| -> Result<usize> {
+            let s = shape(name)?;
+            if s.len() != rank {
+                bail!("tensor {name} has shape {s:?}, expected {rank} dimensions");
+            }
+            Ok(s[axis])
+        };
+        let blocks = |prefix: &str| {
+            (0..)
+                .take_while(|i| shapes.contains_key(&format!("{prefix}.{i}.norm1.weight")))
+                .count()
+        };
+        let pe = "aggregator.patch_embed";
+        let proj = shape(&format!("{pe}.patch_embed.proj.weight"))?;
+        let [dino_dim, 3, patch_size, p2] = *proj else {
+            bail!(
+                "tensor {pe}.patch_embed.proj.weight has shape {proj:?}, expected [width, 3, patch, patch]"
+            );
+        };
+        if p2 != patch_size || patch_size == 0 {
+            bail!("tensor {pe}.patch_embed.proj.weight has shape {proj:?}: the patch is not square");
+        }
+        let positions = dim(&format!("{pe}.pos_embed"), 3, 1)?;
+        let grid = (positions.saturating_sub(1) as f64).sqrt().round() as usize;
+        if grid * grid + 1 != positions {
+            bail!("tensor {pe}.pos_embed holds {positions} positions, not 1 + a square grid");
+        }
+        let embed_dim = dim("aggregator.camera_token", 4, 3)?;
+        let head_dim = dim("aggregator.frame_blocks.0.attn.q_norm.weight", 1, 0)?;
+        let mlp_hidden = dim("aggregator.frame_blocks.0.mlp.fc1.weight", 2, 0)?;
+        let depth = blocks("aggregator.frame_blocks");
+        let global_depth = blocks("aggregator.global_blocks");
+        if global_depth != depth {
+            bail!("{depth} frame-attention blocks but {global_depth} global-attention blocks");
+        }
+        if head_dim == 0 || !embed_dim.is_multiple_of(head_dim) || !dino_dim.is_multiple_of(head_dim) {
+            bail!(
+                "head width {head_dim} (aggregator q_norm) does not divide the widths {embed_dim} and {dino_dim}"
+            );
+        }
+        if !mlp_hidden.is_multiple_of(embed_dim) {
+            bail!("MLP width {mlp_hidden} is not a multiple of the width {embed_dim}");
+        }
+        const VGGT_DPT_LAYERS: [usize; 4] = [4, 11, 17, 23];
+        if depth != 24 {
+            bail!(
+                "the weights have {depth} alternating-attention layers; the layers the DPT heads read are \
+                 not stored in the weights, and VGGT's ({VGGT_DPT_LAYERS:?}) need 24. Give the architecture \
+                 with a config.json beside the weights or --vggt-config FILE"
+            );
+        }
+        let num_heads = embed_dim / head_dim;
+        let config = VggtConfig {
+            patch_size,
+            img_size: grid * patch_size,
+            dino_dim,
+            dino_depth: blocks(&format!("{pe}.blocks")),
+            dino_heads: dino_dim / head_dim,
+            dino_registers: dim(&format!("{pe}.register_tokens"), 3, 1)?,
+            embed_dim,
+            depth,
+            num_heads,
+            aggregator_registers: dim("aggregator.register_token", 4, 2)?,
+            mlp_ratio: mlp_hidden / embed_dim,
+            rope_freq: 100.0,
+            camera_trunk_depth: blocks("camera_head.trunk"),
+            camera_heads: num_heads,
+            camera_iterations: 4,
+            dpt_features: dim("depth_head.scratch.layer1_rn.weight", 4, 0)?,
+            dpt_out_channels: [0, 1, 2, 3]
+                .map(|k| dim(&format!("depth_head.projects.{k}.weight"), 4, 0))
+                .into_iter()
+                .collect::<Result<Vec<_>>>()?
+                .try_into()
+                .expect("four projections"),
+            dpt_layers: VGGT_DPT_LAYERS,
+        };
         config.validate()?;
         Ok(config)
     }

@@ -59,6 +59,25 @@ pub fn open_checked(path: &Path, config: &VggtConfig) -> Result<MmapedSafetensor
     Ok(st)
 }
 
+/// The name and shape of every tensor in the safetensors file at `path`, read from its header (the
+/// file is memory-mapped; the tensors' data is not read).
+pub fn tensor_shapes(path: &Path) -> Result<HashMap<String, Vec<usize>>> {
+    if !path.is_file() {
+        bail!(
+            "VGGT weights {} not found (expected the VGGT-1B model.safetensors)",
+            path.display()
+        );
+    }
+    // SAFETY: the file is mapped read-only; as with any mmap, it must not be truncated while in use.
+    let st = unsafe { MmapedSafetensors::new(path) }
+        .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
+    Ok(st
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| (name, view.shape().to_vec()))
+        .collect())
+}
+
 /// Random weights shaped like a real checkpoint, generated when the model asks for them: LayerNorm
 /// weights 1, biases and LayerScale small, matrices uniform with variance `1/(3·fan_in)`. Values are
 /// not meaningful; this only exercises the architecture's cost.
