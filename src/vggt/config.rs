@@ -263,8 +263,8 @@ impl VggtConfig {
 
     /// The sizes a state dict's tensor shapes fix: patch size, image size, widths, depths, register
     /// counts, the MLP ratio, the aggregator's heads (its q_norm spans one head), the camera trunk's
-    /// depth and the DPT widths. What no tensor stores is VGGT's own choice, which every published
-    /// VGGT shares: DINO heads of the aggregator's head width (ViT-L/14: 64), as many camera-head heads
+    /// depth and the DPT widths. What no tensor stores follows VGGT's constructor and VGGT-1B: DINO
+    /// heads of the aggregator's head width (ViT-L/14: 64), as many camera-head heads
     /// as aggregator heads, 4 camera iterations, RoPE base 100, and the DPT heads reading aggregator
     /// layers 4, 11, 17 and 23 — which needs 24 layers, so weights of another depth need a config.
     pub fn from_tensor_shapes(shapes: &HashMap<String, Vec<usize>>) -> Result<VggtConfig> {
