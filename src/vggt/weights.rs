@@ -15,15 +15,7 @@ use super::config::VggtConfig;
 /// shape and a float dtype; extra tensors (e.g. `track_head.*`) are ignored. The error names the file
 /// and the first missing or mis-shaped tensor.
 pub fn open_checked(path: &Path, config: &VggtConfig) -> Result<MmapedSafetensors> {
-    if !path.is_file() {
-        bail!(
-            "VGGT weights {} not found (expected the VGGT-1B model.safetensors)",
-            path.display()
-        );
-    }
-    // SAFETY: the file is mapped read-only; as with any mmap, it must not be truncated while in use.
-    let st = unsafe { MmapedSafetensors::new(path) }
-        .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
+    let st = open_mapped(path)?;
     let stored: HashMap<String, (Vec<usize>, safetensors::Dtype)> = st
         .tensors()
         .into_iter()
@@ -59,9 +51,8 @@ pub fn open_checked(path: &Path, config: &VggtConfig) -> Result<MmapedSafetensor
     Ok(st)
 }
 
-/// The name and shape of every tensor in the safetensors file at `path`, read from its header (the
-/// file is memory-mapped; the tensors' data is not read).
-pub fn tensor_shapes(path: &Path) -> Result<HashMap<String, Vec<usize>>> {
+/// The weights file at `path`, memory-mapped, or an error naming it.
+fn open_mapped(path: &Path) -> Result<MmapedSafetensors> {
     if !path.is_file() {
         bail!(
             "VGGT weights {} not found (expected the VGGT-1B model.safetensors)",
@@ -71,6 +62,13 @@ pub fn tensor_shapes(path: &Path) -> Result<HashMap<String, Vec<usize>>> {
     // SAFETY: the file is mapped read-only; as with any mmap, it must not be truncated while in use.
     let st = unsafe { MmapedSafetensors::new(path) }
         .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
+    Ok(st)
+}
+
+/// The name and shape of every tensor in the safetensors file at `path`, read from its header (the
+/// file is memory-mapped; the tensors' data is not read).
+pub fn tensor_shapes(path: &Path) -> Result<HashMap<String, Vec<usize>>> {
+    let st = open_mapped(path)?;
     Ok(st
         .tensors()
         .into_iter()
