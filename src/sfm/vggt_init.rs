@@ -73,9 +73,9 @@ pub const MIN_MATCHED_POINTS: usize = 1000;
 
 /// VGGT cameras refined by the global alignment, for the given images (all the same size). The
 /// architecture is `settings.config` when given, else the `config.json` beside `weights`, else the
-/// weights' tensor shapes ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through one pass, so the global attention sees every
-/// frame; only when the memory budget cannot hold them are they split into overlapping passes merged
-/// by Umeyama, and that is said.
+/// weights' tensor shapes ([`crate::vggt::config::VggtConfig::for_weights`]). All images go through
+/// one pass, so the global attention sees every frame; only when the memory budget cannot hold them
+/// are they split into overlapping passes merged by Umeyama, and that is said.
 pub fn estimate_cameras_vggt(
     images: &[PathBuf],
     weights: &Path,

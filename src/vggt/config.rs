@@ -317,13 +317,20 @@ impl VggtConfig {
         if !mlp_hidden.is_multiple_of(embed_dim) {
             bail!("MLP width {mlp_hidden} is not a multiple of the width {embed_dim}");
         }
-        const VGGT_DPT_LAYERS: [usize; 4] = [4, 11, 17, 23];
-        if depth != 24 {
+        // What no tensor stores is VGGT-1B's, and its DPT layers only fit its depth.
+        let vggt_1b = Self::vggt_1b();
+        if depth != vggt_1b.depth {
             bail!(
                 "the weights have {depth} alternating-attention layers; the layers the DPT heads read are \
-                 not stored in the weights, and VGGT's ({VGGT_DPT_LAYERS:?}) need 24. Give the architecture \
-                 with a config.json beside the weights or --vggt-config FILE"
+                 not stored in the weights, and VGGT's ({:?}) need {}. Give the architecture with a \
+                 config.json beside the weights or --vggt-config FILE",
+                vggt_1b.dpt_layers,
+                vggt_1b.depth
             );
+        }
+        let mut dpt_out_channels = [0; 4];
+        for (k, channels) in dpt_out_channels.iter_mut().enumerate() {
+            *channels = dim(&format!("depth_head.projects.{k}.weight"), 4, 0)?;
         }
         let num_heads = embed_dim / head_dim;
         let config = VggtConfig {
@@ -338,18 +345,11 @@ impl VggtConfig {
             num_heads,
             aggregator_registers: dim("aggregator.register_token", 4, 2)?,
             mlp_ratio: mlp_hidden / embed_dim,
-            rope_freq: 100.0,
             camera_trunk_depth: blocks("camera_head.trunk"),
             camera_heads: num_heads,
-            camera_iterations: 4,
             dpt_features: dim("depth_head.scratch.layer1_rn.weight", 4, 0)?,
-            dpt_out_channels: [0, 1, 2, 3]
-                .map(|k| dim(&format!("depth_head.projects.{k}.weight"), 4, 0))
-                .into_iter()
-                .collect::<Result<Vec<_>>>()?
-                .try_into()
-                .expect("four projections"),
-            dpt_layers: VGGT_DPT_LAYERS,
+            dpt_out_channels,
+            ..vggt_1b
         };
         config.validate()?;
         Ok(config)
