@@ -1,9 +1,10 @@
 //! VGGT-1B speed and memory on this machine: the full-size architecture with random weights made in
 //! memory (no file), run as the pipeline runs it (every frame in one pass, 8 frames per DINO /
-//! frame-attention call, [`VggtOptions::default`]).
+//! frame-attention call, camera and depth heads; `--point-head` adds the point head, for the whole
+//! model's figures). `benches/vggt_reference.py` runs the PyTorch reference the same way.
 //!
 //! `cargo bench --bench vggt -- [--frames 2,4,8] [--dtype bf16|f32,bf16] [--width 518 --height 392]
-//! [--growth-frames 8,16,32|none] [--growth-width 224 --growth-height 168]`
+//! [--growth-frames 8,16,32|none] [--growth-width 224 --growth-height 168] [--point-head]`
 //!
 //! The first table is seconds per frame and peak RSS at the model's input size (bf16, the pipeline's
 //! default, unless `--dtype` says otherwise); the second is peak RSS in bf16 for more frames at a
@@ -72,11 +73,14 @@ fn parse_dtype(s: &str) -> VggtDtype {
 }
 
 /// Child: build, run once, print one `RESULT` line.
-fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize) {
+fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize, point_head: bool) {
     let t0 = Instant::now();
     let model = Vggt::random(VggtConfig::vggt_1b(), dtype)
         .expect("random VGGT-1B")
-        .with_options(VggtOptions::default());
+        .with_options(VggtOptions {
+            point_head,
+            ..VggtOptions::default()
+        });
     let build_s = t0.elapsed().as_secs_f64();
     let rss_weights = peak_rss_bytes();
     let images = Tensor::rand(0f32, 1.0, (frames, 3, height, width), &Device::Cpu).expect("images");
@@ -115,9 +119,16 @@ fn main() {
     let height: usize = value("--height")
         .map(|v| v.parse().expect("--height"))
         .unwrap_or(392);
+    let point_head = args.iter().any(|a| a == "--point-head");
     if let Some(spec) = value("--child") {
         let (dtype, frames) = spec.split_once(':').expect("--child DTYPE:FRAMES");
-        child(parse_dtype(dtype), frames.parse().expect("frames"), width, height);
+        child(
+            parse_dtype(dtype),
+            frames.parse().expect("frames"),
+            width,
+            height,
+            point_head,
+        );
         return;
     }
     let list = |flag: &str, default: &str| -> Vec<usize> {
@@ -142,9 +153,14 @@ fn main() {
         .unwrap_or(168);
     let options = VggtOptions::default();
     println!(
-        "VGGT-1B (random weights), {} threads, one pass over all frames, {} frames per frame-attention call",
+        "VGGT-1B (random weights), {} threads, one pass over all frames, {} frames per frame-attention call, {}",
         rayon_threads(),
-        options.frame_chunk
+        options.frame_chunk,
+        if point_head {
+            "all three heads"
+        } else {
+            "camera and depth heads (the pipeline's)"
+        }
     );
     println!(
         "machine speed now: candle f32 matmul 4096×1024 · 1024×4096 at {:.1} GFLOP/s (median of 5)",
@@ -157,7 +173,7 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|");
     for dtype in &dtypes {
         for &n in &frames {
-            if let Some(f) = run_child(dtype, n, width, height) {
+            if let Some(f) = run_child(dtype, n, width, height, point_head) {
                 println!(
                     "| {} | {} | {} | {} | {} | {} | {} | {} |",
                     f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]
@@ -173,7 +189,7 @@ fn main() {
     println!("|---|---|---|---|---|");
     let mut previous: Option<(usize, f64)> = None;
     for &n in &growth_frames {
-        if let Some(f) = run_child("bf16", n, growth_width, growth_height) {
+        if let Some(f) = run_child("bf16", n, growth_width, growth_height, point_head) {
             // RESULT dtype frames s/frame total-s CPU-s/frame peak-GB weights-GB load.
             let (peak, weights): (f64, f64) =
                 (f[6].parse().unwrap_or(f64::NAN), f[7].parse().unwrap_or(f64::NAN));
@@ -192,7 +208,13 @@ fn main() {
 
 /// Runs one configuration in a child process; the fields of its `RESULT` line, or `None` (the failure
 /// printed as a row).
-fn run_child(dtype: &str, frames: usize, width: usize, height: usize) -> Option<Vec<String>> {
+fn run_child(
+    dtype: &str,
+    frames: usize,
+    width: usize,
+    height: usize,
+    point_head: bool,
+) -> Option<Vec<String>> {
     let exe = std::env::current_exe().expect("own executable");
     let output = Command::new(&exe)
         .args([
@@ -203,6 +225,7 @@ fn run_child(dtype: &str, frames: usize, width: usize, height: usize) -> Option<
             "--height",
             &height.to_string(),
         ])
+        .args(point_head.then_some("--point-head"))
         .output()
         .expect("run child");
     let stdout = String::from_utf8_lossy(&output.stdout);

@@ -98,14 +98,14 @@ fn compare_case(model: &Vggt, io: &HashMap<String, Tensor>, prefix: &str, atol: 
     );
     check(
         &format!("{prefix}world_points"),
-        &values(&out.world_points),
+        &values(out.world_points.as_ref().unwrap()),
         &values(&t("world_points")),
         atol,
         rtol,
     );
     check(
         &format!("{prefix}world_points_conf"),
-        &values(&out.world_points_conf),
+        &values(out.world_points_conf.as_ref().unwrap()),
         &values(&t("world_points_conf")),
         atol,
         rtol,
@@ -163,6 +163,7 @@ fn vggt_chunking_does_not_change_outputs() {
             frame_chunk: 1,
             head_chunk: 1,
             long_side: 518,
+            point_head: true,
         })
         .forward(images)
         .unwrap();
@@ -171,13 +172,17 @@ fn vggt_chunking_does_not_change_outputs() {
             frame_chunk: 3,
             head_chunk: 3,
             long_side: 518,
+            point_head: true,
         })
         .forward(images)
         .unwrap();
     for (a, b) in [
         (&one.pose_enc, &all.pose_enc),
         (&one.depth, &all.depth),
-        (&one.world_points, &all.world_points),
+        (
+            one.world_points.as_ref().unwrap(),
+            all.world_points.as_ref().unwrap(),
+        ),
     ] {
         check("chunked", &values(a), &values(b), 1e-5, 1e-5);
     }

@@ -133,6 +133,7 @@ pub fn estimate_cameras_vggt(
     let frame_chunk = settings.frame_chunk.max(1);
     let model = model.with_options(VggtOptions {
         frame_chunk,
+        point_head: false,
         ..VggtOptions::default()
     });
     let per_pass = single_pass_frames(

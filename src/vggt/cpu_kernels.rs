@@ -1,5 +1,5 @@
 //! CPU kernels where candle's are slow: fused (flash) attention, softmax over the last dim (with a
-//! scale folded in), GELU with erf, stride-1 "same" convolutions and bilinear upsampling.
+//! scale folded in), GELU with erf and bilinear upsampling.
 //!
 //! candle computes `exp` and `erf` with one scalar libm call per element (softmax about 4 ns and
 //! GELU about 7 ns per element on this project's 2-core machine, five to seven times these kernels);
@@ -9,15 +9,8 @@
 //! the CPU has it. exp is within 3e-7 relative and erf within 5e-7 absolute of the exact values
 //! (tests below); the softmax then matches candle's to 1e-7. Other devices and
 //! dtypes take candle's own ops.
-//!
-//! candle convolves by im2col: a `k²·C_in × H·W` copy of the input (936 MB for the DPT heads' last
-//! 3×3 convolution at 518×392) before one matrix product. [`conv2d_same`] instead runs one matrix
-//! product per kernel tap straight on shifted views of the padded input, accumulating into the
-//! output, so the input is never copied k² times.
 
-use candle_core::{
-    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp1, Layout, Result, Shape, Tensor,
-};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, InplaceOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// `softmax(scale · x)` over the last dimension, in f32. On the CPU the result is computed in
@@ -40,101 +33,6 @@ pub(crate) fn gelu_erf(x: Tensor) -> Result<Tensor> {
         Ok(x)
     } else {
         x.gelu_erf()
-    }
-}
-
-/// `conv2d(x, w)` with stride 1 and padding `k/2` (odd square kernels), `x: [N, C_in, H, W]`,
-/// `w: [C_out, C_in, k, k]`, f32 on the CPU (other cases go to candle's `conv2d`).
-pub(crate) fn conv2d_same(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    let (_, _, k, kw) = w.dims4()?;
-    if !(x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32) || k != kw || k % 2 == 0 {
-        return x.conv2d(w, k / 2, 1, 1, 1);
-    }
-    let p = k / 2;
-    let width = x.dim(3)?;
-    let padded = x.pad_with_zeros(2, p, p)?.pad_with_zeros(3, p, p)?;
-    // The op writes rows of the padded width; the last 2p columns of each row are discarded.
-    padded
-        .apply_op2_no_bwd(&w.contiguous()?, &ShiftedConv)?
-        .narrow(3, 0, width)
-}
-
-/// Output `[N, C_out, H, W + 2p]` of a same-padded convolution from the padded input
-/// `[N, C_in, H + 2p, W + 2p]`: with both flattened per channel, output pixel `(y, x)` sits at
-/// `y·(W+2p) + x` and tap `(dy, dx)` reads the input at that index plus `dy·(W+2p) + dx`, so each
-/// tap is one matrix product `W_tap [C_out × C_in] · X[:, offset ..]` over a strided view.
-struct ShiftedConv;
-
-impl CustomOp2 for ShiftedConv {
-    fn name(&self) -> &'static str {
-        "nvs-conv2d-same"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (xs, ws) else {
-            candle_core::bail!("conv kernel takes f32");
-        };
-        let (Some((x0, _)), Some((w0, _))) = (xl.contiguous_offsets(), wl.contiguous_offsets()) else {
-            candle_core::bail!("conv kernel inputs must be contiguous");
-        };
-        let (n, cin, hp, wp) = xl.shape().dims4()?;
-        let (cout, wcin, k, _) = wl.shape().dims4()?;
-        if wcin != cin || hp < k - 1 || wp < k - 1 {
-            candle_core::bail!("conv input {:?} does not fit weights {:?}", xl.dims(), wl.dims());
-        }
-        let p = k / 2;
-        let h = hp - 2 * p;
-        let plane_in = hp * wp;
-        let plane_out = h * wp;
-        // Output indices [0, len) are the ones whose every tap stays inside the padded input.
-        let len = plane_out.saturating_sub(2 * p);
-        let mut out = vec![0f32; n * cout * plane_out];
-        let parallelism = match rayon::current_num_threads() {
-            0 | 1 => gemm::Parallelism::None,
-            t => gemm::Parallelism::Rayon(t),
-        };
-        for b in (0..n).filter(|_| len > 0) {
-            let xb = &x[x0 + b * cin * plane_in..x0 + (b + 1) * cin * plane_in];
-            let ob = &mut out[b * cout * plane_out..(b + 1) * cout * plane_out];
-            for tap in 0..k * k {
-                let (dy, dx) = (tap / k, tap % k);
-                let offset = dy * wp + dx;
-                // SAFETY: dst is `cout × len` with row stride `plane_out` inside `ob`; lhs reads
-                // `w[co, ci, dy, dx]` (strides `cin·k²`, `k²`) inside `w`; rhs reads
-                // `xb[ci·plane_in + offset + q]` for `q < len`, and `offset + len ≤ plane_in`
-                // because `offset ≤ 2p·wp + 2p`.
-                unsafe {
-                    gemm::gemm(
-                        cout,
-                        len,
-                        cin,
-                        ob.as_mut_ptr(),
-                        1,
-                        plane_out as isize,
-                        tap > 0,
-                        w[w0 + tap..].as_ptr(),
-                        (k * k) as isize,
-                        (cin * k * k) as isize,
-                        xb[offset..].as_ptr(),
-                        1,
-                        plane_in as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        parallelism,
-                    );
-                }
-            }
-        }
-        Ok((CpuStorage::F32(out), Shape::from((n, cout, h, wp))))
     }
 }
 
@@ -439,6 +337,11 @@ dispatch!(
 );
 dispatch!(gelu_in_place, gelu_in_place_avx2, (values: &mut [f32]));
 
+/// The exact (erf) GELU of each value, in place.
+pub(crate) fn gelu_slice(values: &mut [f32]) {
+    gelu_in_place(values)
+}
+
 /// The kernels, inlined into each dispatch target so they are compiled for its features.
 mod body {
     /// Lanes of the manual reductions: independent accumulators the compiler keeps in one register.
@@ -650,27 +553,6 @@ mod tests {
         let s = softmax_last_dim(bad, 1.0).unwrap().to_vec2::<f32>().unwrap();
         assert!(s[0].iter().all(|v| v.is_nan()));
         assert!((s[1][1] - 1.0 / (1.0 + (-1f32).exp())).abs() < 1e-6);
-    }
-
-    #[test]
-    fn shifted_convolution_matches_candle() {
-        let dev = Device::Cpu;
-        for &(n, cin, cout, h, w, k) in &[
-            (2, 5, 7, 9, 13, 3),
-            (1, 3, 4, 1, 1, 3),
-            (1, 8, 3, 6, 5, 5),
-            (1, 2, 2, 4, 4, 1),
-        ] {
-            let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1.0, (cout, cin, k, k), &dev).unwrap();
-            let ours = conv2d_same(&x, &wt).unwrap();
-            let want = x.conv2d(&wt, k / 2, 1, 1, 1).unwrap();
-            assert_eq!(ours.dims(), want.dims());
-            // Sums of cin·k² unit-variance products, in a different order than candle's.
-            let diff = max_abs(&ours, &want);
-            let tolerance = 1e-6 * (cin * k * k) as f32;
-            assert!(diff < tolerance, "{n}×{cin}→{cout} {h}×{w} k{k}: {diff:e}");
-        }
     }
 
     #[test]

@@ -4,7 +4,8 @@
 use candle_core::{DType, Result, Tensor};
 
 use super::config::VggtConfig;
-use super::cpu_kernels::{conv2d_same, upsample_bilinear_align_corners};
+use super::cpu_kernels::upsample_bilinear_align_corners;
+use super::cpu_products::{self, Epilogue};
 use super::layers::{LayerNorm, Weights};
 
 /// A 2D convolution (PyTorch layout `[out, in, k, k]`) with optional bias.
@@ -31,9 +32,22 @@ impl Conv {
         })
     }
 
+    /// On the CPU the result is f32 (rounded to bf16 for bf16 weights, the input too).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x.to_dtype(self.weight.dtype())?;
         let (cout, cin, k, _) = self.weight.dims4()?;
+        let cpu = x.device().is_cpu();
+        let round = self.weight.dtype() == DType::BF16;
+        if cpu && self.stride == 1 && self.padding == k / 2 && k % 2 == 1 {
+            let bias = self.bias.as_ref().map(|b| b.flatten_all()).transpose()?;
+            return cpu_products::conv2d_same(
+                x,
+                &self.weight,
+                bias.as_ref(),
+                round,
+                Epilogue { gelu: false, round },
+            );
+        }
+        let x = x.to_dtype(self.weight.dtype())?;
         let y = if k == 1 && self.stride == 1 {
             // 1×1 convolution as one matrix product over all pixels.
             let (n, _, h, w) = x.dims4()?;
@@ -47,24 +61,21 @@ impl Conv {
             // shifted-product kernel, which needs no im2col copy.
             let w32 = self.weight.to_dtype(DType::F32)?;
             let x32 = x.to_dtype(DType::F32)?;
-            let y = if self.stride == 1 && self.padding == k / 2 {
-                conv2d_same(&x32, &w32)?
-            } else {
-                x32.conv2d(&w32, self.padding, self.stride, 1, 1)?
-            };
-            y.to_dtype(x.dtype())?
+            x32.conv2d(&w32, self.padding, self.stride, 1, 1)?
+                .to_dtype(x.dtype())?
         };
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        if cpu { y.to_dtype(DType::F32) } else { Ok(y) }
     }
 }
 
 /// ConvTranspose2d with kernel = stride and no padding: every input pixel writes its own k×k
 /// output patch, so it is one matrix product and a rearrangement.
 struct PatchConvTranspose {
-    /// `[in, out·k·k]`
+    /// `[out·k·k, in]`: the product's rows (the stored `[in, out, k, k]` transposed).
     weight: Tensor,
     bias: Tensor,
     k: usize,
@@ -72,7 +83,11 @@ struct PatchConvTranspose {
 
 impl PatchConvTranspose {
     fn load(w: &Weights, c: usize, k: usize) -> Result<PatchConvTranspose> {
-        let weight = w.heavy(&[c, c, k, k], "weight")?.reshape((c, c * k * k))?;
+        let weight = w
+            .heavy(&[c, c, k, k], "weight")?
+            .reshape((c, c * k * k))?
+            .t()?
+            .contiguous()?;
         Ok(PatchConvTranspose {
             weight,
             bias: w.heavy(&[c], "bias")?.reshape((1, c, 1, 1))?,
@@ -81,17 +96,29 @@ impl PatchConvTranspose {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x.to_dtype(self.weight.dtype())?;
         let (n, cin, h, w) = x.dims4()?;
         let k = self.k;
-        let cout = self.weight.dim(1)? / (k * k);
-        let rows = x.permute((0, 2, 3, 1))?.reshape((n * h * w, cin))?;
-        let y = rows
-            .matmul(&self.weight)?
+        let cout = self.weight.dim(0)? / (k * k);
+        let cpu = x.device().is_cpu();
+        let product = if cpu {
+            let rows = x.permute((0, 2, 3, 1))?.reshape((n * h * w, cin))?;
+            let round = self.weight.dtype() == DType::BF16;
+            cpu_products::linear(&rows, &self.weight, None, round, Epilogue { gelu: false, round })?
+        } else {
+            let x = x.to_dtype(self.weight.dtype())?;
+            x.permute((0, 2, 3, 1))?
+                .reshape((n * h * w, cin))?
+                .matmul(&self.weight.t()?)?
+        };
+        let y = product
             .reshape(vec![n, h, w, cout, k, k])?
             .permute(vec![0, 3, 1, 4, 2, 5])?
             .reshape((n, cout, h * k, w * k))?;
-        y.broadcast_add(&self.bias)
+        if cpu {
+            y.broadcast_add(&self.bias.to_dtype(DType::F32)?)
+        } else {
+            y.broadcast_add(&self.bias)
+        }
     }
 }
 

@@ -2,12 +2,14 @@
 //! pre-norm Blocks with optional qk-norm and 2D RoPE, and attention computed in query blocks.
 //!
 //! Precision follows PyTorch autocast: matrix products run in the weights' dtype (bf16 or f32),
-//! while LayerNorm, RoPE, softmax and the residual stream stay f32.
+//! while LayerNorm, RoPE, softmax and the residual stream stay f32. On the CPU the activations are
+//! f32 tensors whose values are rounded to bf16 where autocast hands on bf16 ([`cpu_products`]).
 
 use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::cpu_kernels::{fused_attention, gelu_erf, softmax_last_dim};
+use super::cpu_products::{self, Epilogue, HeadNorm, RopeTables};
 
 /// Upper bound on the bytes of one block of attention scores (f32), so no `N×N` matrix over all
 /// frames is ever held: heads, or one head's queries, are processed in blocks that fit. Small
@@ -83,9 +85,19 @@ impl Linear {
         self.weight.dtype()
     }
 
+    /// On the CPU the result is f32, rounded to bf16 for bf16 weights (the input too, as autocast
+    /// rounds it); elsewhere it has the weights' dtype.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.weight.dtype() != DType::F32 && x.device().is_cpu() {
-            return self.forward_f32(x)?.to_dtype(self.weight.dtype());
+        if x.device().is_cpu() {
+            let bf16 = self.rounds_to_bf16();
+            return self.forward_cpu(
+                x,
+                bf16,
+                Epilogue {
+                    gelu: false,
+                    round: bf16,
+                },
+            );
         }
         product(
             &x.to_dtype(self.weight.dtype())?,
@@ -94,14 +106,14 @@ impl Linear {
         )
     }
 
-    /// The product in f32 whatever the weight dtype: the input is rounded to the weight dtype (as
-    /// autocast does), then it and the weight are widened and multiplied by the f32 kernel. The CPU has
-    /// no bf16 kernel, and candle's bf16 product widens the whole storage behind each operand on every
-    /// call (all heads and tokens behind a narrowed view); widening here touches only the view.
-    pub fn forward_f32(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x.to_dtype(self.weight.dtype())?.to_dtype(DType::F32)?;
-        let bias = self.bias.as_ref().map(|b| b.to_dtype(DType::F32)).transpose()?;
-        product(&x, &self.weight.to_dtype(DType::F32)?, bias.as_ref())
+    /// Whether the CPU path rounds this product's input and output to bf16 (bf16 weights).
+    pub fn rounds_to_bf16(&self) -> bool {
+        self.weight.dtype() == DType::BF16
+    }
+
+    /// The CPU product in f32 (the input rounded to bf16 first when `round_input`).
+    pub fn forward_cpu(&self, x: &Tensor, round_input: bool, epilogue: Epilogue) -> Result<Tensor> {
+        cpu_products::linear(x, &self.weight, self.bias.as_ref(), round_input, epilogue)
     }
 }
 
@@ -149,6 +161,11 @@ impl LayerNorm {
         let x = x.to_dtype(DType::F32)?.contiguous()?;
         candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32)
     }
+
+    /// The same norm for one head's vectors inside [`cpu_products::split_heads`].
+    fn head_norm(&self) -> Result<HeadNorm> {
+        HeadNorm::new(&self.weight, &self.bias, self.eps)
+    }
 }
 
 /// Cos/sin tables of the 2D RoPE for one token sequence: `[N, head_dim/4]` for the y half and the
@@ -158,6 +175,8 @@ pub(crate) struct Rope2d {
     sin_y: Tensor,
     cos_x: Tensor,
     sin_x: Tensor,
+    /// The four tables' values (cos y, sin y, cos x, sin x), for the CPU path.
+    values: [Vec<f32>; 4],
 }
 
 impl Rope2d {
@@ -169,22 +188,39 @@ impl Rope2d {
         let inv_freq: Vec<f32> = (0..quarter)
             .map(|k| 1.0 / (freq as f32).powf((2 * k) as f32 / half))
             .collect();
-        let table = |pick: &dyn Fn(&(u32, u32)) -> u32, f: fn(f32) -> f32| -> Result<Tensor> {
-            let data: Vec<f32> = positions
+        let table = |pick: &dyn Fn(&(u32, u32)) -> u32, f: fn(f32) -> f32| -> Vec<f32> {
+            positions
                 .iter()
                 .flat_map(|p| {
                     let pos = pick(p) as f32;
                     inv_freq.iter().map(move |w| f(pos * w))
                 })
-                .collect();
-            Tensor::from_vec(data, (positions.len(), quarter), device)
+                .collect()
         };
+        let values = [
+            table(&|p| p.0, f32::cos),
+            table(&|p| p.0, f32::sin),
+            table(&|p| p.1, f32::cos),
+            table(&|p| p.1, f32::sin),
+        ];
+        let tensor = |v: &Vec<f32>| Tensor::from_slice(v, (positions.len(), quarter), device);
         Ok(Rope2d {
-            cos_y: table(&|p| p.0, f32::cos)?,
-            sin_y: table(&|p| p.0, f32::sin)?,
-            cos_x: table(&|p| p.1, f32::cos)?,
-            sin_x: table(&|p| p.1, f32::sin)?,
+            cos_y: tensor(&values[0])?,
+            sin_y: tensor(&values[1])?,
+            cos_x: tensor(&values[2])?,
+            sin_x: tensor(&values[3])?,
+            values,
         })
+    }
+
+    fn tables(&self) -> RopeTables<'_> {
+        let [cos_y, sin_y, cos_x, sin_x] = &self.values;
+        RopeTables {
+            cos_y,
+            sin_y,
+            cos_x,
+            sin_x,
+        }
     }
 
     /// Rotates `t` of shape `[B, H, N, head_dim]` (f32): dims `0..hd/2` by y, `hd/2..` by x.
@@ -275,6 +311,8 @@ pub(crate) struct Attention {
     proj: Linear,
     q_norm: Option<LayerNorm>,
     k_norm: Option<LayerNorm>,
+    /// The qk norms for the CPU path.
+    head_norms: Option<std::sync::Arc<(HeadNorm, HeadNorm)>>,
     heads: usize,
 }
 
@@ -289,11 +327,16 @@ impl Attention {
         } else {
             (None, None)
         };
+        let head_norms = match (&q_norm, &k_norm) {
+            (Some(q), Some(k)) => Some(std::sync::Arc::new((q.head_norm()?, k.head_norm()?))),
+            _ => None,
+        };
         Ok(Attention {
             qkv: Linear::load(&w.pp("qkv"), dim, 3 * dim, true)?,
             proj: Linear::load(&w.pp("proj"), dim, dim, true)?,
             q_norm,
             k_norm,
+            head_norms,
             heads,
         })
     }
@@ -303,6 +346,22 @@ impl Attention {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
         let qkv = chunked_rows(x, |rows| self.qkv.forward(rows))?;
+        if x.device().is_cpu() {
+            // One pass per part instead of candle's permutes, norms, rotations and conversions.
+            let round = self.qkv.rounds_to_bf16();
+            let norms = self.head_norms.as_deref().map(|(q, k)| (q, k));
+            let [q, k, v] =
+                cpu_products::split_heads(&qkv, self.heads, norms, rope.map(Rope2d::tables), round)?;
+            drop(qkv);
+            let o = fused_attention(&q, &k, &v, 1.0 / (hd as f32).sqrt())?
+                .ok_or_else(|| candle_core::Error::Msg("the CPU attention takes f32".into()))?;
+            drop((q, k, v));
+            let o = cpu_products::merge_heads(&o, b, round)?;
+            return chunked_rows(&o, |rows| {
+                self.proj
+                    .forward_cpu(rows, false, Epilogue { gelu: false, round })
+            });
+        }
         // [B, N, 3, H, hd] → [3, B, H, N, hd]
         let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let prepare = |i: usize, norm: &Option<LayerNorm>| -> Result<Tensor> {
@@ -361,10 +420,18 @@ impl Mlp {
         if !x.device().is_cpu() {
             return self.fc2.forward(&gelu_erf(self.fc1.forward(x)?)?);
         }
-        // On the CPU the GELU runs on the f32 product; the hidden activations are rounded to the
-        // weight dtype once, after it.
-        let hidden = gelu_erf(self.fc1.forward_f32(x)?)?.to_dtype(self.fc1.dtype())?;
-        self.fc2.forward(&hidden)
+        // On the CPU the GELU runs on the f32 product; the hidden activations are rounded to bf16
+        // once, after it, and go into fc2 as they are.
+        let round = self.fc1.rounds_to_bf16();
+        let hidden = self.fc1.forward_cpu(x, round, Epilogue { gelu: true, round })?;
+        self.fc2.forward_cpu(
+            &hidden,
+            false,
+            Epilogue {
+                gelu: false,
+                round: self.fc2.rounds_to_bf16(),
+            },
+        )
     }
 }
 
@@ -400,6 +467,12 @@ impl Block {
 
     /// `x`: `[B, N, C]` f32.
     pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
+        if x.device().is_cpu() {
+            let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
+            let x = cpu_products::add_scaled(&x.to_dtype(DType::F32)?, &a, &self.ls1)?;
+            let m = chunked_rows(&x, |rows| self.mlp.forward(&self.norm2.forward(rows)?))?;
+            return cpu_products::add_scaled(&x, &m, &self.ls2);
+        }
         let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
         let x = (x + a.broadcast_mul(&self.ls1)?)?;
         let m = chunked_rows(&x, |rows| {

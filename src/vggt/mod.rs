@@ -23,6 +23,7 @@ mod aggregator;
 mod camera_head;
 pub mod config;
 pub(crate) mod cpu_kernels;
+mod cpu_products;
 mod dpt;
 mod layers;
 pub mod pose;
@@ -85,9 +86,10 @@ pub struct VggtOutput {
     /// `[S, H, W]`.
     pub depth: Tensor,
     pub depth_conf: Tensor,
-    /// `[S, H, W, 3]` in the world (frame 0) coordinates.
-    pub world_points: Tensor,
-    pub world_points_conf: Tensor,
+    /// `[S, H, W, 3]` in the world (frame 0) coordinates; `None` when the point head was not run
+    /// ([`VggtOptions::point_head`]).
+    pub world_points: Option<Tensor>,
+    pub world_points_conf: Option<Tensor>,
 }
 
 /// One image's prediction.
@@ -101,6 +103,7 @@ pub struct VggtFrame {
     /// Row-major `model_height × model_width`.
     pub depth: Vec<f32>,
     pub depth_confidence: Vec<f32>,
+    /// The point head's map (empty when it was not run).
     pub world_points: Vec<[f32; 3]>,
     pub world_points_confidence: Vec<f32>,
     /// The resized input image's colours, row-major at the model resolution.
@@ -162,6 +165,9 @@ pub struct VggtOptions {
     pub head_chunk: usize,
     /// Long side of the model input in `predict` (VGGT-X: 518, the training resolution).
     pub long_side: usize,
+    /// Whether to run the point head. The pipeline unprojects depth instead (as VGGT-X and the VGGT
+    /// README do), so it leaves the head out: one DPT head fewer per frame.
+    pub point_head: bool,
 }
 
 impl Default for VggtOptions {
@@ -170,6 +176,7 @@ impl Default for VggtOptions {
             frame_chunk: 8,
             head_chunk: 1,
             long_side: 518,
+            point_head: true,
         }
     }
 }
@@ -280,14 +287,21 @@ impl Vggt {
         let pose_enc_list = self.camera_head.forward(&camera_tokens)?;
         let pose_enc = pose_enc_list.last().context("no camera iterations")?.clone();
         let (depth, depth_conf) = self.run_head(&self.depth_head, &agg, s, progress)?;
-        let (points, points_conf) = self.run_head(&self.point_head, &agg, s, progress)?;
+        let points = if self.options.point_head {
+            let (points, conf) = self.run_head(&self.point_head, &agg, s, progress)?;
+            Some((points.permute((0, 2, 3, 1))?.contiguous()?, conf))
+        } else {
+            None
+        };
+        cpu_products::release_scratch();
+        let (world_points, world_points_conf) = points.unzip();
         Ok(VggtOutput {
             pose_enc,
             pose_enc_list,
             depth: depth.squeeze(1)?,
             depth_conf,
-            world_points: points.permute((0, 2, 3, 1))?.contiguous()?,
-            world_points_conf: points_conf,
+            world_points,
+            world_points_conf,
         })
     }
 
@@ -412,7 +426,7 @@ impl Vggt {
         let start = Instant::now();
         let (tensor, colors) = self.preprocess_at(images, w, h)?;
         let progress = crate::io::progress::bar(
-            (self.config.depth + 3) as u64,
+            (self.config.depth + 2 + usize::from(self.options.point_head)) as u64,
             "vggt {bar:30} {pos}/{len} [{elapsed}<{eta}]",
         );
         let out = self.forward_with_progress(&tensor, &progress)?;
@@ -522,8 +536,13 @@ fn output_to_prediction(
         .flatten_from(1)?
         .to_vec2::<f32>()?;
     let depth_conf = out.depth_conf.flatten_from(1)?.to_vec2::<f32>()?;
-    let points = out.world_points.flatten_from(1)?.to_vec2::<f32>()?;
-    let points_conf = out.world_points_conf.flatten_from(1)?.to_vec2::<f32>()?;
+    let rows = |t: &Option<Tensor>| -> Result<Vec<Vec<f32>>> {
+        Ok(match t {
+            Some(t) => t.flatten_from(1)?.to_vec2::<f32>()?,
+            None => vec![Vec::new(); images.len()],
+        })
+    };
+    let (points, points_conf) = (rows(&out.world_points)?, rows(&out.world_points_conf)?);
     let frames = images
         .iter()
         .zip(colors)
