@@ -488,6 +488,21 @@ mod body {
     }
 }
 
+/// The largest absolute difference of two f32 tensors of one shape (the kernels' tests).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -541,12 +556,12 @@ mod tests {
             let scale = 0.125f32;
             let ours = softmax_last_dim(x.copy().unwrap(), scale).unwrap();
             let want = candle_nn::ops::softmax_last_dim(&(&x * scale as f64).unwrap()).unwrap();
-            let diff = max_abs(&ours, &want);
+            let diff = max_abs_diff(&ours, &want);
             assert!(diff < 1e-7, "softmax {rows}×{len}: {diff:e}");
             let sums = ours.sum(1).unwrap().to_vec1::<f32>().unwrap();
             assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
             let g = gelu_erf(x.t().unwrap().contiguous().unwrap()).unwrap();
-            let diff = max_abs(&g, &x.t().unwrap().gelu_erf().unwrap());
+            let diff = max_abs_diff(&g, &x.t().unwrap().gelu_erf().unwrap());
             assert!(diff < 2e-6, "gelu {rows}×{len}: {diff:e}");
         }
         let bad = Tensor::new(&[[f32::NEG_INFINITY, f32::NEG_INFINITY], [0.0, 1.0]], &dev).unwrap();
@@ -562,22 +577,9 @@ mod tests {
         for &(h, w) in &[(14, 10), (29, 37), (7, 5), (3, 2), (1, 1)] {
             let ours = upsample_bilinear_align_corners(&x, h, w).unwrap();
             let want = x.upsample_bilinear2d(h, w, true).unwrap();
-            let diff = max_abs(&ours, &want);
+            let diff = max_abs_diff(&ours, &want);
             // Values of a few units: a few ulps apart from candle's order of operations.
             assert!(diff < 5e-6, "{h}×{w}: {diff:e}");
         }
-    }
-
-    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
     }
 }

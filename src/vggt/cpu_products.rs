@@ -144,10 +144,48 @@ fn with_f32<R>(values: &Values, round: bool, slot: usize, f: impl FnOnce(&[f32])
     r
 }
 
-fn parallelism() -> gemm::Parallelism {
-    match rayon::current_num_threads() {
+/// `dst (+)= lhs·rhs` for f32 matrices given by pointers and strides (`dst` row-major with row
+/// stride `dst_rs`; `accumulate` adds to what it holds), spread over rayon's threads.
+///
+/// # Safety
+/// Every element the sizes and strides address lies inside its allocation, and `dst` overlaps
+/// neither operand.
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    (lhs, lhs_cs, lhs_rs): (*const f32, usize, usize),
+    (rhs, rhs_cs, rhs_rs): (*const f32, usize, usize),
+) {
+    let parallelism = match rayon::current_num_threads() {
         0 | 1 => gemm::Parallelism::None,
         t => gemm::Parallelism::Rayon(t),
+    };
+    // SAFETY: as the caller promises.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs,
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs,
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
     }
 }
 
@@ -211,26 +249,13 @@ pub(crate) fn linear(
                         // SAFETY: dst is `rows × n` row-major in `out`; lhs `rows × k` row-major in
                         // `x`; rhs element (kk, j) is `w[j·k + kk]`, inside the `n × k` weight.
                         unsafe {
-                            gemm::gemm(
-                                rows,
-                                n,
-                                k,
+                            matmul(
+                                (rows, n, k),
                                 out.as_mut_ptr(),
-                                1,
-                                n as isize,
+                                n,
                                 bias.is_some(),
-                                x.as_ptr(),
-                                1,
-                                k as isize,
-                                w.as_ptr(),
-                                k as isize,
-                                1,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                parallelism(),
+                                (x.as_ptr(), 1, k),
+                                (w.as_ptr(), k, 1),
                             );
                         }
                     });
@@ -324,26 +349,13 @@ pub(crate) fn conv2d_same(
                         // reads `xb[ci·plane_in + offset + q]` for `q < len`, and `offset + len ≤
                         // plane_in` because `offset ≤ 2p·wp + 2p`.
                         unsafe {
-                            gemm::gemm(
-                                cout,
-                                len,
-                                cin,
+                            matmul(
+                                (cout, len, cin),
                                 ob.as_mut_ptr(),
-                                1,
-                                plane_wide as isize,
+                                plane_wide,
                                 tap > 0 || bias.is_some(),
-                                wt[tap..].as_ptr(),
-                                (k * k) as isize,
-                                (cin * k * k) as isize,
-                                xb[offset..].as_ptr(),
-                                1,
-                                plane_in as isize,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                parallelism(),
+                                (wt[tap..].as_ptr(), k * k, cin * k * k),
+                                (xb[offset..].as_ptr(), 1, plane_in),
                             );
                         }
                     }
@@ -525,16 +537,8 @@ mod tests {
     use super::*;
 
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        crate::vggt::cpu_kernels::max_abs_diff(&f32(a), &f32(b))
     }
 
     #[test]
