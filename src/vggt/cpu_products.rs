@@ -51,27 +51,33 @@ impl Values<'_> {
         }
     }
 
-    /// Writes the values as f32 into `dst` (of the same length), rounded to bf16 when `round`.
-    fn write_f32(&self, dst: &mut [f32], round: bool) {
-        let tasks = dst.par_chunks_mut(TASK_VALUES).enumerate();
+    /// Writes values `start..start + dst.len()` as f32 into `dst`, rounded to bf16 when `round`
+    /// (bf16 values are already).
+    fn convert_into(&self, start: usize, dst: &mut [f32], round: bool) {
+        let end = start + dst.len();
         match self {
-            Values::F32(src) => tasks.for_each(|(i, d)| {
-                d.copy_from_slice(&src[i * TASK_VALUES..][..d.len()]);
+            Values::F32(src) => {
+                dst.copy_from_slice(&src[start..end]);
                 if round {
-                    round_slice(d);
+                    round_slice(dst);
                 }
-            }),
-            Values::Bf16(src) => tasks.for_each(|(i, d)| {
-                for (d, s) in d.iter_mut().zip(&src[i * TASK_VALUES..]) {
-                    *d = s.to_f32();
-                }
-            }),
-            Values::F16(src) => tasks.for_each(|(i, d)| {
-                for (d, s) in d.iter_mut().zip(&src[i * TASK_VALUES..]) {
-                    *d = if round { round_bf16(s.to_f32()) } else { s.to_f32() };
-                }
-            }),
+            }
+            Values::Bf16(src) => dst
+                .iter_mut()
+                .zip(&src[start..end])
+                .for_each(|(d, s)| *d = s.to_f32()),
+            Values::F16(src) => dst
+                .iter_mut()
+                .zip(&src[start..end])
+                .for_each(|(d, s)| *d = if round { round_bf16(s.to_f32()) } else { s.to_f32() }),
         }
+    }
+
+    /// [`Values::convert_into`] of all values, in parallel.
+    fn write_f32(&self, dst: &mut [f32], round: bool) {
+        dst.par_chunks_mut(TASK_VALUES)
+            .enumerate()
+            .for_each(|(i, d)| self.convert_into(i * TASK_VALUES, d, round));
     }
 }
 
@@ -122,17 +128,14 @@ fn with_f32<R>(values: &Values, round: bool, slot: usize, f: impl FnOnce(&[f32])
         return f(v);
     }
     let n = values.len();
-    let fill = |buf: &mut Vec<f32>| {
-        if buf.len() < n {
-            buf.resize(n, 0.0);
-        }
-        values.write_f32(&mut buf[..n], round);
-    };
     // The buffer leaves the cell while `f` runs, so that a product inside `f` finds its own slot.
     let mut buf = SCRATCH
         .with(|s| s.try_borrow_mut().map(|mut s| std::mem::take(&mut s[slot])))
         .unwrap_or_default();
-    fill(&mut buf);
+    if buf.len() < n {
+        buf.resize(n, 0.0);
+    }
+    values.write_f32(&mut buf[..n], round);
     let r = f(&buf[..n]);
     SCRATCH.with(|s| {
         if let Ok(mut s) = s.try_borrow_mut()
@@ -150,7 +153,6 @@ fn with_f32<R>(values: &Values, round: bool, slot: usize, f: impl FnOnce(&[f32])
 /// # Safety
 /// Every element the sizes and strides address lies inside its allocation, and `dst` overlaps
 /// neither operand.
-#[allow(clippy::too_many_arguments)]
 unsafe fn matmul(
     (m, n, k): (usize, usize, usize),
     dst: *mut f32,
@@ -317,27 +319,7 @@ pub(crate) fn conv2d_same(
                     .collect();
                 rows.into_par_iter().for_each(|(r, row)| {
                     let (plane, y) = (r / hp, r % hp - p);
-                    let at = (plane * h + y) * w;
-                    let dst = &mut row[p..p + w];
-                    match &xv {
-                        Values::F32(v) => {
-                            dst.copy_from_slice(&v[at..at + w]);
-                            if round_input {
-                                round_slice(dst);
-                            }
-                        }
-                        Values::Bf16(v) => dst
-                            .iter_mut()
-                            .zip(&v[at..at + w])
-                            .for_each(|(d, s)| *d = s.to_f32()),
-                        Values::F16(v) => dst.iter_mut().zip(&v[at..at + w]).for_each(|(d, s)| {
-                            *d = if round_input {
-                                round_bf16(s.to_f32())
-                            } else {
-                                s.to_f32()
-                            }
-                        }),
-                    }
+                    xv.convert_into((plane * h + y) * w, &mut row[p..p + w], round_input);
                 });
                 for b in (0..n).filter(|_| len > 0 && cin > 0) {
                     let xb = &padded[b * cin * plane_in..(b + 1) * cin * plane_in];
@@ -376,6 +358,7 @@ pub(crate) fn conv2d_same(
 }
 
 /// The per-head LayerNorm of q or k: weight, bias, eps.
+#[derive(Clone)]
 pub(crate) struct HeadNorm {
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,

@@ -89,15 +89,7 @@ impl Linear {
     /// rounds it); elsewhere it has the weights' dtype.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.device().is_cpu() {
-            let bf16 = self.rounds_to_bf16();
-            return self.forward_cpu(
-                x,
-                bf16,
-                Epilogue {
-                    gelu: false,
-                    round: bf16,
-                },
-            );
+            return self.forward_cpu(x, self.rounds_to_bf16(), false);
         }
         product(
             &x.to_dtype(self.weight.dtype())?,
@@ -111,8 +103,14 @@ impl Linear {
         self.weight.dtype() == DType::BF16
     }
 
-    /// The CPU product in f32 (the input rounded to bf16 first when `round_input`).
-    pub fn forward_cpu(&self, x: &Tensor, round_input: bool, epilogue: Epilogue) -> Result<Tensor> {
+    /// The CPU product in f32: the input rounded to bf16 first when `round_input` (pass false for
+    /// an input that already is), the GELU after it when `gelu`, the result rounded to bf16 for bf16
+    /// weights.
+    pub fn forward_cpu(&self, x: &Tensor, round_input: bool, gelu: bool) -> Result<Tensor> {
+        let epilogue = Epilogue {
+            gelu,
+            round: self.rounds_to_bf16(),
+        };
         cpu_products::linear(x, &self.weight, self.bias.as_ref(), round_input, epilogue)
     }
 }
@@ -312,7 +310,7 @@ pub(crate) struct Attention {
     q_norm: Option<LayerNorm>,
     k_norm: Option<LayerNorm>,
     /// The qk norms for the CPU path.
-    head_norms: Option<std::sync::Arc<(HeadNorm, HeadNorm)>>,
+    head_norms: Option<(HeadNorm, HeadNorm)>,
     heads: usize,
 }
 
@@ -328,7 +326,7 @@ impl Attention {
             (None, None)
         };
         let head_norms = match (&q_norm, &k_norm) {
-            (Some(q), Some(k)) => Some(std::sync::Arc::new((q.head_norm()?, k.head_norm()?))),
+            (Some(q), Some(k)) => Some((q.head_norm()?, k.head_norm()?)),
             _ => None,
         };
         Ok(Attention {
@@ -349,7 +347,7 @@ impl Attention {
         if x.device().is_cpu() {
             // One pass per part instead of candle's permutes, norms, rotations and conversions.
             let round = self.qkv.rounds_to_bf16();
-            let norms = self.head_norms.as_deref().map(|(q, k)| (q, k));
+            let norms = self.head_norms.as_ref().map(|(q, k)| (q, k));
             let [q, k, v] =
                 cpu_products::split_heads(&qkv, self.heads, norms, rope.map(Rope2d::tables), round)?;
             drop(qkv);
@@ -357,10 +355,7 @@ impl Attention {
                 .ok_or_else(|| candle_core::Error::Msg("the CPU attention takes f32".into()))?;
             drop((q, k, v));
             let o = cpu_products::merge_heads(&o, b, round)?;
-            return chunked_rows(&o, |rows| {
-                self.proj
-                    .forward_cpu(rows, false, Epilogue { gelu: false, round })
-            });
+            return chunked_rows(&o, |rows| self.proj.forward_cpu(rows, false, false));
         }
         // [B, N, 3, H, hd] → [3, B, H, N, hd]
         let qkv = qkv.reshape((b, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
@@ -422,16 +417,8 @@ impl Mlp {
         }
         // On the CPU the GELU runs on the f32 product; the hidden activations are rounded to bf16
         // once, after it, and go into fc2 as they are.
-        let round = self.fc1.rounds_to_bf16();
-        let hidden = self.fc1.forward_cpu(x, round, Epilogue { gelu: true, round })?;
-        self.fc2.forward_cpu(
-            &hidden,
-            false,
-            Epilogue {
-                gelu: false,
-                round: self.fc2.rounds_to_bf16(),
-            },
-        )
+        let hidden = self.fc1.forward_cpu(x, self.fc1.rounds_to_bf16(), true)?;
+        self.fc2.forward_cpu(&hidden, false, false)
     }
 }
 
@@ -488,17 +475,7 @@ impl Block {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::vggt::cpu_kernels::max_abs_diff;
 
     #[test]
     fn fused_and_blocked_attention_equal_the_plain_softmax() {
