@@ -336,6 +336,40 @@ dispatch!(
     )
 );
 dispatch!(gelu_in_place, gelu_in_place_avx2, (values: &mut [f32]));
+dispatch!(
+    rows_dot_bf16,
+    rows_dot_bf16_avx2,
+    (x: &[f32], rows: usize, weights: &[half::bf16], out_t: &mut [f32])
+);
+dispatch!(
+    rows_dot_f32,
+    rows_dot_f32_avx2,
+    (x: &[f32], rows: usize, weights: &[f32], out_t: &mut [f32])
+);
+
+/// `out_t[j·rows + i] += x_i · w_j` for the rows `x_i` of `x` (`rows × k`) and the rows `w_j` of
+/// `weights` (`n × k`, bf16 or f32; `out_t` is `n × rows`): a product with few rows, computed
+/// straight from the stored weights, which are read once and never widened into a copy.
+pub(crate) fn rows_dot<W: WeightValue>(x: &[f32], rows: usize, weights: &[W], out_t: &mut [f32]) {
+    W::rows_dot(x, rows, weights, out_t)
+}
+
+/// Weight dtypes [`rows_dot`] reads directly.
+pub(crate) trait WeightValue: Sized {
+    fn rows_dot(x: &[f32], rows: usize, weights: &[Self], out_t: &mut [f32]);
+}
+
+impl WeightValue for half::bf16 {
+    fn rows_dot(x: &[f32], rows: usize, weights: &[Self], out_t: &mut [f32]) {
+        rows_dot_bf16(x, rows, weights, out_t)
+    }
+}
+
+impl WeightValue for f32 {
+    fn rows_dot(x: &[f32], rows: usize, weights: &[Self], out_t: &mut [f32]) {
+        rows_dot_f32(x, rows, weights, out_t)
+    }
+}
 
 /// The exact (erf) GELU of each value, in place.
 pub(crate) fn gelu_slice(values: &mut [f32]) {
@@ -433,6 +467,45 @@ mod body {
             }
             *m = new_max;
             *sum += block_sum;
+        }
+    }
+
+    #[inline(always)]
+    pub fn rows_dot_bf16(x: &[f32], rows: usize, weights: &[half::bf16], out_t: &mut [f32]) {
+        // bf16 → f32 is exact: the bits move to the top half.
+        rows_dot(x, rows, weights, out_t, |w| {
+            f32::from_bits(u32::from(w.to_bits()) << 16)
+        })
+    }
+
+    #[inline(always)]
+    pub fn rows_dot_f32(x: &[f32], rows: usize, weights: &[f32], out_t: &mut [f32]) {
+        rows_dot(x, rows, weights, out_t, |w| w)
+    }
+
+    /// See [`super::rows_dot`].
+    #[inline(always)]
+    fn rows_dot<W: Copy>(x: &[f32], rows: usize, weights: &[W], out_t: &mut [f32], widen: impl Fn(W) -> f32) {
+        let k = x.len() / rows.max(1);
+        if k == 0 || rows == 0 {
+            return;
+        }
+        for (w, out) in weights.chunks_exact(k).zip(out_t.chunks_exact_mut(rows)) {
+            for (x, o) in x.chunks_exact(k).zip(out.iter_mut()) {
+                let mut sums = [0f32; LANES];
+                let mut wc = w.chunks_exact(LANES);
+                let mut xc = x.chunks_exact(LANES);
+                for (wl, xl) in (&mut wc).zip(&mut xc) {
+                    for ((s, &wv), &xv) in sums.iter_mut().zip(wl).zip(xl) {
+                        *s += widen(wv) * xv;
+                    }
+                }
+                let mut sum: f32 = sums.iter().sum();
+                for (&wv, &xv) in wc.remainder().iter().zip(xc.remainder()) {
+                    sum += widen(wv) * xv;
+                }
+                *o += sum;
+            }
         }
     }
 

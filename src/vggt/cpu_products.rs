@@ -10,11 +10,11 @@
 
 use std::cell::RefCell;
 
-use candle_core::{CpuStorage, DType, Device, Result, Storage, Tensor};
+use candle_core::{CpuStorage, D, DType, Device, Result, Storage, Tensor};
 use half::{bf16, f16};
 use rayon::prelude::*;
 
-use super::cpu_kernels::gelu_slice;
+use super::cpu_kernels::{WeightValue, gelu_slice, rows_dot};
 
 /// Values handed to one rayon task at a time by the element-wise passes.
 const TASK_VALUES: usize = 1 << 15;
@@ -119,6 +119,57 @@ pub(crate) fn release_scratch() {
             *s = [Vec::new(), Vec::new()];
         }
     });
+}
+
+/// Keeps freed memory in the process while a CPU forward pass runs, and hands it back when dropped.
+///
+/// Every product and candle op allocates its output afresh. glibc serves a block above its mmap
+/// threshold (which grows with freed blocks, to 32 MiB at most) with new pages and hands freed heap
+/// tops back to the kernel, so each such output is faulted in and zeroed page by page: about 1.2
+/// million page faults in a pass over two frames at 518×392. With both thresholds raised for the
+/// pass, freed blocks are reused instead. On drop the thresholds return to the 32 MiB / 64 MiB that
+/// glibc's own adjustment reaches, and `malloc_trim` hands the memory kept back to the kernel.
+pub(crate) struct HeapReuse(());
+
+/// Open [`HeapReuse`] guards; the thresholds change when the first opens and the last closes.
+static HEAP_REUSE_DEPTH: std::sync::Mutex<usize> = std::sync::Mutex::new(0);
+
+impl HeapReuse {
+    pub(crate) fn begin() -> HeapReuse {
+        let mut depth = HEAP_REUSE_DEPTH.lock().unwrap_or_else(|e| e.into_inner());
+        if *depth == 0 {
+            set_heap_thresholds(1 << 30, i32::MAX);
+        }
+        *depth += 1;
+        HeapReuse(())
+    }
+}
+
+impl Drop for HeapReuse {
+    fn drop(&mut self) {
+        let mut depth = HEAP_REUSE_DEPTH.lock().unwrap_or_else(|e| e.into_inner());
+        *depth -= 1;
+        if *depth == 0 {
+            set_heap_thresholds(32 << 20, 64 << 20);
+            #[cfg(all(target_os = "linux", target_env = "gnu"))]
+            // SAFETY: malloc_trim only returns free memory to the kernel.
+            unsafe {
+                libc::malloc_trim(0);
+            }
+        }
+    }
+}
+
+/// glibc's mmap and trim thresholds (bytes); other allocators keep their own policy.
+fn set_heap_thresholds(mmap: i32, trim: i32) {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocation policy; both values are in its accepted range.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, mmap);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, trim);
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = (mmap, trim);
 }
 
 /// Runs `f` on the values as f32 (rounded to bf16 when `round`): the stored slice when it already
@@ -245,6 +296,13 @@ pub(crate) fn linear(
     }
     if rows > 0 && n > 0 && k > 0 {
         with_values(weight, |w| {
+            if rows <= FEW_ROWS {
+                match &w {
+                    Values::Bf16(w) => return few_rows_product(x, round_input, w, &mut out),
+                    Values::F32(w) => return few_rows_product(x, round_input, w, &mut out),
+                    Values::F16(_) => {}
+                }
+            }
             with_f32(&w, false, WEIGHT_SLOT, |w| {
                 with_values(x, |x| {
                     with_f32(&x, round_input, INPUT_SLOT, |x| {
@@ -268,6 +326,41 @@ pub(crate) fn linear(
     }
     epilogue.apply(&mut out);
     Tensor::from_vec(out, dims, &Device::Cpu)
+}
+
+/// Products with at most this many rows (the camera head's, one row per frame) read the weights
+/// in place: widening them would move several times the bytes that the product itself reads.
+const FEW_ROWS: usize = 8;
+
+/// `out (rows × n) += x (rows × k, rounded to bf16 first when `round_input`) · weightsᵀ` with
+/// `weights` `n × k`, in parallel over blocks of weight rows, each block's results written
+/// transposed and then put in place.
+fn few_rows_product<W: WeightValue + Sync>(
+    x: &Tensor,
+    round_input: bool,
+    weights: &[W],
+    out: &mut [f32],
+) -> Result<()> {
+    let k = x.dim(D::Minus1)?;
+    let rows = x.elem_count() / k;
+    let n = weights.len() / k;
+    let block = (TASK_VALUES / k).max(1);
+    let mut out_t = vec![0f32; n * rows];
+    with_values(x, |x| {
+        with_f32(&x, round_input, INPUT_SLOT, |x| {
+            out_t
+                .par_chunks_mut(block * rows)
+                .zip(weights.par_chunks(block * k))
+                .for_each(|(o, w)| rows_dot(x, rows, w, o));
+        });
+        Ok(())
+    })?;
+    for (j, col) in out_t.chunks_exact(rows).enumerate() {
+        for (i, v) in col.iter().enumerate() {
+            out[i * n + j] += v;
+        }
+    }
+    Ok(())
 }
 
 /// A stride-1 convolution with padding `k/2` (odd square kernels) on the CPU, in f32:
@@ -554,36 +647,38 @@ mod tests {
     #[test]
     fn linear_equals_candles_product() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (2, 37, 48), &dev).unwrap();
-        let w = Tensor::randn(0f32, 0.2, (80, 48), &dev).unwrap();
-        let b = Tensor::randn(0f32, 1.0, 80, &dev).unwrap();
-        let reference = x
-            .broadcast_matmul(&w.t().unwrap())
-            .unwrap()
-            .broadcast_add(&b)
-            .unwrap();
-        let plain = linear(&x, &w, Some(&b), false, Epilogue::default()).unwrap();
-        assert!(max_abs_diff(&plain, &reference) < 1e-5);
-        // bf16 weights, the input rounded, GELU and rounding after: candle's bf16 ops widened.
-        let (xb, wb) = (x.to_dtype(DType::BF16).unwrap(), w.to_dtype(DType::BF16).unwrap());
-        let widened = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
-        let reference = widened(&xb)
-            .broadcast_matmul(&widened(&wb).t().unwrap())
-            .unwrap()
-            .gelu_erf()
-            .unwrap()
-            .to_dtype(DType::BF16)
-            .unwrap();
-        let epilogue = Epilogue {
-            gelu: true,
-            round: true,
-        };
-        for input in [&x, &xb] {
-            let y = linear(input, &wb, None, true, epilogue).unwrap();
-            assert_eq!(y.dtype(), DType::F32);
-            // One bf16 step (2⁻⁸ relative) where the GELU approximations round apart.
-            let d = max_abs_diff(&y, &reference);
-            assert!(d < 2e-2, "{d}");
+        // 74 rows go through gemm, 3 rows (k not a multiple of the kernel's lanes) through the
+        // few-rows product.
+        for (rows, k) in [((2, 37), 48), ((1, 3), 50)] {
+            let x = Tensor::randn(0f32, 1.0, (rows.0, rows.1, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 0.2, (80, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, 80, &dev).unwrap();
+            let reference = x
+                .broadcast_matmul(&w.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b)
+                .unwrap();
+            let plain = linear(&x, &w, Some(&b), false, Epilogue::default()).unwrap();
+            assert!(max_abs_diff(&plain, &reference) < 1e-5);
+            // bf16 weights, the input rounded, GELU and rounding after: candle's bf16 ops widened.
+            let (xb, wb) = (x.to_dtype(DType::BF16).unwrap(), w.to_dtype(DType::BF16).unwrap());
+            let widened = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+            let product = widened(&xb).broadcast_matmul(&widened(&wb).t().unwrap()).unwrap();
+            let with_bias = linear(&xb, &wb, Some(&b), false, Epilogue::default()).unwrap();
+            let d = max_abs_diff(&with_bias, &product.broadcast_add(&b).unwrap());
+            assert!(d < 1e-5, "{d}");
+            let reference = product.gelu_erf().unwrap().to_dtype(DType::BF16).unwrap();
+            let epilogue = Epilogue {
+                gelu: true,
+                round: true,
+            };
+            for input in [&x, &xb] {
+                let y = linear(input, &wb, None, true, epilogue).unwrap();
+                assert_eq!(y.dtype(), DType::F32);
+                // One bf16 step (2⁻⁸ relative) where the GELU approximations round apart.
+                let d = max_abs_diff(&y, &reference);
+                assert!(d < 2e-2, "{d}");
+            }
         }
     }
 

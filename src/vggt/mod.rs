@@ -276,6 +276,7 @@ impl Vggt {
             bail!("VGGT input {s}×{c}×{h}×{w}: need S ≥ 1 RGB images with sides multiples of {p}");
         }
         let images = images.to_device(&self.device)?.to_dtype(DType::F32)?;
+        let _heap_reuse = self.device.is_cpu().then(cpu_products::HeapReuse::begin);
         let agg =
             self.aggregator
                 .forward(&images, &self.kept_layers(), self.options.frame_chunk, progress)?;
