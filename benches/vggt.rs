@@ -102,6 +102,7 @@ fn child(dtype: VggtDtype, frames: usize, width: usize, height: usize, point_hea
         peak_rss_bytes() as f64 / 1e9,
         rss_weights as f64 / 1e9
     );
+    eprintln!("({})", out.seconds);
     eprintln!("(weights generated in {build_s:.1} s)");
 }
 

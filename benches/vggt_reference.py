@@ -7,8 +7,10 @@ Run:
     PYTHONPATH=VGGT_SRC ENV/bin/python benches/vggt_reference.py --frames 2 [--dtype f32|bf16] [--point-head]
 
 Runs what nvs's pipeline runs, as VGGT's own COLMAP demo does: the aggregator, the camera head and the
-depth head; `--point-head` runs the whole model (`VGGT.forward`, the point head too). Prints one line: seconds per frame (wall), total seconds, CPU seconds per frame and peak RSS (GB),
-the fields of the Rust bench's table, so both can be run one after the other on the same machine.
+depth head; `--point-head` runs the whole model (`VGGT.forward`, the point head too). Prints a line with
+seconds per frame (wall), total seconds, CPU seconds per frame and peak RSS (GB), the fields of the Rust
+bench's table, so both can be run one after the other on the same machine, and a line with the seconds
+of each part, as the Rust bench's child prints them.
 """
 
 import argparse
@@ -36,12 +38,23 @@ def main():
     rss_weights = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     images = torch.rand(args.frames, 3, args.height, args.width)
 
+    seconds = {}
+
+    def timed(name, f):
+        start = time.perf_counter()
+        result = f()
+        seconds[name] = time.perf_counter() - start
+        return result
+
     def run():
         if args.point_head:
-            return model(images)["depth"]
-        tokens, patch_start = model.aggregator(images[None])
-        model.camera_head(tokens)
-        depth, _ = model.depth_head(tokens, images=images[None], patch_start_idx=patch_start)
+            return timed("whole model", lambda: model(images))["depth"]
+        tokens, patch_start = timed("aggregator", lambda: model.aggregator(images[None]))
+        timed("camera head", lambda: model.camera_head(tokens))
+        depth, _ = timed(
+            "depth head",
+            lambda: model.depth_head(tokens, images=images[None], patch_start_idx=patch_start),
+        )
         return depth
 
     cpu0 = time.process_time()
@@ -61,6 +74,7 @@ def main():
         f"{cpu_s / args.frames:.1f} {peak / 1e9:.2f} {rss_weights / 1e9:.2f} "
         f"threads={torch.get_num_threads()} torch={torch.__version__}"
     )
+    print("(" + ", ".join(f"{name} {s:.1f} s" for name, s in seconds.items()) + ")")
 
 
 if __name__ == "__main__":

@@ -88,7 +88,7 @@ impl CustomOp1 for Bilinear {
         }
         let rows = bilinear_taps(hi, ho);
         let cols = bilinear_taps(wi, wo);
-        let mut out = vec![0f32; n * c * ho * wo];
+        let mut out = super::cpu_products::zeroed(n * c * ho * wo);
         out.par_chunks_mut(ho * wo)
             .zip(x[x0..x0 + n * c * hi * wi].par_chunks(hi * wi))
             .for_each(|(dst, src)| {
@@ -164,7 +164,7 @@ impl CustomOp3 for FusedAttention {
                 vl.dims()
             );
         }
-        let mut out = vec![0f32; heads * n_q * d];
+        let mut out = super::cpu_products::zeroed(heads * n_q * d);
         if n_q == 0 {
             return Ok((CpuStorage::F32(out), Shape::from((heads, n_q, d))));
         }

@@ -9,6 +9,7 @@
 //! product allocates only its output.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 use candle_core::{CpuStorage, D, DType, Device, Result, Storage, Tensor};
 use half::{bf16, f16};
@@ -33,6 +34,39 @@ pub(crate) fn round_bf16(v: f32) -> f32 {
 
 fn round_slice(values: &mut [f32]) {
     values.iter_mut().for_each(|v| *v = round_bf16(*v));
+}
+
+/// `len` values written in parallel, chunk `i` (of `chunk` values; the last may be shorter) by
+/// `fill(i, values)`, which must write every value. The allocation is not zeroed first: under
+/// [`HeapReuse`] outputs reuse freed blocks, which calloc would clear on one core.
+pub(crate) fn par_filled(
+    len: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut [MaybeUninit<f32>]) + Sync,
+) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    let spare = &mut v.spare_capacity_mut()[..len];
+    spare
+        .par_chunks_mut(chunk.max(1))
+        .enumerate()
+        .for_each(|(i, c)| fill(i, c));
+    // SAFETY: `fill` wrote every value of the first `len`.
+    unsafe { v.set_len(len) };
+    v
+}
+
+/// `len` zeros, written in parallel (see [`par_filled`]).
+pub(crate) fn zeroed(len: usize) -> Vec<f32> {
+    par_filled(len, TASK_VALUES, |_, c| c.fill(MaybeUninit::new(0.0)))
+}
+
+/// Writes `row` into each `row.len()` values of `dst` (a whole number of rows).
+fn write_rows(dst: &mut [MaybeUninit<f32>], row: &[f32]) {
+    for d in dst.chunks_exact_mut(row.len().max(1)) {
+        for (d, &v) in d.iter_mut().zip(row) {
+            d.write(v);
+        }
+    }
 }
 
 /// The contiguous values of a CPU tensor in its stored dtype.
@@ -288,12 +322,15 @@ pub(crate) fn linear(
     }
     let rows = x.elem_count() / k.max(1);
     *dims.last_mut().expect("non-empty") = n;
-    let mut out = vec![0f32; rows * n];
-    if let Some(b) = bias {
-        let b = small_f32(b)?;
-        out.par_chunks_mut(n * (TASK_VALUES / n).max(1))
-            .for_each(|c| c.chunks_exact_mut(n).for_each(|row| row.copy_from_slice(&b)));
-    }
+    let mut out = match bias {
+        Some(b) => {
+            let b = small_f32(b)?;
+            par_filled(rows * n, n * (TASK_VALUES / n.max(1)).max(1), |_, c| {
+                write_rows(c, &b)
+            })
+        }
+        None => zeroed(rows * n),
+    };
     if rows > 0 && n > 0 && k > 0 {
         with_values(weight, |w| {
             if rows <= FEW_ROWS {
@@ -394,17 +431,14 @@ pub(crate) fn conv2d_same(
     let (plane_in, plane_wide) = (hp * wp, h * wp);
     // Output indices [0, len) of a wide plane are the ones whose every tap stays inside the input.
     let len = plane_wide.saturating_sub(2 * p);
-    let mut wide = vec![0f32; n * cout * plane_wide];
-    if let Some(b) = &bias {
-        wide.par_chunks_mut(plane_wide)
-            .enumerate()
-            .for_each(|(i, plane)| plane.fill(b[i % cout]));
-    }
+    let mut wide = par_filled(n * cout * plane_wide, plane_wide, |i, plane| {
+        plane.fill(MaybeUninit::new(bias.as_ref().map_or(0.0, |b| b[i % cout])))
+    });
     with_values(weight, |wv| {
         with_f32(&wv, false, WEIGHT_SLOT, |wt| {
             with_values(x, |xv| {
                 // The padded input, rounded or widened on the way.
-                let mut padded = vec![0f32; n * cin * plane_in];
+                let mut padded = zeroed(n * cin * plane_in);
                 let rows: Vec<(usize, &mut [f32])> = padded
                     .chunks_exact_mut(wp)
                     .enumerate()
@@ -439,7 +473,7 @@ pub(crate) fn conv2d_same(
             })
         })
     })?;
-    let mut out = vec![0f32; n * cout * h * w];
+    let mut out = zeroed(n * cout * h * w);
     out.par_chunks_mut(h * w).enumerate().for_each(|(plane, o)| {
         for (y, row) in o.chunks_exact_mut(w.max(1)).enumerate() {
             row.copy_from_slice(&wide[plane * plane_wide + y * wp..][..w]);
@@ -523,7 +557,7 @@ pub(crate) fn split_heads(
             candle_core::bail!("split_heads takes f32");
         };
         let split = |part: usize| -> Result<Tensor> {
-            let mut out = vec![0f32; b * heads * n * hd];
+            let mut out = zeroed(b * heads * n * hd);
             out.par_chunks_mut(n * hd).enumerate().for_each(|(bh, dst)| {
                 let (bi, h) = (bh / heads, bh % heads);
                 for (t, row) in dst.chunks_exact_mut(hd).enumerate() {
@@ -560,7 +594,7 @@ pub(crate) fn merge_heads(o: &Tensor, b: usize, round: bool) -> Result<Tensor> {
         let Values::F32(src) = values else {
             candle_core::bail!("merge_heads takes f32");
         };
-        let mut out = vec![0f32; b * n * c];
+        let mut out = zeroed(b * n * c);
         out.par_chunks_mut(c).enumerate().for_each(|(row, dst)| {
             let (bi, t) = (row / n, row % n);
             for (h, d) in dst.chunks_exact_mut(hd).enumerate() {
@@ -589,7 +623,7 @@ pub(crate) fn add_scaled(x: &Tensor, a: &Tensor, gamma: &Tensor) -> Result<Tenso
             if c == 0 || xv.len() % c != 0 {
                 candle_core::bail!("LayerScale of {c} values does not fit {:?}", x.dims());
             }
-            let mut out = vec![0f32; xv.len()];
+            let mut out = zeroed(xv.len());
             let rows = (TASK_VALUES / c).max(1) * c;
             out.par_chunks_mut(rows).enumerate().for_each(|(i, o)| {
                 let (xs, as_) = (&xv[i * rows..][..o.len()], &av[i * rows..][..o.len()]);

@@ -90,6 +90,32 @@ pub struct VggtOutput {
     /// ([`VggtOptions::point_head`]).
     pub world_points: Option<Tensor>,
     pub world_points_conf: Option<Tensor>,
+    /// Wall-clock seconds of each part of the pass.
+    pub seconds: StageSeconds,
+}
+
+/// Wall-clock seconds of a forward pass's parts.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StageSeconds {
+    pub aggregator: f64,
+    pub camera_head: f64,
+    pub depth_head: f64,
+    /// 0 when the point head was not run.
+    pub point_head: f64,
+}
+
+impl std::fmt::Display for StageSeconds {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "aggregator {:.1} s, camera head {:.1} s, depth head {:.1} s",
+            self.aggregator, self.camera_head, self.depth_head
+        )?;
+        if self.point_head > 0.0 {
+            write!(f, ", point head {:.1} s", self.point_head)?;
+        }
+        Ok(())
+    }
 }
 
 /// One image's prediction.
@@ -277,9 +303,22 @@ impl Vggt {
         }
         let images = images.to_device(&self.device)?.to_dtype(DType::F32)?;
         let _heap_reuse = self.device.is_cpu().then(cpu_products::HeapReuse::begin);
+        // Seconds since the last call, once the device has finished what was queued.
+        let mut lap = {
+            let mut last = Instant::now();
+            move |device: &Device| -> Result<f64> {
+                device.synchronize()?;
+                let now = Instant::now();
+                Ok(std::mem::replace(&mut last, now).elapsed().as_secs_f64())
+            }
+        };
         let agg =
             self.aggregator
                 .forward(&images, &self.kept_layers(), self.options.frame_chunk, progress)?;
+        let mut seconds = StageSeconds {
+            aggregator: lap(&self.device)?,
+            ..StageSeconds::default()
+        };
         let last = agg
             .layers
             .get(&(self.config.depth - 1))
@@ -287,10 +326,14 @@ impl Vggt {
         let camera_tokens = last.narrow(1, 0, 1)?.squeeze(1)?;
         let pose_enc_list = self.camera_head.forward(&camera_tokens)?;
         let pose_enc = pose_enc_list.last().context("no camera iterations")?.clone();
+        seconds.camera_head = lap(&self.device)?;
         let (depth, depth_conf) = self.run_head(&self.depth_head, &agg, s, progress)?;
+        seconds.depth_head = lap(&self.device)?;
         let points = if self.options.point_head {
             let (points, conf) = self.run_head(&self.point_head, &agg, s, progress)?;
-            Some((points.permute((0, 2, 3, 1))?.contiguous()?, conf))
+            let points = points.permute((0, 2, 3, 1))?.contiguous()?;
+            seconds.point_head = lap(&self.device)?;
+            Some((points, conf))
         } else {
             None
         };
@@ -303,6 +346,7 @@ impl Vggt {
             depth_conf,
             world_points,
             world_points_conf,
+            seconds,
         })
     }
 
@@ -435,10 +479,11 @@ impl Vggt {
         let prediction = output_to_prediction(&out, images, w, h, colors)?;
         if !progress.is_hidden() {
             crate::errln!(
-                "vggt: {} images at {w}×{h} ({:?}) in {:.1} s",
+                "vggt: {} images at {w}×{h} ({:?}) in {:.1} s ({})",
                 images.len(),
                 self.dtype,
-                start.elapsed().as_secs_f64()
+                start.elapsed().as_secs_f64(),
+                out.seconds
             );
         }
         Ok(prediction)
