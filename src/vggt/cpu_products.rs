@@ -62,6 +62,17 @@ pub(crate) fn zeroed(len: usize) -> Vec<f32> {
 
 /// Writes `row` into each `row.len()` values of `dst` (a whole number of rows).
 fn write_rows(dst: &mut [MaybeUninit<f32>], row: &[f32]) {
+    // A partial row would leave values unwritten that `par_filled` then hands out.
+    assert!(
+        if row.is_empty() {
+            dst.is_empty()
+        } else {
+            dst.len().is_multiple_of(row.len())
+        },
+        "{} values are not whole rows of {}",
+        dst.len(),
+        row.len()
+    );
     for d in dst.chunks_exact_mut(row.len().max(1)) {
         for (d, &v) in d.iter_mut().zip(row) {
             d.write(v);
@@ -159,9 +170,8 @@ pub(crate) fn release_scratch() {
 ///
 /// Every product and candle op allocates its output afresh. glibc serves a block above its mmap
 /// threshold (which grows with freed blocks, to 32 MiB at most) with new pages and hands freed heap
-/// tops back to the kernel, so each such output is faulted in and zeroed page by page: about 1.2
-/// million page faults in a pass over two frames at 518×392. With both thresholds raised for the
-/// pass, freed blocks are reused instead. On drop the thresholds return to the 32 MiB / 64 MiB that
+/// tops back to the kernel, so each such output is faulted in and zeroed by the kernel page by
+/// page. With both thresholds raised for the pass, freed blocks are reused instead. On drop the thresholds return to the 32 MiB / 64 MiB that
 /// glibc's own adjustment reaches, and `malloc_trim` hands the memory kept back to the kernel.
 pub(crate) struct HeapReuse(());
 
