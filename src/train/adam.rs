@@ -96,6 +96,8 @@ pub(crate) fn kernel_sources() -> [KernelSource; 1] {
 }
 
 const WG_SIZE: u32 = 256;
+/// vec4s each invocation updates (`PER_INVOCATION` in `adam.wgsl`).
+const PER_INVOCATION: u32 = 4;
 
 /// The compiled Adam kernel.
 pub struct AdamKernel {
@@ -214,7 +216,7 @@ impl AdamKernel {
                 buffers.exp_avg,
                 buffers.exp_avg_sq,
             ],
-            Workgroups::covering(rows * active_vec4s, WG_SIZE),
+            Workgroups::covering((rows * active_vec4s).div_ceil(PER_INVOCATION), WG_SIZE),
         );
         Ok(())
     }
