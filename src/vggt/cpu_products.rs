@@ -171,8 +171,9 @@ pub(crate) fn release_scratch() {
 /// Every product and candle op allocates its output afresh. glibc serves a block above its mmap
 /// threshold (which grows with freed blocks, to 32 MiB at most) with new pages and hands freed heap
 /// tops back to the kernel, so each such output is faulted in and zeroed by the kernel page by
-/// page. With both thresholds raised for the pass, freed blocks are reused instead. On drop the thresholds return to the 32 MiB / 64 MiB that
-/// glibc's own adjustment reaches, and `malloc_trim` hands the memory kept back to the kernel.
+/// page. With both thresholds raised for the pass, freed blocks are reused instead. On drop the
+/// thresholds return to the 32 MiB / 64 MiB that glibc's own adjustment reaches, and `malloc_trim`
+/// hands the memory kept back to the kernel.
 pub(crate) struct HeapReuse(());
 
 /// Open [`HeapReuse`] guards; the thresholds change when the first opens and the last closes.

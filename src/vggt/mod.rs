@@ -100,8 +100,8 @@ pub struct StageSeconds {
     pub aggregator: f64,
     pub camera_head: f64,
     pub depth_head: f64,
-    /// 0 when the point head was not run.
-    pub point_head: f64,
+    /// `None` when the point head was not run.
+    pub point_head: Option<f64>,
 }
 
 impl std::fmt::Display for StageSeconds {
@@ -111,8 +111,8 @@ impl std::fmt::Display for StageSeconds {
             "aggregator {:.1} s, camera head {:.1} s, depth head {:.1} s",
             self.aggregator, self.camera_head, self.depth_head
         )?;
-        if self.point_head > 0.0 {
-            write!(f, ", point head {:.1} s", self.point_head)?;
+        if let Some(point_head) = self.point_head {
+            write!(f, ", point head {point_head:.1} s")?;
         }
         Ok(())
     }
@@ -332,7 +332,7 @@ impl Vggt {
         let points = if self.options.point_head {
             let (points, conf) = self.run_head(&self.point_head, &agg, s, progress)?;
             let points = points.permute((0, 2, 3, 1))?.contiguous()?;
-            seconds.point_head = lap(&self.device)?;
+            seconds.point_head = Some(lap(&self.device)?);
             Some((points, conf))
         } else {
             None
