@@ -135,15 +135,39 @@ fn estimate_cameras(
     // points (VGGT) carry no observations and are all kept.
     let training: HashSet<&str> = scene.train_views().map(|v| v.name.as_str()).collect();
     let is_training: Vec<bool> = files.iter().map(|f| training.contains(f.as_str())).collect();
-    let cloud = reconstruction
+    let mut cloud = reconstruction
         .point_cloud(|images| images.is_empty() || images.iter().filter(|&&i| is_training[i]).count() >= 2);
-    crate::errln!(
+    let mut line = format!(
         "initial points: {} of the {} estimated points (those two training images see)",
         cloud.positions.len(),
         reconstruction.points.len()
     );
+    if config.init != InitKind::Vggt {
+        // The SfM keeps the points of the tracks it verified across the whole set; the cameras it found
+        // triangulate the training images' matches as a run with known poses does, which on small
+        // images gives several times as many. The start is both, so the two kinds of run start alike.
+        let start = std::time::Instant::now();
+        let triangulated = triangulate_training_views(&scene, false)?;
+        line += &format!(
+            ", and {} triangulated with the estimated cameras ({:.1} s)",
+            triangulated.len(),
+            start.elapsed().as_secs_f64()
+        );
+        cloud.positions.extend(triangulated.positions);
+        cloud.colors.extend(triangulated.colors);
+    }
+    crate::errln!("{line}");
     scene.points = Some(cloud);
     Ok(scene)
+}
+
+/// Points triangulated from the training views' matches with their cameras
+/// ([`crate::sfm::known_cameras::triangulate_known_cameras`]).
+fn triangulate_training_views(scene: &Scene, progress: bool) -> Result<crate::point_cloud::PointCloud> {
+    let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
+    let files: Vec<PathBuf> = scene.train_views().map(|v| v.image_path.clone()).collect();
+    let options = crate::sfm::known_cameras::KnownCameraOptions::default();
+    crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &options, progress)
 }
 
 /// The Gaussians a new run starts from: the scene's points; else points triangulated with its known
@@ -154,11 +178,9 @@ pub fn initial_gaussians(scene: &Scene, config: &TrainConfig) -> Result<Gaussian
         return Ok(crate::train::init::from_points(points, config.init_scale));
     }
     let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
-    let files: Vec<PathBuf> = scene.train_views().map(|v| v.image_path.clone()).collect();
     if cams.len() >= 2 {
         let start = std::time::Instant::now();
-        let options = crate::sfm::known_cameras::KnownCameraOptions::default();
-        let points = crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &options, true)?;
+        let points = triangulate_training_views(scene, true)?;
         if points.len() >= MIN_TRIANGULATED_POINTS {
             crate::errln!(
                 "initialising from {} points triangulated with the known cameras of the {} training images \
