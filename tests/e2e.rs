@@ -18,6 +18,27 @@ fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
+/// From the `initial points: K of the N estimated points (…), and T triangulated with the estimated
+/// cameras` line: `(K, T)`.
+fn initial_points(stderr: &str) -> (usize, usize) {
+    let line = stderr
+        .lines()
+        .find(|l| l.starts_with("initial points: "))
+        .unwrap_or_else(|| panic!("no initial points line in:\n{stderr}"));
+    let number_before = |marker: &str| -> usize {
+        let head = &line[..line
+            .find(marker)
+            .unwrap_or_else(|| panic!("{marker:?} not in {line:?}"))];
+        let word = head.split_whitespace().last().unwrap_or_default();
+        word.parse()
+            .unwrap_or_else(|_| panic!("{word:?} in {line:?} is not a count"))
+    };
+    (
+        number_before(" of the "),
+        number_before(" triangulated with the estimated cameras"),
+    )
+}
+
 #[test]
 fn colmap_free_train_leaves_a_complete_run_folder() {
     let dir = temp_dir("fountain");
@@ -71,6 +92,14 @@ fn colmap_free_train_leaves_a_complete_run_folder() {
     assert_eq!(report["check"]["passed"], true, "{stderr}");
     assert!(report["focal"]["source"].is_string());
     assert!(stderr.contains("check: passed"), "{stderr}");
+    // The start: the SfM's points that two training images see, and the points the estimated cameras
+    // triangulate from the training images' matches, all of them.
+    let (kept, triangulated) = initial_points(&stderr);
+    assert!(kept > 0 && triangulated > 0, "{stderr}");
+    assert!(
+        stderr.contains(&format!("initialising from {} scene points", kept + triangulated)),
+        "the start is not both sets of points:\n{stderr}"
+    );
     let config = json(&run.join("config.json"));
     assert_eq!(config["steps"], 20);
     assert_eq!(config["pose_opt"], true, "estimated poses are refined");
