@@ -269,7 +269,13 @@ fn the_live_page_follows_the_training() {
     ]);
     let (first, second) = (dir.join("first.png"), dir.join("second.png"));
     // The page reloads the model every 300 steps, while training takes the cores: a few frames each.
-    let states = screenshot(&url, &first, &["--frames", "20", "--newer", path(&second)]);
+    // The first model comes at step 300, which on a machine busy with other work can take several
+    // minutes, so each wait may take up to ten.
+    let states = screenshot(
+        &url,
+        &first,
+        &["--frames", "20", "--newer", path(&second), "--timeout", "600"],
+    );
     interrupt(&child);
     let status = child.wait().unwrap();
     let log = rest.join().unwrap();
