@@ -4,7 +4,7 @@
 //! triangulated from the known cameras with the reconstruction's angle, cheirality and reprojection
 //! checks. The trainer starts from these points when a posed scene has none of its own (an LLFF or
 //! ground-truth poses.json): random Gaussians cost several dB there (VGGT-X's ablation), and the
-//! COLMAP-free run starts from its own triangulated points, so both runs start alike.
+//! COLMAP-free run starts from its own SfM points and these, triangulated with its cameras.
 
 use std::path::PathBuf;
 
