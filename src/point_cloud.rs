@@ -17,4 +17,10 @@ impl PointCloud {
     pub fn is_empty(&self) -> bool {
         self.positions.is_empty()
     }
+
+    /// Moves the points of `other` (with their colours) to the end of this cloud.
+    pub fn append(&mut self, other: PointCloud) {
+        self.positions.extend(other.positions);
+        self.colors.extend(other.colors);
+    }
 }

@@ -143,9 +143,9 @@ fn estimate_cameras(
         reconstruction.points.len()
     );
     if config.init != InitKind::Vggt {
-        // The SfM keeps the points of the tracks it verified across the whole set; the cameras it found
-        // triangulate the training images' matches as a run with known poses does, which on small
-        // images gives several times as many. The start is both, so the two kinds of run start alike.
+        // The SfM keeps only the points of the tracks it verified across the whole set; its cameras
+        // also triangulate the training images' two-view matches, as a run with known poses starts
+        // from, which on small images gives several times as many. The start is both.
         let start = std::time::Instant::now();
         let triangulated = triangulate_training_views(&scene, false)?;
         line += &format!(
@@ -153,8 +153,7 @@ fn estimate_cameras(
             triangulated.len(),
             start.elapsed().as_secs_f64()
         );
-        cloud.positions.extend(triangulated.positions);
-        cloud.colors.extend(triangulated.colors);
+        cloud.append(triangulated);
     }
     crate::errln!("{line}");
     scene.points = Some(cloud);
