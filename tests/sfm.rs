@@ -453,8 +453,9 @@ fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
     let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
     let files: Vec<PathBuf> = scene.views.iter().map(|v| v.image_path.clone()).collect();
     let cameras: Vec<nvs::camera::Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let pinholes = vec![None; files.len()];
     let options = KnownCameraOptions::default();
-    let points = triangulate_known_cameras(&files, &cameras, &options, false).unwrap();
+    let points = triangulate_known_cameras(&files, &cameras, &pinholes, &options, false).unwrap();
     assert!(points.len() > 1000, "only {} points", points.len());
     // The facade is 5–25 m from the cameras (the survey is in metres).
     let depth_ok = points
@@ -492,12 +493,102 @@ fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
             }
         })
         .collect();
-    let wrong = triangulate_known_cameras(&files, &turned, &options, false).unwrap();
+    let wrong = triangulate_known_cameras(&files, &turned, &pinholes, &options, false).unwrap();
     assert!(
         wrong.len() * 5 < points.len(),
         "{} points with wrong cameras, {} with the right ones",
         wrong.len(),
         points.len()
+    );
+}
+
+/// fountain_p11's photos re-imaged through a lens (OpenCV model, k1 = 0.15: 14 % of stretch in the
+/// corners, up to 60 px at this size) and triangulated with the surveyed cameras: told of the lens, the
+/// points land where the photos' own do; taken as pinhole images, they are displaced.
+#[test]
+fn known_cameras_triangulate_through_the_lens_distortion() {
+    use nvs::scene::Distortion;
+    use nvs::sfm::known_cameras::{KnownCameraOptions, triangulate_known_cameras};
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11");
+    let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
+    let files: Vec<PathBuf> = scene.views.iter().map(|v| v.image_path.clone()).collect();
+    let cameras: Vec<nvs::camera::Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let lens = Distortion::Opencv {
+        k1: 0.15,
+        k2: 0.0,
+        p1: 0.001,
+        p2: -0.001,
+    };
+    let dir = std::env::temp_dir().join(format!("nvs-sfm-lens-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut through_lens = Vec::new();
+    for (file, camera) in files.iter().zip(&cameras) {
+        let photo = image::open(file).unwrap().to_rgb8();
+        let camera = camera.scaled(photo.width(), photo.height());
+        // Pixel p of the lens's image shows what the pinhole sees at the undistorted p.
+        let lensed = image::RgbImage::from_fn(photo.width(), photo.height(), |i, j| {
+            let [u, v] = lens
+                .undistort_pixel(&camera, [f64::from(i) + 0.5, f64::from(j) + 0.5])
+                .unwrap();
+            let (x, y) = (u - 0.5, v - 0.5);
+            if x < 0.0 || y < 0.0 || x > f64::from(photo.width() - 1) || y > f64::from(photo.height() - 1) {
+                return image::Rgb([0, 0, 0]);
+            }
+            let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+            let (x1, y1) = ((x0 + 1).min(photo.width() - 1), (y0 + 1).min(photo.height() - 1));
+            let (ax, ay) = (x - f64::from(x0), y - f64::from(y0));
+            let p = |a: u32, b: u32, k: usize| f64::from(photo.get_pixel(a, b).0[k]);
+            image::Rgb(std::array::from_fn(|k| {
+                let top = p(x0, y0, k) + ax * (p(x1, y0, k) - p(x0, y0, k));
+                let bottom = p(x0, y1, k) + ax * (p(x1, y1, k) - p(x0, y1, k));
+                (top + ay * (bottom - top)).round() as u8
+            }))
+        });
+        let path = dir.join(file.file_name().unwrap()).with_extension("png");
+        lensed.save(&path).unwrap();
+        through_lens.push(path);
+    }
+    let options = KnownCameraOptions::default();
+    let pinholes = vec![None; files.len()];
+    let photos = triangulate_known_cameras(&files, &cameras, &pinholes, &options, false).unwrap();
+    let lenses = vec![Some(lens); files.len()];
+    let told = triangulate_known_cameras(&through_lens, &cameras, &lenses, &options, false).unwrap();
+    let untold = triangulate_known_cameras(&through_lens, &cameras, &pinholes, &options, false).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // Median distance (metres) from each point to the nearest of the photos' points.
+    let median_offset = |cloud: &nvs::point_cloud::PointCloud| {
+        let mut d: Vec<f32> = cloud
+            .positions
+            .iter()
+            .map(|p| {
+                let p = glam::Vec3::from_array(*p);
+                photos
+                    .positions
+                    .iter()
+                    .map(|q| p.distance(glam::Vec3::from_array(*q)))
+                    .fold(f32::INFINITY, f32::min)
+            })
+            .collect();
+        d.sort_by(f32::total_cmp);
+        d[d.len() / 2]
+    };
+    let (told_offset, untold_offset) = (median_offset(&told), median_offset(&untold));
+    eprintln!(
+        "photos {} points; through the lens, told {} (median offset {told_offset:.3} m), untold {} ({untold_offset:.3} m)",
+        photos.len(),
+        told.len(),
+        untold.len()
+    );
+    assert!(
+        told.len() * 10 >= photos.len() * 8,
+        "{} points through the lens, {} from the photos",
+        told.len(),
+        photos.len()
+    );
+    assert!(
+        told_offset * 1.5 < untold_offset,
+        "median offset {told_offset} m told of the lens, {untold_offset} m not"
     );
 }
 

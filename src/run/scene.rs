@@ -165,8 +165,9 @@ fn estimate_cameras(
 fn triangulate_training_views(scene: &Scene, progress: bool) -> Result<crate::point_cloud::PointCloud> {
     let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
     let files: Vec<PathBuf> = scene.train_views().map(|v| v.image_path.clone()).collect();
+    let lenses: Vec<_> = scene.train_views().map(|v| v.distortion).collect();
     let options = crate::sfm::known_cameras::KnownCameraOptions::default();
-    crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &options, progress)
+    crate::sfm::known_cameras::triangulate_known_cameras(&files, &cams, &lenses, &options, progress)
 }
 
 /// The Gaussians a new run starts from: the scene's points; else points triangulated with its known

@@ -76,6 +76,57 @@ impl Distortion {
             }
         }
     }
+
+    /// The ideal normalised coordinates whose distortion is `[xd, yd]`, as COLMAP's `ImageToWorld`
+    /// finds them: Newton's method from the distorted point (SIMPLE_RADIAL on the radius, in closed
+    /// form per step). `None` where it does not converge, beyond the radius up to which the model is
+    /// invertible.
+    pub fn undistort(&self, [xd, yd]: [f64; 2]) -> Option<[f64; 2]> {
+        if let Distortion::SimpleRadial { k1 } = *self {
+            let [x, y] = crate::geometry::distortion::undistort(k1, [xd, yd]);
+            let [rx, ry] = crate::geometry::distortion::distort(k1, [x, y]);
+            return ((rx - xd).hypot(ry - yd) <= 1e-9 * (1.0 + xd.hypot(yd))).then_some([x, y]);
+        }
+        // The Jacobian by central differences: the models are smooth polynomials (in θ for the
+        // fisheye) and a step of 1e-7 keeps its error far below the tolerance.
+        const H: f64 = 1e-7;
+        let mut p = [xd, yd];
+        for _ in 0..50 {
+            let [dx, dy] = self.distort(p);
+            let (ex, ey) = (dx - xd, dy - yd);
+            if ex.hypot(ey) <= 1e-12 * (1.0 + xd.hypot(yd)) {
+                return Some(p);
+            }
+            let column = |k: usize| {
+                let (mut a, mut b) = (p, p);
+                a[k] += H;
+                b[k] -= H;
+                let (fa, fb) = (self.distort(a), self.distort(b));
+                [(fa[0] - fb[0]) / (2.0 * H), (fa[1] - fb[1]) / (2.0 * H)]
+            };
+            let ([j00, j10], [j01, j11]) = (column(0), column(1));
+            let det = j00 * j11 - j01 * j10;
+            if det.is_nan() || det.abs() <= 1e-12 {
+                return None;
+            }
+            p = [
+                p[0] - (j11 * ex - j01 * ey) / det,
+                p[1] - (-j10 * ex + j00 * ey) / det,
+            ];
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return None;
+            }
+        }
+        None
+    }
+
+    /// The pixel where the ideal pinhole `camera` sees what the camera with this distortion sees at
+    /// `pixel` (the keypoint moved into the undistorted image); `None` where [`Self::undistort`] is.
+    pub fn undistort_pixel(&self, camera: &Camera, [u, v]: [f64; 2]) -> Option<[f64; 2]> {
+        let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
+        let [x, y] = self.undistort([(u - cx) / fx, (v - cy) / fy])?;
+        Some([fx * x + cx, fy * y + cy])
+    }
 }
 
 /// The image an ideal pinhole `camera` would have taken, from `image` (at the camera's size) taken
@@ -172,4 +223,54 @@ pub fn box_downscale(img: &image::Rgb32FImage, factor: u32) -> image::Rgb32FImag
         }
         image::Rgb(acc.map(|v| v * norm))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Distortion;
+
+    /// Every model, over the image of a wide lens (normalised radius up to 0.9), with coefficients
+    /// of the size COLMAP estimates: distorting what `undistort` returns gives the point back.
+    #[test]
+    fn every_model_undistorts_to_the_point_it_distorted() {
+        let models = [
+            Distortion::SimpleRadial { k1: -0.12 },
+            Distortion::SimpleRadial { k1: 0.2 },
+            Distortion::Radial { k1: -0.1, k2: 0.02 },
+            Distortion::Opencv {
+                k1: -0.15,
+                k2: 0.03,
+                p1: 0.002,
+                p2: -0.001,
+            },
+            Distortion::OpencvFisheye {
+                k1: 0.05,
+                k2: -0.01,
+                k3: 0.002,
+                k4: -0.0005,
+            },
+        ];
+        for d in models {
+            for i in 0..=12 {
+                for j in 0..=12 {
+                    let ideal = [-0.6 + 0.1 * f64::from(i), -0.6 + 0.1 * f64::from(j)];
+                    let distorted = d.distort(ideal);
+                    let back = d
+                        .undistort(distorted)
+                        .unwrap_or_else(|| panic!("{d:?} at {ideal:?}"));
+                    let err = (back[0] - ideal[0]).hypot(back[1] - ideal[1]);
+                    assert!(err < 1e-9, "{d:?} at {ideal:?}: {back:?} ({err:e})");
+                }
+            }
+        }
+    }
+
+    /// Beyond the radius where `r (1 + k1 r²)` turns (k1 < 0), no ideal point distorts there.
+    #[test]
+    fn undistort_refuses_radii_without_an_inverse() {
+        let d = Distortion::SimpleRadial { k1: -0.3 };
+        // The largest distorted radius is r (1 + k1 r²) at r = 1/√(−3 k1): 0.7027 here.
+        assert!(d.undistort([0.9, 0.0]).is_none());
+        assert!(d.undistort([0.6, 0.0]).is_some());
+    }
 }

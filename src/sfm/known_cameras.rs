@@ -1,6 +1,7 @@
 //! Sparse points for a scene whose cameras are already known (what COLMAP's `point_triangulator` does):
-//! ORB features of the images, the pairs [`crate::features::select_pairs`] picks, matches kept where they
-//! fit the pair's epipolar geometry from the known cameras, tracks across images, and each track
+//! ORB features of the images, their keypoints undistorted where an image still has lens distortion, the
+//! pairs [`crate::features::select_pairs`] picks, matches kept where they fit the pair's epipolar
+//! geometry from the known cameras, tracks across images, and each track
 //! triangulated from the known cameras with the reconstruction's angle, cheirality and reprojection
 //! checks. The trainer starts from these points when a posed scene has none of its own (an LLFF or
 //! ground-truth poses.json): random Gaussians cost several dB there (VGGT-X's ablation), and the
@@ -16,11 +17,12 @@ use super::pipeline::{Detector, Positioning, SfmOptions, detect_all, stage_bar};
 use super::tracks::build_tracks;
 use crate::camera::Camera;
 use crate::features::matching::PairMatches;
-use crate::features::{Features, match_features, select_pairs};
+use crate::features::{match_features, select_pairs};
 use crate::geometry::Pose;
 use crate::geometry::essential::{essential_from_pose, fundamental_from_essential, sampson_error_sq};
 use crate::geometry::triangulate::{TriangulationChecks, intersect_rays, max_triangulation_angle};
 use crate::point_cloud::PointCloud;
+use crate::scene::Distortion;
 
 /// Thresholds of [`triangulate_known_cameras`].
 #[derive(Clone, Debug)]
@@ -50,11 +52,6 @@ fn intrinsics_of(camera: &Camera) -> [f64; 4] {
     [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from)
 }
 
-fn keypoint_pixel(features: &Features, keypoint: usize) -> Vector2<f64> {
-    let k = &features.keypoints[keypoint];
-    Vector2::new(f64::from(k.x), f64::from(k.y))
-}
-
 /// The fundamental matrix of cameras `a` → `b` (`x_bᵀ F x_a = 0` in pixels).
 fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
     let (va, vb) = (Pose::from_camera(a), Pose::from_camera(b));
@@ -68,19 +65,21 @@ fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
 }
 
 /// Triangulated points (with the colours of their keypoints) of `images` seen by `cameras` (one camera
-/// per image, world-to-camera; an image file of another size than its camera is matched at its own size
+/// per image, world-to-camera, and the lens distortion still in each image; an image file of another size than its camera is matched at its own size
 /// with the camera scaled to it, and the thresholds are in its pixels). Errors name an unreadable image.
 pub fn triangulate_known_cameras(
     images: &[PathBuf],
     cameras: &[Camera],
+    distortions: &[Option<Distortion>],
     options: &KnownCameraOptions,
     progress: bool,
 ) -> Result<PointCloud> {
     ensure!(
-        images.len() == cameras.len(),
-        "{} images but {} cameras",
+        images.len() == cameras.len() && images.len() == distortions.len(),
+        "{} images but {} cameras and {} distortions",
         images.len(),
-        cameras.len()
+        cameras.len(),
+        distortions.len()
     );
     // ORB: the cameras are known, so the epipolar check removes wrong matches and speed decides.
     let sfm = SfmOptions::with_method(Detector::Orb, Positioning::Incremental);
@@ -89,6 +88,28 @@ pub fn triangulate_known_cameras(
         .iter()
         .zip(&features)
         .map(|(c, f)| c.scaled(f.width, f.height))
+        .collect();
+    // The geometry below is the pinhole's: each keypoint as the ideal camera sees it (distortion is on
+    // normalised coordinates, so the scaled camera serves). One that cannot be undistorted is NaN,
+    // which passes no epipolar test.
+    let pixels: Vec<Vec<Vector2<f64>>> = features
+        .iter()
+        .zip(&cameras)
+        .zip(distortions)
+        .map(|((f, camera), distortion)| {
+            let lens = distortion.filter(|d| !d.is_zero());
+            f.keypoints
+                .iter()
+                .map(|k| {
+                    let pixel = [f64::from(k.x), f64::from(k.y)];
+                    let [u, v] = match lens {
+                        Some(d) => d.undistort_pixel(camera, pixel).unwrap_or([f64::NAN; 2]),
+                        None => pixel,
+                    };
+                    Vector2::new(u, v)
+                })
+                .collect()
+        })
         .collect();
     let pairs = select_pairs(&features, sfm.pairs);
     let bar = stage_bar(progress, pairs.len() as u64, "matching");
@@ -100,9 +121,7 @@ pub fn triangulate_known_cameras(
             let inliers: Vec<(u32, u32)> = match_features(&features[i], &features[j], &sfm.matching)
                 .into_iter()
                 .filter(|&(a, b)| {
-                    let pa = keypoint_pixel(&features[i], a as usize);
-                    let pb = keypoint_pixel(&features[j], b as usize);
-                    sampson_error_sq(&f, &pa, &pb) <= max_sq
+                    sampson_error_sq(&f, &pixels[i][a as usize], &pixels[j][b as usize]) <= max_sq
                 })
                 .collect();
             bar.inc(1);
@@ -110,7 +129,7 @@ pub fn triangulate_known_cameras(
         })
         .collect();
     bar.finish();
-    let counts: Vec<usize> = features.iter().map(Features::len).collect();
+    let counts: Vec<usize> = pixels.iter().map(Vec::len).collect();
     let tracks = build_tracks(&counts, &matches);
     let views: Vec<Pose> = cameras.iter().map(Pose::from_camera).collect();
     let min_angle = options.min_triangulation_angle_deg.to_radians();
@@ -122,7 +141,7 @@ pub fn triangulate_known_cameras(
                 .iter()
                 .map(|&(im, kp)| {
                     let [fx, fy, cx, cy] = intrinsics_of(&cameras[im]);
-                    let p = keypoint_pixel(&features[im], kp);
+                    let p = pixels[im][kp];
                     let v = &views[im];
                     let direction =
                         v.rotation.transpose() * Vector3::new((p.x - cx) / fx, (p.y - cy) / fy, 1.0);
@@ -136,8 +155,10 @@ pub fn triangulate_known_cameras(
             let world = glam::Vec3::new(point.x as f32, point.y as f32, point.z as f32);
             for &(im, kp) in obs {
                 let projected = cameras[im].project(world)?;
-                let k = &features[im].keypoints[kp];
-                if projected.distance(glam::Vec2::new(k.x, k.y)) > options.max_reprojection_error as f32 {
+                let seen = pixels[im][kp];
+                if projected.distance(glam::Vec2::new(seen.x as f32, seen.y as f32))
+                    > options.max_reprojection_error as f32
+                {
                     return None;
                 }
             }
