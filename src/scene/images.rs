@@ -77,10 +77,10 @@ impl Distortion {
         }
     }
 
-    /// The ideal normalised coordinates whose distortion is `[xd, yd]`, as COLMAP's `ImageToWorld`
-    /// finds them: Newton's method from the distorted point (SIMPLE_RADIAL on the radius, in closed
-    /// form per step). `None` where it does not converge, beyond the radius up to which the model is
-    /// invertible.
+    /// The ideal normalised coordinates whose distortion is `[xd, yd]`, found as COLMAP's iterative
+    /// undistortion finds them: Newton's method from the distorted point with a numerical Jacobian
+    /// (SIMPLE_RADIAL by Newton on the radius alone). `None` where it does not converge, as beyond the
+    /// radius up to which the model is invertible.
     pub fn undistort(&self, [xd, yd]: [f64; 2]) -> Option<[f64; 2]> {
         if let Distortion::SimpleRadial { k1 } = *self {
             let [x, y] = crate::geometry::distortion::undistort(k1, [xd, yd]);
