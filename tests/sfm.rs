@@ -443,16 +443,22 @@ fn writes_poses_json_ply_and_colmap_model() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The image files of the bundled fountain_p11 and their surveyed cameras.
+fn fountain_images_and_cameras() -> (Vec<PathBuf>, Vec<nvs::camera::Camera>) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11");
+    let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
+    let files = scene.views.iter().map(|v| v.image_path.clone()).collect();
+    let cameras = scene.views.iter().map(|v| v.camera).collect();
+    (files, cameras)
+}
+
 /// Points triangulated with fountain_p11's surveyed cameras lie in front of them at the facade's
 /// distance; with every camera turned by 5° the same images give under a fifth as many (the matches are kept only
 /// where they fit the cameras' epipolar geometry).
 #[test]
 fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
     use nvs::sfm::known_cameras::{KnownCameraOptions, triangulate_known_cameras};
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11");
-    let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
-    let files: Vec<PathBuf> = scene.views.iter().map(|v| v.image_path.clone()).collect();
-    let cameras: Vec<nvs::camera::Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let (files, cameras) = fountain_images_and_cameras();
     let pinholes = vec![None; files.len()];
     let options = KnownCameraOptions::default();
     let points = triangulate_known_cameras(&files, &cameras, &pinholes, &options, false).unwrap();
@@ -502,17 +508,14 @@ fn known_cameras_triangulate_the_fountain_and_reject_wrong_cameras() {
     );
 }
 
-/// fountain_p11's photos re-imaged through a lens (OpenCV model, k1 = 0.15: 14 % of stretch in the
-/// corners, up to 60 px at this size) and triangulated with the surveyed cameras: told of the lens, the
+/// fountain_p11's photos re-imaged through a lens (OpenCV model, k1 = 0.15: 7 % of stretch in the
+/// corners, about 32 px at this size) and triangulated with the surveyed cameras: told of the lens, the
 /// points land where the photos' own do; taken as pinhole images, they are displaced.
 #[test]
 fn known_cameras_triangulate_through_the_lens_distortion() {
     use nvs::scene::Distortion;
     use nvs::sfm::known_cameras::{KnownCameraOptions, triangulate_known_cameras};
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fountain_p11");
-    let scene = nvs::scene::Scene::load(&root, &nvs::scene::LoadOptions::default()).unwrap();
-    let files: Vec<PathBuf> = scene.views.iter().map(|v| v.image_path.clone()).collect();
-    let cameras: Vec<nvs::camera::Camera> = scene.views.iter().map(|v| v.camera).collect();
+    let (files, cameras) = fountain_images_and_cameras();
     let lens = Distortion::Opencv {
         k1: 0.15,
         k2: 0.0,
