@@ -65,8 +65,9 @@ fn fundamental(a: &Camera, b: &Camera) -> Matrix3<f64> {
 }
 
 /// Triangulated points (with the colours of their keypoints) of `images` seen by `cameras` (one camera
-/// per image, world-to-camera, and the lens distortion still in each image; an image file of another size than its camera is matched at its own size
-/// with the camera scaled to it, and the thresholds are in its pixels). Errors name an unreadable image.
+/// per image, world-to-camera, and the lens distortion still in each image; an image file of another
+/// size than its camera is matched at its own size with the camera scaled to it, and the thresholds are
+/// in its pixels). Errors name an unreadable image.
 pub fn triangulate_known_cameras(
     images: &[PathBuf],
     cameras: &[Camera],
@@ -102,10 +103,9 @@ pub fn triangulate_known_cameras(
                 .iter()
                 .map(|k| {
                     let pixel = [f64::from(k.x), f64::from(k.y)];
-                    let [u, v] = match lens {
-                        Some(d) => d.undistort_pixel(camera, pixel).unwrap_or([f64::NAN; 2]),
-                        None => pixel,
-                    };
+                    let [u, v] = lens
+                        .map_or(Some(pixel), |d| d.undistort_pixel(camera, pixel))
+                        .unwrap_or([f64::NAN; 2]);
                     Vector2::new(u, v)
                 })
                 .collect()
