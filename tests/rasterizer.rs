@@ -5,7 +5,7 @@
 use nvs::camera::Camera;
 use nvs::gpu::{GpuContext, GpuOptions};
 use nvs::render::reference::{self, ReferenceOptions};
-use nvs::render::{Gaussians, GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
+use nvs::render::{Gaussians, GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
 
 fn context(float_atomics: bool) -> GpuContext {
     GpuContext::with_options(GpuOptions { float_atomics }).expect("a wgpu adapter (lavapipe in CI)")
@@ -565,8 +565,8 @@ fn too_large_scene_is_a_clear_error() {
 }
 
 /// The screen radii the trainer bounds: per Gaussian the larger half extent of its `α ≥ 1/255` box,
-/// whole pixels, raised to the largest over the renders, and the render's largest, against the f64
-/// projection.
+/// whole pixels, raised to the largest over the renders, the render's largest, and the intersections of
+/// the splats above a radius, against the f64 projection.
 #[test]
 fn screen_radii_match_reference_extents() {
     let ctx = context(true);
@@ -587,15 +587,40 @@ fn screen_radii_match_reference_extents() {
     let radii = ctx.storage_zeroed("radii", 300 * 4);
     let mut expected = vec![0.0f64; 300];
     for camera in &cameras {
+        let projected = reference::project_all(&scene, camera, 1);
+        let reference_radii: Vec<Option<(f64, u32)>> = projected
+            .iter()
+            .map(|p| {
+                p.as_ref().map(|p| {
+                    let tiles = (p.tile_max[0] - p.tile_min[0]) * (p.tile_max[1] - p.tile_min[1]);
+                    (p.extent[0].max(p.extent[1]).ceil(), tiles)
+                })
+            })
+            .collect();
+        // Oversized above the median radius of the visible splats.
+        let mut sorted: Vec<f64> = reference_radii.iter().flatten().map(|r| r.0).collect();
+        sorted.sort_by(f64::total_cmp);
+        let above = sorted[sorted.len() / 2] as u32;
+        let tracking = RadiusTracking {
+            radii: &radii,
+            oversized_above: above,
+        };
         let out = rasterizer
-            .forward_tracking_radii(&ctx, &gpu_scene, camera, &settings, Some(&radii))
+            .forward_tracking_radii(&ctx, &gpu_scene, camera, &settings, Some(tracking))
             .unwrap();
         let mut largest = 0.0f64;
-        for (i, p) in reference::project_all(&scene, camera, 1).iter().enumerate() {
-            if let Some(p) = p {
-                let r = p.extent[0].max(p.extent[1]).ceil();
+        // The oversized intersections, bracketed: a radius within a pixel of the bound may fall either way.
+        let (mut surely, mut maybe) = (0u32, 0u32);
+        for (i, r) in reference_radii.iter().enumerate() {
+            if let Some((r, tiles)) = *r {
                 expected[i] = expected[i].max(r);
                 largest = largest.max(r);
+                if r > f64::from(above) + 1.0 {
+                    surely += tiles;
+                }
+                if r > f64::from(above) - 1.0 {
+                    maybe += tiles;
+                }
             }
         }
         assert!(largest > 0.0, "nothing visible");
@@ -603,6 +628,16 @@ fn screen_radii_match_reference_extents() {
             (f64::from(out.max_screen_radius) - largest).abs() <= 1.0,
             "largest radius {} px, reference {largest}",
             out.max_screen_radius
+        );
+        assert!(
+            surely > 0 && maybe < out.num_intersections,
+            "the bound {above} px splits nothing: {surely}..{maybe} of {}",
+            out.num_intersections
+        );
+        assert!(
+            (surely..=maybe).contains(&out.oversized_intersections),
+            "{} intersections above {above} px, reference {surely}..{maybe}",
+            out.oversized_intersections
         );
     }
     let got: Vec<u32> = ctx.read_buffer(&radii, 300);

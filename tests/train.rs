@@ -17,7 +17,7 @@ use nvs::scene::{Scene, Split};
 use nvs::train::checkpoint::Checkpoint;
 use nvs::train::config::TrainConfig;
 use nvs::train::pose::pose_error;
-use nvs::train::trainer::Trainer;
+use nvs::train::trainer::{Footprint, Trainer};
 use rand::{RngExt, SeedableRng};
 use std::sync::Arc;
 
@@ -445,19 +445,35 @@ fn training_does_not_depend_on_the_unit_of_length() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Trains `scene` from `initial` for `config.steps` steps and returns the footprint of the last 50
-/// steps, the mean test PSNR and the seconds per step (printed, not asserted).
+/// What [`footprint_and_psnr`] measures of one training.
+struct FootprintRun {
+    /// The footprint of the steps before the first refinement.
+    first: Footprint,
+    /// The footprint of the last 50 steps.
+    last: Footprint,
+    /// The mean test PSNR at the end.
+    psnr: f64,
+    /// Seconds per step of the last 50 (printed, not asserted).
+    seconds: f64,
+}
+
+/// Trains `scene` from `initial` for `config.steps` steps.
 fn footprint_and_psnr(
     ctx: &GpuContext,
     raster: &Arc<Rasterizer>,
     config: TrainConfig,
     scene: &Scene,
     initial: &Gaussians,
-) -> (nvs::train::trainer::Footprint, f64, f64) {
+) -> FootprintRun {
     let steps = config.steps;
+    let first_refinement = config.mcmc.refine_every;
     let mut trainer = Trainer::new(ctx, Some(raster.clone()), config, scene, initial, None).unwrap();
     let mut started = std::time::Instant::now();
+    let mut first = Footprint::default();
     for step in 1..=steps {
+        if step == first_refinement {
+            first = trainer.take_footprint();
+        }
         if step == steps - 49 {
             ctx.wait();
             trainer.take_footprint();
@@ -467,8 +483,12 @@ fn footprint_and_psnr(
     }
     ctx.wait();
     let seconds = started.elapsed().as_secs_f64() / 50.0;
-    let psnr = trainer.quick_psnr().unwrap().unwrap();
-    (trainer.take_footprint(), psnr, seconds)
+    FootprintRun {
+        first,
+        last: trainer.take_footprint(),
+        psnr: trainer.quick_psnr().unwrap().unwrap(),
+        seconds,
+    }
 }
 
 /// A few initial splats far larger than the scene, and a few just before a camera, cost every render
@@ -503,28 +523,36 @@ fn giant_splats_are_relocated() {
         giant.raw_opacities[i] = 3.0;
     }
 
-    let (base, base_psnr, base_s) = footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &initial);
-    let (bounded, bounded_psnr, bounded_s) =
-        footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &giant);
+    let base_run = footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &initial);
+    let bounded_run = footprint_and_psnr(&ctx, &raster, config.clone(), &scene, &giant);
     let mut unbounded_config = config.clone();
     unbounded_config.mcmc.max_world_scale = f32::INFINITY;
     unbounded_config.mcmc.max_screen_share = f32::INFINITY;
-    let (unbounded, unbounded_psnr, unbounded_s) =
-        footprint_and_psnr(&ctx, &raster, unbounded_config, &scene, &giant);
-    for (what, f, psnr, s) in [
-        ("without giants", base, base_psnr, base_s),
-        ("giants, bounded", bounded, bounded_psnr, bounded_s),
-        ("giants, unbounded", unbounded, unbounded_psnr, unbounded_s),
+    let unbounded_run = footprint_and_psnr(&ctx, &raster, unbounded_config, &scene, &giant);
+    for (what, run) in [
+        ("without giants", &base_run),
+        ("giants, bounded", &bounded_run),
+        ("giants, unbounded", &unbounded_run),
     ] {
+        for (when, f) in [("first 99 steps", run.first), ("last 50 steps", run.last)] {
+            eprintln!(
+                "{what}, {when}: {:.2} intersections per pixel, {:.2} tiles per splat, largest radius {} px, \
+                 {:.1} % of the intersections above the bound",
+                f.intersections_per_pixel,
+                f.tiles_per_splat,
+                f.max_screen_radius,
+                100.0 * f.oversized_share,
+            );
+        }
         eprintln!(
-            "{what}: {:.2} intersections per pixel, {:.2} tiles per splat, largest radius {} px, \
-             PSNR {psnr:.2} dB, {:.1} ms/step",
-            f.intersections_per_pixel,
-            f.tiles_per_splat,
-            f.max_screen_radius,
-            1e3 * s
+            "{what}: PSNR {:.2} dB, {:.1} ms/step",
+            run.psnr,
+            1e3 * run.seconds
         );
     }
+    let (base, base_psnr) = (base_run.last, base_run.psnr);
+    let (bounded, bounded_psnr) = (bounded_run.last, bounded_run.psnr);
+    let (unbounded, unbounded_psnr) = (unbounded_run.last, unbounded_run.psnr);
     // Without the bound some giants are still there and in the way: the case is a real one.
     assert!(
         unbounded.max_screen_radius > 10 * base.max_screen_radius && unbounded_psnr < base_psnr - 2.0,
@@ -537,6 +565,17 @@ fn giant_splats_are_relocated() {
             && bounded.max_screen_radius < 2 * base.max_screen_radius,
         "giant splats still cost after {} steps: {bounded:?} vs {base:?} without them",
         config.steps
+    );
+    // The trainer's warning sees the giants before the first refinement and not after.
+    assert!(
+        bounded_run.first.oversized_share > 10.0 * base_run.first.oversized_share.max(0.01),
+        "the giants' share of the intersections went unseen: {:?} against {:?} without them",
+        bounded_run.first,
+        base_run.first
+    );
+    assert!(
+        !bounded.is_costly(),
+        "the bounded run's renders count as costly: {bounded:?}"
     );
     assert!(
         bounded_psnr > base_psnr - 0.5,

@@ -38,8 +38,9 @@ struct RenderUniforms {
     visible_count: u32,
     intersection_count: u32,
     tile_count: u32,
+    // Screen radius above which a splat's intersections are also counted as oversized.
+    oversized_radius: u32,
     _pad5: u32,
-    _pad6: u32,
 }
 
 // One visible Gaussian as the rasterizer sees it (compact index order).

@@ -11,7 +11,8 @@
 @group(0) @binding(3) var<storage, read> quats: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> raw_opacities: array<f32>;
 @group(0) @binding(5) var<storage, read> sh: array<f32>;
-// [num_visible, intersections low word, intersections high word, largest screen radius].
+// [num_visible, intersections low word, intersections high word, largest screen radius, intersections
+// of splats whose radius passes `u.oversized_radius` (at most the total, so it wraps only if that does)].
 @group(0) @binding(6) var<storage, read_write> counters: array<atomic<u32>>;
 @group(0) @binding(7) var<storage, read_write> compact_to_global: array<u32>;
 @group(0) @binding(8) var<storage, read_write> depth_keys: array<u32>;
@@ -60,6 +61,9 @@ fn project_forward(
     }
     let radius = screen_radius(proj.cov2d, proj.opacity);
     atomicMax(&counters[3], radius);
+    if radius > u.oversized_radius {
+        atomicAdd(&counters[4], count);
+    }
     screen_radii[g] = max(screen_radii[g], radius);
     let k = atomicAdd(&counters[0], 1u);
     let low = atomicAdd(&counters[1], count);

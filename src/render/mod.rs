@@ -58,4 +58,6 @@ pub mod sort;
 pub const TILE_SIZE: u32 = 16;
 
 pub use gaussians::{Gaussians, sh_coeffs};
-pub use rasterizer::{GpuGaussians, GpuGradients, HostGradients, Rasterizer, RenderOutput, RenderSettings};
+pub use rasterizer::{
+    GpuGaussians, GpuGradients, HostGradients, RadiusTracking, Rasterizer, RenderOutput, RenderSettings,
+};

@@ -46,7 +46,7 @@ use crate::gpu::{BufferPool, GpuContext, Kernel};
 use crate::render::prefix_sum::PrefixSum;
 use crate::render::sort::RadixSort;
 
-pub use buffers::{GpuGaussians, GpuGradients, HostGradients, RenderOutput, RenderSettings};
+pub use buffers::{GpuGaussians, GpuGradients, HostGradients, RadiusTracking, RenderOutput, RenderSettings};
 pub use forward::render_rgb8;
 use kernels::{PIXEL_QUADS, RasterizerVariant};
 

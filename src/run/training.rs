@@ -16,7 +16,7 @@ use crate::render::rasterizer::Rasterizer;
 use crate::scene::Scene;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::TrainConfig;
-use crate::train::trainer::{TILES_PER_SPLAT_WARNING, Trainer};
+use crate::train::trainer::{OVERSIZED_SHARE_WARNING, TILES_PER_SPLAT_WARNING, Trainer};
 
 /// What a finished (or interrupted) run reports.
 #[derive(Clone, Debug)]
@@ -149,16 +149,17 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         if step % 100 == 0 {
             let footprint = trainer.take_footprint();
             let bound = trainer.footprint_bounds().max_screen_radius;
-            let costly = footprint.tiles_per_splat > TILES_PER_SPLAT_WARNING
-                || footprint.max_screen_radius > 2 * bound;
-            if costly && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
+            if footprint.is_costly() && last_footprint_warning.is_none_or(|s| step >= s + 1000) {
                 last_footprint_warning = Some(step);
                 bar.suspend(|| {
                     crate::errln!(
                         "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
-                         (warning above {TILES_PER_SPLAT_WARNING}), {:.1} intersections per pixel, largest \
-                         screen radius {} px (relocated above {bound} px){}",
+                         (warning above {TILES_PER_SPLAT_WARNING}), {:.0} % of the intersections are of splats \
+                         wider than the relocation bound of {bound} px (warning above {:.0} %), {:.1} \
+                         intersections per pixel, largest screen radius {} px{}",
                         footprint.tiles_per_splat,
+                        100.0 * footprint.oversized_share,
+                        100.0 * OVERSIZED_SHARE_WARNING,
                         footprint.intersections_per_pixel,
                         footprint.max_screen_radius,
                         if step < config.refine_window().1 {

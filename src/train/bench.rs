@@ -114,12 +114,15 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let mib = |m: Option<f64>| m.map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "n/a".into());
     crate::outln!(
         "  RSS {} at the first timed step, {} after the last; last 100 steps: up to {:.2} intersections \
-         per pixel, {:.2} tiles per splat, largest screen radius {} px",
+         per pixel, {:.2} tiles per splat, largest screen radius {} px, {:.1} % of the intersections above \
+         the relocation bound of {} px",
         mib(rss_start),
         mib(rss_end),
         footprint.intersections_per_pixel,
         footprint.tiles_per_splat,
-        footprint.max_screen_radius
+        footprint.max_screen_radius,
+        100.0 * footprint.oversized_share,
+        trainer.footprint_bounds().max_screen_radius
     );
     if let Some(profile) = ctx.set_profiling(false) {
         for (phase, total) in &profile.phases {

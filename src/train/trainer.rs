@@ -23,7 +23,7 @@ use super::pose::PoseRefiner;
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::render::Gaussians;
-use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
+use crate::render::rasterizer::{GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
 use crate::scene::{Scene, View};
 
 fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
@@ -82,6 +82,10 @@ type LossSlot = ((u32, u32), TrainingLoss, wgpu::Buffer, wgpu::Buffer);
 /// Tiles a visible splat covers on average past which the trainer warns that its renders are costly
 /// (a splat 64 px across covers 16 or more).
 pub const TILES_PER_SPLAT_WARNING: f64 = 16.0;
+
+/// The share of a render's intersections from splats above the relocation bound past which the trainer
+/// warns: the render then costs more than twice what it would without them.
+pub const OVERSIZED_SHARE_WARNING: f64 = 0.5;
 
 /// The shortest image side training accepts: below it a tile and the SSIM window (11 px) see little
 /// but border.
@@ -160,6 +164,9 @@ pub struct Footprint {
     pub tiles_per_splat: f64,
     /// The largest screen radius of a visible Gaussian, pixels.
     pub max_screen_radius: u32,
+    /// The share of the intersections that are of splats whose screen radius passes the relocation
+    /// bound ([`FootprintBounds::max_screen_radius`]): the part of the render's cost they make.
+    pub oversized_share: f64,
 }
 
 impl Footprint {
@@ -170,6 +177,7 @@ impl Footprint {
             intersections_per_pixel: intersections / pixels,
             tiles_per_splat: intersections / f64::from(output.num_visible.max(1)),
             max_screen_radius: output.max_screen_radius,
+            oversized_share: f64::from(output.oversized_intersections) / intersections.max(1.0),
         }
     }
 
@@ -178,7 +186,16 @@ impl Footprint {
             intersections_per_pixel: self.intersections_per_pixel.max(other.intersections_per_pixel),
             tiles_per_splat: self.tiles_per_splat.max(other.tiles_per_splat),
             max_screen_radius: self.max_screen_radius.max(other.max_screen_radius),
+            oversized_share: self.oversized_share.max(other.oversized_share),
         }
+    }
+
+    /// Whether renders like this one cost markedly more than their splat count asks for: splats more
+    /// than [`TILES_PER_SPLAT_WARNING`] tiles across on average, or oversized splats making more than
+    /// [`OVERSIZED_SHARE_WARNING`] of the work. A single splat wider than the image is neither: it adds
+    /// one intersection per tile.
+    pub fn is_costly(&self) -> bool {
+        self.tiles_per_splat > TILES_PER_SPLAT_WARNING || self.oversized_share > OVERSIZED_SHARE_WARNING
     }
 }
 
@@ -349,13 +366,13 @@ impl<'a> Trainer<'a> {
         self.grads.count = self.params.count;
         ctx.profile_start();
 
-        let output = self.rasterizer.forward_tracking_radii(
-            ctx,
-            &gaussians,
-            &camera,
-            &settings,
-            Some(&self.params.screen_radii),
-        )?;
+        let tracking = RadiusTracking {
+            radii: &self.params.screen_radii,
+            oversized_above: self.footprint_bounds().max_screen_radius,
+        };
+        let output =
+            self.rasterizer
+                .forward_tracking_radii(ctx, &gaussians, &camera, &settings, Some(tracking))?;
         self.footprint = self.footprint.max(Footprint::of(&output));
         ctx.profile_lap("forward");
         let li = self.loss_for(camera.width, camera.height)?;

@@ -96,6 +96,16 @@ pub struct RenderSettings {
     pub active_sh_degree: u32,
 }
 
+/// What a training render records of its splats' screen radii.
+pub struct RadiusTracking<'a> {
+    /// u32 per Gaussian (at least `count`, cleared by the caller): raised to each visible Gaussian's
+    /// screen radius in the render.
+    pub radii: &'a wgpu::Buffer,
+    /// The radius above which a splat's intersections are counted in
+    /// [`RenderOutput::oversized_intersections`].
+    pub oversized_above: u32,
+}
+
 /// The image of one forward pass and the state its backward needs.
 pub struct RenderOutput {
     pub width: u32,
@@ -111,6 +121,9 @@ pub struct RenderOutput {
     /// The largest screen radius of a visible Gaussian, pixels (see
     /// [`super::Rasterizer::forward_tracking_radii`]).
     pub max_screen_radius: u32,
+    /// Of `num_intersections`, those of splats whose screen radius passes
+    /// [`RadiusTracking::oversized_above`] (0 without tracking).
+    pub oversized_intersections: u32,
     pub(crate) uniforms: wgpu::Buffer,
     pub(crate) compact_to_global: wgpu::Buffer,
     pub(crate) splats: wgpu::Buffer,

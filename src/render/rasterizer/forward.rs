@@ -2,12 +2,15 @@
 
 use anyhow::{Context, Result, bail, ensure};
 
-use super::buffers::{GpuGaussians, check_gaussian_sizes};
+use super::buffers::{GpuGaussians, RadiusTracking, check_gaussian_sizes};
 use super::kernels::RenderUniforms;
 use super::{MIN_BINDING_BYTES, Rasterizer, RenderOutput, RenderSettings, SPLAT_FLOATS};
 use crate::camera::Camera;
 use crate::gpu::{GpuContext, Workgroups};
 use crate::render::{TILE_SIZE, sh_coeffs};
+
+/// u32 counters of `project_forward` (see `project_forward.wgsl`), a multiple of 16 bytes.
+const COUNTERS: u64 = 8;
 
 impl Rasterizer {
     /// Runs the forward pass (one count readback inside, brush style) and returns the image plus the
@@ -22,16 +25,15 @@ impl Rasterizer {
         self.forward_tracking_radii(ctx, gaussians, camera, settings, None)
     }
 
-    /// [`Rasterizer::forward`] that also raises `screen_radii[g]` (u32 per Gaussian, at least `count`
-    /// entries, cleared by the caller) to each visible Gaussian's screen radius in this render: the
-    /// larger half extent of its `α ≥ 1/255` box, whole pixels. The trainer bounds it.
+    /// [`Rasterizer::forward`] that also records the splats' screen radii ([`RadiusTracking`]): the
+    /// larger half extent of each `α ≥ 1/255` box, whole pixels. The trainer bounds it.
     pub fn forward_tracking_radii(
         &self,
         ctx: &GpuContext,
         gaussians: &GpuGaussians,
         camera: &Camera,
         settings: &RenderSettings,
-        screen_radii: Option<&wgpu::Buffer>,
+        tracking: Option<RadiusTracking>,
     ) -> Result<RenderOutput> {
         let (width, height) = (camera.width, camera.height);
         ensure!(width > 0 && height > 0, "cannot render a {width}×{height} image");
@@ -73,6 +75,7 @@ impl Rasterizer {
             visible_count: 0,
             intersection_count: 0,
             tile_count: num_tiles,
+            oversized_radius: tracking.as_ref().map_or(u32::MAX, |t| t.oversized_above),
             ..bytemuck::Zeroable::zeroed()
         };
         let uniform_buffer = ctx.params_from("render_uniforms", &uniforms);
@@ -80,13 +83,14 @@ impl Rasterizer {
         let n64 = u64::from(n);
         // Every buffer is fully written before it is read, except the counters and tile ranges (cleared).
         let take = |bytes: u64| self.pool.take(ctx, bytes.max(MIN_BINDING_BYTES));
-        let counters = take(16);
+        let counters = take(COUNTERS * 4);
         let compact_to_global = take(n64 * 4);
         let depth_keys = take(n64 * 4);
         let depth_order = take(n64 * 4);
         let tile_counts = take(n64 * 4);
         let rects = take(n64 * 8);
         let splats = take(n64 * SPLAT_FLOATS * 4);
+        let screen_radii = tracking.as_ref().map(|t| t.radii);
         if let Some(radii) = screen_radii {
             ensure!(
                 radii.size() >= n64 * 4,
@@ -100,7 +104,7 @@ impl Rasterizer {
         let radii = screen_radii.unwrap_or_else(|| scratch_radii.as_ref().expect("scratch radii"));
 
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
-        encoder.clear_buffer(&counters, 0, Some(16));
+        encoder.clear_buffer(&counters, 0, Some(COUNTERS * 4));
         self.project_forward.dispatch(
             ctx,
             &mut encoder,
@@ -123,12 +127,13 @@ impl Rasterizer {
             Workgroups::covering(n, 256),
         );
         ctx.queue.submit([encoder.finish()]);
-        let counts: Vec<u32> = ctx.read_buffer(&counters, 4);
+        let counts: Vec<u32> = ctx.read_buffer(&counters, COUNTERS as usize);
         if let Some(b) = scratch_radii {
             self.pool.give_back([b]);
         }
         ctx.profile_lap("forward: project");
         let (num_visible, num_intersections, max_screen_radius) = (counts[0], counts[1], counts[3]);
+        let oversized_intersections = counts[4];
         if counts[2] != 0 {
             bail!(
                 "the scene has more than 2³² (tile, Gaussian) intersections at {width}×{height}; \
@@ -240,6 +245,7 @@ impl Rasterizer {
             num_visible,
             num_intersections,
             max_screen_radius,
+            oversized_intersections,
             uniforms: uniform_buffer,
             compact_to_global,
             splats,

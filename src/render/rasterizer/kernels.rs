@@ -184,8 +184,9 @@ crate::wgsl_struct! {
         pub visible_count: u32,
         pub intersection_count: u32,
         pub tile_count: u32,
+        /// Screen radius above which a splat's intersections are also counted as oversized.
+        pub oversized_radius: u32,
         pub _pad5: u32,
-        pub _pad6: u32,
     }
 }
 
