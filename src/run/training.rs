@@ -155,8 +155,8 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
                     crate::errln!(
                         "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
                          (warning above {TILES_PER_SPLAT_WARNING}), {:.0} % of the intersections are of splats \
-                         wider than the relocation bound of {bound} px (warning above {:.0} %), {:.1} \
-                         intersections per pixel, largest screen radius {} px{}",
+                         whose screen radius passes the relocation bound of {bound} px (warning above {:.0} \
+                         %), {:.1} intersections per pixel, largest screen radius {} px{}",
                         footprint.tiles_per_splat,
                         100.0 * footprint.oversized_share,
                         100.0 * OVERSIZED_SHARE_WARNING,
