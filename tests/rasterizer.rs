@@ -177,9 +177,23 @@ fn variant_context(variant: Variant) -> (GpuContext, Rasterizer) {
 }
 
 fn backward_case(variant: Variant, n: usize, sh_degree: u32, size: (u32, u32), seed: u64, with_depth: bool) {
+    backward_case_active(variant, n, (sh_degree, sh_degree), size, seed, with_depth);
+}
+
+/// [`backward_case`] with Gaussians of SH degree `degrees.0` rendered at the active degree `degrees.1`
+/// (as training raises it): coefficients above it get zero gradient.
+fn backward_case_active(
+    variant: Variant,
+    n: usize,
+    degrees: (u32, u32),
+    size: (u32, u32),
+    seed: u64,
+    with_depth: bool,
+) {
+    let (stored, sh_degree) = degrees;
     let (ctx, rasterizer) = variant_context(variant);
     let camera = reference::test_camera(size.0, size.1, seed);
-    let scene = reference::random_scene(n, sh_degree, seed + 1, &camera);
+    let scene = reference::random_scene(n, stored, seed + 1, &camera);
     let background = [0.3, 0.1, 0.6];
     let settings = RenderSettings {
         background,
@@ -194,7 +208,7 @@ fn backward_case(variant: Variant, n: usize, sh_degree: u32, size: (u32, u32), s
     }
     let v_rgba_gpu = ctx.storage_from("v_rgba", &v_rgba);
     let v_depth_gpu = ctx.storage_from("v_depth", &v_depth);
-    let grads = GpuGradients::new(&ctx, scene.len() as u32, sh_degree);
+    let grads = GpuGradients::new(&ctx, scene.len() as u32, stored);
     rasterizer
         .backward(
             &ctx,
@@ -218,7 +232,7 @@ fn backward_case(variant: Variant, n: usize, sh_degree: u32, size: (u32, u32), s
         &v_depth.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(),
     );
     eprintln!(
-        "backward n={n} sh={sh_degree} {}×{} {variant:?} depth={with_depth}: visible {}",
+        "backward n={n} sh={sh_degree} of {stored} {}×{} {variant:?} depth={with_depth}: visible {}",
         size.0, size.1, out.num_visible
     );
     let (abs, rel) = (1e-4, 1e-3);
@@ -275,6 +289,19 @@ fn gradients_match_reference_native_atomics() {
     backward_case(DEFAULT, 16, 3, (64, 48), 12, true);
     backward_case(DEFAULT, 200, 3, (90, 70), 13, false);
     backward_case(DEFAULT, 3000, 3, (100, 84), 14, true);
+    // Every SH layout the kernels read (rows of 3, 12, 27 and 48 floats) at every active degree below
+    // the stored one.
+    backward_case(DEFAULT, 200, 2, (90, 70), 15, true);
+    for (stored, active) in [(1, 0), (2, 1), (3, 0), (3, 1), (3, 2)] {
+        backward_case_active(
+            DEFAULT,
+            200,
+            (stored, active),
+            (90, 70),
+            16 + u64::from(4 * stored + active),
+            true,
+        );
+    }
 }
 
 #[test]
