@@ -207,6 +207,16 @@ fn resume_continues_like_a_straight_run() {
     };
     let part = train(&first_half, init).unwrap();
     assert!(part.interrupted && part.steps == 30 && part.report.is_none());
+    // The checkpoint keeps the screen radii recorded since the refinement at step 20, and restores them.
+    let mid = Checkpoint::load(&split.checkpoint()).unwrap();
+    let radii = mid
+        .screen_radii
+        .clone()
+        .expect("the checkpoint keeps the screen radii");
+    assert_eq!(radii.len(), mid.count as usize);
+    assert!(radii.iter().any(|&r| r > 0), "no radius recorded in 10 steps");
+    let restored = mid.restore(&ctx, config.max_gaussians).unwrap();
+    assert_eq!(restored.download_screen_radii(&ctx), radii);
     let second_half = TrainJob {
         rasterizer: Some(raster.clone()),
         run: &split,

@@ -1,8 +1,9 @@
 //! Training checkpoints: one safetensors file holding every parameter group and its two Adam moments
-//! (f32, the live rows only), the pose refiner (residuals, their Adam state and step counts, f64/u64), and
-//! the step, the Gaussian count, the SH degree and the scene's length unit in the metadata. Random
-//! numbers are derived from the run's seed and the step, so the step restores them too. Written
-//! atomically.
+//! (f32, the live rows only), each Gaussian's largest screen radius since the last refinement (u32, so
+//! that a resumed run relocates what the straight run would), the pose refiner (residuals, their Adam
+//! state and step counts, f64/u64), and the step, the Gaussian count, the SH degree and the scene's
+//! length unit in the metadata. Random numbers are derived from the run's seed and the step, so the step
+//! restores them too. Written atomically.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -15,6 +16,7 @@ use super::pose::PoseRefiner;
 use crate::gpu::GpuContext;
 
 const FORMAT: &str = "nvs-train-checkpoint-1";
+const RADII: &str = "state.screen_radii";
 
 /// Everything a checkpoint holds, on the host.
 #[derive(Clone, Debug, PartialEq)]
@@ -29,6 +31,10 @@ pub struct Checkpoint {
     pub poses: PoseRefiner,
     /// The run's length unit ([`super::init::scene_length`]); absent in checkpoints made before it.
     pub scene_length: Option<f32>,
+    /// The live Gaussians' largest screen radii since the last refinement
+    /// ([`TrainParams::download_screen_radii`]); absent in checkpoints made before them, which resume
+    /// with none recorded.
+    pub screen_radii: Option<Vec<u32>>,
 }
 
 impl Checkpoint {
@@ -49,12 +55,13 @@ impl Checkpoint {
             exp_avg_sq,
             poses: poses.clone(),
             scene_length: Some(scene_length),
+            screen_radii: Some(params.download_screen_radii(ctx)),
         }
     }
 
     /// Uploads the parameters into buffers of `capacity` rows.
     pub fn restore(&self, ctx: &GpuContext, capacity: u32) -> Result<TrainParams> {
-        TrainParams::from_host(
+        let params = TrainParams::from_host(
             ctx,
             self.sh_degree,
             self.count,
@@ -62,7 +69,11 @@ impl Checkpoint {
             &self.params,
             &self.exp_avg,
             &self.exp_avg_sq,
-        )
+        )?;
+        if let Some(radii) = &self.screen_radii {
+            params.upload_screen_radii(ctx, radii)?;
+        }
+        Ok(params)
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
@@ -103,6 +114,16 @@ impl Checkpoint {
             views.push((
                 name.to_string(),
                 TensorView::new(Dtype::F64, vec![cams, 9], bytes)?,
+            ));
+        }
+        let radii_bytes: Option<Vec<u8>> = self
+            .screen_radii
+            .as_ref()
+            .map(|radii| radii.iter().flat_map(|v| v.to_le_bytes()).collect());
+        if let Some(bytes) = &radii_bytes {
+            views.push((
+                RADII.to_string(),
+                TensorView::new(Dtype::U32, vec![self.count as usize], bytes)?,
             ));
         }
         let steps: Vec<u8> = self.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -218,6 +239,23 @@ impl Checkpoint {
             }
         }
         let [params, exp_avg, exp_avg_sq] = sets;
+        let screen_radii = match tensors.tensor(RADII) {
+            Ok(t) => {
+                ensure!(
+                    t.dtype() == Dtype::U32 && t.shape() == [count as usize],
+                    "tensor `{RADII}` is {:?} {:?}, expected U32 [{count}]",
+                    t.dtype(),
+                    t.shape()
+                );
+                Some(
+                    t.data()
+                        .chunks_exact(4)
+                        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                        .collect(),
+                )
+            }
+            Err(_) => None,
+        };
         Ok(Checkpoint {
             step,
             count,
@@ -227,6 +265,7 @@ impl Checkpoint {
             exp_avg_sq,
             poses,
             scene_length,
+            screen_radii,
         })
     }
 }
@@ -258,11 +297,19 @@ mod tests {
             exp_avg_sq: make(0.01),
             poses,
             scene_length: Some(7.843_2),
+            screen_radii: Some(vec![0, 17, u32::MAX]),
         };
         let dir = std::env::temp_dir().join(format!("nvs-ckpt-{}", std::process::id()));
         let path = dir.join("checkpoint.safetensors");
         ck.save(&path).unwrap();
         assert_eq!(Checkpoint::load(&path).unwrap(), ck);
+        // Checkpoints made before the radii were kept still load, with none recorded.
+        let without = Checkpoint {
+            screen_radii: None,
+            ..ck.clone()
+        };
+        without.save(&path).unwrap();
+        assert_eq!(Checkpoint::load(&path).unwrap(), without);
         std::fs::write(&path, b"not a checkpoint").unwrap();
         let err = format!("{:#}", Checkpoint::load(&path).unwrap_err());
         assert!(err.contains("checkpoint.safetensors"), "{err}");

@@ -258,6 +258,21 @@ impl TrainParams {
         ctx.read_buffer::<f32>(&self.params[Group::LogScales as usize], 3 * self.count as usize)
     }
 
+    /// Sets the live Gaussians' largest screen radii (one per live Gaussian), as a checkpoint kept them.
+    pub fn upload_screen_radii(&self, ctx: &GpuContext, radii: &[u32]) -> Result<()> {
+        ensure!(
+            radii.len() == self.count as usize,
+            "{} screen radii for {} Gaussians",
+            radii.len(),
+            self.count
+        );
+        if !radii.is_empty() {
+            ctx.queue
+                .write_buffer(&self.screen_radii, 0, bytemuck::cast_slice(radii));
+        }
+        Ok(())
+    }
+
     /// The live Gaussians' largest screen radii since the last [`TrainParams::clear_screen_radii`].
     pub fn download_screen_radii(&self, ctx: &GpuContext) -> Vec<u32> {
         ctx.read_buffer::<u32>(&self.screen_radii, self.count as usize)
