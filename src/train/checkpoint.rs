@@ -6,10 +6,11 @@
 //! restores them too. Written atomically.
 
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail, ensure};
-use safetensors::tensor::{Dtype, TensorView};
+use safetensors::tensor::{Dtype, Metadata, TensorInfo, TensorView};
 
 use super::params::{GROUPS, HostGroups, TrainParams, group_stride};
 use super::pose::PoseRefiner;
@@ -17,6 +18,41 @@ use crate::gpu::GpuContext;
 
 const FORMAT: &str = "nvs-train-checkpoint-1";
 const RADII: &str = "state.screen_radii";
+
+/// Streams `views` into `w` as the safetensors file `safetensors::serialize` would make of them (tensors
+/// by descending dtype, then name; the header built and checked by the crate), without that whole
+/// serialised copy in memory: at the default cap of Gaussians it would be another 0.5 GB.
+fn write_safetensors(
+    w: &mut dyn Write,
+    mut views: Vec<(String, TensorView<'_>)>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    views.sort_by(|(left_name, left), (right_name, right)| {
+        right.dtype().cmp(&left.dtype()).then(left_name.cmp(right_name))
+    });
+    let mut offset = 0;
+    let infos = views
+        .iter()
+        .map(|(name, view)| {
+            let end = offset + view.data().len();
+            let info = TensorInfo {
+                dtype: view.dtype(),
+                shape: view.shape().to_vec(),
+                data_offsets: (offset, end),
+            };
+            offset = end;
+            (name.clone(), info)
+        })
+        .collect();
+    let mut header = serde_json::to_string(&Metadata::new(Some(metadata), infos)?)?.into_bytes();
+    header.resize(header.len().next_multiple_of(8), b' ');
+    w.write_all(&(header.len() as u64).to_le_bytes())?;
+    w.write_all(&header)?;
+    for (_, view) in &views {
+        w.write_all(view.data())?;
+    }
+    Ok(())
+}
 
 /// Everything a checkpoint holds, on the host.
 #[derive(Clone, Debug, PartialEq)]
@@ -141,8 +177,7 @@ impl Checkpoint {
             // `{:?}` writes the shortest text that parses back to the same f32.
             metadata.insert("scene_length".to_string(), format!("{length:?}"));
         }
-        let bytes = safetensors::serialize(views, Some(metadata))?;
-        crate::io::atomic::write_bytes(path, &bytes)
+        crate::io::atomic::write_with(path, |w| write_safetensors(w, views, metadata))
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {
@@ -303,6 +338,26 @@ mod tests {
         let path = dir.join("checkpoint.safetensors");
         ck.save(&path).unwrap();
         assert_eq!(Checkpoint::load(&path).unwrap(), ck);
+        // The streamed file is what the crate serialises from the same tensors: the same header (up to
+        // the order of the metadata's keys, a HashMap's) and the same data, in the same place.
+        let bytes = std::fs::read(&path).unwrap();
+        let parsed = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let (n, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let again = safetensors::serialize(parsed.tensors(), header.metadata().clone()).unwrap();
+        let (n_again, header_again) = safetensors::SafeTensors::read_metadata(&again).unwrap();
+        assert_eq!(n, n_again);
+        assert_eq!(header.metadata(), header_again.metadata());
+        let infos = |h: &Metadata| {
+            let mut infos: Vec<(String, String)> = h
+                .tensors()
+                .into_iter()
+                .map(|(name, info)| (name, format!("{info:?}")))
+                .collect();
+            infos.sort();
+            infos
+        };
+        assert_eq!(infos(&header), infos(&header_again));
+        assert!(bytes[n..] == again[n..], "the streamed tensor data differs");
         // Checkpoints made before the radii were kept still load, with none recorded.
         let without = Checkpoint {
             screen_radii: None,
