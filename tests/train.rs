@@ -207,7 +207,7 @@ fn resume_continues_like_a_straight_run() {
     };
     let part = train(&first_half, init).unwrap();
     assert!(part.interrupted && part.steps == 30 && part.report.is_none());
-    // The checkpoint keeps the screen radii recorded since the refinement at step 20, and restores them.
+    // The checkpoint keeps the screen radii recorded since the last refinement, and restores them.
     let mid = Checkpoint::load(&split.checkpoint()).unwrap();
     let radii = mid
         .screen_radii

@@ -289,7 +289,8 @@ impl Checkpoint {
                         .collect(),
                 )
             }
-            Err(_) => None,
+            Err(safetensors::SafeTensorError::TensorNotFound(_)) => None,
+            Err(e) => return Err(e.into()),
         };
         Ok(Checkpoint {
             step,
