@@ -152,14 +152,10 @@ impl Checkpoint {
                 TensorView::new(Dtype::F64, vec![cams, 9], bytes)?,
             ));
         }
-        let radii_bytes: Option<Vec<u8>> = self
-            .screen_radii
-            .as_ref()
-            .map(|radii| radii.iter().flat_map(|v| v.to_le_bytes()).collect());
-        if let Some(bytes) = &radii_bytes {
+        if let Some(radii) = &self.screen_radii {
             views.push((
                 RADII.to_string(),
-                TensorView::new(Dtype::U32, vec![self.count as usize], bytes)?,
+                TensorView::new(Dtype::U32, vec![self.count as usize], bytemuck::cast_slice(radii))?,
             ));
         }
         let steps: Vec<u8> = self.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
