@@ -12,7 +12,7 @@ use nvs::metrics::eval::LpipsModels;
 use nvs::render::Gaussians;
 use nvs::render::rasterizer::Rasterizer;
 use nvs::run::training::train;
-use nvs::run::{RunFolder, TrainJob};
+use nvs::run::{RunFolder, RunMetrics, TrainJob};
 use nvs::scene::{Scene, Split};
 use nvs::train::checkpoint::Checkpoint;
 use nvs::train::config::TrainConfig;
@@ -224,7 +224,31 @@ fn resume_continues_like_a_straight_run() {
         ..job
     };
     let rest = train(&second_half, init).unwrap();
-    assert_eq!(rest.steps, 60);
+    assert_eq!((rest.start_step, rest.steps), (30, 60));
+    // The run's stage times carry across the resume: metrics.json holds the training time of both
+    // processes and the cameras time of the first.
+    let (first_seconds, cameras_seconds) = (
+        mid.train_seconds.expect("the checkpoint keeps the training time"),
+        mid.cameras_seconds
+            .expect("the checkpoint keeps the cameras time"),
+    );
+    assert!(
+        first_seconds >= part.train_seconds,
+        "{first_seconds} < {}",
+        part.train_seconds
+    );
+    let metrics: RunMetrics =
+        serde_json::from_str(&std::fs::read_to_string(split.metrics()).unwrap()).unwrap();
+    let total = metrics
+        .train_seconds
+        .expect("metrics.json holds the training time");
+    assert!(
+        total >= first_seconds + rest.train_seconds,
+        "train_seconds {total} < {first_seconds} + {}",
+        rest.train_seconds
+    );
+    assert!(rest.total_train_seconds.is_some_and(|t| (t - total).abs() < 1e-9));
+    assert_eq!(metrics.cameras_seconds, Some(cameras_seconds));
     let a = Checkpoint::load(&straight.checkpoint()).unwrap();
     let b = Checkpoint::load(&split.checkpoint()).unwrap();
     assert_eq!((a.step, a.count), (b.step, b.count));

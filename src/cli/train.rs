@@ -23,8 +23,26 @@ pub fn run(args: TrainArgs) -> Result<()> {
             )
         })
         .unwrap_or_default();
+    let this_process = format!(
+        "{:.1} s ({:.2} steps/s)",
+        outcome.train_seconds, outcome.steps_per_second
+    );
+    // A resumed run says what this process trained and the run's training time in all.
+    let timing = if outcome.start_step == 0 {
+        format!("in {this_process}")
+    } else {
+        format!(
+            "(steps {}–{} in {this_process}; {})",
+            outcome.start_step,
+            outcome.steps,
+            match outcome.total_train_seconds {
+                Some(total) => format!("{total:.1} s of training in all"),
+                None => "the checkpoint resumed from does not record the earlier training time".into(),
+            }
+        )
+    };
     crate::errln!(
-        "{} {} of {} steps in {:.1} s ({:.2} steps/s), {} Gaussians{memory}{quality} → {}",
+        "{} {} of {} steps {timing}, {} Gaussians{memory}{quality} → {}",
         if outcome.interrupted {
             "stopped after"
         } else {
@@ -32,8 +50,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         },
         outcome.steps,
         config.steps,
-        outcome.train_seconds,
-        outcome.steps_per_second,
         outcome.gaussians,
         out.display()
     );

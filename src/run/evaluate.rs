@@ -32,7 +32,7 @@ pub struct Model<'a> {
 #[derive(Clone, Copy, Debug)]
 pub struct EvaluationTimes {
     pub cameras_seconds: Option<f64>,
-    pub train_seconds: f64,
+    pub train_seconds: Option<f64>,
 }
 
 /// The test views with their cameras optimised photometrically (`settings.steps` per view; none: as
@@ -173,7 +173,7 @@ pub(super) fn evaluate_trained(
         steps: trainer.step,
         gaussians: trainer.params.count,
         cameras_seconds: times.cameras_seconds,
-        train_seconds: Some(times.train_seconds),
+        train_seconds: times.train_seconds,
         evaluation_seconds: Some(started.elapsed().as_secs_f64()),
         test_pose_steps: Some(test_pose.steps),
         test_protocol: (test_pose.steps > 0).then_some(test_pose.protocol),

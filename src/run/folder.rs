@@ -24,10 +24,12 @@ pub struct RunMetrics {
     pub steps: u64,
     pub gaussians: u32,
     /// Wall time of the cameras stage: estimating the cameras (COLMAP-free runs) and the initial points
-    /// (null when unknown, e.g. a resumed run).
+    /// (null when unknown: resumed from a checkpoint that does not record it, or re-evaluated without an
+    /// earlier metrics.json).
     #[serde(default)]
     pub cameras_seconds: Option<f64>,
-    /// Wall time of training (null when unknown, e.g. re-evaluated without an earlier metrics.json).
+    /// Wall time of training, summed over the processes of a resumed run (null when unknown, as
+    /// `cameras_seconds`).
     pub train_seconds: Option<f64>,
     /// Wall time of the evaluation: the test-camera optimisation, rendering and scoring.
     #[serde(default)]

@@ -23,9 +23,16 @@ use crate::train::trainer::{OVERSIZED_SHARE_WARNING, TILES_PER_SPLAT_WARNING, Tr
 pub struct TrainOutcome {
     /// Steps completed.
     pub steps: u64,
+    /// The step this process started from (0, or the checkpoint's when resumed).
+    pub start_step: u64,
     pub gaussians: u32,
+    /// Wall time of this process's steps.
     pub train_seconds: f64,
+    /// This process's steps per second.
     pub steps_per_second: f64,
+    /// Wall time of all the run's training, resumed parts included (None when resumed from a checkpoint
+    /// that does not record it).
+    pub total_train_seconds: Option<f64>,
     pub interrupted: bool,
     pub final_loss: Option<f32>,
     pub report: Option<EvalReport>,
@@ -50,9 +57,36 @@ pub struct TrainJob<'a> {
     pub lpips: &'a LpipsModels,
 }
 
-/// Writes the checkpoint and a snapshot of the training state into the run.
-fn save_state(trainer: &Trainer, run: &RunFolder, scene: &Scene, training: bool) -> Result<()> {
-    trainer.checkpoint().save(&run.checkpoint())?;
+/// Wall times of a run's stages: those of the processes before this one (from the checkpoint) and
+/// the start of this one's training.
+struct StageClock {
+    cameras_seconds: Option<f64>,
+    earlier_train_seconds: Option<f64>,
+    started: Instant,
+}
+
+impl StageClock {
+    fn train_seconds(&self) -> Option<f64> {
+        self.earlier_train_seconds
+            .map(|earlier| earlier + self.started.elapsed().as_secs_f64())
+    }
+}
+
+/// Writes the checkpoint, with the stages' wall times so far, and a snapshot of the training state into
+/// the run.
+fn save_state(
+    trainer: &Trainer,
+    run: &RunFolder,
+    scene: &Scene,
+    clock: &StageClock,
+    training: bool,
+) -> Result<()> {
+    let checkpoint = Checkpoint {
+        train_seconds: clock.train_seconds(),
+        cameras_seconds: clock.cameras_seconds,
+        ..trainer.checkpoint()
+    };
+    checkpoint.save(&run.checkpoint())?;
     write_snapshot(trainer, run, scene, training)
 }
 
@@ -101,15 +135,19 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         None
     };
     let initial_started = Instant::now();
-    let (initial, cameras_seconds) = if checkpoint.is_some() {
-        let none = Gaussians {
-            sh_degree: config.max_sh_degree,
-            ..Default::default()
-        };
-        (none, None)
-    } else {
-        let g = initial()?;
-        (g, Some(earlier_seconds + initial_started.elapsed().as_secs_f64()))
+    let (initial, cameras_seconds, earlier_train_seconds) = match &checkpoint {
+        Some(ck) => {
+            let none = Gaussians {
+                sh_degree: config.max_sh_degree,
+                ..Default::default()
+            };
+            (none, ck.cameras_seconds, ck.train_seconds)
+        }
+        None => {
+            let g = initial()?;
+            let seconds = earlier_seconds + initial_started.elapsed().as_secs_f64();
+            (g, Some(seconds), Some(0.0))
+        }
     };
     let mut trainer = Trainer::new(
         ctx,
@@ -133,6 +171,11 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     bar.set_position(start_step);
     let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let started = Instant::now();
+    let clock = StageClock {
+        cameras_seconds,
+        earlier_train_seconds,
+        started,
+    };
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
     let mut last_footprint_warning: Option<u64> = None;
@@ -198,7 +241,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             bar.set_message(message);
         }
         if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < end {
-            save_state(&trainer, run, scene, true)?;
+            save_state(&trainer, run, scene, &clock, true)?;
         } else if config.snapshot_every > 0 && step % config.snapshot_every == 0 && step < end {
             let written = Instant::now();
             write_snapshot(&trainer, run, scene, true)?;
@@ -222,13 +265,16 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             100.0 * snapshots.1 / train_seconds.max(1e-9)
         );
     }
-    save_state(&trainer, run, scene, false)?;
+    let total_train_seconds = clock.train_seconds();
+    save_state(&trainer, run, scene, &clock, false)?;
     let steps_done = trainer.step - start_step;
     let mut outcome = TrainOutcome {
         steps: trainer.step,
+        start_step,
         gaussians: trainer.params.count,
         train_seconds,
         steps_per_second: steps_done as f64 / train_seconds.max(1e-9),
+        total_train_seconds,
         interrupted: interrupted || trainer.step < config.steps,
         final_loss: trainer.last_loss(),
         report: None,
@@ -236,7 +282,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     if !outcome.interrupted && !trainer.test_views().is_empty() {
         let times = EvaluationTimes {
             cameras_seconds,
-            train_seconds,
+            train_seconds: total_train_seconds,
         };
         match evaluate_trained(ctx, &trainer, scene, run, times, lpips, interrupt) {
             Ok(report) => outcome.report = Some(report),

@@ -1,8 +1,8 @@
 //! Training checkpoints: one safetensors file holding every parameter group and its two Adam moments
 //! (f32, the live rows only), each Gaussian's largest screen radius since the last refinement (u32, so
 //! that a resumed run relocates what the straight run would), the pose refiner (residuals, their Adam
-//! state and step counts, f64/u64), and the step, the Gaussian count, the SH degree and the scene's
-//! length unit in the metadata. Random numbers are derived from the run's seed and the step, so the step
+//! state and step counts, f64/u64), and the step, the Gaussian count, the SH degree, the scene's
+//! length unit and the wall time of the run's stages so far in the metadata. Random numbers are derived from the run's seed and the step, so the step
 //! restores them too. Written atomically.
 
 use std::collections::HashMap;
@@ -71,6 +71,11 @@ pub struct Checkpoint {
     /// ([`TrainParams::download_screen_radii`]); absent in checkpoints made before them, which resume
     /// with none recorded.
     pub screen_radii: Option<Vec<u32>>,
+    /// Wall time of the training up to this step, summed over the processes that trained it (absent in
+    /// checkpoints made before it was kept, so a run resumed from one reports it as unknown).
+    pub train_seconds: Option<f64>,
+    /// Wall time of the run's cameras stage and initial Gaussians (absent as `train_seconds` is).
+    pub cameras_seconds: Option<f64>,
 }
 
 impl Checkpoint {
@@ -92,6 +97,8 @@ impl Checkpoint {
             poses: poses.clone(),
             scene_length: Some(scene_length),
             screen_radii: Some(params.download_screen_radii(ctx)),
+            train_seconds: None,
+            cameras_seconds: None,
         }
     }
 
@@ -169,9 +176,15 @@ impl Checkpoint {
             ("count".to_string(), self.count.to_string()),
             ("sh_degree".to_string(), self.sh_degree.to_string()),
         ]);
-        if let Some(length) = self.scene_length {
-            // `{:?}` writes the shortest text that parses back to the same f32.
-            metadata.insert("scene_length".to_string(), format!("{length:?}"));
+        // `{:?}` writes the shortest text that parses back to the same float.
+        for (key, value) in [
+            ("scene_length", self.scene_length.map(|l| format!("{l:?}"))),
+            ("train_seconds", self.train_seconds.map(|s| format!("{s:?}"))),
+            ("cameras_seconds", self.cameras_seconds.map(|s| format!("{s:?}"))),
+        ] {
+            if let Some(value) = value {
+                metadata.insert(key.to_string(), value);
+            }
         }
         crate::io::atomic::write_with(path, |w| write_safetensors(w, views, metadata))
     }
@@ -204,6 +217,18 @@ impl Checkpoint {
             }
             None => None,
         };
+        let seconds = |key: &str| -> Result<Option<f64>> {
+            let Some(text) = meta.get(key) else {
+                return Ok(None);
+            };
+            let seconds: f64 = text.parse().with_context(|| format!("bad `{key}`"))?;
+            ensure!(
+                seconds.is_finite() && seconds >= 0.0,
+                "`{key}` {seconds} is not a duration"
+            );
+            Ok(Some(seconds))
+        };
+        let (train_seconds, cameras_seconds) = (seconds("train_seconds")?, seconds("cameras_seconds")?);
         let tensors = safetensors::SafeTensors::deserialize(bytes)?;
         let pose_tensor = |name: &str, dtype: Dtype| -> Result<Vec<[u8; 8]>> {
             let t = tensors
@@ -298,6 +323,8 @@ impl Checkpoint {
             poses,
             scene_length,
             screen_radii,
+            train_seconds,
+            cameras_seconds,
         })
     }
 }
@@ -330,6 +357,8 @@ mod tests {
             poses,
             scene_length: Some(7.843_2),
             screen_radii: Some(vec![0, 17, u32::MAX]),
+            train_seconds: Some(12_345.678_901_234_5),
+            cameras_seconds: Some(0.1 + 0.2),
         };
         let dir = std::env::temp_dir().join(format!("nvs-ckpt-{}", std::process::id()));
         let path = dir.join("checkpoint.safetensors");
@@ -355,9 +384,11 @@ mod tests {
         };
         assert_eq!(infos(&header), infos(&header_again));
         assert!(bytes[n..] == again[n..], "the streamed tensor data differs");
-        // Checkpoints made before the radii were kept still load, with none recorded.
+        // Checkpoints made before the radii and the times were kept still load, with none recorded.
         let without = Checkpoint {
             screen_radii: None,
+            train_seconds: None,
+            cameras_seconds: None,
             ..ck.clone()
         };
         without.save(&path).unwrap();
