@@ -3,7 +3,7 @@
 //!
 //! - [`folder`]: the run folder's files, its lock, config.json and metrics.json.
 //! - [`scene`]: the scene with its cameras (known, or estimated into `RUN/sfm`) and the initial Gaussians.
-//! - [`training`]: the step loop, checkpoints and interruption.
+//! - [`training`]: the step loop, checkpoints and interruption; [`time_left`] its ETA.
 //! - [`evaluate`]: the test cameras optimised, the test views scored.
 
 pub mod evaluate;
@@ -12,6 +12,7 @@ pub mod poses;
 pub mod render;
 pub mod scene;
 pub mod test_sheet;
+pub mod time_left;
 pub mod training;
 
 use std::path::{Path, PathBuf};

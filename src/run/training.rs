@@ -9,6 +9,7 @@ use anyhow::{Context, Result, ensure};
 
 use super::RunFolder;
 use super::evaluate::{EvaluationTimes, evaluate_trained};
+use super::time_left::TimeLeft;
 use crate::gpu::GpuContext;
 use crate::metrics::eval::{EvalReport, LpipsModels};
 use crate::render::Gaussians;
@@ -167,7 +168,9 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     drop(initial);
     let start_step = trainer.step;
     let end = stop_after.unwrap_or(config.steps).min(config.steps);
-    let bar = crate::io::progress::bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]");
+    // The bar's own ETA is the pace so far, which the growth of the Gaussians outruns; the message
+    // carries [`TimeLeft`]'s.
+    let bar = crate::io::progress::bar(config.steps, "train {bar:30} {pos}/{len} {msg} [{elapsed}]");
     bar.set_position(start_step);
     let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let started = Instant::now();
@@ -179,7 +182,8 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
     let mut last_footprint_warning: Option<u64> = None;
-    let mut last_line = (start_step, Instant::now());
+    let mut time_left = TimeLeft::default();
+    let mut eta = String::new();
     // Snapshots written for `nvs view`, and the seconds they took.
     let mut snapshots = (0u32, 0.0f64);
     while trainer.step < end {
@@ -214,10 +218,25 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
                 });
             }
         }
+        if step % 100 == 0 {
+            let seconds = started.elapsed().as_secs_f64();
+            time_left.record(step, seconds, trainer.params.count);
+            let left = time_left
+                .seconds_left(
+                    step,
+                    end,
+                    trainer.params.count,
+                    &trainer.config,
+                    trainer.gaussian_cap,
+                )
+                // Before the first full window: the pace so far.
+                .unwrap_or((end - step) as f64 * seconds / (step - start_step) as f64);
+            eta = format!(" | ETA {}", crate::io::progress::format_duration(left));
+        }
         if step % 10 == 0 || step == end {
             let rate = (step - start_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let message = format!(
-                "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s",
+                "loss {:.4} | PSNR {} | {} Gaussians | {rate:.2} steps/s{eta}",
                 trainer.last_loss().unwrap_or(f32::NAN),
                 psnr.map(|p| format!("{p:.2}")).unwrap_or_else(|| "-".into()),
                 trainer.params.count
@@ -228,15 +247,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
                     Some(r) if r.oversized > 0 => format!(" | {} oversized relocated", r.oversized),
                     _ => String::new(),
                 };
-                // The time left at the pace of the last lines: steps slow down as the Gaussians grow.
-                let (since_step, since) = last_line;
-                let recent = (step - since_step) as f64 / since.elapsed().as_secs_f64().max(1e-9);
-                last_line = (step, Instant::now());
-                crate::errln!(
-                    "step {step}/{}: {message}{oversized} | ETA {}",
-                    config.steps,
-                    crate::io::progress::format_duration((end - step) as f64 / recent.max(1e-9))
-                );
+                crate::errln!("step {step}/{}: {message}{oversized}", config.steps);
             }
             bar.set_message(message);
         }
