@@ -10,8 +10,10 @@ use crate::train::mcmc::GROWTH;
 /// The paces the fit reads: enough windows to see the count change, few enough to follow drifts.
 const WINDOWS: usize = 20;
 
-/// The seconds of the remaining steps, a step's time fitted as `a + b · count` to the paces of the
-/// last windows of steps and the count followed through the remaining refinements.
+/// The seconds of the remaining steps: a step's time fitted as `c · count^p` (0 ≤ p ≤ 1) to the paces
+/// of the last windows of steps, and the count followed through the remaining refinements. A power
+/// because the cost per Gaussian falls as they grow, which a fixed plus a per-Gaussian cost fitted
+/// early would overshoot.
 #[derive(Debug, Default)]
 pub struct TimeLeft {
     /// (Gaussians during the window, seconds per step), newest last.
@@ -28,6 +30,7 @@ impl TimeLeft {
         if let Some((last_step, last_seconds, last_count)) = self.last
             && step > last_step
             && seconds > last_seconds
+            && last_count > 0
         {
             let per_step = (seconds - last_seconds) / (step - last_step) as f64;
             self.paces.push_back((f64::from(last_count), per_step));
@@ -38,35 +41,29 @@ impl TimeLeft {
         self.last = Some((step, seconds, count));
     }
 
-    /// A step's seconds as `(a, b)` of `a + b · count`; None before the first full window.
+    /// A step's seconds as `(c, p)` of `c · count^p`; None before the first full window.
     fn fit(&self) -> Option<(f64, f64)> {
         let n = self.paces.len() as f64;
         if n == 0.0 {
             return None;
         }
-        let mean_count = self.paces.iter().map(|p| p.0).sum::<f64>() / n;
-        let mean_time = self.paces.iter().map(|p| p.1).sum::<f64>() / n;
-        let spread = self.paces.iter().map(|p| (p.0 - mean_count).powi(2)).sum::<f64>();
-        let covariance = self
+        let logs: Vec<(f64, f64)> = self
             .paces
             .iter()
-            .map(|p| (p.0 - mean_count) * (p.1 - mean_time))
-            .sum::<f64>();
-        let proportional = (0.0, mean_time / mean_count.max(1.0));
-        // Counts within a few percent of each other cannot separate the fixed cost from the per-Gaussian
-        // one; all of it per Gaussian is the longer estimate while the count grows.
-        if spread < n * (0.02 * mean_count).powi(2) {
-            return Some(proportional);
-        }
-        let b = covariance / spread;
-        let a = mean_time - b * mean_count;
-        Some(if b < 0.0 {
-            (mean_time, 0.0)
-        } else if a < 0.0 {
-            proportional
+            .map(|&(count, t)| (count.ln(), t.ln()))
+            .collect();
+        let mean_x = logs.iter().map(|l| l.0).sum::<f64>() / n;
+        let mean_y = logs.iter().map(|l| l.1).sum::<f64>() / n;
+        let spread = logs.iter().map(|l| (l.0 - mean_x).powi(2)).sum::<f64>();
+        let covariance = logs.iter().map(|l| (l.0 - mean_x) * (l.1 - mean_y)).sum::<f64>();
+        // Counts within a few percent of each other cannot give the power; time in proportion to the
+        // count is the longer estimate while it grows.
+        let power = if spread < n * 0.02f64.powi(2) {
+            1.0
         } else {
-            (a, b)
-        })
+            (covariance / spread).clamp(0.0, 1.0)
+        };
+        Some(((mean_y - power * mean_x).exp(), power))
     }
 
     /// Seconds from `step` to `end` at `count` Gaussians now, growing as `config`'s refinements grow
@@ -79,15 +76,17 @@ impl TimeLeft {
         config: &TrainConfig,
         cap: u32,
     ) -> Option<f64> {
-        let (a, b) = self.fit()?;
+        let (c, power) = self.fit()?;
         let cap = f64::from(cap.max(count));
-        let mut gaussians = f64::from(count);
+        let mut gaussians = f64::from(count.max(1));
+        let mut per_step = c * gaussians.powf(power);
         let mut seconds = 0.0;
         for s in step + 1..=end {
-            seconds += a + b * gaussians;
+            seconds += per_step;
             if config.is_refine_step(s) && gaussians < cap {
                 // As `plan_growth`: the next count is floor(1.05 · n), at most the cap.
                 gaussians = cap.min((GROWTH * gaussians).floor());
+                per_step = c * gaussians.powf(power);
             }
         }
         Some(seconds)
@@ -98,25 +97,11 @@ impl TimeLeft {
 mod tests {
     use super::*;
 
-    /// The exact seconds of steps costing `a + b · count` under the schedule, stepped one by one.
-    fn reference(a: f64, b: f64, from: u64, end: u64, count: u32, config: &TrainConfig, cap: u32) -> f64 {
-        let mut n = count as usize;
-        let mut total = 0.0;
-        for s in from + 1..=end {
-            total += a + b * n as f64;
-            if config.is_refine_step(s) {
-                n = (cap as usize).min((GROWTH * n as f64).floor() as usize).max(n);
-            }
-        }
-        total
-    }
-
-    /// Feeds windows of 100 steps timed as `a + b · count` from `from` to `to`, the count growing as
-    /// the schedule grows it; returns the count at `to`.
+    /// Steps timed by `time(count)` from `from` to `to`, the count growing as the schedule grows it,
+    /// booked every 100 steps; returns the count at `to` and the clock.
     fn feed(
         time_left: &mut TimeLeft,
-        a: f64,
-        b: f64,
+        time: impl Fn(f64) -> f64,
         (from, to): (u64, u64),
         count: u32,
         config: &TrainConfig,
@@ -126,7 +111,7 @@ mod tests {
         let mut clock = 0.0;
         time_left.record(from, clock, n);
         for s in from + 1..=to {
-            clock += a + b * f64::from(n);
+            clock += time(f64::from(n));
             if config.is_refine_step(s) {
                 n = cap.min((GROWTH * f64::from(n)).floor() as u32).max(n);
             }
@@ -140,18 +125,27 @@ mod tests {
     #[test]
     fn follows_the_growth_to_the_cap() {
         let config = TrainConfig::default();
-        let (a, b, cap) = (0.02, 2e-6, 699_050);
+        let cap = 699_050;
+        let time = |n: f64| 2e-4 * n.powf(0.7);
         let mut time_left = TimeLeft::default();
-        let (count, clock) = feed(&mut time_left, a, b, (0, 3000), 12_882, &config, cap);
+        let (count, clock) = feed(&mut time_left, time, (0, 3000), 12_882, &config, cap);
         let predicted = time_left.seconds_left(3000, 30_000, count, &config, cap).unwrap();
-        let exact = reference(a, b, 3000, 30_000, count, &config, cap);
+        // The rest of the run, stepped one by one.
+        let (_, exact) = feed(
+            &mut TimeLeft::default(),
+            time,
+            (3000, 30_000),
+            count,
+            &config,
+            cap,
+        );
         assert!(
             (predicted - exact).abs() < 1e-6 * exact,
             "{predicted} against {exact}"
         );
         // The pace so far says a fraction of it.
         let at_pace = clock / 3000.0 * 27_000.0;
-        assert!(at_pace < exact / 5.0, "pace {at_pace}, exact {exact}");
+        assert!(at_pace < exact / 3.0, "pace {at_pace}, exact {exact}");
     }
 
     #[test]
@@ -159,7 +153,14 @@ mod tests {
         let config = TrainConfig::default();
         let cap = 50_000;
         let mut time_left = TimeLeft::default();
-        let (count, _) = feed(&mut time_left, 0.1, 1e-5, (10_000, 12_000), cap, &config, cap);
+        let (count, _) = feed(
+            &mut time_left,
+            |n| 0.1 + 1e-5 * n,
+            (10_000, 12_000),
+            cap,
+            &config,
+            cap,
+        );
         assert_eq!(count, cap);
         let predicted = time_left
             .seconds_left(12_000, 30_000, count, &config, cap)

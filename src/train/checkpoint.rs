@@ -2,8 +2,8 @@
 //! (f32, the live rows only), each Gaussian's largest screen radius since the last refinement (u32, so
 //! that a resumed run relocates what the straight run would), the pose refiner (residuals, their Adam
 //! state and step counts, f64/u64), and the step, the Gaussian count, the SH degree, the scene's
-//! length unit and the wall time of the run's stages so far in the metadata. Random numbers are derived from the run's seed and the step, so the step
-//! restores them too. Written atomically.
+//! length unit and the wall time of the run's stages so far in the metadata. Random numbers are
+//! derived from the run's seed and the step, so the step restores them too. Written atomically.
 
 use std::collections::HashMap;
 use std::io::Write;
