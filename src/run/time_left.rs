@@ -10,6 +10,10 @@ use crate::train::mcmc::GROWTH;
 /// The paces the fit reads: enough windows to see the count change, few enough to follow drifts.
 const WINDOWS: usize = 20;
 
+/// The spread of the windows' log counts (a standard deviation) at which the fitted power and the
+/// prior one weigh the same.
+const SHRINK_SPREAD: f64 = 0.05;
+
 /// The seconds of the remaining steps: a step's time fitted as `c · count^p` (0 ≤ p ≤ 1) to the paces
 /// of the last windows of steps, and the count followed through the remaining refinements. A power
 /// because the cost per Gaussian falls as they grow, which a fixed plus a per-Gaussian cost fitted
@@ -56,13 +60,10 @@ impl TimeLeft {
         let mean_y = logs.iter().map(|l| l.1).sum::<f64>() / n;
         let spread = logs.iter().map(|l| (l.0 - mean_x).powi(2)).sum::<f64>();
         let covariance = logs.iter().map(|l| (l.0 - mean_x) * (l.1 - mean_y)).sum::<f64>();
-        // Counts within a few percent of each other cannot give the power; time in proportion to the
-        // count is the longer estimate while it grows.
-        let power = if spread < n * 0.02f64.powi(2) {
-            1.0
-        } else {
-            (covariance / spread).clamp(0.0, 1.0)
-        };
+        // Shrunk towards time in proportion to the count (the longer estimate while it grows): over a few
+        // windows of counts a few percent apart, a little noise in the times swings the fitted power.
+        let prior = n * SHRINK_SPREAD.powi(2);
+        let power = ((covariance + prior) / (spread + prior)).clamp(0.0, 1.0);
         Some(((mean_y - power * mean_x).exp(), power))
     }
 
@@ -139,8 +140,9 @@ mod tests {
             &config,
             cap,
         );
+        // Within the pull of the prior power (1) after 20 windows of growth.
         assert!(
-            (predicted - exact).abs() < 1e-6 * exact,
+            (predicted - exact).abs() < 0.05 * exact,
             "{predicted} against {exact}"
         );
         // The pace so far says a fraction of it.
