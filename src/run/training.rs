@@ -276,7 +276,8 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
             100.0 * snapshots.1 / train_seconds.max(1e-9)
         );
     }
-    let total_train_seconds = clock.train_seconds();
+    // This process's time plus the earlier parts', so the two figures printed agree.
+    let total_train_seconds = clock.earlier_train_seconds.map(|earlier| earlier + train_seconds);
     save_state(&trainer, run, scene, &clock, false)?;
     let steps_done = trainer.step - start_step;
     let mut outcome = TrainOutcome {
