@@ -390,6 +390,21 @@ fn gaussian_ply_round_trip_and_layout() {
     assert_eq!(r5[54], g.raw_opacities[5]);
     assert_eq!(&r5[55..58], &g.log_scales[5]);
     assert_eq!(&r5[58..62], &g.quats[5]);
+    assert_eq!(nvs::io::ply::read_step(&path).unwrap(), None);
+
+    // A run's snapshot names its step in a header comment; the rest of the file is the same.
+    let snapshot = dir.join("snapshot.ply");
+    nvs::io::ply::write_gaussians_of_step(&snapshot, &g, 4200).unwrap();
+    assert_eq!(nvs::io::ply::read_step(&snapshot).unwrap(), Some(4200));
+    assert_eq!(nvs::io::ply::read_gaussians(&snapshot).unwrap(), g);
+    let snapshot_bytes = std::fs::read(&snapshot).unwrap();
+    let comment = b"comment nvs step 4200\n";
+    assert_eq!(snapshot_bytes.len(), bytes.len() + comment.len());
+    assert!(snapshot_bytes.windows(comment.len()).any(|w| w == comment));
+    assert_eq!(
+        &snapshot_bytes[snapshot_bytes.len() - 257 * 62 * 4..],
+        &bytes[end..]
+    );
 
     // Lower SH degrees: written with fewer f_rest, read back at that degree.
     for degree in 0..3 {

@@ -11,7 +11,7 @@ import { SparkRenderer, SplatMesh } from '@sparkjsdev/spark';
 const params = new URLSearchParams(location.search);
 const state = (window.nvsView = {
   version: null, // the model shown (its file's version)
-  step: null, // the training step of that model, when the run says
+  step: null, // the training step of that model, when its file names it
   camera: null, // the camera snapped to, or null in free view
   frames: 0, // frames drawn since the model or the view last changed
   error: null,
@@ -249,12 +249,23 @@ async function loadRun() {
   showMetrics();
 }
 
-async function loadSplats(version, step) {
+// The training step a snapshot names in its PLY header ("comment nvs step N"), or null: read from the
+// bytes on screen, so the label cannot belong to another snapshot than the one drawn.
+function snapshotStep(bytes) {
+  const head = new TextDecoder('latin1').decode(bytes.subarray(0, Math.min(bytes.length, 1 << 16)));
+  const end = head.indexOf('end_header');
+  const match = /^comment nvs step (\d+)\s*$/m.exec(end < 0 ? head : head.slice(0, end));
+  return match ? Number(match[1]) : null;
+}
+
+async function loadSplats(version) {
   loading = true;
   try {
     const response = await fetch(`/splats.ply?v=${encodeURIComponent(version)}`);
     if (!response.ok) return;
     const bytes = new Uint8Array(await response.arrayBuffer());
+    // Before Spark takes the bytes (its worker may take the buffer over).
+    const step = snapshotStep(bytes);
     const mesh = new SplatMesh({ fileBytes: bytes, fileType: 'ply' });
     await mesh.initialized;
     scene.add(mesh);
@@ -300,7 +311,7 @@ async function poll() {
     const { version, progress } = await (await fetch('/api/progress')).json();
     if (version && version !== state.version && !loading) {
       await loadRun();
-      await loadSplats(version, progress ? progress.step : null);
+      await loadSplats(version);
       if (state.camera !== null) showCamera(state.camera);
       else if (!moved) showFirstCamera();
     }

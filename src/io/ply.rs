@@ -95,9 +95,40 @@ pub fn write_gaussians(path: &Path, gaussians: &Gaussians) -> Result<()> {
     write_gaussians_with_sh_degree(path, gaussians, 3)
 }
 
+/// The header comment that names the training step of a run's snapshot.
+const STEP_COMMENT: &str = "nvs step ";
+
+/// Writes a run's snapshot: the layout of [`write_gaussians`], with the training step in a header
+/// comment, so whoever shows the file knows which step it holds without a second file that could be
+/// of another step.
+pub fn write_gaussians_of_step(path: &Path, gaussians: &Gaussians, step: u64) -> Result<()> {
+    write_gaussians_inner(path, gaussians, 3, Some(step))
+}
+
+/// The training step a snapshot's header names, when it names one.
+pub fn read_step(path: &Path) -> Result<Option<u64>> {
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let header = Parser::<SplatRow>::new()
+        .read_header(&mut Reader::new(BufReader::new(file)))
+        .with_context(|| format!("{} has no valid PLY header", path.display()))?;
+    Ok(header
+        .comments
+        .iter()
+        .find_map(|c| c.strip_prefix(STEP_COMMENT)?.trim().parse().ok()))
+}
+
 /// Writes the 3DGS layout with the `f_rest` of `sh_degree` (`3·((d+1)² − 1)` of them): lower than the
 /// Gaussians' degree drops the higher bands, higher pads them with zeros.
 pub fn write_gaussians_with_sh_degree(path: &Path, gaussians: &Gaussians, sh_degree: u32) -> Result<()> {
+    write_gaussians_inner(path, gaussians, sh_degree, None)
+}
+
+fn write_gaussians_inner(
+    path: &Path,
+    gaussians: &Gaussians,
+    sh_degree: u32,
+    step: Option<u64>,
+) -> Result<()> {
     gaussians
         .validate()
         .with_context(|| format!("cannot write {}", path.display()))?;
@@ -110,7 +141,10 @@ pub fn write_gaussians_with_sh_degree(path: &Path, gaussians: &Gaussians, sh_deg
         .collect();
     names.extend((0..3 * (k_out - 1)).map(|i| (format!("f_rest_{i}"), ScalarType::Float)));
     names.extend(FIXED[9..].iter().map(|n| (n.to_string(), ScalarType::Float)));
-    let header = vertex_header(&names, gaussians.len());
+    let mut header = vertex_header(&names, gaussians.len());
+    header
+        .comments
+        .extend(step.map(|step| format!("{STEP_COMMENT}{step}")));
     let rows: Vec<SplatRow> = (0..gaussians.len())
         .map(|i| {
             let mut row = SplatRow::new();

@@ -91,10 +91,11 @@ fn save_state(
     write_snapshot(trainer, run, scene, training)
 }
 
-/// Rewrites point_cloud.ply with the Gaussians of this step, cameras.json, then progress.json (`training`:
-/// whether the run goes on): what `nvs view` follows while the run trains.
+/// Rewrites point_cloud.ply with the Gaussians of this step (the step in its header), cameras.json, then
+/// progress.json (`training`: whether the run goes on): what `nvs view` follows while the run trains.
 fn write_snapshot(trainer: &Trainer, run: &RunFolder, scene: &Scene, training: bool) -> Result<()> {
-    crate::io::ply::write_gaussians(&run.point_cloud(), &trainer.params.download(trainer.ctx))?;
+    let gaussians = trainer.params.download(trainer.ctx);
+    crate::io::ply::write_gaussians_of_step(&run.point_cloud(), &gaussians, trainer.step)?;
     run.write_cameras(&trainer.camera_entries(scene))?;
     run.write_progress(&crate::run::folder::RunProgress {
         step: trainer.step,
