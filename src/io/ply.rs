@@ -76,14 +76,20 @@ fn vertex_header(properties: &[(String, ScalarType)], count: usize) -> Header {
     header
 }
 
-fn write_vertices<E: PropertyAccess>(path: &Path, header: &Header, rows: &[E]) -> Result<()> {
+/// Writes the rows as they are made: a model's rows are about its size again, not to be held whole
+/// beside it.
+fn write_vertices<E: PropertyAccess>(
+    path: &Path,
+    header: &Header,
+    rows: impl Iterator<Item = E>,
+) -> Result<()> {
     crate::io::atomic::write_with(path, |mut w| {
         let w = &mut w;
         let writer = Writer::<E>::new();
         writer.write_header(w, header)?;
         let element = &header.elements["vertex"];
         for row in rows {
-            writer.write_little_endian_element(w, row, element)?;
+            writer.write_little_endian_element(w, &row, element)?;
         }
         Ok(())
     })
@@ -145,26 +151,24 @@ fn write_gaussians_inner(
     header
         .comments
         .extend(step.map(|step| format!("{STEP_COMMENT}{step}")));
-    let rows: Vec<SplatRow> = (0..gaussians.len())
-        .map(|i| {
-            let mut row = SplatRow::new();
-            let v = &mut row.0;
-            v[0..3].copy_from_slice(&gaussians.means[i]);
-            // Normals stay zero, as graphdeco writes them.
-            let sh = &gaussians.sh[i * k_in * 3..(i + 1) * k_in * 3];
-            v[6..9].copy_from_slice(&sh[0..3]);
-            v[9] = gaussians.raw_opacities[i];
-            v[10..13].copy_from_slice(&gaussians.log_scales[i]);
-            v[13..17].copy_from_slice(&gaussians.quats[i]);
-            for c in 0..3 {
-                for k in 1..k_out.min(k_in) {
-                    v[FIXED.len() + c * (k_out - 1) + (k - 1)] = sh[k * 3 + c];
-                }
+    let rows = (0..gaussians.len()).map(|i| {
+        let mut row = SplatRow::new();
+        let v = &mut row.0;
+        v[0..3].copy_from_slice(&gaussians.means[i]);
+        // Normals stay zero, as graphdeco writes them.
+        let sh = &gaussians.sh[i * k_in * 3..(i + 1) * k_in * 3];
+        v[6..9].copy_from_slice(&sh[0..3]);
+        v[9] = gaussians.raw_opacities[i];
+        v[10..13].copy_from_slice(&gaussians.log_scales[i]);
+        v[13..17].copy_from_slice(&gaussians.quats[i]);
+        for c in 0..3 {
+            for k in 1..k_out.min(k_in) {
+                v[FIXED.len() + c * (k_out - 1) + (k - 1)] = sh[k * 3 + c];
             }
-            row
-        })
-        .collect();
-    write_vertices(path, &header, &rows)
+        }
+        row
+    });
+    write_vertices(path, &header, rows)
 }
 
 /// Reads the header and the `vertex` element of a PLY into rows of type `E`.
@@ -399,7 +403,7 @@ pub fn write_point_cloud(path: &Path, points: &PointCloud) -> Result<()> {
     .map(|(n, t)| (n.to_string(), t))
     .collect();
     let header = vertex_header(&names, points.len());
-    let rows: Vec<PointRow> = points
+    let rows = points
         .positions
         .iter()
         .zip(&points.colors)
@@ -407,9 +411,8 @@ pub fn write_point_cloud(path: &Path, points: &PointCloud) -> Result<()> {
             xyz,
             rgb,
             rgb_float: [0.0; 3],
-        })
-        .collect();
-    write_vertices(path, &header, &rows)
+        });
+    write_vertices(path, &header, rows)
 }
 
 /// Reads a point-cloud PLY: `x y z` (float or double) and colours as uchar `red green blue` (also

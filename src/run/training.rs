@@ -82,12 +82,14 @@ fn save_state(
     clock: &StageClock,
     training: bool,
 ) -> Result<()> {
-    let checkpoint = Checkpoint {
+    // The host copy of the checkpoint is dropped before the snapshot's is made: the two together would
+    // be the run's peak.
+    Checkpoint {
         train_seconds: clock.train_seconds(),
         cameras_seconds: clock.cameras_seconds,
         ..trainer.checkpoint()
-    };
-    checkpoint.save(&run.checkpoint())?;
+    }
+    .save(&run.checkpoint())?;
     write_snapshot(trainer, run, scene, training)
 }
 
