@@ -357,6 +357,44 @@ fn pose_refinement_recovers_perturbed_cameras() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The checkpoint a run writes (each tensor downloaded from the GPU as it is written) holds what the
+/// trainer's host capture holds, and is the file that capture saves.
+#[test]
+fn the_streamed_checkpoint_is_the_captured_one() {
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("streamed");
+    let scene = synthetic_scene(
+        &ctx,
+        &raster,
+        &dir.join("scene"),
+        &object(200, 4),
+        &orbit_cameras(6, 32),
+    );
+    let mut config = small_config(&scene.root, 30);
+    config.pose_opt = true;
+    let initial = random_init(&scene, &config);
+    let mut trainer = Trainer::new(&ctx, Some(raster.clone()), config, &scene, &initial, None).unwrap();
+    for _ in 0..30 {
+        trainer.step(false).unwrap();
+    }
+    let (streamed, captured) = (dir.join("streamed.safetensors"), dir.join("captured.safetensors"));
+    trainer.save_checkpoint(&streamed, Some(1.5), Some(0.25)).unwrap();
+    let ck = Checkpoint {
+        train_seconds: Some(1.5),
+        cameras_seconds: Some(0.25),
+        ..trainer.checkpoint()
+    };
+    // Trained state: every group's second moments and the pose refiner's moved.
+    assert!(ck.exp_avg_sq.iter().all(|g| g.iter().any(|&v| v > 0.0)));
+    assert!(ck.poses.steps.iter().any(|&s| s > 0));
+    ck.save(&captured).unwrap();
+    assert_eq!(Checkpoint::load(&streamed).unwrap(), ck);
+    let size = |p: &Path| std::fs::metadata(p).unwrap().len();
+    assert_eq!(size(&streamed), size(&captured));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Trains `scene` from `initial` for `steps` steps (pose refinement on) and returns the checkpoint.
 fn train_steps(
     ctx: &GpuContext,

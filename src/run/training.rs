@@ -82,14 +82,7 @@ fn save_state(
     clock: &StageClock,
     training: bool,
 ) -> Result<()> {
-    // The host copy of the checkpoint is dropped before the snapshot's is made: the two together would
-    // be the run's peak.
-    Checkpoint {
-        train_seconds: clock.train_seconds(),
-        cameras_seconds: clock.cameras_seconds,
-        ..trainer.checkpoint()
-    }
-    .save(&run.checkpoint())?;
+    trainer.save_checkpoint(&run.checkpoint(), clock.train_seconds(), clock.cameras_seconds)?;
     write_snapshot(trainer, run, scene, training)
 }
 

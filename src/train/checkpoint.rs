@@ -10,7 +10,7 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail, ensure};
-use safetensors::tensor::{Dtype, Metadata, TensorInfo, TensorView};
+use safetensors::tensor::{Dtype, Metadata, TensorInfo};
 
 use super::params::{GROUPS, HostGroups, TrainParams, group_stride};
 use super::pose::PoseRefiner;
@@ -19,39 +19,185 @@ use crate::gpu::GpuContext;
 const FORMAT: &str = "nvs-train-checkpoint-1";
 const RADII: &str = "state.screen_radii";
 
-/// Streams `views` into `w` as the safetensors file `safetensors::serialize` would make of them (tensors
-/// by descending dtype, then name; the header built and checked by the crate), without that whole
-/// serialised copy in memory: at the default cap of Gaussians it would be another 0.5 GB.
+/// Writes a tensor's bytes and says how many it wrote.
+type WriteBytes<'a> = Box<dyn FnOnce(&mut dyn Write) -> Result<usize> + 'a>;
+
+/// A tensor of the file; its bytes are made only when they are written.
+struct Entry<'a> {
+    name: String,
+    dtype: Dtype,
+    shape: Vec<usize>,
+    write: WriteBytes<'a>,
+}
+
+impl<'a> Entry<'a> {
+    fn borrowed(name: String, dtype: Dtype, shape: Vec<usize>, bytes: &'a [u8]) -> Self {
+        Entry {
+            name,
+            dtype,
+            shape,
+            write: Box::new(move |w| {
+                w.write_all(bytes)?;
+                Ok(bytes.len())
+            }),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.shape.iter().product::<usize>() * self.dtype.bitsize() / 8
+    }
+}
+
+/// Streams `entries` into `w` as the safetensors file `safetensors::serialize` would make of them
+/// (tensors by descending dtype, then name; the header built and checked by the crate), each tensor's
+/// bytes made as it is written: neither the serialised file nor, from the GPU, a host copy of every
+/// tensor is held at once (each would be another 0.5 GB at the default cap of Gaussians).
 fn write_safetensors(
     w: &mut dyn Write,
-    mut views: Vec<(String, TensorView<'_>)>,
+    mut entries: Vec<Entry<'_>>,
     metadata: HashMap<String, String>,
 ) -> Result<()> {
-    views.sort_by(|(left_name, left), (right_name, right)| {
-        right.dtype().cmp(&left.dtype()).then(left_name.cmp(right_name))
-    });
+    entries.sort_by(|left, right| right.dtype.cmp(&left.dtype).then(left.name.cmp(&right.name)));
     let mut offset = 0;
-    let infos = views
+    let infos = entries
         .iter()
-        .map(|(name, view)| {
-            let end = offset + view.data().len();
+        .map(|entry| {
+            let end = offset + entry.len();
             let info = TensorInfo {
-                dtype: view.dtype(),
-                shape: view.shape().to_vec(),
+                dtype: entry.dtype,
+                shape: entry.shape.clone(),
                 data_offsets: (offset, end),
             };
             offset = end;
-            (name.clone(), info)
+            (entry.name.clone(), info)
         })
         .collect();
     let mut header = serde_json::to_string(&Metadata::new(Some(metadata), infos)?)?.into_bytes();
     header.resize(header.len().next_multiple_of(8), b' ');
     w.write_all(&(header.len() as u64).to_le_bytes())?;
     w.write_all(&header)?;
-    for (_, view) in &views {
-        w.write_all(view.data())?;
+    for entry in entries {
+        let len = entry.len();
+        let written = (entry.write)(w)?;
+        ensure!(
+            written == len,
+            "tensor `{}` has {written} bytes, its shape {:?} {len}",
+            entry.name,
+            entry.shape,
+        );
     }
     Ok(())
+}
+
+/// Where the parameter groups and their moments of a checkpoint file come from.
+pub enum Groups<'a> {
+    /// Host copies: the parameters, the first and the second moments.
+    Host([&'a HostGroups; 3]),
+    /// The trainer's buffers, each tensor downloaded as it is written.
+    Gpu(&'a GpuContext, &'a TrainParams),
+}
+
+/// What a checkpoint file holds besides the parameter groups and their moments (the fields of
+/// [`Checkpoint`]).
+pub struct CheckpointHead<'a> {
+    pub step: u64,
+    pub count: u32,
+    pub sh_degree: u32,
+    pub poses: &'a PoseRefiner,
+    pub scene_length: Option<f32>,
+    pub screen_radii: Option<&'a [u32]>,
+    pub train_seconds: Option<f64>,
+    pub cameras_seconds: Option<f64>,
+}
+
+/// Writes a checkpoint file atomically: `head` and the groups from `groups`.
+pub fn write(path: &Path, head: &CheckpointHead<'_>, groups: Groups<'_>) -> Result<()> {
+    let count = head.count as usize;
+    let cams = head.poses.residuals.len();
+    let flat =
+        |rows: Vec<&[f64]>| -> Vec<u8> { rows.concat().iter().flat_map(|v| v.to_le_bytes()).collect() };
+    let pose_bytes = [
+        (
+            "pose.residuals",
+            flat(head.poses.residuals.iter().map(|r| &r[..]).collect()),
+        ),
+        (
+            "pose.exp_avg",
+            flat(head.poses.adam.iter().map(|a| &a.exp_avg[..]).collect()),
+        ),
+        (
+            "pose.exp_avg_sq",
+            flat(head.poses.adam.iter().map(|a| &a.exp_avg_sq[..]).collect()),
+        ),
+    ];
+    let steps: Vec<u8> = head.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let mut entries = Vec::new();
+    for (gi, &g) in GROUPS.iter().enumerate() {
+        let stride = group_stride(g, head.sh_degree) as usize;
+        for (set, prefix) in ["param", "exp_avg", "exp_avg_sq"].into_iter().enumerate() {
+            let name = format!("{prefix}.{}", g.name());
+            let shape = vec![count, stride];
+            entries.push(match groups {
+                Groups::Host(sets) => {
+                    Entry::borrowed(name, Dtype::F32, shape, bytemuck::cast_slice(&sets[set][gi]))
+                }
+                Groups::Gpu(ctx, params) => Entry {
+                    name,
+                    dtype: Dtype::F32,
+                    shape,
+                    write: Box::new(move |w| {
+                        let values = params.download_tensor(ctx, set, gi);
+                        w.write_all(bytemuck::cast_slice(&values))?;
+                        Ok(4 * values.len())
+                    }),
+                },
+            });
+        }
+    }
+    for (name, bytes) in &pose_bytes {
+        entries.push(Entry::borrowed(
+            name.to_string(),
+            Dtype::F64,
+            vec![cams, 9],
+            bytes,
+        ));
+    }
+    if let Some(radii) = head.screen_radii {
+        ensure!(
+            radii.len() == count,
+            "{} screen radii for {count} Gaussians",
+            radii.len()
+        );
+        entries.push(Entry::borrowed(
+            RADII.to_string(),
+            Dtype::U32,
+            vec![count],
+            bytemuck::cast_slice(radii),
+        ));
+    }
+    entries.push(Entry::borrowed(
+        "pose.steps".to_string(),
+        Dtype::U64,
+        vec![cams],
+        &steps,
+    ));
+    let mut metadata = HashMap::from([
+        ("format".to_string(), FORMAT.to_string()),
+        ("step".to_string(), head.step.to_string()),
+        ("count".to_string(), head.count.to_string()),
+        ("sh_degree".to_string(), head.sh_degree.to_string()),
+    ]);
+    // `{:?}` writes the shortest text that parses back to the same float.
+    for (key, value) in [
+        ("scene_length", head.scene_length.map(|l| format!("{l:?}"))),
+        ("train_seconds", head.train_seconds.map(|s| format!("{s:?}"))),
+        ("cameras_seconds", head.cameras_seconds.map(|s| format!("{s:?}"))),
+    ] {
+        if let Some(value) = value {
+            metadata.insert(key.to_string(), value);
+        }
+    }
+    crate::io::atomic::write_with(path, |w| write_safetensors(w, entries, metadata))
 }
 
 /// Everything a checkpoint holds, on the host.
@@ -120,73 +266,21 @@ impl Checkpoint {
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
-        let mut views = Vec::new();
-        for (gi, &g) in GROUPS.iter().enumerate() {
-            let stride = group_stride(g, self.sh_degree) as usize;
-            for (prefix, set) in [
-                ("param", &self.params),
-                ("exp_avg", &self.exp_avg),
-                ("exp_avg_sq", &self.exp_avg_sq),
-            ] {
-                let view = TensorView::new(
-                    Dtype::F32,
-                    vec![self.count as usize, stride],
-                    bytemuck::cast_slice(&set[gi]),
-                )?;
-                views.push((format!("{prefix}.{}", g.name()), view));
-            }
-        }
-        let cams = self.poses.residuals.len();
-        let flat =
-            |rows: Vec<&[f64]>| -> Vec<u8> { rows.concat().iter().flat_map(|v| v.to_le_bytes()).collect() };
-        let pose_bytes = [
-            (
-                "pose.residuals",
-                flat(self.poses.residuals.iter().map(|r| &r[..]).collect()),
-            ),
-            (
-                "pose.exp_avg",
-                flat(self.poses.adam.iter().map(|a| &a.exp_avg[..]).collect()),
-            ),
-            (
-                "pose.exp_avg_sq",
-                flat(self.poses.adam.iter().map(|a| &a.exp_avg_sq[..]).collect()),
-            ),
-        ];
-        for (name, bytes) in &pose_bytes {
-            views.push((
-                name.to_string(),
-                TensorView::new(Dtype::F64, vec![cams, 9], bytes)?,
-            ));
-        }
-        if let Some(radii) = &self.screen_radii {
-            views.push((
-                RADII.to_string(),
-                TensorView::new(Dtype::U32, vec![self.count as usize], bytemuck::cast_slice(radii))?,
-            ));
-        }
-        let steps: Vec<u8> = self.poses.steps.iter().flat_map(|v| v.to_le_bytes()).collect();
-        views.push((
-            "pose.steps".to_string(),
-            TensorView::new(Dtype::U64, vec![cams], &steps)?,
-        ));
-        let mut metadata = HashMap::from([
-            ("format".to_string(), FORMAT.to_string()),
-            ("step".to_string(), self.step.to_string()),
-            ("count".to_string(), self.count.to_string()),
-            ("sh_degree".to_string(), self.sh_degree.to_string()),
-        ]);
-        // `{:?}` writes the shortest text that parses back to the same float.
-        for (key, value) in [
-            ("scene_length", self.scene_length.map(|l| format!("{l:?}"))),
-            ("train_seconds", self.train_seconds.map(|s| format!("{s:?}"))),
-            ("cameras_seconds", self.cameras_seconds.map(|s| format!("{s:?}"))),
-        ] {
-            if let Some(value) = value {
-                metadata.insert(key.to_string(), value);
-            }
-        }
-        crate::io::atomic::write_with(path, |w| write_safetensors(w, views, metadata))
+        let head = CheckpointHead {
+            step: self.step,
+            count: self.count,
+            sh_degree: self.sh_degree,
+            poses: &self.poses,
+            scene_length: self.scene_length,
+            screen_radii: self.screen_radii.as_deref(),
+            train_seconds: self.train_seconds,
+            cameras_seconds: self.cameras_seconds,
+        };
+        write(
+            path,
+            &head,
+            Groups::Host([&self.params, &self.exp_avg, &self.exp_avg_sq]),
+        )
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {

@@ -229,19 +229,24 @@ impl TrainParams {
         Ok(true)
     }
 
-    fn read(&self, ctx: &GpuContext, set: &[wgpu::Buffer; 5]) -> HostGroups {
-        std::array::from_fn(|gi| {
-            let n = self.count as usize * self.stride(GROUPS[gi]) as usize;
-            ctx.read_buffer::<f32>(&set[gi], n)
-        })
+    /// The live rows of group `gi` ([`GROUPS`]) of the parameters (`set` 0) or of Adam's first or
+    /// second moment (1, 2).
+    pub fn download_tensor(&self, ctx: &GpuContext, set: usize, gi: usize) -> Vec<f32> {
+        let buffers = [&self.params, &self.exp_avg, &self.exp_avg_sq][set];
+        let n = self.count as usize * self.stride(GROUPS[gi]) as usize;
+        ctx.read_buffer::<f32>(&buffers[gi], n)
+    }
+
+    fn read(&self, ctx: &GpuContext, set: usize) -> HostGroups {
+        std::array::from_fn(|gi| self.download_tensor(ctx, set, gi))
     }
 
     pub fn download_params(&self, ctx: &GpuContext) -> HostGroups {
-        self.read(ctx, &self.params)
+        self.read(ctx, 0)
     }
 
     pub fn download_moments(&self, ctx: &GpuContext) -> (HostGroups, HostGroups) {
-        (self.read(ctx, &self.exp_avg), self.read(ctx, &self.exp_avg_sq))
+        (self.read(ctx, 1), self.read(ctx, 2))
     }
 
     pub fn download(&self, ctx: &GpuContext) -> Gaussians {

@@ -564,6 +564,32 @@ impl<'a> Trainer<'a> {
         Checkpoint::capture(self.ctx, self.step, &self.params, &self.poses, self.scale.length)
     }
 
+    /// Writes the file of [`Trainer::checkpoint`] with the run's stage times so far, downloading one
+    /// tensor at a time as it is written instead of the whole host copy first.
+    pub fn save_checkpoint(
+        &self,
+        path: &std::path::Path,
+        train_seconds: Option<f64>,
+        cameras_seconds: Option<f64>,
+    ) -> Result<()> {
+        let radii = self.params.download_screen_radii(self.ctx);
+        let head = super::checkpoint::CheckpointHead {
+            step: self.step,
+            count: self.params.count,
+            sh_degree: self.params.sh_degree,
+            poses: &self.poses,
+            scene_length: Some(self.scale.length),
+            screen_radii: Some(&radii),
+            train_seconds,
+            cameras_seconds,
+        };
+        super::checkpoint::write(
+            path,
+            &head,
+            super::checkpoint::Groups::Gpu(self.ctx, &self.params),
+        )
+    }
+
     /// The scene's views with the refined training cameras, in the poses.json format.
     pub fn camera_entries(&self, scene: &Scene) -> Vec<crate::scene::poses_json::PoseEntry> {
         let mut entries = scene.pose_entries();
