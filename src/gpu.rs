@@ -55,6 +55,9 @@ pub struct Profile {
 const VULKAN_DRIVER_HELP: &str = "install a Vulkan driver (on Debian/Ubuntu without a GPU: \
      `apt-get install mesa-vulkan-drivers libvulkan1`, Mesa's software renderer lavapipe)";
 
+/// The most bytes a readback stages at once.
+const READBACK_CHUNK: u64 = 16 << 20;
+
 impl GpuContext {
     /// Opens the default adapter with the default options.
     pub fn new() -> Result<GpuContext> {
@@ -234,32 +237,53 @@ impl GpuContext {
 
     /// Copies the first `count` elements of `buffer` back to the CPU (waits for the GPU).
     pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, count: usize) -> Vec<T> {
+        self.read_buffer_in_chunks(buffer, count, READBACK_CHUNK)
+    }
+
+    /// [`GpuContext::read_buffer`] through one staging buffer of at most `chunk` bytes: a staging
+    /// buffer of the whole size would stand beside the result, twice a large tensor's bytes at once
+    /// (on a CPU adapter both are the process's memory).
+    fn read_buffer_in_chunks<T: bytemuck::Pod>(
+        &self,
+        buffer: &wgpu::Buffer,
+        count: usize,
+        chunk: u64,
+    ) -> Vec<T> {
         let bytes = (count * std::mem::size_of::<T>()) as u64;
+        let mut out = vec![T::zeroed(); count];
         if bytes == 0 {
-            return Vec::new();
+            return out;
         }
+        let chunk = chunk.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
-            size: bytes.next_multiple_of(4),
+            size: bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT).min(chunk),
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut encoder = self.device.create_command_encoder(&Default::default());
-        encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.next_multiple_of(4));
-        self.queue.submit([encoder.finish()]);
-        let slice = staging.slice(..);
-        slice.map_async(wgpu::MapMode::Read, |r| {
-            r.expect("mapping a readback buffer failed")
-        });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .expect("the GPU device was lost while waiting for a readback");
-        let data = slice
-            .get_mapped_range()
-            .expect("a mapped readback buffer has a readable range");
-        let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
-        drop(data);
-        staging.unmap();
+        let target: &mut [u8] = bytemuck::cast_slice_mut(&mut out);
+        let mut offset = 0u64;
+        while offset < bytes {
+            let len = (bytes - offset).min(chunk);
+            let copied = len.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+            let mut encoder = self.device.create_command_encoder(&Default::default());
+            encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, copied);
+            self.queue.submit([encoder.finish()]);
+            let slice = staging.slice(..copied);
+            slice.map_async(wgpu::MapMode::Read, |r| {
+                r.expect("mapping a readback buffer failed")
+            });
+            self.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .expect("the GPU device was lost while waiting for a readback");
+            let data = slice
+                .get_mapped_range()
+                .expect("a mapped readback buffer has a readable range");
+            target[offset as usize..(offset + len) as usize].copy_from_slice(&data[..len as usize]);
+            drop(data);
+            staging.unmap();
+            offset += len;
+        }
         out
     }
 
@@ -447,6 +471,27 @@ impl BufferPool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn readback_in_chunks_is_the_buffer() {
+        let ctx = GpuContext::new().unwrap();
+        let values: Vec<u32> = (0..10_003u32).map(|i| i.wrapping_mul(2_654_435_761)).collect();
+        let buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("pattern"),
+            contents: bytemuck::cast_slice(&values),
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        });
+        // Chunks that divide the size, that do not, that are not a multiple of 4, and one of it all.
+        for chunk in [4096, 1000, 4 * 10_003, 1 << 20, 998] {
+            for count in [10_003, 9_999, 1] {
+                let read: Vec<u32> = ctx.read_buffer_in_chunks(&buffer, count, chunk);
+                assert_eq!(read, values[..count], "chunk {chunk}, count {count}");
+            }
+        }
+        assert!(ctx.read_buffer::<u32>(&buffer, 0).is_empty());
+        let bytes: Vec<u8> = ctx.read_buffer_in_chunks(&buffer, 4 * 10_003 - 2, 1000);
+        assert_eq!(bytes, bytemuck::cast_slice::<u32, u8>(&values)[..4 * 10_003 - 2]);
+    }
 
     #[test]
     fn kernels_bind_no_uniform_buffers() {

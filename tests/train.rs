@@ -162,7 +162,7 @@ fn tiny_training_lowers_the_loss_and_writes_the_run_folder() {
     // PLY round trip: the file holds exactly the checkpoint's parameters.
     let ply = nvs::io::ply::read_gaussians(&folder.point_cloud()).unwrap();
     let ck = Checkpoint::load(&folder.checkpoint()).unwrap();
-    let from_ck = nvs::train::params::groups_to_gaussians(3, &ck.params);
+    let from_ck = nvs::train::params::groups_to_gaussians(3, ck.params);
     assert_eq!(ply, from_ck);
     std::fs::remove_dir_all(&dir).unwrap();
 }

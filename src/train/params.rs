@@ -84,17 +84,17 @@ pub fn gaussians_to_groups(g: &Gaussians) -> HostGroups {
     ]
 }
 
-pub fn groups_to_gaussians(sh_degree: u32, groups: &HostGroups) -> Gaussians {
+/// The Gaussians of `groups`, whose opacities and SH coefficients (most of the bytes) are moved, not
+/// copied.
+pub fn groups_to_gaussians(sh_degree: u32, groups: HostGroups) -> Gaussians {
+    let [means, log_scales, quats, raw_opacities, sh] = groups;
     Gaussians {
         sh_degree,
-        means: groups[0].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        log_scales: groups[1].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        quats: groups[2]
-            .chunks_exact(4)
-            .map(|c| [c[0], c[1], c[2], c[3]])
-            .collect(),
-        raw_opacities: groups[3].clone(),
-        sh: groups[4].clone(),
+        means: means.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        log_scales: log_scales.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        quats: quats.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        raw_opacities,
+        sh,
     }
 }
 
@@ -250,7 +250,7 @@ impl TrainParams {
     }
 
     pub fn download(&self, ctx: &GpuContext) -> Gaussians {
-        groups_to_gaussians(self.sh_degree, &self.download_params(ctx))
+        groups_to_gaussians(self.sh_degree, self.download_params(ctx))
     }
 
     /// The raw opacities of the live Gaussians (for MCMC sampling).
