@@ -254,7 +254,7 @@ impl GpuContext {
         if bytes == 0 {
             return out;
         }
-        let chunk = chunk.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+        let chunk = chunk.max(1).next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT).min(chunk),
