@@ -18,6 +18,9 @@ use crate::gpu::GpuContext;
 
 const FORMAT: &str = "nvs-train-checkpoint-1";
 const RADII: &str = "state.screen_radii";
+/// The tensor names' prefixes of the three sets of each group, in the order of [`Groups::Host`] and
+/// [`TrainParams::download_tensor`]: the parameters, Adam's first and second moments.
+const SETS: [&str; 3] = ["param", "exp_avg", "exp_avg_sq"];
 
 /// Writes a tensor's bytes and says how many it wrote.
 type WriteBytes<'a> = Box<dyn FnOnce(&mut dyn Write) -> Result<usize> + 'a>;
@@ -134,7 +137,7 @@ pub fn write(path: &Path, head: &CheckpointHead<'_>, groups: Groups<'_>) -> Resu
     let mut entries = Vec::new();
     for (gi, &g) in GROUPS.iter().enumerate() {
         let stride = group_stride(g, head.sh_degree) as usize;
-        for (set, prefix) in ["param", "exp_avg", "exp_avg_sq"].into_iter().enumerate() {
+        for (set, prefix) in SETS.into_iter().enumerate() {
             let name = format!("{prefix}.{}", g.name());
             let shape = vec![count, stride];
             entries.push(match groups {
@@ -370,7 +373,7 @@ impl Checkpoint {
         let mut sets: [HostGroups; 3] = std::array::from_fn(|_| std::array::from_fn(|_| Vec::new()));
         for (gi, &g) in GROUPS.iter().enumerate() {
             let stride = group_stride(g, sh_degree) as usize;
-            for (si, prefix) in ["param", "exp_avg", "exp_avg_sq"].iter().enumerate() {
+            for (si, prefix) in SETS.iter().enumerate() {
                 let name = format!("{prefix}.{}", g.name());
                 let t = tensors
                     .tensor(&name)
