@@ -5,7 +5,9 @@
 use nvs::camera::Camera;
 use nvs::gpu::{GpuContext, GpuOptions};
 use nvs::render::reference::{self, ReferenceOptions};
-use nvs::render::{Gaussians, GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
+use nvs::render::{
+    Gaussians, GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings, TileSize,
+};
 
 fn context(float_atomics: bool) -> GpuContext {
     GpuContext::with_options(GpuOptions { float_atomics }).expect("a wgpu adapter (lavapipe in CI)")
@@ -61,14 +63,7 @@ fn forward_case(
     let camera = reference::test_camera(size.0, size.1, seed);
     let scene = reference::random_scene(n, sh_degree, seed + 1, &camera);
     let background = [0.2, 0.5, 0.9];
-    let settings = RenderSettings {
-        background,
-        active_sh_degree: sh_degree,
-    };
     let gpu_scene = GpuGaussians::upload(ctx, &scene).unwrap();
-    let out = rasterizer.forward(ctx, &gpu_scene, &camera, &settings).unwrap();
-    let rgba = out.read_rgba(ctx);
-    let depth = out.read_depth(ctx);
     let cpu = reference::render(
         &scene,
         &camera,
@@ -76,6 +71,38 @@ fn forward_case(
         sh_degree,
         &ReferenceOptions::default(),
     );
+    // Every tile size composites each pixel's splats in the same order: the same image to the bit.
+    let mut first: Option<(Vec<[f32; 4]>, Vec<f32>)> = None;
+    for tiles in TileSize::ALL {
+        let settings = RenderSettings {
+            background,
+            active_sh_degree: sh_degree,
+            tiles,
+        };
+        let out = rasterizer.forward(ctx, &gpu_scene, &camera, &settings).unwrap();
+        let rgba = out.read_rgba(ctx);
+        let depth = out.read_depth(ctx);
+        check_forward(&out, &rgba, &depth, &cpu, (n, sh_degree, size, tiles));
+        match &first {
+            None => first = Some((rgba, depth)),
+            Some((rgba16, depth16)) => {
+                let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same(rgba.as_flattened(), rgba16.as_flattened()) && same(&depth, depth16),
+                    "the {tiles} render differs from the 16×16 one (n={n}, {size:?})"
+                );
+            }
+        }
+    }
+}
+
+fn check_forward(
+    out: &nvs::render::RenderOutput,
+    rgba: &[[f32; 4]],
+    depth: &[f32],
+    cpu: &reference::ReferenceImage,
+    (n, sh_degree, size, tiles): (usize, u32, (u32, u32), TileSize),
+) {
     let colour = compare(
         rgba.iter().flatten().map(|&v| f64::from(v)),
         cpu.rgba.iter().flatten().copied(),
@@ -89,8 +116,8 @@ fn forward_case(
         0.01,
     );
     eprintln!(
-        "forward n={n} sh={sh_degree} {}×{}: visible {} isects {}; rgba max |err| {:.2e} (worst {:?}); \
-         depth max |err| {:.2e}",
+        "forward n={n} sh={sh_degree} {}×{} tiles {tiles}: visible {} isects {}; rgba max |err| {:.2e} \
+         (worst {:?}); depth max |err| {:.2e}",
         size.0,
         size.1,
         out.num_visible,
@@ -101,11 +128,11 @@ fn forward_case(
     );
     assert!(
         colour.ratio <= 1.0,
-        "rgba off the reference: {colour:?} (n={n}, sh={sh_degree}, {size:?})"
+        "rgba off the reference: {colour:?} (n={n}, sh={sh_degree}, {size:?}, {tiles})"
     );
     assert!(
         depth_worst.ratio <= 1.0,
-        "depth off the reference: {depth_worst:?} (n={n}, {size:?})"
+        "depth off the reference: {depth_worst:?} (n={n}, {size:?}, {tiles})"
     );
 }
 
@@ -155,18 +182,26 @@ fn check_group(name: &str, gpu: &[f32], cpu: &[f64], abs: f64, rel: f64) -> Wors
 }
 
 /// How the kernels are built: float atomics native or CAS, subgroup sums or none, pixel quads per
-/// invocation (lavapipe's defaults are native, subgroups, 8).
+/// invocation at 16×16 (lavapipe's defaults are native, subgroups, 8), and the tiles rendered with.
 #[derive(Clone, Copy, Debug)]
 struct Variant {
     float_atomics: bool,
     subgroups: bool,
     quads: u32,
+    tiles: TileSize,
 }
 
 const DEFAULT: Variant = Variant {
     float_atomics: true,
     subgroups: true,
     quads: 8,
+    tiles: TileSize::Px16,
+};
+
+/// [`DEFAULT`] on 8×8 tiles (lavapipe: 8 lanes of 2 quads).
+const SMALL_TILES: Variant = Variant {
+    tiles: TileSize::Px8,
+    ..DEFAULT
 };
 
 fn variant_context(variant: Variant) -> (GpuContext, Rasterizer) {
@@ -198,6 +233,7 @@ fn backward_case_active(
     let settings = RenderSettings {
         background,
         active_sh_degree: sh_degree,
+        tiles: variant.tiles,
     };
     let gpu_scene = GpuGaussians::upload(&ctx, &scene).unwrap();
     let out = rasterizer.forward(&ctx, &gpu_scene, &camera, &settings).unwrap();
@@ -302,6 +338,10 @@ fn gradients_match_reference_native_atomics() {
             true,
         );
     }
+    backward_case(SMALL_TILES, 1, 0, (37, 29), 31, true);
+    backward_case(SMALL_TILES, 200, 3, (90, 70), 32, false);
+    backward_case(SMALL_TILES, 3000, 3, (100, 84), 33, true);
+    backward_case_active(SMALL_TILES, 200, (3, 1), (90, 70), 34, true);
 }
 
 #[test]
@@ -312,6 +352,17 @@ fn gradients_match_reference_cas_atomics() {
     };
     backward_case(cas, 16, 1, (50, 40), 21, true);
     backward_case(cas, 200, 3, (90, 70), 22, true);
+    backward_case(
+        Variant {
+            tiles: TileSize::Px8,
+            ..cas
+        },
+        200,
+        3,
+        (90, 70),
+        23,
+        true,
+    );
 }
 
 #[test]
@@ -321,21 +372,38 @@ fn other_kernel_variants_match_reference() {
             float_atomics: true,
             subgroups: false,
             quads: 1,
+            tiles: TileSize::Px16,
         },
         Variant {
             float_atomics: false,
             subgroups: false,
             quads: 2,
+            tiles: TileSize::Px16,
         },
         Variant {
             float_atomics: true,
             subgroups: true,
             quads: 1,
+            tiles: TileSize::Px16,
         },
         Variant {
             float_atomics: false,
             subgroups: true,
             quads: 4,
+            tiles: TileSize::Px16,
+        },
+        // 8×8 through workgroup memory: 16 invocations of one quad each, with and without subgroups.
+        Variant {
+            float_atomics: true,
+            subgroups: false,
+            quads: 4,
+            tiles: TileSize::Px8,
+        },
+        Variant {
+            float_atomics: false,
+            subgroups: true,
+            quads: 1,
+            tiles: TileSize::Px8,
         },
     ]
     .into_iter()
@@ -353,6 +421,7 @@ fn assert_all_finite(ctx: &GpuContext, scene: &Gaussians, camera: &Camera, what:
     let settings = RenderSettings {
         background: [0.1, 0.2, 0.3],
         active_sh_degree: scene.sh_degree,
+        tiles: TileSize::Px16,
     };
     let gpu_scene = GpuGaussians::upload(ctx, scene).unwrap();
     let out = rasterizer.forward(ctx, &gpu_scene, camera, &settings).unwrap();
@@ -489,6 +558,7 @@ fn hidden_gaussian_gets_zero_gradient() {
     let settings = RenderSettings {
         background: [0.5; 3],
         active_sh_degree: 0,
+        tiles: TileSize::Px16,
     };
     let gpu_scene = GpuGaussians::upload(&ctx, &scene).unwrap();
     let out = rasterizer.forward(&ctx, &gpu_scene, &camera, &settings).unwrap();
@@ -559,6 +629,7 @@ fn too_large_scene_is_a_clear_error() {
     let settings = RenderSettings {
         background: [0.0; 3],
         active_sh_degree: 0,
+        tiles: TileSize::Px16,
     };
     let error = format!(
         "{:#}",
@@ -610,6 +681,7 @@ fn screen_radii_match_reference_extents() {
     let settings = RenderSettings {
         background: [0.0; 3],
         active_sh_degree: 1,
+        tiles: TileSize::Px16,
     };
     let radii = ctx.storage_zeroed("radii", 300 * 4);
     let mut expected = vec![0.0f64; 300];

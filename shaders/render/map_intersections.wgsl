@@ -1,4 +1,4 @@
-// Binning of visible splats into 16×16 tiles (composed in src/render/rasterizer/kernels.rs;
+// Binning of visible splats into the render's tiles (composed in src/render/rasterizer/kernels.rs;
 // `project_common.wgsl` is prepended). After the depth sort: `gather_counts` puts the tile counts in
 // depth order for the prefix sum; `emit_intersections` writes one (tile id, compact splat) pair per
 // touched tile in depth order from the rectangles the count pass stored, never past the recorded count

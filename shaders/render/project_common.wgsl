@@ -3,7 +3,6 @@
 // src/render/mod.rs. The forward projection and the backward's recomputation both call
 // `project_gaussian`, so they agree.
 
-const TILE: u32 = 16u;
 const ALPHA_MIN: f32 = 0.00392156862745098; // 1/255
 const ALPHA_MAX: f32 = 0.99;
 const T_MIN: f32 = 1e-4;
@@ -40,7 +39,7 @@ struct RenderUniforms {
     tile_count: u32,
     // Screen radius above which a splat's intersections are also counted as oversized.
     oversized_radius: u32,
-    _pad5: u32,
+    tile_side: u32,
 }
 
 // One visible Gaussian as the rasterizer sees it (compact index order).
@@ -120,13 +119,14 @@ fn screen_radius(cov2d: vec3<f32>, opacity: f32) -> u32 {
     return u32(min(ceil(max(extent.x, extent.y)), 1e9));
 }
 
-// The tile rectangle of the contract's step 9; the count pass stores it and the emit pass reads it back,
-// so both see the same tiles.
+// The tile rectangle of the contract's step 9, in tiles of `u.tile_side`; the count pass stores it and
+// the emit pass reads it back, so both see the same tiles.
 fn tile_rect(u: RenderUniforms, mean2d: vec2<f32>, cov2d: vec3<f32>, opacity: f32) -> vec4<u32> {
     let extent = screen_extent(cov2d, opacity);
     let tiles = vec2<f32>(f32(u.tiles_x), f32(u.tiles_y));
-    let lo = floor((mean2d - extent) / f32(TILE));
-    let hi = ceil((mean2d + extent) / f32(TILE));
+    let side = f32(u.tile_side);
+    let lo = floor((mean2d - extent) / side);
+    let hi = ceil((mean2d + extent) / side);
     if !(is_finite(lo.x) && is_finite(lo.y) && is_finite(hi.x) && is_finite(hi.y)) {
         return vec4<u32>(0u);
     }
@@ -287,8 +287,9 @@ fn camera_centre(u: RenderUniforms) -> vec3<f32> {
     return -(transpose(camera_rotation(u)) * u.translation);
 }
 
-// The pixels of quad `g` (0..64) of tile `tile_xy`: column g mod 16, rows 4·(g / 16) to 4·(g / 16) + 3.
-// The forward and backward rasterizers both take their pixels from here, so they walk the same ones.
+// The pixels of quad `g` (0..side²/4) of tile `tile_xy` of side `side`: column g mod side, rows
+// 4·(g / side) to 4·(g / side) + 3. The forward and backward rasterizers both take their pixels from
+// here, so they walk the same ones.
 struct TileQuad {
     px: u32,
     cx: f32,
@@ -297,9 +298,9 @@ struct TileQuad {
     inside: vec4<bool>,
 }
 
-fn tile_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> TileQuad {
-    let px = tile_xy.x * TILE + g % TILE;
-    let pys = vec4<u32>(tile_xy.y * TILE + 4u * (g / TILE)) + vec4<u32>(0u, 1u, 2u, 3u);
+fn tile_quad(tile_xy: vec2<u32>, g: u32, side: u32, width: u32, height: u32) -> TileQuad {
+    let px = tile_xy.x * side + g % side;
+    let pys = vec4<u32>(tile_xy.y * side + 4u * (g / side)) + vec4<u32>(0u, 1u, 2u, 3u);
     let inside = vec4<bool>(px < width) & (pys < vec4<u32>(height));
     return TileQuad(px, f32(px) + 0.5, pys, vec4<f32>(pys) + 0.5, inside);
 }

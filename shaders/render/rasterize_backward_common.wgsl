@@ -1,8 +1,8 @@
 // What the two backward rasterization kernels share (`rasterize_backward.wgsl`,
 // `rasterize_backward_lanes.wgsl`; composed in src/render/rasterizer/kernels.rs; `project_common.wgsl`
 // and `grad_atomic.wgsl` are prepended; `//@if` lines are kept per flag; the rules: src/gpu/wgsl.rs): the
-// bindings, a quad's replay state and the gradient of one splat over a quad. One workgroup per 16×16
-// tile, pixels owned as in the forward. Each pixel replays its forward compositing front to back, up to
+// bindings, a quad's replay state and the gradient of one splat over a quad. One workgroup per tile
+// (`TILE` pixels a side), pixels owned as in the forward. Each pixel replays its forward compositing front to back, up to
 // the last intersection that contributed, and computes per splat the gradient of (2D mean, conic,
 // opacity, colour, depth); the kernels sum it over the tile and add it once per splat and batch to
 // `grad_out[compact · 10 + k]`, k = (mean x, mean y, conic a, b, c, opacity, r, g, b, z).
@@ -27,6 +27,7 @@ struct BackwardParams {
 @group(0) @binding(10) var<storage, read> v_depth: array<f32>;
 @group(0) @binding(11) var<storage, read_write> grad_out: array<GradAtomic>;
 
+const TILE: u32 = @TILEu;
 const THREADS: u32 = @THREADSu;
 const QUADS: u32 = @QUADSu;
 const GRADS: u32 = 10u;
@@ -55,7 +56,7 @@ struct BackwardQuad {
 
 fn backward_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> BackwardQuad {
     var q: BackwardQuad;
-    q.at = tile_quad(tile_xy, g, width, height);
+    q.at = tile_quad(tile_xy, g, TILE, width, height);
     q.t = vec4<f32>(1.0);
     for (var k = 0u; k < 4u; k++) {
         if q.at.inside[k] {

@@ -1,5 +1,5 @@
 // Backward rasterization through subgroup broadcasts, for adapters whose subgroup is exactly the tile's
-// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (composed in src/render/rasterizer/kernels.rs;
+// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each at 16×16, 2 at 8×8) (composed in src/render/rasterizer/kernels.rs;
 // `project_common.wgsl`, `grad_atomic.wgsl` and `rasterize_backward_common.wgsl` are prepended; `@q` lines are repeated per
 // quad and the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into
 // registers; the subgroup takes them in turn by broadcast, sums each one's gradient over the tile with a

@@ -1,6 +1,6 @@
 // What the two forward rasterization kernels share (`rasterize.wgsl`, `rasterize_lanes.wgsl`; composed
 // in src/render/rasterizer/kernels.rs; `project_common.wgsl` is prepended): the bindings, a quad's
-// compositing state and the compositing of one splat over a quad. One workgroup per 16×16 tile; each
+// compositing state and the compositing of one splat over a quad. One workgroup per tile (`TILE` pixels a side); each
 // invocation owns `QUADS` vec4 quads of pixels (a column of 4 pixels each), so that one splat read
 // serves many pixels. Besides RGBA and depth each pixel keeps the final transmittance and one past the
 // last intersection that contributed, which the backward replays up to.
@@ -14,6 +14,7 @@
 @group(0) @binding(6) var<storage, read_write> out_final_t: array<f32>;
 @group(0) @binding(7) var<storage, read_write> out_last: array<u32>;
 
+const TILE: u32 = @TILEu;
 const THREADS: u32 = @THREADSu;
 const QUADS: u32 = @QUADSu;
 
@@ -29,7 +30,7 @@ struct ForwardQuad {
 }
 
 fn forward_quad(tile_xy: vec2<u32>, g: u32, width: u32, height: u32) -> ForwardQuad {
-    let at = tile_quad(tile_xy, g, width, height);
+    let at = tile_quad(tile_xy, g, TILE, width, height);
     return ForwardQuad(at, vec4<f32>(1.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0),
         vec4<u32>(0u), !at.inside);
 }

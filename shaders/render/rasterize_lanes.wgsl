@@ -1,5 +1,5 @@
 // Forward rasterization through subgroup broadcasts, for adapters whose subgroup is exactly the tile's
-// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each) (composed in src/render/rasterizer/kernels.rs;
+// `THREADS` invocations (lavapipe: 8 lanes, 8 quads each at 16×16, 2 at 8×8) (composed in src/render/rasterizer/kernels.rs;
 // `project_common.wgsl` and `rasterize_common.wgsl` are prepended; `@q` lines are repeated per quad and
 // the `//@lanes{` block per lane). Each lane reads one splat of the next `THREADS` into registers and
 // the subgroup takes them in turn by broadcast: on a CPU adapter a workgroup-memory read costs a loop

@@ -12,8 +12,8 @@
 //!    constant lane. The block may hold `//@quads{` blocks (step 3 expands them).
 //! 3. Quads: each line containing `@q`, and each block between `//@quads{` and `//@}`, is written once
 //!    per pixel quad ([`Defs::quads`]) with `@q` replaced by the quad number, so every quad's state lives
-//!    in its own registers. On the other lines `@QUADS` becomes the quad count and `@THREADS` the
-//!    invocations per 16×16 tile (64 quads / quads per invocation).
+//!    in its own registers. On the other lines `@QUADS` becomes the quad count, `@TILE` the tile's side
+//!    and `@THREADS` the invocations per tile (its quads of 4 pixels / quads per invocation).
 //!
 //! A directive the [`Defs`] do not provide for (a `@q` with no quad count, an unknown flag, an unclosed
 //! block) is a bug in a kernel and panics.
@@ -26,8 +26,9 @@ pub struct Defs {
     /// `//@if float_atomics`: gradients are added with native `atomic<f32>` adds (else a
     /// compare-exchange loop on `atomic<u32>`).
     pub float_atomics: bool,
-    /// Pixel quads per rasterizer invocation, for `@q`, `//@quads{`, `@QUADS` and `@THREADS`.
-    pub quads: Option<u32>,
+    /// The tile and its pixel quads per rasterizer invocation, for `@q`, `//@quads{`, `@QUADS`, `@TILE`
+    /// and `@THREADS`.
+    pub quads: Option<TileQuads>,
     /// Subgroup lanes a `//@lanes{` block is repeated for.
     pub lanes: Option<u32>,
 }
@@ -50,9 +51,21 @@ impl Defs {
     }
 }
 
-/// Invocations per 16×16 tile (64 pixel quads) when each owns `quads` quads.
-pub fn threads_per_tile(quads: u32) -> u32 {
-    64 / quads
+/// A tile of the rasterizer and how its pixels are shared out: each invocation owns `quads` columns of
+/// 4 pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TileQuads {
+    /// The tile's side in pixels (a multiple of 4).
+    pub side: u32,
+    /// Pixel quads per invocation; divides the tile's `side² / 4`.
+    pub quads: u32,
+}
+
+impl TileQuads {
+    /// Invocations per tile.
+    pub fn threads(self) -> u32 {
+        self.side * self.side / 4 / self.quads
+    }
 }
 
 /// The WGSL of `parts`, joined by newlines, with the substitutions of the [module doc](self).
@@ -70,10 +83,10 @@ pub fn compose(parts: &[&str], defs: &Defs) -> String {
         }
     };
     match defs.quads {
-        Some(quads) => expand_quads(&source, quads),
+        Some(tile) => expand_quads(&source, tile),
         None => {
             assert!(
-                !["@q", "//@quads{", "@QUADS", "@THREADS"]
+                !["@q", "//@quads{", "@QUADS", "@TILE", "@THREADS"]
                     .iter()
                     .any(|d| source.contains(d)),
                 "a per-quad directive without a quad count"
@@ -141,8 +154,9 @@ fn expand_lanes(source: &str, lanes: u32) -> String {
     out
 }
 
-/// Step 3: `@q` lines and `//@quads{` … `//@}` blocks once per quad; `@QUADS`, `@THREADS`.
-fn expand_quads(source: &str, quads: u32) -> String {
+/// Step 3: `@q` lines and `//@quads{` … `//@}` blocks once per quad; `@QUADS`, `@TILE`, `@THREADS`.
+fn expand_quads(source: &str, tile: TileQuads) -> String {
+    let quads = tile.quads;
     let mut out = String::new();
     let mut block: Option<Vec<&str>> = None;
     let repeat = |out: &mut String, lines: &[&str]| {
@@ -167,7 +181,8 @@ fn expand_quads(source: &str, quads: u32) -> String {
                 out.push_str(
                     &line
                         .replace("@QUADS", &quads.to_string())
-                        .replace("@THREADS", &threads_per_tile(quads).to_string()),
+                        .replace("@TILE", &tile.side.to_string())
+                        .replace("@THREADS", &tile.threads().to_string()),
                 );
                 out.push('\n');
             }
@@ -262,8 +277,9 @@ mod tests {
     #[test]
     fn every_composed_kernel_is_valid_wgsl() {
         let all = every_kernel();
-        // 24 rasterizer variants of 8 kernels, and the sort, scan, MCMC, Adam and loss kernels.
-        assert_eq!(all.len(), 24 * 8 + 2 + 2 + 3 + 1 + 5);
+        // 48 rasterizer variants (3 stagings, 2 tile sizes, 4 quad counts, 2 atomics) of 8 kernels, and
+        // the sort, scan, MCMC, Adam and loss kernels.
+        assert_eq!(all.len(), 48 * 8 + 2 + 2 + 3 + 1 + 5);
         for kernel in &all {
             validated(kernel);
         }
@@ -365,18 +381,22 @@ mod tests {
 
     #[test]
     fn compose_substitutes_as_documented() {
-        let source =
-            "a\n//@if subgroups\nb\n//@else\nc\n//@end\nx_@q\n@QUADS + @THREADS\n//@lanes{\nl@k y_@q\n//@}\n";
+        let source = "a\n//@if subgroups\nb\n//@else\nc\n//@end\nx_@q\n@QUADS + @THREADS @TILE\n//@lanes{\nl@k y_@q\n//@}\n";
         let defs = Defs {
             subgroups: true,
             float_atomics: false,
-            quads: Some(2),
+            quads: Some(TileQuads { side: 16, quads: 2 }),
             lanes: Some(2),
         };
         assert_eq!(
             compose(&["p", source], &defs),
-            "p\na\nb\nx_0\nx_1\n2 + 32\nl0 y_0\nl0 y_1\nl1 y_0\nl1 y_1\n"
+            "p\na\nb\nx_0\nx_1\n2 + 32 16\nl0 y_0\nl0 y_1\nl1 y_0\nl1 y_1\n"
         );
+        let small = Defs {
+            quads: Some(TileQuads { side: 8, quads: 2 }),
+            ..defs
+        };
+        assert!(compose(&[source], &small).contains("\n2 + 8 8\n"));
         let plain = "a\n//@if float_atomics\nb\n//@else\nc\n//@end\nd";
         assert_eq!(compose(&[plain], &Defs::PLAIN), "a\nc\nd");
     }

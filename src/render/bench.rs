@@ -12,7 +12,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::gpu::GpuContext;
 use crate::render::reference;
-use crate::render::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
+use crate::render::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings, TileSize};
 
 #[derive(Args, Debug)]
 pub struct RenderBenchArgs {
@@ -55,6 +55,7 @@ pub fn run(args: RenderBenchArgs) -> Result<()> {
     let settings = RenderSettings {
         background: [0.0; 3],
         active_sh_degree: args.sh_degree,
+        tiles: TileSize::Px16,
     };
     let mut counts = args.counts.clone();
     counts.sort_unstable();

@@ -20,8 +20,9 @@
 //! 8. Centre `m = (fx·x/z + cx, fy·y/z + cy)` (unclamped).
 //! 9. `o = sigmoid(raw_opacity)`; cull when `o < 1/255`. Cutoff `thr = ln(255·o)`; half extents
 //!    `e = (sqrt(2·thr·a), sqrt(2·thr·c))`: the exact bounding box of the ellipse where `α ≥ 1/255`.
-//!    16×16 tiles touched: x in `[floor((m.x − e.x)/16), ceil((m.x + e.x)/16))` clipped to the image's
-//!    tiles, y likewise; cull when empty.
+//!    Tiles of side S touched (S = 16, or 8: [`TileSize`]): x in `[floor((m.x − e.x)/S), ceil((m.x + e.x)/S))`
+//!    clipped to the image's tiles, y likewise; cull when empty. The side changes only which tiles a
+//!    splat is binned into, never a pixel: every pixel a splat reaches lies in its tiles.
 //! 10. Colour: view direction `d = (μ − C)/|μ − C|` with camera centre `C = −Rᵀ·t`; per channel
 //!     `colour = Σ_k sh_k·Y_k(d) + 0.5`, then `max(colour, 0)`. `Y_k` are graphdeco's real SH (`eval_sh`),
 //!     with C0 = 0.28209479177387814, C1 = 0.4886025119029199 (`−C1·y, C1·z, −C1·x`),
@@ -54,8 +55,40 @@ pub mod rasterizer;
 pub mod reference;
 pub mod sort;
 
-/// Side of the square screen tiles, in pixels (the WGSL kernels use the same 16).
-pub const TILE_SIZE: u32 = 16;
+/// The square screen tiles a render bins its splats into. Both sides render the same image and
+/// gradients; they cost differently: a small tile stops compositing sooner where its pixels saturate
+/// and skips more of the empty screen, a large one makes fewer (tile, splat) intersections.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum TileSize {
+    /// 16×16 pixels (brush's and gsplat's tiles).
+    #[default]
+    Px16,
+    /// 8×8 pixels.
+    Px8,
+}
+
+impl TileSize {
+    pub const ALL: [TileSize; 2] = [TileSize::Px16, TileSize::Px8];
+
+    /// The side in pixels.
+    pub const fn side(self) -> u32 {
+        match self {
+            TileSize::Px16 => 16,
+            TileSize::Px8 => 8,
+        }
+    }
+
+    /// The tiles that cover a `width × height` image.
+    pub fn grid(self, width: u32, height: u32) -> (u32, u32) {
+        (width.div_ceil(self.side()), height.div_ceil(self.side()))
+    }
+}
+
+impl std::fmt::Display for TileSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{0}×{0}", self.side())
+    }
+}
 
 pub use gaussians::{Gaussians, sh_coeffs};
 pub use rasterizer::{

@@ -6,9 +6,13 @@
 //! sort of the visible splats by depth → gather of their tile counts in depth order and an exclusive
 //! prefix sum → `emit_intersections` (one (tile, splat) pair per touched tile, from the rectangle the
 //! count pass stored, so both agree exactly) → stable radix sort by tile id → `tile_ranges_from_sorted`
-//! → `rasterize` (one workgroup per 16×16 tile, front to back, early stop; each invocation owns
-//! [`default_pixel_quads`] vec4 quads of pixels, 8 on CPU adapters, so one read of a splat serves 32
-//! pixels).
+//! → `rasterize` (one workgroup per tile, front to back, early stop; each invocation owns
+//! [`default_pixel_quads`] vec4 quads of pixels at 16×16, 8 on CPU adapters, so one read of a splat
+//! serves 32 pixels).
+//!
+//! Tiles are 16×16 or 8×8 ([`TileSize`], per render in [`RenderSettings`]): the projection reads the
+//! side from the render's uniforms, the two rasterization kernels are built for each side (the 8×8
+//! ones on first use) with a quarter of the quads per invocation, so a tile keeps its invocations.
 //!
 //! Backward: `rasterize_backward` replays each tile front to back per pixel; each invocation sums its own
 //! pixels' gradients of (2D mean, conic, colour, opacity, depth) per splat in registers, the tile sums
@@ -38,17 +42,18 @@ mod buffers;
 mod forward;
 pub(crate) mod kernels;
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use anyhow::{Result, ensure};
 
 use crate::gpu::{BufferPool, GpuContext, Kernel};
+use crate::render::TileSize;
 use crate::render::prefix_sum::PrefixSum;
 use crate::render::sort::RadixSort;
 
 pub use buffers::{GpuGaussians, GpuGradients, HostGradients, RadiusTracking, RenderOutput, RenderSettings};
 pub use forward::render_rgb8;
-use kernels::{PIXEL_QUADS, RasterizerVariant};
+use kernels::{PIXEL_QUADS, RasterizerVariant, tile_quads};
 
 /// f32 values per projected splat (`Splat` in `project_common.wgsl`).
 const SPLAT_FLOATS: u64 = 10;
@@ -76,14 +81,33 @@ pub struct Rasterizer {
     gather_counts: Kernel,
     emit_intersections: Kernel,
     tile_ranges: Kernel,
-    rasterize: Kernel,
-    rasterize_backward: Kernel,
+    /// The two kernels built per tile size, in the order of [`TileSize::ALL`].
+    tile_kernels: [OnceLock<TileKernels>; 2],
+    /// Pixel quads per rasterizer invocation at 16×16.
+    quads: u32,
     project_backward: Kernel,
     reduce_camera_grads: Kernel,
     sort: RadixSort,
     prefix_sum: PrefixSum,
     /// Scratch and output buffers reused across renders (returned when a [`RenderOutput`] drops).
     pool: Arc<BufferPool>,
+}
+
+/// The rasterization kernels of one tile size.
+struct TileKernels {
+    rasterize: Kernel,
+    rasterize_backward: Kernel,
+}
+
+impl TileKernels {
+    fn new(ctx: &GpuContext, tiles: TileSize, quads: u32) -> TileKernels {
+        let variant = RasterizerVariant::for_context(ctx, tile_quads(tiles, quads));
+        let [_, _, _, _, rasterize, rasterize_backward, _, _] = kernels::kernel_sources(variant);
+        TileKernels {
+            rasterize: Kernel::new(ctx, &rasterize),
+            rasterize_backward: Kernel::new(ctx, &rasterize_backward),
+        }
+    }
 }
 
 /// Storage buffers the widest kernel binds (`project_backward`).
@@ -96,8 +120,8 @@ impl Rasterizer {
         Self::with_pixel_quads(ctx, default_pixel_quads(ctx))
     }
 
-    /// [`Rasterizer::new`] with `quads` (1, 2, 4 or 8) vec4 quads of pixels per rasterizer invocation: a
-    /// tuning knob; every choice renders the same image.
+    /// [`Rasterizer::new`] with `quads` (1, 2, 4 or 8) vec4 quads of pixels per rasterizer invocation
+    /// at 16×16 (at 8×8 a quarter, at least one): a tuning knob; every choice renders the same image.
     pub fn with_pixel_quads(ctx: &GpuContext, quads: u32) -> Result<Rasterizer> {
         ensure!(
             PIXEL_QUADS.contains(&quads),
@@ -118,19 +142,38 @@ impl Rasterizer {
             rasterize_backward,
             project_backward,
             reduce_camera_grads,
-        ] = kernels::kernel_sources(RasterizerVariant::for_context(ctx, quads)).map(|k| Kernel::new(ctx, &k));
+        ] = kernels::kernel_sources(RasterizerVariant::for_context(
+            ctx,
+            tile_quads(TileSize::Px16, quads),
+        ))
+        .map(|k| Kernel::new(ctx, &k));
         Ok(Rasterizer {
             project_forward,
             gather_counts,
             emit_intersections,
             tile_ranges,
-            rasterize,
-            rasterize_backward,
+            tile_kernels: [
+                OnceLock::from(TileKernels {
+                    rasterize,
+                    rasterize_backward,
+                }),
+                OnceLock::new(),
+            ],
+            quads,
             project_backward,
             reduce_camera_grads,
             sort: RadixSort::new(ctx),
             prefix_sum: PrefixSum::new(ctx),
             pool: Arc::new(BufferPool::default()),
         })
+    }
+
+    /// The rasterization kernels of `tiles`, built on first use.
+    fn tile_kernels(&self, ctx: &GpuContext, tiles: TileSize) -> &TileKernels {
+        let slot = TileSize::ALL
+            .iter()
+            .position(|&t| t == tiles)
+            .expect("every tile size has a slot");
+        self.tile_kernels[slot].get_or_init(|| TileKernels::new(ctx, tiles, self.quads))
     }
 }

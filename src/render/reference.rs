@@ -50,7 +50,10 @@ use nalgebra::{Matrix2x3, Matrix3, Vector3, Vector4};
 
 use crate::camera::Camera;
 use crate::render::gaussians::sigmoid;
-use crate::render::{Gaussians, TILE_SIZE, sh_coeffs};
+use crate::render::{Gaussians, TileSize, sh_coeffs};
+
+/// The reference bins into 16×16 tiles; its images and gradients are those of every [`TileSize`].
+const TILE_SIZE: u32 = TileSize::Px16.side();
 
 const NEAR_PLANE: f64 = 0.01;
 const QUAT_NORM2_MIN: f64 = 1e-12;

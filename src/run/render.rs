@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail, ensure};
 use super::{BackgroundArg, RunFolder, render_file_name};
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
+use crate::render::TileSize;
 use crate::render::orbit::{orbit, orbit_around_points};
 use crate::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings, render_rgb8};
 use crate::scene::Split;
@@ -223,6 +224,7 @@ pub fn render(request: &RenderRequest) -> Result<RenderSummary> {
             .as_ref()
             .map(|c| c.active_sh_degree(c.steps))
             .unwrap_or(gaussians.sh_degree),
+        tiles: TileSize::Px16,
     };
     let ctx = GpuContext::new()?;
     let rasterizer = Rasterizer::new(&ctx)?;

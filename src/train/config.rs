@@ -273,6 +273,7 @@ impl TrainConfig {
         crate::render::RenderSettings {
             background: self.background,
             active_sh_degree: self.active_sh_degree(step),
+            tiles: crate::render::TileSize::Px16,
         }
     }
 

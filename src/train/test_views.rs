@@ -449,6 +449,7 @@ pub fn optimise_test_views(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::render::TileSize;
     use crate::render::reference::{random_scene, test_camera};
     use crate::train::pose::refined_camera;
 
@@ -474,6 +475,7 @@ mod tests {
         let render = RenderSettings {
             background: [0.2, 0.3, 0.4],
             active_sh_degree: 0,
+            tiles: TileSize::Px16,
         };
         let rgba = rasterizer
             .forward(&ctx, &gaussians, &truth, &render)
@@ -660,6 +662,7 @@ mod tests {
         let render = RenderSettings {
             background: [0.0; 3],
             active_sh_degree: 0,
+            tiles: TileSize::Px16,
         };
         let target = image::Rgb32FImage::new(32, 24);
         let settings = TestPoseSettings {

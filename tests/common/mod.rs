@@ -7,7 +7,7 @@ use glam::{Mat4, Vec3};
 use nvs::camera::Camera;
 use nvs::gpu::GpuContext;
 use nvs::render::rasterizer::{GpuGaussians, Rasterizer, RenderSettings};
-use nvs::render::{Gaussians, gaussians::rgb_to_sh_dc};
+use nvs::render::{Gaussians, TileSize, gaussians::rgb_to_sh_dc};
 use nvs::scene::poses_json::{PoseEntry, write_poses_json};
 use nvs::scene::{LoadOptions, Scene, Split};
 use rand::{RngExt, SeedableRng};
@@ -70,6 +70,7 @@ pub fn synthetic_scene(
     let settings = RenderSettings {
         background: [1.0; 3],
         active_sh_degree: 0,
+        tiles: TileSize::Px16,
     };
     let mut entries = Vec::new();
     for (i, cam) in cameras.iter().enumerate() {

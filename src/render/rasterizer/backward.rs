@@ -92,25 +92,27 @@ impl Rasterizer {
         }
         encoder.clear_buffer(&splat_grads, 0, Some(splat_grads_bytes));
         ctx.profile_flush(&mut encoder, "backward: clear");
-        self.rasterize_backward.dispatch(
-            ctx,
-            &mut encoder,
-            &[
-                &output.uniforms,
-                &params,
-                &output.tile_ranges,
-                &output.isect_splats,
-                &output.splats,
-                &output.rgba,
-                &output.depth,
-                &output.final_t,
-                &output.last,
-                v_rgba,
-                v_depth,
-                &splat_grads,
-            ],
-            Workgroups::grid(output.tiles.0, output.tiles.1),
-        );
+        self.tile_kernels(ctx, output.settings.tiles)
+            .rasterize_backward
+            .dispatch(
+                ctx,
+                &mut encoder,
+                &[
+                    &output.uniforms,
+                    &params,
+                    &output.tile_ranges,
+                    &output.isect_splats,
+                    &output.splats,
+                    &output.rgba,
+                    &output.depth,
+                    &output.final_t,
+                    &output.last,
+                    v_rgba,
+                    v_depth,
+                    &splat_grads,
+                ],
+                Workgroups::grid(output.tiles.0, output.tiles.1),
+            );
         ctx.profile_flush(&mut encoder, "backward: rasterize");
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());

@@ -8,7 +8,7 @@ use anyhow::{Context, Result, ensure};
 use super::{CAMERA_GRADS, MIN_BINDING_BYTES, SPLAT_FLOATS};
 use crate::camera::Camera;
 use crate::gpu::{BufferPool, GpuContext};
-use crate::render::{Gaussians, sh_coeffs};
+use crate::render::{Gaussians, TileSize, sh_coeffs};
 
 /// The Gaussians' parameters as GPU storage buffers, in the layout of [`Gaussians`] (f32, tightly packed).
 pub struct GpuGaussians {
@@ -94,6 +94,8 @@ pub struct RenderSettings {
     /// SH degree used (coefficients above it are ignored and get zero gradient); clipped to the
     /// Gaussians' stored degree.
     pub active_sh_degree: u32,
+    /// The tiles the splats are binned into (the image is the same for every size).
+    pub tiles: TileSize,
 }
 
 /// What a training render records of its splats' screen radii.

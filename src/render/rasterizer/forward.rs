@@ -7,7 +7,7 @@ use super::kernels::RenderUniforms;
 use super::{MIN_BINDING_BYTES, Rasterizer, RenderOutput, RenderSettings, SPLAT_FLOATS};
 use crate::camera::Camera;
 use crate::gpu::{GpuContext, Workgroups};
-use crate::render::{TILE_SIZE, sh_coeffs};
+use crate::render::sh_coeffs;
 
 /// u32 counters of `project_forward` (see `project_forward.wgsl`), a multiple of 16 bytes.
 const COUNTERS: u64 = 8;
@@ -37,7 +37,7 @@ impl Rasterizer {
     ) -> Result<RenderOutput> {
         let (width, height) = (camera.width, camera.height);
         ensure!(width > 0 && height > 0, "cannot render a {width}×{height} image");
-        let tiles = (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE));
+        let tiles = settings.tiles.grid(width, height);
         let max_groups = ctx.limits.max_compute_workgroups_per_dimension;
         ensure!(
             tiles.0 <= max_groups && tiles.1 <= max_groups && tiles.0 < 1 << 16 && tiles.1 < 1 << 16,
@@ -76,6 +76,7 @@ impl Rasterizer {
             intersection_count: 0,
             tile_count: num_tiles,
             oversized_radius: tracking.as_ref().map_or(u32::MAX, |t| t.oversized_above),
+            tile_side: settings.tiles.side(),
             ..bytemuck::Zeroable::zeroed()
         };
         let uniform_buffer = ctx.params_from("render_uniforms", &uniforms);
@@ -208,7 +209,7 @@ impl Rasterizer {
                 &[&uniform_buffer, &isect_tiles, &tile_ranges],
                 Workgroups::covering(num_intersections, 256),
             );
-            self.rasterize.record(
+            self.tile_kernels(ctx, settings.tiles).rasterize.record(
                 ctx,
                 &mut pass,
                 &[

@@ -1,8 +1,9 @@
 //! The rasterizer's kernels: which files of `shaders/render/` each is composed from, for each way the
 //! kernels can be built on a device ([`RasterizerVariant`]), and the structs they read.
 
-use crate::gpu::wgsl::{Defs, threads_per_tile};
+use crate::gpu::wgsl::{Defs, TileQuads};
 use crate::gpu::{GpuContext, KernelSource};
+use crate::render::TileSize;
 
 const COMMON_WGSL: &str = include_str!("../../../shaders/render/project_common.wgsl");
 const SH_WGSL: &str = include_str!("../../../shaders/render/sh.wgsl");
@@ -23,6 +24,16 @@ const REDUCE_CAMERA_GRADS_WGSL: &str = include_str!("../../../shaders/render/red
 /// The pixel quads per invocation the kernels can be built for.
 pub const PIXEL_QUADS: [u32; 4] = [1, 2, 4, 8];
 
+/// The tile of `tiles` with `quads` pixel quads per invocation at 16×16: an 8×8 tile (a quarter of the
+/// quads) gets a quarter of them, at least one, so that a tile keeps its invocations where it can.
+pub fn tile_quads(tiles: TileSize, quads: u32) -> TileQuads {
+    let side = tiles.side();
+    TileQuads {
+        side,
+        quads: (quads * side * side / 256).max(1),
+    }
+}
+
 /// How the rasterization kernels read a tile's splats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TileStaging {
@@ -39,17 +50,17 @@ pub enum TileStaging {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RasterizerVariant {
     pub staging: TileStaging,
-    /// Pixel quads per rasterizer invocation, one of [`PIXEL_QUADS`].
-    pub quads: u32,
+    /// The tile and its pixel quads per rasterizer invocation (one of [`PIXEL_QUADS`]).
+    pub tile: TileQuads,
     /// Native `atomic<f32>` adds for the gradients.
     pub float_atomics: bool,
 }
 
 impl RasterizerVariant {
-    /// The variant for `ctx` with `quads` pixel quads per invocation.
-    pub fn for_context(ctx: &GpuContext, quads: u32) -> RasterizerVariant {
+    /// The variant for `ctx` with `tile`.
+    pub fn for_context(ctx: &GpuContext, tile: TileQuads) -> RasterizerVariant {
         let info = &ctx.adapter_info;
-        let threads = threads_per_tile(quads);
+        let threads = tile.threads();
         let staging = if !ctx.subgroups {
             TileStaging::Shared
         } else if info.subgroup_min_size == threads && info.subgroup_max_size == threads {
@@ -59,7 +70,7 @@ impl RasterizerVariant {
         };
         RasterizerVariant {
             staging,
-            quads,
+            tile,
             float_atomics: ctx.float_atomics,
         }
     }
@@ -73,13 +84,18 @@ impl RasterizerVariant {
             TileStaging::SharedWithSubgroups,
             TileStaging::Shared,
         ] {
-            for quads in PIXEL_QUADS {
-                for float_atomics in [false, true] {
-                    all.push(RasterizerVariant {
-                        staging,
-                        quads,
-                        float_atomics,
-                    });
+            for tiles in TileSize::ALL {
+                for quads in PIXEL_QUADS {
+                    for float_atomics in [false, true] {
+                        all.push(RasterizerVariant {
+                            staging,
+                            tile: TileQuads {
+                                side: tiles.side(),
+                                quads,
+                            },
+                            float_atomics,
+                        });
+                    }
                 }
             }
         }
@@ -92,8 +108,8 @@ impl RasterizerVariant {
         Defs {
             subgroups: self.staging != TileStaging::Shared,
             float_atomics: self.float_atomics,
-            quads: Some(self.quads),
-            lanes: (self.staging == TileStaging::Lanes).then(|| threads_per_tile(self.quads)),
+            quads: Some(self.tile),
+            lanes: (self.staging == TileStaging::Lanes).then(|| self.tile.threads()),
         }
     }
 }
@@ -186,7 +202,8 @@ crate::wgsl_struct! {
         pub tile_count: u32,
         /// Screen radius above which a splat's intersections are also counted as oversized.
         pub oversized_radius: u32,
-        pub _pad5: u32,
+        /// The tiles' side in pixels ([`TileSize::side`]).
+        pub tile_side: u32,
     }
 }
 
