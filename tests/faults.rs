@@ -145,7 +145,8 @@ fn train_lego(run: &Path, steps: &str, extra: &[&str]) -> (bool, String) {
 }
 
 /// A run folder is not trained over by mistake: a used folder needs `--resume` or `--force`, `--resume`
-/// refuses settings that contradict the run and extends it with a larger `--steps`.
+/// refuses settings that contradict the run and extends it with a larger `--steps` (and takes a new
+/// `--tiles`, which changes only its speed).
 #[test]
 fn train_keeps_an_existing_run() {
     let dir = temp_dir("train-used");
@@ -168,7 +169,7 @@ fn train_keeps_an_existing_run() {
         checkpoint
     );
 
-    let (ok, stderr) = train_lego(&run, "30", &["--resume"]);
+    let (ok, stderr) = train_lego(&run, "30", &["--resume", "--tiles", "8"]);
     assert!(
         ok && stderr.contains("extending the run from 20 to 30 steps"),
         "{stderr}"
@@ -176,6 +177,7 @@ fn train_keeps_an_existing_run() {
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["steps"], 30);
+    assert_eq!(config["tiles"], "8");
 
     // A folder of other files is not a run folder either; --force replaces a run.
     let photos = dir.join("photos");

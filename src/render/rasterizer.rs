@@ -168,6 +168,11 @@ impl Rasterizer {
         })
     }
 
+    /// Builds the kernels of `tiles` now rather than at their first render.
+    pub fn prepare(&self, ctx: &GpuContext, tiles: TileSize) {
+        self.tile_kernels(ctx, tiles);
+    }
+
     /// The rasterization kernels of `tiles`, built on first use.
     fn tile_kernels(&self, ctx: &GpuContext, tiles: TileSize) -> &TileKernels {
         let slot = TileSize::ALL

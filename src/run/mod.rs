@@ -209,8 +209,8 @@ fn absolute(path: &Path) -> PathBuf {
 }
 
 /// `--resume` continues the saved run: a scene or a flag given on the command line that differs from
-/// config.json is refused (only a larger `--steps`, which extends the run, is taken). Flags left at
-/// their defaults say nothing.
+/// config.json is refused (only a larger `--steps`, which extends the run, and `--tiles`, which changes
+/// only its speed, are taken). Flags left at their defaults say nothing.
 fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig> {
     let path = run.config();
     let mut saved = run
@@ -238,7 +238,7 @@ fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig
     for id in &request.given {
         // Where each flag is saved in config.json; flags that are not settings say nothing here.
         let pointers: Vec<String> = match id.as_str() {
-            "out" | "resume" | "force" | "scene" | "steps" | "view" | "port" | "host" => continue,
+            "out" | "resume" | "force" | "scene" | "steps" | "tiles" | "view" | "port" | "host" => continue,
             "init_count" => vec!["/random_init_count".into()],
             "protocol" => vec!["/test_pose/protocol".into()],
             "test_pose_steps" => vec!["/test_pose/steps".into()],
@@ -278,6 +278,9 @@ fn resumed_config(request: &TrainRequest, run: &RunFolder) -> Result<TrainConfig
             path.display(),
             contradictions.join(", ")
         );
+    }
+    if request.given.iter().any(|g| g == "tiles") {
+        saved.tiles = asked.tiles;
     }
     if extends && asked.steps > saved.steps {
         crate::errln!("extending the run from {} to {} steps", saved.steps, asked.steps);

@@ -178,6 +178,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
     let mut psnr: Option<f64> = None;
     let mut interrupted = false;
     let mut last_footprint_warning: Option<u64> = None;
+    let mut tiles_said: Option<crate::render::TileSize> = None;
     let mut time_left = TimeLeft::default();
     let mut eta = String::new();
     // Snapshots written for `nvs view`, and the seconds they took.
@@ -186,6 +187,22 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         let step = trainer.step + 1;
         trainer.step(step % 10 == 0 || step == end)?;
         bar.inc(1);
+        if let Some(probe) = trainer.take_probe()
+            && tiles_said != Some(probe.chosen)
+        {
+            tiles_said = Some(probe.chosen);
+            bar.suspend(|| {
+                crate::errln!(
+                    "step {}: training on {} tiles, the faster here (a step took {:.2} s on 16×16 and {:.2} s on \
+                     8×8; timed again every {} steps)",
+                    probe.step,
+                    probe.chosen,
+                    probe.seconds[0],
+                    probe.seconds[1],
+                    crate::train::tiles::PROBE_EVERY
+                )
+            });
+        }
         if config.eval_every > 0 && step % config.eval_every == 0 && step < config.steps {
             psnr = trainer.quick_psnr()?;
         }

@@ -42,6 +42,9 @@ pub struct TrainBenchArgs {
     /// little: the phases no longer overlap).
     #[arg(long)]
     pub profile: bool,
+    /// Tiles of the renders: auto (as `nvs train`: timed every 500 steps, the faster kept), 16 or 8.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub tiles: super::tiles::TileChoice,
 }
 
 pub fn run(args: TrainBenchArgs) -> Result<()> {
@@ -61,6 +64,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         random_init_count: args.init_count,
         eval_every: 0,
         checkpoint_every: 0,
+        tiles: args.tiles,
         ..TrainConfig::default()
     };
     let cams: Vec<Camera> = scene.train_views().map(|v| v.camera).collect();
@@ -114,7 +118,7 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let mib = |m: Option<f64>| m.map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "n/a".into());
     crate::outln!(
         "  RSS {} at the first timed step, {} after the last; last 100 steps: up to {:.2} intersections \
-         per pixel, {:.2} tiles per splat, largest screen radius {} px, {:.1} % of the intersections above \
+         per pixel, {:.2} tiles per splat (of 16×16 tiles), largest screen radius {} px, {:.1} % of the intersections above \
          the relocation bound of {} px",
         mib(rss_start),
         mib(rss_end),
@@ -124,6 +128,16 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
         100.0 * footprint.oversized_share,
         trainer.footprint_bounds().max_screen_radius
     );
+    match trainer.tiles.last {
+        Some(probe) => crate::outln!(
+            "  tiles {} (probe at step {}: a step took {:.1} ms on 16×16, {:.1} ms on 8×8)",
+            probe.chosen,
+            probe.step,
+            1e3 * probe.seconds[0],
+            1e3 * probe.seconds[1]
+        ),
+        None => crate::outln!("  tiles {} (no probe)", trainer.tiles.current()),
+    }
     if let Some(profile) = ctx.set_profiling(false) {
         for (phase, total) in &profile.phases {
             crate::outln!("  {phase:<28} {:8.1} ms/step", 1e3 * total / args.steps as f64);

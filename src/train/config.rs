@@ -175,6 +175,12 @@ pub struct TrainConfig {
     #[serde(default = "default_snapshot_every")]
     #[arg(long, default_value_t = default_snapshot_every())]
     pub snapshot_every: u64,
+    /// Tiles of the training renders: auto (the faster of 16×16 and 8×8, timed on the run's own steps
+    /// every 500 steps), 16 or 8. The image is the same; only the time differs. A resumed run takes
+    /// the flag.
+    #[serde(default)]
+    #[arg(long, value_enum, default_value = "auto")]
+    pub tiles: super::tiles::TileChoice,
     #[arg(skip = TrainConfig::default().sh_degree_interval)]
     pub sh_degree_interval: u64,
     #[arg(skip = TrainConfig::default().max_sh_degree)]
@@ -222,6 +228,7 @@ impl Default for TrainConfig {
             eval_views: 8,
             checkpoint_every: 5000,
             snapshot_every: default_snapshot_every(),
+            tiles: Default::default(),
             sh_degree_interval: 1000,
             max_sh_degree: 3,
             ssim_weight: 0.2,
@@ -268,7 +275,8 @@ impl TrainConfig {
         )
     }
 
-    /// How the model is rendered at `step`; after the last step, how the finished run renders.
+    /// How the model is rendered at `step` (on 16×16 tiles; the trainer picks its own tiles); after the
+    /// last step, how the finished run renders.
     pub fn render_settings(&self, step: u64) -> crate::render::RenderSettings {
         crate::render::RenderSettings {
             background: self.background,

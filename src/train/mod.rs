@@ -4,7 +4,7 @@
 //! moments (growing with the Gaussian count), [`adam`] the GPU optimiser, [`loss`] the GPU
 //! 0.8·L1 + 0.2·(1 − SSIM), [`mcmc`] the noise, regularisers and relocation/growth, [`pose`] the 9-D camera
 //! residuals, [`init`] the initial Gaussians, [`config`] every setting and schedule, [`checkpoint`] resume,
-//! [`bench`] `nvs bench train`.
+//! [`tiles`] the tile size of each step, [`bench`] `nvs bench train`.
 
 pub mod adam;
 pub mod bench;
@@ -17,4 +17,5 @@ pub mod mcmc;
 pub mod params;
 pub mod pose;
 pub mod test_views;
+pub mod tiles;
 pub mod trainer;

@@ -20,10 +20,11 @@ use super::loss::TrainingLoss;
 use super::mcmc::{FootprintBounds, McmcKernels, RefineReport, noise_seed};
 use super::params::{GROUPS, Group, TrainParams};
 use super::pose::PoseRefiner;
+use super::tiles::{ProbeResult, TileChooser};
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
-use crate::render::Gaussians;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
+use crate::render::{Gaussians, TileSize};
 use crate::scene::{Scene, View};
 
 fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
@@ -133,6 +134,10 @@ pub struct Trainer<'a> {
     pub last_refine: Option<RefineReport>,
     /// `config.max_gaussians`, or fewer where the adapter cannot bind that many rows in one buffer.
     pub gaussian_cap: u32,
+    /// The tiles of each step (`config.tiles`).
+    pub tiles: TileChooser,
+    /// A probe finished since [`Trainer::take_probe`].
+    new_probe: Option<ProbeResult>,
 }
 
 /// Bytes per Gaussian of the widest parameter buffer (the SH coefficients).
@@ -155,7 +160,8 @@ pub fn adapter_gaussian_cap(ctx: &GpuContext, sh_degree: u32) -> u32 {
     u32::try_from(limit / row_bytes).unwrap_or(u32::MAX)
 }
 
-/// How much a render costs, from its counters.
+/// How much a render costs, from its counters. Counts of tiles are of 16×16 tiles, whatever the render
+/// used (an 8×8 render's are divided by 4), so that steps on either size compare.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Footprint {
     /// (tile, Gaussian) intersections per image pixel; each costs a tile's pixels of blending.
@@ -172,7 +178,8 @@ pub struct Footprint {
 impl Footprint {
     fn of(output: &crate::render::RenderOutput) -> Footprint {
         let pixels = f64::from(output.width) * f64::from(output.height);
-        let intersections = f64::from(output.num_intersections);
+        let side = f64::from(output.settings.tiles.side());
+        let intersections = f64::from(output.num_intersections) * (side / 16.0).powi(2);
         Footprint {
             intersections_per_pixel: intersections / pixels,
             tiles_per_splat: intersections / f64::from(output.num_visible.max(1)),
@@ -285,11 +292,17 @@ impl<'a> Trainer<'a> {
             }
         };
         let grads = grads_for(ctx, &params);
+        let rasterizer = match rasterizer {
+            Some(r) => r,
+            None => Arc::new(Rasterizer::new(ctx)?),
+        };
+        let config_tiles = config.tiles;
+        if config_tiles != super::tiles::TileChoice::Px16 {
+            // Built now, so that no timed step pays for compiling them.
+            rasterizer.prepare(ctx, TileSize::Px8);
+        }
         Ok(Trainer {
-            rasterizer: match rasterizer {
-                Some(r) => r,
-                None => Arc::new(Rasterizer::new(ctx)?),
-            },
+            rasterizer,
             adam: AdamKernel::new(ctx),
             adam_slots: (0..GROUPS.len()).map(|_| AdamSlot::new(ctx)).collect(),
             mcmc: McmcKernels::new(ctx),
@@ -308,6 +321,8 @@ impl<'a> Trainer<'a> {
             footprint: Footprint::default(),
             last_refine: None,
             gaussian_cap,
+            tiles: TileChooser::new(config_tiles),
+            new_probe: None,
         })
     }
 
@@ -361,7 +376,16 @@ impl<'a> Trainer<'a> {
         let step = self.step + 1;
         let index = self.view_of_step(step);
         let camera = self.train_camera(index);
-        let settings = self.settings(step);
+        let (tiles, probe) = self.tiles.plan(step);
+        let settings = RenderSettings {
+            tiles,
+            ..self.settings(step)
+        };
+        // A probe step is timed from an idle GPU to an idle GPU, its refinement left out.
+        let probe_start = probe.then(|| {
+            ctx.wait();
+            std::time::Instant::now()
+        });
         let gaussians = gpu_view(&self.params);
         self.grads.count = self.params.count;
         ctx.profile_start();
@@ -487,6 +511,12 @@ impl<'a> Trainer<'a> {
             self.last_loss = Some(l[0]);
         }
         ctx.profile_lap("pose and loss readback");
+        if let Some(start) = probe_start {
+            ctx.wait();
+            if let Some(result) = self.tiles.record(tiles, start.elapsed().as_secs_f64()) {
+                self.new_probe = Some(result);
+            }
+        }
         if self.config.is_refine_step(step) {
             let mut rng = step_rng(self.config.seed, 2, step);
             let before = self.params.capacity;
@@ -522,6 +552,11 @@ impl<'a> Trainer<'a> {
             max_world_scale: mcmc.max_world_scale * self.scale.length,
             max_screen_radius: (mcmc.max_screen_share * longest as f32).ceil() as u32,
         }
+    }
+
+    /// The tile probe that finished since the last call, if one did.
+    pub fn take_probe(&mut self) -> Option<ProbeResult> {
+        self.new_probe.take()
     }
 
     /// The largest footprint of the steps since the last call, and a fresh start.
