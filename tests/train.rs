@@ -411,6 +411,73 @@ fn train_steps(
     trainer.checkpoint()
 }
 
+/// The tile size changes what a step costs, not what it trains: 8×8 and 16×16 training agree within
+/// the tolerance of the GPU's float atomics, and `auto` probes both at step 10 and trains on the one
+/// it timed faster.
+#[test]
+fn both_tile_sizes_train_alike() {
+    use nvs::render::TileSize;
+    use nvs::train::tiles::{PROBE_ORDER, TileChoice};
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("tiles");
+    let scene = synthetic_scene(
+        &ctx,
+        &raster,
+        &dir.join("scene"),
+        &object(200, 9),
+        &orbit_cameras(8, 48),
+    );
+    let config = small_config(&scene.root, 40);
+    let initial = random_init(&scene, &config);
+    let trained = |tiles: TileChoice| {
+        let config = TrainConfig {
+            tiles,
+            ..config.clone()
+        };
+        let mut trainer = Trainer::new(&ctx, Some(raster.clone()), config, &scene, &initial, None).unwrap();
+        let mut probes = Vec::new();
+        for _ in 0..30 {
+            trainer.step(false).unwrap();
+            probes.extend(trainer.take_probe());
+        }
+        (trainer.checkpoint(), probes)
+    };
+    let (sixteen, none) = trained(TileChoice::Px16);
+    assert!(none.is_empty(), "a fixed size probed: {none:?}");
+    let (eight, _) = trained(TileChoice::Px8);
+    let (auto, probes) = trained(TileChoice::Auto);
+    assert_eq!(probes.len(), 1, "{probes:?}");
+    let probe = probes[0];
+    assert_eq!(probe.step, 10);
+    assert!(
+        probe.seconds.iter().all(|&s| s > 0.0 && s.is_finite()),
+        "{probe:?}"
+    );
+    let faster = if probe.seconds[1] < probe.seconds[0] {
+        TileSize::Px8
+    } else {
+        TileSize::Px16
+    };
+    assert_eq!(probe.chosen, faster);
+    assert_eq!(PROBE_ORDER.iter().filter(|&&t| t == TileSize::Px8).count(), 4);
+    let share_off = |x: &[f32], y: &[f32], tol: f32| {
+        x.iter().zip(y).filter(|(x, y)| (*x - *y).abs() > tol).count() as f64 / x.len().max(1) as f64
+    };
+    for other in [&eight, &auto] {
+        assert_eq!((other.step, other.count), (sixteen.step, sixteen.count));
+        for gi in 0..5 {
+            let off = share_off(&sixteen.params[gi], &other.params[gi], 1e-2);
+            assert!(
+                off <= 0.02,
+                "{:.1} % of group {gi} differs by more than 1e-2",
+                off * 100.0
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The same capture in another unit of length (every position × 10, as metres against decimetres)
 /// trains to the same Gaussians and camera corrections, scaled: the MCMC noise, the scale regulariser and
 /// the pose translation rate are in the scene's length unit. With the constants in the poses' own unit
@@ -575,7 +642,9 @@ fn giant_splats_are_relocated() {
     // Large enough images (25 tiles) that a splat over all of one costs many times a normal one.
     let cameras = orbit_cameras(12, 80);
     let scene = synthetic_scene(&ctx, &raster, &dir.join("scene"), &object(300, 7), &cameras);
-    let config = small_config(&scene.root, 300);
+    let mut config = small_config(&scene.root, 300);
+    // The runs' counters are compared, so all render on the same tiles.
+    config.tiles = nvs::train::tiles::TileChoice::Px16;
     let initial = random_init(&scene, &config);
     let mut giant = initial.clone();
     // 40 of the 400 with σ 40 (ten times the cameras' distance to the object), opaque.

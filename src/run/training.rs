@@ -17,7 +17,7 @@ use crate::render::rasterizer::Rasterizer;
 use crate::scene::Scene;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::TrainConfig;
-use crate::train::trainer::{OVERSIZED_SHARE_WARNING, TILES_PER_SPLAT_WARNING, Trainer};
+use crate::train::trainer::{OVERSIZED_SHARE_WARNING, Trainer};
 
 /// What a finished (or interrupted) run reports.
 #[derive(Clone, Debug)]
@@ -213,11 +213,13 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
                 last_footprint_warning = Some(step);
                 bar.suspend(|| {
                     crate::errln!(
-                        "warning: step {step}: renders are costly: splats cover up to {:.1} tiles on average \
-                         (warning above {TILES_PER_SPLAT_WARNING}), {:.0} % of the intersections are of splats \
+                        "warning: step {step}: renders are costly: splats cover up to {:.1} {} tiles on \
+                         average (warning above {}), {:.0} % of the intersections are of splats \
                          whose screen radius passes the relocation bound of {bound} px (warning above {:.0} \
                          %), {:.1} intersections per pixel, largest screen radius {} px{}",
                         footprint.tiles_per_splat,
+                        footprint.tiles,
+                        footprint.tiles_per_splat_warning(),
                         100.0 * footprint.oversized_share,
                         100.0 * OVERSIZED_SHARE_WARNING,
                         footprint.intersections_per_pixel,

@@ -118,12 +118,13 @@ pub fn run(args: TrainBenchArgs) -> Result<()> {
     let mib = |m: Option<f64>| m.map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "n/a".into());
     crate::outln!(
         "  RSS {} at the first timed step, {} after the last; last 100 steps: up to {:.2} intersections \
-         per pixel, {:.2} tiles per splat (of 16×16 tiles), largest screen radius {} px, {:.1} % of the intersections above \
+         per pixel, {:.2} tiles per splat (of {} tiles), largest screen radius {} px, {:.1} % of the intersections above \
          the relocation bound of {} px",
         mib(rss_start),
         mib(rss_end),
         footprint.intersections_per_pixel,
         footprint.tiles_per_splat,
+        footprint.tiles,
         footprint.max_screen_radius,
         100.0 * footprint.oversized_share,
         trainer.footprint_bounds().max_screen_radius

@@ -160,10 +160,10 @@ pub fn adapter_gaussian_cap(ctx: &GpuContext, sh_degree: u32) -> u32 {
     u32::try_from(limit / row_bytes).unwrap_or(u32::MAX)
 }
 
-/// How much a render costs, from its counters. Counts of tiles are of 16×16 tiles, whatever the render
-/// used (an 8×8 render's are divided by 4), so that steps on either size compare.
+/// How much a render costs, from its counters, in the tiles it was rendered on.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Footprint {
+    pub tiles: TileSize,
     /// (tile, Gaussian) intersections per image pixel; each costs a tile's pixels of blending.
     pub intersections_per_pixel: f64,
     /// Intersections per visible Gaussian: the tiles a splat covers on average.
@@ -178,9 +178,9 @@ pub struct Footprint {
 impl Footprint {
     fn of(output: &crate::render::RenderOutput) -> Footprint {
         let pixels = f64::from(output.width) * f64::from(output.height);
-        let side = f64::from(output.settings.tiles.side());
-        let intersections = f64::from(output.num_intersections) * (side / 16.0).powi(2);
+        let intersections = f64::from(output.num_intersections);
         Footprint {
+            tiles: output.settings.tiles,
             intersections_per_pixel: intersections / pixels,
             tiles_per_splat: intersections / f64::from(output.num_visible.max(1)),
             max_screen_radius: output.max_screen_radius,
@@ -188,8 +188,13 @@ impl Footprint {
         }
     }
 
+    /// The larger of two footprints; one of other tiles replaces this one.
     fn max(self, other: Footprint) -> Footprint {
+        if self.tiles != other.tiles {
+            return other;
+        }
         Footprint {
+            tiles: self.tiles,
             intersections_per_pixel: self.intersections_per_pixel.max(other.intersections_per_pixel),
             tiles_per_splat: self.tiles_per_splat.max(other.tiles_per_splat),
             max_screen_radius: self.max_screen_radius.max(other.max_screen_radius),
@@ -202,7 +207,13 @@ impl Footprint {
     /// [`OVERSIZED_SHARE_WARNING`] of the work. A single splat wider than the image is neither: it adds
     /// one intersection per tile.
     pub fn is_costly(&self) -> bool {
-        self.tiles_per_splat > TILES_PER_SPLAT_WARNING || self.oversized_share > OVERSIZED_SHARE_WARNING
+        self.tiles_per_splat > self.tiles_per_splat_warning()
+            || self.oversized_share > OVERSIZED_SHARE_WARNING
+    }
+
+    /// [`TILES_PER_SPLAT_WARNING`] in this footprint's tiles: the same area of the screen.
+    pub fn tiles_per_splat_warning(&self) -> f64 {
+        TILES_PER_SPLAT_WARNING * (16.0 / f64::from(self.tiles.side())).powi(2)
     }
 }
 
@@ -397,7 +408,10 @@ impl<'a> Trainer<'a> {
         let output =
             self.rasterizer
                 .forward_tracking_radii(ctx, &gaussians, &camera, &settings, Some(tracking))?;
-        self.footprint = self.footprint.max(Footprint::of(&output));
+        // A probe's steps are left out: the footprint is of the renders the run makes.
+        if !probe {
+            self.footprint = self.footprint.max(Footprint::of(&output));
+        }
         ctx.profile_lap("forward");
         let li = self.loss_for(camera.width, camera.height)?;
         let target = &self.targets[index];
