@@ -31,6 +31,9 @@ pub struct RenderBenchArgs {
     /// SH degree of the random scenes.
     #[arg(long, default_value_t = 3)]
     pub sh_degree: u32,
+    /// Side of the tiles: 16 or 8.
+    #[arg(long, value_enum, default_value = "16")]
+    pub tiles: TileSize,
 }
 
 /// One row of the table.
@@ -55,7 +58,7 @@ pub fn run(args: RenderBenchArgs) -> Result<()> {
     let settings = RenderSettings {
         background: [0.0; 3],
         active_sh_degree: args.sh_degree,
-        tiles: TileSize::Px16,
+        tiles: args.tiles,
     };
     let mut counts = args.counts.clone();
     counts.sort_unstable();
@@ -90,6 +93,7 @@ pub fn run(args: RenderBenchArgs) -> Result<()> {
     }
     progress.finish_and_clear();
 
+    crate::outln!("tiles {}", settings.tiles);
     crate::outln!(
         "{:>9} {:>6} {:>9} {:>11} {:>11} {:>14} {:>12}",
         "gaussians",

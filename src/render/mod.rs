@@ -58,12 +58,14 @@ pub mod sort;
 /// The square screen tiles a render bins its splats into. Both sides render the same image and
 /// gradients; they cost differently: a small tile stops compositing sooner where its pixels saturate
 /// and skips more of the empty screen, a large one makes fewer (tile, splat) intersections.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum TileSize {
     /// 16×16 pixels (brush's and gsplat's tiles).
     #[default]
+    #[value(name = "16")]
     Px16,
     /// 8×8 pixels.
+    #[value(name = "8")]
     Px8,
 }
 
