@@ -11,7 +11,7 @@
 //!    ([`Defs::lanes`]) with `@k` replaced by the lane number, because `subgroupBroadcast` takes a
 //!    constant lane. The block may hold `//@quads{` blocks (step 3 expands them).
 //! 3. Quads: each line containing `@q`, and each block between `//@quads{` and `//@}`, is written once
-//!    per pixel quad ([`Defs::quads`]) with `@q` replaced by the quad number, so every quad's state lives
+//!    per pixel quad ([`Defs::tile`]) with `@q` replaced by the quad number, so every quad's state lives
 //!    in its own registers. On the other lines `@QUADS` becomes the quad count, `@TILE` the tile's side
 //!    and `@THREADS` the invocations per tile (its quads of 4 pixels / quads per invocation).
 //!
@@ -28,7 +28,7 @@ pub struct Defs {
     pub float_atomics: bool,
     /// The tile and its pixel quads per rasterizer invocation, for `@q`, `//@quads{`, `@QUADS`, `@TILE`
     /// and `@THREADS`.
-    pub quads: Option<TileQuads>,
+    pub tile: Option<TileQuads>,
     /// Subgroup lanes a `//@lanes{` block is repeated for.
     pub lanes: Option<u32>,
 }
@@ -38,7 +38,7 @@ impl Defs {
     pub const PLAIN: Defs = Defs {
         subgroups: false,
         float_atomics: false,
-        quads: None,
+        tile: None,
         lanes: None,
     };
 
@@ -82,7 +82,7 @@ pub fn compose(parts: &[&str], defs: &Defs) -> String {
             source
         }
     };
-    match defs.quads {
+    match defs.tile {
         Some(tile) => expand_quads(&source, tile),
         None => {
             assert!(
@@ -385,7 +385,7 @@ mod tests {
         let defs = Defs {
             subgroups: true,
             float_atomics: false,
-            quads: Some(TileQuads { side: 16, quads: 2 }),
+            tile: Some(TileQuads { side: 16, quads: 2 }),
             lanes: Some(2),
         };
         assert_eq!(
@@ -393,7 +393,7 @@ mod tests {
             "p\na\nb\nx_0\nx_1\n2 + 32 16\nl0 y_0\nl0 y_1\nl1 y_0\nl1 y_1\n"
         );
         let small = Defs {
-            quads: Some(TileQuads { side: 8, quads: 2 }),
+            tile: Some(TileQuads { side: 8, quads: 2 }),
             ..defs
         };
         assert!(compose(&[source], &small).contains("\n2 + 8 8\n"));

@@ -108,7 +108,7 @@ impl RasterizerVariant {
         Defs {
             subgroups: self.staging != TileStaging::Shared,
             float_atomics: self.float_atomics,
-            quads: Some(self.tile),
+            tile: Some(self.tile),
             lanes: (self.staging == TileStaging::Lanes).then(|| self.tile.threads()),
         }
     }
