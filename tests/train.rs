@@ -439,7 +439,11 @@ fn both_tile_sizes_train_alike() {
         let mut probes = Vec::new();
         for _ in 0..30 {
             trainer.step(false).unwrap();
-            probes.extend(trainer.take_probe());
+            if let Some(probe) = trainer.tiles.last
+                && probes.last() != Some(&probe)
+            {
+                probes.push(probe);
+            }
         }
         (trainer.checkpoint(), probes)
     };

@@ -187,7 +187,7 @@ pub fn train(job: &TrainJob, initial: impl FnOnce() -> Result<Gaussians>) -> Res
         let step = trainer.step + 1;
         trainer.step(step % 10 == 0 || step == end)?;
         bar.inc(1);
-        if let Some(probe) = trainer.take_probe()
+        if let Some(probe) = trainer.tiles.last
             && tiles_said != Some(probe.chosen)
         {
             tiles_said = Some(probe.chosen);

@@ -66,10 +66,8 @@ pub struct ProbeResult {
 pub struct TileChooser {
     choice: TileChoice,
     current: TileSize,
-    /// The step the running probe started at and its timed steps so far.
-    probe: Option<(u64, Vec<(TileSize, f64)>)>,
-    /// The step the last probe of this process started at.
-    last_probe: Option<u64>,
+    /// The step the running probe started at and its timed steps so far (in [`PROBE_ORDER`]).
+    probe: Option<(u64, Vec<f64>)>,
     /// Steps planned by this chooser (this process's steps).
     steps_seen: u64,
     /// The last finished probe.
@@ -85,7 +83,6 @@ impl TileChooser {
                 TileChoice::Auto | TileChoice::Px16 => TileSize::Px16,
             },
             probe: None,
-            last_probe: None,
             steps_seen: 0,
             last: None,
         }
@@ -106,10 +103,9 @@ impl TileChooser {
         if self.probe.is_none()
             && self.steps_seen > WARM_UP
             && step % 100 == PROBE_PHASE
-            && self.last_probe.is_none_or(|s| step >= s + PROBE_EVERY)
+            && self.last.is_none_or(|last| step >= last.step + PROBE_EVERY)
         {
             self.probe = Some((step, Vec::with_capacity(PROBE_ORDER.len())));
-            self.last_probe = Some(step);
         }
         match &self.probe {
             Some((_, timed)) => (PROBE_ORDER[timed.len()], true),
@@ -117,20 +113,21 @@ impl TileChooser {
         }
     }
 
-    /// The seconds of a probe step planned with `tiles`. Returns the probe's result when it was the
-    /// probe's last step.
-    pub fn record(&mut self, tiles: TileSize, seconds: f64) -> Option<ProbeResult> {
+    /// The seconds of the probe step [`TileChooser::plan`] gave last. Returns the probe's result when
+    /// it was the probe's last step.
+    pub fn record(&mut self, seconds: f64) -> Option<ProbeResult> {
         let (start, timed) = self.probe.as_mut()?;
-        timed.push((tiles, seconds));
+        timed.push(seconds);
         if timed.len() < PROBE_ORDER.len() {
             return None;
         }
         let seconds = TileSize::ALL.map(|size| {
             median(
-                timed
+                PROBE_ORDER
                     .iter()
-                    .filter(|(t, _)| *t == size)
-                    .map(|&(_, s)| s)
+                    .zip(timed.iter())
+                    .filter(|&(&t, _)| t == size)
+                    .map(|(_, &s)| s)
                     .collect(),
             )
         });
@@ -179,7 +176,7 @@ mod tests {
             let (t, probe) = chooser.plan(step);
             tiles.push(t);
             if probe {
-                results.extend(chooser.record(t, cost(step, t)));
+                results.extend(chooser.record(cost(step, t)));
             }
         }
         (tiles, results)

@@ -20,7 +20,7 @@ use super::loss::TrainingLoss;
 use super::mcmc::{FootprintBounds, McmcKernels, RefineReport, noise_seed};
 use super::params::{GROUPS, Group, TrainParams};
 use super::pose::PoseRefiner;
-use super::tiles::{ProbeResult, TileChooser};
+use super::tiles::TileChooser;
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
@@ -134,10 +134,8 @@ pub struct Trainer<'a> {
     pub last_refine: Option<RefineReport>,
     /// `config.max_gaussians`, or fewer where the adapter cannot bind that many rows in one buffer.
     pub gaussian_cap: u32,
-    /// The tiles of each step (`config.tiles`).
+    /// The tiles of each step (`config.tiles`); its last probe is `tiles.last`.
     pub tiles: TileChooser,
-    /// A probe finished since [`Trainer::take_probe`].
-    new_probe: Option<ProbeResult>,
 }
 
 /// Bytes per Gaussian of the widest parameter buffer (the SH coefficients).
@@ -333,7 +331,6 @@ impl<'a> Trainer<'a> {
             last_refine: None,
             gaussian_cap,
             tiles: TileChooser::new(config_tiles),
-            new_probe: None,
         })
     }
 
@@ -527,9 +524,7 @@ impl<'a> Trainer<'a> {
         ctx.profile_lap("pose and loss readback");
         if let Some(start) = probe_start {
             ctx.wait();
-            if let Some(result) = self.tiles.record(tiles, start.elapsed().as_secs_f64()) {
-                self.new_probe = Some(result);
-            }
+            self.tiles.record(start.elapsed().as_secs_f64());
         }
         if self.config.is_refine_step(step) {
             let mut rng = step_rng(self.config.seed, 2, step);
@@ -566,11 +561,6 @@ impl<'a> Trainer<'a> {
             max_world_scale: mcmc.max_world_scale * self.scale.length,
             max_screen_radius: (mcmc.max_screen_share * longest as f32).ceil() as u32,
         }
-    }
-
-    /// The tile probe that finished since the last call, if one did.
-    pub fn take_probe(&mut self) -> Option<ProbeResult> {
-        self.new_probe.take()
     }
 
     /// The largest footprint of the steps since the last call, and a fresh start.
