@@ -430,14 +430,127 @@ fn nerfstudio_fisheye_and_its_filename_split() {
     assert!((x - 0.3 * theta_d / 0.5).abs() < 1e-12 && (y - 0.4 * theta_d / 0.5).abs() < 1e-12);
     assert_eq!(d.distort([0.0, 0.0]), [0.0, 0.0]);
     assert_eq!(scene.views[0].load_rgb([0.0; 3]).unwrap().dimensions(), (40, 30));
-    // OPENCV with k3/k4 (no such coefficients in that model) and a model nvs lacks: refused by name.
+    // OPENCV with nerfstudio's k4 (an r⁸ term no COLMAP model has) and a model nvs lacks: refused by name.
     write_transforms(&dir, "transforms.json", &body("OPENCV"));
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));
-    assert!(err.contains("k3/k4") && err.contains("frame 0"), "{err}");
+    assert!(err.contains("k4 is given") && err.contains("frame 0"), "{err}");
+    // OPENCV with k3 alone is FULL_OPENCV.
+    write_transforms(
+        &dir,
+        "transforms.json",
+        &body("OPENCV").replace(r#""k4": 0.0005"#, r#""k4": 0"#),
+    );
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    assert_eq!(
+        scene.views[0].distortion,
+        Some(Distortion::FullOpencv {
+            k1: 0.05,
+            k2: -0.01,
+            p1: 0.0,
+            p2: 0.0,
+            k3: 0.002,
+            k4: 0.0,
+            k5: 0.0,
+            k6: 0.0
+        })
+    );
     write_transforms(&dir, "transforms.json", &body("EQUIRECTANGULAR"));
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));
     assert!(err.contains("EQUIRECTANGULAR is not supported"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Every perspective camera model of COLMAP 4.2.1, through a binary and a text model: the rays of
+/// `tests/fixtures/cameras/colmap_models.json` land on the pixels pycolmap's `img_from_cam` gave them,
+/// those pixels undistort back to the rays, and each model's distortion survives poses.json.
+#[test]
+fn every_colmap_model_projects_as_colmap_does() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json");
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let cases = fixture["cases"].as_array().unwrap();
+    let numbers = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let mut model = ColmapModel::default();
+    for (i, case) in cases.iter().enumerate() {
+        let id = i as u32 + 1;
+        model.cameras.insert(
+            id,
+            ColmapCamera {
+                id,
+                model: case["model"].as_str().unwrap().to_string(),
+                width: case["width"].as_u64().unwrap(),
+                height: case["height"].as_u64().unwrap(),
+                params: numbers(&case["params"]),
+            },
+        );
+    }
+    let dir = scratch("colmap-models");
+    for format in ["bin", "txt"] {
+        let sub = dir.join(format);
+        std::fs::create_dir_all(&sub).unwrap();
+        let read = if format == "bin" {
+            model.write_binary(&sub).unwrap();
+            ColmapModel::read_binary(&sub).unwrap()
+        } else {
+            model.write_text(&sub).unwrap();
+            ColmapModel::read_text(&sub).unwrap()
+        };
+        assert_eq!(read.cameras, model.cameras, "{format}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    let mut distorted_models = 0;
+    for (case, camera) in cases.iter().zip(model.cameras.values()) {
+        let name = &camera.model;
+        let (k, distortion) = nvs::scene::colmap_intrinsics(camera).unwrap();
+        let [fx, fy, cx, cy] = k.map(f64::from);
+        let rays = case["rays"].as_array().unwrap();
+        let pixels = case["pixels"].as_array().unwrap();
+        assert_eq!(rays.len(), 49, "{name}");
+        for (ray, pixel) in rays.iter().zip(pixels) {
+            let (ray, pixel) = (numbers(ray), numbers(pixel));
+            let [xd, yd] = distortion.map_or([ray[0], ray[1]], |d| d.distort([ray[0], ray[1]]));
+            let (u, v) = (fx * xd + cx, fy * yd + cy);
+            let err = (u - pixel[0]).hypot(v - pixel[1]);
+            assert!(
+                err < 1e-9,
+                "{name} {ray:?}: ({u}, {v}) against COLMAP's {pixel:?} ({err:e} px)"
+            );
+            if let Some(d) = distortion {
+                let back = d
+                    .undistort([(pixel[0] - cx) / fx, (pixel[1] - cy) / fy])
+                    .unwrap_or_else(|| panic!("{name}: {pixel:?} does not undistort"));
+                let err = (back[0] - ray[0]).hypot(back[1] - ray[1]);
+                assert!(err < 1e-9, "{name} {ray:?}: undistorted to {back:?} ({err:e})");
+            }
+        }
+        if let Some(d) = distortion {
+            distorted_models += 1;
+            let entry = serde_json::to_string(&d).unwrap();
+            let back: Distortion = serde_json::from_str(&entry).unwrap();
+            assert_eq!(back, d, "{entry}");
+            assert!(
+                entry.contains(&format!(r#""model":"{}""#, poses_json_model(name))),
+                "{entry}"
+            );
+        }
+    }
+    // All but SIMPLE_PINHOLE and PINHOLE have a distortion.
+    assert_eq!(distorted_models, cases.len() - 2);
+}
+
+/// The poses.json model name a COLMAP model is read as.
+fn poses_json_model(colmap: &str) -> &str {
+    match colmap {
+        "SIMPLE_RADIAL_FISHEYE" | "RADIAL_FISHEYE" | "SIMPLE_FISHEYE" | "FISHEYE" => "OPENCV_FISHEYE",
+        "SIMPLE_DIVISION" => "DIVISION",
+        other => other,
+    }
 }
 
 /// A COLMAP model of the first `n` lego training views (PINHOLE), with a few points.
@@ -572,13 +685,9 @@ fn colmap_intrinsics_and_bad_models() {
         "{err}"
     );
 
-    std::fs::write(
-        sparse.join("cameras.txt"),
-        "1 THIN_PRISM_FISHEYE 64 48 50 50 32 24 0 0 0 0 0 0 0 0\n",
-    )
-    .unwrap();
+    std::fs::write(sparse.join("cameras.txt"), "1 EQUIRECTANGULAR 64 48 64 48\n").unwrap();
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));
-    assert!(err.contains("THIN_PRISM_FISHEYE is not supported"), "{err}");
+    assert!(err.contains("EQUIRECTANGULAR is not supported"), "{err}");
     // OPENCV_FISHEYE is read, with its four coefficients.
     std::fs::write(
         sparse.join("cameras.txt"),

@@ -9,7 +9,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::Camera;
 
-/// Lens distortion still present in an image, COLMAP's models on normalised image coordinates.
+/// Lens distortion still present in an image: COLMAP's perspective camera models, each as the map
+/// from a ray's ideal normalised coordinates (`x/z`, `y/z`) to the distorted ones, with COLMAP's
+/// parameter names. SIMPLE_PINHOLE and PINHOLE have none; SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE,
+/// SIMPLE_FISHEYE and FISHEYE are [`Distortion::OpencvFisheye`] with fewer coefficients, SIMPLE_DIVISION
+/// is [`Distortion::Division`] with one focal length.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum Distortion {
@@ -26,6 +30,21 @@ pub enum Distortion {
         p1: f64,
         p2: f64,
     },
+    /// OPENCV with OpenCV's rational radial factor `(1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)`.
+    FullOpencv {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+        k3: f64,
+        k4: f64,
+        k5: f64,
+        k6: f64,
+    },
+    /// Devernay and Faugeras' field-of-view model: radius `r` is imaged at `atan(2 r tan(ω/2)) / ω`.
+    Fov {
+        omega: f64,
+    },
     /// The equidistant fisheye of OpenCV and COLMAP: the ray's angle θ is imaged at
     /// `θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`.
     OpencvFisheye {
@@ -34,6 +53,63 @@ pub enum Distortion {
         k3: f64,
         k4: f64,
     },
+    /// The equidistant fisheye's point `θ (x, y) / r` moved by four radial terms in θ², OPENCV's
+    /// tangential terms and a thin prism (`sx1 θ²`, `sy1 θ²`).
+    ThinPrismFisheye {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+        k3: f64,
+        k4: f64,
+        sx1: f64,
+        sy1: f64,
+    },
+    /// Project Aria's FISHEYE624: the equidistant point scaled by `1 + k0 θ² + … + k5 θ¹²`, then
+    /// tangential (`p0`, `p1`) and thin-prism terms (`s0 r² + s1 r⁴`, `s2 r² + s3 r⁴`) on the result.
+    RadTanThinPrismFisheye {
+        k0: f64,
+        k1: f64,
+        k2: f64,
+        k3: f64,
+        k4: f64,
+        k5: f64,
+        p0: f64,
+        p1: f64,
+        s0: f64,
+        s1: f64,
+        s2: f64,
+        s3: f64,
+    },
+    /// Fitzgibbon's division model: the ideal point is the distorted one divided by `1 + k r_d²`.
+    Division {
+        k: f64,
+    },
+    /// The enhanced unified camera model: `(x, y) / (α √(β r² + 1) + 1 − α)`.
+    Eucm {
+        alpha: f64,
+        beta: f64,
+    },
+}
+
+/// A ray's ideal normalised coordinates turned into the equidistant fisheye's, `θ (x, y) / r` with
+/// `θ = atan r` (COLMAP's `FisheyeFromNormal`).
+fn equidistant([x, y]: [f64; 2]) -> [f64; 2] {
+    let r = x.hypot(y);
+    if r > f64::EPSILON {
+        let s = r.atan() / r;
+        [x * s, y * s]
+    } else {
+        [x, y]
+    }
+}
+
+/// OPENCV's tangential terms at `[x, y]`, `r2 = x² + y²`.
+fn tangential(p1: f64, p2: f64, [x, y]: [f64; 2], r2: f64) -> [f64; 2] {
+    [
+        2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+        p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+    ]
 }
 
 impl Distortion {
@@ -42,13 +118,30 @@ impl Distortion {
         match *self {
             Distortion::SimpleRadial { k1 } => k1 == 0.0,
             Distortion::Radial { k1, k2 } => k1 == 0.0 && k2 == 0.0,
-            Distortion::Opencv { k1, k2, p1, p2 } => k1 == 0.0 && k2 == 0.0 && p1 == 0.0 && p2 == 0.0,
+            Distortion::Opencv { k1, k2, p1, p2 } => [k1, k2, p1, p2] == [0.0; 4],
+            Distortion::FullOpencv {
+                k1,
+                k2,
+                p1,
+                p2,
+                k3,
+                k4,
+                k5,
+                k6,
+            } => [k1, k2, p1, p2, k3, k4, k5, k6] == [0.0; 8],
+            Distortion::Fov { omega } => omega == 0.0,
+            Distortion::Division { k } => k == 0.0,
+            Distortion::Eucm { alpha, .. } => alpha == 0.0,
             // θ is not tan θ: a fisheye without coefficients is still no pinhole.
-            Distortion::OpencvFisheye { .. } => false,
+            Distortion::OpencvFisheye { .. }
+            | Distortion::ThinPrismFisheye { .. }
+            | Distortion::RadTanThinPrismFisheye { .. } => false,
         }
     }
 
-    /// The distorted normalised coordinates of the ideal ones `[x, y]` (COLMAP's models).
+    /// The distorted normalised coordinates of the ideal ones `[x, y]`, as COLMAP's `ImgFromCam`
+    /// computes them; NaN where the model images no such ray (the division model with k > 0 and
+    /// the EUCM beyond their reach).
     pub fn distort(&self, [x, y]: [f64; 2]) -> [f64; 2] {
         let r2 = x * x + y * y;
         match *self {
@@ -59,36 +152,125 @@ impl Distortion {
             }
             Distortion::Opencv { k1, k2, p1, p2 } => {
                 let d = 1.0 + k1 * r2 + k2 * r2 * r2;
-                [
-                    x * d + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-                    y * d + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
-                ]
+                let [tx, ty] = tangential(p1, p2, [x, y], r2);
+                [x * d + tx, y * d + ty]
+            }
+            Distortion::FullOpencv {
+                k1,
+                k2,
+                p1,
+                p2,
+                k3,
+                k4,
+                k5,
+                k6,
+            } => {
+                let d = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)));
+                let [tx, ty] = tangential(p1, p2, [x, y], r2);
+                [x * d + tx, y * d + ty]
+            }
+            Distortion::Fov { omega } => {
+                // COLMAP's factor, with its series where the closed form loses precision.
+                const EPSILON: f64 = 1e-4;
+                let omega2 = omega * omega;
+                let factor = if omega2 < EPSILON {
+                    omega2 * r2 / 3.0 - omega2 / 12.0 + 1.0
+                } else if r2 < EPSILON {
+                    let t = (omega / 2.0).tan();
+                    -2.0 * t * (4.0 * r2 * t * t - 3.0) / (3.0 * omega)
+                } else {
+                    let r = r2.sqrt();
+                    (r * 2.0 * (omega / 2.0).tan()).atan() / (r * omega)
+                };
+                [x * factor, y * factor]
             }
             Distortion::OpencvFisheye { k1, k2, k3, k4 } => {
-                let r = r2.sqrt();
-                if r < 1e-12 {
-                    return [x, y];
+                let [u, v] = equidistant([x, y]);
+                let t2 = u * u + v * v;
+                let d = 1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)));
+                [u * d, v * d]
+            }
+            Distortion::ThinPrismFisheye {
+                k1,
+                k2,
+                p1,
+                p2,
+                k3,
+                k4,
+                sx1,
+                sy1,
+            } => {
+                let [u, v] = equidistant([x, y]);
+                let t2 = u * u + v * v;
+                let d = 1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)));
+                let [tx, ty] = tangential(p1, p2, [u, v], t2);
+                [u * d + tx + sx1 * t2, v * d + ty + sy1 * t2]
+            }
+            Distortion::RadTanThinPrismFisheye {
+                k0,
+                k1,
+                k2,
+                k3,
+                k4,
+                k5,
+                p0,
+                p1,
+                s0,
+                s1,
+                s2,
+                s3,
+            } => {
+                let [u, v] = equidistant([x, y]);
+                let t2 = u * u + v * v;
+                let d = 1.0 + t2 * (k0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * (k4 + t2 * k5)))));
+                let [a, b] = [u * d, v * d];
+                let s2r = a * a + b * b;
+                // Aria's p0 multiplies what OpenCV's p2 does.
+                let [tx, ty] = tangential(p1, p0, [a, b], s2r);
+                let s4r = s2r * s2r;
+                [a + tx + s0 * s2r + s1 * s4r, b + ty + s2 * s2r + s3 * s4r]
+            }
+            Distortion::Division { k } => {
+                // The distorted radius solves k r r_d² − r_d + r = 0 (COLMAP's root of the quadratic).
+                let disc = 1.0 - 4.0 * r2 * k;
+                if disc < 0.0 {
+                    return [f64::NAN; 2];
                 }
-                let theta = r.atan();
-                let t2 = theta * theta;
-                let theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
-                [x * theta_d / r, y * theta_d / r]
+                let s = 2.0 / (1.0 + disc.sqrt());
+                [x * s, y * s]
+            }
+            Distortion::Eucm { alpha, beta } => {
+                let rho2 = beta * r2 + 1.0;
+                let den = alpha * rho2.max(0.0).sqrt() + 1.0 - alpha;
+                if rho2 < 0.0 || den <= 0.0 {
+                    return [f64::NAN; 2];
+                }
+                [x / den, y / den]
             }
         }
     }
 
     /// The ideal normalised coordinates whose distortion is `[xd, yd]`, found as COLMAP's iterative
     /// undistortion finds them: Newton's method from the distorted point with a numerical Jacobian
-    /// (SIMPLE_RADIAL by Newton on the radius alone). `None` where it does not converge, as beyond the
+    /// (SIMPLE_RADIAL by Newton on the radius alone, the division model in closed form). `None` where it does not converge, as beyond the
     /// radius up to which the model is invertible.
     pub fn undistort(&self, [xd, yd]: [f64; 2]) -> Option<[f64; 2]> {
-        if let Distortion::SimpleRadial { k1 } = *self {
-            let [x, y] = crate::geometry::distortion::undistort(k1, [xd, yd]);
-            let [rx, ry] = crate::geometry::distortion::distort(k1, [x, y]);
-            return ((rx - xd).hypot(ry - yd) <= 1e-9 * (1.0 + xd.hypot(yd))).then_some([x, y]);
+        let exact = |[x, y]: [f64; 2]| {
+            let [rx, ry] = self.distort([x, y]);
+            ((rx - xd).hypot(ry - yd) <= 1e-9 * (1.0 + xd.hypot(yd))).then_some([x, y])
+        };
+        match *self {
+            Distortion::SimpleRadial { k1 } => {
+                return exact(crate::geometry::distortion::undistort(k1, [xd, yd]));
+            }
+            Distortion::Division { k } => {
+                let d = 1.0 + k * (xd * xd + yd * yd);
+                return exact([xd / d, yd / d]);
+            }
+            _ => {}
         }
-        // The Jacobian by central differences: the models are smooth polynomials (in θ for the
-        // fisheye) and a step of 1e-7 keeps its error far below the tolerance.
+        // The Jacobian by central differences: the models are smooth where they are invertible and a
+        // step of 1e-7 keeps its error far below the tolerance.
         const H: f64 = 1e-7;
         let mut p = [xd, yd];
         for _ in 0..50 {
@@ -131,7 +313,8 @@ impl Distortion {
 
 /// The image an ideal pinhole `camera` would have taken, from `image` (at the camera's size) taken
 /// through `distortion`: each pixel centre is distorted into the source and sampled bilinearly
-/// (clamped at the borders), as COLMAP's image undistorter does with the camera kept.
+/// (clamped at the borders), as COLMAP's image undistorter does with the camera kept; black where the
+/// lens images no such ray.
 pub fn undistort_image(
     image: &image::Rgb32FImage,
     camera: &Camera,
@@ -158,6 +341,9 @@ pub fn undistort_image(
     };
     image::Rgb32FImage::from_fn(w, h, |i, j| {
         let [xd, yd] = distortion.distort([(f64::from(i) + 0.5 - cx) / fx, (f64::from(j) + 0.5 - cy) / fy]);
+        if !(xd.is_finite() && yd.is_finite()) {
+            return image::Rgb([0.0; 3]);
+        }
         image::Rgb(sample(fx * xd + cx, fy * yd + cy))
     })
 }
@@ -248,6 +434,48 @@ mod tests {
                 k2: -0.01,
                 k3: 0.002,
                 k4: -0.0005,
+            },
+            Distortion::FullOpencv {
+                k1: -0.15,
+                k2: 0.03,
+                p1: 0.002,
+                p2: -0.001,
+                k3: 0.004,
+                k4: 0.01,
+                k5: -0.002,
+                k6: 0.0005,
+            },
+            Distortion::Fov { omega: 0.9 },
+            Distortion::Fov { omega: 0.005 },
+            Distortion::ThinPrismFisheye {
+                k1: 0.05,
+                k2: -0.01,
+                p1: 0.001,
+                p2: -0.002,
+                k3: 0.002,
+                k4: -0.0005,
+                sx1: 0.0008,
+                sy1: -0.0006,
+            },
+            Distortion::RadTanThinPrismFisheye {
+                k0: 0.03,
+                k1: -0.01,
+                k2: 0.004,
+                k3: -0.002,
+                k4: 0.0005,
+                k5: -0.0001,
+                p0: 0.001,
+                p1: -0.002,
+                s0: 0.0008,
+                s1: -0.0003,
+                s2: -0.0006,
+                s3: 0.0002,
+            },
+            Distortion::Division { k: -0.12 },
+            Distortion::Division { k: 0.1 },
+            Distortion::Eucm {
+                alpha: 0.6,
+                beta: 1.1,
             },
         ];
         for d in models {

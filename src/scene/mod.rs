@@ -410,9 +410,10 @@ fn load_transforms(root: &Path) -> Result<Scene> {
     })
 }
 
-/// COLMAP intrinsics → `[fx, fy, cx, cy]` and distortion.
+/// COLMAP intrinsics → `[fx, fy, cx, cy]` and distortion, for every perspective model of COLMAP 4.
 pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Option<Distortion>)> {
     let p = &camera.params;
+    let fisheye = |k1, k2, k3, k4| Some(Distortion::OpencvFisheye { k1, k2, k3, k4 });
     let (k, d) = match camera.model.as_str() {
         "SIMPLE_PINHOLE" => ([p[0], p[0], p[1], p[2]], None),
         "PINHOLE" => ([p[0], p[1], p[2], p[3]], None),
@@ -433,18 +434,67 @@ pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Opt
                 p2: p[7],
             }),
         ),
-        "OPENCV_FISHEYE" => (
+        "FULL_OPENCV" => (
             [p[0], p[1], p[2], p[3]],
-            Some(Distortion::OpencvFisheye {
+            Some(Distortion::FullOpencv {
                 k1: p[4],
                 k2: p[5],
-                k3: p[6],
-                k4: p[7],
+                p1: p[6],
+                p2: p[7],
+                k3: p[8],
+                k4: p[9],
+                k5: p[10],
+                k6: p[11],
+            }),
+        ),
+        "FOV" => ([p[0], p[1], p[2], p[3]], Some(Distortion::Fov { omega: p[4] })),
+        "OPENCV_FISHEYE" => ([p[0], p[1], p[2], p[3]], fisheye(p[4], p[5], p[6], p[7])),
+        "SIMPLE_RADIAL_FISHEYE" => ([p[0], p[0], p[1], p[2]], fisheye(p[3], 0.0, 0.0, 0.0)),
+        "RADIAL_FISHEYE" => ([p[0], p[0], p[1], p[2]], fisheye(p[3], p[4], 0.0, 0.0)),
+        "SIMPLE_FISHEYE" => ([p[0], p[0], p[1], p[2]], fisheye(0.0, 0.0, 0.0, 0.0)),
+        "FISHEYE" => ([p[0], p[1], p[2], p[3]], fisheye(0.0, 0.0, 0.0, 0.0)),
+        "THIN_PRISM_FISHEYE" => (
+            [p[0], p[1], p[2], p[3]],
+            Some(Distortion::ThinPrismFisheye {
+                k1: p[4],
+                k2: p[5],
+                p1: p[6],
+                p2: p[7],
+                k3: p[8],
+                k4: p[9],
+                sx1: p[10],
+                sy1: p[11],
+            }),
+        ),
+        "RAD_TAN_THIN_PRISM_FISHEYE" => (
+            [p[0], p[1], p[2], p[3]],
+            Some(Distortion::RadTanThinPrismFisheye {
+                k0: p[4],
+                k1: p[5],
+                k2: p[6],
+                k3: p[7],
+                k4: p[8],
+                k5: p[9],
+                p0: p[10],
+                p1: p[11],
+                s0: p[12],
+                s1: p[13],
+                s2: p[14],
+                s3: p[15],
+            }),
+        ),
+        "SIMPLE_DIVISION" => ([p[0], p[0], p[1], p[2]], Some(Distortion::Division { k: p[3] })),
+        "DIVISION" => ([p[0], p[1], p[2], p[3]], Some(Distortion::Division { k: p[4] })),
+        "EUCM" => (
+            [p[0], p[1], p[2], p[3]],
+            Some(Distortion::Eucm {
+                alpha: p[4],
+                beta: p[5],
             }),
         ),
         other => anyhow::bail!(
-            "camera {}: camera model {other} is not supported (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, \
-             RADIAL, OPENCV, OPENCV_FISHEYE)",
+            "camera {}: camera model {other} is not supported: it is no perspective camera, and nvs trains \
+             through pinholes (every other COLMAP model is read and undistorted)",
             camera.id
         ),
     };

@@ -227,16 +227,31 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
         let distortion = match k.camera_model.as_deref().unwrap_or("OPENCV") {
             "PINHOLE" | "SIMPLE_PINHOLE" => None,
             "OPENCV" => {
+                // nerfstudio's radial polynomial runs to k4 r⁸; up to k3 r⁶ it is COLMAP's FULL_OPENCV.
                 anyhow::ensure!(
-                    coefficient(k.k3) == 0.0 && coefficient(k.k4) == 0.0,
-                    "{}: k3/k4 are given for an OPENCV camera, whose model has k1, k2, p1, p2 only",
+                    coefficient(k.k4) == 0.0,
+                    "{}: k4 is given for an OPENCV camera; nvs reads its k1, k2, k3, p1 and p2 (COLMAP's \
+                     FULL_OPENCV), not nerfstudio's r⁸ term",
                     context()
                 );
-                let d = Distortion::Opencv {
-                    k1: coefficient(k.k1),
-                    k2: coefficient(k.k2),
-                    p1: coefficient(k.p1),
-                    p2: coefficient(k.p2),
+                let d = if coefficient(k.k3) == 0.0 {
+                    Distortion::Opencv {
+                        k1: coefficient(k.k1),
+                        k2: coefficient(k.k2),
+                        p1: coefficient(k.p1),
+                        p2: coefficient(k.p2),
+                    }
+                } else {
+                    Distortion::FullOpencv {
+                        k1: coefficient(k.k1),
+                        k2: coefficient(k.k2),
+                        p1: coefficient(k.p1),
+                        p2: coefficient(k.p2),
+                        k3: coefficient(k.k3),
+                        k4: 0.0,
+                        k5: 0.0,
+                        k6: 0.0,
+                    }
                 };
                 (!d.is_zero()).then_some(d)
             }
