@@ -456,7 +456,128 @@ fn nerfstudio_fisheye_and_its_filename_split() {
     );
     write_transforms(&dir, "transforms.json", &body("EQUIRECTANGULAR"));
     let err = err_text(Scene::load(&dir, &LoadOptions::default()));
-    assert!(err.contains("EQUIRECTANGULAR is not supported"), "{err}");
+    assert!(
+        err.contains("camera_model EQUIRECTANGULAR: not supported"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// nerfstudio's `distortion_params` list, its FISHEYE624 (Project Aria's lens, read as COLMAP's
+/// RAD_TAN_THIN_PRISM_FISHEYE, whose projection `every_colmap_model_projects_as_colmap_does` checks),
+/// and its Brown coefficients on any perspective model name.
+#[test]
+fn nerfstudio_distortion_params_and_fisheye624() {
+    let fixture: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let aria = fixture["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["model"] == "RAD_TAN_THIN_PRISM_FISHEYE")
+        .unwrap();
+    let params: Vec<f64> = serde_json::from_value(aria["params"].clone()).unwrap();
+    let (width, height) = (aria["width"].as_u64().unwrap(), aria["height"].as_u64().unwrap());
+    let dir = scratch("nerfstudio-distortion-params");
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let frame = |i: usize, extra: &str| {
+        format!(
+            r#"{{"file_path": "images/f{i}.png", {extra} "transform_matrix": [[1,0,0,{i}],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}}"#
+        )
+    };
+    for i in 0..4 {
+        image::RgbImage::new(width as u32, height as u32)
+            .save(dir.join(format!("images/f{i}.png")))
+            .unwrap();
+    }
+    let body = |top: &str, frames: &[String]| {
+        format!(
+            r#"{{"fl_x": {}, "fl_y": {}, "cx": {}, "cy": {}, "w": {width}, "h": {height}, {top} "frames": [{}]}}"#,
+            params[0],
+            params[1],
+            params[2],
+            params[3],
+            frames.join(",")
+        )
+    };
+    let plain: Vec<String> = (0..4).map(|i| frame(i, "")).collect();
+    let load = |text: &str| {
+        write_transforms(&dir, "transforms.json", text);
+        Scene::load(&dir, &LoadOptions::default())
+    };
+
+    // FISHEYE624 is COLMAP's RAD_TAN_THIN_PRISM_FISHEYE with the same sixteen numbers.
+    let list = format!("{:?}", &params[4..]);
+    let scene = load(&body(
+        &format!(
+            r#""camera_model": "FISHEYE624", "distortion_params": {list}, "fisheye_crop_radius": 300.0,"#
+        ),
+        &plain,
+    ))
+    .unwrap();
+    let colmap = ColmapCamera {
+        id: 1,
+        model: "RAD_TAN_THIN_PRISM_FISHEYE".into(),
+        width,
+        height,
+        params: params.clone(),
+    };
+    let (k, expected) = nvs::scene::colmap_intrinsics(&colmap).unwrap();
+    let c = &scene.views[0].camera;
+    assert_eq!([c.fx, c.fy, c.cx, c.cy], k);
+    assert_eq!(scene.views[0].distortion, expected);
+    let refused = |top: &str| err_text(load(&body(top, &plain)));
+    let err = refused(r#""camera_model": "FISHEYE624", "distortion_params": [0.1, 0, 0, 0, 0, 0],"#);
+    assert!(
+        err.contains("has 6 values, expected 12") && err.contains("frame 0"),
+        "{err}"
+    );
+    let err = refused(r#""camera_model": "FISHEYE624", "k1": 0.1,"#);
+    assert!(
+        err.contains("FISHEYE624 takes its coefficients from distortion_params"),
+        "{err}"
+    );
+
+    // The list form of OPENCV is [k1, k2, k3, k4, p1, p2], the same lens as the named keys.
+    let named = load(&body(
+        r#""camera_model": "OPENCV", "k1": 0.05, "k2": -0.01, "k3": 0.002, "p1": 0.001, "p2": -0.002,"#,
+        &plain,
+    ))
+    .unwrap();
+    let listed = load(&body(
+        r#""camera_model": "OPENCV", "distortion_params": [0.05, -0.01, 0.002, 0, 0.001, -0.002],"#,
+        &plain,
+    ))
+    .unwrap();
+    assert!(
+        matches!(named.views[0].distortion, Some(Distortion::FullOpencv { k3, p2, .. }) if k3 == 0.002 && p2 == -0.002)
+    );
+    assert_eq!(named.views[0].distortion, listed.views[0].distortion);
+    let err = refused(r#""distortion_params": [0.05, 0, 0, 0, 0, 0], "k1": 0.05,"#);
+    assert!(err.contains("both distortion_params and k1"), "{err}");
+    let err = refused(r#""distortion_params": [0.05, 0, 0],"#);
+    assert!(err.contains("has 3 values, expected 6"), "{err}");
+
+    // A frame's coefficients replace the file's whole lens; nerfstudio applies them on PINHOLE too.
+    let mut frames = plain.clone();
+    frames[1] = frame(1, r#""distortion_params": [0, 0.02, 0, 0, 0, 0],"#);
+    let scene = load(&body(r#""camera_model": "PINHOLE", "k1": 0.01,"#, &frames)).unwrap();
+    let opencv = |k1, k2| {
+        Some(Distortion::Opencv {
+            k1,
+            k2,
+            p1: 0.0,
+            p2: 0.0,
+        })
+    };
+    let by_name = |name: &str| scene.views.iter().find(|v| v.name == name).unwrap().distortion;
+    assert_eq!(by_name("images/f0.png"), opencv(0.01, 0.0));
+    assert_eq!(by_name("images/f1.png"), opencv(0.0, 0.02));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

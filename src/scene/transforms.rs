@@ -20,14 +20,51 @@ struct Intrinsics {
     cy: Option<f64>,
     w: Option<f64>,
     h: Option<f64>,
+    #[serde(flatten)]
+    coefficients: Coefficients,
+    /// nerfstudio: `OPENCV` (the default), `PINHOLE`, `SIMPLE_PINHOLE`, `SIMPLE_RADIAL`, `RADIAL`,
+    /// `OPENCV_FISHEYE` or `FISHEYE624`.
+    camera_model: Option<String>,
+}
+
+/// A lens's coefficients in either of nerfstudio's two forms: named keys, or `distortion_params`, a
+/// list (`[k1, k2, k3, k4, p1, p2]`, or FISHEYE624's twelve `[k0 … k5, p0, p1, s0 … s3]`).
+#[derive(Deserialize, Default, Clone, PartialEq)]
+struct Coefficients {
     k1: Option<f64>,
     k2: Option<f64>,
     k3: Option<f64>,
     k4: Option<f64>,
     p1: Option<f64>,
     p2: Option<f64>,
-    /// nerfstudio: `OPENCV` (the default), `PINHOLE`, `SIMPLE_PINHOLE` or `OPENCV_FISHEYE`.
-    camera_model: Option<String>,
+    distortion_params: Option<Vec<f64>>,
+}
+
+impl Coefficients {
+    fn is_given(&self) -> bool {
+        *self != Coefficients::default()
+    }
+
+    fn named(&self) -> [Option<f64>; 6] {
+        [self.k1, self.k2, self.k3, self.k4, self.p1, self.p2]
+    }
+
+    /// `[k1, k2, k3, k4, p1, p2]`, absent ones zero (nerfstudio's `get_distortion_params`).
+    fn brown(&self) -> Result<[f64; 6]> {
+        let named = self.named();
+        match &self.distortion_params {
+            None => Ok(named.map(|v| v.unwrap_or(0.0))),
+            Some(_) if named.iter().any(Option::is_some) => {
+                bail!("both distortion_params and k1/k2/k3/k4/p1/p2 are given; nerfstudio reads one form")
+            }
+            Some(p) => <[f64; 6]>::try_from(p.as_slice()).map_err(|_| {
+                anyhow::anyhow!(
+                    "distortion_params has {} values, expected 6 ([k1, k2, k3, k4, p1, p2])",
+                    p.len()
+                )
+            }),
+        }
+    }
 }
 
 impl Intrinsics {
@@ -42,12 +79,12 @@ impl Intrinsics {
             cy: self.cy.or(base.cy),
             w: self.w.or(base.w),
             h: self.h.or(base.h),
-            k1: self.k1.or(base.k1),
-            k2: self.k2.or(base.k2),
-            k3: self.k3.or(base.k3),
-            k4: self.k4.or(base.k4),
-            p1: self.p1.or(base.p1),
-            p2: self.p2.or(base.p2),
+            // A frame that gives coefficients gives the whole lens.
+            coefficients: if self.coefficients.is_given() {
+                self.coefficients
+            } else {
+                base.coefficients.clone()
+            },
             camera_model: self.camera_model.or_else(|| base.camera_model.clone()),
         }
     }
@@ -166,6 +203,82 @@ fn file_split(file: &TransformsFile) -> Option<std::collections::HashMap<&str, s
     Some(splits)
 }
 
+/// The lens of a frame as nerfstudio reads it. Every perspective model (`PINHOLE` included) is nerfstudio's
+/// Brown model, whose coefficients it applies whatever the name.
+fn frame_distortion(k: &Intrinsics) -> Result<Option<Distortion>> {
+    let c = &k.coefficients;
+    let distortion = match k.camera_model.as_deref().unwrap_or("OPENCV") {
+        "OPENCV" | "PINHOLE" | "SIMPLE_PINHOLE" | "SIMPLE_RADIAL" | "RADIAL" => {
+            let [k1, k2, k3, k4, p1, p2] = c.brown()?;
+            // nerfstudio's radial polynomial runs to k4 r⁸; up to k3 r⁶ it is COLMAP's FULL_OPENCV.
+            anyhow::ensure!(
+                k4 == 0.0,
+                "k4 is given; nvs reads k1, k2, k3, p1 and p2 (COLMAP's FULL_OPENCV), not nerfstudio's r⁸ term"
+            );
+            if k3 == 0.0 {
+                Distortion::Opencv { k1, k2, p1, p2 }
+            } else {
+                Distortion::FullOpencv {
+                    k1,
+                    k2,
+                    p1,
+                    p2,
+                    k3,
+                    k4: 0.0,
+                    k5: 0.0,
+                    k6: 0.0,
+                }
+            }
+        }
+        "OPENCV_FISHEYE" => {
+            let [k1, k2, k3, k4, p1, p2] = c.brown()?;
+            anyhow::ensure!(
+                p1 == 0.0 && p2 == 0.0,
+                "p1/p2 are given, and OPENCV_FISHEYE has k1–k4 only"
+            );
+            Distortion::OpencvFisheye { k1, k2, k3, k4 }
+        }
+        "FISHEYE624" => {
+            // Project Aria's model, COLMAP's RAD_TAN_THIN_PRISM_FISHEYE; nerfstudio reads it from the list only.
+            anyhow::ensure!(
+                c.named().iter().all(Option::is_none),
+                "k1/k2/k3/k4/p1/p2 are given; FISHEYE624 takes its coefficients from distortion_params"
+            );
+            let p = c
+                .distortion_params
+                .as_deref()
+                .context("distortion_params is missing ([k0 … k5, p0, p1, s0 … s3])")?;
+            let [k0, k1, k2, k3, k4, k5, p0, p1, s0, s1, s2, s3] =
+                <[f64; 12]>::try_from(p).map_err(|_| {
+                    anyhow::anyhow!(
+                        "distortion_params has {} values, expected 12 ([k0 … k5, p0, p1, s0 … s3])",
+                        p.len()
+                    )
+                })?;
+            Distortion::RadTanThinPrismFisheye {
+                k0,
+                k1,
+                k2,
+                k3,
+                k4,
+                k5,
+                p0,
+                p1,
+                s0,
+                s1,
+                s2,
+                s3,
+            }
+        }
+        _ => bail!(
+            "not supported: nvs trains perspective cameras (OPENCV, PINHOLE, SIMPLE_PINHOLE, \
+             SIMPLE_RADIAL, RADIAL, OPENCV_FISHEYE, FISHEYE624)"
+        ),
+    };
+    // A fisheye without coefficients is no pinhole, and `is_zero` knows it.
+    Ok((!distortion.is_zero()).then_some(distortion))
+}
+
 /// Reads one transforms file. `path`'s folder is the root the frames' `file_path`s are relative to.
 pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -223,57 +336,9 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
         let cx = k.cx.unwrap_or(w / 2.0);
         let cy = k.cy.unwrap_or(h / 2.0);
         let c2w_gl = parse_matrix(&frame.transform_matrix).with_context(context)?;
-        let coefficient = |v: Option<f64>| v.unwrap_or(0.0);
-        let distortion = match k.camera_model.as_deref().unwrap_or("OPENCV") {
-            "PINHOLE" | "SIMPLE_PINHOLE" => None,
-            "OPENCV" => {
-                // nerfstudio's radial polynomial runs to k4 r⁸; up to k3 r⁶ it is COLMAP's FULL_OPENCV.
-                anyhow::ensure!(
-                    coefficient(k.k4) == 0.0,
-                    "{}: k4 is given for an OPENCV camera; nvs reads its k1, k2, k3, p1 and p2 (COLMAP's \
-                     FULL_OPENCV), not nerfstudio's r⁸ term",
-                    context()
-                );
-                let d = if coefficient(k.k3) == 0.0 {
-                    Distortion::Opencv {
-                        k1: coefficient(k.k1),
-                        k2: coefficient(k.k2),
-                        p1: coefficient(k.p1),
-                        p2: coefficient(k.p2),
-                    }
-                } else {
-                    Distortion::FullOpencv {
-                        k1: coefficient(k.k1),
-                        k2: coefficient(k.k2),
-                        p1: coefficient(k.p1),
-                        p2: coefficient(k.p2),
-                        k3: coefficient(k.k3),
-                        k4: 0.0,
-                        k5: 0.0,
-                        k6: 0.0,
-                    }
-                };
-                (!d.is_zero()).then_some(d)
-            }
-            "OPENCV_FISHEYE" => {
-                anyhow::ensure!(
-                    coefficient(k.p1) == 0.0 && coefficient(k.p2) == 0.0,
-                    "{}: p1/p2 are given for an OPENCV_FISHEYE camera, whose model has k1–k4 only",
-                    context()
-                );
-                Some(Distortion::OpencvFisheye {
-                    k1: coefficient(k.k1),
-                    k2: coefficient(k.k2),
-                    k3: coefficient(k.k3),
-                    k4: coefficient(k.k4),
-                })
-            }
-            other => bail!(
-                "{}: camera_model {other} is not supported (supported: OPENCV, PINHOLE, SIMPLE_PINHOLE, \
-                 OPENCV_FISHEYE)",
-                context()
-            ),
-        };
+        let distortion = frame_distortion(&k)
+            .with_context(|| format!("camera_model {}", k.camera_model.as_deref().unwrap_or("OPENCV")))
+            .with_context(context)?;
         let name = image_path
             .strip_prefix(root)
             .unwrap_or(&image_path)
