@@ -6,6 +6,7 @@ use std::sync::OnceLock;
 
 use nvs::gpu::GpuContext;
 use nvs::metrics::image::{SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, ssim_window};
+use nvs::scene::PixelMask;
 use nvs::train::loss::{LossDevice, LossStats, TrainingLoss};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -131,7 +132,13 @@ struct GpuResult {
 
 const DEVICES: [LossDevice; 2] = [LossDevice::Shader, LossDevice::Host];
 
-fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32, device: LossDevice) -> GpuResult {
+fn gpu_loss(
+    (x, y): (&[f64], &[f64]),
+    mask: Option<&PixelMask>,
+    (w, h): (usize, usize),
+    ssim_weight: f32,
+    device: LossDevice,
+) -> GpuResult {
     let ctx = context();
     // Alpha lanes hold junk: the loss must ignore them.
     let rgba: Vec<f32> = x
@@ -145,7 +152,7 @@ fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32, device: 
     let mut loss = TrainingLoss::on(ctx, w as u32, h as u32, device).unwrap();
     assert_eq!(loss.device(), device);
     loss.ssim_weight = ssim_weight;
-    loss.evaluate(ctx, &rendered, &target, &v_rendered, &loss_out)
+    loss.evaluate(ctx, &rendered, &target, mask, &v_rendered, &loss_out)
         .unwrap();
     let stats = LossStats::from_values(&ctx.read_buffer::<f32>(&loss_out, 4)).unwrap();
     GpuResult {
@@ -158,7 +165,7 @@ fn gpu_loss(x: &[f64], y: &[f64], w: usize, h: usize, ssim_weight: f32, device: 
 fn compare(w: usize, h: usize, noise: f64, ssim_weight: f64, seed: u64, device: LossDevice) -> (f64, f64) {
     let (x, y) = image_pair(w, h, noise, seed);
     let cpu = reference(&x, &y, w, h, ssim_weight);
-    let gpu = gpu_loss(&x, &y, w, h, ssim_weight as f32, device);
+    let gpu = gpu_loss((&x, &y), None, (w, h), ssim_weight as f32, device);
     let what = format!("{device:?}: {w}×{h}, noise {noise}, λ {ssim_weight}");
     let rel = |a: f32, b: f64| (f64::from(a) - b).abs() / b.abs().max(1e-3);
     let loss_error = rel(gpu.stats.loss, cpu.loss);
@@ -243,7 +250,7 @@ fn a_one_value_loss_buffer_receives_the_loss() {
         let v = ctx.storage_zeroed("v", (16 * w * h) as u64);
         let out = ctx.storage_zeroed("out", 4);
         let loss = TrainingLoss::on(ctx, w as u32, h as u32, device).unwrap();
-        loss.evaluate(ctx, &rendered, &target, &v, &out).unwrap();
+        loss.evaluate(ctx, &rendered, &target, None, &v, &out).unwrap();
         let value = ctx.read_buffer::<f32>(&out, 1)[0];
         assert!(
             (f64::from(value) - expected).abs() < 1e-5 * expected,
@@ -257,7 +264,7 @@ fn identical_images_give_zero_loss_and_gradient() {
     let (w, h) = (40, 30);
     let (x, _) = image_pair(w, h, 0.1, 9);
     for device in DEVICES {
-        let gpu = gpu_loss(&x, &x, w, h, 0.2, device);
+        let gpu = gpu_loss((&x, &x), None, (w, h), 0.2, device);
         assert!(gpu.stats.loss.abs() < 1e-6, "{device:?}: loss {}", gpu.stats.loss);
         assert!((gpu.stats.ssim - 1.0).abs() < 1e-6 && gpu.stats.l1 == 0.0 && gpu.stats.mse == 0.0);
         assert!(gpu.stats.psnr().is_infinite());
@@ -298,6 +305,62 @@ fn reference_gradient_matches_finite_differences() {
     }
 }
 
+/// With a mask the loss is the loss of both images zeroed where the mask does not count the pixel
+/// (nerfstudio's splatfacto), and such a pixel has no gradient: on both devices, against the reference
+/// run on the zeroed images.
+#[test]
+fn a_masked_loss_is_the_loss_of_the_masked_images() {
+    for device in DEVICES {
+        // 37 × 23 crosses the 32-bit words mid-row; the mask has a hole, a stripe and scattered pixels.
+        let (w, h) = (37, 23);
+        let mask = PixelMask::from_fn(w as u32, h as u32, |x, y| {
+            let hole = (8..20).contains(&x) && (5..14).contains(&y);
+            !(hole || x == 30 || (x * 7 + y * 3) % 11 == 0)
+        });
+        let (x, y) = image_pair(w, h, 0.2, 9);
+        let zeroed = |v: &[f64]| -> Vec<f64> {
+            (0..3 * w * h)
+                .map(|i| {
+                    let p = i / 3;
+                    if mask.counts((p % w) as u32, (p / w) as u32) {
+                        v[i]
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        let cpu = reference(&zeroed(&x), &zeroed(&y), w, h, 0.2);
+        let gpu = gpu_loss((&x, &y), Some(&mask), (w, h), 0.2, device);
+        let rel = |a: f32, b: f64| (f64::from(a) - b).abs() / b.abs().max(1e-3);
+        assert!(
+            rel(gpu.stats.loss, cpu.loss) < 1e-5 && rel(gpu.stats.mse, cpu.mse) < 1e-5,
+            "{device:?}: loss {:?} against {} (MSE {})",
+            gpu.stats,
+            cpu.loss,
+            cpu.mse
+        );
+        let scale = cpu.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        for p in 0..w * h {
+            let counted = mask.counts((p % w) as u32, (p / w) as u32);
+            for c in 0..3 {
+                let (g, r) = (f64::from(gpu.grad[4 * p + c]), cpu.grad[3 * p + c]);
+                if counted {
+                    assert!(
+                        (g - r).abs() < 1e-5 * scale,
+                        "{device:?}: pixel {p} channel {c}: {g} against {r}"
+                    );
+                } else {
+                    assert_eq!(g, 0.0, "{device:?}: masked pixel {p} channel {c} has a gradient");
+                }
+            }
+        }
+        // The mask must change something: unmasked, the loss differs.
+        let unmasked = gpu_loss((&x, &y), None, (w, h), 0.2, device);
+        assert!((unmasked.stats.loss - gpu.stats.loss).abs() > 1e-3 * unmasked.stats.loss);
+    }
+}
+
 #[test]
 fn loss_rejects_bad_buffers() {
     let ctx = context();
@@ -309,11 +372,16 @@ fn loss_rejects_bad_buffers() {
         let short = ctx.storage_zeroed("short", 8 * 8 * 12);
         let v = ctx.storage_zeroed("v", 8 * 8 * 16);
         let out = ctx.storage_zeroed("out", 4);
-        assert!(loss.evaluate(ctx, &short, &rgb, &v, &out).is_err());
-        assert!(loss.evaluate(ctx, &rgba, &rgb[1..], &v, &out).is_err());
-        assert!(loss.evaluate(ctx, &rgba, &rgb, &short, &out).is_err());
-        assert!(loss.evaluate(ctx, &rgba, &rgb, &rgba, &out).is_err());
-        assert!(loss.evaluate(ctx, &rgba, &rgb, &v, &out).is_ok());
+        assert!(loss.evaluate(ctx, &short, &rgb, None, &v, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb[1..], None, &v, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, None, &short, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, None, &rgba, &out).is_err());
+        assert!(loss.evaluate(ctx, &rgba, &rgb, None, &v, &out).is_ok());
+        let wrong_size = PixelMask::from_fn(8, 7, |_, _| true);
+        assert!(
+            loss.evaluate(ctx, &rgba, &rgb, Some(&wrong_size), &v, &out)
+                .is_err()
+        );
     }
 }
 
@@ -339,7 +407,7 @@ fn bench_loss() {
             let mut times = Vec::new();
             for _ in 0..7 {
                 let start = std::time::Instant::now();
-                loss.evaluate(ctx, &rendered, &target, &v_rendered, &loss_out)
+                loss.evaluate(ctx, &rendered, &target, None, &v_rendered, &loss_out)
                     .unwrap();
                 ctx.wait();
                 times.push(start.elapsed().as_secs_f64());

@@ -581,6 +581,75 @@ fn nerfstudio_distortion_params_and_fisheye624() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// nerfstudio's `mask_path`: read per frame relative to the file, a mask of 0 and 1 as one of 0 and
+/// 255, resized with the image to the loaded size; a missing mask or one of another shape is refused by
+/// name.
+#[test]
+fn nerfstudio_masks_are_read_at_the_loaded_size() {
+    let dir = scratch("nerfstudio-masks");
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::create_dir_all(dir.join("masks")).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..4 {
+        image::RgbImage::new(40, 30)
+            .save(dir.join(format!("images/f{i}.png")))
+            .unwrap();
+        // Values 0 and 1: the right quarter and a 4×4 block at (8, 8) do not count.
+        image::GrayImage::from_fn(40, 30, |x, y| {
+            let ignored = x >= 30 || ((8..12).contains(&x) && (8..12).contains(&y));
+            image::Luma([u8::from(!ignored)])
+        })
+        .save(dir.join(format!("masks/f{i}.png")))
+        .unwrap();
+        let mask = if i == 3 {
+            String::new()
+        } else {
+            format!(r#""mask_path": "masks/f{i}.png","#)
+        };
+        frames.push(format!(
+            r#"{{"file_path": "images/f{i}.png", {mask} "transform_matrix": [[1,0,0,{i}],[0,1,0,0],[0,0,1,4],[0,0,0,1]]}}"#
+        ));
+    }
+    let body = format!(
+        r#"{{"fl_x": 20.0, "fl_y": 20.0, "cx": 20, "cy": 15, "w": 40, "h": 30, "camera_model": "PINHOLE", "frames": [{}]}}"#,
+        frames.join(",")
+    );
+    write_transforms(&dir, "transforms.json", &body);
+    let view = |scene: &Scene, name: &str| scene.views.iter().find(|v| v.name == name).unwrap().clone();
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    let mask = view(&scene, "images/f0.png").load_mask().unwrap().unwrap();
+    assert_eq!((mask.width(), mask.height()), (40, 30));
+    assert_eq!(mask.count(), 40 * 30 - 10 * 30 - 16);
+    assert!(mask.counts(29, 0) && !mask.counts(30, 0) && !mask.counts(9, 9) && mask.counts(12, 12));
+    assert_eq!(view(&scene, "images/f3.png").load_mask().unwrap(), None);
+    // Halved: the 2×2 blocks, averaged, count when at least half of them does.
+    let half = LoadOptions {
+        downscale: Some(2),
+        ..LoadOptions::default()
+    };
+    let scene = Scene::load(&dir, &half).unwrap();
+    let mask = view(&scene, "images/f0.png").load_mask().unwrap().unwrap();
+    assert_eq!((mask.width(), mask.height()), (20, 15));
+    assert_eq!(mask.count(), 20 * 15 - 5 * 15 - 4);
+    // A mask of another shape, and one that is not there.
+    image::GrayImage::new(30, 30)
+        .save(dir.join("masks/f1.png"))
+        .unwrap();
+    let scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    let err = format!("{:#}", view(&scene, "images/f1.png").load_mask().unwrap_err());
+    assert!(
+        err.contains("masks/f1.png is 30x30") && err.contains("images/f1.png"),
+        "{err}"
+    );
+    std::fs::remove_file(dir.join("masks/f2.png")).unwrap();
+    let err = err_text(Scene::load(&dir, &LoadOptions::default()));
+    assert!(
+        err.contains("mask file") && err.contains("masks/f2.png does not exist"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Every perspective camera model of COLMAP 4.2.1, through a binary and a text model: the rays of
 /// `tests/fixtures/cameras/colmap_models.json` land on the pixels pycolmap's `img_from_cam` gave them,
 /// those pixels undistort back to the rays, and each model's distortion survives poses.json.
@@ -767,6 +836,33 @@ fn colmap_text_and_binary_round_trip() {
     model.write_binary(&sparse).unwrap();
     let bin_scene = Scene::load(&dir, &LoadOptions::default()).unwrap();
     assert_eq!(bin_scene.views, text_scene.views);
+    assert!(bin_scene.views.iter().all(|v| v.mask_path.is_none()));
+
+    // Masks beside images/: COLMAP's NAME.png, or NAME with another image extension.
+    std::fs::create_dir_all(dir.join("masks")).unwrap();
+    let mask = image::GrayImage::from_fn(200, 200, |x, _| image::Luma([if x < 50 { 0 } else { 255 }]));
+    for file in ["r_1.png.png", "r_2.png", "r_3.jpg"] {
+        mask.save(dir.join("masks").join(file)).unwrap();
+    }
+    let masked = Scene::load(&dir, &LoadOptions::default()).unwrap();
+    for v in &masked.views {
+        let expected = match v.name.as_str() {
+            "images/r_1.png" => Some("r_1.png.png"),
+            "images/r_2.png" => Some("r_2.png"),
+            "images/r_3.png" => Some("r_3.jpg"),
+            _ => None,
+        };
+        assert_eq!(
+            v.mask_path,
+            expected.map(|f| dir.join("masks").join(f)),
+            "{}",
+            v.name
+        );
+        if expected.is_some() {
+            assert_eq!(v.load_mask().unwrap().unwrap().count(), 150 * 200, "{}", v.name);
+        }
+    }
+    std::fs::remove_dir_all(dir.join("masks")).unwrap();
 
     // Truncated binary file.
     let bytes = std::fs::read(bin.join("images.bin")).unwrap();

@@ -395,6 +395,54 @@ fn the_streamed_checkpoint_is_the_captured_one() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The trainer hands each view's mask to the loss: where every mask counts nothing, every step's loss is
+/// exactly zero; where half of each image counts, it is not.
+#[test]
+fn masks_decide_which_pixels_train() {
+    let ctx = GpuContext::new().unwrap();
+    let raster = Arc::new(Rasterizer::new(&ctx).unwrap());
+    let dir = temp_dir("masks");
+    let mut scene = synthetic_scene(
+        &ctx,
+        &raster,
+        &dir.join("scene"),
+        &object(300, 1),
+        &orbit_cameras(8, 40),
+    );
+    let config = small_config(&scene.root, 5);
+    let initial = random_init(&scene, &config);
+    let losses = |scene: &Scene| -> Vec<f32> {
+        let mut trainer =
+            Trainer::new(&ctx, Some(raster.clone()), config.clone(), scene, &initial, None).unwrap();
+        (0..5)
+            .map(|_| {
+                trainer.step(true).unwrap();
+                trainer.last_loss().unwrap()
+            })
+            .collect()
+    };
+    let unmasked = losses(&scene);
+    for (name, counts) in [("none.png", 0u8), ("left.png", 1)] {
+        // nerfstudio's masks are often 0 and 1, not 0 and 255: both count where they are not black.
+        image::GrayImage::from_fn(40, 40, |x, _| image::Luma([if x < 20 { counts } else { 0 }]))
+            .save(dir.join(name))
+            .unwrap();
+    }
+    for view in &mut scene.views {
+        view.mask_path = Some(dir.join("none.png"));
+    }
+    assert_eq!(losses(&scene), vec![0.0; 5]);
+    for view in &mut scene.views {
+        view.mask_path = Some(dir.join("left.png"));
+    }
+    let half = losses(&scene);
+    assert!(
+        half.iter().zip(&unmasked).all(|(h, u)| *h > 0.0 && h < u),
+        "half-masked losses {half:?} against {unmasked:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Trains `scene` from `initial` for `steps` steps (pose refinement on) and returns the checkpoint.
 fn train_steps(
     ctx: &GpuContext,

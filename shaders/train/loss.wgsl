@@ -1,7 +1,8 @@
 // The training loss L = (1 − λ)·mean|x − y| + λ·(1 − mean SSIM(x, y)) and its exact gradient ∂L/∂x
 // (driver and the maths: src/train/loss.rs). x: the rendered RGBA [H][W] (alpha ignored), y: the target
-// RGB [H][W][3]. SSIM per channel with the separable 11-tap Gaussian window, zero-padded 'same'.
-// Five passes, each kernel at most 8 storage buffers:
+// RGB [H][W][3], both zero where a mask does not count the pixel. SSIM per channel with the separable
+// 11-tap Gaussian window, zero-padded 'same'.
+// Five passes, each kernel at most 8 storage buffers besides its parameters:
 //   1. blur_rows_stats: horizontal blur of x, y, x², y², (x − y)²;
 //   2. ssim_terms: vertical blur, then 1 − s and the partials A = ∂s/∂μx, B = ∂s/∂E[x²], C = ∂s/∂E[xy],
 //      written as A, E = 2B + C and C;
@@ -32,8 +33,15 @@ struct LossParams {
     ssim_weight: f32,
     // 1 / (3·W·H)
     inv_count: f32,
-    _pad0: u32,
+    // 1: the mask buffer holds one bit per pixel (row-major, bit p % 32 of word p / 32), and x and y are
+    // zero where it is 0; 0: every pixel counts.
+    masked: u32,
     _pad1: u32,
+}
+
+// 1 where pixel `p` counts, else 0.
+fn mask_weight(mask: u32, p: u32) -> f32 {
+    return f32((mask >> (p & 31u)) & 1u);
 }
 
 // `WINDOW: array<f32, 11>`, the normalised 1-D Gaussian (σ 1.5) for taps −5..5, is prepended by the
@@ -142,12 +150,13 @@ fn workgroup_sum(t: u32, value: vec4<f32>) -> vec4<f32> {
 // ---- 1. horizontal blur of the statistics ----
 @group(0) @binding(0) var<storage, read> s1_rendered: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> s1_target: array<f32>;
-@group(0) @binding(2) var<storage, read_write> s1_x: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> s1_y: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> s1_xx: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read_write> s1_yy: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read_write> s1_dd: array<vec4<f32>>;
-@group(0) @binding(7) var<storage, read> s1_params: LossParams;
+@group(0) @binding(2) var<storage, read> s1_mask: array<u32>;
+@group(0) @binding(3) var<storage, read_write> s1_x: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> s1_y: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> s1_xx: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> s1_yy: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> s1_dd: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> s1_params: LossParams;
 
 @compute @workgroup_size(64)
 fn blur_rows_stats(
@@ -171,6 +180,11 @@ fn blur_rows_stats(
             let q = u32(row_start + i);
             x = s1_rendered[q].xyz;
             y = vec3<f32>(s1_target[3u * q], s1_target[3u * q + 1u], s1_target[3u * q + 2u]);
+            if params.masked != 0u {
+                let m = mask_weight(s1_mask[q / 32u], q);
+                x *= m;
+                y *= m;
+            }
         }
         slide(&wx, x);
         slide(&wy, y);
@@ -334,9 +348,10 @@ fn blur_rows_partials(
 @group(0) @binding(2) var<storage, read> s4_h_c: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> s4_rendered: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> s4_target: array<f32>;
-@group(0) @binding(5) var<storage, read_write> s4_v_rendered: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read_write> s4_partials: array<vec4<f32>>;
-@group(0) @binding(7) var<storage, read> s4_params: LossParams;
+@group(0) @binding(5) var<storage, read> s4_mask: array<u32>;
+@group(0) @binding(6) var<storage, read_write> s4_v_rendered: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> s4_partials: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> s4_params: LossParams;
 
 @compute @workgroup_size(64)
 fn gradient(
@@ -373,11 +388,15 @@ fn gradient(
             let o = i - RADIUS;
             if o >= seg.start {
                 let p = u32(o * w + seg.line);
-                let x = s4_rendered[p].xyz;
-                let y = vec3<f32>(s4_target[3u * p], s4_target[3u * p + 1u], s4_target[3u * p + 2u]);
+                var m = 1.0;
+                if params.masked != 0u {
+                    m = mask_weight(s4_mask[p / 32u], p);
+                }
+                let x = m * s4_rendered[p].xyz;
+                let y = m * vec3<f32>(s4_target[3u * p], s4_target[3u * p + 1u], s4_target[3u * p + 2u]);
                 let diff = x - y;
                 let d_ssim = blur(&wa) + x * blur(&we) - diff * blur(&wc);
-                let grad = ((1.0 - params.ssim_weight) * sign(diff) - params.ssim_weight * d_ssim)
+                let grad = m * ((1.0 - params.ssim_weight) * sign(diff) - params.ssim_weight * d_ssim)
                     * params.inv_count;
                 s4_v_rendered[p] = vec4<f32>(grad, 0.0);
                 let abs_diff = abs(diff);

@@ -93,6 +93,7 @@ mod tests {
                 split: crate::scene::Split::Test,
                 distortion: None,
                 orientation: image::metadata::Orientation::NoTransforms,
+                mask_path: None,
             });
         }
         let path = dir.join("preview.png");

@@ -393,6 +393,97 @@ pub fn load_rgb_resized(
     ))
 }
 
+/// Which pixels of an image the training loss counts: one bit per pixel, row-major, bit `p % 32` of
+/// word `p / 32`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PixelMask {
+    width: u32,
+    height: u32,
+    bits: Vec<u32>,
+}
+
+impl PixelMask {
+    pub fn from_fn(width: u32, height: u32, counts: impl Fn(u32, u32) -> bool) -> PixelMask {
+        let pixels = width as usize * height as usize;
+        let mut bits = vec![0u32; pixels.div_ceil(32)];
+        for y in 0..height {
+            for x in 0..width {
+                if counts(x, y) {
+                    let p = y as usize * width as usize + x as usize;
+                    bits[p / 32] |= 1 << (p % 32);
+                }
+            }
+        }
+        PixelMask { width, height, bits }
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    pub fn counts(&self, x: u32, y: u32) -> bool {
+        let p = y as usize * self.width as usize + x as usize;
+        self.bits[p / 32] >> (p % 32) & 1 == 1
+    }
+
+    /// The packed words, `ceil(W·H / 32)` of them.
+    pub fn bits(&self) -> &[u32] {
+        &self.bits
+    }
+
+    /// Pixels counted.
+    pub fn count(&self) -> u64 {
+        self.bits.iter().map(|w| u64::from(w.count_ones())).sum()
+    }
+}
+
+/// Loads the mask at `path` for a photo turned by `orientation` and seen by `camera` through
+/// `distortion`. Black is ignored (nerfstudio, COLMAP, brush): a pixel counts when it is brighter than
+/// half the mask's brightest, so masks of 0 and 1 and of 0 and 255 read alike, and a JPEG's ringing
+/// near the edges does not count. The mask is turned like its photo, resized to the camera's size and
+/// undistorted like the photo; a resampled pixel counts when at least half of it does.
+pub fn load_mask(
+    path: &Path,
+    orientation: Orientation,
+    camera: &Camera,
+    distortion: Option<&Distortion>,
+) -> Result<PixelMask> {
+    let decoded = crate::io::photo::open_with_orientation(path, orientation)?;
+    let (w, h) = (decoded.width(), decoded.height());
+    let (width, height) = (camera.width, camera.height);
+    // Within a pixel of the camera's aspect at the mask's size: the mask is of this photo.
+    anyhow::ensure!(
+        (f64::from(w) * f64::from(height) / f64::from(width) - f64::from(h)).abs() <= 1.0,
+        "mask {} is {w}x{h}, not of the shape of its image ({width}x{height} as loaded)",
+        path.display()
+    );
+    let rgb = decoded.to_rgb32f();
+    let brightness = |p: &image::Rgb<f32>| p.0.iter().fold(0.0f32, |m, &v| m.max(v));
+    let half = 0.5 * rgb.pixels().map(brightness).fold(0.0f32, f32::max);
+    let binary = image::Rgb32FImage::from_fn(w, h, |x, y| {
+        let counts = half > 0.0 && brightness(rgb.get_pixel(x, y)) > half;
+        image::Rgb([if counts { 1.0 } else { 0.0 }; 3])
+    });
+    let resized = if (w, h) == (width, height) {
+        binary
+    } else if w % width == 0 && h % height == 0 && w / width == h / height {
+        box_downscale(&binary, w / width)
+    } else {
+        image::imageops::resize(&binary, width, height, image::imageops::FilterType::Triangle)
+    };
+    let resampled = match distortion {
+        Some(d) if !d.is_zero() => undistort_image(&resized, camera, d),
+        _ => resized,
+    };
+    Ok(PixelMask::from_fn(width, height, |x, y| {
+        resampled.get_pixel(x, y).0[0] >= 0.5
+    }))
+}
+
 /// Averages `factor`×`factor` blocks (area filter for an exact integer downscale).
 pub fn box_downscale(img: &image::Rgb32FImage, factor: u32) -> image::Rgb32FImage {
     let (w, h) = (img.width() / factor, img.height() / factor);

@@ -14,7 +14,7 @@ mod images;
 pub mod poses_json;
 mod transforms;
 
-pub use images::{Distortion, box_downscale, load_rgb_resized, undistort_image};
+pub use images::{Distortion, PixelMask, box_downscale, load_mask, load_rgb_resized, undistort_image};
 
 use std::path::{Path, PathBuf};
 
@@ -58,6 +58,8 @@ pub struct View {
     pub distortion: Option<Distortion>,
     /// The EXIF orientation applied when the image is loaded (see [`camera_for_image`]).
     pub orientation: Orientation,
+    /// The pixels training counts (nerfstudio's `mask_path`); all of them when there is none.
+    pub mask_path: Option<PathBuf>,
 }
 
 /// How to load a scene.
@@ -322,6 +324,14 @@ impl Scene {
                 self.views.len()
             );
         }
+        let masked = self.views.iter().filter(|v| v.mask_path.is_some()).count();
+        if masked > 0 {
+            crate::errln!(
+                "{}: {masked} of {} views have a mask; training ignores the pixels where it is zero",
+                self.root.display(),
+                self.views.len()
+            );
+        }
         Ok(self)
     }
 
@@ -372,6 +382,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
                     split,
                     distortion: f.distortion,
                     orientation,
+                    mask_path: f.mask_path,
                 });
             }
         }
@@ -390,6 +401,7 @@ fn load_transforms(root: &Path) -> Result<Scene> {
                 split: f.split.unwrap_or(llff_split(i)),
                 distortion: f.distortion,
                 orientation,
+                mask_path: f.mask_path,
             });
         }
     }
@@ -501,6 +513,21 @@ pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Opt
     Ok((k.map(|v| v as f32), d.filter(|d| !d.is_zero())))
 }
 
+/// The mask of COLMAP image `name` in the `masks` folder beside `images`: `NAME.png`, as COLMAP's
+/// `--ImageReader.mask_path` names them, or `NAME` with its extension swapped for png, jpg or jpeg.
+fn colmap_mask(root: &Path, name: &str) -> Option<PathBuf> {
+    let masks = root.join("masks");
+    let named = masks.join(format!("{name}.png"));
+    if named.is_file() {
+        return Some(named);
+    }
+    let stem = masks.join(name);
+    ["png", "jpg", "jpeg", "PNG", "JPG"]
+        .iter()
+        .map(|ext| stem.with_extension(ext))
+        .find(|p| p.is_file())
+}
+
 fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
     let model = colmap::ColmapModel::read(sparse)?;
     let images_dir = root.join("images");
@@ -546,6 +573,7 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
             split: llff_split(i),
             distortion,
             orientation,
+            mask_path: colmap_mask(root, &im.name),
         });
     }
     let points = (!model.points.is_empty()).then(|| PointCloud {
@@ -611,6 +639,7 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
             split,
             distortion: e.distortion.filter(|d| !d.is_zero()),
             orientation,
+            mask_path: None,
         });
     }
     let points_path = dir.join("points.ply");
@@ -646,6 +675,16 @@ impl View {
             Some(d) if !d.is_zero() => undistort_image(&image, &self.camera, d),
             _ => image,
         })
+    }
+
+    /// The pixels of [`Self::load_rgb`]'s image that training counts, when the view has a mask.
+    pub fn load_mask(&self) -> Result<Option<PixelMask>> {
+        let Some(path) = &self.mask_path else {
+            return Ok(None);
+        };
+        load_mask(path, self.orientation, &self.camera, self.distortion.as_ref())
+            .with_context(|| format!("the mask of {}", self.name))
+            .map(Some)
     }
 }
 

@@ -94,6 +94,8 @@ impl Intrinsics {
 struct Frame {
     file_path: String,
     transform_matrix: serde_json::Value,
+    /// nerfstudio: an image of the pixels training counts (not zero) and ignores (zero).
+    mask_path: Option<String>,
     #[serde(flatten)]
     intrinsics: Intrinsics,
 }
@@ -128,6 +130,7 @@ pub(super) struct TransformsFrame {
     /// Camera-to-world, OpenCV axes.
     pub camera_to_world: Mat4,
     pub distortion: Option<Distortion>,
+    pub mask_path: Option<PathBuf>,
     /// The file's own split (nerfstudio's `train_filenames`, `val_filenames`, `test_filenames`), when it
     /// has one; validation frames are held out as test views.
     pub split: Option<super::Split>,
@@ -339,6 +342,19 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
         let distortion = frame_distortion(&k)
             .with_context(|| format!("camera_model {}", k.camera_model.as_deref().unwrap_or("OPENCV")))
             .with_context(context)?;
+        let mask_path = match &frame.mask_path {
+            Some(p) => {
+                let mask = root.join(p);
+                anyhow::ensure!(
+                    mask.is_file(),
+                    "{}: mask file {} does not exist",
+                    context(),
+                    mask.display()
+                );
+                Some(mask)
+            }
+            None => None,
+        };
         let name = image_path
             .strip_prefix(root)
             .unwrap_or(&image_path)
@@ -352,6 +368,7 @@ pub(super) fn read_transforms(path: &Path) -> Result<Transforms> {
             intrinsics: [fx as f32, fy as f32, cx as f32, cy as f32],
             camera_to_world: c2w_gl * gl_to_cv,
             distortion,
+            mask_path,
             split,
         });
     }

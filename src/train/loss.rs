@@ -4,7 +4,9 @@
 //! there ([`LossDevice`]).
 //!
 //! Images: `rendered` is the rasterizer's RGBA f32 `[H][W][4]` (alpha ignored); `target` is RGB f32
-//! `[H][W][3]`, already composited on the background. With N = 3·H·W:
+//! `[H][W][3]`, already composited on the background. With a mask, both are zero where it does not count
+//! the pixel, before anything below (nerfstudio's splatfacto), so such a pixel has no gradient and adds
+//! nothing to L1 or 1 − SSIM. With N = 3·H·W:
 //! - `L1 = Σ |x − y| / N` (its gradient takes sign(0) = 0, like PyTorch);
 //! - SSIM is graphdeco's `ssim`: per channel, `μx = G∗x`, `σx² = G∗x² − μx²`, `σxy = G∗(xy) − μx·μy`
 //!   (likewise for y), with `G` the 11×11 Gaussian window of σ 1.5 (outer product of the normalised 1-D
@@ -26,6 +28,7 @@ use super::loss_host::HostLoss;
 use crate::gpu::wgsl::Defs;
 use crate::gpu::{GpuContext, Kernel, KernelSource, Workgroups};
 use crate::metrics::image::ssim_window;
+use crate::scene::PixelMask;
 
 /// Weight of the D-SSIM term in 3DGS.
 pub const DEFAULT_SSIM_WEIGHT: f32 = 0.2;
@@ -46,7 +49,8 @@ crate::wgsl_struct! {
         ssim_weight: f32,
         /// 1 / (3·W·H).
         inv_count: f32,
-        _pad0: u32,
+        /// 1 when the mask buffer holds a [`PixelMask`]'s bits, 0 when every pixel counts.
+        masked: u32,
         _pad1: u32,
     }
 }
@@ -158,6 +162,8 @@ struct ShaderLoss {
     partials: wgpu::Buffer,
     /// The target RGB f32 `[H][W][3]`, uploaded by [`TrainingLoss::evaluate`].
     target: wgpu::Buffer,
+    /// A [`PixelMask`]'s bits, uploaded by [`TrainingLoss::evaluate`] when it is given one.
+    mask: wgpu::Buffer,
 }
 
 impl TrainingLoss {
@@ -207,7 +213,7 @@ impl TrainingLoss {
     }
 
     /// The loss of `rendered` (RGBA f32 `[H][W][4]` on the adapter) against `target` (RGB f32 `[H][W][3]`
-    /// in host memory): writes `∂L/∂rendered` into `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0;
+    /// in host memory) over the pixels `mask` counts (all without one): writes `∂L/∂rendered` into `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0;
     /// overwritten, not accumulated) and the loss into `loss_out[0]` (f32). When `loss_out` holds 4 f32 it
     /// also receives the mean L1, mean SSIM and mean squared error ([`LossStats`]). Submits its own work,
     /// after anything already submitted; the host device waits for the render.
@@ -216,6 +222,7 @@ impl TrainingLoss {
         ctx: &GpuContext,
         rendered: &wgpu::Buffer,
         target: &[f32],
+        mask: Option<&PixelMask>,
         v_rendered: &wgpu::Buffer,
         loss_out: &wgpu::Buffer,
     ) -> Result<()> {
@@ -230,6 +237,14 @@ impl TrainingLoss {
             "training loss: the target holds {} values, not {size} RGB",
             target.len()
         );
+        if let Some(m) = mask {
+            ensure!(
+                (m.width(), m.height()) == (self.width, self.height),
+                "training loss: the mask is {}×{}, not {size}",
+                m.width(),
+                m.height()
+            );
+        }
         ensure!(
             v_rendered.size() >= pixels * 16,
             "training loss: gradient buffer is smaller than {size} RGBA f32"
@@ -246,11 +261,15 @@ impl TrainingLoss {
             Backend::Shader(shader) => {
                 ctx.queue
                     .write_buffer(&shader.target, 0, bytemuck::cast_slice(target));
+                if let Some(m) = mask {
+                    ctx.queue
+                        .write_buffer(&shader.mask, 0, bytemuck::cast_slice(m.bits()));
+                }
                 let mut encoder = ctx.device.create_command_encoder(&Default::default());
                 shader.record(
                     ctx,
                     &mut encoder,
-                    (self.width, self.height, self.ssim_weight),
+                    (self.width, self.height, self.ssim_weight, mask.is_some()),
                     rendered,
                     v_rendered,
                     loss_out,
@@ -260,7 +279,8 @@ impl TrainingLoss {
             Backend::Host(host) => {
                 let rgba: Vec<f32> = ctx.read_buffer(rendered, 4 * pixels as usize);
                 let mut grad = vec![0.0f32; 4 * pixels as usize];
-                let stats = host.evaluate(&rgba, target, self.ssim_weight, &mut grad);
+                let bits = mask.map(PixelMask::bits);
+                let stats = host.evaluate(&rgba, target, bits, self.ssim_weight, &mut grad);
                 ctx.queue.write_buffer(v_rendered, 0, bytemuck::cast_slice(&grad));
                 let values = [stats.loss, stats.l1, stats.ssim, stats.mse];
                 let count = if loss_out.size() >= 16 { 4 } else { 1 };
@@ -289,15 +309,17 @@ impl ShaderLoss {
                 .collect(),
             partials: ctx.storage_zeroed("loss_partials", u64::from(groups_rows + groups_columns) * 16),
             target: ctx.storage_zeroed("loss_target", pixels * 12),
+            mask: ctx.storage_zeroed("loss_mask", pixels.div_ceil(32) * 4),
         }
     }
 
-    /// Records the five passes for an image of `(width, height)` with D-SSIM weight λ.
+    /// Records the five passes for an image of `(width, height)` with D-SSIM weight λ, through the mask
+    /// buffer when `masked`.
     fn record(
         &self,
         ctx: &GpuContext,
         encoder: &mut wgpu::CommandEncoder,
-        (width, height, ssim_weight): (u32, u32, f32),
+        (width, height, ssim_weight, masked): (u32, u32, f32, bool),
         rendered: &wgpu::Buffer,
         v_rendered: &wgpu::Buffer,
         loss_out: &wgpu::Buffer,
@@ -314,7 +336,7 @@ impl ShaderLoss {
                 groups_columns,
                 ssim_weight,
                 inv_count: (1.0 / (3.0 * pixels as f64)) as f32,
-                _pad0: 0,
+                masked: u32::from(masked),
                 _pad1: 0,
             },
         );
@@ -331,7 +353,9 @@ impl ShaderLoss {
         // Planes 0..5: blurred x, y, x², y², (x − y)²; 5..8: the partials A, E, C; then 0..3: their row blurs.
         run(
             &self.blur_rows_stats,
-            &[rendered, target, &p[0], &p[1], &p[2], &p[3], &p[4], &params],
+            &[
+                rendered, target, &self.mask, &p[0], &p[1], &p[2], &p[3], &p[4], &params,
+            ],
             rows,
         );
         run(
@@ -352,6 +376,7 @@ impl ShaderLoss {
                 &p[2],
                 rendered,
                 target,
+                &self.mask,
                 v_rendered,
                 &self.partials,
                 &params,

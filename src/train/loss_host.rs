@@ -46,11 +46,15 @@ impl HostLoss {
     }
 
     /// The loss of `rendered` (RGBA `[H][W][4]`, alpha ignored) against `target` (RGB `[H][W][3]`) with
-    /// D-SSIM weight `ssim_weight`; writes `∂L/∂rendered` (RGBA, alpha 0) into `grad`.
+    /// D-SSIM weight `ssim_weight`, both zero where `mask` (a [`PixelMask`]'s bits) does not count the
+    /// pixel; writes `∂L/∂rendered` (RGBA, alpha 0) into `grad`.
+    ///
+    /// [`PixelMask`]: crate::scene::PixelMask
     pub fn evaluate(
         &self,
         rendered: &[f32],
         target: &[f32],
+        mask: Option<&[u32]>,
         ssim_weight: f32,
         grad: &mut [f32],
     ) -> LossStats {
@@ -77,8 +81,9 @@ impl HostLoss {
                 for i in 0..w {
                     let p = row * w + i;
                     let v = &mut padded[STATS * (i + SSIM_WINDOW_RADIUS)..][..STATS];
+                    let m = weight(mask, p);
                     for c in 0..3 {
-                        let (x, y) = (rendered[4 * p + c], target[3 * p + c]);
+                        let (x, y) = (m * rendered[4 * p + c], m * target[3 * p + c]);
                         let d = x - y;
                         v[5 * c..5 * c + 5].copy_from_slice(&[x, y, x * x, y * y, d * d]);
                     }
@@ -130,13 +135,14 @@ impl HostLoss {
                 let (mut l1, mut squared) = (0.0f64, 0.0f64);
                 for i in 0..w {
                     let p = row * w + i;
+                    let m = weight(mask, p);
                     for c in 0..3 {
-                        let (x, y) = (rendered[4 * p + c], target[3 * p + c]);
+                        let (x, y) = (m * rendered[4 * p + c], m * target[3 * p + c]);
                         let diff = x - y;
                         let b = &blurred[PARTIALS * i + 3 * c..][..3];
                         let d_ssim = b[0] + x * b[1] - diff * b[2];
                         out[4 * i + c] =
-                            ((1.0 - ssim_weight) * sign(diff) - ssim_weight * d_ssim) * inv_count;
+                            m * ((1.0 - ssim_weight) * sign(diff) - ssim_weight * d_ssim) * inv_count;
                         l1 += f64::from(diff.abs());
                         squared += f64::from(diff * diff);
                     }
@@ -154,6 +160,14 @@ impl HostLoss {
             ssim: 1.0 - dssim,
             mse: (squared_sum / count) as f32,
         }
+    }
+}
+
+/// 1 where `mask` counts pixel `p` (or there is no mask), else 0.
+fn weight(mask: Option<&[u32]>, p: usize) -> f32 {
+    match mask {
+        Some(bits) if bits[p / 32] >> (p % 32) & 1 == 0 => 0.0,
+        _ => 1.0,
     }
 }
 

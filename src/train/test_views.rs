@@ -249,8 +249,14 @@ impl TestPoseOptimiser {
         backward: bool,
     ) -> Result<LossStats> {
         let output = rasterizer.forward(ctx, gaussians, camera, render)?;
-        self.loss
-            .evaluate(ctx, &output.rgba, &self.target, &self.v_rgba, &self.loss_out)?;
+        self.loss.evaluate(
+            ctx,
+            &output.rgba,
+            &self.target,
+            None,
+            &self.v_rgba,
+            &self.loss_out,
+        )?;
         if backward {
             let grads = match &self.grads {
                 Some(g) if g.count == gaussians.count && g.sh_degree == gaussians.sh_degree => g,

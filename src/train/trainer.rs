@@ -25,7 +25,7 @@ use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, RadiusTracking, Rasterizer, RenderSettings};
 use crate::render::{Gaussians, TileSize};
-use crate::scene::{Scene, View};
+use crate::scene::{PixelMask, Scene, View};
 
 fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
     let mix = |v: u64| {
@@ -37,16 +37,20 @@ fn step_rng(seed: u64, stream: u64, index: u64) -> rand::rngs::StdRng {
     rand::rngs::StdRng::seed_from_u64(mix(seed ^ mix(stream ^ mix(index))))
 }
 
-/// A training image on the host, 8-bit RGB (the PNG's own precision, a quarter of f32's memory).
+/// A training image on the host, 8-bit RGB (the PNG's own precision, a quarter of f32's memory), and
+/// the pixels its loss counts.
 struct TargetImage {
     width: u32,
     height: u32,
     rgb: Vec<u8>,
+    mask: Option<PixelMask>,
 }
 
 impl TargetImage {
-    fn from_f32(img: &image::Rgb32FImage) -> TargetImage {
-        TargetImage {
+    fn load(view: &View, background: [f32; 3]) -> Result<TargetImage> {
+        let img = view.load_rgb(background)?;
+        let mask = view.load_mask()?;
+        Ok(TargetImage {
             width: img.width(),
             height: img.height(),
             rgb: img
@@ -54,7 +58,8 @@ impl TargetImage {
                 .iter()
                 .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
                 .collect(),
-        }
+            mask,
+        })
     }
 
     /// The loss's target layout: RGB f32 `[H][W][3]`.
@@ -271,10 +276,23 @@ impl<'a> Trainer<'a> {
             .iter()
             .map(|v| {
                 bar.inc(1);
-                Ok(TargetImage::from_f32(&v.load_rgb(config.background)?))
+                TargetImage::load(v, config.background)
             })
             .collect::<Result<Vec<_>>>()?;
         bar.finish_and_clear();
+        let empty: Vec<&str> = targets
+            .iter()
+            .zip(&train_views)
+            .filter(|(t, _)| t.mask.as_ref().is_some_and(|m| m.count() == 0))
+            .map(|(_, v)| v.name.as_str())
+            .collect();
+        if let Some(first) = empty.first() {
+            crate::errln!(
+                "{} of {} training masks count no pixel ({first} the first): those views do not train",
+                empty.len(),
+                train_views.len()
+            );
+        }
         let (params, poses, step) = match checkpoint {
             Some(ck) => {
                 ensure!(
@@ -423,7 +441,8 @@ impl<'a> Trainer<'a> {
         );
         {
             let (_, loss, v_rgba, loss_out) = &self.losses[li];
-            loss.evaluate(ctx, &output.rgba, &target.rgb_f32(), v_rgba, loss_out)?;
+            let mask = target.mask.as_ref();
+            loss.evaluate(ctx, &output.rgba, &target.rgb_f32(), mask, v_rgba, loss_out)?;
             ctx.profile_lap("loss");
             self.rasterizer.backward(
                 ctx,
