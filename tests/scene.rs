@@ -1015,6 +1015,49 @@ fn bad_poses_json_files() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A poses.json scene (as a COLMAP-free run keeps its cameras) finds each photo's mask in `masks/`
+/// beside the photo's `images/` folder, or in the photo's own folder; a photo without one has none.
+#[test]
+fn masks_beside_the_photos_are_found() {
+    let dir = scratch("photo-masks");
+    let camera =
+        nvs::camera::Camera::from_camera_to_world(20, 10, [20.0, 20.0, 10.0, 5.0], glam::Mat4::IDENTITY);
+    let mask = image::GrayImage::from_fn(20, 10, |x, _| image::Luma([if x < 5 { 0 } else { 200 }]));
+    for (photos, masks) in [("images", "masks"), ("", "masks")] {
+        let root = dir.join(if photos.is_empty() { "flat" } else { "nested" });
+        std::fs::create_dir_all(root.join(photos)).unwrap();
+        std::fs::create_dir_all(root.join(masks)).unwrap();
+        let mut entries = Vec::new();
+        for name in ["a.jpg", "b.jpg", "c.jpg"] {
+            image::RgbImage::new(20, 10)
+                .save(root.join(photos).join(name))
+                .unwrap();
+            entries.push(PoseEntry::from_camera(
+                Path::new(photos).join(name).to_string_lossy().into_owned(),
+                &camera,
+            ));
+        }
+        mask.save(root.join(masks).join("a.jpg.png")).unwrap();
+        mask.save(root.join(masks).join("b.png")).unwrap();
+        write_poses_json(&root.join("poses.json"), &entries).unwrap();
+        let scene = Scene::load(&root, &LoadOptions::default()).unwrap();
+        let found: Vec<Option<PathBuf>> = scene.views.iter().map(|v| v.mask_path.clone()).collect();
+        assert_eq!(
+            found,
+            [
+                Some(root.join(masks).join("a.jpg.png")),
+                Some(root.join(masks).join("b.png")),
+                None
+            ],
+            "{}",
+            root.display()
+        );
+        assert_eq!(scene.views[0].load_mask().unwrap().unwrap().count(), 15 * 10);
+        assert_eq!(nvs::scene::photo_mask(&root.join(photos).join("a.jpg")), found[0]);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A smooth pattern, in pixel coordinates of the ideal pinhole image.
 fn pattern(u: f64, v: f64) -> [f32; 3] {
     [

@@ -844,3 +844,36 @@ fn an_image_without_a_verified_pair_is_registered_against_the_model() {
     let m = pose_metrics(&rec, &scene);
     assert!(m.rra_5 > 0.99, "{m:?}");
 }
+
+/// A photo's mask (`masks/` beside its `images/` folder) keeps the detector's keypoints off black, as
+/// COLMAP's `--ImageReader.mask_path` does; the same photo without the mask has keypoints there.
+#[test]
+fn keypoints_on_a_masks_black_are_left_out() {
+    let dir = std::env::temp_dir().join(format!("nvs-sfm-masks-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let photo = dir.join("images/fern.png");
+    std::fs::copy(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scenes/fern/images_8/image000.png"),
+        &photo,
+    )
+    .unwrap();
+    let params = nvs::features::FeatureParams::Orb(nvs::features::OrbParams::default());
+    let detect = || nvs::sfm::pipeline::detect_all(std::slice::from_ref(&photo), &params, false).unwrap();
+    let whole = detect().remove(0);
+    let left = |f: &nvs::features::Features| f.keypoints.iter().filter(|k| k.x < 252.0).count();
+    assert!(left(&whole) > 100, "{} keypoints on the left half", left(&whole));
+    std::fs::create_dir_all(dir.join("masks")).unwrap();
+    image::GrayImage::from_fn(504, 378, |x, _| image::Luma([if x < 252 { 0 } else { 255 }]))
+        .save(dir.join("masks/fern.png.png"))
+        .unwrap();
+    let masked = detect().remove(0);
+    assert_eq!(left(&masked), 0);
+    assert_eq!(masked.len(), whole.len() - left(&whole));
+    let descriptors = match &masked.descriptors {
+        nvs::features::Descriptors::Orb(d) => d.len(),
+        nvs::features::Descriptors::Sift(d) => d.len(),
+    };
+    assert_eq!((descriptors, masked.colors.len()), (masked.len(), masked.len()));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -441,20 +441,19 @@ impl PixelMask {
     }
 }
 
-/// Loads the mask at `path` for a photo turned by `orientation` and seen by `camera` through
-/// `distortion`. Black is ignored (nerfstudio, COLMAP, brush): a pixel counts when it is brighter than
-/// half the mask's brightest, so masks of 0 and 1 and of 0 and 255 read alike, and a JPEG's ringing
-/// near the edges does not count. The mask is turned like its photo, resized to the camera's size and
-/// undistorted like the photo; a resampled pixel counts when at least half of it does.
+/// Loads the mask at `path` for a photo turned by `orientation`, at `width`×`height`, and undistorted
+/// like the photo when `undistort` gives its camera (at that size) and lens. Black is ignored
+/// (nerfstudio, COLMAP, brush): a pixel counts when it is brighter than half the mask's brightest, so
+/// masks of 0 and 1 and of 0 and 255 read alike, and a JPEG's ringing near the edges does not count. The
+/// mask is turned like its photo and resized; a resampled pixel counts when at least half of it does.
 pub fn load_mask(
     path: &Path,
     orientation: Orientation,
-    camera: &Camera,
-    distortion: Option<&Distortion>,
+    (width, height): (u32, u32),
+    undistort: Option<(&Camera, &Distortion)>,
 ) -> Result<PixelMask> {
     let decoded = crate::io::photo::open_with_orientation(path, orientation)?;
     let (w, h) = (decoded.width(), decoded.height());
-    let (width, height) = (camera.width, camera.height);
     // Within a pixel of the camera's aspect at the mask's size: the mask is of this photo.
     anyhow::ensure!(
         (f64::from(w) * f64::from(height) / f64::from(width) - f64::from(h)).abs() <= 1.0,
@@ -475,8 +474,8 @@ pub fn load_mask(
     } else {
         image::imageops::resize(&binary, width, height, image::imageops::FilterType::Triangle)
     };
-    let resampled = match distortion {
-        Some(d) if !d.is_zero() => undistort_image(&resized, camera, d),
+    let resampled = match undistort {
+        Some((camera, d)) if !d.is_zero() => undistort_image(&resized, camera, d),
         _ => resized,
     };
     Ok(PixelMask::from_fn(width, height, |x, y| {

@@ -58,7 +58,8 @@ pub struct View {
     pub distortion: Option<Distortion>,
     /// The EXIF orientation applied when the image is loaded (see [`camera_for_image`]).
     pub orientation: Orientation,
-    /// The pixels training counts (nerfstudio's `mask_path`); all of them when there is none.
+    /// The pixels training counts (nerfstudio's `mask_path`, a `masks/` folder beside the images); all
+    /// of them when there is none.
     pub mask_path: Option<PathBuf>,
 }
 
@@ -327,7 +328,7 @@ impl Scene {
         let masked = self.views.iter().filter(|v| v.mask_path.is_some()).count();
         if masked > 0 {
             crate::errln!(
-                "{}: {masked} of {} views have a mask; training ignores the pixels where it is zero",
+                "{}: {masked} of {} views have a mask; training ignores the pixels where it is black",
                 self.root.display(),
                 self.views.len()
             );
@@ -513,11 +514,13 @@ pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Opt
     Ok((k.map(|v| v as f32), d.filter(|d| !d.is_zero())))
 }
 
-/// The mask of COLMAP image `name` in the `masks` folder beside `images`: `NAME.png`, as COLMAP's
-/// `--ImageReader.mask_path` names them, or `NAME` with its extension swapped for png, jpg or jpeg.
-fn colmap_mask(root: &Path, name: &str) -> Option<PathBuf> {
-    let masks = root.join("masks");
-    let named = masks.join(format!("{name}.png"));
+/// The mask of image `name` (its path under the images folder) in folder `masks`: `NAME.png`, as
+/// COLMAP's `--ImageReader.mask_path` names them, or `NAME` with its extension swapped for png, jpg or
+/// jpeg (brush).
+fn find_mask(masks: &Path, name: &Path) -> Option<PathBuf> {
+    let mut named = masks.join(name).into_os_string();
+    named.push(".png");
+    let named = PathBuf::from(named);
     if named.is_file() {
         return Some(named);
     }
@@ -526,6 +529,18 @@ fn colmap_mask(root: &Path, name: &str) -> Option<PathBuf> {
         .iter()
         .map(|ext| stem.with_extension(ext))
         .find(|p| p.is_file())
+}
+
+/// The mask of the photo at `image_path`, named as [`find_mask`] says, in the `masks` folder beside
+/// the photo's `images` folder or else in the photo's own folder.
+pub fn photo_mask(image_path: &Path) -> Option<PathBuf> {
+    let dir = image_path.parent()?;
+    let masks = if dir.file_name().is_some_and(|n| n == "images") {
+        dir.parent()?.join("masks")
+    } else {
+        dir.join("masks")
+    };
+    find_mask(&masks, Path::new(image_path.file_name()?))
 }
 
 fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
@@ -573,7 +588,7 @@ fn load_colmap(root: &Path, sparse: &Path) -> Result<Scene> {
             split: llff_split(i),
             distortion,
             orientation,
-            mask_path: colmap_mask(root, &im.name),
+            mask_path: find_mask(&root.join("masks"), Path::new(&im.name)),
         });
     }
     let points = (!model.points.is_empty()).then(|| PointCloud {
@@ -632,6 +647,7 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
         };
         let (camera, orientation) = camera_for_image(e.camera(), &image_path, Frame::Upright)
             .with_context(|| format!("{}", path.display()))?;
+        let mask_path = photo_mask(&image_path);
         views.push(View {
             name: e.file.clone(),
             image_path,
@@ -639,7 +655,7 @@ fn load_poses_json(dir: &Path, root: &Path) -> Result<Scene> {
             split,
             distortion: e.distortion.filter(|d| !d.is_zero()),
             orientation,
-            mask_path: None,
+            mask_path,
         });
     }
     let points_path = dir.join("points.ply");
@@ -682,7 +698,9 @@ impl View {
         let Some(path) = &self.mask_path else {
             return Ok(None);
         };
-        load_mask(path, self.orientation, &self.camera, self.distortion.as_ref())
+        let size = (self.camera.width, self.camera.height);
+        let undistort = self.distortion.as_ref().map(|d| (&self.camera, d));
+        load_mask(path, self.orientation, size, undistort)
             .with_context(|| format!("the mask of {}", self.name))
             .map(Some)
     }

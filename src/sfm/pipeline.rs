@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector2;
 use rayon::prelude::*;
@@ -21,6 +21,7 @@ use crate::features::{
 };
 use crate::geometry::ransac::RansacParams;
 use crate::geometry::two_view::estimate_two_view;
+use crate::scene::{load_mask, photo_mask};
 
 /// The feature detector of the built-in initializer.
 #[derive(
@@ -125,14 +126,38 @@ pub(crate) fn stage_bar(show: bool, len: u64, name: &str) -> ProgressBar {
     bar
 }
 
-/// Loads and describes one image. Errors name the file.
+/// Loads and describes one image, leaving out the keypoints where its mask ([`photo_mask`]) is black, as
+/// COLMAP's `--ImageReader.mask_path` does. Errors name the file.
 fn load_features(path: &Path, params: &FeatureParams) -> Result<Features> {
     let image = crate::io::photo::open_photo(path)?;
-    Ok(detect_features(&image, params))
+    let features = detect_features(&image, params);
+    let Some(mask_path) = photo_mask(path) else {
+        return Ok(features);
+    };
+    let (_, orientation) = crate::io::photo::stored_size_and_orientation(path)?;
+    let (w, h) = (features.width, features.height);
+    let mask = load_mask(&mask_path, orientation, (w, h), None)
+        .with_context(|| format!("the mask of {}", path.display()))?;
+    // Keypoints are in COLMAP's convention: pixel (i, j) spans [i, i + 1) × [j, j + 1).
+    let keep: Vec<usize> = (0..features.len())
+        .filter(|&i| {
+            let k = &features.keypoints[i];
+            let pixel = |v: f32, n: u32| (v.max(0.0) as u32).min(n - 1);
+            mask.counts(pixel(k.x, w), pixel(k.y, h))
+        })
+        .collect();
+    Ok(features.subset(&keep))
 }
 
 /// Features of every image (in parallel), with a progress bar.
 pub fn detect_all(images: &[PathBuf], params: &FeatureParams, show: bool) -> Result<Vec<Features>> {
+    let masked = images.iter().filter(|p| photo_mask(p).is_some()).count();
+    if masked > 0 {
+        crate::errln!(
+            "{masked} of {} photos have a mask: their keypoints where it is black are left out",
+            images.len()
+        );
+    }
     let bar = stage_bar(show, images.len() as u64, "features");
     let features: Result<Vec<Features>> = images
         .par_iter()
