@@ -241,8 +241,11 @@ impl Distortion {
             }
             Distortion::Eucm { alpha, beta } => {
                 let rho2 = beta * r2 + 1.0;
-                let den = alpha * rho2.max(0.0).sqrt() + 1.0 - alpha;
-                if rho2 < 0.0 || den <= 0.0 {
+                if rho2 < 0.0 {
+                    return [f64::NAN; 2];
+                }
+                let den = alpha * rho2.sqrt() + 1.0 - alpha;
+                if den <= 0.0 {
                     return [f64::NAN; 2];
                 }
                 [x / den, y / den]
@@ -252,8 +255,8 @@ impl Distortion {
 
     /// The ideal normalised coordinates whose distortion is `[xd, yd]`, found as COLMAP's iterative
     /// undistortion finds them: Newton's method from the distorted point with a numerical Jacobian
-    /// (SIMPLE_RADIAL by Newton on the radius alone, the division model in closed form). `None` where it does not converge, as beyond the
-    /// radius up to which the model is invertible.
+    /// (SIMPLE_RADIAL by Newton on the radius alone, the division model in closed form). `None` where it
+    /// does not converge, as beyond the radius up to which the model is invertible.
     pub fn undistort(&self, [xd, yd]: [f64; 2]) -> Option<[f64; 2]> {
         let exact = |[x, y]: [f64; 2]| {
             let [rx, ry] = self.distort([x, y]);
