@@ -213,10 +213,11 @@ impl TrainingLoss {
     }
 
     /// The loss of `rendered` (RGBA f32 `[H][W][4]` on the adapter) against `target` (RGB f32 `[H][W][3]`
-    /// in host memory) over the pixels `mask` counts (all without one): writes `∂L/∂rendered` into `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0;
-    /// overwritten, not accumulated) and the loss into `loss_out[0]` (f32). When `loss_out` holds 4 f32 it
-    /// also receives the mean L1, mean SSIM and mean squared error ([`LossStats`]). Submits its own work,
-    /// after anything already submitted; the host device waits for the render.
+    /// in host memory) over the pixels `mask` counts (all without one): writes `∂L/∂rendered` into
+    /// `v_rendered` (RGBA f32 `[H][W][4]`, alpha lane 0; overwritten, not accumulated) and the loss into
+    /// `loss_out[0]` (f32). When `loss_out` holds 4 f32 it also receives the mean L1, mean SSIM and mean
+    /// squared error ([`LossStats`]). Submits its own work, after anything already submitted; the host
+    /// device waits for the render.
     pub fn evaluate(
         &self,
         ctx: &GpuContext,
