@@ -113,6 +113,27 @@ fn tangential(p1: f64, p2: f64, [x, y]: [f64; 2], r2: f64) -> [f64; 2] {
 }
 
 impl Distortion {
+    /// Project Aria's FISHEYE624, COLMAP's RAD_TAN_THIN_PRISM_FISHEYE, from its coefficients in the order
+    /// both write them: `[k0 … k5, p0, p1, s0 … s3]`.
+    pub fn rad_tan_thin_prism_fisheye(
+        [k0, k1, k2, k3, k4, k5, p0, p1, s0, s1, s2, s3]: [f64; 12],
+    ) -> Distortion {
+        Distortion::RadTanThinPrismFisheye {
+            k0,
+            k1,
+            k2,
+            k3,
+            k4,
+            k5,
+            p0,
+            p1,
+            s0,
+            s1,
+            s2,
+            s3,
+        }
+    }
+
     /// True when every coefficient is zero (an ideal pinhole).
     pub fn is_zero(&self) -> bool {
         match *self {

@@ -481,20 +481,9 @@ pub fn colmap_intrinsics(camera: &colmap::ColmapCamera) -> Result<([f32; 4], Opt
         ),
         "RAD_TAN_THIN_PRISM_FISHEYE" => (
             [p[0], p[1], p[2], p[3]],
-            Some(Distortion::RadTanThinPrismFisheye {
-                k0: p[4],
-                k1: p[5],
-                k2: p[6],
-                k3: p[7],
-                k4: p[8],
-                k5: p[9],
-                p0: p[10],
-                p1: p[11],
-                s0: p[12],
-                s1: p[13],
-                s2: p[14],
-                s3: p[15],
-            }),
+            Some(Distortion::rad_tan_thin_prism_fisheye(
+                p[4..16].try_into().expect("the table gives 16 parameters"),
+            )),
         ),
         "SIMPLE_DIVISION" => ([p[0], p[0], p[1], p[2]], Some(Distortion::Division { k: p[3] })),
         "DIVISION" => ([p[0], p[1], p[2], p[3]], Some(Distortion::Division { k: p[4] })),

@@ -251,27 +251,13 @@ fn frame_distortion(k: &Intrinsics) -> Result<Option<Distortion>> {
                 .distortion_params
                 .as_deref()
                 .context("distortion_params is missing ([k0 … k5, p0, p1, s0 … s3])")?;
-            let [k0, k1, k2, k3, k4, k5, p0, p1, s0, s1, s2, s3] =
-                <[f64; 12]>::try_from(p).map_err(|_| {
-                    anyhow::anyhow!(
-                        "distortion_params has {} values, expected 12 ([k0 … k5, p0, p1, s0 … s3])",
-                        p.len()
-                    )
-                })?;
-            Distortion::RadTanThinPrismFisheye {
-                k0,
-                k1,
-                k2,
-                k3,
-                k4,
-                k5,
-                p0,
-                p1,
-                s0,
-                s1,
-                s2,
-                s3,
-            }
+            let coefficients = <[f64; 12]>::try_from(p).map_err(|_| {
+                anyhow::anyhow!(
+                    "distortion_params has {} values, expected 12 ([k0 … k5, p0, p1, s0 … s3])",
+                    p.len()
+                )
+            })?;
+            Distortion::rad_tan_thin_prism_fisheye(coefficients)
         }
         _ => bail!(
             "not supported: nvs trains perspective cameras (OPENCV, PINHOLE, SIMPLE_PINHOLE, \
