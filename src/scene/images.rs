@@ -450,7 +450,11 @@ impl PixelMask {
     }
 
     pub fn counts(&self, x: u32, y: u32) -> bool {
-        let p = y as usize * self.width as usize + x as usize;
+        self.counts_pixel(y as usize * self.width as usize + x as usize)
+    }
+
+    /// [`Self::counts`] of row-major pixel `p`.
+    pub fn counts_pixel(&self, p: usize) -> bool {
         self.bits[p / 32] >> (p % 32) & 1 == 1
     }
 

@@ -126,17 +126,17 @@ pub(crate) fn stage_bar(show: bool, len: u64, name: &str) -> ProgressBar {
     bar
 }
 
-/// Loads and describes one image, leaving out the keypoints where its mask ([`photo_mask`]) is black, as
-/// COLMAP's `--ImageReader.mask_path` does. Errors name the file.
-fn load_features(path: &Path, params: &FeatureParams) -> Result<Features> {
+/// Loads and describes one image, leaving out the keypoints where its mask (`mask_path`, found by
+/// [`photo_mask`]) is black, as COLMAP's `--ImageReader.mask_path` does. Errors name the file.
+fn load_features(path: &Path, mask_path: Option<&Path>, params: &FeatureParams) -> Result<Features> {
     let image = crate::io::photo::open_photo(path)?;
     let features = detect_features(&image, params);
-    let Some(mask_path) = photo_mask(path) else {
+    let Some(mask_path) = mask_path else {
         return Ok(features);
     };
     let (_, orientation) = crate::io::photo::stored_size_and_orientation(path)?;
     let (w, h) = (features.width, features.height);
-    let mask = load_mask(&mask_path, orientation, (w, h), None)
+    let mask = load_mask(mask_path, orientation, (w, h), None)
         .with_context(|| format!("the mask of {}", path.display()))?;
     // Keypoints are in COLMAP's convention: pixel (i, j) spans [i, i + 1) × [j, j + 1).
     let keep: Vec<usize> = (0..features.len())
@@ -151,7 +151,8 @@ fn load_features(path: &Path, params: &FeatureParams) -> Result<Features> {
 
 /// Features of every image (in parallel), with a progress bar.
 pub fn detect_all(images: &[PathBuf], params: &FeatureParams, show: bool) -> Result<Vec<Features>> {
-    let masked = images.iter().filter(|p| photo_mask(p).is_some()).count();
+    let masks: Vec<Option<PathBuf>> = images.iter().map(|p| photo_mask(p)).collect();
+    let masked = masks.iter().flatten().count();
     if masked > 0 {
         crate::errln!(
             "{masked} of {} photos have a mask: their keypoints where it is black are left out",
@@ -161,8 +162,9 @@ pub fn detect_all(images: &[PathBuf], params: &FeatureParams, show: bool) -> Res
     let bar = stage_bar(show, images.len() as u64, "features");
     let features: Result<Vec<Features>> = images
         .par_iter()
-        .map(|path| {
-            let f = load_features(path, params);
+        .zip(&masks)
+        .map(|(path, mask)| {
+            let f = load_features(path, mask.as_deref(), params);
             bar.inc(1);
             f
         })

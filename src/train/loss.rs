@@ -280,8 +280,7 @@ impl TrainingLoss {
             Backend::Host(host) => {
                 let rgba: Vec<f32> = ctx.read_buffer(rendered, 4 * pixels as usize);
                 let mut grad = vec![0.0f32; 4 * pixels as usize];
-                let bits = mask.map(PixelMask::bits);
-                let stats = host.evaluate(&rgba, target, bits, self.ssim_weight, &mut grad);
+                let stats = host.evaluate(&rgba, target, mask, self.ssim_weight, &mut grad);
                 ctx.queue.write_buffer(v_rendered, 0, bytemuck::cast_slice(&grad));
                 let values = [stats.loss, stats.l1, stats.ssim, stats.mse];
                 let count = if loss_out.size() >= 16 { 4 } else { 1 };

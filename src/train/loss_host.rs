@@ -14,6 +14,7 @@ use rayon::prelude::*;
 
 use super::loss::LossStats;
 use crate::metrics::image::{SSIM_C1, SSIM_C2, SSIM_WINDOW_RADIUS, ssim_window};
+use crate::scene::PixelMask;
 
 const TAPS: usize = 2 * SSIM_WINDOW_RADIUS + 1;
 /// Values per pixel of the statistics planes and of the partials planes.
@@ -46,15 +47,13 @@ impl HostLoss {
     }
 
     /// The loss of `rendered` (RGBA `[H][W][4]`, alpha ignored) against `target` (RGB `[H][W][3]`) with
-    /// D-SSIM weight `ssim_weight`, both zero where `mask` (a [`PixelMask`]'s bits) does not count the
-    /// pixel; writes `∂L/∂rendered` (RGBA, alpha 0) into `grad`.
-    ///
-    /// [`PixelMask`]: crate::scene::PixelMask
+    /// D-SSIM weight `ssim_weight`, both zero where `mask` does not count the pixel; writes
+    /// `∂L/∂rendered` (RGBA, alpha 0) into `grad`.
     pub fn evaluate(
         &self,
         rendered: &[f32],
         target: &[f32],
-        mask: Option<&[u32]>,
+        mask: Option<&PixelMask>,
         ssim_weight: f32,
         grad: &mut [f32],
     ) -> LossStats {
@@ -164,10 +163,11 @@ impl HostLoss {
 }
 
 /// 1 where `mask` counts pixel `p` (or there is no mask), else 0.
-fn weight(mask: Option<&[u32]>, p: usize) -> f32 {
-    match mask {
-        Some(bits) if bits[p / 32] >> (p % 32) & 1 == 0 => 0.0,
-        _ => 1.0,
+fn weight(mask: Option<&PixelMask>, p: usize) -> f32 {
+    if mask.is_none_or(|m| m.counts_pixel(p)) {
+        1.0
+    } else {
+        0.0
     }
 }
 
