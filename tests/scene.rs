@@ -1067,6 +1067,93 @@ fn pattern(u: f64, v: f64) -> [f32; 3] {
     ]
 }
 
+/// A pincushion lens images the corners of its pinhole outside the photo, and a strong barrel lens
+/// folds them over: those pixels are left out of training, the rest kept, and a view's own mask is
+/// intersected with them.
+#[test]
+fn undistorted_pixels_the_photo_does_not_hold_do_not_train() {
+    let camera = nvs::camera::Camera {
+        width: 96,
+        height: 64,
+        fx: 80.0,
+        fy: 82.0,
+        cx: 47.0,
+        cy: 33.0,
+        rotation: glam::Mat3::IDENTITY,
+        translation: Vec3::ZERO,
+    };
+    let normalised = |i: u32, j: u32| {
+        [
+            (f64::from(i) + 0.5 - 47.0) / 80.0,
+            (f64::from(j) + 0.5 - 33.0) / 82.0,
+        ]
+    };
+    // Pincushion: held exactly where the pixel centre's source lies in the 96×64 photo.
+    let pincushion = Distortion::SimpleRadial { k1: 0.4 };
+    let coverage = nvs::scene::undistorted_coverage(&camera, &pincushion).expect("corners outside");
+    let mut left_out = 0;
+    for j in 0..64 {
+        for i in 0..96 {
+            let [xd, yd] = pincushion.distort(normalised(i, j));
+            let (u, v) = (80.0 * xd + 47.0, 82.0 * yd + 33.0);
+            let inside = (0.0..=96.0).contains(&u) && (0.0..=64.0).contains(&v);
+            assert_eq!(coverage.counts(i, j), inside, "pixel ({i}, {j})");
+            left_out += usize::from(!inside);
+        }
+    }
+    assert!(
+        left_out > 100 && !coverage.counts(0, 0) && coverage.counts(47, 33),
+        "{left_out}"
+    );
+    // A barrel lens at its focal length holds every pixel.
+    assert_eq!(
+        nvs::scene::undistorted_coverage(&camera, &Distortion::SimpleRadial { k1: -0.2 }),
+        None
+    );
+    // A strong barrel lens folds past the radius where r·(1 + k1·r²) stops growing (r² = 1/(3·|k1|)):
+    // its corners fall inside the photo, mirrored, and are left out.
+    let fold = Distortion::SimpleRadial { k1: -1.2 };
+    let coverage = nvs::scene::undistorted_coverage(&camera, &fold).expect("corners folded");
+    for (i, j) in [(0, 0), (95, 63), (47, 33), (70, 33)] {
+        let [x, y] = normalised(i, j);
+        assert_eq!(
+            coverage.counts(i, j),
+            x * x + y * y < 1.0 / 3.6,
+            "pixel ({i}, {j})"
+        );
+    }
+    // Through a view: its mask (the left half) and the lens's coverage together.
+    let dir = scratch("coverage");
+    image::RgbImage::new(96, 64).save(dir.join("photo.png")).unwrap();
+    image::GrayImage::from_fn(96, 64, |x, _| image::Luma([if x < 48 { 255 } else { 0 }]))
+        .save(dir.join("mask.png"))
+        .unwrap();
+    let mut view = nvs::scene::View {
+        name: "photo.png".into(),
+        image_path: dir.join("photo.png"),
+        camera,
+        split: Split::Train,
+        distortion: Some(pincushion),
+        orientation: image::metadata::Orientation::NoTransforms,
+        mask_path: None,
+    };
+    let lens = view.load_mask().unwrap().expect("the lens's coverage");
+    view.mask_path = Some(dir.join("mask.png"));
+    let both = view.load_mask().unwrap().unwrap();
+    for j in 0..64 {
+        for i in 0..96 {
+            // The mask is undistorted too; away from its edge it is the left half.
+            if !(40..56).contains(&i) {
+                assert_eq!(both.counts(i, j), lens.counts(i, j) && i < 48, "pixel ({i}, {j})");
+            }
+        }
+    }
+    view.distortion = None;
+    assert_eq!(view.load_mask().unwrap().unwrap().count(), 48 * 64);
+    view.mask_path = None;
+    assert_eq!(view.load_mask().unwrap(), None);
+}
+
 #[test]
 fn distorted_images_are_undistorted_to_the_pinhole_camera() {
     let camera = nvs::camera::Camera {

@@ -372,6 +372,31 @@ pub fn undistort_image(
     })
 }
 
+/// The pixels of [`undistort_image`]'s result that the photo holds: those whose centre the lens images
+/// inside the photo, where it maps the pixel's neighbourhood without folding it over. The others are
+/// the photo's clamped border or a fold's mirror, not what the pinhole sees, so training leaves them
+/// out. `None` when every pixel is held (a barrel lens kept at its focal length).
+pub fn undistorted_coverage(camera: &Camera, distortion: &Distortion) -> Option<PixelMask> {
+    let (w, h) = (camera.width, camera.height);
+    let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
+    let source = |u: f64, v: f64| {
+        let [xd, yd] = distortion.distort([(u - cx) / fx, (v - cy) / fy]);
+        [fx * xd + cx, fy * yd + cy]
+    };
+    let held = |i: u32, j: u32| {
+        let (u, v) = (f64::from(i) + 0.5, f64::from(j) + 0.5);
+        let [su, sv] = source(u, v);
+        let inside = (0.0..=f64::from(w)).contains(&su) && (0.0..=f64::from(h)).contains(&sv);
+        // The Jacobian over a quarter pixel: positive where the lens keeps the image's orientation.
+        const STEP: f64 = 0.25;
+        let ([au, av], [bu, bv]) = (source(u + STEP, v), source(u, v + STEP));
+        let det = (au - su) * (bv - sv) - (av - sv) * (bu - su);
+        inside && det > 0.0
+    };
+    let coverage = PixelMask::from_fn(w, h, held);
+    (coverage.count() < u64::from(w) * u64::from(h)).then_some(coverage)
+}
+
 /// Photos above this many pixels are shrunk in 8 bits before the float conversion of
 /// [`load_rgb_resized`].
 const LARGE_PHOTO_PIXELS: u64 = 16_000_000;
@@ -461,6 +486,21 @@ impl PixelMask {
     /// The packed words, `ceil(W·H / 32)` of them.
     pub fn bits(&self) -> &[u32] {
         &self.bits
+    }
+
+    /// The pixels both masks count.
+    pub fn intersect(&self, other: &PixelMask) -> PixelMask {
+        assert_eq!(
+            (self.width, self.height),
+            (other.width, other.height),
+            "masks of different sizes"
+        );
+        let bits = self.bits.iter().zip(&other.bits).map(|(a, b)| a & b).collect();
+        PixelMask {
+            width: self.width,
+            height: self.height,
+            bits,
+        }
     }
 
     /// Pixels counted.

@@ -14,7 +14,9 @@ mod images;
 pub mod poses_json;
 mod transforms;
 
-pub use images::{Distortion, PixelMask, box_downscale, load_mask, load_rgb_resized, undistort_image};
+pub use images::{
+    Distortion, PixelMask, box_downscale, load_mask, load_rgb_resized, undistort_image, undistorted_coverage,
+};
 
 use std::path::{Path, PathBuf};
 
@@ -320,7 +322,7 @@ impl Scene {
         if distorted > 0 {
             crate::errln!(
                 "{}: {distorted} of {} cameras have lens distortion; their images are undistorted to \
-                 ideal pinholes when loaded",
+                 ideal pinholes when loaded, and training leaves out the pixels the photo does not hold",
                 self.root.display(),
                 self.views.len()
             );
@@ -682,16 +684,24 @@ impl View {
         })
     }
 
-    /// The pixels of [`Self::load_rgb`]'s image that training counts, when the view has a mask.
+    /// The pixels of [`Self::load_rgb`]'s image that training counts: those its mask counts, and for a
+    /// distorted camera those the photo holds ([`undistorted_coverage`]); `None` when all count.
     pub fn load_mask(&self) -> Result<Option<PixelMask>> {
+        let coverage = self
+            .distortion
+            .as_ref()
+            .and_then(|d| undistorted_coverage(&self.camera, d));
         let Some(path) = &self.mask_path else {
-            return Ok(None);
+            return Ok(coverage);
         };
         let size = (self.camera.width, self.camera.height);
         let undistort = self.distortion.as_ref().map(|d| (&self.camera, d));
-        load_mask(path, self.orientation, size, undistort)
-            .with_context(|| format!("the mask of {}", self.name))
-            .map(Some)
+        let mask = load_mask(path, self.orientation, size, undistort)
+            .with_context(|| format!("the mask of {}", self.name))?;
+        Ok(Some(match coverage {
+            Some(coverage) => mask.intersect(&coverage),
+            None => mask,
+        }))
     }
 }
 
