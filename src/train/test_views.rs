@@ -18,7 +18,7 @@ use super::pose::{PoseRefiner, pose_error};
 use crate::camera::Camera;
 use crate::gpu::GpuContext;
 use crate::render::rasterizer::{GpuGaussians, GpuGradients, Rasterizer, RenderSettings};
-use crate::scene::View;
+use crate::scene::{PixelMask, View};
 
 /// Whose test-view protocol the evaluation follows: `--protocol`.
 #[derive(
@@ -216,6 +216,8 @@ pub struct TestPoseOptimiser {
     loss: TrainingLoss,
     /// RGB f32 `[H][W][3]` of the view being optimised.
     target: Vec<f32>,
+    /// The pixels its loss counts.
+    mask: Option<PixelMask>,
     v_rgba: wgpu::Buffer,
     loss_out: wgpu::Buffer,
     grads: Option<GpuGradients>,
@@ -231,6 +233,7 @@ impl TestPoseOptimiser {
             height,
             loss,
             target: Vec::new(),
+            mask: None,
             v_rgba: ctx.storage_zeroed("test_pose_v_rgba", pixels * 16),
             loss_out: ctx.storage_zeroed("test_pose_loss", 16),
             grads: None,
@@ -253,7 +256,7 @@ impl TestPoseOptimiser {
             ctx,
             &output.rgba,
             &self.target,
-            None,
+            self.mask.as_ref(),
             &self.v_rgba,
             &self.loss_out,
         )?;
@@ -271,7 +274,8 @@ impl TestPoseOptimiser {
     }
 
     /// Optimises `camera` against `target` (RGB in [0, 1] at the camera's size, composited on the render
-    /// background) with `gaussians` frozen. Returns the camera of the lowest loss and the loss curve.
+    /// background) with `gaussians` frozen, over the pixels `mask` counts (all without one). Returns the
+    /// camera of the lowest loss and the loss curve.
     #[allow(clippy::too_many_arguments)]
     pub fn optimise(
         &mut self,
@@ -281,6 +285,7 @@ impl TestPoseOptimiser {
         render: &RenderSettings,
         camera: &Camera,
         target: &image::Rgb32FImage,
+        mask: Option<&PixelMask>,
         settings: &TestPoseSettings,
         length: f64,
     ) -> Result<(Camera, TestPoseStats)> {
@@ -300,6 +305,16 @@ impl TestPoseOptimiser {
             camera.width,
             camera.height
         );
+        if let Some(mask) = mask {
+            ensure!(
+                (mask.width(), mask.height()) == (camera.width, camera.height),
+                "test mask is {}×{} but its camera is {}×{}",
+                mask.width(),
+                mask.height(),
+                camera.width,
+                camera.height
+            );
+        }
         ensure!(
             settings.lr.start > 0.0 && settings.lr.end > 0.0,
             "test pose learning rates must be positive (got {})",
@@ -307,6 +322,7 @@ impl TestPoseOptimiser {
         );
         self.target.clear();
         self.target.extend_from_slice(target.as_raw());
+        self.mask = mask.cloned();
         let mut refiner = PoseRefiner::new(1);
         let mut losses = Vec::with_capacity(settings.steps + 1);
         let mut best = (f32::INFINITY, 0usize, *camera, f32::NAN);
@@ -372,11 +388,12 @@ pub fn optimise_test_camera(
     render: &RenderSettings,
     camera: &Camera,
     target: &image::Rgb32FImage,
+    mask: Option<&PixelMask>,
     settings: &TestPoseSettings,
     length: f64,
 ) -> Result<(Camera, TestPoseStats)> {
     TestPoseOptimiser::new(ctx, camera.width, camera.height, settings.ssim_weight)?.optimise(
-        ctx, rasterizer, gaussians, render, camera, target, settings, length,
+        ctx, rasterizer, gaussians, render, camera, target, mask, settings, length,
     )
 }
 
@@ -404,6 +421,8 @@ pub fn optimise_test_views(
     for view in views {
         crate::io::interrupt::check(interrupt)?;
         let target = view.load_rgb(render.background)?;
+        // The camera is fitted where training would count the photo; the score is over the whole image.
+        let mask = view.load_mask()?;
         let size = (view.camera.width, view.camera.height);
         let index = match optimisers.iter().position(|o| (o.width, o.height) == size) {
             Some(i) => i,
@@ -420,6 +439,7 @@ pub fn optimise_test_views(
                 render,
                 &view.camera,
                 &target,
+                mask.as_ref(),
                 settings,
                 length,
             )
@@ -545,6 +565,7 @@ mod tests {
             &render,
             &estimated,
             &target,
+            None,
             &settings,
             1.0,
         )
@@ -577,6 +598,92 @@ mod tests {
         // The reported change is the distance between the estimated and the returned camera.
         let (change, _) = pose_error(&estimated, &refined);
         assert!((stats.rotation_change_deg - change).abs() < 1e-9);
+    }
+
+    /// A test photo with something in front of the scene over a third of it: the camera fitted over the
+    /// mask that leaves the band out comes back to the true one, and it is the same camera whatever the
+    /// band holds (the scene itself seen 8 px further right, or a flat colour), while the fit over the
+    /// whole photo changes with it.
+    #[test]
+    fn a_masked_occluder_does_not_move_the_test_camera() {
+        let TestScene {
+            ctx,
+            rasterizer,
+            truth,
+            gaussians,
+            render,
+            target: scene,
+        } = test_scene(64, 120, 11);
+        let band = |x: u32, _y: u32| x < 22;
+        let occluded = |occluder: &dyn Fn(u32, u32) -> image::Rgb<f32>| {
+            image::Rgb32FImage::from_fn(64, 64, |x, y| {
+                if band(x, y) {
+                    occluder(x, y)
+                } else {
+                    *scene.get_pixel(x, y)
+                }
+            })
+        };
+        let poster = occluded(&|x, y| *scene.get_pixel(x + 8, y));
+        let flat = occluded(&|_, _| image::Rgb([0.9, 0.85, 0.1]));
+        let mask = PixelMask::from_fn(64, 64, |x, y| !band(x, y));
+        let turn = 1.5f64.to_radians().tan();
+        let estimated = refined_camera(
+            &truth,
+            &[
+                0.03,
+                -0.02,
+                0.02,
+                0.0,
+                turn * 0.6,
+                -turn * 0.5,
+                turn * 0.5,
+                0.0,
+                0.3 * turn,
+            ],
+        );
+        let (angle0, dist0) = pose_error(&estimated, &truth);
+        let settings = TestPoseSettings {
+            steps: 25,
+            lr: RateRange {
+                start: 3e-3,
+                end: 1e-3,
+            },
+            ..Default::default()
+        };
+        let fit = |target: &image::Rgb32FImage, mask: Option<&PixelMask>| {
+            optimise_test_camera(
+                &ctx,
+                &rasterizer,
+                &gaussians,
+                &render,
+                &estimated,
+                target,
+                mask,
+                &settings,
+                1.0,
+            )
+        };
+        let masked = fit(&poster, Some(&mask)).unwrap().0;
+        let error = pose_error(&masked, &truth);
+        crate::errln!("pose error {angle0:.3}° / {dist0:.4} → {error:?} over the mask");
+        assert!(
+            error.0 < 0.2 * angle0 && error.1 < 0.2 * dist0,
+            "masked pose error {error:?}"
+        );
+        // Equal up to the order of the GPU's float atomics.
+        let apart = |a: &Camera, b: &Camera| pose_error(a, b);
+        let same = apart(&fit(&flat, Some(&mask)).unwrap().0, &masked);
+        let whole = apart(&fit(&flat, None).unwrap().0, &fit(&poster, None).unwrap().0);
+        crate::errln!("masked fits {same:?} apart, whole-photo fits {whole:?}");
+        assert!(same.0 < 1e-3 && same.1 < 1e-5, "masked fits {same:?} apart");
+        assert!(
+            whole.0 > 0.01 || whole.1 > 1e-3,
+            "whole-photo fits {whole:?} apart"
+        );
+        let wrong = PixelMask::from_fn(63, 64, |_, _| true);
+        let err = fit(&poster, Some(&wrong)).unwrap_err();
+        assert!(err.to_string().contains("63×64"), "{err}");
     }
 
     #[test]
@@ -634,6 +741,7 @@ mod tests {
             &render,
             &start,
             &target,
+            None,
             &settings,
             1.0,
         )
@@ -652,6 +760,7 @@ mod tests {
             &render,
             &start,
             &target,
+            None,
             &best,
             1.0,
         )
@@ -682,6 +791,7 @@ mod tests {
             &render,
             &camera,
             &target,
+            None,
             &settings,
             1.0,
         )
@@ -696,6 +806,7 @@ mod tests {
             &render,
             &camera,
             &wrong,
+            None,
             &settings,
             1.0,
         )
