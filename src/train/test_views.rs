@@ -191,7 +191,8 @@ pub struct TestPoseStats {
     pub losses: Vec<f32>,
     /// Index into `losses` of the camera returned (the lowest loss, or the last under VGGT-X's protocol).
     pub best_index: usize,
-    /// PSNR (dB, unclamped render) of the estimated and of the returned camera.
+    /// PSNR (dB, unclamped render) of the estimated and of the returned camera, over the image with
+    /// both zeroed outside the view's mask.
     pub initial_psnr: f32,
     pub best_psnr: f32,
     /// Rotation (degrees) and centre distance between the estimated and the returned camera.
