@@ -6,11 +6,14 @@ what the pinhole sees at x with x_d = x (1 + k1 |x|^2). Such a lens reaches less
 so when nvs undistorts the photos back, 7 % of each pinhole image (its corners) has no source pixel.
 Writes:
     OUT/scene   the distorted photos in images_8/ and a poses.json that names the lens
-    OUT/truth   the test views' pinhole photos, named as `nvs render --cameras test` names its renders
+    OUT/truth   the test views' pinhole photos halved (2×2 boxes, as `--max-size 252` loads them), named
+                as `nvs render --cameras test` names its renders
 Set-up: python3 -m venv ENV && ENV/bin/pip install pillow numpy
 Run:    ENV/bin/python benches/pincushion_fern.py OUT
-        nvs train OUT/scene --out RUN --steps 5000 --max-gaussians 15000
+        nvs train OUT/scene --out RUN --steps 5000 --max-size 252 --max-gaussians 15000
         nvs render RUN --cameras test --gt --out R && nvs eval --renders R/renders --gt OUT/truth
+        ENV/bin/python benches/pincushion_fern.py OUT --regions R/renders   (PSNR where the lens reaches
+                and where it does not)
 """
 
 import json
@@ -69,14 +72,45 @@ def main(out):
         e["distortion"] = {"model": "SIMPLE_RADIAL", "k1": K1}
         if e.get("split") == "test":
             stem = os.path.splitext(e["file"])[0].replace("/", "_")
-            Image.fromarray(photo.astype(np.uint8)).save(os.path.join(out, "truth", stem + ".png"))
+            h, w, _ = photo.shape
+            half = photo[: h // 2 * 2, : w // 2 * 2].reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3))
+            Image.fromarray(np.round(half).astype(np.uint8)).save(os.path.join(out, "truth", stem + ".png"))
     with open(os.path.join(out, "scene", "poses.json"), "w") as f:
         json.dump(entries, f, indent=1)
     tests = sum(e.get("split") == "test" for e in entries)
     print(f"{len(entries)} views through k1 = {K1}, {tests} of them test views, in {out}")
 
 
+def regions(out, renders):
+    """PSNR of each test render against the truth over the pixels the lens reaches and the others."""
+    with open(os.path.join(out, "scene", "poses.json")) as f:
+        entries = [e for e in json.load(f) if e.get("split") == "test"]
+    sums = {True: [0.0, 0], False: [0.0, 0]}
+    for e in entries:
+        stem = os.path.splitext(e["file"])[0].replace("/", "_") + ".png"
+        render = np.asarray(Image.open(os.path.join(renders, stem)).convert("RGB"), dtype=np.float64) / 255
+        truth = np.asarray(Image.open(os.path.join(out, "truth", stem)).convert("RGB"), dtype=np.float64) / 255
+        h, w, _ = truth.shape
+        s = w / e["width"]
+        fx, fy, cx, cy = (e[k] * s for k in ["fx", "fy", "cx", "cy"])
+        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        x, y = (u - cx) / fx, (v - cy) / fy
+        d = 1 + K1 * (x * x + y * y)
+        su, sv = fx * x * d + cx, fy * y * d + cy
+        reached = (su >= 0) & (su <= w) & (sv >= 0) & (sv <= h)
+        err = ((render - truth) ** 2).mean(axis=2)
+        for where in [True, False]:
+            sums[where][0] += err[reached == where].sum()
+            sums[where][1] += int((reached == where).sum())
+    for where, name in [(True, "reached by the lens"), (False, "not reached")]:
+        total, count = sums[where]
+        print(f"{name}: {count} pixels, PSNR {-10 * np.log10(total / count):.2f} dB")
+
+
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: pincushion_fern.py OUT")
-    main(sys.argv[1])
+    if len(sys.argv) == 4 and sys.argv[2] == "--regions":
+        regions(sys.argv[1], sys.argv[3])
+    elif len(sys.argv) == 2:
+        main(sys.argv[1])
+    else:
+        sys.exit("usage: pincushion_fern.py OUT [--regions RENDERS]")
