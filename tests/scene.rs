@@ -734,6 +734,86 @@ fn every_colmap_model_projects_as_colmap_does() {
     assert_eq!(distorted_models, cases.len() - 2);
 }
 
+/// The PINHOLE camera each model of the fixture undistorts to is COLMAP's (`undistort_camera` at the
+/// image undistorter's defaults): the same size to the pixel, the principal point within 1e-3 px; and
+/// the photo holds every pixel of it.
+#[test]
+fn every_colmap_model_undistorts_to_colmaps_pinhole() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json");
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut shrunk = 0;
+    for case in fixture["cases"].as_array().unwrap() {
+        let numbers = |v: &serde_json::Value| -> Vec<f64> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        };
+        let colmap = ColmapCamera {
+            id: 1,
+            model: case["model"].as_str().unwrap().to_string(),
+            width: case["width"].as_u64().unwrap(),
+            height: case["height"].as_u64().unwrap(),
+            params: numbers(&case["params"]),
+        };
+        let name = &colmap.model;
+        let ([fx, fy, cx, cy], distortion) = nvs::scene::colmap_intrinsics(&colmap).unwrap();
+        let camera = nvs::camera::Camera {
+            width: colmap.width as u32,
+            height: colmap.height as u32,
+            fx,
+            fy,
+            cx,
+            cy,
+            rotation: glam::Mat3::IDENTITY,
+            translation: Vec3::ZERO,
+        };
+        let want = numbers(&case["undistorted"]);
+        let got = match &distortion {
+            Some(d) => nvs::scene::undistorted_camera(&camera, d),
+            None => camera,
+        };
+        assert_eq!(
+            (f64::from(got.width), f64::from(got.height)),
+            (want[0], want[1]),
+            "{name}"
+        );
+        assert_eq!((got.fx, got.fy), (fx, fy), "{name}");
+        let off = (f64::from(got.cx) - want[4]).hypot(f64::from(got.cy) - want[5]);
+        assert!(
+            off < 1e-3,
+            "{name}: principal point ({}, {}) against {want:?}",
+            got.cx,
+            got.cy
+        );
+        let Some(d) = distortion else { continue };
+        shrunk += usize::from(got.width < camera.width);
+        // Every pixel centre of the pinhole, distorted into the photo, lands within it (to half a pixel:
+        // COLMAP fits the pixel centres of the photo's border).
+        for j in 0..got.height {
+            for i in 0..got.width {
+                let x = (f64::from(i) + 0.5 - f64::from(got.cx)) / f64::from(fx);
+                let y = (f64::from(j) + 0.5 - f64::from(got.cy)) / f64::from(fy);
+                let [xd, yd] = d.distort([x, y]);
+                let (u, v) = (
+                    f64::from(fx) * xd + f64::from(cx),
+                    f64::from(fy) * yd + f64::from(cy),
+                );
+                assert!(
+                    (-0.5..=f64::from(camera.width) + 0.5).contains(&u)
+                        && (-0.5..=f64::from(camera.height) + 0.5).contains(&v),
+                    "{name}: pixel ({i}, {j}) comes from ({u}, {v})"
+                );
+            }
+        }
+    }
+    assert_eq!(
+        shrunk, 1,
+        "the pincushion lens shrinks the image, the barrel lenses grow it"
+    );
+}
+
 /// The poses.json model name a COLMAP model is read as.
 fn poses_json_model(colmap: &str) -> &str {
     match colmap {
@@ -1197,6 +1277,26 @@ fn distorted_images_are_undistorted_to_the_pinhole_camera() {
         assert!(
             photo_worst > 0.05,
             "k1 {k1}: the test distortion is too weak ({photo_worst})"
+        );
+        // Into COLMAP's pinhole, which the photo fills: the pattern shifted by the principal point's
+        // change, everywhere but the outermost pixel.
+        let pinhole = nvs::scene::undistorted_camera(&camera, &distortion);
+        let resampled = nvs::scene::undistort_image_to(&photo, &camera, &distortion, &pinhole);
+        assert_eq!(resampled.dimensions(), (pinhole.width, pinhole.height));
+        let (dx, dy) = (cx - f64::from(pinhole.cx), cy - f64::from(pinhole.cy));
+        let mut worst = 0f32;
+        for j in 1..pinhole.height - 1 {
+            for i in 1..pinhole.width - 1 {
+                let want = pattern(f64::from(i) + 0.5 + dx, f64::from(j) + 0.5 + dy);
+                let got = resampled.get_pixel(i, j).0;
+                for c in 0..3 {
+                    worst = worst.max((got[c] - want[c]).abs());
+                }
+            }
+        }
+        assert!(
+            worst < 0.01,
+            "k1 {k1}: resampled into {pinhole:?}, off by {worst}"
         );
     }
     // Radial with k2 = 0 and OpenCV without tangential terms are SIMPLE_RADIAL.

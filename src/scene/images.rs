@@ -344,8 +344,20 @@ pub fn undistort_image(
     camera: &Camera,
     distortion: &Distortion,
 ) -> image::Rgb32FImage {
+    undistort_image_to(image, camera, distortion, camera)
+}
+
+/// [`undistort_image`] into the image of another pinhole of the same pose, `pinhole` (such as
+/// [`undistorted_camera`]'s), at its size.
+pub fn undistort_image_to(
+    image: &image::Rgb32FImage,
+    camera: &Camera,
+    distortion: &Distortion,
+    pinhole: &Camera,
+) -> image::Rgb32FImage {
     let (w, h) = image.dimensions();
     let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
+    let [px, py, pcx, pcy] = [pinhole.fx, pinhole.fy, pinhole.cx, pinhole.cy].map(f64::from);
     let sample = |u: f64, v: f64| -> [f32; 3] {
         // Pixel (i, j) has its centre at (i + 0.5, j + 0.5).
         let (x, y) = (
@@ -363,13 +375,65 @@ pub fn undistort_image(
             top + ay * (bottom - top)
         })
     };
-    image::Rgb32FImage::from_fn(w, h, |i, j| {
-        let [xd, yd] = distortion.distort([(f64::from(i) + 0.5 - cx) / fx, (f64::from(j) + 0.5 - cy) / fy]);
+    image::Rgb32FImage::from_fn(pinhole.width, pinhole.height, |i, j| {
+        let [xd, yd] = distortion.distort([(f64::from(i) + 0.5 - pcx) / px, (f64::from(j) + 0.5 - pcy) / py]);
         if !(xd.is_finite() && yd.is_finite()) {
             return image::Rgb([0.0; 3]);
         }
         image::Rgb(sample(fx * xd + cx, fy * yd + cy))
     })
+}
+
+/// COLMAP's `UndistortCamera` at its image undistorter's defaults (`blank_pixels` 0, the scale within
+/// [0.2, 2]): the pinhole of `camera`'s focal length and pose whose every pixel the photo holds. Its
+/// size is the photo's scaled to fit inside the photo's undistorted border (smaller for a pincushion
+/// lens, larger for a barrel lens), its principal point scaled with it.
+pub fn undistorted_camera(camera: &Camera, distortion: &Distortion) -> Camera {
+    if distortion.is_zero() {
+        return *camera;
+    }
+    let (w, h) = (f64::from(camera.width), f64::from(camera.height));
+    let [fx, fy, cx, cy] = [camera.fx, camera.fy, camera.cx, camera.cy].map(f64::from);
+    // Where the pinhole of the same focal length and principal point sees the photo's pixel (u, v).
+    let undistorted = |u: f64, v: f64| {
+        let [x, y] = distortion.undistort([(u - cx) / fx, (v - cy) / fy])?;
+        Some([fx * x + cx, fy * y + cy])
+    };
+    // The innermost point of each border.
+    let (mut left, mut right, mut top, mut bottom) = (f64::MIN, f64::MAX, f64::MIN, f64::MAX);
+    for y in 0..camera.height {
+        let v = f64::from(y) + 0.5;
+        if let Some([u, _]) = undistorted(0.5, v) {
+            left = left.max(u);
+        }
+        if let Some([u, _]) = undistorted(w - 0.5, v) {
+            right = right.min(u);
+        }
+    }
+    for x in 0..camera.width {
+        let u = f64::from(x) + 0.5;
+        if let Some([_, v]) = undistorted(u, 0.5) {
+            top = top.max(v);
+        }
+        if let Some([_, v]) = undistorted(u, h - 0.5) {
+            bottom = bottom.min(v);
+        }
+    }
+    let scale = |inverse: f64| {
+        let s = 1.0 / inverse;
+        if s.is_finite() { s.clamp(0.2, 2.0) } else { 1.0 }
+    };
+    let scale_x = scale(f64::max(cx / (cx - left), (w - 0.5 - cx) / (right - cx)));
+    let scale_y = scale(f64::max(cy / (cy - top), (h - 0.5 - cy) / (bottom - cy)));
+    let width = (scale_x * w).max(1.0) as u32;
+    let height = (scale_y * h).max(1.0) as u32;
+    Camera {
+        width,
+        height,
+        cx: (cx * f64::from(width) / w) as f32,
+        cy: (cy * f64::from(height) / h) as f32,
+        ..*camera
+    }
 }
 
 /// The pixels of [`undistort_image`]'s result that the photo holds: those whose centre the lens images

@@ -15,7 +15,8 @@ pub mod poses_json;
 mod transforms;
 
 pub use images::{
-    Distortion, PixelMask, box_downscale, load_mask, load_rgb_resized, undistort_image, undistorted_coverage,
+    Distortion, PixelMask, box_downscale, load_mask, load_rgb_resized, undistort_image, undistort_image_to,
+    undistorted_camera, undistorted_coverage,
 };
 
 use std::path::{Path, PathBuf};

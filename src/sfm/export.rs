@@ -161,10 +161,11 @@ pub fn undistorted_outputs(files: &[String]) -> Vec<String> {
     outputs
 }
 
-/// The undistorted variant for trainers that take ideal pinholes only (graphdeco's): every registered
-/// image of `image_folder` resampled to the PINHOLE camera of the same focal and principal point
-/// (`dir/undistorted/images/`, same names, JPEG at quality 95 where the photo was JPEG) and the model
-/// with that camera and the undistorted 2-D points (`dir/undistorted/sparse/0/`).
+/// The undistorted variant for trainers that take ideal pinholes only (graphdeco's), as COLMAP's
+/// `image_undistorter` writes it: every registered image of `image_folder` resampled to the PINHOLE
+/// camera of the same focal length that the photo fills ([`crate::scene::undistorted_camera`], its size
+/// and principal point scaled; `dir/undistorted/images/`, same names, JPEG at quality 95 where the photo
+/// was JPEG) and the model with that camera and the undistorted 2-D points (`dir/undistorted/sparse/0/`).
 pub fn write_undistorted(
     reconstruction: &Reconstruction,
     files: &[String],
@@ -172,19 +173,39 @@ pub fn write_undistorted(
     dir: &Path,
 ) -> Result<()> {
     let root = dir.join("undistorted");
+    let distortion = reconstruction.distortion();
+    let [f, cx, cy] = reconstruction.intrinsics;
+    let lens = crate::camera::Camera {
+        width: reconstruction.width,
+        height: reconstruction.height,
+        fx: f as f32,
+        fy: f as f32,
+        cx: cx as f32,
+        cy: cy as f32,
+        rotation: glam::Mat3::IDENTITY,
+        translation: glam::Vec3::ZERO,
+    };
+    let target = match &distortion {
+        Some(d) => crate::scene::undistorted_camera(&lens, d),
+        None => lens,
+    };
+    let (target_cx, target_cy) = (f64::from(target.cx), f64::from(target.cy));
     let mut pinhole = reconstruction.clone();
     for point in &mut pinhole.points {
         for pixel in &mut point.pixels {
-            *pixel = crate::geometry::distortion::undistort_pixel(
+            let [u, v] = crate::geometry::distortion::undistort_pixel(
                 reconstruction.intrinsics,
                 reconstruction.k1,
                 *pixel,
             );
+            *pixel = [u - cx + target_cx, v - cy + target_cy];
         }
     }
     pinhole.k1 = 0.0;
+    pinhole.width = target.width;
+    pinhole.height = target.height;
+    pinhole.intrinsics = [f, target_cx, target_cy];
     colmap_model(&pinhole, files).write_binary(&root.join("sparse/0"))?;
-    let distortion = reconstruction.distortion();
     let written: Result<Vec<()>> = (0..files.len())
         .into_par_iter()
         .filter_map(|i| Some((i, reconstruction.camera(i)?)))
@@ -192,7 +213,16 @@ pub fn write_undistorted(
             let source = image_folder.join(&files[i]);
             let photo = crate::io::photo::open_photo(&source)?.to_rgb32f();
             let image = match &distortion {
-                Some(d) => crate::scene::undistort_image(&photo, &camera, d),
+                Some(d) => {
+                    let pinhole = crate::camera::Camera {
+                        width: target.width,
+                        height: target.height,
+                        cx: target.cx,
+                        cy: target.cy,
+                        ..camera
+                    };
+                    crate::scene::undistort_image_to(&photo, &camera, d, &pinhole)
+                }
                 None => photo,
             };
             let image = image::DynamicImage::ImageRgb32F(image).to_rgb8();
@@ -370,17 +400,23 @@ mod tests {
         }];
         write_undistorted(&r, &files, &photos, &root).unwrap();
         let model = ColmapModel::read_binary(&root.join("undistorted/sparse/0")).unwrap();
-        assert_eq!(model.cameras[&1].model, "PINHOLE");
-        let expected = crate::geometry::distortion::undistort_pixel(r.intrinsics, r.k1, corner);
+        // COLMAP's image undistorter (pycolmap 4.2.1's `undistort_camera`) gives this camera a
+        // 61×45 pinhole of the same focal length, its principal point at (30.5, 22.5).
+        let camera = &model.cameras[&1];
+        assert_eq!(camera.model, "PINHOLE");
+        assert_eq!((camera.width, camera.height), (61, 45));
+        assert_eq!(camera.params, vec![50.0, 50.0, 30.5, 22.5]);
+        let [u, v] = crate::geometry::distortion::undistort_pixel(r.intrinsics, r.k1, corner);
+        let expected = [u - 1.5, v - 1.5];
         let written = model.images.values().next().unwrap().points2d[0].0;
         assert!((written[0] - expected[0]).abs() < 1e-9 && (written[1] - expected[1]).abs() < 1e-9);
         assert!(
             (written[0] - corner[0]).abs() > 0.5,
             "k1 = 0.05 moves a corner point"
         );
-        // Only the registered image is resampled, at the camera's size.
+        // Only the registered image is resampled, at the pinhole's size.
         let a = image::open(root.join("undistorted/images/a.png")).unwrap();
-        assert_eq!((a.width(), a.height()), (64, 48));
+        assert_eq!((a.width(), a.height()), (61, 45));
         assert!(!root.join("undistorted/images/b.png").exists());
         std::fs::remove_dir_all(&root).unwrap();
     }
