@@ -655,16 +655,7 @@ fn nerfstudio_masks_are_read_at_the_loaded_size() {
 /// those pixels undistort back to the rays, and each model's distortion survives poses.json.
 #[test]
 fn every_colmap_model_projects_as_colmap_does() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json");
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let cases = fixture["cases"].as_array().unwrap();
-    let numbers = |v: &serde_json::Value| -> Vec<f64> {
-        v.as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect()
-    };
+    let cases = colmap_fixture_cases();
     let mut model = ColmapModel::default();
     for (i, case) in cases.iter().enumerate() {
         let id = i as u32 + 1;
@@ -734,22 +725,29 @@ fn every_colmap_model_projects_as_colmap_does() {
     assert_eq!(distorted_models, cases.len() - 2);
 }
 
+/// The cases of `tests/fixtures/cameras/colmap_models.json` (its README says what they hold).
+fn colmap_fixture_cases() -> Vec<serde_json::Value> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json");
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    fixture["cases"].as_array().unwrap().clone()
+}
+
+/// A JSON array of numbers.
+fn numbers(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
 /// The PINHOLE camera each model of the fixture undistorts to is COLMAP's (`undistort_camera` at the
 /// image undistorter's defaults): the same size to the pixel, the principal point within 1e-3 px; and
 /// the photo holds every pixel of it.
 #[test]
 fn every_colmap_model_undistorts_to_colmaps_pinhole() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cameras/colmap_models.json");
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     let mut shrunk = 0;
-    for case in fixture["cases"].as_array().unwrap() {
-        let numbers = |v: &serde_json::Value| -> Vec<f64> {
-            v.as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap())
-                .collect()
-        };
+    for case in &colmap_fixture_cases() {
         let colmap = ColmapCamera {
             id: 1,
             model: case["model"].as_str().unwrap().to_string(),
@@ -1147,12 +1145,9 @@ fn pattern(u: f64, v: f64) -> [f32; 3] {
     ]
 }
 
-/// A pincushion lens images the corners of its pinhole outside the photo, and a strong barrel lens
-/// folds them over: those pixels are left out of training, the rest kept, and a view's own mask is
-/// intersected with them.
-#[test]
-fn undistorted_pixels_the_photo_does_not_hold_do_not_train() {
-    let camera = nvs::camera::Camera {
+/// The 96×64 camera of the lens tests: fx 80, fy 82, principal point (47, 33).
+fn lens_test_camera() -> nvs::camera::Camera {
+    nvs::camera::Camera {
         width: 96,
         height: 64,
         fx: 80.0,
@@ -1161,7 +1156,15 @@ fn undistorted_pixels_the_photo_does_not_hold_do_not_train() {
         cy: 33.0,
         rotation: glam::Mat3::IDENTITY,
         translation: Vec3::ZERO,
-    };
+    }
+}
+
+/// A pincushion lens images the corners of its pinhole outside the photo, and a strong barrel lens
+/// folds them over: those pixels are left out of training, the rest kept, and a view's own mask is
+/// intersected with them.
+#[test]
+fn undistorted_pixels_the_photo_does_not_hold_do_not_train() {
+    let camera = lens_test_camera();
     let normalised = |i: u32, j: u32| {
         [
             (f64::from(i) + 0.5 - 47.0) / 80.0,
@@ -1236,16 +1239,7 @@ fn undistorted_pixels_the_photo_does_not_hold_do_not_train() {
 
 #[test]
 fn distorted_images_are_undistorted_to_the_pinhole_camera() {
-    let camera = nvs::camera::Camera {
-        width: 96,
-        height: 64,
-        fx: 80.0,
-        fy: 82.0,
-        cx: 47.0,
-        cy: 33.0,
-        rotation: glam::Mat3::IDENTITY,
-        translation: Vec3::ZERO,
-    };
+    let camera = lens_test_camera();
     let (fx, fy, cx, cy) = (80.0, 82.0, 47.0, 33.0);
     let pinhole_pixel = |x: f64, y: f64| (fx * x + cx, fy * y + cy);
     for k1 in [-0.2, 0.15] {

@@ -520,6 +520,35 @@ mod tests {
         }
     }
 
+    /// `truth` turned by about 1.5° and shifted by a few hundredths of the scene depth.
+    fn perturbed(truth: &Camera) -> Camera {
+        let turn = 1.5f64.to_radians().tan();
+        let delta = [
+            0.03,
+            -0.02,
+            0.02,
+            0.0,
+            turn * 0.6,
+            -turn * 0.5,
+            turn * 0.5,
+            0.0,
+            0.3 * turn,
+        ];
+        refined_camera(truth, &delta)
+    }
+
+    /// 25 steps at rates that bring [`perturbed`] back.
+    fn short_fit() -> TestPoseSettings {
+        TestPoseSettings {
+            steps: 25,
+            lr: RateRange {
+                start: 3e-3,
+                end: 1e-3,
+            },
+            ..Default::default()
+        }
+    }
+
     /// A known camera, a scene it sees and its render as the test image; the estimated camera is the
     /// known one turned by about 1.5° and shifted by a few hundredths of the scene depth.
     #[test]
@@ -533,32 +562,10 @@ mod tests {
             target,
         } = test_scene(64, 120, 11);
 
-        let turn = 1.5f64.to_radians().tan();
-        let estimated = refined_camera(
-            &truth,
-            &[
-                0.03,
-                -0.02,
-                0.02,
-                0.0,
-                turn * 0.6,
-                -turn * 0.5,
-                turn * 0.5,
-                0.0,
-                0.3 * turn,
-            ],
-        );
+        let estimated = perturbed(&truth);
         let (angle0, dist0) = pose_error(&estimated, &truth);
         assert!(angle0 > 1.0 && angle0 < 2.5, "perturbation of {angle0}°");
-
-        let settings = TestPoseSettings {
-            steps: 25,
-            lr: RateRange {
-                start: 3e-3,
-                end: 1e-3,
-            },
-            ..Default::default()
-        };
+        let settings = short_fit();
         let (refined, stats) = optimise_test_camera(
             &ctx,
             &rasterizer,
@@ -628,30 +635,9 @@ mod tests {
         let poster = occluded(&|x, y| *scene.get_pixel(x + 8, y));
         let flat = occluded(&|_, _| image::Rgb([0.9, 0.85, 0.1]));
         let mask = PixelMask::from_fn(64, 64, |x, y| !band(x, y));
-        let turn = 1.5f64.to_radians().tan();
-        let estimated = refined_camera(
-            &truth,
-            &[
-                0.03,
-                -0.02,
-                0.02,
-                0.0,
-                turn * 0.6,
-                -turn * 0.5,
-                turn * 0.5,
-                0.0,
-                0.3 * turn,
-            ],
-        );
+        let estimated = perturbed(&truth);
         let (angle0, dist0) = pose_error(&estimated, &truth);
-        let settings = TestPoseSettings {
-            steps: 25,
-            lr: RateRange {
-                start: 3e-3,
-                end: 1e-3,
-            },
-            ..Default::default()
-        };
+        let settings = short_fit();
         let fit = |target: &image::Rgb32FImage, mask: Option<&PixelMask>| {
             optimise_test_camera(
                 &ctx,
