@@ -175,16 +175,7 @@ pub fn write_undistorted(
     let root = dir.join("undistorted");
     let distortion = reconstruction.distortion();
     let [f, cx, cy] = reconstruction.intrinsics;
-    let lens = crate::camera::Camera {
-        width: reconstruction.width,
-        height: reconstruction.height,
-        fx: f as f32,
-        fy: f as f32,
-        cx: cx as f32,
-        cy: cy as f32,
-        rotation: glam::Mat3::IDENTITY,
-        translation: glam::Vec3::ZERO,
-    };
+    let lens = reconstruction.lens();
     let target = match &distortion {
         Some(d) => crate::scene::undistorted_camera(&lens, d),
         None => lens,
@@ -215,11 +206,9 @@ pub fn write_undistorted(
             let image = match &distortion {
                 Some(d) => {
                     let pinhole = crate::camera::Camera {
-                        width: target.width,
-                        height: target.height,
-                        cx: target.cx,
-                        cy: target.cy,
-                        ..camera
+                        rotation: camera.rotation,
+                        translation: camera.translation,
+                        ..target
                     };
                     crate::scene::undistort_image_to(&photo, &camera, d, &pinhole)
                 }

@@ -143,14 +143,7 @@ impl Reconstruction {
         let pose = self.poses.get(i)?.as_ref()?;
         let r = pose.rotation.cast::<f32>();
         let t = pose.translation.cast::<f32>();
-        let [f, cx, cy] = self.intrinsics.map(|v| v as f32);
         Some(crate::camera::Camera {
-            width: self.width,
-            height: self.height,
-            fx: f,
-            fy: f,
-            cx,
-            cy,
             rotation: glam::Mat3::from_cols_array(&[
                 r[(0, 0)],
                 r[(1, 0)],
@@ -163,7 +156,23 @@ impl Reconstruction {
                 r[(2, 2)],
             ]),
             translation: glam::Vec3::new(t.x, t.y, t.z),
+            ..self.lens()
         })
+    }
+
+    /// The shared camera model at the identity pose (a pinhole, like [`Self::camera`]).
+    pub fn lens(&self) -> crate::camera::Camera {
+        let [f, cx, cy] = self.intrinsics.map(|v| v as f32);
+        crate::camera::Camera {
+            width: self.width,
+            height: self.height,
+            fx: f,
+            fy: f,
+            cx,
+            cy,
+            rotation: glam::Mat3::IDENTITY,
+            translation: glam::Vec3::ZERO,
+        }
     }
 
     /// The shared lens distortion in the poses.json / scene form; `None` for an ideal pinhole (`k1 = 0`).
